@@ -1,0 +1,71 @@
+"""Options shared by every subcommand, defined once (input and output logs, config, overwrite)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+from soundservo.config import load_toml
+from soundservo.errors import BadInput
+
+__all__ = ["config_layers", "config_option", "input_log", "output_log", "overwrite_option", "passthrough_option"]
+
+F = Callable[..., Any]
+
+
+def _check_input(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    if value is None or value == "-":
+        return value
+    p = Path(value)
+    if not p.exists():
+        raise BadInput(f"{value}: no such file")
+    if p.is_dir():
+        raise BadInput(f"{value}: is a directory, not a log")
+    return value
+
+
+def input_log(name: str = "input", required: bool = True) -> Callable[[F], F]:
+    """A positional input log: a path, or '-' for a stream on standard input."""
+    return click.argument(name, metavar="LOG", required=required, callback=_check_input)
+
+
+def output_log(f: F) -> F:
+    return click.option(
+        "-o", "--output", required=True, metavar="LOG",
+        help="Output MCAP log: a path (chunked, zstd, indexed) or '-' for a stream on standard output.",
+    )(f)  # fmt: skip
+
+
+def overwrite_option(f: F) -> F:
+    return click.option("--overwrite", is_flag=True, help="Replace the output file if it exists.")(f)
+
+
+def passthrough_option(f: F) -> F:
+    return click.option(
+        "--passthrough/--no-passthrough", default=True, show_default=True,
+        help="Copy the input log's topics to the output, so the last log of a chain holds every stage.",
+    )(f)  # fmt: skip
+
+
+def config_option(f: F) -> F:
+    return click.option(
+        "--config", "config_file", metavar="TOML", type=click.Path(dir_okay=False),
+        help="TOML file of parameters, one table per stage ([tdoa], [track], ...); options override it.",
+    )(f)  # fmt: skip
+
+
+def config_layers(
+    config_file: str | None, section: str, options: dict[str, Any]
+) -> list[tuple[str, dict[str, Any] | None]]:
+    """The layers for `build_config`: the TOML table `section` of `config_file`, then the options."""
+    layers: list[tuple[str, dict[str, Any] | None]] = []
+    if config_file:
+        table = load_toml(config_file).get(section, {})
+        if not isinstance(table, dict):
+            raise BadInput(f"{config_file}: [{section}] must be a table")
+        layers.append((f"{config_file} [{section}]", table))
+    layers.append(("options", {k: v for k, v in options.items() if v is not None}))
+    return layers

@@ -1,0 +1,82 @@
+"""Run a stage from an input log to an output log: read, pass through, process, write, report.
+
+The output log is closed on every exit path (end of input, error, Ctrl-C, a closed downstream pipe),
+so whatever was written stays readable. Upstream metadata records are copied, and the stage's own
+parameters are added as one more `soundservo` record.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from soundservo import __version__
+from soundservo.cli.progress import Progress
+from soundservo.log.reader import LogReader
+from soundservo.log.records import Message, Raw
+from soundservo.log.writer import LogWriter
+from soundservo.stages.base import Stage
+
+__all__ = ["RunReport", "open_output", "run_stage_on_logs", "stage_metadata"]
+
+log = logging.getLogger("soundservo")
+
+
+@dataclass(frozen=True)
+class RunReport:
+    """What a run did: messages read and written, and whether the input was cut short."""
+
+    read: int
+    written: int
+    truncated: bool
+    problem: str | None
+
+
+def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:
+    """The `soundservo` metadata record of one stage."""
+    return {"stage": stage_name, "version": __version__, "parameters": parameters, **extra}
+
+
+def open_output(target: str, *, overwrite: bool) -> LogWriter:
+    """Open the output log ('-' is standard output)."""
+    return LogWriter(target, overwrite=overwrite)
+
+
+def _size(source: str) -> int | None:
+    return None if source == "-" else os.path.getsize(source)
+
+
+def run_stage_on_logs(
+    stage: Stage,
+    source: str,
+    writer: LogWriter,
+    *,
+    passthrough: bool = True,
+    metadata: dict[str, Any] | None = None,
+) -> RunReport:
+    """Run `stage` over the log `source`, writing its outputs (and the input's, if passthrough)."""
+    writer.write_metadata(metadata or stage_metadata(stage.name, stage.parameters()))
+    reader = LogReader(source, on_metadata=lambda name, values: writer.write_metadata(values, name=name))
+    read = 0
+    show = not writer.streaming and sys.stderr.isatty()
+    with reader, Progress(_size(source), enabled=show, label=f"{stage.name} {Path(source).name}") as bar:
+        for entry in reader.entries():
+            read += 1
+            if passthrough:
+                raw = Raw(entry.schema_name, entry.data)  # copied as stored, never re-encoded
+                writer.write(Message(entry.topic, entry.log_time, raw), schema_data=entry.schema_data)
+            if entry.topic in stage.topics:
+                for out in stage.process(entry.message):
+                    writer.write(out)
+            if read % 256 == 0:
+                bar.update(reader.bytes_read)
+        for out in stage.finish():
+            writer.write(out)
+    if reader.truncated:
+        log.warning("%s: %s; read %d messages up to there", reader.name, reader.problem, read)
+    return RunReport(read, writer.count, reader.truncated, reader.problem)
+

@@ -1,0 +1,95 @@
+"""Stage configurations from TOML files and options: every parameter has the paper's default.
+
+A config is a frozen dataclass. `build_config` fills it from a mapping (a TOML section, then command
+line options on top), checking every key and type, so a typo in a file is an error that names the
+file and the key instead of a silently ignored setting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+from soundservo.errors import BadInput
+
+__all__ = ["build_config", "config_dict", "load_toml"]
+
+C = TypeVar("C")
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; a missing or malformed file is BadInput naming it."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError as err:
+        raise BadInput(f"{path}: no such file") from err
+    except OSError as err:
+        raise BadInput(f"{path}: cannot read ({err.strerror})") from err
+    except tomllib.TOMLDecodeError as err:
+        raise BadInput(f"{path}: not valid TOML ({err})") from err
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(value, args[0], where) if len(args) == 1 else value
+    if origin is tuple:
+        (inner, *_rest) = typing.get_args(hint) or (Any,)
+        if not isinstance(value, (list, tuple)):
+            raise BadInput(f"{where}: expected a list, got {value!r}")
+        return tuple(_coerce(v, inner, where) for v in value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise BadInput(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise BadInput(f"{where}: must be finite, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
+            raise BadInput(f"{where}: expected an integer, got {value!r}")
+        return int(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise BadInput(f"{where}: expected true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise BadInput(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def build_config(cls: type[C], *layers: tuple[str, dict[str, Any] | None]) -> C:
+    """Build `cls` from its defaults overlaid by each (source name, mapping) layer in turn.
+
+    Unknown keys, wrong types and values the dataclass rejects (ValueError in __post_init__) raise
+    BadInput naming the source and the key. Keys may use '-' or '_'.
+    """
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    values: dict[str, Any] = {}
+    for source, mapping in layers:
+        for key, value in (mapping or {}).items():
+            name = key.replace("-", "_")
+            if name not in fields:
+                raise BadInput(f"{source}: unknown setting {key!r} (known: {', '.join(sorted(fields))})")
+            if value is not None:
+                values[name] = _coerce(value, hints[name], f"{source}: {key}")
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as err:
+        raise BadInput(f"{layers[-1][0] if layers else cls.__name__}: {err}") from err
+
+
+def config_dict(config: Any) -> dict[str, Any]:
+    """A config as a JSON-friendly dict (for the log's metadata)."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}

@@ -1,0 +1,125 @@
+"""The MCAP writer: profile `ros2`, CDR messages with `ros2msg` schemas, soundservo metadata.
+
+Two modes, chosen from the target:
+- a file path: chunked, zstd-compressed, indexed; chunks are closed and the file flushed at least once
+  a second (wall time), so a crash loses at most about a second;
+- a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
+  message, so the next stage receives message N before message N+1 is written.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import Any, BinaryIO
+
+from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+import soundservo
+from soundservo.log._streams import CountingStream
+from soundservo.log.codec import encode, ros_type_of
+from soundservo.log.errors import LogError, LogExistsError
+from soundservo.log.records import Message, Record
+from soundservo.log.schemas import schema_text
+
+__all__ = ["METADATA_NAME", "LogWriter"]
+
+METADATA_NAME = "soundservo"
+_FLUSH_PERIOD_S = 1.0
+
+
+class LogWriter:
+    """Write soundservo messages to an MCAP file or stream. Use as a context manager.
+
+    Args:
+        target: a path, `-` for standard output, or a writable binary stream.
+        overwrite: replace an existing file (otherwise LogExistsError).
+        chunk_size: bytes of uncompressed messages per chunk (file mode).
+    """
+
+    def __init__(
+        self, target: str | Path | BinaryIO, *, overwrite: bool = False, chunk_size: int = 1 << 20
+    ) -> None:
+        self.name = str(target) if isinstance(target, (str, Path)) else getattr(target, "name", "<stream>")
+        self._file: BinaryIO | None = None
+        self.streaming = not isinstance(target, (str, Path)) or str(target) == "-"
+        if self.streaming:
+            raw = sys.stdout.buffer if str(target) == "-" else target
+            self._out: Any = CountingStream(raw)  # type: ignore[arg-type]
+            self._writer = Writer(self._out, use_chunking=False, compression=CompressionType.NONE)
+        else:
+            path = Path(target)
+            if path.exists() and not overwrite:
+                raise LogExistsError(f"{path}: exists (use --overwrite to replace it)")
+            try:
+                self._file = open(path, "wb")  # noqa: SIM115 (closed in close())
+            except OSError as err:
+                raise LogError(f"{path}: cannot write ({err.strerror})") from err
+            self._out = self._file
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=Profile.ROS2, library=f"soundservo {soundservo.__version__}")
+        self._channels: dict[tuple[str, str], int] = {}
+        self._schemas: dict[str, int] = {}
+        self._last_flush = time.monotonic()
+        self._closed = False
+        self.count = 0
+
+    def _schema_id(self, name: str, data: bytes | None) -> int:
+        if name not in self._schemas:
+            text = data if data is not None else schema_text(name)
+            self._schemas[name] = self._writer.register_schema(name, SchemaEncoding.ROS2, text)
+        return self._schemas[name]
+
+    def _channel_id(self, topic: str, schema_name: str, schema_data: bytes | None = None) -> int:
+        key = (topic, schema_name)
+        if key not in self._channels:
+            sid = self._schema_id(schema_name, schema_data)
+            self._channels[key] = self._writer.register_channel(topic, MessageEncoding.CDR, sid)
+        return self._channels[key]
+
+    def write(self, msg: Message, *, data: bytes | None = None, schema_data: bytes | None = None) -> None:
+        """Write one message; `data` may carry its CDR bytes already (pass-through, no re-encoding)."""
+        record: Record = msg.record
+        cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
+        payload = encode(record) if data is None else data
+        self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
+        self.count += 1
+        self._maybe_flush()
+
+    def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:
+        """Write a metadata record; values that are not strings are stored as JSON."""
+        data = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
+        self._writer.add_metadata(name, data)
+        self._maybe_flush(force=self.streaming)
+
+    def _maybe_flush(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if self.streaming or force or now - self._last_flush >= _FLUSH_PERIOD_S:
+            self._writer.flush()  # closes the chunk in progress (file) and flushes the stream
+            self._last_flush = now
+
+    def close(self) -> None:
+        """Write the summary and close; safe to call twice. A closed pipe downstream is not an error."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+            self._out.flush()
+        except BrokenPipeError:
+            pass
+        finally:
+            if self._file is not None:
+                self._file.close()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
