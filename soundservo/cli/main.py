@@ -23,6 +23,8 @@ log = logging.getLogger("soundservo")
 
 # subcommand name -> module in soundservo.cli; imported only when the subcommand runs
 COMMANDS: dict[str, str] = {
+    "capture": "capture",
+    "devices": "devices",
     "info": "info",
 }
 

@@ -1,0 +1,79 @@
+"""Live capture through PortAudio (sounddevice): the callback copies, the main thread logs."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from typing import Any
+
+from soundservo.cli.runner import open_output, stage_metadata
+from soundservo.errors import BadInput, RunFailure
+from soundservo.stages.capture import CaptureConfig, CaptureStage
+
+__all__ = ["capture_live", "import_sounddevice"]
+
+log = logging.getLogger("soundservo")
+
+
+def import_sounddevice() -> Any:
+    """sounddevice, or BadInput saying what to install when PortAudio is missing."""
+    try:
+        import sounddevice
+    except OSError as err:  # the module loads libportaudio at import time
+        raise BadInput(
+            f"PortAudio is not installed ({err}); install it (Debian/Ubuntu: apt install libportaudio2)"
+        ) from err
+    return sounddevice
+
+
+def _device(sd: Any, spec: str) -> int | str:
+    dev: int | str = int(spec) if spec.isdigit() else spec
+    try:
+        info = sd.query_devices(dev, "input")
+    except (ValueError, sd.PortAudioError) as err:
+        raise BadInput(f"--device {spec}: no such input device ({err}); see `soundservo devices`") from err
+    return int(info["index"])
+
+
+def capture_live(
+    spec: str, rate: int, duration: float | None, config: CaptureConfig, output: str, overwrite: bool
+) -> None:
+    """Capture until `duration` seconds of samples (or Ctrl-C), then close the log."""
+    sd = import_sounddevice()
+    device = _device(sd, spec)
+    n_ch = max(config.channels) + 1
+    blocks: queue.Queue[Any] = queue.Queue()  # unbounded: the callback must never block
+    overflows = [0]
+
+    def callback(indata: Any, frames: int, time_info: Any, status: Any) -> None:
+        if status.input_overflow:
+            overflows[0] += 1
+        blocks.put(indata.copy())
+
+    wanted = None if duration is None else round(duration * rate)
+    with open_output(output, overwrite=overwrite) as writer:
+        stage = CaptureStage(rate, n_ch, config, start_ns=time.time_ns(), where=f"device {spec}")
+        writer.write_metadata(stage_metadata("capture", stage.parameters(), source=f"device {spec}"))
+        got = 0
+        try:
+            with sd.InputStream(device=device, channels=n_ch, samplerate=rate, dtype="int16",
+                                blocksize=config.frame, callback=callback):  # fmt: skip
+                while wanted is None or got < wanted:
+                    try:
+                        block = blocks.get(timeout=2.0)
+                    except queue.Empty:
+                        raise RunFailure(f"device {spec}: no audio for 2 s (device gone?)") from None
+                    if wanted is not None:
+                        block = block[: wanted - got]
+                    got += len(block)
+                    for msg in stage.push(block):
+                        writer.write(msg)
+        except sd.PortAudioError as err:
+            raise RunFailure(f"device {spec}: {err}") from err
+        finally:
+            for msg in stage.finish():
+                writer.write(msg)
+            writer.write_metadata(stage_metadata("capture", stage.parameters(), overflows=overflows[0], samples=got))
+            if overflows[0]:
+                log.warning("device %s: %d input overflows (samples lost)", spec, overflows[0])

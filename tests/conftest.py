@@ -1,0 +1,68 @@
+"""Shared fixtures: a sample of every record type, and running the CLI in-process."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from soundservo.cli.main import cli
+from soundservo.log.records import (
+    Audio,
+    CmdVel,
+    Message,
+    Odometry,
+    Pose2D,
+    PoseArray2D,
+    TdoaInit,
+    TdoaPeaks,
+    TdoaTrack,
+    Transform2D,
+)
+
+
+def sample_messages() -> list[Message]:
+    """One message of every record type soundservo writes, on its usual topic."""
+    rng = np.random.default_rng(1)
+    audio = rng.integers(-32768, 32767, size=(256, 2), dtype=np.int16)
+    return [
+        Message("/audio", 0, Audio(0, 48000, audio)),
+        Message("/tdoa/peaks", 53_333_333, TdoaPeaks(53_333_333, [3.1e-4, -1e-4], [0.61, 0.2], 0.31 / 343, 1e-3)),
+        Message("/tdoa/peaks", 106_666_666, TdoaPeaks(106_666_666, [], [], 0.31 / 343, 0.0)),
+        Message("/tdoa/init", 2_000_000_000, TdoaInit(2_000_000_000, [-4e-4, 2e-4], [0.9, 0.7], [0.1, 1.2], 40, True)),
+        Message("/track", 2_050_000_000, TdoaTrack(2_050_000_000, [-4e-4, 2e-4], [True, False], [-3e-4, 3e-4])),
+        Message("/track", 2_060_000_000, TdoaTrack(2_060_000_000, [1e-4], [True], [np.nan])),
+        Message("/cmd_vel", 2_050_000_001, CmdVel(0.25, -0.5)),
+        Message("/odom", 2_100_000_000, Odometry(2_100_000_000, 1.5, -0.25, 2.5, 0.2, 0.1)),
+        Message("/tf", 2_100_000_000, Transform2D(2_100_000_000, 1.5, -0.25, -2.5)),
+        Message("/sim/truth/robot", 2_100_000_000, Pose2D(2_100_000_000, 1.0, 2.0, 0.5)),
+        Message("/sim/truth/sources", 2_100_000_000, PoseArray2D(2_100_000_000, ((3.0, 1.0, 0.0), (2.0, -1.0, 0.0)))),
+    ]
+
+
+def assert_same(a: Message, b: Message) -> None:
+    assert (a.topic, a.log_time) == (b.topic, b.log_time)
+    ra, rb = a.record, b.record
+    if isinstance(ra, (Odometry, Transform2D, Pose2D)):  # angles go through a quaternion
+        for name in ra.__dataclass_fields__:
+            va, vb = getattr(ra, name), getattr(rb, name)
+            assert va == pytest.approx(vb, abs=1e-12) if isinstance(va, float) else va == vb, name
+    elif isinstance(ra, PoseArray2D):
+        assert np.allclose(ra.poses, rb.poses, atol=1e-12)
+    else:
+        assert ra == rb
+
+
+@pytest.fixture
+def messages() -> list[Message]:
+    return sample_messages()
+
+
+@pytest.fixture
+def run_cli():
+    """Invoke the soundservo CLI in-process; returns click's Result (exit_code, output, stderr)."""
+
+    def run(*args: str, input: bytes | None = None):
+        return CliRunner().invoke(cli, [str(a) for a in args], input=input, catch_exceptions=False)
+
+    return run
