@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "capture": "capture",
     "devices": "devices",
     "info": "info",
+    "tdoa": "tdoa",
 }
 
 

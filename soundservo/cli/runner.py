@@ -10,12 +10,14 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from soundservo import __version__
 from soundservo.cli.progress import Progress
+from soundservo.errors import BadInput
 from soundservo.log.reader import LogReader
 from soundservo.log.records import Message, Raw
 from soundservo.log.writer import LogWriter
@@ -31,6 +33,7 @@ class RunReport:
     """What a run did: messages read and written, and whether the input was cut short."""
 
     read: int
+    consumed: int
     written: int
     truncated: bool
     problem: str | None
@@ -61,7 +64,7 @@ def run_stage_on_logs(
     """Run `stage` over the log `source`, writing its outputs (and the input's, if passthrough)."""
     writer.write_metadata(metadata or stage_metadata(stage.name, stage.parameters()))
     reader = LogReader(source, on_metadata=lambda name, values: writer.write_metadata(values, name=name))
-    read = 0
+    read = consumed = 0
     show = not writer.streaming and sys.stderr.isatty()
     with reader, Progress(_size(source), enabled=show, label=f"{stage.name} {Path(source).name}") as bar:
         for entry in reader.entries():
@@ -70,13 +73,27 @@ def run_stage_on_logs(
                 raw = Raw(entry.schema_name, entry.data)  # copied as stored, never re-encoded
                 writer.write(Message(entry.topic, entry.log_time, raw), schema_data=entry.schema_data)
             if entry.topic in stage.topics:
-                for out in stage.process(entry.message):
+                consumed += 1
+                for out in _named(source, stage.process, entry.message):
                     writer.write(out)
             if read % 256 == 0:
                 bar.update(reader.bytes_read)
-        for out in stage.finish():
+        for out in _named(source, stage.finish):
             writer.write(out)
     if reader.truncated:
         log.warning("%s: %s; read %d messages up to there", reader.name, reader.problem, read)
-    return RunReport(read, writer.count, reader.truncated, reader.problem)
+    if consumed == 0:
+        raise BadInput(f"{reader.name}: no {' or '.join(sorted(stage.topics))} messages in {read} read")
+    return RunReport(read, consumed, writer.count, reader.truncated, reader.problem)
+
+
+def _named(source: str, fn: Callable[..., list[Message]], *args: Any) -> list[Message]:
+    """Call a stage; its bad-input errors get the input's name in front."""
+    try:
+        return fn(*args)
+    except BadInput as err:
+        name = "<stdin>" if source == "-" else source
+        if str(err).startswith(name):
+            raise
+        raise BadInput(f"{name}: {err}") from err
 

@@ -1,0 +1,47 @@
+"""`soundservo tdoa`: GCC-PHAT peaks of each window of `/audio`."""
+
+from __future__ import annotations
+
+import click
+
+from soundservo.cli.options import (
+    config_layers,
+    config_option,
+    input_log,
+    output_log,
+    overwrite_option,
+    passthrough_option,
+)
+
+__all__ = ["command"]
+
+
+@click.command("tdoa")
+@input_log()
+@click.option("--pooling", type=click.Choice(["max", "sum"]), help="Pool the frames' cross-spectra: max (eq. 19) or sum (eq. 18) [max].")
+@click.option("--frames", type=int, help="Frames per window [10].")
+@click.option("--frame-length", type=float, help="Frame length (s) [256/48000].")
+@click.option("--hop", type=float, help="Time between windows (s) [one window].")
+@click.option("--peaks", type=int, help="Peaks kept per window, p [5].")
+@click.option("--padding", type=int, help="Zero-padding factor before the parabolic refinement [4].")
+@click.option("--rate", type=int, help="Processing rate (Hz) [16000].")
+@click.option("--gate-dbfs", type=float, help="Energy gate: windows quieter than this (dBFS) give no peaks [-60].")
+@click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")
+@click.option("--c", "c", type=float, help="Speed of sound (m/s) [343].")
+@config_option
+@output_log
+@overwrite_option
+@passthrough_option
+def command(input: str, config_file: str | None, output: str, overwrite: bool, passthrough: bool, **options: object) -> None:
+    """Write `/tdoa/peaks` (soundservo_msgs/msg/TdoaPeaks) from the `/audio` of LOG ('-' = stdin).
+
+    Each window (10 frames, about 53 ms) gives its p best GCC-PHAT peaks, best first; a silent window
+    (energy gate) gives an empty list so that the tracker predicts instead of jumping.
+    """
+    from soundservo.cli.runner import open_output, run_stage_on_logs
+    from soundservo.config import build_config
+    from soundservo.stages.tdoa import TdoaConfig, TdoaStage
+
+    config = build_config(TdoaConfig, *config_layers(config_file, "tdoa", options))
+    with open_output(output, overwrite=overwrite) as writer:
+        run_stage_on_logs(TdoaStage(config), input, writer, passthrough=passthrough)

@@ -1,0 +1,100 @@
+"""The live path for real: PulseAudio null sink -> PortAudio -> `capture --device` -> `tdoa`.
+
+The test starts its own PulseAudio server (null sink at 48 kHz, its monitor as the default source),
+plays a stereo noise whose right channel lags the left by 7 samples with paplay, captures it through
+sounddevice, and checks that `soundservo tdoa` finds tau = +7 samples (a source on the left). It stops
+the server it started, by its pid.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from soundservo.log.reader import LogReader
+
+pytestmark = pytest.mark.live
+DELAY = 7  # samples at 48 kHz; right lags left
+
+
+def _need(tool: str) -> None:
+    if shutil.which(tool) is None:
+        if os.environ.get("CI"):
+            pytest.fail(f"{tool} is not installed (.ci/run installs it)")
+        pytest.skip(f"{tool} not installed")
+
+
+@pytest.fixture
+def pulse(tmp_path):
+    _need("pulseaudio")
+    _need("paplay")
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(tmp_path / "xdg"), "HOME": str(tmp_path)}
+    os.makedirs(env["XDG_RUNTIME_DIR"], mode=0o700)
+    subprocess.run(
+        ["pulseaudio", "--daemonize=yes", "--exit-idle-time=-1", "-n",
+         "--load=module-null-sink sink_name=soundservo_test rate=48000 channels=2",
+         "--load=module-native-protocol-unix"],
+        env=env, check=True, capture_output=True, timeout=30,
+    )  # fmt: skip
+    pid_file = os.path.join(env["XDG_RUNTIME_DIR"], "pulse", "pid")
+    for _ in range(50):
+        if os.path.exists(pid_file):
+            break
+        time.sleep(0.1)
+    pid = int(open(pid_file).read().split()[0])
+    try:
+        for cmd in (["pactl", "set-default-source", "soundservo_test.monitor"],
+                    ["pactl", "set-default-sink", "soundservo_test"]):  # fmt: skip
+            subprocess.run(cmd, env=env, check=True, timeout=30)
+        yield env
+    finally:
+        os.kill(pid, signal.SIGTERM)
+        for _ in range(50):
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+
+
+def test_live_capture_recovers_the_delay(pulse, tmp_path):
+    rng = np.random.default_rng(0)
+    n = 48000 * 5
+    s = 0.2 * rng.standard_normal(n + DELAY)
+    wav = tmp_path / "delay.wav"
+    sf.write(wav, np.stack([s[DELAY:], s[:n]], axis=1), 48000, subtype="PCM_16")  # right = left delayed
+    audio, peaks = tmp_path / "audio.mcap", tmp_path / "peaks.mcap"
+    player = subprocess.Popen(["paplay", str(wav)], env=pulse)
+    try:
+        time.sleep(0.5)  # let playback start: the first windows would be silence
+        cap = subprocess.run([sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "--duration", "2",
+                              "-o", str(audio)], env=pulse, capture_output=True, text=True, timeout=60)  # fmt: skip
+    finally:
+        player.wait(timeout=30)
+    assert cap.returncode == 0, cap.stderr
+    msgs = [m for m in LogReader(audio) if m.topic == "/audio"]
+    assert sum(len(m.record.samples) for m in msgs) == 2 * 48000
+    stamps = np.array([m.log_time for m in msgs])
+    assert abs(stamps[0] / 1e9 - time.time()) < 60  # live logs are on wall time
+    assert np.all(np.diff(stamps) > 0)
+    tdoa = subprocess.run([sys.executable, "-m", "soundservo", "tdoa", str(audio), "-o", str(peaks)],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert tdoa.returncode == 0, tdoa.stderr
+    best = np.array([m.record.tdoa[0] for m in LogReader(peaks) if m.topic == "/tdoa/peaks" and len(m.record.tdoa)])
+    assert len(best) >= 30  # 2 s of windows of 53 ms, nearly all with sound
+    assert np.median(best) * 48000 == pytest.approx(DELAY, abs=0.25)
+    assert np.mean(np.abs(best * 48000 - DELAY) < 1) > 0.9
+
+
+def test_device_that_does_not_exist(pulse, tmp_path, run_cli):
+    res = subprocess.run([sys.executable, "-m", "soundservo", "capture", "--device", "no-such-card", "--duration", "1",
+                          "-o", str(tmp_path / "a.mcap")], env=pulse, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert res.returncode == 2 and "no such input device" in res.stderr
