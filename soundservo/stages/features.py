@@ -119,6 +119,7 @@ class TdoaFeature:
                 side, |tau| reduced) keeps the law turning toward the source. 0 gives the exact model.
             l_min: floor on l_hat (m), for the singular case of SPEC section 5 (see control.Task).
         """
-        nu = max(self.nu, min(nu_min, self.a))
-        tau = float(np.copysign(np.sqrt(max(self.a * self.a - nu * nu, 0.0)), self.tau))
+        tau, nu = self.tau, min(nu_min, self.a)
+        if self.nu < nu:  # move tau inward to where nu = nu_min, keeping its side
+            tau = float(np.copysign(np.sqrt(self.a * self.a - nu * nu), self.tau))
         return interaction_matrix(tau, self.a, max(self.l_hat, l_min))
