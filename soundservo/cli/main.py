@@ -26,6 +26,9 @@ COMMANDS: dict[str, str] = {
     "capture": "capture",
     "devices": "devices",
     "info": "info",
+    "init-cluster": "init_cluster",
+    "servo": "servo",
+    "track": "track",
     "tdoa": "tdoa",
 }
 

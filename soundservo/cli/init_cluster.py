@@ -1,0 +1,63 @@
+"""`soundservo init-cluster`: the TDOAs of K still sources, from the peaks of the first windows."""
+
+from __future__ import annotations
+
+import click
+
+from soundservo.cli.options import config_layers, config_option, input_log, output_log, overwrite_option, passthrough_option
+
+__all__ = ["command"]
+
+
+@click.command("init-cluster")
+@input_log()
+@click.option("--sources", type=int, help="K, the number of sources [1].")
+@click.option("--windows", type=int, help="N, windows to cluster [40, about 2 s].")
+@click.option("--threshold", type=float, help="Clustering distance (samples at 16 kHz) [1].")
+@click.option("--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact).")
+@click.option("--desired", is_flag=True, default=None, help="Mark the result as desired TDOAs tau* (a recording at the goal pose).")
+@config_option
+@output_log
+@overwrite_option
+@passthrough_option
+def command(input: str, keep_zero: bool | None, config_file: str | None, output: str, overwrite: bool,
+            passthrough: bool, **options: object) -> None:  # fmt: skip
+    """Cluster the /tdoa/peaks of LOG (robot and sources still) and write /tdoa/init.
+
+    Clusters are scored by frequency / (1 + 0.5 mean rank): how often a TDOA appears, and how high
+    among a window's peaks. The K best consistent clusters, ascending, are the sources' labels. A
+    cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
+    """
+    from soundservo.cli.runner import open_output, run_stage_on_logs
+    from soundservo.config import build_config
+    from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage
+
+    opts = {**options, "zero": "keep" if keep_zero else None}
+    config = build_config(InitClusterConfig, *config_layers(config_file, "init_cluster", opts))
+    stage = InitClusterStage(config)
+    try:
+        with open_output(output, overwrite=overwrite) as writer:
+            run_stage_on_logs(stage, input, writer, passthrough=passthrough)
+    finally:
+        _print_table(stage)
+
+
+def _print_table(stage: object) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    clusters = getattr(stage, "clusters", [])
+    if not clusters:
+        return
+    chosen = set() if stage.result is None else {round(t, 12) for t in stage.result.tdoa}  # type: ignore[attr-defined]
+    table = Table(title="init-cluster: clusters of TDOA peaks (best first)")
+    for col in ("TDOA (us)", "bearing (deg)", "frequency", "mean rank", "score", "chosen"):
+        table.add_column(col, justify="right")
+    import math
+
+    a = stage._peaks[0].a  # type: ignore[attr-defined]  (A of the input's microphone pair)
+    for c in clusters[:8]:
+        bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
+        note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")
+        table.add_row(f"{c.tdoa * 1e6:+.1f}", f"{bearing:+.1f}", f"{c.frequency:.2f}", f"{c.mean_rank:.2f}", f"{c.score:.3f}", note)
+    Console(stderr=True).print(table)

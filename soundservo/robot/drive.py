@@ -1,0 +1,25 @@
+"""Carry a stage's velocity commands to a robot and bring its odometry back as messages."""
+
+from __future__ import annotations
+
+from soundservo.log.records import CmdVel, Message, Odometry, Transform2D
+from soundservo.robot.base import Robot
+
+__all__ = ["ODOM_TOPIC", "TF_TOPIC", "odometry_messages", "send_commands"]
+
+ODOM_TOPIC, TF_TOPIC = "/odom", "/tf"
+
+
+def send_commands(outputs: list[Message], robot: Robot) -> None:
+    """Send every `CmdVel` among `outputs` to `robot` (it clamps again to its own limits)."""
+    for msg in outputs:
+        if isinstance(msg.record, CmdVel):
+            robot.command(msg.record.u, msg.record.omega, msg.log_time)
+
+
+def odometry_messages(odom: Odometry | None, log_time: int) -> list[Message]:
+    """`/odom` and `/tf` (odom -> base_link) for the robot's latest odometry, at `log_time`."""
+    if odom is None:
+        return []
+    tf = Transform2D(odom.stamp, odom.x, odom.y, odom.theta, odom.frame_id, odom.child_frame_id)
+    return [Message(ODOM_TOPIC, log_time, odom), Message(TF_TOPIC, log_time, tf)]

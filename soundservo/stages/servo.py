@@ -1,0 +1,210 @@
+"""The servo stage: TDOA peaks in, tracked TDOAs and velocity commands out (the closed loop's brain).
+
+Each window: the tracker (paper III-B/C) predicts the TDOAs with the command it sent for the previous
+window and takes the nearest peaks; the task (paper II, eq. 8) turns the tracked TDOAs and their
+desired values into (u, omega). Without an init, the stage first runs init-cluster on its own first
+windows while commanding zero (the robot must be still for it, paper III-B), then starts tracking.
+
+The stage is pure: the command it emits on `/cmd_vel` is the one it feeds back to its prediction, so
+`soundservo track` replayed on its log reproduces its `/track` bit for bit. Sending the command to a
+robot and logging odometry is the caller's job (`soundservo servo`, the simulator).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from soundservo.config import config_dict
+from soundservo.errors import BadInput
+from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.robot.kinematics import robot_jacobian
+from soundservo.stages.control import AdaptiveGain, Gain, Inputs, Limits, PaperGain, Task, WhichL, pairs_from_track
+from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
+from soundservo.stages.track import Tracker, TrackerConfig, window_dt
+
+__all__ = ["CMD_TOPIC", "INIT_TOPIC", "TRACK_TOPIC", "ServoConfig", "ServoStage"]
+
+PEAKS_TOPIC, TRACK_TOPIC, CMD_TOPIC, INIT_TOPIC = "/tdoa/peaks", "/track", "/cmd_vel", "/tdoa/init"
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Parameters of the control law (paper Fig. 4 defaults) and of the run.
+
+    Attributes:
+        desired: tau* of each source (s), in label order (ascending init order).
+        l_hat: approximated range of the sources (m), paper: 1 m.
+        d_x: microphone midpoint ahead of the drive axle (m).
+        inputs: "auto" (omega only for one source, (u, omega) for more, as in the paper), "omega" or
+            "u-omega".
+        use_l: where the interaction matrix is evaluated: "current" (paper), "goal" or "mean".
+        gain: "paper" (lambda(x) = gain_scale exp(-gain_rate x), x = ||e||_inf in s), "adaptive"
+            (ViSP: gain_zero, gain_infinity, gain_slope) or "constant" (gain_zero).
+        max_u, max_omega: limits (m/s, rad/s); the command is scaled into them, direction kept.
+        integral_gain: k_i (1/s^2) of the optional integral term (0 = off, the paper's law).
+        integral_limit: anti-windup clamp of each integral (s s).
+        axis_margin: nu floor as a fraction of A on the microphone axis (see control.Task).
+        stop_error: stop when ||e||_inf stays below this (s) for stop_hold (s); None = never.
+        stop_hold: how long the error must stay small (s).
+        hold_when_lost: command zero while any source is lost (the tracker predicts blind).
+    """
+
+    desired: tuple[float, ...] = (0.0,)
+    l_hat: float = 1.0
+    d_x: float = 0.1
+    inputs: str = "auto"
+    use_l: str = "current"
+    gain: str = "paper"
+    gain_scale: float = 5.0
+    gain_rate: float = 4000.0
+    gain_zero: float = 5.0
+    gain_infinity: float = 0.5
+    gain_slope: float = 20000.0
+    max_u: float = 0.3
+    max_omega: float = math.radians(45)
+    integral_gain: float = 0.0
+    integral_limit: float = 1e-3
+    axis_margin: float = 0.05
+    stop_error: float | None = None
+    stop_hold: float = 1.0
+    hold_when_lost: bool = True
+
+    def __post_init__(self) -> None:
+        if self.inputs not in ("auto", "omega", "u-omega"):
+            raise ValueError(f"inputs must be auto, omega or u-omega, got {self.inputs!r}")
+        if self.use_l not in ("current", "goal", "mean"):
+            raise ValueError(f"use_l must be current, goal or mean, got {self.use_l!r}")
+        if self.gain not in ("paper", "adaptive", "constant"):
+            raise ValueError(f"gain must be paper, adaptive or constant, got {self.gain!r}")
+        if not self.desired:
+            raise ValueError("desired needs one TDOA per source")
+        if self.l_hat <= 0:
+            raise ValueError(f"l_hat must be > 0 m, got {self.l_hat}")
+
+    def make_gain(self) -> Gain:
+        """The gain lambda(||e||_inf) this config names."""
+        if self.gain == "paper":
+            return PaperGain(self.gain_scale, self.gain_rate)
+        if self.gain == "constant":
+            return AdaptiveGain.constant(self.gain_zero)
+        return AdaptiveGain(self.gain_zero, self.gain_infinity, self.gain_slope)
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(self.max_u, self.max_omega)
+
+
+def check_desired(desired: tuple[float, ...], a: float, *, where: str = "desired") -> None:
+    """tau* must lie in [-A, A] (the physical range of a TDOA)."""
+    for v in desired:
+        if not (math.isfinite(v) and abs(v) <= a * (1 + 1e-9)):
+            raise BadInput(f"{where}: TDOA {v:g} s is outside [-A, A] = [{-a:.6g}, {a:.6g}] s")
+
+
+@dataclass
+class ServoStage:
+    """Stage `/tdoa/peaks` -> `/track`, `/cmd_vel` (and `/tdoa/init` when it initialises itself).
+
+    Args:
+        config: the control law's parameters (desired TDOAs included).
+        tracker_config: the tracker's (shared with `soundservo track`).
+        init: the initial TDOAs (from `init-cluster`); None = cluster the first windows.
+        init_config: used when init is None.
+    """
+
+    config: ServoConfig = field(default_factory=ServoConfig)
+    tracker_config: TrackerConfig = field(default_factory=TrackerConfig)
+    init: TdoaInit | None = None
+    init_config: InitClusterConfig | None = None
+    name: str = "servo"
+    topics: frozenset[str] = frozenset({PEAKS_TOPIC})
+
+    def __post_init__(self) -> None:
+        k = len(self.config.desired)
+        if self.init is not None and self.init.tdoa.size != k:
+            raise BadInput(f"the init holds {self.init.tdoa.size} TDOA(s) but {k} desired value(s) were given")
+        if self.init_config is None:
+            self.init_config = InitClusterConfig(sources=k, rate=self.tracker_config.rate)
+        elif self.init_config.sources != k:
+            raise BadInput(f"init-cluster is set for {self.init_config.sources} sources, desired values for {k}")
+        self.tracker: Tracker | None = None
+        self._first: list[TdoaPeaks] = []
+        self._previous: int | None = None
+        self._cmd = CmdVel(0.0, 0.0)
+        self._integral: np.ndarray | None = None
+        self._small_since: int | None = None
+        self.done = False
+        self.windows = 0
+        self.last_error: np.ndarray | None = None
+        self._jr = robot_jacobian(self.config.d_x)
+        self._gain = self.config.make_gain()
+
+    def process(self, msg: Message) -> list[Message]:
+        peaks = msg.record
+        if not isinstance(peaks, TdoaPeaks):
+            return []
+        self.windows += 1
+        if self.tracker is None:
+            out = self._initialise(msg.log_time, peaks)
+            if self.tracker is None:
+                return out + [Message(CMD_TOPIC, msg.log_time, self._cmd)]
+        else:
+            out = []
+        track = self.tracker.step(peaks, self._cmd, window_dt(self._previous, peaks.stamp))
+        self._previous = peaks.stamp
+        self._cmd = self._command(track, peaks)
+        return [*out, Message(TRACK_TOPIC, msg.log_time, track), Message(CMD_TOPIC, msg.log_time, self._cmd)]
+
+    def _initialise(self, t: int, peaks: TdoaPeaks) -> list[Message]:
+        if self.init is None:
+            self._first.append(peaks)
+            if len(self._first) < self.init_config.windows:  # type: ignore[union-attr]
+                self._previous = peaks.stamp
+                return []
+            self.init = init_cluster(self._first, self.init_config)  # type: ignore[arg-type]
+            out = [Message(INIT_TOPIC, t, self.init)]
+        else:
+            out = []
+        check_desired(self.config.desired, peaks.a)
+        self.tracker = Tracker(self.init, self.tracker_config, desired=np.array(self.config.desired), a=peaks.a)
+        return out
+
+    def _command(self, track: TdoaTrack, peaks: TdoaPeaks) -> CmdVel:
+        if self.done or (self.config.hold_when_lost and bool(np.any(self.tracker.lost))):  # type: ignore[union-attr]
+            return CmdVel(0.0, 0.0)
+        c = self.config
+        task = Task(
+            pairs_from_track(track, peaks.a, c.l_hat), gain=self._gain, use_l=WhichL(c.use_l),
+            inputs=None if c.inputs == "auto" else Inputs(c.inputs), limits=c.limits,
+            axis_margin=c.axis_margin, integral_gain=c.integral_gain, integral_limit=c.integral_limit,
+        )  # fmt: skip
+        step = task.step(self._jr, integral=self._integral)
+        if c.integral_gain > 0:
+            self._integral = task.integrate(self._integral, step, window_dt(self._previous, peaks.stamp) or 0.0)
+        self.last_error = step.error
+        if self._stop_reached(float(np.max(np.abs(step.error))), peaks.stamp):
+            self.done = True
+            return CmdVel(0.0, 0.0)
+        return CmdVel(*step.command)
+
+    def _stop_reached(self, err: float, stamp: int) -> bool:
+        if self.config.stop_error is None or err >= self.config.stop_error:
+            self._small_since = None
+            return False
+        self._small_since = stamp if self._small_since is None else self._small_since
+        return (stamp - self._small_since) * 1e-9 >= self.config.stop_hold
+
+    def finish(self) -> list[Message]:
+        return []
+
+    def parameters(self) -> dict[str, Any]:
+        return {
+            "servo": config_dict(self.config),
+            "track": config_dict(self.tracker_config),
+            "init": None if self.init is None else self.init.tdoa.tolist(),
+            "init_cluster": config_dict(self.init_config),
+        }
