@@ -1,0 +1,112 @@
+"""`servo` with a kinematic or no robot, `track`'s bit-exact replay of it, `init-cluster`, bad inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from soundservo.log.reader import LogReader
+from soundservo.log.records import CmdVel, Message, TdoaPeaks
+from soundservo.log.writer import LogWriter
+
+A = 0.31 / 343
+
+
+@pytest.fixture
+def peaks_log(tmp_path):
+    """60 windows of a still source at +3e-4 s among random peaks (a robot that does not move)."""
+    rng = np.random.default_rng(3)
+    path = tmp_path / "peaks.mcap"
+    with LogWriter(path) as w:
+        for i in range(1, 61):
+            t = i * 53_333_333
+            taus = [3e-4 + rng.normal(0, 4e-6), *rng.uniform(-A, A, 4)]
+            w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, taus, [0.9, 0.3, 0.2, 0.1, 0.05], A)))
+    return path
+
+
+def _topic(path, topic):
+    return [m.record for m in LogReader(path) if m.topic == topic]
+
+
+def test_servo_then_track_replays_bit_for_bit(run_cli, peaks_log, tmp_path):
+    run = tmp_path / "run.mcap"
+    res = run_cli("servo", peaks_log, "--robot", "sim", "--desired", "0", "-o", run)
+    assert res.exit_code == 0, res.output
+    cmds, tracks = _topic(run, "/cmd_vel"), _topic(run, "/track")
+    # 39 still windows, the 40th completes init-cluster and is the first tracked one
+    assert len(cmds) == 60 and len(tracks) == 21
+    assert all(c == CmdVel(0.0, 0.0) for c in cmds[:39]) and all(c.omega > 0 for c in cmds[39:])  # turn left
+    assert len(_topic(run, "/odom")) == 60 and len(_topic(run, "/tdoa/peaks")) == 60  # input passed through
+    replay = tmp_path / "replay.mcap"
+    res = run_cli("track", run, "--init", run, "--desired", "0", "--no-passthrough", "-o", replay)
+    assert res.exit_code == 0, res.output
+    again = _topic(replay, "/track")
+    assert len(again) == len(tracks) and all(a == b for a, b in zip(tracks, again, strict=True))
+
+
+def test_servo_with_init_log_and_no_robot(run_cli, peaks_log, tmp_path):
+    init = tmp_path / "init.mcap"
+    res = run_cli("init-cluster", peaks_log, "--sources", "1", "--no-passthrough", "-o", init)
+    assert res.exit_code == 0, res.output
+    (rec,) = _topic(init, "/tdoa/init")
+    assert rec.tdoa[0] == pytest.approx(3e-4, abs=5e-6) and rec.windows == 40
+    run = tmp_path / "run.mcap"
+    res = run_cli("servo", peaks_log, "--robot", "none", "--init", init, "--desired-bearing", "0", "-o", run)
+    assert res.exit_code == 0, res.output
+    assert len(_topic(run, "/track")) == 60 and _topic(run, "/odom") == []
+    reader = LogReader(run)
+    list(reader)
+    stages = [v["stage"] for n, v in reader.metadata if n == "soundservo"]
+    assert stages == ["servo"]  # the peaks log was written without metadata by this test
+
+
+def test_init_cluster_not_enough_sources(run_cli, peaks_log, tmp_path):
+    res = run_cli("init-cluster", peaks_log, "--sources", "2", "-o", tmp_path / "i.mcap")
+    assert res.exit_code == 2
+    assert "1 consistent TDOA in 40 windows" in res.stderr and "second source playing" in res.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--desired", "0.01"], "outside [-A, A]"),
+        (["--desired", "0,0"], "2 desired"),  # with a one-source init
+        (["--max-u", "5"], "exceed the Pioneer 3-DX"),
+        (["--desired", "0", "--desired-bearing", "0"], "only one of"),
+        (["--desired", "x"], "comma-separated numbers"),
+    ],
+    ids=["outside-A", "wrong-count", "limits", "two-desired", "not-numbers"],
+)
+def test_servo_bad_input(run_cli, peaks_log, tmp_path, args, expected):
+    init = tmp_path / "init.mcap"
+    assert run_cli("init-cluster", peaks_log, "-o", init).exit_code == 0
+    res = run_cli("servo", peaks_log, "--robot", "sim", "--init", init, *args, "-o", tmp_path / "run.mcap")
+    assert res.exit_code == 2, res.output
+    assert expected in res.stderr and "Traceback" not in res.output
+
+
+def test_no_peaks_in_the_log(run_cli, tmp_path):
+    path = tmp_path / "cmd.mcap"
+    with LogWriter(path) as w:
+        w.write(Message("/cmd_vel", 0, CmdVel(0.0, 0.0)))
+    for cmd in (["tdoa", path], ["init-cluster", path], ["servo", path, "--robot", "none"]):
+        res = run_cli(*cmd, "-o", tmp_path / f"{cmd[0]}.mcap")
+        assert res.exit_code == 2, (cmd, res.output)
+        assert str(path) in res.stderr and ("no /tdoa/peaks" in res.stderr or "no /audio" in res.stderr)
+
+
+def test_robot_device_that_does_not_exist(run_cli, peaks_log, tmp_path):
+    res = run_cli("servo", peaks_log, "--robot", "/dev/ttyNOPE9", "-o", tmp_path / "run.mcap")
+    assert res.exit_code == 2 and "/dev/ttyNOPE9" in res.stderr
+
+
+def test_track_bad_inputs(run_cli, peaks_log, tmp_path):
+    init = tmp_path / "init.mcap"
+    assert run_cli("init-cluster", peaks_log, "-o", init).exit_code == 0
+    res = run_cli("track", peaks_log, "--init", init, "--desired", "0,1e-4", "-o", tmp_path / "t.mcap")
+    assert res.exit_code == 2 and "2 desired" in res.stderr
+    res = run_cli("track", peaks_log, "--init", peaks_log, "-o", tmp_path / "t2.mcap")
+    assert res.exit_code == 2 and "no /tdoa/init" in res.stderr
+    res = run_cli("track", peaks_log, "--init", init, "--desired", "1", "-o", tmp_path / "t3.mcap")
+    assert res.exit_code == 2 and "outside" in res.stderr
