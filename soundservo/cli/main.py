@@ -23,11 +23,13 @@ log = logging.getLogger("soundservo")
 
 # subcommand name -> module in soundservo.cli; imported only when the subcommand runs
 COMMANDS: dict[str, str] = {
+    "analyze": "analyze",
     "capture": "capture",
     "devices": "devices",
     "info": "info",
     "init-cluster": "init_cluster",
     "servo": "servo",
+    "sim": "sim",
     "track": "track",
     "tdoa": "tdoa",
 }

@@ -1,0 +1,165 @@
+"""The closed loop in a simulated room: render audio for the current poses, run the live stages on
+it (capture, tdoa, servo with its tracker and control law), move the robot, log everything.
+
+One step is one TDOA window (10 frames of 256 samples at 48 kHz, 53 ms): the renderer produces the
+step's audio for the robot pose and source positions at the middle of the step (the geometry is held
+over a block), the same stage objects as `soundservo capture | tdoa | servo` turn it into a command,
+and the kinematic unicycle (acceleration limits, command latency) executes it. Ground truth goes to
+`/sim/truth/*` once per step: the drive-axle pose, the source positions, and the true TDOAs from the
+exact 3D geometry in the tracker's label order (ascending TDOA at the start).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from soundservo.config import build_config, config_dict
+from soundservo.errors import BadInput
+from soundservo.log.records import Message, Pose2D, PoseArray2D, TdoaPeaks, TdoaTrack
+from soundservo.robot.base import Limits
+from soundservo.robot.drive import odometry_messages
+from soundservo.robot.unicycle import Accel, Unicycle
+from soundservo.sim.scenario import Scenario
+from soundservo.stages.capture import CaptureConfig, CaptureStage
+from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
+from soundservo.stages.servo import ServoConfig, ServoStage
+from soundservo.stages.tdoa import TdoaConfig, TdoaStage
+from soundservo.stages.track import TrackerConfig
+
+__all__ = ["SimRun", "desired_from_goal_pose", "servo_config_for"]
+
+TRUTH_ROBOT, TRUTH_SOURCES, TRUTH_TDOA = "/sim/truth/robot", "/sim/truth/sources", "/sim/truth/tdoa"
+_NS = 1_000_000_000
+
+
+def servo_config_for(scenario: Scenario, desired: tuple[float, ...], overrides: dict[str, Any] | None = None) -> ServoConfig:
+    """The servo stage's config: the scenario's [task.control] and robot, then `overrides` (CLI/TOML)."""
+    r = scenario.robot
+    base = {"d_x": r.d_x, "max_u": r.max_u, "max_omega": r.max_omega, "desired": desired}
+    return build_config(
+        ServoConfig, ("scenario", base), (f"{scenario.path} [task.control]", dict(scenario.task.control)),
+        ("options", overrides or {}),
+    )  # fmt: skip
+
+
+def _audio_peaks(scenario: Scenario, pose: tuple[float, float, float], seconds: float,
+                 tdoa: TdoaConfig, rate: int) -> list[TdoaPeaks]:  # fmt: skip
+    """The peaks of `seconds` of audio rendered with the robot still at `pose` (a fresh room)."""
+    renderer = scenario.renderer(rate=rate)
+    capture = CaptureStage(rate, 2, CaptureConfig())
+    stage = TdoaStage(tdoa)
+    block = round(tdoa.frames * tdoa.frame_length * rate)
+    peaks: list[TdoaPeaks] = []
+    for k in range(math.ceil(seconds * rate / block)):
+        y = renderer.render(k * block, block, pose, scenario.source_positions(0.0))
+        for audio in capture.push(y):
+            peaks += [m.record for m in stage.process(audio)]  # type: ignore[misc]
+    return peaks
+
+
+def desired_from_goal_pose(scenario: Scenario, tdoa: TdoaConfig, init: InitClusterConfig, rate: int) -> tuple[float, ...]:
+    """tau* as in the paper's experiment b: init-cluster on a recording simulated at the goal pose."""
+    if scenario.task.goal_pose is None:
+        raise BadInput(f"{scenario.path}: [task] desired = 'from_goal_pose' needs goal_pose")
+    seconds = 1.25 * init.windows * tdoa.frames * tdoa.frame_length
+    peaks = _audio_peaks(scenario, scenario.task.goal_pose, seconds, tdoa, rate)
+    result = init_cluster(peaks, dataclasses.replace(init, sources=len(scenario.sources), desired=True))
+    return tuple(float(v) for v in result.tdoa)
+
+
+@dataclass
+class SimRun:
+    """One closed-loop run of a scenario; iterate `messages()` to run it.
+
+    Args:
+        scenario: the scenario (seed included).
+        duration: simulated time (s); None = the scenario's.
+        servo_overrides: settings for the servo stage on top of the scenario's [task.control].
+        tdoa, tracker, init: the stages' configs (paper defaults).
+        rate: capture rate (Hz).
+    """
+
+    scenario: Scenario
+    duration: float | None = None
+    servo_overrides: dict[str, Any] = field(default_factory=dict)
+    tdoa: TdoaConfig = field(default_factory=TdoaConfig)
+    tracker: TrackerConfig | None = None
+    init: InitClusterConfig | None = None
+    rate: int = 48000
+
+    def __post_init__(self) -> None:
+        s = self.scenario
+        k = len(s.sources)
+        self.init = self.init or InitClusterConfig(sources=k)
+        if s.task.desired_tdoa is not None:
+            self.desired = tuple(s.task.desired_tdoa)
+        else:
+            self.desired = desired_from_goal_pose(s, self.tdoa, self.init, self.rate)
+        self.servo_config = servo_config_for(s, self.desired, self.servo_overrides)
+        c = self.servo_config
+        self.tracker = self.tracker or TrackerConfig(l_hat=c.l_hat, d_x=c.d_x)
+        if (self.tracker.l_hat, self.tracker.d_x) != (c.l_hat, c.d_x):
+            raise BadInput("the tracker and the control law must use the same l_hat and d_x")
+        self.servo = ServoStage(c, self.tracker, init=None, init_config=dataclasses.replace(self.init, sources=k))
+        self.seconds = self.duration if self.duration is not None else s.task.duration
+        r = s.robot
+        self.robot = Unicycle(s.start_pose(), Limits(c.max_u, c.max_omega), Accel(r.accel_u, r.accel_omega), r.latency)
+        self.block = round(self.tdoa.frames * self.tdoa.frame_length * self.rate)
+        # labels: ascending true TDOA at the start (the order init-cluster gives them)
+        self.labels = np.argsort(s.true_tdoa(s.start_pose(), 0.0), kind="stable")
+
+    def parameters(self) -> dict[str, Any]:
+        s = self.scenario
+        return {
+            "scenario": str(s.path), "seed": s.seed, "duration": self.seconds, "rate": self.rate,
+            "desired": list(self.desired), "tdoa": self.tdoa.to_dict(),
+            **self.servo.parameters(),
+        }  # fmt: skip
+
+    def messages(self) -> Iterator[Message]:
+        """Run the loop, yielding every message in time order (audio, peaks, servo, robot, truth)."""
+        s, rate, n = self.scenario, self.rate, self.block
+        renderer = s.renderer(rate=rate)
+        capture = CaptureStage(rate, 2, CaptureConfig())
+        tdoa = TdoaStage(self.tdoa)
+        for k in range(math.ceil(self.seconds * rate / n)):
+            t_mid_ns = ((2 * k + 1) * n * _NS) // (2 * rate)
+            odom = self.robot.advance_to(t_mid_ns)
+            pose = (odom.x, odom.y, odom.theta)
+            sources = s.source_positions(t_mid_ns / _NS)
+            yield from self._truth(t_mid_ns, pose, sources)
+            y = renderer.render(k * n, n, pose, sources)
+            for audio in capture.push(y):
+                yield audio
+                for peaks in tdoa.process(audio):
+                    yield peaks
+                    yield from self._control(peaks)
+            if self.servo.done:
+                break
+
+    def _control(self, peaks: Message) -> Iterator[Message]:
+        outputs = self.servo.process(peaks)
+        yield from outputs
+        now = peaks.log_time
+        for msg in outputs:
+            if msg.topic == "/cmd_vel":
+                self.robot.command(msg.record.u, msg.record.omega, now)  # type: ignore[union-attr]
+        yield from odometry_messages(self.robot.odometry(), now)
+
+    def _truth(self, t: int, pose: tuple[float, float, float], sources: np.ndarray) -> Iterator[Message]:
+        s = self.scenario
+        yield Message(TRUTH_ROBOT, t, Pose2D(t, *pose, frame_id="odom"))
+        yield Message(TRUTH_SOURCES, t, PoseArray2D(t, tuple((float(x), float(y), 0.0) for x, y in sources), "odom"))
+        tau = s.true_tdoa(pose, t / _NS)[self.labels]
+        desired = np.array(self.desired) if len(self.desired) == tau.size else np.full(tau.size, np.nan)
+        yield Message(TRUTH_TDOA, t, TdoaTrack(t, tau, np.ones(tau.size, bool), desired))
+
+    @staticmethod
+    def config_dict(config: Any) -> dict[str, Any]:
+        return config_dict(config)
