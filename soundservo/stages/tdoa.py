@@ -1,0 +1,448 @@
+"""The TDOA stage: GCC-PHAT peaks of each analysis window (paper section III-A, equations 17-19).
+
+`/audio` (records.Audio, int16, channel 0 left, 1 right) -> resampled to the processing rate by a
+streaming polyphase filter -> windows of N consecutive frames -> per frame the cross-spectrum
+X_right X_left^*, pooled over the window ("max", eq. 19, or "sum", eq. 18) -> PHAT -> correlation on a
+zero-padded grid over |tau| <= A plus a margin -> the p best local maxima, parabola-refined ->
+`/tdoa/peaks` (records.TdoaPeaks, log_time = stamp = end of the window on the sample clock).
+
+tau = t_right - t_left (s): a source on the left reaches the left microphone first, so tau > 0
+(SPEC section 1). A window whose energy fails the gate yields a TdoaPeaks with empty arrays, so the
+tracker predicts instead of jumping to noise.
+
+Minimal use:
+    peaks = tdoa_of_signal(x, 48000, TdoaConfig())       # x: (n, 2) float, full scale 1
+    out = list(run_stage(TdoaStage(TdoaConfig()), audio_messages))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.lib.stride_tricks import as_strided
+from scipy.signal import firwin, get_window
+
+from soundservo.errors import BadInput
+from soundservo.log.records import Audio, Message, TdoaPeaks
+from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
+
+__all__ = [
+    "AUDIO_TOPIC",
+    "MIN_RATE",
+    "PEAKS_TOPIC",
+    "StreamingResampler",
+    "TdoaConfig",
+    "TdoaStage",
+    "tdoa_of_signal",
+]
+
+AUDIO_TOPIC = "/audio"
+PEAKS_TOPIC = "/tdoa/peaks"
+MIN_RATE = 8000
+# Windows per kernel call on the file path: keeps the frame spectra in cache (~1 MB), measured fastest.
+_CHUNK_WINDOWS = 128
+# Output samples per resampler gather: bounds the (chunk, taps) index arrays to a few MB.
+_RESAMPLE_CHUNK = 8192
+
+
+@dataclass(frozen=True)
+class TdoaConfig:
+    """Parameters of the TDOA stage; defaults are the paper's (SPEC section 4, Fig. 4).
+
+    Attributes:
+        rate: processing rate (Hz) the audio is resampled to (16 kHz in the paper).
+        frames: N, frames pooled per window (10).
+        frame_length: one frame (s); 256 samples of the 48 kHz capture, i.e. 85 samples at 16 kHz.
+        hop: time between window starts (s); None = one window (the paper's non-overlapping windows).
+        taper: analysis window of each frame, "hann" or "rect". The paper does not say; "rect" leaks
+            the strong low frequencies of speech into every bin of a short (5 ms) frame, where PHAT
+            turns the leakage (nearly in phase at both microphones) into a false peak at tau = 0.
+        pooling: "max" (eq. 19) or "sum" (eq. 18) of the frames' cross-spectra.
+        peaks: p, the number of peaks kept per window (p > k sources).
+        min_separation: smallest distance between two reported peaks (s).
+        lag_margin: searched beyond |tau| = A (s), so that a source on the axis still makes a local
+            maximum; reported TDOAs are then clipped into [-A, A].
+        padding: zero-padding (interpolation) factor of the correlation before the parabolic fit.
+        nfft: FFT size of a frame; None = the next power of two >= frame + largest lag (no wrap-around).
+        phat_eps: PHAT guard: cross-spectrum magnitudes below phat_eps times the window's largest are
+            floored there instead of being amplified to unit weight.
+        phat_beta: PHAT-beta exponent, weight |phi|^-beta (1 = the paper's PHAT; < 1 keeps some of the
+            spectral shape, SPEC section 7). Off (1.0) by default.
+        band: (low, high) Hz: only these frequencies take part (speech band weighting, SPEC section 7);
+            None = all (the paper).
+        gate_dbfs: energy gate: a window whose mean square (both channels, full scale 1, so a full-scale
+            sine is -3 dBFS) is below this many dB is gated; None = no absolute gate.
+        gate_floor_db: relative gate: a window less than this many dB above the running noise floor (the
+            smallest window energy of the last gate_floor_window seconds, this window included) is
+            gated; None = off. Note it gates a source that never pauses.
+        gate_floor_window: length of the noise-floor memory (s).
+        d: microphone distance (m); c: speed of sound (m/s). A = d / c.
+        workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
+    """
+
+    rate: int = 16000
+    frames: int = 10
+    frame_length: float = 256 / 48000
+    hop: float | None = None
+    taper: str = "hann"
+    pooling: str = "max"
+    peaks: int = 5
+    min_separation: float = 1 / 16000
+    lag_margin: float = 1 / 16000
+    padding: int = 4
+    nfft: int | None = None
+    phat_eps: float = 1e-8
+    phat_beta: float = 1.0
+    band: tuple[float, float] | None = None
+    gate_dbfs: float | None = -60.0
+    gate_floor_db: float | None = None
+    gate_floor_window: float = 3.0
+    d: float = 0.31
+    c: float = 343.0
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        if self.band is not None:
+            object.__setattr__(self, "band", (float(self.band[0]), float(self.band[1])))
+        _check_config(self)
+
+    @property
+    def a(self) -> float:
+        """A = d / c (s), the largest physical |tau|."""
+        return self.d / self.c
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> TdoaConfig:
+        """Build from a TOML table or CLI options; keys are field names ('-' allowed for '_').
+
+        Raises:
+            BadInput: an unknown key, or a value of the wrong type or out of range.
+        """
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for key, value in values.items():
+            name = key.replace("-", "_")
+            if name not in fields:
+                raise BadInput(f"tdoa: unknown parameter {key!r} (known: {', '.join(sorted(fields))})")
+            kwargs[name] = _coerce(name, value)
+        return cls(**kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable parameters (for the log metadata); from_mapping(to_dict()) == self."""
+        out = dataclasses.asdict(self)
+        out["band"] = None if self.band is None else list(self.band)
+        return out
+
+    def plan(self) -> GccPlan:
+        """Integer sizes of the kernel at the processing rate."""
+        frame = round(self.frame_length * self.rate)
+        lag_samples = (self.a + self.lag_margin) * self.rate
+        nfft = self.nfft or 1 << math.ceil(math.log2(frame + math.ceil(lag_samples)))
+        if nfft < frame + lag_samples:
+            raise BadInput(f"tdoa: nfft {nfft} < frame {frame} + largest lag {lag_samples:.1f} samples")
+        return GccPlan(
+            rate=self.rate,
+            frame=frame,
+            frames=self.frames,
+            hop=self.frames * frame if self.hop is None else max(1, round(self.hop * self.rate)),
+            nfft=nfft,
+            padding=self.padding,
+            max_lag=math.ceil(lag_samples * self.padding),
+            min_sep=self.min_separation * self.rate * self.padding,
+            peaks=self.peaks,
+            pooling="sum" if self.pooling == "sum" else "max",
+            phat_eps=self.phat_eps,
+            phat_beta=self.phat_beta,
+            bin_weight=_band_weight(nfft, self.rate, self.band),
+            taper=None if self.taper == "rect" else get_window("hann", frame),
+            a=self.a,
+            workers=self.workers,
+        )
+
+
+_INT_FIELDS = {"rate", "frames", "peaks", "padding", "nfft", "workers"}
+_OPTIONAL_FIELDS = {"hop", "nfft", "band", "gate_dbfs", "gate_floor_db"}
+
+
+def _coerce(name: str, value: Any) -> Any:
+    """Convert a TOML/option value to the field's type (BadInput on failure)."""
+    if value is None or (name in _OPTIONAL_FIELDS and value in ("none", "None", "off", "")):
+        return None
+    try:
+        if name in ("pooling", "taper"):
+            return str(value)
+        if name == "band":
+            lo, hi = value
+            return (float(lo), float(hi))
+        if name in _INT_FIELDS:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError("not an integer")
+            return int(value)
+        return float(value)
+    except (TypeError, ValueError) as err:
+        raise BadInput(f"tdoa: bad value {value!r} for {name}: {err}") from err
+
+
+def _check_config(cfg: TdoaConfig) -> None:
+    """Raise BadInput naming the first parameter out of range."""
+    checks = [
+        (cfg.rate >= MIN_RATE, f"rate must be >= {MIN_RATE} Hz"),
+        (cfg.frames >= 1, "frames must be >= 1"),
+        (round(cfg.frame_length * cfg.rate) >= 8, "frame_length must be >= 8 samples at the processing rate"),
+        (cfg.hop is None or cfg.hop > 0, "hop must be > 0"),
+        (cfg.pooling in ("max", "sum"), "pooling must be 'max' or 'sum'"),
+        (cfg.taper in ("hann", "rect"), "taper must be 'hann' or 'rect'"),
+        (cfg.peaks >= 1, "peaks must be >= 1"),
+        (cfg.min_separation >= 0, "min_separation must be >= 0"),
+        (cfg.lag_margin >= 0, "lag_margin must be >= 0"),
+        (cfg.padding >= 1, "padding must be >= 1"),
+        (cfg.phat_eps >= 0, "phat_eps must be >= 0"),
+        (0 <= cfg.phat_beta <= 1, "phat_beta must be in [0, 1]"),
+        (cfg.band is None or 0 <= cfg.band[0] < cfg.band[1], "band must be (low, high) with 0 <= low < high"),
+        (cfg.gate_floor_window > 0, "gate_floor_window must be > 0"),
+        (cfg.d > 0 and cfg.c > 0, "d and c must be > 0"),
+        (cfg.workers >= 1, "workers must be >= 1"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise BadInput(f"tdoa: {message}")
+
+
+def _band_weight(nfft: int, rate: int, band: tuple[float, float] | None) -> np.ndarray:
+    """Per-bin weight: 1 inside the band (or everywhere), 0 outside."""
+    freq = np.arange(nfft // 2 + 1) * rate / nfft
+    if band is None:
+        return np.ones_like(freq)
+    weight = ((freq >= band[0]) & (freq <= band[1])).astype(np.float64)
+    if not weight.any():
+        raise BadInput(f"tdoa: band {band} Hz holds no FFT bin at {rate} Hz")
+    return weight
+
+
+class StreamingResampler:
+    """Polyphase resampler rate_in -> rate_out whose state carries across blocks.
+
+    Over a whole stream (every block through `process`, then `flush`) the output equals
+    scipy.signal.resample_poly(x, up, down) with its default Kaiser (beta 5) filter: same filter, same
+    zero-phase alignment (output sample j is at time j / rate_out), same length ceil(n up / down).
+    Each output sample is a fixed-order sum over the filter taps, so the numbers do not depend on how
+    the input was cut into blocks.
+    """
+
+    def __init__(self, rate_in: int, rate_out: int, channels: int = 2) -> None:
+        if rate_in < MIN_RATE:
+            raise BadInput(f"sample rate {rate_in} Hz is below the minimum of {MIN_RATE} Hz")
+        g = math.gcd(rate_in, rate_out)
+        self.up, self.down = rate_out // g, rate_in // g
+        self._channels = channels
+        self._n_in = 0
+        self._n_out = 0
+        if self.up == self.down:
+            return
+        max_rate = max(self.up, self.down)
+        half_len = 10 * max_rate
+        h = firwin(2 * half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
+        pre_pad = self.down - half_len % self.down
+        self._offset = (half_len + pre_pad) // self.down  # output j sits at input time j * down / up
+        taps = math.ceil((len(h) + pre_pad) / self.up)
+        ext = np.zeros(taps * self.up)
+        ext[pre_pad : pre_pad + len(h)] = h
+        self._taps = ext.reshape(taps, self.up).T.copy()  # [phase, k] = h'[phase + k up]
+        self._reversed_taps = self._taps[0, ::-1].copy()  # oldest input first, for up == 1
+        self._buf = np.zeros((taps - 1, channels))  # history; buf[0] is input index _buf_start
+        self._buf_start = -(taps - 1)
+
+    def process(self, x: np.ndarray) -> np.ndarray:
+        """Feed (n, channels) float samples; return the output samples now complete."""
+        x = np.asarray(x, dtype=np.float64)
+        self._n_in += x.shape[0]
+        if self.up == self.down:
+            self._n_out += x.shape[0]
+            return x
+        self._buf = np.concatenate([self._buf, x])
+        ready = max(0, -(-self._n_in * self.up // self.down) - self._offset)
+        return self._emit(ready)
+
+    def flush(self) -> np.ndarray:
+        """End of input (call once): the remaining output samples, the input being zero beyond its end."""
+        if self.up == self.down:
+            return np.zeros((0, self._channels))
+        total = -(-self._n_in * self.up // self.down)
+        last_input = ((total - 1 + self._offset) * self.down) // self.up if total > self._n_out else -1
+        need = last_input + 1 - (self._buf_start + self._buf.shape[0])
+        if need > 0:
+            self._buf = np.concatenate([self._buf, np.zeros((need, self._channels))])
+        return self._emit(total)
+
+    def _emit(self, end: int) -> np.ndarray:
+        """Compute outputs [_n_out, end) from the buffer, then drop history no longer needed."""
+        j = np.arange(self._n_out, max(end, self._n_out))
+        m = (j + self._offset) * self.down
+        pos, phase = m // self.up - self._buf_start, m % self.up
+        taps = self._taps.shape[1]
+        y = np.empty((j.size, self._channels))
+        if self.up == 1 and j.size:
+            # Integer decimation: the inputs of successive outputs are a strided view, no gather.
+            for c in range(self._channels):
+                first = self._buf[pos[0] - (taps - 1) :, c]
+                step = first.strides[0]
+                rows = as_strided(first, (j.size, taps), (step * self.down, step), writeable=False)
+                y[:, c] = np.einsum("nk,k->n", rows, self._reversed_taps)
+        for a in range(0, j.size if self.up > 1 else 0, _RESAMPLE_CHUNK):
+            rows = slice(a, a + _RESAMPLE_CHUNK)
+            idx = pos[rows, None] - np.arange(taps)  # input index of tap k for each output
+            h = self._taps[phase[rows]]
+            for c in range(self._channels):
+                # Row-wise dot products over contiguous rows: the same rounding whatever the block.
+                y[rows, c] = np.einsum("nk,nk->n", self._buf[idx, c], h)
+        self._n_out = max(end, self._n_out)
+        keep_from = ((self._n_out + self._offset) * self.down) // self.up - (taps - 1)
+        drop = max(0, keep_from - self._buf_start)
+        self._buf = self._buf[drop:]
+        self._buf_start += drop
+        return y
+
+
+class _EnergyGate:
+    """The energy gate: True where a window passes (see TdoaConfig.gate_dbfs / gate_floor_db)."""
+
+    def __init__(self, cfg: TdoaConfig, plan: GccPlan) -> None:
+        self._absolute = -np.inf if cfg.gate_dbfs is None else 10.0 ** (cfg.gate_dbfs / 10.0)
+        self._relative = None if cfg.gate_floor_db is None else 10.0 ** (cfg.gate_floor_db / 10.0)
+        self._history: deque[float] = deque(
+            maxlen=max(1, round(cfg.gate_floor_window * plan.rate / plan.hop))
+        )
+
+    def open(self, energy: np.ndarray) -> np.ndarray:
+        passed = energy >= self._absolute
+        if self._relative is not None:
+            # Sequential on purpose: the running floor must be the same window by window and in batch.
+            for i, e in enumerate(energy.tolist()):
+                self._history.append(e)
+                passed[i] &= e >= min(self._history) * self._relative
+        return passed
+
+
+class _WindowStream:
+    """Processing-rate samples in, TdoaPeaks of each whole window out (shared by stream and file)."""
+
+    def __init__(self, cfg: TdoaConfig, rate_in: int, stamp: int) -> None:
+        self.plan = cfg.plan()
+        self.rate_in = rate_in
+        self.resampler = StreamingResampler(rate_in, cfg.rate)
+        self._gate = _EnergyGate(cfg, self.plan)
+        self._stamp0 = stamp
+        self._buf = np.zeros((0, 2))
+        self._buf_start = 0  # processing-rate index of _buf[0]
+        self._next = 0  # processing-rate index of the next window's start
+
+    def push(self, y: np.ndarray) -> list[TdoaPeaks]:
+        """Append resampled samples (n, 2); return the peaks of every window now complete."""
+        self._buf = np.concatenate([self._buf, y]) if self._buf.size else y
+        skip = self._next - self._buf_start  # > 0 only when hop > window
+        out: list[TdoaPeaks] = []
+        while True:
+            avail = self._buf.shape[0] - skip
+            n_win = min(count_windows(avail, self.plan), _CHUNK_WINDOWS)
+            if n_win == 0:
+                break
+            seg = self._buf[skip : skip + (n_win - 1) * self.plan.hop + self.plan.window]
+            out += self._peaks(seg, self._next)
+            self._next += n_win * self.plan.hop
+            skip += n_win * self.plan.hop
+        drop = min(skip, self._buf.shape[0])
+        self._buf = self._buf[drop:]
+        self._buf_start += drop
+        return out
+
+    def _peaks(self, seg: np.ndarray, start: int) -> list[TdoaPeaks]:
+        plan = self.plan
+        energy, corr = gcc_windows(seg, plan)
+        tdoa, score = pick_peaks(corr, plan)
+        passed = self._gate.open(energy)
+        ends = start + plan.window + plan.hop * np.arange(energy.size, dtype=np.int64)
+        stamps = self._stamp0 + (ends * 2_000_000_000 + plan.rate) // (2 * plan.rate)
+        # Peaks are best first with NaN padding at the end, so each window keeps a prefix.
+        counts = np.where(passed, np.isfinite(tdoa).sum(axis=1), 0).tolist()
+        return [
+            TdoaPeaks(stamp, tdoa[i, :n], score[i, :n], plan.a, e)
+            for i, (stamp, n, e) in enumerate(zip(stamps.tolist(), counts, energy.tolist(), strict=True))
+        ]
+
+
+def tdoa_of_signal(
+    x: np.ndarray, rate: int, config: TdoaConfig | None = None, *, stamp: int = 0
+) -> list[TdoaPeaks]:
+    """TdoaPeaks of every whole window of a two-channel signal (the vectorised file path).
+
+    Args:
+        x: (n, 2) float samples, full scale 1; column 0 left microphone, column 1 right.
+        rate: sample rate of x (Hz, >= 8000); resampled to config.rate.
+        config: parameters (default: the paper's).
+        stamp: time of the first sample (ns); window stamps are stamp + end of window.
+
+    Returns:
+        One TdoaPeaks per window, identical to what TdoaStage yields for the same samples.
+
+    Raises:
+        BadInput: x is not (n, 2), holds NaN/inf, or the rate is below 8 kHz.
+    """
+    cfg = config or TdoaConfig()
+    x = np.asarray(x)
+    if x.ndim != 2 or x.shape[1] != 2:
+        raise BadInput(f"tdoa: expected samples of shape (n, 2) (left, right), got {x.shape}")
+    if not np.issubdtype(x.dtype, np.floating):
+        raise BadInput(f"tdoa: expected float samples (full scale 1), got {x.dtype}")
+    check_finite(x)
+    stream = _WindowStream(cfg, int(rate), stamp)
+    x = x.astype(np.float64, copy=False)
+    return stream.push(stream.resampler.process(x)) + stream.push(stream.resampler.flush())
+
+
+class TdoaStage:
+    """Stage `/audio` -> `/tdoa/peaks`: GCC-PHAT peaks of each window (see the module docstring).
+
+    Output messages have log_time = TdoaPeaks.stamp = time of the window's last sample plus one sample
+    period at the processing rate, counted on the sample clock from the first Audio's stamp.
+    """
+
+    name = "tdoa"
+    topics = frozenset({AUDIO_TOPIC})
+
+    def __init__(self, config: TdoaConfig | None = None) -> None:
+        self.config = config or TdoaConfig()
+        self.config.plan()  # validate the derived sizes now, not at the first message
+        self._stream: _WindowStream | None = None
+
+    def process(self, msg: Message) -> list[Message]:
+        """Consume one `/audio` message; return the `/tdoa/peaks` of the windows it completes."""
+        audio = msg.record
+        if not isinstance(audio, Audio):
+            raise BadInput(f"tdoa: {msg.topic} carries {type(audio).__name__}, expected Audio")
+        if audio.channels != 2:
+            raise BadInput(f"tdoa: audio has {audio.channels} channels, expected 2 (left, right)")
+        if self._stream is None:
+            self._stream = _WindowStream(self.config, audio.rate, audio.stamp)
+        elif audio.rate != self._stream.rate_in:
+            raise BadInput(f"tdoa: sample rate changed from {self._stream.rate_in} to {audio.rate} Hz")
+        y = self._stream.resampler.process(audio.samples / 32768.0)
+        return self._messages(self._stream.push(y))
+
+    def finish(self) -> list[Message]:
+        """Flush the resampler and emit the last whole windows (a partial last window is dropped)."""
+        if self._stream is None:
+            return []
+        return self._messages(self._stream.push(self._stream.resampler.flush()))
+
+    def parameters(self) -> dict[str, Any]:
+        return self.config.to_dict()
+
+    @staticmethod
+    def _messages(peaks: list[TdoaPeaks]) -> list[Message]:
+        return [Message(PEAKS_TOPIC, p.stamp, p) for p in peaks]

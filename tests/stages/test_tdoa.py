@@ -1,0 +1,338 @@
+"""TDOA stage: resampler, GCC-PHAT kernel against brute force, accuracy on exact delays, streaming."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
+from scipy.signal import get_window, resample_poly
+
+from soundservo.errors import BadInput
+from soundservo.log.records import Audio, Message, TdoaPeaks
+from soundservo.stages._gcc import gcc_windows, pick_peaks
+from soundservo.stages.base import run_stage
+from soundservo.stages.tdoa import PEAKS_TOPIC, StreamingResampler, TdoaConfig, TdoaStage, tdoa_of_signal
+
+FS = 16000
+
+
+def tdoa_delayed_pair(n: int, rate: int, tau: float, snr_db: float, seed: int) -> np.ndarray:
+    """White noise at the left microphone and the same delayed by tau (s) at the right, plus noise.
+
+    The delay is exact for the periodic band-limited signal (a phase ramp on its whole-signal DFT), so
+    the truth is known to machine precision at any fractional delay.
+    """
+    rng = np.random.default_rng(seed)
+    s = rng.standard_normal(n)
+    f = np.fft.rfftfreq(n, 1.0 / rate)
+    right = np.fft.irfft(np.fft.rfft(s) * np.exp(-2j * np.pi * f * tau), n)
+    x = 0.1 * np.stack([s, right], axis=1)
+    return x + 0.1 * 10 ** (-snr_db / 20) * rng.standard_normal((n, 2))
+
+
+def tdoa_audio_messages(x: np.ndarray, rate: int, blocks: list[int]) -> list[Message]:
+    """int16 /audio messages of x cut into the given block sizes (cycled), stamps on the sample clock."""
+    xi = np.round(np.clip(x, -1, 1) * 32767).astype(np.int16)
+    msgs, i, b = [], 0, 0
+    while i < len(xi):
+        n = blocks[b % len(blocks)]
+        a = Audio(round(i * 1e9 / rate), rate, xi[i : i + n])
+        msgs.append(Message("/audio", a.stamp, a))
+        i, b = i + n, b + 1
+    return msgs
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def test_config_defaults_are_the_papers() -> None:
+    cfg = TdoaConfig()
+    plan = cfg.plan()
+    assert (cfg.rate, cfg.frames, cfg.pooling, cfg.d, cfg.c) == (16000, 10, "max", 0.31, 343.0)
+    assert plan.frame == 85 and plan.window == 850 and plan.hop == 850  # 256 samples at 48 kHz
+    assert cfg.a == pytest.approx(0.00090379, abs=1e-8)
+    assert plan.nfft >= plan.frame + cfg.a * FS  # no circular wrap-around inside the searched lags
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.fixed_dictionaries(
+        {
+            "frames": st.integers(1, 20),
+            "pooling": st.sampled_from(["max", "sum"]),
+            "padding": st.integers(1, 16),
+            "hop": st.none() | st.floats(1e-3, 0.2),
+            "band": st.none() | st.tuples(st.floats(0, 3000), st.floats(3500, 8000)),
+            "gate_dbfs": st.none() | st.floats(-120, 0),
+            "taper": st.sampled_from(["hann", "rect"]),
+        }
+    )
+)
+def test_config_round_trips_through_a_mapping(values: dict) -> None:
+    cfg = TdoaConfig(**values)
+    assert TdoaConfig.from_mapping(cfg.to_dict()) == cfg
+
+
+def test_config_from_cli_strings() -> None:
+    cfg = TdoaConfig.from_mapping({"pooling": "sum", "gate-dbfs": "off", "padding": "8", "d": "0.2"})
+    assert (cfg.pooling, cfg.gate_dbfs, cfg.padding, cfg.d) == ("sum", None, 8, 0.2)
+
+
+@pytest.mark.parametrize(
+    ("values", "match"),
+    [
+        ({"poolng": "max"}, "unknown parameter 'poolng'"),
+        ({"pooling": "mean"}, "pooling must be"),
+        ({"rate": 4000}, "rate must be >= 8000"),
+        ({"padding": 2.5}, "bad value 2.5 for padding"),
+        ({"d": "far"}, "bad value 'far' for d"),
+        ({"nfft": 64}, "nfft 64 < frame 85"),
+        ({"band": [9000, 10000]}, "holds no FFT bin"),
+    ],
+)
+def test_config_rejects_bad_values(values: dict, match: str) -> None:
+    with pytest.raises(BadInput, match=match):
+        TdoaConfig.from_mapping(values).plan()
+
+
+# ---------------------------------------------------------------- resampler
+
+
+@pytest.mark.parametrize("rate_in", [8000, 22050, 44100, 48000, 96000])
+def test_resampler_equals_scipy_resample_poly_on_the_whole_signal(rate_in: int) -> None:
+    x = np.random.default_rng(3).standard_normal((4003, 2))
+    r = StreamingResampler(rate_in, FS)
+    y = np.concatenate([r.process(x), r.flush()])
+    ref = resample_poly(x, r.up, r.down, axis=0)
+    assert y.shape == ref.shape
+    np.testing.assert_allclose(y, ref, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    rate_in=st.sampled_from([8000, 11025, 44100, 48000]),
+    cuts=st.lists(st.integers(0, 3000), min_size=1, max_size=8),
+)
+def test_resampler_streaming_is_block_size_independent(rate_in: int, cuts: list[int]) -> None:
+    x = np.random.default_rng(4).standard_normal((3000, 2))
+    whole = StreamingResampler(rate_in, FS)
+    ref = np.concatenate([whole.process(x), whole.flush()])
+    part = StreamingResampler(rate_in, FS)
+    edges = [0, *sorted(cuts), len(x)]
+    y = np.concatenate([part.process(x[a:b]) for a, b in itertools.pairwise(edges)] + [part.flush()])
+    assert np.array_equal(y, ref)  # exactly: each output is the same fixed-order sum
+
+
+def test_resampler_rejects_low_rates() -> None:
+    with pytest.raises(BadInput, match="below the minimum of 8000 Hz"):
+        StreamingResampler(7999, FS)
+
+
+# ---------------------------------------------------------------- kernel against brute force
+
+
+def _brute_force_gcc(window: np.ndarray, cfg: TdoaConfig, lags: np.ndarray) -> np.ndarray:
+    """Paper eq. 17-19 written out bin by bin (full complex DFT, loops), evaluated at any lags (samples)."""
+    plan = cfg.plan()
+    taper = get_window("hann", plan.frame)
+    frames = window.reshape(plan.frames, plan.frame, 2) * taper[None, :, None]
+    xl = np.fft.fft(frames[:, :, 0], plan.nfft)
+    xr = np.fft.fft(frames[:, :, 1], plan.nfft)
+    cross = xr * xl.conj()  # tau = t_right - t_left
+    half = plan.nfft // 2
+    phi = np.empty(half + 1, complex)
+    for b in range(half + 1):
+        phi[b] = cross[:, b].mean() if cfg.pooling == "sum" else cross[np.argmax(np.abs(cross[:, b])), b]
+    g = phi / np.abs(phi)
+    lags = np.asarray(lags, dtype=np.float64)
+    total = g[0].real + g[half].real * np.cos(np.pi * lags)
+    for b in range(1, half):
+        total = total + 2 * (g[b] * np.exp(2j * np.pi * b * lags / plan.nfft)).real
+    return total / plan.nfft
+
+
+@pytest.mark.parametrize("pooling", ["max", "sum"])
+def test_correlation_matches_brute_force(pooling: str) -> None:
+    cfg = TdoaConfig(pooling=pooling)
+    plan = cfg.plan()
+    x = tdoa_delayed_pair(plan.window, FS, 3.3 / FS, 10, seed=5)
+    _, corr = gcc_windows(x, plan)
+    grid = np.arange(-plan.max_lag, plan.max_lag + 1) / plan.padding
+    np.testing.assert_allclose(corr[0], _brute_force_gcc(x, cfg, grid), atol=1e-12)
+
+
+def test_refined_best_peak_is_the_dense_maximum() -> None:
+    # The parabola through three grid points (step 1/4 sample) against a dense brute-force search.
+    cfg = TdoaConfig()
+    plan = cfg.plan()
+    for seed, delay in enumerate([-11.37, -2.5, 0.21, 6.83, 13.9]):
+        x = tdoa_delayed_pair(plan.window, FS, delay / FS, 20, seed=seed)
+        tdoa, _ = pick_peaks(gcc_windows(x, plan)[1], plan)
+        dense = np.arange(-15, 15, 1 / 512)
+        best = dense[np.argmax(_brute_force_gcc(x, cfg, dense))]
+        assert tdoa[0, 0] * FS == pytest.approx(best, abs=0.03)
+
+
+def test_peaks_are_best_first_separated_and_within_a() -> None:
+    cfg = TdoaConfig(gate_dbfs=None)
+    x = tdoa_delayed_pair(20 * 850, FS, 0.0005, 0, seed=6)
+    x[:, 1] += 0.3 * np.roll(x[:, 0], 3)  # a second, weaker coherent path
+    for p in tdoa_of_signal(x, FS, cfg):
+        assert 1 <= p.tdoa.size <= cfg.peaks
+        assert np.all(np.diff(p.score) <= 0)
+        assert np.all(np.abs(p.tdoa) <= cfg.a)
+        gaps = np.abs(p.tdoa[:, None] - p.tdoa[None, :])[np.triu_indices(p.tdoa.size, 1)]
+        assert np.all(gaps >= cfg.min_separation * 0.5)  # grid separation, minus parabola shifts <= 1/2 step
+
+
+# ---------------------------------------------------------------- accuracy and sign
+
+
+def test_sign_convention_source_on_the_left_gives_positive_tau() -> None:
+    # Left microphone hears first (right is delayed): SPEC section 1 says tau = t_right - t_left > 0.
+    x = tdoa_delayed_pair(8000, FS, 0.0, 30, seed=7)
+    x[:, 1] = np.roll(x[:, 0], 5)
+    peaks = tdoa_of_signal(x, FS)
+    assert all(p.tdoa[0] == pytest.approx(5 / FS, abs=0.05 / FS) for p in peaks)
+    assert all(p.tdoa[0] < 0 for p in tdoa_of_signal(x[:, ::-1], FS))
+
+
+@pytest.mark.parametrize("pooling", ["max", "sum"])
+@pytest.mark.parametrize("rate", [16000, 48000])
+def test_exact_delays_at_20_db_rms_below_005_sample(pooling: str, rate: int) -> None:
+    cfg = TdoaConfig(pooling=pooling)
+    errors = []
+    for i, beta in enumerate(np.radians(np.linspace(-90, 90, 37))):
+        tau = cfg.a * np.sin(beta)
+        peaks = tdoa_of_signal(tdoa_delayed_pair(rate, rate, tau, 20, seed=i), rate, cfg)
+        assert len(peaks) == 18 and all(p.tdoa.size for p in peaks)
+        errors += [(p.tdoa[0] - tau) * FS for p in peaks]
+    rms = float(np.sqrt(np.mean(np.square(errors))))
+    assert rms < 0.05, f"RMS error {rms:.4f} samples"
+
+
+# ---------------------------------------------------------------- stage: streaming, stamps, gate
+
+
+def test_kernel_gives_the_same_numbers_for_one_window_or_many() -> None:
+    plan = TdoaConfig().plan()
+    x = tdoa_delayed_pair(40 * plan.window, FS, 0.0002, 10, seed=12)
+    energy, corr = gcc_windows(x, plan)
+    for i in [0, 1, 17, 39]:
+        e1, c1 = gcc_windows(x[i * plan.window : (i + 1) * plan.window], plan)
+        assert np.array_equal(e1, energy[i : i + 1]) and np.array_equal(c1, corr[i : i + 1])
+
+
+@settings(max_examples=15, deadline=None)
+@example(blocks=[1], pooling="max").via("one sample per message")
+@example(blocks=[256], pooling="sum").via("the capture's default frame")
+@given(blocks=st.lists(st.integers(1, 3000), min_size=1, max_size=6), pooling=st.sampled_from(["max", "sum"]))
+def test_stage_block_by_block_equals_the_batch_path(blocks: list[int], pooling: str) -> None:
+    rate = 48000
+    blocks = [b if b > 40 or i % 2 else b + 40 for i, b in enumerate(blocks)]  # tiny blocks, not only tiny
+    cfg = TdoaConfig(pooling=pooling, gate_floor_db=3.0)
+    x = tdoa_delayed_pair(rate // 2, rate, 0.0004, 10, seed=8)
+    x[: rate // 8] *= 0.01  # quiet start so the gates act on some windows
+    msgs = tdoa_audio_messages(x, rate, blocks)
+    out = list(run_stage(TdoaStage(cfg), msgs))
+    xi = np.concatenate([m.record.samples for m in msgs]) / 32768.0
+    ref = tdoa_of_signal(xi, rate, cfg)
+    assert [m.record for m in out] == ref  # bit-identical, not merely close
+    assert all(m.topic == PEAKS_TOPIC and m.log_time == m.record.stamp for m in out)
+
+
+@pytest.mark.parametrize("hop", [400, 850, 1300])
+def test_stamps_are_window_ends_on_the_sample_clock(hop: int) -> None:
+    cfg = TdoaConfig(hop=hop / FS)
+    t0 = 1_700_000_000_000_000_000
+    x = tdoa_delayed_pair(16000, FS, 0.0, 20, seed=9)
+    peaks = tdoa_of_signal(x, FS, cfg, stamp=t0)
+    ends = t0 + np.round((850 + hop * np.arange(len(peaks))) / FS * 1e9).astype(np.int64)
+    assert [p.stamp for p in peaks] == ends.tolist()
+    assert len(peaks) == (16000 - 850) // hop + 1
+    msgs = [
+        Message("/audio", t0, Audio(t0, FS, np.round(x * 32767).astype(np.int16)[i : i + 333]))
+        for i in range(0, 16000, 333)
+    ]
+    # Overlapping and gapped windows stream like the file too (stamps follow the first message's).
+    streamed = [m.record for m in run_stage(TdoaStage(cfg), msgs)]
+    assert streamed == tdoa_of_signal(
+        np.concatenate([m.record.samples for m in msgs]) / 32768.0, FS, cfg, stamp=t0
+    )
+
+
+def test_silence_gives_empty_peaks_not_noise() -> None:
+    x = tdoa_delayed_pair(3 * 850, FS, 0.0003, 20, seed=10)
+    x[850:1700] = 0.0  # digital silence
+    x[1700:] *= 1e-4  # -100 dBFS hiss
+    peaks = tdoa_of_signal(x, FS)
+    assert peaks[0].tdoa.size > 0
+    for p in peaks[1:]:
+        assert p.tdoa.size == 0 and p.score.size == 0 and p.energy < 1e-6
+    assert all(p.tdoa.size == 0 for p in tdoa_of_signal(np.zeros((2000, 2)), FS, TdoaConfig(gate_dbfs=None)))
+
+
+def test_relative_gate_passes_sound_above_the_running_floor() -> None:
+    x = tdoa_delayed_pair(16 * 850, FS, 0.0003, 20, seed=11)
+    x[: 8 * 850] *= 0.05  # 26 dB quieter: the noise floor
+    gated = tdoa_of_signal(x, FS, TdoaConfig(gate_dbfs=None, gate_floor_db=10.0))
+    assert [p.tdoa.size > 0 for p in gated] == [False] * 8 + [True] * 8
+
+
+# ---------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+def test_stage_rejects_other_than_two_channels(channels: int) -> None:
+    audio = Audio(0, 48000, np.zeros((256, channels), np.int16))
+    with pytest.raises(BadInput, match=f"{channels} channels, expected 2"):
+        TdoaStage().process(Message("/audio", 0, audio))
+
+
+def test_stage_rejects_low_rate_and_rate_change() -> None:
+    with pytest.raises(BadInput, match="below the minimum"):
+        TdoaStage().process(Message("/audio", 0, Audio(0, 4000, np.zeros((256, 2), np.int16))))
+    stage = TdoaStage()
+    stage.process(Message("/audio", 0, Audio(0, 48000, np.zeros((256, 2), np.int16))))
+    with pytest.raises(BadInput, match="changed from 48000 to 44100"):
+        stage.process(Message("/audio", 1, Audio(1, 44100, np.zeros((256, 2), np.int16))))
+
+
+def test_stage_rejects_other_records() -> None:
+    with pytest.raises(BadInput, match="expected Audio"):
+        TdoaStage().process(Message("/audio", 0, TdoaPeaks(0, [], [], 0.001)))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_float_input_with_nan_is_rejected(bad: float) -> None:
+    x = np.zeros((2000, 2))
+    x[100, 1] = bad
+    with pytest.raises(BadInput, match="NaN or infinite"):
+        tdoa_of_signal(x, FS)
+
+
+@pytest.mark.parametrize("shape", [(2000,), (2000, 1), (2000, 3)])
+def test_batch_rejects_other_shapes(shape: tuple[int, ...]) -> None:
+    with pytest.raises(BadInput, match="shape"):
+        tdoa_of_signal(np.zeros(shape), FS)
+
+
+def test_batch_rejects_integer_samples() -> None:
+    with pytest.raises(BadInput, match="float samples"):
+        tdoa_of_signal(np.zeros((2000, 2), np.int16), FS)
+
+
+def test_short_and_empty_input_give_no_windows() -> None:
+    energy, corr = gcc_windows(np.zeros((10, 2)), TdoaConfig().plan())
+    assert energy.shape == (0,) and corr.shape[0] == 0
+    assert tdoa_of_signal(np.zeros((0, 2)), 48000) == []
+    assert tdoa_of_signal(np.zeros((100, 2)), 48000) == []
+    assert TdoaStage().finish() == []
+
+
+def test_parameters_are_the_config() -> None:
+    cfg = TdoaConfig(pooling="sum", padding=8)
+    assert TdoaConfig.from_mapping(TdoaStage(cfg).parameters()) == cfg
