@@ -1,0 +1,240 @@
+"""The ARCOS driver against the emulator: handshake, commands, odometry, timeouts and shutdown."""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from soundservo.robot.emulator import ArcosEmulator, Received
+
+from soundservo.errors import RunFailure
+from soundservo.log.records import CmdVel
+from soundservo.robot.base import Limits, Robot, open_robot
+from soundservo.robot.driver import ArcosRobot
+
+FAST = {"sync_timeout": 0.5, "retries": 2}
+MOTION = ("VEL", "RVEL")
+
+
+def motion(received: list[Received]) -> list[tuple[str, int]]:
+    return [(r.name, r.arg) for r in received if r.name in MOTION]
+
+
+def test_handshake_order_then_enable_before_any_motion() -> None:
+    with ArcosEmulator() as emu, open_robot(emu.url, **FAST) as robot:
+        assert isinstance(robot, Robot)
+        robot.command(0.1, 0.1, 0)
+        assert emu.wait_for(lambda r: r[-1].name == "RVEL")
+        names = emu.names()
+        assert names[:6] == ["SYNC0", "SYNC1", "SYNC2", "OPEN", "CONFIG", "ENABLE"]
+        assert emu.received()[5].arg == 1
+        assert names.index("ENABLE") < names.index("VEL")
+        assert robot.identity.name == "Emulator" and robot.identity.subclass == "p3dx-sh"
+
+
+def test_motors_that_start_disabled_are_enabled_before_motion() -> None:
+    with ArcosEmulator(motors_enabled=False) as emu, open_robot(emu.url, **FAST) as robot:
+        assert robot.status().motors_enabled
+        robot.command(0.2, 0.0, 0)
+        assert emu.wait_for(lambda r: any(x.name == "VEL" for x in r))
+        received = emu.received()
+        enable = next(i for i, r in enumerate(received) if r.name == "ENABLE" and r.arg == 1)
+        assert enable < min(i for i, r in enumerate(received) if r.name in MOTION)
+
+
+def test_commands_are_clamped_keeping_direction_and_converted_to_mm_and_degrees() -> None:
+    with ArcosEmulator() as emu, open_robot(emu.url, limits=Limits(0.3, math.radians(45)), **FAST) as robot:
+        sent = robot.command(0.6, math.radians(30), 0)  # u over its limit by 2: both halve
+        assert sent == CmdVel(0.3, math.radians(15))
+        robot.command(-0.1, -math.radians(20), 1)
+        robot.command(0.05, math.radians(200), 2)  # omega over by 200/45: u shrinks with it
+        assert emu.wait_for(lambda r: len(motion(r)) == 6)
+        assert motion(emu.received()) == [("VEL", 300), ("RVEL", 15), ("VEL", -100), ("RVEL", -20),
+                                          ("VEL", 11), ("RVEL", 45)]
+
+
+def test_configpac_maxima_tighten_the_limits() -> None:
+    with ArcosEmulator(trans_vel_max=200, rot_vel_max=20) as emu, open_robot(emu.url, **FAST) as robot:
+        assert robot.limits == Limits(0.2, math.radians(20))
+        assert robot.command(1.0, 0.0, 0) == CmdVel(0.2, 0.0)
+
+
+def test_odometry_follows_the_robot_in_si_units() -> None:
+    with ArcosEmulator() as emu, open_robot(emu.url, **FAST) as robot:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.2:  # turn left while driving forward
+            robot.command(0.3, math.radians(40), round((time.monotonic() - t0) * 1e9))
+            time.sleep(0.04)
+        odom = robot.odometry()
+        x, y, theta = emu.pose
+        # The last SIP is at most one SIP period old: allow 100 ms of motion (3 cm, 4 deg).
+        assert odom.x == pytest.approx(x, abs=0.035) and odom.y == pytest.approx(y, abs=0.035)
+        assert odom.theta == pytest.approx(theta, abs=math.radians(5))
+        assert odom.theta > 0.2 and odom.y > 0  # positive omega turned the robot left
+        assert odom.u == pytest.approx(emu.velocity[0], abs=0.04)
+        assert odom.omega == pytest.approx(math.radians(40), abs=0.02)
+        assert (odom.frame_id, odom.child_frame_id) == ("odom", "base_link")
+        # Stamps are on the command clock: close to the last stamp sent, not to the wall clock.
+        assert abs(odom.stamp - 1.2e9) < 0.3e9
+        status = robot.status()
+        assert status.battery == 13.0 and status.motors_enabled and not status.estop_pressed
+
+
+def test_command_timeout_stops_within_half_a_second() -> None:
+    with ArcosEmulator() as emu, open_robot(emu.url, **FAST) as robot:
+        robot.command(0.2, 0.1, 0)
+        assert emu.wait_for(lambda r: ("VEL", 0) in motion(r), timeout=2.0)
+        received = emu.received()
+        last_motion = next(r for r in received if r.name == "VEL" and r.arg == 200)
+        stop = next(r for r in received if r.name == "VEL" and r.arg == 0)
+        assert 0.45 <= stop.t - last_motion.t <= 0.75
+        assert motion(received)[-2:] == [("VEL", 0), ("RVEL", 0)]
+        assert robot.counters().timeout_stops == 1
+        robot.command(0.1, 0.0, 1)  # the controller came back: motion resumes
+        assert emu.wait_for(lambda r: motion(r)[-2:] == [("VEL", 100), ("RVEL", 0)])
+
+
+def test_pulse_keeps_an_idle_link_alive() -> None:
+    with ArcosEmulator(watchdog=0.8) as emu, open_robot(emu.url, **FAST) as robot:
+        time.sleep(1.6)
+        assert emu.names().count("PULSE") >= 2
+        assert emu.watchdog_halts == 0 and robot.lost is None
+        assert robot.counters().sips >= 10
+        robot.command(0.0, 0.0, 0)
+
+
+def close_sequence(received: list[Received]) -> list[tuple[str, int | None]]:
+    return [(r.name, r.arg) for r in received][-4:]
+
+
+SHUTDOWN = [("VEL", 0), ("RVEL", 0), ("ENABLE", 0), ("CLOSE", 1)]
+
+
+def test_close_sends_the_shutdown_sequence_last_and_is_idempotent() -> None:
+    with ArcosEmulator() as emu:
+        robot = open_robot(emu.url, **FAST)
+        for k in range(5):
+            robot.command(0.2, 0.2, k)
+        robot.close()
+        robot.close()
+        time.sleep(0.7)  # longer than the command timeout: nothing may follow the CLOSE
+        assert close_sequence(emu.received()) == SHUTDOWN
+        with pytest.raises(RunFailure, match="closed"):
+            robot.command(0.1, 0.0, 9)
+
+
+def test_an_exception_inside_the_with_block_still_shuts_down() -> None:
+    with ArcosEmulator() as emu:
+        with pytest.raises(ZeroDivisionError), open_robot(emu.url, **FAST) as robot:
+            robot.command(0.3, 0.0, 0)
+            _ = 1 / 0
+        assert emu.wait_for(lambda r: close_sequence(r) == SHUTDOWN)
+
+
+def test_close_while_another_thread_commands_sends_nothing_after_close() -> None:
+    with ArcosEmulator() as emu:
+        robot = open_robot(emu.url, **FAST)
+        stop = threading.Event()
+        failures: list[Exception] = []
+
+        def spam() -> None:
+            k = 0
+            while not stop.is_set():
+                try:
+                    robot.command(0.2, -0.2, k)
+                except RunFailure as err:
+                    failures.append(err)
+                    return
+                k += 1
+
+        threads = [threading.Thread(target=spam) for _ in range(2)]
+        for t in threads:
+            t.start()
+        time.sleep(0.3)
+        robot.close()
+        stop.set()
+        for t in threads:
+            t.join()
+        assert emu.wait_for(lambda r: close_sequence(r) == SHUTDOWN)
+        time.sleep(0.1)
+        assert close_sequence(emu.received()) == SHUTDOWN
+        assert len(failures) == 2  # both threads were refused once the robot closed
+        # Two writers at once never interleaved bytes: every packet arrived whole.
+        assert emu.rx.bad_checksums == 0 and emu.rx.dropped_bytes == 0
+        assert sum(1 for r in emu.received() if r.name == "VEL") > 50
+
+
+def test_estop_is_sent_and_later_commands_are_zero() -> None:
+    with ArcosEmulator() as emu, open_robot(emu.url, **FAST) as robot:
+        robot.command(0.3, 0.0, 0)
+        robot.estop()
+        assert robot.command(0.3, 0.3, 1) == CmdVel(0.0, 0.0)
+        assert emu.wait_for(lambda r: motion(r)[-2:] == [("VEL", 0), ("RVEL", 0)])
+        names = emu.names()
+        assert names.index("ESTOP") > names.index("VEL")
+
+
+def test_estop_button_shows_in_status() -> None:
+    with ArcosEmulator() as emu, open_robot(emu.url, **FAST) as robot:
+        emu.press_estop()
+        time.sleep(0.25)
+        assert robot.status().estop_pressed
+
+
+def test_connect_classmethod_and_counters_start_clean() -> None:
+    with ArcosEmulator() as emu, ArcosRobot.connect(emu.url, **FAST) as robot:
+        counters = robot.counters()
+        assert counters.bad_checksums == 0 and counters.dropped_bytes == 0 and counters.sips >= 1
+
+
+def test_odometry_across_the_15_bit_wrap_and_the_heading_wrap() -> None:
+    # XPOS wraps from 32767 mm to 0 after 67 mm; the heading crosses +pi while turning left.
+    start = (32.70, -0.5, math.pi - 0.15)
+    with ArcosEmulator(pose=start, accel=None) as emu, open_robot(emu.url, **FAST) as robot:
+        first = robot.odometry()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.0:
+            robot.command(-0.3, math.radians(30), 0)  # backwards (x grows: heading ~pi) and left
+            time.sleep(0.04)
+        robot.command(0.0, 0.0, 1)
+        time.sleep(1.2)  # to a standstill (1 s from 0.3 m/s at 0.3 m/s^2), then one more SIP
+        last = robot.odometry()
+        x, y, theta = emu.pose
+        assert x > 32.767  # the raw position did wrap
+        assert last.x - first.x == pytest.approx(x - start[0], abs=0.002)
+        assert last.y - first.y == pytest.approx(y - start[1], abs=0.002)
+        turned = math.remainder(last.theta - first.theta, 2 * math.pi)
+        assert turned == pytest.approx(theta - start[2], abs=0.003)
+        assert -math.pi < last.theta <= math.pi and theta > math.pi  # reported wrapped
+
+
+CHILD = """
+import sys, time
+from soundservo.robot.base import open_robot
+with open_robot(sys.argv[1], sync_timeout=0.5) as robot:
+    print("ready", flush=True)
+    k = 0
+    while True:
+        robot.command(0.2, 0.1, k)
+        k += 1
+        time.sleep(0.02)
+"""
+
+
+def test_ctrl_c_in_a_controlling_process_shuts_the_robot_down() -> None:
+    with ArcosEmulator() as emu:
+        child = subprocess.Popen([sys.executable, "-c", CHILD, emu.url], stdout=subprocess.PIPE, text=True)
+        try:
+            assert child.stdout.readline().strip() == "ready"
+            time.sleep(0.2)
+            child.send_signal(signal.SIGINT)
+            child.wait(timeout=10)
+        finally:
+            child.kill()
+        assert emu.wait_for(lambda r: close_sequence(r) == SHUTDOWN)
+        assert child.returncode != 0  # KeyboardInterrupt went through the with block
