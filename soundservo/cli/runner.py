@@ -69,12 +69,13 @@ def run_stage_on_logs(
     with reader, Progress(_size(source), enabled=show, label=f"{stage.name} {Path(source).name}") as bar:
         for entry in reader.entries():
             read += 1
+            msg = entry.message if entry.topic in stage.topics else None  # a bad message is not copied
             if passthrough:
                 raw = Raw(entry.schema_name, entry.data)  # copied as stored, never re-encoded
                 writer.write(Message(entry.topic, entry.log_time, raw), schema_data=entry.schema_data)
-            if entry.topic in stage.topics:
+            if msg is not None:
                 consumed += 1
-                for out in _named(source, stage.process, entry.message):
+                for out in _named(source, stage.process, msg):
                     writer.write(out)
             if read % 256 == 0:
                 bar.update(reader.bytes_read)

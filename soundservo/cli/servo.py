@@ -49,13 +49,16 @@ def _floats(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @click.option("--duration", type=float, help="Stop after this many seconds of input [never].")
 @click.option("--realtime/--no-realtime", default=None, help="Pace a file at its log times [on for serial robots].")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
+@click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
+@click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
 @config_option
 @output_log
 @overwrite_option
 @passthrough_option
 def command(input: str, robot_spec: str, init_log: str | None, desired: tuple[float, ...] | None,
             desired_bearing: tuple[float, ...] | None, desired_from: str | None, max_omega: float | None,
-            duration: float | None, realtime: bool | None, baud: int | None, config_file: str | None,
+            duration: float | None, realtime: bool | None, baud: int | None, retries: int | None,
+            sync_timeout: float | None, config_file: str | None,
             output: str, overwrite: bool, passthrough: bool, **options: Any) -> None:  # fmt: skip
     """Drive the robot until the tracked TDOAs of LOG's /tdoa/peaks reach their desired values.
 
@@ -76,7 +79,8 @@ def command(input: str, robot_spec: str, init_log: str | None, desired: tuple[fl
     config = build_config(ServoConfig, *config_layers(config_file, "servo", servo_opts))
     tracker = build_config(TrackerConfig, *config_layers(config_file, "track", {"l_hat": config.l_hat, "d_x": config.d_x}))
     stage = ServoStage(config, tracker, init=load_init(init_log) if init_log else None)
-    robot_options = {} if baud is None else {"baud": baud}
+    given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout}
+    robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
     with open_output(output, overwrite=overwrite) as writer, _terminate_on_sigterm():
         robot = open_robot(robot_spec, limits=Limits(config.max_u, config.max_omega), **robot_options)
@@ -96,16 +100,17 @@ def _run(stage: Any, robot: Any, source: str, writer: Any, *, passthrough: bool,
     t0: tuple[int, float] | None = None
     with reader:
         for entry in reader.entries():
+            msg = entry.message if entry.topic in stage.topics else None  # a bad message is not copied
             if passthrough:
                 writer.write(Message(entry.topic, entry.log_time, Raw(entry.schema_name, entry.data)), schema_data=entry.schema_data)
-            if entry.topic not in stage.topics:
+            if msg is None:
                 continue
             t0 = t0 or (entry.log_time, time.monotonic())
             if duration is not None and (entry.log_time - t0[0]) * 1e-9 > duration:
                 break
             if pace:
                 time.sleep(max(0.0, t0[1] + (entry.log_time - t0[0]) * 1e-9 - time.monotonic()))
-            outputs = stage.process(entry.message)
+            outputs = stage.process(msg)
             send_commands(outputs, robot)
             for msg in [*outputs, *odometry_messages(robot.odometry(), entry.log_time)]:
                 writer.write(msg)

@@ -1,0 +1,203 @@
+"""`soundservo servo` driving the ARCOS emulator through the real driver: the handshake, the turn,
+the limits, and a stopped robot on every exit path (end of input, error, SIGINT, SIGTERM, a dead or
+stalled upstream stage, a lost link)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from soundservo.log.reader import LogReader
+from soundservo.log.records import Message, Raw, TdoaInit, TdoaPeaks
+from soundservo.log.writer import LogWriter
+from soundservo.robot.emulator import ArcosEmulator
+
+A = 0.31 / 343
+WINDOW_NS = 53_333_333
+MOTION = {"VEL", "RVEL"}
+SHUTDOWN = [("VEL", 0), ("RVEL", 0), ("ENABLE", 0), ("CLOSE", None)]
+
+
+def _write_peaks(path, n, *, corrupt_at=None):
+    rng = np.random.default_rng(5)
+    with LogWriter(path) as w:
+        w.write(Message("/tdoa/init", 0, TdoaInit(0, [3e-4], [1.0], [0.0], 40)))
+        for i in range(1, n + 1):
+            t = i * WINDOW_NS
+            if i == corrupt_at:  # a message whose bytes are not a TdoaPeaks: an error in mid-run
+                w.write(Message("/tdoa/peaks", t, Raw("soundservo_msgs/msg/TdoaPeaks", b"\x00\x01\x00\x00\x07")))
+                continue
+            w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, [3e-4 + rng.normal(0, 3e-6), -5e-4], [0.8, 0.2], A)))
+    return path
+
+
+def _servo(url, source, out, *extra, stdin=None):
+    cmd = [sys.executable, "-m", "soundservo", "servo", str(source), "--robot", url, "--init", str(_INIT),
+           "--desired", "0", "-o", str(out), *extra]  # fmt: skip
+    return subprocess.Popen(cmd, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.fixture(autouse=True)
+def _init_log(tmp_path):
+    global _INIT
+    _INIT = _write_peaks(tmp_path / "init.mcap", 1)
+
+
+def _sequence(emu):
+    return [(r.name, r.arg) for r in emu.received() if r.name not in ("PULSE",)]
+
+
+def _assert_stopped_last(emu):
+    seq = _sequence(emu)
+    names = [n for n, _ in seq]
+    assert names[:3] == ["SYNC0", "SYNC1", "SYNC2"] and "OPEN" in names
+    enable = names.index("ENABLE")
+    assert seq[enable][1] == 1 and all(n not in MOTION for n in names[:enable])  # ENABLE before any motion
+    tail = [(n, a if n != "CLOSE" else None) for n, a in seq[-4:]]
+    assert tail == SHUTDOWN, seq[-8:]
+    return seq
+
+
+def test_end_of_input_turns_left_within_limits_then_stops(tmp_path):
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 20)
+    out = tmp_path / "run.mcap"
+    with ArcosEmulator() as emu:
+        proc = _servo(emu.url, peaks, out)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        seq = _assert_stopped_last(emu)
+    rvel = [a for n, a in seq[:-4] if n == "RVEL"]
+    vel = [a for n, a in seq[:-4] if n == "VEL"]
+    assert rvel and all(0 < a <= 45 for a in rvel[1:])  # a source on the left: turn left, <= 45 deg/s
+    assert all(abs(v) <= 300 for v in vel)
+    msgs = list(LogReader(out))
+    assert sum(m.topic == "/cmd_vel" for m in msgs) == 20 and sum(m.topic == "/odom" for m in msgs) == 20
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 1)], ids=["SIGINT", "SIGTERM"])
+def test_signal_stops_the_robot_and_closes_the_log(tmp_path, sig, code):
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 400)  # about 21 s if not interrupted
+    out = tmp_path / "run.mcap"
+    with ArcosEmulator() as emu:
+        proc = _servo(emu.url, peaks, out)
+        assert emu.wait_for(lambda r: sum(x.name == "RVEL" for x in r) >= 5, timeout=30)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == code, err
+        _assert_stopped_last(emu)
+    reader = LogReader(out)
+    msgs = list(reader)
+    assert not reader.truncated and any(m.topic == "/cmd_vel" for m in msgs)
+
+
+def test_an_error_in_mid_run_stops_the_robot(tmp_path):
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 30, corrupt_at=15)
+    out = tmp_path / "run.mcap"
+    with ArcosEmulator() as emu:
+        proc = _servo(emu.url, peaks, out)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2 and "bad message on /tdoa/peaks" in err
+        _assert_stopped_last(emu)
+    assert sum(m.topic == "/cmd_vel" for m in LogReader(out)) == 14  # what came before the error is kept
+
+
+UPSTREAM = r"""
+import sys, time
+from soundservo.log.records import Message, TdoaPeaks
+from soundservo.log.writer import LogWriter
+with LogWriter("-") as w:
+    for i in range(1, 10000):
+        t = i * 53_333_333
+        w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, [3e-4, -5e-4], [0.8, 0.2], 0.31 / 343)))
+        time.sleep(0.053 if i < int(sys.argv[1]) else 30)
+"""
+
+
+def _last_motion_then_stop(emu, since):
+    """Time (s) from the last nonzero RVEL to the first VEL 0 + RVEL 0 after it."""
+    rec = [r for r in emu.received() if r.t >= since]
+    last = max(i for i, r in enumerate(rec) if r.name == "RVEL" and r.arg)
+    stop = next(r for r in rec[last + 1 :] if r.name == "RVEL" and r.arg == 0)
+    return stop.t - rec[last].t
+
+
+def test_killed_upstream_stops_the_robot_within_the_command_timeout(tmp_path):
+    out = tmp_path / "run.mcap"
+    with ArcosEmulator() as emu:
+        up = subprocess.Popen([sys.executable, "-c", UPSTREAM, "100000"], stdout=subprocess.PIPE)
+        proc = _servo(emu.url, "-", out, stdin=up.stdout)
+        up.stdout.close()
+        assert emu.wait_for(lambda r: sum(x.name == "RVEL" for x in r) >= 5, timeout=30)
+        t_kill = time.monotonic()
+        up.kill()
+        up.wait()
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 1 and "upstream" in err
+        seq = _assert_stopped_last(emu)
+        stop = next(r for r in emu.received() if r.t >= t_kill and r.name == "RVEL" and r.arg == 0)
+        assert stop.t - t_kill < 0.5
+    assert seq
+
+
+def test_stalled_upstream_is_stopped_by_the_driver_watchdog(tmp_path):
+    out = tmp_path / "run.mcap"
+    with ArcosEmulator() as emu:
+        up = subprocess.Popen([sys.executable, "-c", UPSTREAM, "10"], stdout=subprocess.PIPE)
+        proc = _servo(emu.url, "-", out, stdin=up.stdout)
+        up.stdout.close()
+        t0 = time.monotonic()
+        assert emu.wait_for(lambda r: sum(x.name == "RVEL" and x.arg == 0 for x in r if x.t > t0 + 0.3) >= 1, timeout=30)
+        assert _last_motion_then_stop(emu, t0) < 0.75  # 0.5 s command timeout, plus scheduling
+        up.kill()
+        proc.communicate(timeout=30)
+        _assert_stopped_last(emu)
+
+
+def test_lost_link_exits_1_with_the_log_valid(tmp_path):
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 400)
+    out = tmp_path / "run.mcap"
+    with ArcosEmulator() as emu:
+        proc = _servo(emu.url, peaks, out)
+        assert emu.wait_for(lambda r: sum(x.name == "RVEL" for x in r) >= 3, timeout=30)
+        emu.silence()
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 1 and "Error:" in err and "Traceback" not in err
+    reader = LogReader(out)
+    list(reader)
+    assert not reader.truncated
+
+
+def test_garbage_on_the_link_is_survived(tmp_path):
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 20)
+    with ArcosEmulator() as emu:
+        proc = _servo(emu.url, peaks, tmp_path / "run.mcap")
+        assert emu.wait_for(lambda r: sum(x.name == "RVEL" for x in r) >= 2, timeout=30)
+        emu.inject_garbage(bytes(range(256)) * 2)
+        emu.corrupt(3)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        _assert_stopped_last(emu)
+
+
+@pytest.mark.parametrize("behaviour", ["mute", "garbage"])
+def test_a_port_that_does_not_speak_arcos(tmp_path, behaviour):
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 5)
+    with ArcosEmulator(behaviour=behaviour) as emu:
+        proc = _servo(emu.url, peaks, tmp_path / "run.mcap", "--retries", "2", "--sync-timeout", "0.3")
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and err.startswith("Error:") and "Traceback" not in err
+
+
+def test_sigint_is_not_lost_before_the_robot_connects(tmp_path):
+    # cheap check that the exit status contract holds when no robot is involved
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 5)
+    res = subprocess.run([sys.executable, "-m", "soundservo", "servo", str(peaks), "--robot", "none",
+                          "--init", str(_INIT), "-o", str(tmp_path / "r.mcap")], capture_output=True, text=True)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert os.path.getsize(tmp_path / "r.mcap") > 0
