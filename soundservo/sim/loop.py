@@ -119,6 +119,7 @@ class SimRun:
         return {
             "scenario": str(s.path), "seed": s.seed, "duration": self.seconds, "rate": self.rate,
             "desired": list(self.desired), "tdoa": self.tdoa.to_dict(),
+            "goal_pose": None if s.task.goal_pose is None else list(s.task.goal_pose),
             **self.servo.parameters(),
         }  # fmt: skip
 

@@ -1,0 +1,91 @@
+"""Benchmark of `soundservo analyze`: logs per second with 1 and 2 workers, and one worker's peak memory.
+
+Writes N synthetic closed-loop logs of S seconds (peaks at 19 Hz, /track, /cmd_vel, /odom and the
+simulator's truth topics, with LogWriter; the run generator is tests/analysis/synthetic_logs.py), then
+analyses them with `analyze_logs` in one process, in a pool of 2, optionally on a local Dask cluster
+of 2 worker processes, and with figures on a few logs. The peak resident memory of a worker
+(ru_maxrss) is measured after 10 % of the logs and after all of them, in fresh pools: it should not
+grow with the number of logs.
+
+    python bench/bench_analyze.py [--logs 100] [--seconds 30] [--dask] [--plots 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import tempfile
+import time
+from functools import partial
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "analysis"))
+from synthetic_logs import write_run
+
+from soundservo.analysis.batch import analyze_log, analyze_logs, map_logs
+
+
+def _write(item: tuple[str, int], seconds: float) -> str:
+    path, seed = item
+    write_run(Path(path), seed, seconds=seconds)
+    return path
+
+
+def _rss_after(path: str) -> tuple[int, float]:
+    """Analyse one log in a worker; report the worker's pid and its peak resident memory (MiB)."""
+    analyze_log(path)
+    return os.getpid(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _timed(label: str, paths: list[str], **kw: object) -> tuple[str, int, float]:
+    t0 = time.perf_counter()
+    report = analyze_logs(paths, progress=False, **kw)  # type: ignore[arg-type]
+    dt = time.perf_counter() - t0
+    assert len(report.rows) == len(paths) and not report.errors, report.errors[:1]
+    return label, len(paths), dt
+
+
+def _peak_worker_mib(paths: list[str]) -> float:
+    out = map_logs(_rss_after, paths, jobs=2, progress=False)
+    return max(o.value[1] for o in out if o.value is not None)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--logs", type=int, default=100)
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--plots", type=int, default=10, help="logs to analyse with figures (0: skip)")
+    ap.add_argument("--dask", action="store_true", help="also run on a local Dask cluster (2 processes)")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        items = [(os.path.join(tmp, f"seed{s:03d}.mcap"), s) for s in range(args.logs)]
+        t0 = time.perf_counter()
+        outs = map_logs(partial(_write, seconds=args.seconds), items, jobs=2, progress=False)
+        paths = [o.value for o in outs if o.value is not None]
+        size = sum(os.path.getsize(p) for p in paths) / len(paths) / 1e6
+        print(f"wrote {len(paths)} logs of {args.seconds:g} s ({size:.2f} MB each) "
+              f"in {time.perf_counter() - t0:.1f} s with 2 workers")  # fmt: skip
+        rows = [_timed("in-process (jobs 1)", paths, jobs=1), _timed("pool, 2 workers", paths, jobs=2)]
+        if args.dask:
+            from distributed import LocalCluster  # noqa: PLC0415 (optional extra)
+
+            with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+                rows.append(_timed("dask LocalCluster, 2 procs", paths, scheduler=cluster.scheduler_address))
+        if args.plots:
+            plots = os.path.join(tmp, "plots")
+            rows.append(_timed("pool 2, with figures", paths[: args.plots], jobs=2, plots=plots))
+        few = paths[: max(2, len(paths) // 10)]
+        rss_few, rss_all = _peak_worker_mib(few), _peak_worker_mib(paths)
+    base = rows[0][1] / rows[0][2]
+    print(f"\n{'executor':28s} {'logs':>5s} {'seconds':>8s} {'logs/s':>8s} {'speed-up':>8s}")
+    for label, n, dt in rows:
+        print(f"{label:28s} {n:5d} {dt:8.2f} {n / dt:8.2f} {n / dt / base:8.2f}")
+    print(f"\npeak memory of one worker: {rss_few:.0f} MiB after {len(few)} logs, "
+          f"{rss_all:.0f} MiB after {len(paths)} logs (2 workers, ru_maxrss)")  # fmt: skip
+    print(f"cores available: {len(os.sched_getaffinity(0))}; load average {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()

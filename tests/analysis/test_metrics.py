@@ -1,0 +1,276 @@
+"""Metrics on tiny synthetic logs whose answers are worked out by hand in each test."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from soundservo.analysis.metrics import (
+    METRICS,
+    Thresholds,
+    compute_metrics,
+    flatten_parameters,
+    load_log,
+    load_messages,
+)
+from soundservo.analysis.metrics import _converged_at as converged_at
+from soundservo.log.records import CmdVel, Message, Odometry, Pose2D, PoseArray2D, TdoaPeaks, TdoaTrack
+from soundservo.log.writer import LogWriter
+
+A = 0.31 / 343
+US = 1e-6
+S = 1_000_000_000  # ns per s
+
+
+def peaks(t: int, taus: list[float]) -> Message:
+    return Message("/tdoa/peaks", t, TdoaPeaks(t, taus, np.linspace(1, 0.5, len(taus)), A, 1e-3))
+
+
+def track(t: int, taus, measured, desired) -> Message:
+    return Message("/track", t, TdoaTrack(t, taus, measured, desired))
+
+
+def truth(t: int, taus) -> Message:
+    return Message("/sim/truth/tdoa", t, TdoaTrack(t, taus, [True] * len(taus), [np.nan] * len(taus)))
+
+
+def deg(tau: float) -> float:
+    return math.degrees(math.asin(tau / A))
+
+
+def test_perception_counts():
+    msgs = [peaks(i * S, [1e-4] * n) for i, n in enumerate([2, 0, 3, 1])]
+    flags = [[True, True], [False, True], [False, False], [True, True]]
+    msgs += [track(i * S, [0.0, 1e-4], f, [0.0, 0.0]) for i, f in enumerate(flags)]
+    m = compute_metrics(load_messages(msgs))
+    assert m.values["windows"] == 4
+    assert m.values["peaks_per_window"] == 1.5  # (2 + 0 + 3 + 1) / 4
+    assert m.values["measured_fraction"] == 0.75  # one window of four is empty
+    assert m.values["predicted_fraction"] == 3 / 8  # three predicted entries of eight
+    assert m.values["duration_s"] == 3.0
+
+
+def test_best_peak_errors_against_the_nearest_source():
+    src = [-300 * US, 200 * US]
+    # best peaks off by 10, -20, 30 and 100 us from the nearest source (the later peaks do not count)
+    best = [-290 * US, 180 * US, -330 * US, 300 * US]
+    msgs = [truth(0, src), truth(10 * S, src)]
+    msgs += [peaks((i + 1) * S, [b, 0.0]) for i, b in enumerate(best)]
+    msgs.append(peaks(20 * S, [0.0]))  # after the truth ends: not interpolated, not counted
+    m = compute_metrics(load_messages(msgs)).values
+    assert m["best_peak_median_us"] == pytest.approx(25.0)  # |errors| 10 20 30 100
+    assert m["best_peak_rms_us"] == pytest.approx(math.sqrt((100 + 400 + 900 + 10000) / 4))
+    assert m["best_peak_p95_us"] == pytest.approx(30 + 0.85 * 70)  # linear: index 0.95 * 3 = 2.85
+    assert m["best_peak_outlier_rate"] == 0.25  # only 100 us > 62.5 us
+    d = sorted(abs(deg(b) - deg(s)) for b, s in zip(best, [src[0], src[1], src[0], src[1]], strict=True))
+    assert m["best_peak_median_deg"] == pytest.approx((d[1] + d[2]) / 2)
+    assert m["best_peak_rms_deg"] == pytest.approx(math.sqrt(sum(x * x for x in d) / 4))
+
+
+def test_track_errors_use_interpolated_truth_and_label_order():
+    # truth moves linearly from 0 to 400 us over 4 s: at t = 1 s it is 100 us
+    msgs = [truth(0, [0.0, -500 * US]), truth(4 * S, [400 * US, -500 * US])]
+    msgs.append(track(1 * S, [110 * US, -500 * US], [True, True], [0.0, 0.0]))
+    msgs.append(track(3 * S, [300 * US, -430 * US], [True, False], [0.0, 0.0]))
+    m = compute_metrics(load_messages(msgs)).values
+    # errors: +10, 0, 0, +70 us
+    assert m["track_median_us"] == pytest.approx(5.0)
+    assert m["track_rms_us"] == pytest.approx(math.sqrt((100 + 4900) / 4))
+    assert m["track_outlier_rate"] == 0.25
+    assert m["label_swaps"] == 0 and m["swapped_fraction"] == 0.0
+
+
+def test_label_swaps_count_changes_of_assignment():
+    src = [-300 * US, 300 * US]
+    est = [  # per window: the two labels
+        [-305 * US, 290 * US],  # identity
+        [-300 * US, 300 * US],  # identity
+        [295 * US, -310 * US],  # swapped: 1st change
+        [300 * US, -300 * US],  # swapped
+        [0.0, 0.0],  # both labels on no source: decides nothing
+        [-300 * US, 300 * US],  # identity again: 2nd change
+    ]
+    msgs = [truth(i * S, src) for i in range(len(est))]
+    msgs += [track(i * S, e, [True, True], [0.0, 0.0]) for i, e in enumerate(est)]
+    m = compute_metrics(load_messages(msgs)).values
+    assert m["label_swaps"] == 2
+    assert m["swapped_fraction"] == 2 / 5  # five deciding windows, two swapped
+
+
+def test_labels_of_sources_too_close_decide_nothing():
+    src = [0.0, 100 * US]  # 100 us apart < 2 * 62.5 us
+    msgs = [truth(0, src), track(0, [100 * US, 0.0], [True, True], [0.0, 0.0])]
+    m = compute_metrics(load_messages(msgs))
+    assert m.values["label_swaps"] == 0
+    assert m.values["swapped_fraction"] is None and "told apart" in m.reasons["swapped_fraction"]
+
+
+@given(st.lists(st.booleans(), min_size=1, max_size=40), st.floats(-30e-6, 30e-6))
+@settings(max_examples=60, deadline=None)
+def test_label_swaps_match_a_count_of_state_changes(states, noise):
+    """Brute force: a random sequence of swapped / not swapped windows, counted directly."""
+    src = np.array([-400 * US, 250 * US])
+    msgs = []
+    for i, swapped in enumerate(states):
+        est = src[::-1] if swapped else src
+        msgs += [truth(i * S, src), track(i * S, est + noise, [True, True], [0.0, 0.0])]
+    m = compute_metrics(load_messages(msgs)).values
+    changes = sum(a != b for a, b in zip([False, *states], states, strict=False))
+    assert m["label_swaps"] == changes
+    assert m["swapped_fraction"] == pytest.approx(sum(states) / len(states))
+
+
+def _bearing_log(errors_deg: list[float], step_s: float = 0.1, *, desired: float = 0.0) -> list[Message]:
+    """One source whose true TDOA makes the given bearing errors; control starts with /track at 0.05 s."""
+    msgs = [track(S // 20, [desired], [True], [desired]), Message("/cmd_vel", 0, CmdVel(0.0, 0.0))]
+    for i, e in enumerate(errors_deg):
+        t = round((i + 1) * step_s * S)
+        tau = A * math.sin(math.radians(e + deg(desired)))
+        msgs.append(truth(t, [tau]))
+    return msgs
+
+
+def test_convergence_needs_the_error_held_for_one_second():
+    # samples at 0.1 s ... : 30 20 10 4 3 6 | 4 x 11 (1.0 s from the first to the last)
+    errors = [30, 20, 10, 4, 3, 6] + [4] * 11
+    m = compute_metrics(load_messages(_bearing_log(errors)))
+    # the first run under 5 deg (4, 3) is broken by the 6; the next starts at sample 7 (t = 0.7 s)
+    assert m.values["converge_time_s"] == pytest.approx(0.7 - 0.05)
+    assert m.values["steady_error_deg"] == pytest.approx(4.0)
+    assert m.values["final_error_deg"] == pytest.approx(4.0)
+    assert m.bearing is not None and not m.bearing.geometric
+
+
+def test_no_convergence_when_the_run_is_too_short():
+    m = compute_metrics(load_messages(_bearing_log([30, 4, 4, 4, 4, 4])))  # 0.4 s under 5 deg
+    assert m.values["converge_time_s"] is None
+    assert "did not converge" in m.reasons["converge_time_s"]
+    assert m.values["final_error_deg"] == pytest.approx(4.0)
+
+
+def test_bearing_error_of_a_nonzero_desired_tdoa_is_a_difference_of_angles():
+    m = compute_metrics(load_messages(_bearing_log([-12.0] * 15, desired=300 * US)))
+    assert m.values["final_error_deg"] == pytest.approx(12.0)
+
+
+@given(st.lists(st.floats(0, 10), min_size=1, max_size=40), st.floats(0.05, 0.5))
+@settings(max_examples=100, deadline=None)
+def test_convergence_time_matches_brute_force(errors, step):
+    t = np.round(np.arange(1, len(errors) + 1) * step * S).astype(np.int64)
+    e = np.array(errors)
+    th = Thresholds()
+    expected = None
+    for i in range(len(e)):  # the first sample from which the error stays under 5 deg for 1 s
+        later = np.nonzero(t >= t[i] + th.hold_s * S)[0]
+        if later.size and (e[i : later[0] + 1] < th.converge_deg).all():
+            expected = int(t[i])
+            break
+    assert converged_at(t, e, 0, th) == expected
+
+
+def _poses(t: int, robot, sources) -> list[Message]:
+    return [
+        Message("/sim/truth/robot", t, Pose2D(t, *robot)),
+        Message("/sim/truth/sources", t, PoseArray2D(t, tuple((x, y, 0.0) for x, y in sources))),
+    ]
+
+
+def test_paper_a_uses_the_geometric_bearing_so_behind_is_180_deg_off():
+    # tau* = 0 and a source straight behind: asin(tau / A) would say 0 deg; the geometry says 180
+    msgs = [track(0, [0.0], [True], [0.0]), Message("/cmd_vel", 0, CmdVel(0.0, 0.0))]
+    for i in range(3):
+        msgs += _poses(i * S, (0.0, 0.0, 0.0), [(-2.0, 0.0)])
+        msgs.append(truth(i * S, [0.0]))
+    m = compute_metrics(load_messages(msgs))
+    assert m.bearing is not None and m.bearing.geometric
+    assert m.values["final_error_deg"] == pytest.approx(180.0)
+
+
+def test_geometric_bearing_matches_the_simulator_geometry():
+    geometry = pytest.importorskip("soundservo.sim.geometry")
+    robot, src = (0.5, -0.2, 0.3), (1.0, 1.0)
+    msgs = [track(0, [0.0], [True], [0.0]), Message("/cmd_vel", 0, CmdVel(0.0, 0.0))]
+    msgs += _poses(0, robot, [src])
+    stages = [{"stage": "sim", "parameters": {"servo": {"d_x": 0.3}}}]  # found at any depth
+    m = compute_metrics(load_messages(msgs, stages=stages))
+    expected = math.degrees(float(geometry.bearing(np.array(robot), np.array(src), 0.3)))
+    assert m.values["final_error_deg"] == pytest.approx(abs(expected))
+    # and by hand: M = (0.5 + 0.1 cos 0.3, -0.2 + 0.1 sin 0.3); bearing = atan2(dy, dx) - 0.3
+    mx, my = 0.5 + 0.3 * math.cos(0.3), -0.2 + 0.3 * math.sin(0.3)
+    assert m.values["final_error_deg"] == pytest.approx(math.degrees(math.atan2(1 - my, 1 - mx) - 0.3))
+
+
+def test_steady_state_and_lag_split_on_source_motion():
+    # converged from t = 1 s; the source is still until 3 s, then moves at 0.1 m/s from 3 s to 5 s
+    errors = {1: 2.0, 2: 2.0, 3: 2.0, 4: 4.0, 5: 3.0}
+    pos = {1: 0.0, 2: 0.0, 3: 0.0, 4: 0.1, 5: 0.2}
+    msgs = [track(S, [0.0], [True], [0.0]), Message("/cmd_vel", 0, CmdVel(0.0, 0.0))]
+    for s, e in errors.items():
+        msgs.append(truth(s * S, [A * math.sin(math.radians(e))]))
+        msgs.append(Message("/sim/truth/sources", s * S, PoseArray2D(s * S, ((2.0, pos[s], 0.0),))))
+    m = compute_metrics(load_messages(msgs)).values
+    assert m["converge_time_s"] == 0.0
+    assert m["steady_error_deg"] == pytest.approx(2.0)  # samples at 1, 2, 3 s
+    assert m["lag_max_deg"] == pytest.approx(4.0) and m["lag_mean_deg"] == pytest.approx(3.5)  # 4 and 5 s
+
+
+def test_effort_path_goal_and_odometry_drift():
+    msgs = [
+        Message("/cmd_vel", 0, CmdVel(0.1, 0.5)),
+        Message("/cmd_vel", 1 * S, CmdVel(-0.2, -0.25)),
+        Message("/cmd_vel", 3 * S, CmdVel(5.0, 9.0)),  # the last command: duration unknown
+    ]
+    # true path (0,0) -> (3,4) -> (3,0): 5 + 4 = 9 m; it starts at (1, 2) facing +y below
+    truth_path = [(1.0, 2.0, math.pi / 2), (4.0, 6.0, 0.0), (4.0, 2.0, 0.0)]
+    msgs += [Message("/sim/truth/robot", i * S, Pose2D(i * S, *p)) for i, p in enumerate(truth_path)]
+    # odometry from its own origin: 1 m forward (its x) is 1 m along the room's +y from (1, 2): (1, 3)
+    msgs += [Message("/odom", 0, Odometry(0, 0.0, 0.0, 0.0))]
+    msgs += [Message("/odom", 2 * S, Odometry(2 * S, 1.0, 0.0, 0.0))]
+    stages = [{"stage": "sim", "parameters": {"scenario": {"goal_pose": [4.0, 2.5, math.radians(10)]}}}]
+    m = compute_metrics(load_messages(msgs, stages=stages)).values
+    assert m["effort_u_m"] == pytest.approx(0.1 * 1 + 0.2 * 2)
+    assert m["effort_omega_deg"] == pytest.approx(math.degrees(0.5 * 1 + 0.25 * 2))
+    assert m["path_length_m"] == pytest.approx(5.0 + 4.0)
+    assert m["goal_distance_m"] == pytest.approx(0.5) and m["goal_heading_deg"] == pytest.approx(10.0)
+    assert m["odom_drift_m"] == pytest.approx(math.hypot(4.0 - 1.0, 2.0 - 3.0))  # truth (4, 2) at 2 s
+
+
+def test_path_falls_back_to_odometry():
+    msgs = [Message("/odom", i * S, Odometry(i * S, x, 0.0, 0.0)) for i, x in enumerate([0.0, 1.0, 0.5])]
+    m = compute_metrics(load_messages(msgs))
+    assert m.values["path_length_m"] == pytest.approx(1.5)
+    assert m.values["odom_drift_m"] is None and "/sim/truth/robot" in m.reasons["odom_drift_m"]
+
+
+def test_every_empty_cell_has_a_reason():
+    m = compute_metrics(load_messages([peaks(0, [1e-4])]))
+    assert set(m.values) == set(METRICS)
+    empty = {k for k, v in m.values.items() if v is None}
+    assert empty == set(m.reasons)
+    assert "not a simulated log" in m.reasons["track_median_us"]
+    assert "/cmd_vel" in m.reasons["effort_u_m"]
+    assert m.values["windows"] == 1
+
+
+def test_flatten_parameters_keeps_the_last_stage_and_nested_keys():
+    stages = [
+        {"stage": "tdoa", "version": "1", "parameters": {"pooling": "max", "band": {"low": 300}}},
+        {"stage": "sim", "version": "1", "seed": 7, "parameters": {}},
+        {"stage": "tdoa", "version": "1", "parameters": {"pooling": "sum"}},
+    ]
+    assert flatten_parameters(stages) == {"tdoa.pooling": "sum", "tdoa.band.low": 300, "sim.seed": 7}
+
+
+def test_load_log_reads_a_file_and_its_metadata(tmp_path):
+    path = tmp_path / "run.mcap"
+    with LogWriter(path) as w:
+        w.write_metadata({"stage": "tdoa", "version": "0", "parameters": {"pooling": "max"}})
+        for i in range(5):
+            w.write(peaks(i * S // 19, [1e-4, -2e-4]))
+    d = load_log(path)
+    assert d.parameters == {"tdoa.pooling": "max"} and not d.truncated
+    assert d.peaks_t.size == 5 and d.a == A and d.a_known
