@@ -57,7 +57,7 @@ def _floats(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @click.option("--desired", callback=_floats, metavar="S[,S]", help="Desired TDOAs tau* (s), one per source.")
 @click.option("--desired-bearing", callback=_floats, metavar="DEG[,DEG]", help="Desired bearings (deg); tau* = A sin(bearing).")
 @click.option("--desired-from", metavar="LOG", help="Desired TDOAs from a log made with init-cluster --desired.")
-@click.option("--gate", type=float, help="Gate half-width (samples at 16 kHz) [2].")
+@click.option("--gate", type=float, help="Gate half-width (samples at 16 kHz) [1.5].")
 @click.option("--l-hat", type=float, help="Assumed source range l_hat (m) of the prediction [1].")
 @click.option("--d-x", type=float, help="Microphone midpoint ahead of the drive axle D_x (m) [0.1].")
 @click.option("--max-lost", type=int, help="Windows predicted before a source is reported lost [10].")
@@ -83,7 +83,8 @@ def command(input: str, init_log: str, desired: tuple[float, ...] | None, desire
     if tau_star is not None and len(tau_star) != init.tdoa.size:  # type: ignore[attr-defined]
         raise BadInput(f"{init_log}: the init holds {init.tdoa.size} TDOA(s) but {len(tau_star)} desired value(s) were given")  # type: ignore[attr-defined]
     config = build_config(TrackerConfig, *config_layers(config_file, "track", options))
-    stage = TrackStage(init, tau_star, config)  # type: ignore[arg-type]
+    # tracking starts at the window that completed the init (as servo does when it clusters itself)
+    stage = TrackStage(init, tau_star, config, start=init.stamp)  # type: ignore[arg-type,attr-defined]
     with open_output(output, overwrite=overwrite) as writer:
         run_stage_on_logs(stage, input, writer, passthrough=passthrough)
     if stage.lost_events:

@@ -1,0 +1,258 @@
+"""The tracker's first step: find the K true TDOAs among the GCC-PHAT peaks of a still scene.
+
+Paper section III-B: with the robot and the sources still, the peaks of N windows are clustered by their
+distance in tau; each cluster is scored by how often it appears combined with its mean rank among the
+peaks, and the K best clusters are the sources' TDOAs tau_i(t_0) (or the desired values tau_i^* when
+the recording was made at the goal pose).
+
+Clustering (deterministic, 1-D, greedy mode seeking):
+    1. every remaining peak is a candidate centre c; its members are, in each window, the peak nearest
+       to c if |tau - c| <= threshold;
+    2. the candidate with the best score wins; its centre moves to the mean of its members and the
+       members are taken again around that mean, until they no longer change (mean shift);
+    3. every remaining peak within the threshold of the centre is removed, and 1-2 repeat until no peak
+       is left.
+
+Score of a cluster: `score = frequency / (1 + rank_weight * mean_rank)` where `frequency` is the fraction
+of the N windows (empty windows included) in which the cluster has a peak and `mean_rank` the mean rank
+of its member peaks (0 = a window's best peak). A cluster is *consistent* when
+`frequency >= min_frequency`; the K consistent clusters with the best scores are kept.
+
+The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both microphones gives a
+peak at exactly tau = 0 in almost every window (the paper sees it "at alpha = 90 deg during all the
+frames", section IV). By default (`zero="exclude"`) a cluster whose centre is within `zero_width` samples
+of 0 is never chosen as a source; with `zero="keep"` it is an ordinary cluster (a source straight ahead,
+e.g. a recording of tau* = 0 at the goal pose of an orientation task).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from soundservo.errors import BadInput
+from soundservo.log.records import Message, TdoaInit, TdoaPeaks
+
+__all__ = ["Cluster", "InitClusterConfig", "InitClusterStage", "cluster_peaks", "init_cluster"]
+
+ZeroPolicy = Literal["exclude", "keep"]
+_REFINE = 10  # mean-shift iterations per cluster (it settles in 2-3 on real data)
+
+
+@dataclass(frozen=True)
+class InitClusterConfig:
+    """Parameters of the first step.
+
+    Attributes:
+        sources: K, the number of sources to find.
+        windows: N, the number of windows to cluster (the stage emits after N windows).
+        threshold: clustering distance (samples at `rate`); in seconds `threshold / rate`
+            (1 sample at 16 kHz = 62.5 us).
+        rate: the processing rate (Hz) that `threshold` and `zero_width` are counted at.
+        min_frequency: smallest fraction of the N windows a cluster must appear in to be consistent.
+            Random peaks also cluster: m peaks spread over [-A, A] fill a +-threshold bin in a fraction
+            of about 1 - (1 - threshold / (A rate))^m of the windows (0.2 for m = 3, 1 sample, A = 14.5
+            samples), and the fullest of the bins more; 0.4 stays above that for the paper's geometry.
+        rank_weight: w in `score = frequency / (1 + w * mean_rank)`; 0 ranks by frequency alone.
+        zero: "exclude" (default) never chooses a cluster centred within `zero_width` of tau = 0, the
+            typical artefact; "keep" treats it like any other cluster.
+        zero_width: half-width (samples at `rate`) of the artefact zone around tau = 0.
+        desired: mark the result as desired TDOAs tau* (a recording made at the goal pose).
+    """
+
+    sources: int = 1
+    windows: int = 40
+    threshold: float = 1.0
+    rate: float = 16000.0
+    min_frequency: float = 0.4
+    rank_weight: float = 0.5
+    zero: ZeroPolicy = "exclude"
+    zero_width: float = 0.25
+    desired: bool = False
+
+    def __post_init__(self) -> None:
+        if self.sources < 1:
+            raise BadInput(f"--sources must be at least 1, got {self.sources}")
+        if self.windows < 1:
+            raise BadInput(f"--windows must be at least 1, got {self.windows}")
+        if not (self.threshold > 0 and self.rate > 0):
+            raise BadInput(f"threshold and rate must be positive, got {self.threshold}, {self.rate}")
+        if self.zero not in ("exclude", "keep"):
+            raise BadInput(f"zero must be 'exclude' or 'keep', got {self.zero!r}")
+
+    @property
+    def threshold_s(self) -> float:
+        """The clustering distance in seconds."""
+        return self.threshold / self.rate
+
+    @property
+    def zero_width_s(self) -> float:
+        """Half-width of the tau = 0 artefact zone in seconds."""
+        return self.zero_width / self.rate
+
+
+@dataclass(frozen=True)
+class Cluster:
+    """One cluster of peaks (a row of the table the command prints).
+
+    Attributes:
+        tdoa: centre, the mean of the members (s).
+        frequency: fraction of the windows in which it appears (0..1).
+        mean_rank: mean rank of its members (0 = best peak of a window).
+        score: frequency / (1 + rank_weight * mean_rank).
+        consistent: frequency >= min_frequency.
+        artefact: centred in the tau = 0 zone (excluded unless zero="keep").
+    """
+
+    tdoa: float
+    frequency: float
+    mean_rank: float
+    score: float
+    consistent: bool
+    artefact: bool
+
+    @property
+    def eligible(self) -> bool:
+        """Can be chosen as a source (under the policy the cluster was made with)."""
+        return self.consistent and not self.artefact
+
+
+def _flatten(peaks: Sequence[TdoaPeaks]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All peaks as (tau s, rank, window index), grouped by window in input order."""
+    tau = [p.tdoa for p in peaks]
+    rank = [np.arange(p.tdoa.size, dtype=np.float64) for p in peaks]
+    win = [np.full(p.tdoa.size, i) for i, p in enumerate(peaks)]
+    if not tau:
+        return np.empty(0), np.empty(0), np.empty(0, dtype=int)
+    t, r, w = np.concatenate(tau), np.concatenate(rank), np.concatenate(win)
+    ok = np.isfinite(t)  # NaN marks a missing peak; it keeps its place in the ranks
+    return t[ok], r[ok], w[ok]
+
+
+def _members(centres: np.ndarray, tau: np.ndarray, win: np.ndarray, thr: float) -> np.ndarray:
+    """Index of the peak nearest each centre, within thr, in each window: (centres, windows), -1 = none.
+
+    Peaks are grouped by window with ranks ascending, so on a tie in distance the better rank wins.
+    """
+    dist = np.abs(tau[None, :] - centres[:, None])
+    dist[dist > thr] = np.inf
+    out = np.full((centres.size, int(win.max()) + 1), -1)
+    starts = np.flatnonzero(np.r_[True, win[1:] != win[:-1]])
+    for s, e in zip(starts, np.r_[starts[1:], win.size], strict=True):
+        j = s + np.argmin(dist[:, s:e], axis=1)
+        hit = np.isfinite(dist[np.arange(centres.size), j])
+        out[hit, win[s]] = j[hit]
+    return out
+
+
+def _score(idx: np.ndarray, rank: np.ndarray, n_windows: int, w: float) -> tuple[np.ndarray, ...]:
+    """Frequency, mean rank and score of candidate member sets `idx` (candidates x windows)."""
+    hit = idx >= 0
+    count = hit.sum(axis=1)
+    ranks = np.where(hit, rank[np.maximum(idx, 0)], 0.0).sum(axis=1)
+    mean_rank = ranks / np.maximum(count, 1)
+    freq = count / n_windows
+    return freq, mean_rank, freq / (1.0 + w * mean_rank)
+
+
+def cluster_peaks(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> list[Cluster]:
+    """Cluster the peaks of `peaks` (all of them; empty windows count), best score first."""
+    tau, rank, win = _flatten(peaks)
+    n = len(peaks)
+    thr = config.threshold_s
+    left = np.ones(tau.size, dtype=bool)
+    clusters: list[Cluster] = []
+    while left.any():
+        t, r, w = tau[left], rank[left], win[left]
+        idx = _members(t, t, w, thr)
+        best = int(np.argmax(_score(idx, r, n, config.rank_weight)[2]))
+        idx, centre = idx[best : best + 1], float(t[best])
+        for _ in range(_REFINE):  # mean shift: move to the members' mean until the members stay
+            new = float(np.mean(t[idx[0][idx[0] >= 0]]))
+            if new == centre:
+                break
+            centre, idx = new, _members(np.array([new]), t, w, thr)
+        freq, mean_rank, score = (float(v[0]) for v in _score(idx, r, n, config.rank_weight))
+        artefact = config.zero == "exclude" and abs(centre) <= config.zero_width_s
+        clusters.append(Cluster(centre, freq, mean_rank, score, freq >= config.min_frequency, artefact))
+        # Never empty: some member lies within the threshold of the members' mean, so the loop ends.
+        left[np.flatnonzero(left)[np.abs(t - centre) <= thr]] = False
+    return sorted(clusters, key=lambda c: -c.score)
+
+
+def _not_enough(clusters: list[Cluster], n: int, config: InitClusterConfig) -> BadInput:
+    found = [c for c in clusters if c.eligible]
+    what = ", ".join(f"{c.tdoa * 1e6:+.1f} us" for c in found)
+    msg = f"{len(found)} consistent TDOA{'s' if len(found) != 1 else ''} in {n} windows"
+    msg += f" ({what})" if what else ""
+    msg += f"; is the {'second ' if config.sources == 2 else ''}source playing?"
+    if any(c.artefact and c.consistent for c in clusters):
+        msg += " (a cluster at tau = 0 was excluded as an artefact; keep it with zero='keep')"
+    return BadInput(msg)
+
+
+def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> TdoaInit:
+    """The K most probable TDOAs (s, ascending) of a still scene, from the peaks of its windows.
+
+    Raises:
+        BadInput: no windows; K greater than the number of peaks per window p; fewer than K
+            consistent clusters.
+    """
+    if not peaks:
+        raise BadInput("no /tdoa/peaks windows to cluster")
+    p = max(int(np.isfinite(pk.tdoa).sum()) for pk in peaks)
+    if p == 0:
+        raise BadInput(
+            f"all {len(peaks)} windows are empty (gated): no peaks to cluster; is the source playing?"
+        )
+    if config.sources > p:
+        raise BadInput(f"--sources {config.sources} is more than the {p} peaks per window in the input")
+    clusters = cluster_peaks(peaks, config)
+    chosen = [c for c in clusters if c.eligible][: config.sources]
+    if len(chosen) < config.sources:
+        raise _not_enough(clusters, len(peaks), config)
+    chosen.sort(key=lambda c: c.tdoa)
+    return TdoaInit(
+        stamp=peaks[-1].stamp,
+        tdoa=[c.tdoa for c in chosen],
+        frequency=[c.frequency for c in chosen],
+        mean_rank=[c.mean_rank for c in chosen],
+        windows=len(peaks),
+        desired=config.desired,
+    )
+
+
+class InitClusterStage:
+    """Stage: consume `/tdoa/peaks`, emit one `/tdoa/init` after N windows (or at the end of input)."""
+
+    name = "init_cluster"
+    topics = frozenset({"/tdoa/peaks"})
+
+    def __init__(self, config: InitClusterConfig) -> None:
+        self.config = config
+        self._peaks: list[TdoaPeaks] = []
+        self._last_time = 0
+        self.result: TdoaInit | None = None
+        self.clusters: list[Cluster] = []
+
+    def process(self, msg: Message) -> list[Message]:
+        if self.result is not None or not isinstance(msg.record, TdoaPeaks):
+            return []
+        self._peaks.append(msg.record)
+        self._last_time = msg.log_time
+        return self._emit() if len(self._peaks) >= self.config.windows else []
+
+    def finish(self) -> list[Message]:
+        return self._emit() if self.result is None else []
+
+    def _emit(self) -> list[Message]:
+        # Clusters are kept for the table the command prints, also when init_cluster refuses.
+        self.clusters = cluster_peaks(self._peaks, self.config) if self._peaks else []
+        self.result = init_cluster(self._peaks, self.config)
+        return [Message("/tdoa/init", self._last_time, self.result)]
+
+    def parameters(self) -> dict[str, Any]:
+        return asdict(self.config)

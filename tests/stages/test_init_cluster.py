@@ -1,0 +1,254 @@
+"""init-cluster: synthetic peak streams with known truth, bad inputs, and real two-source recordings."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from soundservo.errors import BadInput
+from soundservo.log.records import Message, TdoaInit, TdoaPeaks
+from soundservo.stages.base import run_stage
+from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage, cluster_peaks, init_cluster
+from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
+
+RATE = 16000.0
+A = 0.31 / 343.0
+SAMPLE = 1.0 / RATE
+DATA = Path(__file__).resolve().parents[2] / "data" / "multi_ssl"
+
+
+def _window(i: int, tdoa: list[float], rng: np.random.Generator | None = None) -> TdoaPeaks:
+    score = np.linspace(1.0, 0.5, len(tdoa)) if tdoa else []
+    return TdoaPeaks(stamp=(i + 1) * 53_125_000, tdoa=tdoa, score=score, a=A, energy=1e-3)
+
+
+def still_scene(
+    n: int,
+    sources: list[float],
+    *,
+    presence: float = 0.8,
+    jitter: float = 0.2,
+    spurious: int = 3,
+    zero_artefact: bool = True,
+    seed: int = 0,
+) -> list[TdoaPeaks]:
+    """N windows of a still scene: each source present with `presence`, jittered by `jitter` samples,
+    `spurious` random peaks uniform in [-A, A], and (optionally) the artefact at exactly 0 in every
+    window; the peaks of a window in a random order (rank is not a reliable cue alone)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        peaks = [s + rng.normal(0, jitter * SAMPLE) for s in sources if rng.random() < presence]
+        peaks += list(rng.uniform(-A, A, spurious))
+        order = rng.permutation(len(peaks))
+        ranked = [peaks[j] for j in order]
+        if zero_artefact:
+            ranked.insert(int(rng.integers(0, len(ranked) + 1)), 0.0)
+        out.append(_window(i, ranked))
+    return out
+
+
+def test_two_sources_among_spurious_peaks_and_the_zero_artefact() -> None:
+    truth = [-5.3 * SAMPLE, 7.6 * SAMPLE]
+    init = init_cluster(still_scene(40, truth), InitClusterConfig(sources=2))
+    # Jitter 0.2 samples over ~32 members: the mean is within 0.2 / sqrt(32) * 4 = 0.15 samples.
+    np.testing.assert_allclose(init.tdoa, truth, atol=0.15 * SAMPLE)
+    assert init.windows == 40 and not init.desired
+    assert np.all((init.frequency > 0.6) & (init.frequency <= 1.0))
+    # Ranks are random among the ~6 peaks of a window, so the mean rank is near (6 - 1) / 2.
+    assert np.all(np.abs(init.mean_rank - 2.5) < 0.8)
+
+
+def test_zero_artefact_is_excluded_by_default_and_kept_on_request() -> None:
+    peaks = still_scene(40, [-5.3 * SAMPLE, 7.6 * SAMPLE], seed=3)
+    clusters = cluster_peaks(peaks, InitClusterConfig(sources=2))
+    zero = [c for c in clusters if c.artefact]
+    # The artefact is in every window, so it is the most frequent cluster; it is still not chosen.
+    assert len(zero) == 1 and zero[0].tdoa == 0.0 and zero[0].frequency == 1.0
+    assert 0.0 not in init_cluster(peaks, InitClusterConfig(sources=2)).tdoa
+    kept = init_cluster(peaks, InitClusterConfig(sources=3, zero="keep"))
+    assert kept.tdoa[1] == 0.0 and kept.frequency[1] == 1.0
+
+
+def test_fewer_consistent_clusters_than_k_says_what_was_found() -> None:
+    peaks = still_scene(40, [7.6 * SAMPLE], spurious=2, seed=1)
+    found = r"^1 consistent TDOA in 40 windows \(\+4[67]\d\.\d us\); is the second source playing\?"
+    with pytest.raises(BadInput, match=found):
+        init_cluster(peaks, InitClusterConfig(sources=2))
+    with pytest.raises(BadInput, match="excluded as an artefact"):
+        init_cluster(peaks, InitClusterConfig(sources=2))
+
+
+def test_empty_windows_count_as_windows_without_peaks() -> None:
+    full = still_scene(20, [3.0 * SAMPLE], presence=1.0, spurious=0, zero_artefact=False)
+    gated = [_window(20 + i, []) for i in range(20)]
+    init = init_cluster(full + gated, InitClusterConfig(sources=1))
+    assert init.windows == 40 and init.frequency[0] == 0.5 and init.stamp == gated[-1].stamp
+    with pytest.raises(BadInput, match="0 consistent TDOAs in 40 windows"):
+        init_cluster(full + gated, InitClusterConfig(sources=1, min_frequency=0.6))
+    with pytest.raises(BadInput, match="all 20 windows are empty"):
+        init_cluster(gated, InitClusterConfig(sources=1))
+
+
+def test_more_frequent_beats_better_ranked_as_documented() -> None:
+    # Cluster P: rank 0 in 50 % of windows (score 0.5); Q: rank 1 in every window (1 / 1.5 = 0.67).
+    peaks = [_window(i, [2 * SAMPLE, -6 * SAMPLE] if i % 2 else [9 * SAMPLE, -6 * SAMPLE]) for i in range(40)]
+    best = cluster_peaks(peaks, InitClusterConfig(rank_weight=0.5))
+    assert best[0].tdoa == -6 * SAMPLE and best[0].score == pytest.approx(1 / 1.5)
+    assert init_cluster(peaks, InitClusterConfig(rank_weight=3.0)).tdoa[0] != -6 * SAMPLE
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        (dict(sources=0), "at least 1"),
+        (dict(sources=4), "more than the 3 peaks per window"),
+    ],
+)
+def test_bad_k(config: dict, message: str) -> None:
+    peaks = [_window(i, [1e-4, -1e-4, 3e-4]) for i in range(5)]
+    with pytest.raises(BadInput, match=message):
+        init_cluster(peaks, InitClusterConfig(**config))
+
+
+def test_stage_emits_once_after_n_windows_or_at_finish() -> None:
+    peaks = still_scene(50, [2.5 * SAMPLE], seed=2)
+    msgs = [Message("/tdoa/peaks", p.stamp, p) for p in peaks]
+    out = list(run_stage(InitClusterStage(InitClusterConfig(windows=40)), msgs))
+    assert len(out) == 1 and out[0].topic == "/tdoa/init" and out[0].log_time == peaks[39].stamp
+    assert isinstance(out[0].record, TdoaInit) and out[0].record.windows == 40
+    short = list(run_stage(InitClusterStage(InitClusterConfig(windows=400, desired=True)), msgs))
+    assert short[0].record.windows == 50 and short[0].record.desired
+    with pytest.raises(BadInput, match="no /tdoa/peaks"):
+        list(run_stage(InitClusterStage(InitClusterConfig()), []))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(5, 30),
+    centres=st.lists(st.integers(-12, 12), min_size=1, max_size=4, unique=True),
+    seed=st.integers(0, 2**31),
+)
+def test_well_separated_clusters_match_brute_force_counts(n: int, centres: list[int], seed: int) -> None:
+    """Sources >= 3 samples apart, jitter < 0.3 samples, threshold 1 sample: each cluster's frequency
+    and mean rank must equal the directly counted presence and rank of its source."""
+    rng = np.random.default_rng(seed)
+    truth = sorted(3 * c * SAMPLE for c in set(centres) if abs(3 * c * SAMPLE) < A)
+    present = rng.random((n, len(truth))) < 0.7
+    windows, ranks = [], {t: [] for t in truth}
+    for i in range(n):
+        here = [t for t, p in zip(truth, present[i], strict=True) if p]
+        order = rng.permutation(len(here))
+        tdoa = [here[j] + rng.uniform(-0.3, 0.3) * SAMPLE for j in order]
+        for r, j in enumerate(order):
+            ranks[here[j]].append(r)
+        windows.append(_window(i, tdoa))
+    clusters = {round(c.tdoa / SAMPLE / 3): c for c in cluster_peaks(windows, InitClusterConfig(zero="keep"))}
+    for t in truth:
+        if not ranks[t]:
+            continue
+        c = clusters[round(t / SAMPLE / 3)]
+        assert c.frequency == pytest.approx(len(ranks[t]) / n)
+        assert c.mean_rank == pytest.approx(np.mean(ranks[t]))
+        assert abs(c.tdoa - t) < 0.3 * SAMPLE
+    assert len(clusters) == sum(1 for t in truth if ranks[t])
+
+
+# --- real recordings: Multi_SSL, two loudspeakers (MIT licence, data/multi_ssl/LICENSE) ---------------
+
+MIC = 0.02285 * np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]])  # ch0..ch3 (x, y) in m, README
+
+
+def far_field_tdoa(left: int, right: int, azimuth_deg: float, elevation_deg: float) -> float:
+    """t_right - t_left (s) of a far source at the given azimuth/elevation, c = 343 m/s."""
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    u = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az)])
+    return float(-(MIC[right] - MIC[left]) @ u / 343.0)
+
+
+def peaks_of_recording(path: Path, left: int, right: int, front_end: str, window: int = 1024) -> list:
+    """TDOA peaks of a channel pair. Windows more than 5 dB below the file's median energy are gated
+    (empty), as silent frames only add spurious peaks (data README).
+
+    front_end "plain": the reference GCC-PHAT below; "tdoa": the product's stage, its paper defaults
+    except the pair's distance, a x16 grid (the aperture is only 3 samples) and a search margin of a
+    quarter sample (a margin of one sample piles clipped peaks at +-A on so short a pair).
+    """
+    x, rate = sf.read(path, dtype="float64")
+    pair = np.ascontiguousarray(x[:, [left, right]])
+    d = float(np.linalg.norm(MIC[right] - MIC[left]))
+    if front_end == "tdoa":
+        cfg = TdoaConfig(d=d, padding=16, lag_margin=0.25 / RATE, gate_floor_db=5.0)
+        return tdoa_of_signal(pair, int(rate), cfg)
+    energy = [np.mean(pair[s : s + window] ** 2) for s in range(0, len(pair) - window + 1, window)]
+    gate = 10 ** (-0.5) * float(np.median(energy))
+    return gcc_phat_windows(pair, rate, d / 343.0, window=window, min_energy=gate)
+
+
+def gcc_phat_windows(
+    x: np.ndarray,
+    rate: float,
+    a: float,
+    *,
+    window: int = 1024,
+    p: int = 5,
+    interp: int = 16,
+    min_energy: float = 1e-6,
+) -> list[TdoaPeaks]:
+    """A plain whole-window GCC-PHAT (no pooling), p best local maxima within [-A, A], x`interp` grid.
+
+    Independent of soundservo.stages.tdoa on purpose: it is the reference the tests measure against.
+    Windows below `min_energy` (mean square) are gated: they give a window without peaks.
+    """
+    out = []
+    m = int(np.floor(a * rate * interp))
+    lags = np.arange(-m - 1, m + 2)
+    for s in range(0, x.shape[0] - window + 1, window):
+        w = x[s : s + window]
+        stamp = round((s + window) * 1e9 / rate)
+        energy = float(np.mean(w**2))
+        if energy < min_energy:
+            out.append(TdoaPeaks(stamp, [], [], a, energy))
+            continue
+        cs = np.fft.rfft(w[:, 1], 2 * window) * np.conj(np.fft.rfft(w[:, 0], 2 * window))
+        n = 2 * window * interp
+        r = np.fft.irfft(cs / np.maximum(np.abs(cs), 1e-12), n)[lags % n]
+        k = np.flatnonzero((r[1:-1] > r[:-2]) & (r[1:-1] >= r[2:])) + 1
+        best = k[np.argsort(-r[k], kind="stable")][:p]
+        out.append(TdoaPeaks(stamp, lags[best] / (rate * interp), r[best], a, energy))
+    return out
+
+
+TWO_SOURCE = sorted(p for p in DATA.rglob("*.wav") if re.match(r"a\d+e\d+_a\d+e\d+_\d+_", p.name))
+
+
+@pytest.mark.parametrize("front_end", ["plain", "tdoa"])
+@pytest.mark.parametrize("path", TWO_SOURCE, ids=lambda p: p.name)
+def test_multi_ssl_two_sources_found_for_a_channel_pair(path: Path, front_end: str) -> None:
+    """Sources at (az 180, el 20) and (az 225, el 35); pair (ch1 left, ch3 right), 64.6 mm apart, gives
+    +125.2 us and 0.0 us (far field): the second source sits on the pair's axis normal, so the tau = 0
+    zone must be kept (zero="keep"). Bound: 0.5 sample at 16 kHz = 31 us, which covers the loudspeaker
+    placement (+-2 deg moves tau by +-6 us), the far-field error at 0.5 m (< 1 us for a 6.5 cm array)
+    and the frame-level jitter of a 1024-sample GCC-PHAT (README: medians of 20-60 us; the cluster mean
+    over ~30 members divides it by ~5). Measured on the three files: worst 12 us (plain), 16 us (tdoa)."""
+    truth = sorted([far_field_tdoa(1, 3, 180, 20), far_field_tdoa(1, 3, 225, 35)])
+    assert truth == pytest.approx([0.0, 125.2e-6], abs=0.1e-6)
+    peaks = peaks_of_recording(path, 1, 3, front_end)
+    # The aperture is only 3 samples, so random peaks fill a +-0.5 sample bin often (chance level
+    # 1 - (5/6)^3 = 0.42 of the non-gated windows, ~0.3 of all): ranking, not the floor, decides here.
+    config = InitClusterConfig(sources=2, windows=len(peaks), threshold=0.5, min_frequency=0.2, zero="keep")
+    init = init_cluster(peaks, config)
+    np.testing.assert_allclose(init.tdoa, truth, atol=0.5 * SAMPLE)
+    # The default policy never takes the source at tau = 0 (it raises, or takes a weaker cluster).
+    default = InitClusterConfig(sources=2, windows=len(peaks), threshold=0.5, min_frequency=0.2)
+    assert [c.artefact for c in cluster_peaks(peaks, default) if abs(c.tdoa) < 0.25 * SAMPLE] == [True]
+
+
+def test_multi_ssl_files_are_present() -> None:
+    assert len(TWO_SOURCE) >= 2 and (DATA / "LICENSE").exists()

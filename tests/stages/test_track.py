@@ -1,0 +1,539 @@
+"""The tracker: synthetic peak streams with known truth, the prediction against exact geometry, labels,
+loss and re-acquisition, determinism, bad inputs, and a simulated reverberant room."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pyroomacoustics as pra
+import pytest
+import soundfile as sf
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.signal import fftconvolve
+
+from soundservo.errors import BadInput
+from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.stages.base import run_stage
+from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
+from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
+from soundservo.stages.track import Tracker, TrackerConfig, TrackStage, _assign, window_dt
+
+RATE = 16000.0
+SAMPLE = 1.0 / RATE
+C = 343.0
+D = 0.31
+A = D / C
+HOP_NS = 53_125_000  # 850 samples at 16 kHz
+DT = HOP_NS * 1e-9
+
+
+def _peaks(i: int, tdoa: list[float]) -> TdoaPeaks:
+    return TdoaPeaks(
+        stamp=(i + 1) * HOP_NS, tdoa=tdoa, score=np.linspace(1, 0.5, len(tdoa)), a=A, energy=1e-3
+    )
+
+
+def _init(tdoa: list[float]) -> TdoaInit:
+    return TdoaInit(stamp=0, tdoa=tdoa, frequency=[1.0] * len(tdoa), mean_rank=[0.0] * len(tdoa), windows=40)
+
+
+def stream(
+    truth: np.ndarray,
+    *,
+    spurious: int = 2,
+    zero: bool = True,
+    echo: float | None = 3.0,
+    dropouts: tuple[range, ...] = (),
+    jitter: float = 0.15,
+    true_first: float = 0.0,
+    gated: bool = True,
+    seed: int = 0,
+) -> list[TdoaPeaks]:
+    """Peaks of windows with known truth (windows x sources, s): each true TDOA jittered by `jitter`
+    samples, an echo that follows the first source at +`echo` samples, the tau = 0 artefact, random
+    spurious peaks. In the windows of `dropouts` the sources are silent: the tdoa stage's energy gate
+    gives an empty window (`gated`), or (not gated) another sound leaves only spurious/artefact peaks.
+    The peaks are in a random order (rank says nothing), except that with probability `true_first`
+    the true peaks come first (the direct path is usually the strongest)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, row in enumerate(truth):
+        silent = any(i in r for r in dropouts)
+        if silent and gated:
+            out.append(_peaks(i, []))
+            continue
+        true = [] if silent else [t + rng.normal(0, jitter * SAMPLE) for t in row]
+        other = [min(row[0] + echo * SAMPLE, A)] if echo is not None and not silent else []
+        other += list(rng.uniform(-A, A, spurious)) + ([0.0] if zero else [])
+        if rng.random() < true_first:
+            peaks = true + [other[j] for j in rng.permutation(len(other))]
+        else:
+            peaks = [(true + other)[j] for j in rng.permutation(len(true) + len(other))]
+        out.append(_peaks(i, peaks))
+    return out
+
+
+def run(tracker: Tracker, peaks: list[TdoaPeaks], cmd: CmdVel | None = None) -> list[TdoaTrack]:
+    return [tracker.step(p, cmd, DT) for p in peaks]
+
+
+def within(tracks: list[TdoaTrack], truth: np.ndarray, samples: float) -> np.ndarray:
+    """Per window and source: |tracked - truth| <= samples."""
+    return np.abs(np.array([t.tdoa for t in tracks]) - truth) <= samples * SAMPLE
+
+
+# --- synthetic streams -------------------------------------------------------------------------------
+
+
+def test_one_moving_source_through_spurious_peaks_echoes_the_artefact_and_dropouts() -> None:
+    n = 200
+    # 1 to 11 samples, up to 0.16 sample per window; it never reaches the artefact at 0 (see below).
+    truth = ((6.0 + 5.0 * np.sin(np.linspace(0, 2 * np.pi, n))) * SAMPLE)[:, None]
+    drops = (range(50, 58), range(120, 126))
+    tracks = run(Tracker([truth[0, 0]]), stream(truth, dropouts=drops))
+    ok = within(tracks, truth, 0.5)[:, 0]
+    measured = np.array([t.measured[0] for t in tracks])
+    in_drop = np.isin(np.arange(n), np.r_[tuple(drops)])
+    # Inside a dropout the prediction (no command) holds the last value and a spurious peak inside
+    # the gate may be taken (the paper's tracker has no notion of a peak's plausibility), so the track
+    # can wander; it must be back on the source within 5 windows after each dropout.
+    settled = ~in_drop & ~np.isin(np.arange(n), np.r_[tuple(range(r.stop, r.stop + 5) for r in drops)])
+    assert ok[settled].mean() >= 0.98 and measured[settled].all()
+    assert all(ok[r.stop + 5] for r in drops)
+    assert ok[~in_drop].mean() >= 0.9, ok[~in_drop].mean()
+
+
+def test_a_still_artefact_captures_the_papers_tracker_where_the_source_crosses_it() -> None:
+    """A source sweeping through tau = 0 where the artefact sits: the nearest-peak tracker stays on
+    the artefact (documented limitation, measured here); the constant-velocity filter carries on."""
+    n = 100
+    truth = (np.linspace(6, -6, n) * SAMPLE)[:, None]  # 0.12 sample per window through 0
+    peaks = stream(truth, echo=None, spurious=1, jitter=0.1, seed=11)
+    after = slice(60, n)
+    paper = within(run(Tracker([truth[0, 0]]), peaks), truth, 0.5)[after, 0].mean()
+    kalman = within(run(Tracker([truth[0, 0]], TrackerConfig(filter="kalman")), peaks), truth, 0.5)[
+        after, 0
+    ].mean()
+    assert paper < 0.5 < kalman, (paper, kalman)
+
+
+def test_two_sources_coming_close_keep_their_labels() -> None:
+    n = 160
+    s = np.linspace(0, 1, n)
+    gap = 1.6 + 6.0 * np.abs(2 * s - 1)  # samples: 7.6 -> 1.6 at mid-run -> 7.6
+    centre = 5.0 + 3.0 * s  # clear of the artefact at 0 (see the test of the artefact)
+    truth = np.column_stack([centre - gap / 2, centre + gap / 2]) * SAMPLE
+    tracks = run(Tracker(truth[0]), stream(truth, echo=None, spurious=3, jitter=0.15, seed=4))
+    tdoa = np.array([t.tdoa for t in tracks])
+    assert np.all(tdoa[:, 0] < tdoa[:, 1])  # never swapped, never merged
+    ok = within(tracks, truth, 0.5)
+    assert ok.all(axis=1).mean() >= 0.95, ok.all(axis=1).mean()
+
+
+def test_two_sources_crossing_keep_the_order_of_the_init() -> None:
+    """Crossing sources: the paper's labels are orders, so label 1 stays the smaller TDOA."""
+    n = 160
+    s = np.linspace(-1, 1, n)
+    truth = np.column_stack([6 * s, -6 * s]) * SAMPLE
+    tracks = run(Tracker(np.sort(truth[0])), stream(truth, echo=None, zero=False, spurious=2, seed=5))
+    tdoa = np.array([t.tdoa for t in tracks])
+    assert np.all(np.diff(tdoa, axis=1) > 0)
+    ok = np.abs(tdoa - np.sort(truth, axis=1)) <= 0.5 * SAMPLE
+    assert ok.all(axis=1).mean() >= 0.9, ok.all(axis=1).mean()
+
+
+def test_lost_source_is_reported_and_reacquired_by_the_widening_gate() -> None:
+    n = 120
+    truth = np.full((n, 1), -4.0 * SAMPLE)
+    truth[60:] = 5.0 * SAMPLE  # comes back 9 samples away after a 1 s silence (windows 40-59)
+    peaks = stream(truth, dropouts=(range(40, 60),), spurious=0, zero=False, echo=None)
+    config = TrackerConfig(max_lost=10, widen_after=5, widen_rate=0.6)
+    stage = TrackStage(_init([-4.0 * SAMPLE]), None, config)
+    out = [stage.process(Message("/tdoa/peaks", p.stamp, p))[0].record for p in peaks]
+    # Lost after 11 predicted windows; at window 60 the gate is 1.5 + 0.6 * (20 - 5) = 10.5 samples.
+    assert stage.lost_events == 1 and stage.lost_windows == 20 - 10
+    back = next(i for i in range(60, n) if out[i].measured[0])
+    assert back == 60 and abs(out[60].tdoa[0] - truth[60, 0]) < 0.5 * SAMPLE
+    assert not stage.lost.any()
+    # A narrow gate that never widens does not get it back.
+    stuck = TrackStage(_init([-4.0 * SAMPLE]), None, TrackerConfig(widen_rate=0.0))
+    assert not any(
+        stuck.process(Message("/tdoa/peaks", p.stamp, p))[0].record.measured[0] for p in peaks[60:]
+    )
+
+
+def test_desired_and_error() -> None:
+    tracker = Tracker([-1e-4, 2e-4], desired=[-2e-4, 3e-4])
+    track = tracker.step(_peaks(0, [2.1e-4, -1.1e-4]), None, DT)
+    np.testing.assert_array_equal(track.tdoa, [-1.1e-4, 2.1e-4])
+    np.testing.assert_allclose(track.error, [0.9e-4, -0.9e-4])
+    nan = Tracker([1e-4]).step(_peaks(0, []), None, DT)
+    assert np.isnan(nan.desired).all() and np.isnan(nan.error).all() and not nan.measured[0]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    pred=st.lists(st.floats(-10, 10), min_size=1, max_size=3, unique=True),
+    peaks=st.lists(st.floats(-12, 12), max_size=6, unique=True),
+    gate=st.floats(0.5, 4),
+)
+def test_assignment_is_the_cheapest_order_keeping_one(
+    pred: list[float], peaks: list[float], gate: float
+) -> None:
+    """Brute force over every map source -> peak or none (no gate pruning) against _assign."""
+    p, z = np.sort(pred), np.array(peaks)
+    gates = np.full(p.size, gate)
+
+    def cost(combo: tuple[int, ...]) -> float:
+        if any(j >= 0 and abs(z[j] - q) > gate for j, q in zip(combo, p, strict=True)):
+            return np.inf
+        taken = [j for j in combo if j >= 0]
+        values = [z[j] if j >= 0 else q for j, q in zip(combo, p, strict=True)]
+        if len(set(taken)) < len(taken) or any(b <= a for a, b in itertools.pairwise(values)):
+            return np.inf
+        return sum(1.0 if j < 0 else ((z[j] - q) / gate) ** 2 for j, q in zip(combo, p, strict=True))
+
+    best = min(cost(c) for c in itertools.product(range(-1, z.size), repeat=p.size))
+    got = _assign(p, gates, z)  # no scores: the cost is the distance alone
+    assert cost(got) == pytest.approx(best)  # "all predicted" is always allowed, so best is finite
+
+
+# --- the prediction model (paper eq. 21) against the exact geometry ----------------------------------
+
+
+def exact_tdoa(source_world: np.ndarray, x: float, y: float, theta: float, d_x: float) -> float:
+    """tau = (|S - M_right| - |S - M_left|) / c, microphones at (d_x, +-d/2) in the robot frame."""
+    c, s = np.cos(theta), np.sin(theta)
+    rel = source_world - np.array([x, y])
+    sx, sy = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]  # source in the robot frame
+    left, right = np.hypot(sx - d_x, sy - D / 2), np.hypot(sx - d_x, sy + D / 2)
+    return float((right - left) / C)
+
+
+def predicted_run(source: np.ndarray, cmd: CmdVel, steps: int, l_hat: float, d_x: float = 0.1):
+    """Tracker fed only empty windows under a constant command, and the robot integrated exactly.
+
+    Returns the predicted and the exact TDOAs after each step, and the robot poses (x, y, theta)
+    before the first and after each step."""
+    tracker = Tracker([exact_tdoa(source, 0, 0, 0, d_x)], TrackerConfig(l_hat=l_hat, d_x=d_x))
+    poses = [(0.0, 0.0, 0.0)]
+    pred = []
+    for i in range(steps):
+        # The window after the first one sees the command applied during DT (dt of the first is 0).
+        pred.append(tracker.step(_peaks(i, []), cmd, DT if i else 0.0).tdoa[0])
+        x, y, th = poses[-1]
+        if i == 0:
+            continue
+        if cmd.omega == 0:
+            x, y = x + cmd.u * DT * np.cos(th), y + cmd.u * DT * np.sin(th)
+        else:  # the exact unicycle arc
+            r, th1 = cmd.u / cmd.omega, th + cmd.omega * DT
+            x, y = x + r * (np.sin(th1) - np.sin(th)), y - r * (np.cos(th1) - np.cos(th))
+        poses.append((x, y, th + cmd.omega * DT))
+    exact = [exact_tdoa(source, *pose, d_x) for pose in poses]
+    return np.array(pred), np.array(exact), poses
+
+
+def _in_robot(source: np.ndarray, pose: tuple[float, float, float], d_x: float) -> tuple[float, float]:
+    """The source seen from M: (x, y) in the microphone frame."""
+    x, y, th = pose
+    c, s = np.cos(th), np.sin(th)
+    rel = source - np.array([x, y])
+    return c * rel[0] + s * rel[1] - d_x, -s * rel[0] + c * rel[1]
+
+
+def far_field_gap(source: np.ndarray, poses, d_x: float) -> float:
+    """Largest |exact - far field| over the poses: what the far-field model cannot explain."""
+    gaps = []
+    for pose in poses:
+        sx, sy = _in_robot(source, pose, d_x)
+        gaps.append(abs(exact_tdoa(source, *pose, d_x) - A * sy / np.hypot(sx, sy)))
+    return max(gaps)
+
+
+def euler_error(exact: np.ndarray) -> float:
+    """Euler's error over the run: 0.5 * max|d2tau/dt2| * T * dt, the curvature from the exact TDOAs."""
+    curvature = np.max(np.abs(np.diff(exact, 2))) / DT**2 if exact.size > 2 else 0.0
+    return 0.5 * curvature * (exact.size - 1) * DT * DT
+
+
+@pytest.mark.parametrize("distance", [1.0, 3.0])
+def test_prediction_follows_a_turn_in_place(distance: float) -> None:
+    """Turning at 0.4 rad/s for 1.5 s with the source 30 deg to the left at `distance`, l_hat = the
+    true range from M. Bound: twice the far-field model's own largest error along the turn (it
+    predicts changes, so its offsets at the start and now add at worst) plus Euler's error."""
+    d_x, omega, steps = 0.1, 0.4, 30
+    bearing = np.radians(30)
+    source = np.array([d_x + distance * np.cos(bearing), distance * np.sin(bearing)])
+    pred, exact, poses = predicted_run(source, CmdVel(0.0, omega), steps, l_hat=distance, d_x=d_x)
+    bound = 2 * far_field_gap(source, poses, d_x) + euler_error(exact) + 1e-9
+    assert np.max(np.abs(pred - exact)) <= bound
+    assert exact[0] - exact[-1] > 8 * SAMPLE  # the turn moved the TDOA by far more than the bound
+    assert bound < 0.5 * SAMPLE
+
+
+def test_prediction_error_from_a_wrong_range_is_the_dx_term() -> None:
+    """l_hat = 1 m for a source at 3 m: the turn's Jacobian term D_x nu^2 / (A l) is off by
+    D_x nu^2 / A * |1/l_hat - 1/l| <= D_x A |1/l_hat - 1/l| per rad, integrated over the turn."""
+    d_x, omega, steps = 0.1, 0.4, 30
+    source = np.array([d_x + 3.0 * np.cos(0.5), 3.0 * np.sin(0.5)])
+    pred, exact, poses = predicted_run(source, CmdVel(0.0, omega), steps, l_hat=1.0, d_x=d_x)
+    good, _, _ = predicted_run(source, CmdVel(0.0, omega), steps, l_hat=3.0, d_x=d_x)
+    model = d_x * A * abs(1 / 1.0 - 1 / 3.0) * omega * (steps - 1) * DT
+    base = 2 * far_field_gap(source, poses, d_x) + euler_error(exact)
+    assert np.max(np.abs(pred - exact)) <= model + base
+    assert np.max(np.abs(pred - good)) > 0.3 * model  # the wrong range does show
+
+
+def test_prediction_follows_a_forward_drive() -> None:
+    """Driving at 0.3 m/s for 1.5 s, source 57 deg left at 1.5 m; l_hat stays 1.5 m while the range
+    shrinks. Bound: the translation term's range error, sum of |tau nu / A| u |1/l_hat - 1/l| dt
+    along the exact path, plus the far-field and Euler terms."""
+    d_x, u, steps, l0 = 0.1, 0.3, 30, 1.5
+    source = np.array([d_x + l0 * np.cos(1.0), l0 * np.sin(1.0)])
+    pred, exact, poses = predicted_run(source, CmdVel(u, 0.0), steps, l_hat=l0, d_x=d_x)
+    ranges = np.array([np.hypot(*_in_robot(source, pose, d_x)) for pose in poses])
+    nu = np.sqrt(A**2 - exact**2)
+    range_term = np.cumsum(np.abs(exact * nu / A) * u * np.abs(1 / l0 - 1 / ranges) * DT)
+    bound = range_term + 2 * far_field_gap(source, poses, d_x) + euler_error(exact) + 1e-9
+    assert exact[-1] - exact[0] > 1.5 * SAMPLE
+    assert np.all(np.abs(pred - exact) <= bound)
+    assert np.max(np.abs(pred - exact)) < 0.1 * SAMPLE
+
+
+# --- the stage: commands, determinism, bad inputs -----------------------------------------------------
+
+
+def _log(peaks: list[TdoaPeaks], cmds: list[tuple[int, CmdVel]]) -> list[Message]:
+    msgs = [Message("/tdoa/peaks", p.stamp, p) for p in peaks] + [Message("/cmd_vel", t, c) for t, c in cmds]
+    return sorted(msgs, key=lambda m: m.log_time)  # stable: a peaks window comes before a command at its time
+
+
+def test_command_stamped_at_a_window_applies_to_the_next_one() -> None:
+    peaks = [_peaks(i, []) for i in range(4)]
+    cmd = CmdVel(0.0, 0.5)
+    out = [m.record for m in run_stage(TrackStage(_init([1e-4])), _log(peaks, [(peaks[1].stamp, cmd)]))]
+    ref = Tracker([1e-4])
+    expect = [ref.step(peaks[0], None, 0.0), ref.step(peaks[1], None, DT)]
+    expect += [ref.step(peaks[2], cmd, DT), ref.step(peaks[3], cmd, DT)]
+    assert out == expect
+    assert out[1].tdoa[0] == 1e-4 and out[2].tdoa[0] < 1e-4  # turning left moves the source right
+    # The same log with the command sorted before the window of its own time gives the same track.
+    msgs = _log(peaks, [])
+    msgs.insert(1, Message("/cmd_vel", peaks[1].stamp, cmd))
+    assert [m.record for m in run_stage(TrackStage(_init([1e-4])), msgs)] == out
+
+
+@pytest.mark.parametrize("mode", ["paper", "alpha-beta", "kalman"])
+def test_offline_stage_and_step_by_step_tracker_agree_bit_for_bit(mode: str) -> None:
+    rng = np.random.default_rng(7)
+    truth = np.column_stack([np.linspace(-6, -2, 80), np.linspace(5, 3, 80)]) * SAMPLE
+    peaks = stream(truth, seed=8)
+    cmds = [(p.stamp, CmdVel(float(rng.uniform(-0.2, 0.3)), float(rng.uniform(-0.5, 0.5)))) for p in peaks]
+    config = TrackerConfig(filter=mode)
+    offline = [
+        m.record for m in run_stage(TrackStage(_init(truth[0]), [0.0, 1e-4], config), _log(peaks, cmds))
+    ]
+    servo, last, previous = Tracker(truth[0], config, desired=[0.0, 1e-4]), None, None
+    online = []
+    for p, (_, c) in zip(peaks, cmds, strict=True):
+        online.append(servo.step(p, last, window_dt(previous, p.stamp)))
+        last, previous = c, p.stamp
+    assert offline == online
+    again = [m.record for m in run_stage(TrackStage(_init(truth[0]), [0.0, 1e-4], config), _log(peaks, cmds))]
+    assert again == offline
+
+
+def test_replaying_a_servo_log_reproduces_its_track() -> None:
+    """Servo's loop (soundservo.stages.servo): init-cluster on the first N windows (commanding 0), then
+    at the window that completes the init it builds the Tracker and steps it with the last command,
+    dt from the previous window's stamp. TrackStage(start=init.stamp) on the logged peaks and
+    commands must give the same /track bit for bit."""
+    rng = np.random.default_rng(12)
+    truth = np.column_stack([np.linspace(-6, -2, 90), np.linspace(5, 3, 90)]) * SAMPLE
+    peaks = stream(truth, seed=13)
+    n_init, log, init, tracker, cmd, previous, served = 15, [], None, None, CmdVel(0.0, 0.0), None, []
+    for i, p in enumerate(peaks):
+        log.append(Message("/tdoa/peaks", p.stamp, p))
+        if i + 1 == n_init:
+            init = init_cluster(peaks[:n_init], InitClusterConfig(sources=2, windows=n_init))
+            tracker = Tracker(init, TrackerConfig(filter="kalman"), desired=[-1e-4, 1e-4], a=p.a)
+        if tracker is not None:
+            served.append(tracker.step(p, cmd, window_dt(previous, p.stamp)))
+            cmd = CmdVel(float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.7, 0.7)))
+        previous = p.stamp
+        log.append(Message("/cmd_vel", p.stamp, cmd))
+    stage = TrackStage(init, [-1e-4, 1e-4], TrackerConfig(filter="kalman"), start=init.stamp)
+    assert [m.record for m in run_stage(stage, log)] == served
+
+
+def test_filter_uses_the_commanded_velocity_and_smooths_jitter() -> None:
+    """A still source, the robot turning: with jittery peaks (0.5 sample), the Kalman filter's
+    estimate is closer to the truth than the paper's raw nearest peak."""
+    d_x, omega, n = 0.1, 0.3, 100
+    source = np.array([d_x + 2.0, 0.4])
+    truth = np.array([exact_tdoa(source, 0, 0, omega * DT * (i + 1), d_x) for i in range(n)])[:, None]
+    peaks = stream(truth, jitter=0.5, spurious=1, echo=None, zero=False, seed=9)
+    rms = {}
+    for mode in ("paper", "kalman", "alpha-beta"):
+        tracks = run(Tracker([truth[0, 0]], TrackerConfig(filter=mode, l_hat=2.0)), peaks, CmdVel(0.0, omega))
+        rms[mode] = float(np.sqrt(np.mean((np.array([t.tdoa for t in tracks]) - truth)[20:] ** 2)) / SAMPLE)
+    assert rms["kalman"] < 0.8 * rms["paper"], rms
+    assert rms["alpha-beta"] < rms["paper"], rms
+
+
+def test_bad_inputs() -> None:
+    with pytest.raises(BadInput, match="differ in K"):
+        TrackStage(_init([1e-4, 2e-4]), [0.0])
+    with pytest.raises(BadInput, match="ascending"):
+        TrackStage(_init([1e-4, 2e-4]), [3e-4, -3e-4])
+    with pytest.raises(BadInput, match="ascending"):
+        Tracker([2e-4, 1e-4])
+    stage = TrackStage(_init([1e-4]), [2 * A])
+    with pytest.raises(BadInput, match=r"outside \[-A, A\]"):
+        stage.process(Message("/tdoa/peaks", HOP_NS, _peaks(0, [1e-4])))
+    with pytest.raises(BadInput, match="no /tdoa/peaks"):
+        list(run_stage(TrackStage(_init([1e-4])), []))
+    two = TrackStage(_init([-1e-4, 1e-4]))
+    with pytest.raises(BadInput, match=r"K > p"):
+        list(run_stage(two, [Message("/tdoa/peaks", HOP_NS, _peaks(0, [1e-4]))]))
+    with pytest.raises(BadInput, match="at least 1"):
+        Tracker([])
+    with pytest.raises(BadInput, match="filter"):
+        TrackerConfig(filter="particle")  # type: ignore[arg-type]
+
+
+def test_parameters_are_json_ready() -> None:
+    stage = TrackStage(_init([-1e-4, 1e-4]), None, TrackerConfig(filter="kalman"))
+    params = json.loads(json.dumps(stage.parameters()))
+    assert params["filter"] == "kalman" and params["desired"] == [None, None] and params["gate"] == 1.5
+
+
+# --- a simulated reverberant room (pyroomacoustics) ---------------------------------------------------
+
+SPEECH = Path(__file__).resolve().parents[2] / "data" / "speech" / "librispeech_198-209-0000.ogg"
+ROOM = (7.0, 5.5, 3.0)  # m
+ROBOT = np.array([3.0, 2.6])  # drive axle in the room (m), heading +x
+HEIGHT = 1.2  # microphones and sources (m)
+D_X = 0.1
+
+
+def bursts(seconds: float, rate: int, seed: int) -> np.ndarray:
+    """The paper's second source: 25 ms of white Gaussian noise, then 25 ms of silence, in a loop."""
+    x = np.random.default_rng(seed).normal(0, 0.1, round(seconds * rate))
+    on = (np.arange(x.size) // round(0.025 * rate)) % 2 == 0
+    return x * on
+
+
+def mics() -> np.ndarray:
+    """(3, 2) room coordinates of the left and right microphones (robot heading +x, left = +y)."""
+    m = ROBOT + np.array([D_X, 0.0])
+    return np.array([[m[0], m[0]], [m[1] + D / 2, m[1] - D / 2], [HEIGHT, HEIGHT]])
+
+
+def _rir(position: np.ndarray, rt60: float, order: int | None, rate: int) -> list[np.ndarray]:
+    absorption, full_order = pra.inverse_sabine(rt60, ROOM)
+    room = pra.ShoeBox(ROOM, fs=rate, materials=pra.Material(absorption), max_order=order or full_order)
+    room.add_source([position[0], position[1], HEIGHT])
+    room.add_microphone_array(mics())
+    room.compute_rir()
+    return [np.asarray(room.rir[m][0]) for m in range(2)]
+
+
+def render(
+    paths: list[np.ndarray],
+    signals: list[np.ndarray],
+    *,
+    rt60: float,
+    snr_db: float,
+    rate: int = 16000,
+    block: float = 0.1,
+    early_order: int = 10,
+    seed: int = 0,
+) -> np.ndarray:
+    """Two-channel capture (n, 2) of moving sources in a shoebox room.
+
+    Each source's signal is cut into blocks of `block` s; block b is convolved with the room response
+    at paths[s][b] (room (x, y), m). The early part (image sources up to `early_order`) is computed
+    per block; the late part (higher orders) once, at the path's middle, since the diffuse tail hardly
+    depends on the position: full-order RIR there minus its early part, so nothing is counted twice.
+    White noise, independent per microphone, sets the SNR (re the mean power of the reverberant sum).
+    """
+    n = signals[0].size
+    out = np.zeros((n, 2))
+    step = round(block * rate)
+    for path, sig in zip(paths, signals, strict=True):
+        mid = path[len(path) // 2]
+        full, early = _rir(mid, rt60, None, rate), _rir(mid, rt60, early_order, rate)
+        for m in range(2):
+            tail = full[m].copy()
+            tail[: early[m].size] -= early[m]
+            out[:, m] += fftconvolve(sig, tail)[:n]
+        for b, pos in enumerate(path):
+            lo = b * step
+            for m, h in enumerate(_rir(pos, rt60, early_order, rate)):
+                wet = fftconvolve(sig[lo : lo + step], h)
+                end = min(n, lo + wet.size)
+                out[lo:end, m] += wet[: end - lo]
+    noise = np.random.default_rng(seed).normal(size=out.shape)
+    return out + noise * np.sqrt(np.mean(out**2) / 10 ** (snr_db / 10))
+
+
+def arc(bearings_deg: np.ndarray, radius: float) -> np.ndarray:
+    """Room positions (b, 2) on a circle of `radius` around M at the given bearings (CCW from ahead)."""
+    b = np.radians(bearings_deg)
+    return ROBOT + np.array([D_X, 0.0]) + radius * np.column_stack([np.cos(b), np.sin(b)])
+
+
+def truth_of(path: np.ndarray) -> np.ndarray:
+    """Exact (near-field) TDOA of each block position, robot still at ROBOT heading +x."""
+    return np.array([exact_tdoa(p - ROBOT, 0.0, 0.0, 0.0, D_X) for p in path])
+
+
+def window_truth(tracks: list[TdoaTrack], truth_blocks: np.ndarray, block: float) -> np.ndarray:
+    """Truth of each window: the block holding the window's centre (26.6 ms before its end)."""
+    centre = np.array([t.stamp for t in tracks]) * 1e-9 - 0.0266
+    return truth_blocks[np.clip((centre / block).astype(int), 0, truth_blocks.size - 1)]
+
+
+@pytest.fixture(scope="module")
+def moving_source_runs():
+    """Two runs of 5 s of real read speech (LibriSpeech, data/speech; two different 5 s segments) at
+    RT60 0.58 s and 20 dB SNR: the source still for 1 s at -40 deg, then on an arc of radius 1.5 m to
+    +40 deg in 4 s (20 deg/s, up to ~0.6 sample of TDOA per window). Returns (peaks, truth) per run."""
+    block, rate = 0.1, 16000
+    path = arc(np.r_[np.full(10, -40.0), np.linspace(-40, 40, 40)], 1.5)
+    voice, voice_rate = sf.read(SPEECH, dtype="float64")
+    assert voice_rate == rate
+    voice = 0.1 * voice / np.max(np.abs(voice))
+    runs = []
+    for start in (0, 5):
+        x = render(
+            [path], [voice[start * rate : (start + 5) * rate]], rt60=0.58, snr_db=20.0, rate=rate, block=block
+        )
+        runs.append((tdoa_of_signal(x, rate, TdoaConfig()), truth_of(path)))
+    return runs, block
+
+
+# Measured (this fixture, the defaults, 94 windows per run): paper 36 % and 39 %, kalman 95 % and 91 %
+# of the windows within one sample. The front end alone puts its best peak within one sample in 47 %
+# and 35 % of the windows, the truth among its 5 peaks in 76 % and 66 %. So the paper's nearest-peak
+# tracker does not reach "most windows" on real speech in this room (SPEC section 7 found the same);
+# the Kalman filter (beyond the paper), which bridges the windows without the true peak, does.
+@pytest.mark.parametrize(("mode", "floor"), [("paper", 0.3), ("kalman", 0.8)])
+def test_reverberant_room_moving_source_tracked_within_one_sample(moving_source_runs, mode, floor) -> None:
+    runs, block = moving_source_runs
+    fractions = []
+    for peaks, truth_blocks in runs:
+        init = init_cluster(peaks[:15], InitClusterConfig(sources=1, windows=15))  # the still first second
+        assert abs(init.tdoa[0] - truth_blocks[0]) < 0.5 * SAMPLE
+        stage = TrackStage(init, [0.0], TrackerConfig(filter=mode, d_x=D_X, l_hat=1.5))
+        tracks = [m.record for m in run_stage(stage, [Message("/tdoa/peaks", p.stamp, p) for p in peaks])]
+        err = np.abs(np.array([t.tdoa[0] for t in tracks]) - window_truth(tracks, truth_blocks, block))
+        fractions.append(float(np.mean(err <= SAMPLE)))
+    print(f"{mode}: {', '.join(f'{f:.0%}' for f in fractions)} of {len(tracks)} windows within one sample")
+    assert min(fractions) >= floor, fractions
