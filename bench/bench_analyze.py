@@ -69,7 +69,7 @@ def main() -> None:
               f"in {time.perf_counter() - t0:.1f} s with 2 workers")  # fmt: skip
         rows = [_timed("in-process (jobs 1)", paths, jobs=1), _timed("pool, 2 workers", paths, jobs=2)]
         if args.dask:
-            from distributed import LocalCluster  # noqa: PLC0415 (optional extra)
+            from distributed import LocalCluster
 
             with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
                 rows.append(_timed("dask LocalCluster, 2 procs", paths, scheduler=cluster.scheduler_address))

@@ -11,6 +11,7 @@ and decoder on the same messages (its Python CDR codec), measured on a shorter s
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import subprocess
 import sys
@@ -124,10 +125,19 @@ def bench_baseline(block, repeat, path):
         schema = w.register_msgdef("foxglove_msgs/RawAudio", schema_text("foxglove_msgs/msg/RawAudio").decode())
         for m in messages(block, repeat):
             a = m.record
-            w.write_message("/audio", schema, {
-                "timestamp": {"sec": a.stamp // 10**9, "nanosec": a.stamp % 10**9},
-                "data": a.samples.tobytes(), "format": "pcm-s16", "sample_rate": RATE,
-                "number_of_channels": 2}, log_time=m.log_time, publish_time=m.log_time)  # fmt: skip
+            w.write_message(
+                "/audio",
+                schema,
+                {
+                    "timestamp": {"sec": a.stamp // 10**9, "nanosec": a.stamp % 10**9},
+                    "data": a.samples.tobytes(),
+                    "format": "pcm-s16",
+                    "sample_rate": RATE,
+                    "number_of_channels": 2,
+                },
+                log_time=m.log_time,
+                publish_time=m.log_time,
+            )
         w.finish()
     t_write = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -161,11 +171,15 @@ def main() -> None:
     print(f"| {args.minutes} min of 48 kHz stereo, {n} messages | seconds | x real time | bytes/s of audio |")
     print("|---|---:|---:|---:|")
     for name, s, x, b in rows:
-        print(f"| {name} | {s:.1f} | {x:.0f} | {'' if b != b else f'{b:,.0f}'} |")
+        print(f"| {name} | {s:.1f} | {x:.0f} | {'' if math.isnan(b) else f'{b:,.0f}'} |")
     raw = 48000 * 2 * 2
-    print(f"\nraw pcm-s16 is {raw:,} bytes/s. Against the baseline: write {rows[0][2] / rows[4][2]:.2f}x, "
-          f"read+decode {rows[1][2] / rows[5][2]:.2f}x its speed")
-    print(f"pipe latency per message (us): median {np.median(lat):.0f}, p99 {np.percentile(lat, 99):.0f} (n={len(lat)})")
+    print(
+        f"\nraw pcm-s16 is {raw:,} bytes/s. Against the baseline: write {rows[0][2] / rows[4][2]:.2f}x, "
+        f"read+decode {rows[1][2] / rows[5][2]:.2f}x its speed"
+    )
+    print(
+        f"pipe latency per message (us): median {np.median(lat):.0f}, p99 {np.percentile(lat, 99):.0f} (n={len(lat)})"
+    )
 
 
 if __name__ == "__main__":

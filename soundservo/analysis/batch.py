@@ -85,7 +85,7 @@ def _call(fn: Callable[[Any], R], item: Any) -> Outcome[R]:
 def _executor(jobs: int, scheduler: str | None, timeout: float) -> Iterator[cf.Executor]:
     if scheduler is not None:
         try:
-            from distributed import Client  # noqa: PLC0415 (optional extra)
+            from distributed import Client
         except ImportError as err:
             raise BadInput("--scheduler needs dask.distributed: pip install 'soundservo[dask]'") from err
         try:
@@ -108,8 +108,8 @@ def _bar(total: int, enabled: bool, label: str) -> Iterator[Callable[[], None]]:
     if not enabled:
         yield lambda: None
         return
-    from rich.console import Console  # noqa: PLC0415 (only on a terminal)
-    from rich.progress import (  # noqa: PLC0415
+    from rich.console import Console
+    from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
         Progress,
@@ -192,7 +192,7 @@ def analyze_log(
     result = compute_metrics(data, thresholds)
     figures: dict[str, str] = {}
     if plots is not None:
-        from soundservo.analysis.figures import plot_log  # noqa: PLC0415 (matplotlib only when plotting)
+        from soundservo.analysis.figures import plot_log
 
         figures = plot_log(data, result, plots, stem=stem or Path(path).stem, thresholds=thresholds)
     return LogRow(path, result.values, result.reasons, data.parameters, data.truncated, data.problem, figures)
@@ -365,7 +365,7 @@ def _fmt(v: Any) -> str:
 
 def render_table(report: AnalysisReport, console: Any, by: Sequence[str] = ()) -> None:
     """Print the rows (main metrics) and, for several logs, each metric's mean and spread (rich)."""
-    from rich.table import Table  # noqa: PLC0415
+    from rich.table import Table
 
     cols = [c for c in TABLE_COLUMNS if any(r.values[c] is not None for r in report.rows)]
     table = Table(title=f"{len(report.rows)} logs ('-': not in this log; see --format json for why)")

@@ -32,8 +32,8 @@ FIGURES = ("tdoa", "error", "path", "cmd")
 def _matplotlib() -> Any:
     # Figure objects with the Agg canvas, not pyplot: no global figure registry, no GUI backend, so
     # figures can be drawn from worker threads (a Dask worker runs several tasks at once)
-    import matplotlib  # noqa: PLC0415
-    from matplotlib.figure import Figure  # noqa: PLC0415
+    import matplotlib
+    from matplotlib.figure import Figure
 
     return matplotlib, Figure
 

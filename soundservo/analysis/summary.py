@@ -69,6 +69,12 @@ def summarise(source: str) -> LogSummary:
             t.first_ns, t.last_ns = min(t.first_ns, e.log_time), max(t.last_ns, e.log_time)
     stages = [parse_metadata(values) for name, values in reader.metadata if name == METADATA_NAME]
     return LogSummary(
-        reader.name, reader.profile, n, reader.bytes_read, reader.truncated, reader.problem,
-        sorted(topics.values(), key=lambda t: t.topic), stages,
-    )  # fmt: skip
+        reader.name,
+        reader.profile,
+        n,
+        reader.bytes_read,
+        reader.truncated,
+        reader.problem,
+        sorted(topics.values(), key=lambda t: t.topic),
+        stages,
+    )

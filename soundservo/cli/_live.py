@@ -57,8 +57,9 @@ def capture_live(
         writer.write_metadata(stage_metadata("capture", stage.parameters(), source=f"device {spec}"))
         got = 0
         try:
-            with sd.InputStream(device=device, channels=n_ch, samplerate=rate, dtype="int16",
-                                blocksize=config.frame, callback=callback):  # fmt: skip
+            with sd.InputStream(
+                device=device, channels=n_ch, samplerate=rate, dtype="int16", blocksize=config.frame, callback=callback
+            ):
                 while wanted is None or got < wanted:
                     try:
                         block = blocks.get(timeout=2.0)

@@ -64,7 +64,7 @@ FORMATS = ("table", "csv", "json")
 @click.option(
     "--hold-s", type=click.FloatRange(min=0), default=1.0, show_default=True, help="... for this long (s)."
 )
-def command(  # noqa: PLR0917 (click passes options by keyword)
+def command(
     logs: tuple[str, ...], fmt: str, plots: str | None, jobs: int, scheduler: str | None,
     group_by: tuple[str, ...], outlier_us: float, converge_deg: float, hold_s: float,
 ) -> None:  # fmt: skip
@@ -81,14 +81,14 @@ def command(  # noqa: PLR0917 (click passes options by keyword)
       soundservo analyze runs/ --plots plots/ --jobs 4 --group-by tdoa.pooling
     """
     # heavy imports wait until the command runs, so `soundservo --help` stays fast
-    from soundservo.analysis.batch import (  # noqa: PLC0415
+    from soundservo.analysis.batch import (
         analyze_logs,
         default_jobs,
         render_csv,
         render_json,
         render_table,
     )
-    from soundservo.analysis.metrics import Thresholds  # noqa: PLC0415
+    from soundservo.analysis.metrics import Thresholds
 
     th = Thresholds(outlier_s=outlier_us * 1e-6, converge_deg=converge_deg, hold_s=hold_s)
     report = analyze_logs(logs, plots=plots, thresholds=th, jobs=jobs or default_jobs(), scheduler=scheduler)
@@ -102,7 +102,7 @@ def command(  # noqa: PLR0917 (click passes options by keyword)
     elif fmt == "json":
         click.echo(render_json(report, group_by))
     elif report.rows:
-        from rich.console import Console  # noqa: PLC0415
+        from rich.console import Console
 
         tty = sys.stdout.isatty()
         render_table(report, Console(file=sys.stdout, width=None if tty else 200), group_by)

@@ -41,9 +41,16 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @output_log
 @overwrite_option
 def command(
-    wav: str | None, device: str | None, rate: int, duration: float | None, channels: tuple[int, int] | None,
-    frame: int | None, config_file: str | None, output: str, overwrite: bool,
-) -> None:  # fmt: skip
+    wav: str | None,
+    device: str | None,
+    rate: int,
+    duration: float | None,
+    channels: tuple[int, int] | None,
+    frame: int | None,
+    config_file: str | None,
+    output: str,
+    overwrite: bool,
+) -> None:
     """Write `/audio` (foxglove_msgs/msg/RawAudio, pcm-s16, 2 channels) from --wav FILE or --device.
 
     Log times are on the sample clock: ns since the first sample for files, wall time for live capture.

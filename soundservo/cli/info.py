@@ -42,4 +42,7 @@ def _print_table(summary) -> None:  # type: ignore[no-untyped-def]
         table.add_row(t.topic, t.schema_name, str(t.count), f"{t.first_s:.3f}", f"{t.last_s:.3f}", f"{t.rate_hz:.1f}")
     console.print(table)
     for stage in summary.stages:
-        console.print(f"[bold]{stage.get('stage', '?')}[/bold] (soundservo {stage.get('version', '?')}): {stage.get('parameters', {})}")
+        console.print(
+            f"[bold]{stage.get('stage', '?')}[/bold] (soundservo {stage.get('version', '?')}): "
+            f"{stage.get('parameters', {})}"
+        )

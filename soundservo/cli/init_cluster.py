@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import click
 
-from soundservo.cli.options import config_layers, config_option, input_log, output_log, overwrite_option, passthrough_option
+from soundservo.cli.options import (
+    config_layers,
+    config_option,
+    input_log,
+    output_log,
+    overwrite_option,
+    passthrough_option,
+)
 
 __all__ = ["command"]
 
@@ -14,14 +21,28 @@ __all__ = ["command"]
 @click.option("--sources", type=int, help="K, the number of sources [1].")
 @click.option("--windows", type=int, help="N, windows to cluster [40, about 2 s].")
 @click.option("--threshold", type=float, help="Clustering distance (samples at 16 kHz) [1].")
-@click.option("--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact).")
-@click.option("--desired", is_flag=True, default=None, help="Mark the result as desired TDOAs tau* (a recording at the goal pose).")
+@click.option(
+    "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
+)
+@click.option(
+    "--desired",
+    is_flag=True,
+    default=None,
+    help="Mark the result as desired TDOAs tau* (a recording at the goal pose).",
+)
 @config_option
 @output_log
 @overwrite_option
 @passthrough_option
-def command(input: str, keep_zero: bool | None, config_file: str | None, output: str, overwrite: bool,
-            passthrough: bool, **options: object) -> None:  # fmt: skip
+def command(
+    input: str,
+    keep_zero: bool | None,
+    config_file: str | None,
+    output: str,
+    overwrite: bool,
+    passthrough: bool,
+    **options: object,
+) -> None:
     """Cluster the /tdoa/peaks of LOG (robot and sources still) and write /tdoa/init.
 
     Clusters are scored by frequency / (1 + 0.5 mean rank): how often a TDOA appears, and how high
@@ -59,5 +80,12 @@ def _print_table(stage: object) -> None:
     for c in clusters[:8]:
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
         note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")
-        table.add_row(f"{c.tdoa * 1e6:+.1f}", f"{bearing:+.1f}", f"{c.frequency:.2f}", f"{c.mean_rank:.2f}", f"{c.score:.3f}", note)
+        table.add_row(
+            f"{c.tdoa * 1e6:+.1f}",
+            f"{bearing:+.1f}",
+            f"{c.frequency:.2f}",
+            f"{c.mean_rank:.2f}",
+            f"{c.score:.3f}",
+            note,
+        )
     Console(stderr=True).print(table)

@@ -34,9 +34,12 @@ def input_log(name: str = "input", required: bool = True) -> Callable[[F], F]:
 
 def output_log(f: F) -> F:
     return click.option(
-        "-o", "--output", required=True, metavar="LOG",
+        "-o",
+        "--output",
+        required=True,
+        metavar="LOG",
         help="Output MCAP log: a path (chunked, zstd, indexed) or '-' for a stream on standard output.",
-    )(f)  # fmt: skip
+    )(f)
 
 
 def overwrite_option(f: F) -> F:
@@ -45,16 +48,21 @@ def overwrite_option(f: F) -> F:
 
 def passthrough_option(f: F) -> F:
     return click.option(
-        "--passthrough/--no-passthrough", default=True, show_default=True,
+        "--passthrough/--no-passthrough",
+        default=True,
+        show_default=True,
         help="Copy the input log's topics to the output, so the last log of a chain holds every stage.",
-    )(f)  # fmt: skip
+    )(f)
 
 
 def config_option(f: F) -> F:
     return click.option(
-        "--config", "config_file", metavar="TOML", type=click.Path(dir_okay=False),
+        "--config",
+        "config_file",
+        metavar="TOML",
+        type=click.Path(dir_okay=False),
         help="TOML file of parameters, one table per stage ([tdoa], [track], ...); options override it.",
-    )(f)  # fmt: skip
+    )(f)
 
 
 def config_layers(

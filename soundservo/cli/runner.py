@@ -97,4 +97,3 @@ def _named(source: str, fn: Callable[..., list[Message]], *args: Any) -> list[Me
         if str(err).startswith(name):
             raise
         raise BadInput(f"{name}: {err}") from err
-

@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import math
 import signal
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -13,7 +12,14 @@ from typing import Any
 
 import click
 
-from soundservo.cli.options import config_layers, config_option, input_log, output_log, overwrite_option, passthrough_option
+from soundservo.cli.options import (
+    config_layers,
+    config_option,
+    input_log,
+    output_log,
+    overwrite_option,
+    passthrough_option,
+)
 from soundservo.errors import BadInput, RunFailure
 
 __all__ = ["command"]
@@ -32,16 +38,43 @@ def _floats(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 
 @click.command("servo")
 @input_log()
-@click.option("--robot", "robot_spec", required=True, metavar="SPEC",
-              help="sim (kinematic unicycle), none (log only), a serial device (/dev/ttyUSB0) or a pyserial URL (socket://HOST:8101).")
-@click.option("--init", "init_log", metavar="LOG", help="Initial TDOAs: the /tdoa/init of this log (from init-cluster). Default: cluster the first windows while still.")
-@click.option("--desired", callback=_floats, metavar="S[,S]", help="Desired TDOAs tau* (s), one per source, in label order [0].")
-@click.option("--desired-bearing", callback=_floats, metavar="DEG[,DEG]", help="Desired bearings (deg, left > 0); tau* = A sin(bearing).")
-@click.option("--desired-from", metavar="LOG", help="Desired TDOAs from the /tdoa/init of a log made with init-cluster --desired.")
+@click.option(
+    "--robot",
+    "robot_spec",
+    required=True,
+    metavar="SPEC",
+    help="sim (kinematic unicycle), none (log only), a serial device (/dev/ttyUSB0) or a pyserial URL (socket://HOST:8101).",
+)
+@click.option(
+    "--init",
+    "init_log",
+    metavar="LOG",
+    help="Initial TDOAs: the /tdoa/init of this log (init-cluster). Default: cluster the first windows.",
+)
+@click.option(
+    "--desired", callback=_floats, metavar="S[,S]", help="Desired TDOAs tau* (s), one per source, in label order [0]."
+)
+@click.option(
+    "--desired-bearing",
+    callback=_floats,
+    metavar="DEG[,DEG]",
+    help="Desired bearings (deg, left > 0); tau* = A sin(bearing).",
+)
+@click.option(
+    "--desired-from", metavar="LOG", help="Desired TDOAs from the /tdoa/init of a log made with init-cluster --desired."
+)
 @click.option("--l-hat", type=float, help="Assumed source range l_hat (m) [1].")
 @click.option("--d-x", type=float, help="Microphone midpoint ahead of the drive axle D_x (m) [0.1].")
-@click.option("--inputs", type=click.Choice(["auto", "omega", "u-omega"]), help="Inputs driven [auto: omega for one source, u-omega for more].")
-@click.option("--gain", type=click.Choice(["paper", "adaptive", "constant"]), help="Gain: paper 5 exp(-4000 x), ViSP adaptive, constant [paper].")
+@click.option(
+    "--inputs",
+    type=click.Choice(["auto", "omega", "u-omega"]),
+    help="Inputs driven [auto: omega for one source, u-omega for more].",
+)
+@click.option(
+    "--gain",
+    type=click.Choice(["paper", "adaptive", "constant"]),
+    help="Gain: paper 5 exp(-4000 x), ViSP adaptive, constant [paper].",
+)
 @click.option("--integral-gain", type=float, help="Integral term k_i (1/s^2) [0: off].")
 @click.option("--max-u", type=float, help="Largest |u| (m/s) [0.3].")
 @click.option("--max-omega", type=float, help="Largest |omega| (deg/s) [45].")
@@ -55,11 +88,25 @@ def _floats(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @output_log
 @overwrite_option
 @passthrough_option
-def command(input: str, robot_spec: str, init_log: str | None, desired: tuple[float, ...] | None,
-            desired_bearing: tuple[float, ...] | None, desired_from: str | None, max_omega: float | None,
-            duration: float | None, realtime: bool | None, baud: int | None, retries: int | None,
-            sync_timeout: float | None, config_file: str | None,
-            output: str, overwrite: bool, passthrough: bool, **options: Any) -> None:  # fmt: skip
+def command(
+    input: str,
+    robot_spec: str,
+    init_log: str | None,
+    desired: tuple[float, ...] | None,
+    desired_bearing: tuple[float, ...] | None,
+    desired_from: str | None,
+    max_omega: float | None,
+    duration: float | None,
+    realtime: bool | None,
+    baud: int | None,
+    retries: int | None,
+    sync_timeout: float | None,
+    config_file: str | None,
+    output: str,
+    overwrite: bool,
+    passthrough: bool,
+    **options: Any,
+) -> None:
     """Drive the robot until the tracked TDOAs of LOG's /tdoa/peaks reach their desired values.
 
     Writes /track, /cmd_vel, /odom, /tf (and /tdoa/init when it initialises itself), and passes
@@ -67,17 +114,18 @@ def command(input: str, robot_spec: str, init_log: str | None, desired: tuple[fl
     also stops it when no command came for 0.5 s.
     """
     from soundservo.cli.runner import open_output
+    from soundservo.cli.track import load_init, resolve_desired
     from soundservo.config import build_config
     from soundservo.robot.base import Limits, open_robot
     from soundservo.stages.servo import ServoConfig, ServoStage
     from soundservo.stages.track import TrackerConfig
 
-    from soundservo.cli.track import load_init, resolve_desired
-
-    tau_star = resolve_desired(desired, desired_bearing, desired_from, options.get("d_x"), config_file)
+    tau_star = resolve_desired(desired, desired_bearing, desired_from)
     servo_opts = {**options, "desired": tau_star, "max_omega": None if max_omega is None else math.radians(max_omega)}
     config = build_config(ServoConfig, *config_layers(config_file, "servo", servo_opts))
-    tracker = build_config(TrackerConfig, *config_layers(config_file, "track", {"l_hat": config.l_hat, "d_x": config.d_x}))
+    tracker = build_config(
+        TrackerConfig, *config_layers(config_file, "track", {"l_hat": config.l_hat, "d_x": config.d_x})
+    )
     stage = ServoStage(config, tracker, init=load_init(init_log) if init_log else None)
     given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
@@ -89,7 +137,9 @@ def command(input: str, robot_spec: str, init_log: str | None, desired: tuple[fl
         _report(stage)
 
 
-def _run(stage: Any, robot: Any, source: str, writer: Any, *, passthrough: bool, pace: bool, duration: float | None) -> None:
+def _run(
+    stage: Any, robot: Any, source: str, writer: Any, *, passthrough: bool, pace: bool, duration: float | None
+) -> None:
     from soundservo.cli.runner import stage_metadata
     from soundservo.log.reader import LogReader
     from soundservo.log.records import Message, Raw
@@ -102,7 +152,10 @@ def _run(stage: Any, robot: Any, source: str, writer: Any, *, passthrough: bool,
         for entry in reader.entries():
             msg = entry.message if entry.topic in stage.topics else None  # a bad message is not copied
             if passthrough:
-                writer.write(Message(entry.topic, entry.log_time, Raw(entry.schema_name, entry.data)), schema_data=entry.schema_data)
+                writer.write(
+                    Message(entry.topic, entry.log_time, Raw(entry.schema_name, entry.data)),
+                    schema_data=entry.schema_data,
+                )
             if msg is None:
                 continue
             t0 = t0 or (entry.log_time, time.monotonic())

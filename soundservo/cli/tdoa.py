@@ -18,7 +18,11 @@ __all__ = ["command"]
 
 @click.command("tdoa")
 @input_log()
-@click.option("--pooling", type=click.Choice(["max", "sum"]), help="Pool the frames' cross-spectra: max (eq. 19) or sum (eq. 18) [max].")
+@click.option(
+    "--pooling",
+    type=click.Choice(["max", "sum"]),
+    help="Pool the frames' cross-spectra: max (eq. 19) or sum (eq. 18) [max].",
+)
 @click.option("--frames", type=int, help="Frames per window [10].")
 @click.option("--frame-length", type=float, help="Frame length (s) [256/48000].")
 @click.option("--hop", type=float, help="Time between windows (s) [one window].")
@@ -32,7 +36,9 @@ __all__ = ["command"]
 @output_log
 @overwrite_option
 @passthrough_option
-def command(input: str, config_file: str | None, output: str, overwrite: bool, passthrough: bool, **options: object) -> None:
+def command(
+    input: str, config_file: str | None, output: str, overwrite: bool, passthrough: bool, **options: object
+) -> None:
     """Write `/tdoa/peaks` (soundservo_msgs/msg/TdoaPeaks) from the `/audio` of LOG ('-' = stdin).
 
     Each window (10 frames, about 53 ms) gives its p best GCC-PHAT peaks, best first; a silent window

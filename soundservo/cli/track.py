@@ -7,7 +7,14 @@ import math
 
 import click
 
-from soundservo.cli.options import config_layers, config_option, input_log, output_log, overwrite_option, passthrough_option
+from soundservo.cli.options import (
+    config_layers,
+    config_option,
+    input_log,
+    output_log,
+    overwrite_option,
+    passthrough_option,
+)
 from soundservo.errors import BadInput
 
 __all__ = ["command", "load_init", "resolve_desired"]
@@ -29,9 +36,15 @@ def load_init(path: str, *, desired: bool | None = None) -> object:
     raise BadInput(f"{path}: no /tdoa/init{kind}; make one with `soundservo init-cluster`")
 
 
-def resolve_desired(values: tuple[float, ...] | None, bearings: tuple[float, ...] | None, from_log: str | None,
-                    d_x: float | None, config_file: str | None, *, d: float = 0.31, c: float = 343.0) -> tuple[float, ...] | None:  # fmt: skip
-    """tau* from --desired (s), --desired-bearing (deg) or --desired-from LOG; at most one of them."""
+def resolve_desired(
+    values: tuple[float, ...] | None,
+    bearings: tuple[float, ...] | None,
+    from_log: str | None,
+    *,
+    d: float = 0.31,
+    c: float = 343.0,
+) -> tuple[float, ...] | None:
+    """tau* from --desired (s), --desired-bearing (deg, tau* = (d / c) sin) or --desired-from LOG; one of them."""
     given = [v for v in (values, bearings, from_log) if v is not None]
     if len(given) > 1:
         raise click.UsageError("give only one of --desired, --desired-bearing, --desired-from")
@@ -55,20 +68,35 @@ def _floats(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @input_log()
 @click.option("--init", "init_log", required=True, metavar="LOG", help="Initial TDOAs: the /tdoa/init of this log.")
 @click.option("--desired", callback=_floats, metavar="S[,S]", help="Desired TDOAs tau* (s), one per source.")
-@click.option("--desired-bearing", callback=_floats, metavar="DEG[,DEG]", help="Desired bearings (deg); tau* = A sin(bearing).")
+@click.option(
+    "--desired-bearing", callback=_floats, metavar="DEG[,DEG]", help="Desired bearings (deg); tau* = A sin(bearing)."
+)
 @click.option("--desired-from", metavar="LOG", help="Desired TDOAs from a log made with init-cluster --desired.")
 @click.option("--gate", type=float, help="Gate half-width (samples at 16 kHz) [1.5].")
 @click.option("--l-hat", type=float, help="Assumed source range l_hat (m) of the prediction [1].")
 @click.option("--d-x", type=float, help="Microphone midpoint ahead of the drive axle D_x (m) [0.1].")
 @click.option("--max-lost", type=int, help="Windows predicted before a source is reported lost [10].")
-@click.option("--filter", type=click.Choice(["paper", "alpha-beta", "kalman"]), help="Tracker [paper: nearest peak to the prediction].")
+@click.option(
+    "--filter",
+    type=click.Choice(["paper", "alpha-beta", "kalman"]),
+    help="Tracker [paper: nearest peak to the prediction].",
+)
 @config_option
 @output_log
 @overwrite_option
 @passthrough_option
-def command(input: str, init_log: str, desired: tuple[float, ...] | None, desired_bearing: tuple[float, ...] | None,
-            desired_from: str | None, config_file: str | None, output: str, overwrite: bool, passthrough: bool,
-            **options: object) -> None:  # fmt: skip
+def command(
+    input: str,
+    init_log: str,
+    desired: tuple[float, ...] | None,
+    desired_bearing: tuple[float, ...] | None,
+    desired_from: str | None,
+    config_file: str | None,
+    output: str,
+    overwrite: bool,
+    passthrough: bool,
+    **options: object,
+) -> None:
     """Follow each source's TDOA through the /tdoa/peaks of LOG and write /track.
 
     The prediction (paper eq. 21) uses the /cmd_vel of the input when it has one, so a servo log
@@ -79,13 +107,17 @@ def command(input: str, init_log: str, desired: tuple[float, ...] | None, desire
     from soundservo.stages.track import TrackerConfig, TrackStage
 
     init = load_init(init_log, desired=False)
-    tau_star = resolve_desired(desired, desired_bearing, desired_from, None, config_file)
+    tau_star = resolve_desired(desired, desired_bearing, desired_from)
     if tau_star is not None and len(tau_star) != init.tdoa.size:  # type: ignore[attr-defined]
-        raise BadInput(f"{init_log}: the init holds {init.tdoa.size} TDOA(s) but {len(tau_star)} desired value(s) were given")  # type: ignore[attr-defined]
+        raise BadInput(
+            f"{init_log}: the init holds {init.tdoa.size} TDOA(s) but {len(tau_star)} desired value(s) were given"
+        )  # type: ignore[attr-defined]
     config = build_config(TrackerConfig, *config_layers(config_file, "track", options))
     # tracking starts at the window that completed the init (as servo does when it clusters itself)
     stage = TrackStage(init, tau_star, config, start=init.stamp)  # type: ignore[arg-type,attr-defined]
     with open_output(output, overwrite=overwrite) as writer:
         run_stage_on_logs(stage, input, writer, passthrough=passthrough)
     if stage.lost_events:
-        log.warning("a source was lost %d time(s) (%d windows with a lost source)", stage.lost_events, stage.lost_windows)
+        log.warning(
+            "a source was lost %d time(s) (%d windows with a lost source)", stage.lost_events, stage.lost_windows
+        )

@@ -87,9 +87,12 @@ def _pose(x: float, y: float, theta: float) -> Any:
 def _to_audio(r: Audio) -> Any:
     data = np.ascontiguousarray(r.samples, dtype="<i2").reshape(-1).view(np.uint8)
     return _t("foxglove_msgs/msg/RawAudio")(
-        timestamp=_time(r.stamp), data=data, format="pcm-s16", sample_rate=r.rate,
+        timestamp=_time(r.stamp),
+        data=data,
+        format="pcm-s16",
+        sample_rate=r.rate,
         number_of_channels=r.channels,
-    )  # fmt: skip
+    )
 
 
 def _from_audio(m: Any) -> Audio:
@@ -104,9 +107,12 @@ def _from_audio(m: Any) -> Audio:
 
 def _to_peaks(r: TdoaPeaks) -> Any:
     return _t("soundservo_msgs/msg/TdoaPeaks")(
-        header=_header(r.stamp, "mic"), tdoa=np.array(r.tdoa), score=np.array(r.score), a=r.a,
+        header=_header(r.stamp, "mic"),
+        tdoa=np.array(r.tdoa),
+        score=np.array(r.score),
+        a=r.a,
         energy=r.energy,
-    )  # fmt: skip
+    )
 
 
 def _from_peaks(m: Any) -> TdoaPeaks:
@@ -115,30 +121,44 @@ def _from_peaks(m: Any) -> TdoaPeaks:
 
 def _to_init(r: TdoaInit) -> Any:
     return _t("soundservo_msgs/msg/TdoaInit")(
-        header=_header(r.stamp, "mic"), tdoa=np.array(r.tdoa), frequency=np.array(r.frequency),
-        mean_rank=np.array(r.mean_rank), windows=r.windows, desired=r.desired,
-    )  # fmt: skip
+        header=_header(r.stamp, "mic"),
+        tdoa=np.array(r.tdoa),
+        frequency=np.array(r.frequency),
+        mean_rank=np.array(r.mean_rank),
+        windows=r.windows,
+        desired=r.desired,
+    )
 
 
 def _from_init(m: Any) -> TdoaInit:
     return TdoaInit(
-        stamp=_ns(m.header.stamp), tdoa=m.tdoa, frequency=m.frequency, mean_rank=m.mean_rank,
-        windows=int(m.windows), desired=bool(m.desired),
-    )  # fmt: skip
+        stamp=_ns(m.header.stamp),
+        tdoa=m.tdoa,
+        frequency=m.frequency,
+        mean_rank=m.mean_rank,
+        windows=int(m.windows),
+        desired=bool(m.desired),
+    )
 
 
 def _to_track(r: TdoaTrack) -> Any:
     return _t("soundservo_msgs/msg/TdoaTrack")(
-        header=_header(r.stamp, "mic"), tdoa=np.array(r.tdoa), measured=np.array(r.measured),
-        desired=np.array(r.desired), error=np.array(r.error),
-    )  # fmt: skip
+        header=_header(r.stamp, "mic"),
+        tdoa=np.array(r.tdoa),
+        measured=np.array(r.measured),
+        desired=np.array(r.desired),
+        error=np.array(r.error),
+    )
 
 
 def _from_track(m: Any) -> TdoaTrack:
     return TdoaTrack(
-        stamp=_ns(m.header.stamp), tdoa=m.tdoa, measured=np.asarray(m.measured, dtype=bool),
-        desired=m.desired, error=m.error,
-    )  # fmt: skip
+        stamp=_ns(m.header.stamp),
+        tdoa=m.tdoa,
+        measured=np.asarray(m.measured, dtype=bool),
+        desired=m.desired,
+        error=m.error,
+    )
 
 
 def _to_twist(r: CmdVel) -> Any:
@@ -161,9 +181,15 @@ def _to_odom(r: Odometry) -> Any:
 def _from_odom(m: Any) -> Odometry:
     p, t = m.pose.pose, m.twist.twist
     return Odometry(
-        stamp=_ns(m.header.stamp), x=p.position.x, y=p.position.y, theta=_yaw(p.orientation),
-        u=t.linear.x, omega=t.angular.z, frame_id=m.header.frame_id, child_frame_id=m.child_frame_id,
-    )  # fmt: skip
+        stamp=_ns(m.header.stamp),
+        x=p.position.x,
+        y=p.position.y,
+        theta=_yaw(p.orientation),
+        u=t.linear.x,
+        omega=t.angular.z,
+        frame_id=m.header.frame_id,
+        child_frame_id=m.child_frame_id,
+    )
 
 
 def _to_tf(r: Transform2D) -> Any:
@@ -180,9 +206,13 @@ def _from_tf(m: Any) -> Transform2D:
     ts = m.transforms[0]
     tr = ts.transform
     return Transform2D(
-        stamp=_ns(ts.header.stamp), x=tr.translation.x, y=tr.translation.y, theta=_yaw(tr.rotation),
-        frame_id=ts.header.frame_id, child_frame_id=ts.child_frame_id,
-    )  # fmt: skip
+        stamp=_ns(ts.header.stamp),
+        x=tr.translation.x,
+        y=tr.translation.y,
+        theta=_yaw(tr.rotation),
+        frame_id=ts.header.frame_id,
+        child_frame_id=ts.child_frame_id,
+    )
 
 
 def _to_pose(r: Pose2D) -> Any:
@@ -195,9 +225,7 @@ def _from_pose(m: Any) -> Pose2D:
 
 
 def _to_pose_array(r: PoseArray2D) -> Any:
-    return _t("geometry_msgs/msg/PoseArray")(
-        header=_header(r.stamp, r.frame_id), poses=[_pose(*p) for p in r.poses]
-    )
+    return _t("geometry_msgs/msg/PoseArray")(header=_header(r.stamp, r.frame_id), poses=[_pose(*p) for p in r.poses])
 
 
 def _from_pose_array(m: Any) -> PoseArray2D:
@@ -206,16 +234,30 @@ def _from_pose_array(m: Any) -> PoseArray2D:
 
 
 _TO: dict[type, Callable[[Any], Any]] = {
-    Audio: _to_audio, TdoaPeaks: _to_peaks, TdoaInit: _to_init, TdoaTrack: _to_track, CmdVel: _to_twist,
-    Odometry: _to_odom, Transform2D: _to_tf, Pose2D: _to_pose, PoseArray2D: _to_pose_array,
-}  # fmt: skip
+    Audio: _to_audio,
+    TdoaPeaks: _to_peaks,
+    TdoaInit: _to_init,
+    TdoaTrack: _to_track,
+    CmdVel: _to_twist,
+    Odometry: _to_odom,
+    Transform2D: _to_tf,
+    Pose2D: _to_pose,
+    PoseArray2D: _to_pose_array,
+}
 _FROM: dict[str, Callable[[Any], Record]] = {
-    ROS_TYPE[cls]: f for cls, f in {
-        Audio: _from_audio, TdoaPeaks: _from_peaks, TdoaInit: _from_init, TdoaTrack: _from_track,
-        CmdVel: _from_twist, Odometry: _from_odom, Transform2D: _from_tf, Pose2D: _from_pose,
+    ROS_TYPE[cls]: f
+    for cls, f in {
+        Audio: _from_audio,
+        TdoaPeaks: _from_peaks,
+        TdoaInit: _from_init,
+        TdoaTrack: _from_track,
+        CmdVel: _from_twist,
+        Odometry: _from_odom,
+        Transform2D: _from_tf,
+        Pose2D: _from_pose,
         PoseArray2D: _from_pose_array,
     }.items()
-}  # fmt: skip
+}
 
 
 def encode(record: Record) -> bytes:

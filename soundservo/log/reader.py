@@ -19,12 +19,12 @@ from types import TracebackType
 from typing import Any, BinaryIO
 
 import zstandard
-from mcap.writer import MCAP0_MAGIC
 from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Header, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
+from mcap.writer import MCAP0_MAGIC
 
 from soundservo.log.codec import ROS_TYPE, decode
 from soundservo.log.errors import LogError
@@ -100,9 +100,11 @@ class LogReader:
         end: int | None = None,
         on_metadata: Callable[[str, dict[str, str]], None] | None = None,
     ) -> None:
-        self.name = "<stdin>" if str(source) == "-" else (
-            str(source) if isinstance(source, (str, Path)) else getattr(source, "name", "<stream>")
-        )  # fmt: skip
+        self.name = (
+            "<stdin>"
+            if str(source) == "-"
+            else (str(source) if isinstance(source, (str, Path)) else getattr(source, "name", "<stream>"))
+        )
         self._file: BinaryIO | None = None
         if isinstance(source, (str, Path)) and str(source) != "-":
             try:
@@ -184,9 +186,7 @@ class LogReader:
             self._schemas[record.id] = record
         elif isinstance(record, Channel):
             if record.message_encoding != MessageEncoding.CDR:
-                raise LogError(
-                    f"{self.name}: topic {record.topic} is encoded {record.message_encoding!r}, not 'cdr'"
-                )
+                raise LogError(f"{self.name}: topic {record.topic} is encoded {record.message_encoding!r}, not 'cdr'")
             self._channels[record.id] = record
         elif isinstance(record, Metadata):
             self.metadata.append((record.name, dict(record.metadata)))

@@ -48,10 +48,10 @@ def msg_text(typename: str) -> str:
 
 def _dependencies(typename: str) -> list[str]:
     """Types `typename` uses, depth first, each once, in the order rosbag2 writes them."""
-    pkg = typename.split("/")[0]
+    pkg = typename.split("/", maxsplit=1)[0]
     found: list[str] = []
-    for line in msg_text(typename).splitlines():
-        line = line.split("#", 1)[0].strip()
+    for raw in msg_text(typename).splitlines():
+        line = raw.split("#", 1)[0].strip()
         if not line:
             continue
         field_type = re.sub(r"\[.*\]$", "", line.split()[0])

@@ -41,9 +41,7 @@ class LogWriter:
         chunk_size: bytes of uncompressed messages per chunk (file mode).
     """
 
-    def __init__(
-        self, target: str | Path | BinaryIO, *, overwrite: bool = False, chunk_size: int = 1 << 20
-    ) -> None:
+    def __init__(self, target: str | Path | BinaryIO, *, overwrite: bool = False, chunk_size: int = 1 << 20) -> None:
         self.name = str(target) if isinstance(target, (str, Path)) else getattr(target, "name", "<stream>")
         self._file: BinaryIO | None = None
         self.streaming = not isinstance(target, (str, Path)) or str(target) == "-"

@@ -173,16 +173,16 @@ def open_robot(spec: str, *, limits: Limits = DEFAULT_LIMITS, **options: Any) ->
     check_limits(limits)
     # Imported here: unicycle imports this module, and the driver pulls in pyserial.
     if spec == "sim":
-        from soundservo.robot.unicycle import Unicycle  # noqa: PLC0415
+        from soundservo.robot.unicycle import Unicycle
 
         return _build(Unicycle, spec, limits=limits, **options)
     if spec == "none":
-        from soundservo.robot.unicycle import NoRobot  # noqa: PLC0415
+        from soundservo.robot.unicycle import NoRobot
 
         return _build(NoRobot, spec, limits=limits, **options)
     if not _is_serial_spec(spec):
         raise BadInput(f"robot {spec!r}: expected 'sim', 'none', a device path or a pyserial URL")
-    from soundservo.robot.driver import ArcosRobot  # noqa: PLC0415
+    from soundservo.robot.driver import ArcosRobot
 
     return _build(ArcosRobot.connect, spec, spec, limits=limits, **options)
 

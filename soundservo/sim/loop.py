@@ -21,7 +21,7 @@ import numpy as np
 
 from soundservo.config import build_config, config_dict
 from soundservo.errors import BadInput
-from soundservo.log.records import Message, Pose2D, PoseArray2D, TdoaPeaks, TdoaTrack
+from soundservo.log.records import Audio, Message, Pose2D, PoseArray2D, TdoaPeaks, TdoaTrack
 from soundservo.robot.base import Limits
 from soundservo.robot.drive import odometry_messages
 from soundservo.robot.unicycle import Accel, Unicycle
@@ -32,10 +32,18 @@ from soundservo.stages.servo import ServoConfig, ServoStage
 from soundservo.stages.tdoa import TdoaConfig, TdoaStage
 from soundservo.stages.track import TrackerConfig
 
-__all__ = ["SimRun", "desired_from_goal_pose", "servo_config_for"]
+__all__ = [
+    "SimRun",
+    "desired_from_goal_pose",
+    "init_config_for",
+    "servo_config_for",
+    "tdoa_config_for",
+    "tracker_config_for",
+]
 
 TRUTH_ROBOT, TRUTH_SOURCES, TRUTH_TDOA = "/sim/truth/robot", "/sim/truth/sources", "/sim/truth/tdoa"
 _NS = 1_000_000_000
+Layers = list[tuple[str, dict[str, Any] | None]]
 
 
 def servo_config_for(scenario: Scenario, desired: tuple[float, ...], overrides: dict[str, Any] | None = None) -> ServoConfig:
@@ -44,8 +52,45 @@ def servo_config_for(scenario: Scenario, desired: tuple[float, ...], overrides: 
     base = {"d_x": r.d_x, "max_u": r.max_u, "max_omega": r.max_omega, "desired": desired}
     return build_config(
         ServoConfig, ("scenario", base), (f"{scenario.path} [task.control]", dict(scenario.task.control)),
-        ("options", overrides or {}),
+        *_layers(overrides),
     )  # fmt: skip
+
+
+def tdoa_config_for(scenario: Scenario, overrides: Layers | dict[str, Any] | None = None) -> TdoaConfig:
+    """The TDOA stage's config: paper defaults, the scenario's robot (d) and [task.tdoa], then `overrides`."""
+    base = {"d": scenario.robot.d, "c": scenario.room.c}
+    return build_config(
+        TdoaConfig, ("scenario", base), (f"{scenario.path} [task.tdoa]", dict(scenario.task.tdoa)),
+        *_layers(overrides),
+    )  # fmt: skip
+
+
+def tracker_config_for(scenario: Scenario, servo: ServoConfig, overrides: Layers | dict[str, Any] | None = None) -> TrackerConfig:
+    """The tracker's config: paper defaults, the control law's l_hat and d_x (the prediction must use the
+    same model), the scenario's [task.track], then `overrides`."""
+    base = {"l_hat": servo.l_hat, "d_x": servo.d_x}
+    return build_config(
+        TrackerConfig, ("scenario", base), (f"{scenario.path} [task.track]", dict(scenario.task.track)),
+        *_layers(overrides),
+    )  # fmt: skip
+
+
+def init_config_for(scenario: Scenario, overrides: Layers | dict[str, Any] | None = None) -> InitClusterConfig:
+    """init-cluster's config: paper defaults, K = the scenario's sources, [task.init_cluster], `overrides`."""
+    base = {"sources": len(scenario.sources)}
+    return build_config(
+        InitClusterConfig, ("scenario", base),
+        (f"{scenario.path} [task.init_cluster]", dict(scenario.task.init_cluster)), *_layers(overrides),
+    )  # fmt: skip
+
+
+def _layers(overrides: Layers | dict[str, Any] | None) -> Layers:
+    """Override layers: a plain dict is one layer named "options"; a list of (source, dict) is kept."""
+    if overrides is None:
+        return []
+    if isinstance(overrides, dict):
+        return [("options", overrides)]
+    return list(overrides)
 
 
 def _audio_peaks(scenario: Scenario, pose: tuple[float, float, float], seconds: float,
@@ -77,36 +122,45 @@ def desired_from_goal_pose(scenario: Scenario, tdoa: TdoaConfig, init: InitClust
 class SimRun:
     """One closed-loop run of a scenario; iterate `messages()` to run it.
 
+    Each stage's config is the paper's defaults, then the scenario's [task.tdoa], [task.track],
+    [task.init_cluster] and [task.control] tables, then the override layers (`soundservo sim --config`
+    tables [tdoa], [track], [init_cluster], [servo]). A config given ready-made replaces all that.
+
     Args:
         scenario: the scenario (seed included).
         duration: simulated time (s); None = the scenario's.
-        servo_overrides: settings for the servo stage on top of the scenario's [task.control].
-        tdoa, tracker, init: the stages' configs (paper defaults).
+        servo_overrides, tdoa_overrides, track_overrides, init_overrides: settings on top of the
+            scenario's, as a dict or as build_config layers [(source name, dict), ...].
+        tdoa, tracker, init: ready-made stage configs (None: built as above).
         rate: capture rate (Hz).
     """
 
     scenario: Scenario
     duration: float | None = None
-    servo_overrides: dict[str, Any] = field(default_factory=dict)
-    tdoa: TdoaConfig = field(default_factory=TdoaConfig)
+    servo_overrides: Layers | dict[str, Any] = field(default_factory=dict)
+    tdoa: TdoaConfig | None = None
     tracker: TrackerConfig | None = None
     init: InitClusterConfig | None = None
     rate: int = 48000
+    tdoa_overrides: Layers | dict[str, Any] = field(default_factory=dict)
+    track_overrides: Layers | dict[str, Any] = field(default_factory=dict)
+    init_overrides: Layers | dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         s = self.scenario
         k = len(s.sources)
-        self.init = self.init or InitClusterConfig(sources=k)
+        self.tdoa = self.tdoa or tdoa_config_for(s, self.tdoa_overrides)
+        self.init = dataclasses.replace(self.init or init_config_for(s, self.init_overrides), sources=k)
         if s.task.desired_tdoa is not None:
             self.desired = tuple(s.task.desired_tdoa)
         else:
             self.desired = desired_from_goal_pose(s, self.tdoa, self.init, self.rate)
         self.servo_config = servo_config_for(s, self.desired, self.servo_overrides)
         c = self.servo_config
-        self.tracker = self.tracker or TrackerConfig(l_hat=c.l_hat, d_x=c.d_x)
+        self.tracker = self.tracker or tracker_config_for(s, c, self.track_overrides)
         if (self.tracker.l_hat, self.tracker.d_x) != (c.l_hat, c.d_x):
             raise BadInput("the tracker and the control law must use the same l_hat and d_x")
-        self.servo = ServoStage(c, self.tracker, init=None, init_config=dataclasses.replace(self.init, sources=k))
+        self.servo = ServoStage(c, self.tracker, init=None, init_config=self.init)
         self.seconds = self.duration if self.duration is not None else s.task.duration
         r = s.robot
         self.robot = Unicycle(s.start_pose(), Limits(c.max_u, c.max_omega), Accel(r.accel_u, r.accel_omega), r.latency)
@@ -115,10 +169,11 @@ class SimRun:
         self.labels = np.argsort(s.true_tdoa(s.start_pose(), 0.0), kind="stable")
 
     def parameters(self) -> dict[str, Any]:
+        """The run's metadata: scenario, seed, and every stage's config as used (tdoa, track, servo, init)."""
         s = self.scenario
         return {
             "scenario": str(s.path), "seed": s.seed, "duration": self.seconds, "rate": self.rate,
-            "desired": list(self.desired), "tdoa": self.tdoa.to_dict(),
+            "desired": list(self.desired), "tdoa": self.tdoa.to_dict(),  # type: ignore[union-attr]
             "goal_pose": None if s.task.goal_pose is None else list(s.task.goal_pose),
             **self.servo.parameters(),
         }  # fmt: skip
@@ -128,19 +183,20 @@ class SimRun:
         s, rate, n = self.scenario, self.rate, self.block
         renderer = s.renderer(rate=rate)
         capture = CaptureStage(rate, 2, CaptureConfig())
-        tdoa = TdoaStage(self.tdoa)
+        tdoa = TdoaStage(self.tdoa)  # type: ignore[arg-type]
         for k in range(math.ceil(self.seconds * rate / n)):
             t_mid_ns = ((2 * k + 1) * n * _NS) // (2 * rate)
             odom = self.robot.advance_to(t_mid_ns)
             pose = (odom.x, odom.y, odom.theta)
             sources = s.source_positions(t_mid_ns / _NS)
             yield from self._truth(t_mid_ns, pose, sources)
-            y = renderer.render(k * n, n, pose, sources)
-            for audio in capture.push(y):
-                yield audio
-                for peaks in tdoa.process(audio):
-                    yield peaks
-                    yield from self._control(peaks)
+            frames = capture.push(renderer.render(k * n, n, pose, sources))
+            yield from frames  # the ten /audio frames, as a live capture logs them
+            # ... but the TDOA stage gets them as one block: its streaming resampler costs per call,
+            # and the peaks are the same (the window boundaries do not depend on the blocking)
+            for peaks in tdoa.process(_merged(frames)) if frames else []:
+                yield peaks
+                yield from self._control(peaks)
             if self.servo.done:
                 break
 
@@ -164,3 +220,10 @@ class SimRun:
     @staticmethod
     def config_dict(config: Any) -> dict[str, Any]:
         return config_dict(config)
+
+
+def _merged(frames: list[Message]) -> Message:
+    """One /audio message holding the samples of consecutive frames (stamped at the first)."""
+    first = frames[0].record
+    samples = np.concatenate([f.record.samples for f in frames])  # type: ignore[union-attr]
+    return Message(frames[0].topic, frames[0].log_time, Audio(first.stamp, first.rate, samples))  # type: ignore[union-attr]

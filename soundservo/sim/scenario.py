@@ -13,7 +13,10 @@ Layout of a scenario file (every key is listed in `data/scenarios/paper-a.toml`,
     [[noise]]   name, kind ("fan", "ventilation", "white", "bursts") or signal (a path), level_db,
                 position (m), height (m), frame ("room" or "robot": a robot-frame noise moves with it)
     [task]    duration (s), desired ("tdoa" or "from_goal_pose"), desired_tdoa_us (one per source),
-              goal_pose ([x m, y m, heading deg]), [task.control] (scalars passed to the servo stage)
+              goal_pose ([x m, y m, heading deg]), [task.control] (scalars passed to the servo stage),
+              [task.tdoa], [task.track], [task.init_cluster] (the TDOA stage's, the tracker's and its
+              init's settings on top of the paper defaults, checked against TdoaConfig, TrackerConfig
+              and InitClusterConfig)
 
 Any problem raises `BadInput` naming the file and the key ("paper-a.toml: [room] rt60: must be > 0").
 Unknown keys are errors too, so that a typo does not silently fall back to a default.
@@ -34,10 +37,14 @@ from typing import Any, Literal
 
 import numpy as np
 
+from soundservo.config import build_config
 from soundservo.errors import BadInput
 from soundservo.sim.acoustics import Emitter, Renderer, RenderOptions, RoomModel
 from soundservo.sim.geometry import exact_tdoa
 from soundservo.sim.signals import NOISE_KINDS, LoopedSignal, file_signal
+from soundservo.stages.init_cluster import InitClusterConfig
+from soundservo.stages.tdoa import TdoaConfig
+from soundservo.stages.track import TrackerConfig
 
 __all__ = [
     "Motion",
@@ -175,12 +182,18 @@ class TaskSpec:
         desired_tdoa: tau* of each source (s), or None when taken from a recording at `goal_pose`.
         goal_pose: (x m, y m, theta rad) where tau* is measured, for desired = "from_goal_pose".
         control: scalar settings for the servo stage, passed through as written.
+        tdoa: settings of the TDOA stage ([task.tdoa]), validated against TdoaConfig.
+        track: settings of the tracker ([task.track]), validated against TrackerConfig.
+        init_cluster: settings of the tracker's init ([task.init_cluster]; `sources` is the scenario's).
     """
 
     duration: float
     desired_tdoa: tuple[float, ...] | None
     goal_pose: tuple[float, float, float] | None
     control: Mapping[str, float | int | bool | str]
+    tdoa: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    track: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    init_cluster: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
 
 
 @dataclass(frozen=True)
@@ -443,8 +456,23 @@ def _task(t: _Table, n_sources: int, room: RoomModel) -> TaskSpec:
         if not isinstance(v, int | float | bool | str):
             raise control.fail(str(key), f"must be a number, a boolean or a string, got {v!r}")
         values[str(key)] = v
+    tdoa = _stage_table(t.table("tdoa"), TdoaConfig)
+    track = _stage_table(t.table("track"), TrackerConfig)
+    init = _stage_table(t.table("init_cluster"), InitClusterConfig, {"sources": n_sources})
     t.done()
-    return TaskSpec(duration, desired, goal, MappingProxyType(values))
+    return TaskSpec(duration, desired, goal, MappingProxyType(values), tdoa, track, init)
+
+
+def _stage_table(t: _Table, cls: type, base: dict[str, Any] | None = None) -> Mapping[str, Any]:
+    """A stage's settings table, checked now by building the config (unknown keys, types, ranges), so
+    that a typo is reported when the scenario is loaded, naming the file and the table."""
+    values = {str(k): v for k, v in t.data.items()}
+    where = f"{t.path}: [{t.where}]"
+    try:
+        build_config(cls, ("scenario", base), (where, values))
+    except BadInput as err:  # the configs' own range checks do not know the file
+        raise err if str(err).startswith(where) else BadInput(f"{where} {err}") from err
+    return MappingProxyType(values)
 
 
 def parse_scenario(data: Mapping[str, Any], path: Path | str) -> Scenario:

@@ -14,7 +14,9 @@ def _tone(n=4800, channels=4, rate=48000):
     return np.stack([0.1 * (c + 1) * np.sin(2 * np.pi * 300 * (c + 1) * t) for c in range(channels)], axis=1)
 
 
-@pytest.mark.parametrize(("fmt", "subtype"), [("WAV", "PCM_16"), ("FLAC", "PCM_16"), ("OGG", "VORBIS"), ("WAV", "FLOAT")])
+@pytest.mark.parametrize(
+    ("fmt", "subtype"), [("WAV", "PCM_16"), ("FLAC", "PCM_16"), ("OGG", "VORBIS"), ("WAV", "FLOAT")]
+)
 def test_capture_formats_and_channel_pair(run_cli, tmp_path, fmt, subtype):
     x = _tone()
     src = tmp_path / f"in.{fmt.lower()}"

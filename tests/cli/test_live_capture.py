@@ -39,11 +39,19 @@ def pulse(tmp_path):
     env = {**os.environ, "XDG_RUNTIME_DIR": str(tmp_path / "xdg"), "HOME": str(tmp_path)}
     os.makedirs(env["XDG_RUNTIME_DIR"], mode=0o700)
     subprocess.run(
-        ["pulseaudio", "--daemonize=yes", "--exit-idle-time=-1", "-n",
-         "--load=module-null-sink sink_name=soundservo_test rate=48000 channels=2",
-         "--load=module-native-protocol-unix"],
-        env=env, check=True, capture_output=True, timeout=30,
-    )  # fmt: skip
+        [
+            "pulseaudio",
+            "--daemonize=yes",
+            "--exit-idle-time=-1",
+            "-n",
+            "--load=module-null-sink sink_name=soundservo_test rate=48000 channels=2",
+            "--load=module-native-protocol-unix",
+        ],
+        env=env,
+        check=True,
+        capture_output=True,
+        timeout=30,
+    )
     pid_file = os.path.join(env["XDG_RUNTIME_DIR"], "pulse", "pid")
     for _ in range(50):
         if os.path.exists(pid_file):
@@ -51,8 +59,10 @@ def pulse(tmp_path):
         time.sleep(0.1)
     pid = int(open(pid_file).read().split()[0])
     try:
-        for cmd in (["pactl", "set-default-source", "soundservo_test.monitor"],
-                    ["pactl", "set-default-sink", "soundservo_test"]):  # fmt: skip
+        for cmd in (
+            ["pactl", "set-default-source", "soundservo_test.monitor"],
+            ["pactl", "set-default-sink", "soundservo_test"],
+        ):
             subprocess.run(cmd, env=env, check=True, timeout=30)
         yield env
     finally:
@@ -75,8 +85,13 @@ def test_live_capture_recovers_the_delay(pulse, tmp_path):
     player = subprocess.Popen(["paplay", str(wav)], env=pulse)
     try:
         time.sleep(0.5)  # let playback start: the first windows would be silence
-        cap = subprocess.run([sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "--duration", "2",
-                              "-o", str(audio)], env=pulse, capture_output=True, text=True, timeout=60)  # fmt: skip
+        cap = subprocess.run(
+            [sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "--duration", "2", "-o", str(audio)],
+            env=pulse,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     finally:
         player.wait(timeout=30)
     assert cap.returncode == 0, cap.stderr
@@ -85,8 +100,12 @@ def test_live_capture_recovers_the_delay(pulse, tmp_path):
     stamps = np.array([m.log_time for m in msgs])
     assert abs(stamps[0] / 1e9 - time.time()) < 60  # live logs are on wall time
     assert np.all(np.diff(stamps) > 0)
-    tdoa = subprocess.run([sys.executable, "-m", "soundservo", "tdoa", str(audio), "-o", str(peaks)],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    tdoa = subprocess.run(
+        [sys.executable, "-m", "soundservo", "tdoa", str(audio), "-o", str(peaks)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert tdoa.returncode == 0, tdoa.stderr
     best = np.array([m.record.tdoa[0] for m in LogReader(peaks) if m.topic == "/tdoa/peaks" and len(m.record.tdoa)])
     assert len(best) >= 30  # 2 s of windows of 53 ms, nearly all with sound
@@ -95,6 +114,22 @@ def test_live_capture_recovers_the_delay(pulse, tmp_path):
 
 
 def test_device_that_does_not_exist(pulse, tmp_path, run_cli):
-    res = subprocess.run([sys.executable, "-m", "soundservo", "capture", "--device", "no-such-card", "--duration", "1",
-                          "-o", str(tmp_path / "a.mcap")], env=pulse, capture_output=True, text=True, timeout=60)  # fmt: skip
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "soundservo",
+            "capture",
+            "--device",
+            "no-such-card",
+            "--duration",
+            "1",
+            "-o",
+            str(tmp_path / "a.mcap"),
+        ],
+        env=pulse,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 2 and "no such input device" in res.stderr

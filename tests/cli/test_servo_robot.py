@@ -38,8 +38,22 @@ def _write_peaks(path, n, *, corrupt_at=None):
 
 
 def _servo(url, source, out, *extra, stdin=None):
-    cmd = [sys.executable, "-m", "soundservo", "servo", str(source), "--robot", url, "--init", str(_INIT),
-           "--desired", "0", "-o", str(out), *extra]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "soundservo",
+        "servo",
+        str(source),
+        "--robot",
+        url,
+        "--init",
+        str(_INIT),
+        "--desired",
+        "0",
+        "-o",
+        str(out),
+        *extra,
+    ]
     return subprocess.Popen(cmd, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -152,7 +166,9 @@ def test_stalled_upstream_is_stopped_by_the_driver_watchdog(tmp_path):
         proc = _servo(emu.url, "-", out, stdin=up.stdout)
         up.stdout.close()
         t0 = time.monotonic()
-        assert emu.wait_for(lambda r: sum(x.name == "RVEL" and x.arg == 0 for x in r if x.t > t0 + 0.3) >= 1, timeout=30)
+        assert emu.wait_for(
+            lambda r: sum(x.name == "RVEL" and x.arg == 0 for x in r if x.t > t0 + 0.3) >= 1, timeout=30
+        )
         assert _last_motion_then_stop(emu, t0) < 0.75  # 0.5 s command timeout, plus scheduling
         up.kill()
         proc.communicate(timeout=30)
@@ -197,7 +213,22 @@ def test_a_port_that_does_not_speak_arcos(tmp_path, behaviour):
 def test_sigint_is_not_lost_before_the_robot_connects(tmp_path):
     # cheap check that the exit status contract holds when no robot is involved
     peaks = _write_peaks(tmp_path / "peaks.mcap", 5)
-    res = subprocess.run([sys.executable, "-m", "soundservo", "servo", str(peaks), "--robot", "none",
-                          "--init", str(_INIT), "-o", str(tmp_path / "r.mcap")], capture_output=True, text=True)  # fmt: skip
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "soundservo",
+            "servo",
+            str(peaks),
+            "--robot",
+            "none",
+            "--init",
+            str(_INIT),
+            "-o",
+            str(tmp_path / "r.mcap"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
     assert os.path.getsize(tmp_path / "r.mcap") > 0

@@ -44,11 +44,18 @@ def test_reader_gets_message_n_before_writer_writes_n_plus_1():
 
 
 def test_soundservo_info_reads_a_stream_from_a_pipe(tmp_path):
-    code = "from soundservo.log.records import *\nfrom soundservo.log.writer import LogWriter\n" \
-           "with LogWriter('-') as w:\n    [w.write(Message('/cmd_vel', i, CmdVel(1.0, 0.0))) for i in range(3)]\n"
+    code = (
+        "from soundservo.log.records import *\nfrom soundservo.log.writer import LogWriter\n"
+        "with LogWriter('-') as w:\n    [w.write(Message('/cmd_vel', i, CmdVel(1.0, 0.0))) for i in range(3)]\n"
+    )
     producer = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
-    out = subprocess.run([sys.executable, "-m", "soundservo", "info", "-"], stdin=producer.stdout,
-                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "soundservo", "info", "-"],
+        stdin=producer.stdout,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     producer.wait()
     assert out.returncode == 0, out.stderr
     assert "/cmd_vel" in out.stdout and "geometry_msgs/msg/Twist" in out.stdout

@@ -10,12 +10,12 @@ import threading
 import time
 
 import pytest
-from soundservo.robot.emulator import ArcosEmulator, Received
 
 from soundservo.errors import RunFailure
 from soundservo.log.records import CmdVel
 from soundservo.robot.base import Limits, Robot, open_robot
 from soundservo.robot.driver import ArcosRobot
+from soundservo.robot.emulator import ArcosEmulator, Received
 
 FAST = {"sync_timeout": 0.5, "retries": 2}
 MOTION = ("VEL", "RVEL")

@@ -8,12 +8,12 @@ import time
 
 import pytest
 import serial
-from soundservo.robot.emulator import ArcosEmulator
 
 from soundservo.errors import BadInput, RunFailure
 from soundservo.robot import arcos
 from soundservo.robot.arcos import Command
 from soundservo.robot.base import open_robot
+from soundservo.robot.emulator import ArcosEmulator
 
 FAST = {"sync_timeout": 0.3, "retries": 2}
 

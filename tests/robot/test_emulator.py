@@ -5,10 +5,10 @@ from __future__ import annotations
 import time
 
 import serial
-from soundservo.robot.emulator import ArcosEmulator
 
 from soundservo.robot import arcos
 from soundservo.robot.arcos import Command, PacketReceiver
+from soundservo.robot.emulator import ArcosEmulator
 
 
 def read_packets(port: serial.SerialBase, rx: PacketReceiver, seconds: float) -> list[bytes]:

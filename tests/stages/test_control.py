@@ -330,7 +330,7 @@ def test_three_sources_command_decreases_the_error_norm() -> None:
     use_l=st.sampled_from(list(WhichL)),
     limited=st.booleans(),
 )
-def test_singular_inputs_never_give_nan_or_inf(tau, goal, l_hat, d_x, inputs, use_l, limited) -> None:  # noqa: PLR0917
+def test_singular_inputs_never_give_nan_or_inf(tau, goal, l_hat, d_x, inputs, use_l, limited) -> None:
     task = Task(one(tau * A, goal * A, l_hat), inputs=inputs, use_l=use_l, limits=LIMITS if limited else None)
     step = task.step(robot_jacobian(d_x))
     assert all(math.isfinite(c) for c in step.command + step.raw_command)
