@@ -11,7 +11,15 @@ import click
 from soundservo.config import load_toml
 from soundservo.errors import BadInput
 
-__all__ = ["config_layers", "config_option", "input_log", "output_log", "overwrite_option", "passthrough_option"]
+__all__ = [
+    "config_layers",
+    "config_option",
+    "float_list",
+    "input_log",
+    "output_log",
+    "overwrite_option",
+    "passthrough_option",
+]
 
 F = Callable[..., Any]
 
@@ -30,6 +38,16 @@ def _check_input(ctx: click.Context, param: click.Parameter, value: str | None) 
 def input_log(name: str = "input", required: bool = True) -> Callable[[F], F]:
     """A positional input log: a path, or '-' for a stream on standard input."""
     return click.argument(name, metavar="LOG", required=required, callback=_check_input)
+
+
+def float_list(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, ...] | None:
+    """Callback: '1e-4,-2e-4' -> (1e-4, -2e-4)."""
+    if value is None:
+        return None
+    try:
+        return tuple(float(v) for v in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated numbers, got {value!r}") from None
 
 
 def output_log(f: F) -> F:

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from soundservo import __version__
 from soundservo.cli.progress import Progress
@@ -23,7 +23,7 @@ from soundservo.log.records import Message, Raw
 from soundservo.log.writer import LogWriter
 from soundservo.stages.base import Stage
 
-__all__ = ["RunReport", "open_output", "run_stage_on_logs", "stage_metadata"]
+__all__ = ["Hook", "RunReport", "open_output", "run_stage_on_logs", "stage_metadata"]
 
 log = logging.getLogger("soundservo")
 
@@ -37,6 +37,22 @@ class RunReport:
     written: int
     truncated: bool
     problem: str | None
+
+
+class Hook(Protocol):
+    """What a caller adds around each message the stage consumes (servo: pacing and the robot)."""
+
+    def before(self, msg: Message) -> bool:
+        """Called before the stage sees `msg`; False ends the run."""
+        ...
+
+    def after(self, msg: Message, outputs: list[Message]) -> list[Message]:
+        """Called with the stage's outputs; returns more messages to write (odometry)."""
+        ...
+
+    def done(self) -> bool:
+        """True ends the run after this message."""
+        ...
 
 
 def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:
@@ -60,8 +76,13 @@ def run_stage_on_logs(
     *,
     passthrough: bool = True,
     metadata: dict[str, Any] | None = None,
+    hook: Hook | None = None,
 ) -> RunReport:
-    """Run `stage` over the log `source`, writing its outputs (and the input's, if passthrough)."""
+    """Run `stage` over the log `source`, writing its outputs (and the input's, if passthrough).
+
+    Raises:
+        BadInput: the input holds none of the stage's topics, or the stage refused a message.
+    """
     writer.write_metadata(metadata or stage_metadata(stage.name, stage.parameters()))
     reader = LogReader(source, on_metadata=lambda name, values: writer.write_metadata(values, name=name))
     read = consumed = 0
@@ -74,9 +95,14 @@ def run_stage_on_logs(
                 raw = Raw(entry.schema_name, entry.data)  # copied as stored, never re-encoded
                 writer.write(Message(entry.topic, entry.log_time, raw), schema_data=entry.schema_data)
             if msg is not None:
+                if hook is not None and not hook.before(msg):
+                    break
                 consumed += 1
-                for out in _named(source, stage.process, msg):
+                outputs = _named(source, stage.process, msg)
+                for out in outputs if hook is None else [*outputs, *hook.after(msg, outputs)]:
                     writer.write(out)
+                if hook is not None and hook.done():
+                    break
             if read % 256 == 0:
                 bar.update(reader.bytes_read)
         for out in _named(source, stage.finish):

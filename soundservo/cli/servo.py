@@ -15,25 +15,17 @@ import click
 from soundservo.cli.options import (
     config_layers,
     config_option,
+    float_list,
     input_log,
     output_log,
     overwrite_option,
     passthrough_option,
 )
-from soundservo.errors import BadInput, RunFailure
+from soundservo.errors import RunFailure
 
 __all__ = ["command"]
 
 log = logging.getLogger("soundservo")
-
-
-def _floats(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, ...] | None:
-    if value is None:
-        return None
-    try:
-        return tuple(float(v) for v in value.split(","))
-    except ValueError:
-        raise click.BadParameter(f"expected comma-separated numbers, got {value!r}") from None
 
 
 @click.command("servo")
@@ -52,11 +44,14 @@ def _floats(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
     help="Initial TDOAs: the /tdoa/init of this log (init-cluster). Default: cluster the first windows.",
 )
 @click.option(
-    "--desired", callback=_floats, metavar="S[,S]", help="Desired TDOAs tau* (s), one per source, in label order [0]."
+    "--desired",
+    callback=float_list,
+    metavar="S[,S]",
+    help="Desired TDOAs tau* (s), one per source, in label order [0].",
 )
 @click.option(
     "--desired-bearing",
-    callback=_floats,
+    callback=float_list,
     metavar="DEG[,DEG]",
     help="Desired bearings (deg, left > 0); tau* = A sin(bearing).",
 )
@@ -113,7 +108,7 @@ def command(
     its input through. Every exit path stops the robot (VEL 0, RVEL 0, ENABLE 0, CLOSE); the driver
     also stops it when no command came for 0.5 s.
     """
-    from soundservo.cli.runner import open_output
+    from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
     from soundservo.cli.track import load_init, resolve_desired
     from soundservo.config import build_config
     from soundservo.robot.base import Limits, open_robot
@@ -133,46 +128,38 @@ def command(
     with open_output(output, overwrite=overwrite) as writer, _terminate_on_sigterm():
         robot = open_robot(robot_spec, limits=Limits(config.max_u, config.max_omega), **robot_options)
         with robot:
-            _run(stage, robot, input, writer, passthrough=passthrough, pace=pace and input != "-", duration=duration)
+            hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)
+            meta = stage_metadata(stage.name, stage.parameters(), robot=type(robot).__name__)
+            report = run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta, hook=hook)
+            if report.truncated:
+                raise RunFailure(f"{input}: input {report.problem} (upstream stage gone?); robot stopped")
         _report(stage)
 
 
-def _run(
-    stage: Any, robot: Any, source: str, writer: Any, *, passthrough: bool, pace: bool, duration: float | None
-) -> None:
-    from soundservo.cli.runner import stage_metadata
-    from soundservo.log.reader import LogReader
-    from soundservo.log.records import Message, Raw
-    from soundservo.robot.drive import odometry_messages, send_commands
+class _RobotHook:
+    """Paces a file at its log times, stops after `duration`, sends commands, logs odometry."""
 
-    writer.write_metadata(stage_metadata(stage.name, stage.parameters(), robot=str(type(robot).__name__)))
-    reader = LogReader(source, on_metadata=lambda name, values: writer.write_metadata(values, name=name))
-    t0: tuple[int, float] | None = None
-    with reader:
-        for entry in reader.entries():
-            msg = entry.message if entry.topic in stage.topics else None  # a bad message is not copied
-            if passthrough:
-                writer.write(
-                    Message(entry.topic, entry.log_time, Raw(entry.schema_name, entry.data)),
-                    schema_data=entry.schema_data,
-                )
-            if msg is None:
-                continue
-            t0 = t0 or (entry.log_time, time.monotonic())
-            if duration is not None and (entry.log_time - t0[0]) * 1e-9 > duration:
-                break
-            if pace:
-                time.sleep(max(0.0, t0[1] + (entry.log_time - t0[0]) * 1e-9 - time.monotonic()))
-            outputs = stage.process(msg)
-            send_commands(outputs, robot)
-            for msg in [*outputs, *odometry_messages(robot.odometry(), entry.log_time)]:
-                writer.write(msg)
-            if stage.done:
-                break
-    if stage.windows == 0:
-        raise BadInput(f"{reader.name}: no /tdoa/peaks messages")
-    if reader.truncated:
-        raise RunFailure(f"{reader.name}: input {reader.problem} (upstream stage gone?); robot stopped")
+    def __init__(self, stage: Any, robot: Any, *, pace: bool, duration: float | None) -> None:
+        self.stage, self.robot, self.pace, self.duration = stage, robot, pace, duration
+        self._t0: tuple[int, float] | None = None
+
+    def before(self, msg: Any) -> bool:
+        self._t0 = self._t0 or (msg.log_time, time.monotonic())
+        elapsed = (msg.log_time - self._t0[0]) * 1e-9
+        if self.duration is not None and elapsed > self.duration:
+            return False
+        if self.pace:  # a robot cannot be commanded faster than time passes
+            time.sleep(max(0.0, self._t0[1] + elapsed - time.monotonic()))
+        return True
+
+    def after(self, msg: Any, outputs: list[Any]) -> list[Any]:
+        from soundservo.robot.drive import odometry_messages, send_commands
+
+        send_commands(outputs, self.robot)
+        return odometry_messages(self.robot.odometry(), msg.log_time)
+
+    def done(self) -> bool:
+        return bool(self.stage.done)
 
 
 def _report(stage: Any) -> None:

@@ -10,6 +10,7 @@ import click
 from soundservo.cli.options import (
     config_layers,
     config_option,
+    float_list,
     input_log,
     output_log,
     overwrite_option,
@@ -55,21 +56,12 @@ def resolve_desired(
     return values
 
 
-def _floats(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, ...] | None:
-    if value is None:
-        return None
-    try:
-        return tuple(float(v) for v in value.split(","))
-    except ValueError:
-        raise click.BadParameter(f"expected comma-separated numbers, got {value!r}") from None
-
-
 @click.command("track")
 @input_log()
 @click.option("--init", "init_log", required=True, metavar="LOG", help="Initial TDOAs: the /tdoa/init of this log.")
-@click.option("--desired", callback=_floats, metavar="S[,S]", help="Desired TDOAs tau* (s), one per source.")
+@click.option("--desired", callback=float_list, metavar="S[,S]", help="Desired TDOAs tau* (s), one per source.")
 @click.option(
-    "--desired-bearing", callback=_floats, metavar="DEG[,DEG]", help="Desired bearings (deg); tau* = A sin(bearing)."
+    "--desired-bearing", callback=float_list, metavar="DEG[,DEG]", help="Desired bearings (deg); tau* = A sin(bearing)."
 )
 @click.option("--desired-from", metavar="LOG", help="Desired TDOAs from a log made with init-cluster --desired.")
 @click.option("--gate", type=float, help="Gate half-width (samples at 16 kHz) [1.5].")
