@@ -36,6 +36,7 @@ from typing import Protocol
 import numpy as np
 
 from soundservo.log.records import TdoaTrack
+from soundservo.robot.base import Limits, clamp
 from soundservo.stages.features import FeatureError, TdoaFeature
 
 __all__ = [
@@ -153,36 +154,18 @@ def _nonnegative(x: float) -> float:
     return float(x)
 
 
-@dataclass(frozen=True, slots=True)
-class Limits:
-    """Velocity bounds: |u| <= max_u (m/s), |omega| <= max_omega (rad/s); SPEC section 4 defaults."""
-
-    max_u: float = 0.3
-    max_omega: float = math.radians(45.0)
-
-    def __post_init__(self) -> None:
-        if not (0.0 < self.max_u < math.inf and 0.0 < self.max_omega < math.inf):
-            raise ValueError(f"Limits must be finite and > 0, got {self}")
-
-
 def saturate(command: Sequence[float] | np.ndarray, limits: Limits) -> tuple[tuple[float, float], bool]:
     """Scale (u, omega) by one factor so that both bounds hold; the direction is kept.
 
     Clipping each component alone would change the ratio u / omega, that is the path's curvature,
-    and with it the direction the law chose. Returns the command and whether it was scaled.
+    and with it the direction the law chose. Returns the command and whether it was scaled. The
+    scaling is the robot's own (`soundservo.robot.base.clamp`), so the law and the driver agree.
     """
     u, omega = (float(c) for c in command)
     if not (math.isfinite(u) and math.isfinite(omega)):
         raise ValueError(f"cannot saturate a non-finite command ({u}, {omega})")
-    factor = max(1.0, abs(u) / limits.max_u, abs(omega) / limits.max_omega)
-    if factor == 1.0:
-        return (u, omega), False
-    # The division can land one ulp above the bound: clip that ulp without changing the direction.
-    return (_clip(u / factor, limits.max_u), _clip(omega / factor, limits.max_omega)), True
-
-
-def _clip(x: float, bound: float) -> float:
-    return math.copysign(min(abs(x), bound), x)
+    clamped = clamp(u, omega, limits)
+    return clamped, clamped != (u, omega)
 
 
 def pseudo_inverse(J: np.ndarray, *, rcond: float = 1e-6, atol: float = 1e-12) -> tuple[np.ndarray, int]:
