@@ -82,8 +82,8 @@ def build_config(cls: type[C], *layers: tuple[str, dict[str, Any] | None]) -> C:
             name = key.replace("-", "_")
             if name not in fields:
                 raise BadInput(f"{source}: unknown setting {key!r} (known: {', '.join(sorted(fields))})")
-            if value is not None:
-                values[name] = _coerce(value, hints[name], f"{source}: {key}")
+            # an explicit None (a log's parameters) is kept; options not given are dropped before
+            values[name] = None if value is None else _coerce(value, hints[name], f"{source}: {key}")
     try:
         return cls(**values)
     except (ValueError, TypeError) as err:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from soundservo.cli.options import (
+    float_list,
     config_layers,
     config_option,
     input_log,
@@ -30,6 +31,14 @@ __all__ = ["command"]
 @click.option("--padding", type=int, help="Zero-padding factor before the parabolic refinement [4].")
 @click.option("--rate", type=int, help="Processing rate (Hz) [16000].")
 @click.option("--gate-dbfs", type=float, help="Energy gate: windows quieter than this (dBFS) give no peaks [-60].")
+@click.option("--no-gate", is_flag=True, help="No absolute energy gate (every window gives peaks).")
+@click.option(
+    "--gate-floor-db", type=float, help="Relative gate: windows less than this many dB above the noise floor [off]."
+)
+@click.option("--taper", type=click.Choice(["hann", "rect"]), help="Frame window (rect = no taper) [hann].")
+@click.option("--phat-beta", type=float, help="PHAT-beta exponent (1 = PHAT, the paper) [1].")
+@click.option("--band", callback=float_list, metavar="LO,HI", help="Only these frequencies (Hz) [all].")
+@click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
 @click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")
 @click.option("--c", "c", type=float, help="Speed of sound (m/s) [343].")
 @config_option
@@ -37,7 +46,13 @@ __all__ = ["command"]
 @overwrite_option
 @passthrough_option
 def command(
-    input: str, config_file: str | None, output: str, overwrite: bool, passthrough: bool, **options: object
+    input: str,
+    no_gate: bool,
+    config_file: str | None,
+    output: str,
+    overwrite: bool,
+    passthrough: bool,
+    **options: object,
 ) -> None:
     """Write `/tdoa/peaks` (soundservo_msgs/msg/TdoaPeaks) from the `/audio` of LOG ('-' = stdin).
 
@@ -48,6 +63,7 @@ def command(
     from soundservo.config import build_config
     from soundservo.stages.tdoa import TdoaConfig, TdoaStage
 
-    config = build_config(TdoaConfig, *config_layers(config_file, "tdoa", options))
+    layers = config_layers(config_file, "tdoa", options)
+    config = build_config(TdoaConfig, *layers, *([("--no-gate", {"gate_dbfs": None})] if no_gate else []))
     with open_output(output, overwrite=overwrite) as writer:
         run_stage_on_logs(TdoaStage(config), input, writer, passthrough=passthrough)

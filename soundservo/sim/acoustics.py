@@ -55,7 +55,6 @@ __all__ = [
     "RoomModel",
     "air_absorption_coeffs",
     "image_sources",
-    "to_pcm16",
 ]
 
 # Energy attenuation of air (1/m) per octave band at 20 C, 50 % RH: pyroomacoustics' table up to 8 kHz,
@@ -70,11 +69,6 @@ def air_absorption_coeffs(freqs: ArrayLike) -> np.ndarray:
     """Energy attenuation of air m(f) (1/m) at `freqs` (Hz), interpolated on log f, flat outside."""
     f = np.clip(np.asarray(freqs, dtype=np.float64), _AIR_BANDS_HZ[0], _AIR_BANDS_HZ[-1])
     return np.interp(np.log(f), np.log(_AIR_BANDS_HZ), _AIR_COEFFS)
-
-
-def to_pcm16(audio: np.ndarray) -> np.ndarray:
-    """Rendered float audio (full scale +-1) as int16 frames, clipped like a sound card's converter."""
-    return np.clip(np.rint(np.asarray(audio) * 32767.0), -32768, 32767).astype(np.int16)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -117,24 +116,8 @@ class TdoaConfig:
         """A = d / c (s), the largest physical |tau|."""
         return self.d / self.c
 
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any]) -> TdoaConfig:
-        """Build from a TOML table or CLI options; keys are field names ('-' allowed for '_').
-
-        Raises:
-            BadInput: an unknown key, or a value of the wrong type or out of range.
-        """
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        kwargs: dict[str, Any] = {}
-        for key, value in values.items():
-            name = key.replace("-", "_")
-            if name not in fields:
-                raise BadInput(f"tdoa: unknown parameter {key!r} (known: {', '.join(sorted(fields))})")
-            kwargs[name] = _coerce(name, value)
-        return cls(**kwargs)
-
     def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable parameters (for the log metadata); from_mapping(to_dict()) == self."""
+        """JSON-serialisable parameters (for the log metadata); build_config(TdoaConfig, to_dict()) == self."""
         out = dataclasses.asdict(self)
         out["band"] = None if self.band is None else list(self.band)
         return out
@@ -166,27 +149,6 @@ class TdoaConfig:
         )
 
 
-_INT_FIELDS = {"rate", "frames", "peaks", "padding", "nfft", "workers"}
-_OPTIONAL_FIELDS = {"hop", "nfft", "band", "gate_dbfs", "gate_floor_db"}
-
-
-def _coerce(name: str, value: Any) -> Any:
-    """Convert a TOML/option value to the field's type (BadInput on failure)."""
-    if value is None or (name in _OPTIONAL_FIELDS and value in ("none", "None", "off", "")):
-        return None
-    try:
-        if name in ("pooling", "taper"):
-            return str(value)
-        if name == "band":
-            lo, hi = value
-            return (float(lo), float(hi))
-        if name in _INT_FIELDS:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError("not an integer")
-            return int(value)
-        return float(value)
-    except (TypeError, ValueError) as err:
-        raise BadInput(f"tdoa: bad value {value!r} for {name}: {err}") from err
 
 
 def _check_config(cfg: TdoaConfig) -> None:

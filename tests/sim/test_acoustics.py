@@ -11,7 +11,7 @@ import pytest
 from scipy.signal import butter, fftconvolve, sosfiltfilt
 
 from soundservo.errors import BadInput
-from soundservo.sim.acoustics import Emitter, Renderer, RenderOptions, RoomModel, image_sources, to_pcm16
+from soundservo.sim.acoustics import Emitter, Renderer, RenderOptions, RoomModel, image_sources
 from soundservo.sim.geometry import exact_tdoa, mic_positions
 from soundservo.sim.signals import LoopedSignal, fan_noise, noise_bursts, white_noise
 
@@ -268,7 +268,3 @@ def test_impossible_rt60_is_bad_input() -> None:
         RoomModel((20.0, 20.0, 10.0), 0.05, 20.0)
 
 
-def test_pcm16_conversion_clips_and_rounds() -> None:
-    pcm = to_pcm16(np.array([[0.0, 1.5], [-2.0, 0.5 / 32767]]))
-    assert pcm.dtype == np.int16
-    np.testing.assert_array_equal(pcm, [[0, 32767], [-32768, 0]])

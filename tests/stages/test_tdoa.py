@@ -10,6 +10,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.signal import get_window, resample_poly
 
+from soundservo.config import build_config
 from soundservo.errors import BadInput
 from soundservo.log.records import Audio, Message, TdoaPeaks
 from soundservo.stages._gcc import gcc_windows, pick_peaks
@@ -73,29 +74,29 @@ def test_config_defaults_are_the_papers() -> None:
 )
 def test_config_round_trips_through_a_mapping(values: dict) -> None:
     cfg = TdoaConfig(**values)
-    assert TdoaConfig.from_mapping(cfg.to_dict()) == cfg
+    assert build_config(TdoaConfig, ("log", cfg.to_dict())) == cfg
 
 
-def test_config_from_cli_strings() -> None:
-    cfg = TdoaConfig.from_mapping({"pooling": "sum", "gate-dbfs": "off", "padding": "8", "d": "0.2"})
-    assert (cfg.pooling, cfg.gate_dbfs, cfg.padding, cfg.d) == ("sum", None, 8, 0.2)
+def test_config_from_toml_style_keys() -> None:
+    cfg = build_config(TdoaConfig, ("t.toml [tdoa]", {"pooling": "sum", "gate-dbfs": -40, "padding": 8, "d": 0.2}))
+    assert (cfg.pooling, cfg.gate_dbfs, cfg.padding, cfg.d) == ("sum", -40.0, 8, 0.2)
 
 
 @pytest.mark.parametrize(
     ("values", "match"),
     [
-        ({"poolng": "max"}, "unknown parameter 'poolng'"),
+        ({"poolng": "max"}, "unknown setting 'poolng'"),
         ({"pooling": "mean"}, "pooling must be"),
         ({"rate": 4000}, "rate must be >= 8000"),
-        ({"padding": 2.5}, "bad value 2.5 for padding"),
-        ({"d": "far"}, "bad value 'far' for d"),
+        ({"padding": 2.5}, "padding: expected an integer, got 2.5"),
+        ({"d": "far"}, "d: expected a number, got 'far'"),
         ({"nfft": 64}, "nfft 64 < frame 85"),
         ({"band": [9000, 10000]}, "holds no FFT bin"),
     ],
 )
 def test_config_rejects_bad_values(values: dict, match: str) -> None:
     with pytest.raises(BadInput, match=match):
-        TdoaConfig.from_mapping(values).plan()
+        build_config(TdoaConfig, ("t.toml [tdoa]", values)).plan()
 
 
 # ---------------------------------------------------------------- resampler
@@ -335,4 +336,4 @@ def test_short_and_empty_input_give_no_windows() -> None:
 
 def test_parameters_are_the_config() -> None:
     cfg = TdoaConfig(pooling="sum", padding=8)
-    assert TdoaConfig.from_mapping(TdoaStage(cfg).parameters()) == cfg
+    assert build_config(TdoaConfig, ("log", TdoaStage(cfg).parameters())) == cfg
