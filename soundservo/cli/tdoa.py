@@ -5,9 +5,9 @@ from __future__ import annotations
 import click
 
 from soundservo.cli.options import (
-    float_list,
     config_layers,
     config_option,
+    float_list,
     input_log,
     output_log,
     overwrite_option,
