@@ -15,12 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from soundservo import __version__
 from soundservo.cli.progress import Progress
 from soundservo.errors import BadInput
 from soundservo.log.reader import LogReader
 from soundservo.log.records import Message, Raw
-from soundservo.log.writer import LogWriter
+from soundservo.log.writer import LogWriter, stage_metadata
 from soundservo.stages.base import Stage
 
 __all__ = ["Hook", "RunReport", "open_output", "run_stage_on_logs", "stage_metadata"]
@@ -53,11 +52,6 @@ class Hook(Protocol):
     def done(self) -> bool:
         """True ends the run after this message."""
         ...
-
-
-def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:
-    """The `soundservo` metadata record of one stage."""
-    return {"stage": stage_name, "version": __version__, "parameters": parameters, **extra}
 
 
 def open_output(target: str, *, overwrite: bool) -> LogWriter:

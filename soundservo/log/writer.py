@@ -26,10 +26,15 @@ from soundservo.log.errors import LogError, LogExistsError
 from soundservo.log.records import Message, Record
 from soundservo.log.schemas import schema_text
 
-__all__ = ["METADATA_NAME", "LogWriter"]
+__all__ = ["METADATA_NAME", "LogWriter", "stage_metadata"]
 
 METADATA_NAME = "soundservo"
 _FLUSH_PERIOD_S = 1.0
+
+
+def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:
+    """The `soundservo` metadata record of one stage: its name, the version, its parameters."""
+    return {"stage": stage_name, "version": soundservo.__version__, "parameters": parameters, **extra}
 
 
 class LogWriter:

@@ -117,6 +117,7 @@ class ArcosEmulator:
         battery: decivolts reported.
         pose: the robot's initial (x m, y m, theta rad) in the controller's frame, e.g. near the
             15-bit wrap of XPOS at 32.767 m.
+        port: TCP port on 127.0.0.1 (0: an ephemeral one; 8101 is the vendor simulator's).
     """
 
     def __init__(
@@ -137,6 +138,7 @@ class ArcosEmulator:
         send_config: bool = True,
         battery: int = 130,
         pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        port: int = 0,
     ) -> None:
         self.identity = Sync2Reply(name, "Pioneer", subclass)
         self.params = arcos.ROBOT_PARAMS[subclass]
@@ -152,6 +154,7 @@ class ArcosEmulator:
         self.battery = battery
         self.start_pose = pose
         self.transport = transport
+        self.port = port
         self.rx = arcos.PacketReceiver()
         self.sips_sent = 0
         self.sessions = 0
@@ -175,7 +178,7 @@ class ArcosEmulator:
 
     def __enter__(self) -> Self:
         if self.transport == "tcp":
-            self._listener = socket.create_server(("127.0.0.1", 0))
+            self._listener = socket.create_server(("127.0.0.1", self.port))
             self._listener.settimeout(0.05)
             self.url = f"socket://127.0.0.1:{self._listener.getsockname()[1]}"
         else:
