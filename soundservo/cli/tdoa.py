@@ -66,4 +66,6 @@ def command(
     layers = config_layers(config_file, "tdoa", options)
     config = build_config(TdoaConfig, *layers, *([("--no-gate", {"gate_dbfs": None})] if no_gate else []))
     with open_output(output, overwrite=overwrite) as writer:
-        run_stage_on_logs(TdoaStage(config), input, writer, passthrough=passthrough)
+        # a file is read in ~1 s batches (same peaks, faster); a stream sample block by block
+        stage = TdoaStage(config, batch=0 if input == "-" else 48000)
+        run_stage_on_logs(stage, input, writer, passthrough=passthrough)

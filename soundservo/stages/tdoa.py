@@ -149,8 +149,6 @@ class TdoaConfig:
         )
 
 
-
-
 def _check_config(cfg: TdoaConfig) -> None:
     """Raise BadInput naming the first parameter out of range."""
     checks = [
@@ -277,9 +275,7 @@ class _EnergyGate:
     def __init__(self, cfg: TdoaConfig, plan: GccPlan) -> None:
         self._absolute = -np.inf if cfg.gate_dbfs is None else 10.0 ** (cfg.gate_dbfs / 10.0)
         self._relative = None if cfg.gate_floor_db is None else 10.0 ** (cfg.gate_floor_db / 10.0)
-        self._history: deque[float] = deque(
-            maxlen=max(1, round(cfg.gate_floor_window * plan.rate / plan.hop))
-        )
+        self._history: deque[float] = deque(maxlen=max(1, round(cfg.gate_floor_window * plan.rate / plan.hop)))
 
     def open(self, energy: np.ndarray) -> np.ndarray:
         passed = energy >= self._absolute
@@ -338,9 +334,7 @@ class _WindowStream:
         ]
 
 
-def tdoa_of_signal(
-    x: np.ndarray, rate: int, config: TdoaConfig | None = None, *, stamp: int = 0
-) -> list[TdoaPeaks]:
+def tdoa_of_signal(x: np.ndarray, rate: int, config: TdoaConfig | None = None, *, stamp: int = 0) -> list[TdoaPeaks]:
     """TdoaPeaks of every whole window of a two-channel signal (the vectorised file path).
 
     Args:
@@ -372,15 +366,25 @@ class TdoaStage:
 
     Output messages have log_time = TdoaPeaks.stamp = time of the window's last sample plus one sample
     period at the processing rate, counted on the sample clock from the first Audio's stamp.
+
+    Args:
+        config: the parameters.
+        batch: input samples to gather before resampling (0: every message at once, as a live
+            stream needs). The peaks are the same for any batch (the resampler carries its state);
+            only when they come out differs. Offline, about one second is several times faster,
+            because the resampler's cost per call dominates 256-sample messages.
     """
 
     name = "tdoa"
     topics = frozenset({AUDIO_TOPIC})
 
-    def __init__(self, config: TdoaConfig | None = None) -> None:
+    def __init__(self, config: TdoaConfig | None = None, *, batch: int = 0) -> None:
         self.config = config or TdoaConfig()
         self.config.plan()  # validate the derived sizes now, not at the first message
         self._stream: _WindowStream | None = None
+        self.batch = batch
+        self._pending: list[np.ndarray] = []
+        self._pending_n = 0
 
     def process(self, msg: Message) -> list[Message]:
         """Consume one `/audio` message; return the `/tdoa/peaks` of the windows it completes."""
@@ -393,14 +397,24 @@ class TdoaStage:
             self._stream = _WindowStream(self.config, audio.rate, audio.stamp)
         elif audio.rate != self._stream.rate_in:
             raise BadInput(f"tdoa: sample rate changed from {self._stream.rate_in} to {audio.rate} Hz")
-        y = self._stream.resampler.process(audio.samples / 32768.0)
+        self._pending.append(audio.samples)
+        self._pending_n += len(audio.samples)
+        return self._drain() if self._pending_n >= self.batch else []
+
+    def _drain(self) -> list[Message]:
+        if not self._pending or self._stream is None:
+            return []
+        samples = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
+        self._pending, self._pending_n = [], 0
+        y = self._stream.resampler.process(samples / 32768.0)
         return self._messages(self._stream.push(y))
 
     def finish(self) -> list[Message]:
         """Flush the resampler and emit the last whole windows (a partial last window is dropped)."""
         if self._stream is None:
             return []
-        return self._messages(self._stream.push(self._stream.resampler.flush()))
+        out = self._drain()
+        return out + self._messages(self._stream.push(self._stream.resampler.flush()))
 
     def parameters(self) -> dict[str, Any]:
         return self.config.to_dict()

@@ -260,9 +260,7 @@ def test_stamps_are_window_ends_on_the_sample_clock(hop: int) -> None:
     ]
     # Overlapping and gapped windows stream like the file too (stamps follow the first message's).
     streamed = [m.record for m in run_stage(TdoaStage(cfg), msgs)]
-    assert streamed == tdoa_of_signal(
-        np.concatenate([m.record.samples for m in msgs]) / 32768.0, FS, cfg, stamp=t0
-    )
+    assert streamed == tdoa_of_signal(np.concatenate([m.record.samples for m in msgs]) / 32768.0, FS, cfg, stamp=t0)
 
 
 def test_silence_gives_empty_peaks_not_noise() -> None:
@@ -337,3 +335,16 @@ def test_short_and_empty_input_give_no_windows() -> None:
 def test_parameters_are_the_config() -> None:
     cfg = TdoaConfig(pooling="sum", padding=8)
     assert build_config(TdoaConfig, ("log", TdoaStage(cfg).parameters())) == cfg
+
+
+@given(batch=st.sampled_from([0, 1, 255, 2560, 48000, 10**6]))
+@settings(max_examples=6, deadline=None)
+def test_batched_input_gives_the_same_peaks(batch: int) -> None:
+    rng = np.random.default_rng(4)
+    s = rng.standard_normal(48000 + 5) * 0.1
+    x = np.clip(np.rint(np.stack([s[5:], s[:-5]], axis=1) * 32768), -32768, 32767).astype(np.int16)
+    msgs = [Message("/audio", i * 10**9 // 48000, Audio(i * 10**9 // 48000, 48000, x[i : i + 256]))
+            for i in range(0, len(x), 256)]  # fmt: skip
+    plain = list(run_stage(TdoaStage(TdoaConfig()), msgs))
+    batched = list(run_stage(TdoaStage(TdoaConfig(), batch=batch), msgs))
+    assert len(plain) == 18 and [m.record for m in plain] == [m.record for m in batched]
