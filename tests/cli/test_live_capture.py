@@ -133,3 +133,28 @@ def test_device_that_does_not_exist(pulse, tmp_path, run_cli):
         timeout=60,
     )
     assert res.returncode == 2 and "no such input device" in res.stderr
+
+
+def test_ctrl_c_ends_a_live_capture_with_the_log_complete(pulse, tmp_path):
+    import signal as _signal
+
+    wav = tmp_path / "noise.wav"
+    sf.write(wav, 0.1 * np.random.default_rng(1).standard_normal((48000 * 6, 2)), 48000, subtype="PCM_16")
+    player = subprocess.Popen(["paplay", str(wav)], env=pulse)  # an idle null sink's monitor sends nothing
+    out = tmp_path / "a.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "-o", str(out)],
+        env=pulse,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(2.5)
+    proc.send_signal(_signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    player.kill()
+    assert proc.returncode == 130, err
+    reader = LogReader(out)
+    n = sum(1 for m in reader if m.topic == "/audio")
+    assert not reader.truncated and n > 50  # about 1.5 s of 256-sample frames at 48 kHz
+    stages = [v["stage"] for name, v in reader.metadata]
+    assert stages == ["capture", "capture"]  # the closing record (overflow count) was written too
