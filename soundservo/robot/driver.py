@@ -32,10 +32,11 @@ import contextlib
 import logging
 import math
 import os
+import signal
 import socket
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import serial
@@ -397,17 +398,21 @@ class ArcosRobot(RobotContext):
     # -- threads -----------------------------------------------------------------------------------
 
     def _read_loop(self) -> None:
-        while not self._stop_threads.is_set():
-            try:
-                bodies = _read_bodies(self._port, self._rx)
-            except (serial.SerialException, OSError, TypeError, AttributeError) as err:
-                # TypeError/AttributeError: pyserial's handlers after the port was closed under them.
-                if not self._stop_threads.is_set():
-                    self._lose(f"connection dropped ({err})")
-                return
-            t_ns = time.monotonic_ns()
-            for body in bodies:
-                self._handle(body, t_ns)
+        try:
+            while not self._stop_threads.is_set():
+                try:
+                    bodies = _read_bodies(self._port, self._rx)
+                except (serial.SerialException, OSError, TypeError, AttributeError) as err:
+                    # TypeError/AttributeError: pyserial's handlers after the port was closed under them.
+                    if not self._stop_threads.is_set():
+                        self._lose(f"connection dropped ({err})")
+                    return
+                t_ns = time.monotonic_ns()
+                for body in bodies:
+                    self._handle(body, t_ns)
+        except Exception as err:  # a bug here must stop the robot now, not a link timeout later
+            log.exception("robot %s: reader thread failed", self.spec)
+            self._lose(f"reader thread failed ({type(err).__name__}: {err})")
 
     def _handle(self, body: bytes, t_ns: int) -> None:
         kind = body[0]
@@ -555,29 +560,57 @@ class ArcosRobot(RobotContext):
             self._motion = False
 
     def close(self) -> None:
-        """VEL 0, RVEL 0, ENABLE 0, CLOSE, then release the port; idempotent, never raises on I/O."""
-        with self._io:
-            if self._closing:
-                return
-            self._closing = True  # from here on no thread and no caller writes a motion command
-        self._stop_threads.set()
-        if self._watchdog.is_alive():
-            self._watchdog.join()
-        with self._io:
-            try:
-                self._port.write(_STOP_PACKETS + arcos.encode(Command.ENABLE, 0))
-                self._port.flush()
-                time.sleep(_CLOSE_DELAY)
-                self._port.write(arcos.encode(Command.CLOSE, 1))
-                self._port.flush()
-            except (serial.SerialException, OSError) as err:
-                log.warning("robot %s: shutdown sequence not sent: %s", self.spec, err)
-        if self._reader.is_alive():
-            self._reader.join(timeout=1.0)
-        with contextlib.suppress(serial.SerialException, OSError):
-            self._port.close()
-        self._closed = True
-        atexit.unregister(self.close)
+        """VEL 0, RVEL 0, ENABLE 0, CLOSE, then release the port; idempotent, never raises on I/O.
+
+        Ctrl-C or SIGTERM arriving during close waits until the sequence is on the wire (it is
+        delivered after), so a signal can never leave the robot enabled.
+        """
+        with _signals_deferred():
+            with self._io:
+                if self._closing:
+                    return
+                self._closing = True  # from here on no thread and no caller writes a motion command
+            self._stop_threads.set()
+            if self._watchdog.is_alive():
+                self._watchdog.join()
+            with self._io:
+                try:
+                    self._port.write(_STOP_PACKETS + arcos.encode(Command.ENABLE, 0))
+                    self._port.flush()
+                    time.sleep(_CLOSE_DELAY)
+                    self._port.write(arcos.encode(Command.CLOSE, 1))
+                    self._port.flush()
+                except (serial.SerialException, OSError) as err:
+                    log.warning("robot %s: shutdown sequence not sent: %s", self.spec, err)
+            if self._reader.is_alive():
+                self._reader.join(timeout=1.0)
+            with contextlib.suppress(serial.SerialException, OSError):
+                self._port.close()
+            self._closed = True
+            atexit.unregister(self.close)
 
 
 _STOP_PACKETS = arcos.encode(Command.VEL, 0) + arcos.encode(Command.RVEL, 0)
+_DEFERRED = {signal.SIGINT, signal.SIGTERM}
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM back for the duration, then deliver them.
+
+    A signal mask would not do: the kernel hands a process signal to any thread that does not block
+    it, and Python then runs the handler in the main thread anyway. So the handlers are swapped for
+    ones that only note the signal (possible in the main thread only; elsewhere nothing changes).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: pending.append(signum)) for s in _DEFERRED}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        for s in pending:
+            signal.raise_signal(s)

@@ -200,3 +200,32 @@ def test_baud_scan_tries_each_rate_in_turn() -> None:
 def test_unknown_driver_option_is_bad_input() -> None:
     with pytest.raises(BadInput, match="warp"):
         open_robot("loop://", warp=9)
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def test_a_signal_during_close_waits_until_the_shutdown_sequence_is_sent() -> None:
+    """SIGTERM in the middle of close() (during the pause before CLOSE) must not cut the sequence."""
+    import signal
+    import threading
+
+    def handler(signum: int, frame: object) -> None:
+        raise _Interrupted
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        with ArcosEmulator() as emu:
+            robot = open_robot(emu.url, **FAST)
+            robot.command(0.1, 0.2, 0)
+            # ENABLE 0 goes out first, then a 0.1 s pause, then CLOSE: signal inside the pause
+            threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGTERM)).start()
+            with pytest.raises(_Interrupted):
+                robot.close()
+                time.sleep(1.0)  # the deferred signal is delivered here at the latest
+            assert emu.wait_for(lambda r: r and r[-1].name == "CLOSE", timeout=2.0)
+            names = [r.name for r in emu.received()]
+            assert names[-4:] == ["VEL", "RVEL", "ENABLE", "CLOSE"]
+    finally:
+        signal.signal(signal.SIGTERM, previous)
