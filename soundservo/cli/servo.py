@@ -58,6 +58,9 @@ log = logging.getLogger("soundservo")
 @click.option(
     "--desired-from", metavar="LOG", help="Desired TDOAs from the /tdoa/init of a log made with init-cluster --desired."
 )
+@click.option(
+    "--keep-zero", is_flag=True, help="Without --init: accept a source at tau = 0 (straight ahead) when initialising."
+)
 @click.option("--l-hat", type=float, help="Assumed source range l_hat (m) [1].")
 @click.option("--d-x", type=float, help="Microphone midpoint ahead of the drive axle D_x (m) [0.1].")
 @click.option(
@@ -72,7 +75,7 @@ log = logging.getLogger("soundservo")
 )
 @click.option("--integral-gain", type=float, help="Integral term k_i (1/s^2) [0: off].")
 @click.option("--max-u", type=float, help="Largest |u| (m/s) [0.3].")
-@click.option("--max-omega", type=float, help="Largest |omega| (deg/s) [45].")
+@click.option("--max-omega", type=float, help="Largest |omega| (deg/s) [45]; in --config [servo] max_omega is rad/s.")
 @click.option("--stop-error", type=float, help="Stop when ||e||_inf stays below this (s) for 1 s [never].")
 @click.option("--duration", type=float, help="Stop after this many seconds of input [never].")
 @click.option("--realtime/--no-realtime", default=None, help="Pace a file at its log times [on for serial robots].")
@@ -90,6 +93,7 @@ def command(
     desired: tuple[float, ...] | None,
     desired_bearing: tuple[float, ...] | None,
     desired_from: str | None,
+    keep_zero: bool,
     max_omega: float | None,
     duration: float | None,
     realtime: bool | None,
@@ -109,19 +113,26 @@ def command(
     also stops it when no command came for 0.5 s.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
-    from soundservo.cli.track import load_init, resolve_desired
+    from soundservo.cli.track import load_init, pair_a, resolve_desired
     from soundservo.config import build_config
     from soundservo.robot.base import Limits, open_robot
+    from soundservo.stages.init_cluster import InitClusterConfig
     from soundservo.stages.servo import ServoConfig, ServoStage
     from soundservo.stages.track import TrackerConfig
 
-    tau_star = resolve_desired(desired, desired_bearing, desired_from)
+    tau_star = resolve_desired(desired, desired_bearing, desired_from, a=pair_a(config_file))
     servo_opts = {**options, "desired": tau_star, "max_omega": None if max_omega is None else math.radians(max_omega)}
     config = build_config(ServoConfig, *config_layers(config_file, "servo", servo_opts))
     tracker = build_config(
         TrackerConfig, *config_layers(config_file, "track", {"l_hat": config.l_hat, "d_x": config.d_x})
     )
-    stage = ServoStage(config, tracker, init=load_init(init_log) if init_log else None)
+    zero = {"zero": "keep" if keep_zero else None}
+    init_config = build_config(
+        InitClusterConfig,
+        ("servo", {"sources": len(config.desired)}),
+        *config_layers(config_file, "init_cluster", zero),
+    )
+    stage = ServoStage(config, tracker, init=load_init(init_log) if init_log else None, init_config=init_config)
     given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")

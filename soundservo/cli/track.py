@@ -37,23 +37,53 @@ def load_init(path: str, *, desired: bool | None = None) -> object:
     raise BadInput(f"{path}: no /tdoa/init{kind}; make one with `soundservo init-cluster`")
 
 
+def pair_a(config_file: str | None) -> float:
+    """A = d / c (s) of the microphone pair: the [tdoa] table of --config, or the paper's 0.31 / 343."""
+    from soundservo.config import build_config
+    from soundservo.stages.tdoa import TdoaConfig
+
+    return build_config(TdoaConfig, *config_layers(config_file, "tdoa", {})).a
+
+
 def resolve_desired(
     values: tuple[float, ...] | None,
     bearings: tuple[float, ...] | None,
     from_log: str | None,
     *,
-    d: float = 0.31,
-    c: float = 343.0,
+    a: float,
 ) -> tuple[float, ...] | None:
-    """tau* from --desired (s), --desired-bearing (deg, tau* = (d / c) sin) or --desired-from LOG; one of them."""
+    """tau* from --desired (s), --desired-bearing (deg: tau* = A sin) or --desired-from LOG, checked in [-A, A]."""
+    from soundservo.stages.servo import check_desired
+
     given = [v for v in (values, bearings, from_log) if v is not None]
     if len(given) > 1:
         raise click.UsageError("give only one of --desired, --desired-bearing, --desired-from")
     if bearings is not None:
-        return tuple((d / c) * math.sin(math.radians(b)) for b in bearings)
-    if from_log is not None:
-        return tuple(float(v) for v in load_init(from_log, desired=True).tdoa)  # type: ignore[attr-defined]
+        values = tuple(a * math.sin(math.radians(b)) for b in bearings)
+    elif from_log is not None:
+        values = tuple(float(v) for v in load_init(from_log, desired=True).tdoa)  # type: ignore[attr-defined]
+    if values is not None:
+        check_desired(values, a)  # before any robot is opened
     return values
+
+
+def logged_tracker(path: str) -> dict[str, object] | None:
+    """The tracker parameters a servo or sim run wrote into the log at `path` (None: there are none)."""
+    from soundservo.log.reader import LogReader, parse_metadata
+
+    if path == "-":
+        return None
+    with LogReader(path, topics=frozenset()) as reader:
+        for _ in reader:
+            pass
+    for name, values in reader.metadata:
+        meta = parse_metadata(values)
+        params = meta.get("parameters")
+        if name == "soundservo" and meta.get("stage") in ("servo", "sim") and isinstance(params, dict):
+            track = params.get("track")
+            if isinstance(track, dict):
+                return track
+    return None
 
 
 @click.command("track")
@@ -91,20 +121,24 @@ def command(
 ) -> None:
     """Follow each source's TDOA through the /tdoa/peaks of LOG and write /track.
 
-    The prediction (paper eq. 21) uses the /cmd_vel of the input when it has one, so a servo log
-    replayed here gives servo's /track bit for bit (use the same --config).
+    The prediction (paper eq. 21) uses the /cmd_vel of the input when it has one. On a servo or sim
+    log the tracker starts from the parameters recorded in it, so the replay gives its /track bit for
+    bit; options and --config change them on top.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs
     from soundservo.config import build_config
     from soundservo.stages.track import TrackerConfig, TrackStage
 
     init = load_init(init_log, desired=False)
-    tau_star = resolve_desired(desired, desired_bearing, desired_from)
+    tau_star = resolve_desired(desired, desired_bearing, desired_from, a=pair_a(config_file))
     if tau_star is not None and len(tau_star) != init.tdoa.size:  # type: ignore[attr-defined]
         raise BadInput(
             f"{init_log}: the init holds {init.tdoa.size} TDOA(s) but {len(tau_star)} desired value(s) were given"
         )  # type: ignore[attr-defined]
-    config = build_config(TrackerConfig, *config_layers(config_file, "track", options))
+    # a servo or sim log says how its tracker was set: replaying it reproduces its /track
+    logged = logged_tracker(input)
+    base = [(f"{input} (its tracker parameters)", logged)] if logged else []
+    config = build_config(TrackerConfig, *base, *config_layers(config_file, "track", options))
     # tracking starts at the window that completed the init (as servo does when it clusters itself)
     stage = TrackStage(init, tau_star, config, start=init.stamp)  # type: ignore[arg-type,attr-defined]
     with open_output(output, overwrite=overwrite) as writer:

@@ -59,6 +59,7 @@ class LogWriter:
             if path.exists() and not overwrite:
                 raise LogExistsError(f"{path}: exists (use --overwrite to replace it)")
             try:
+                path.parent.mkdir(parents=True, exist_ok=True)
                 self._file = open(path, "wb")  # noqa: SIM115 (closed in close())
             except OSError as err:
                 raise LogError(f"{path}: cannot write ({err.strerror})") from err

@@ -190,7 +190,7 @@ def _not_enough(clusters: list[Cluster], n: int, config: InitClusterConfig) -> B
     msg += f" ({what})" if what else ""
     msg += f"; is the {'second ' if config.sources == 2 else ''}source playing?"
     if any(c.artefact and c.consistent for c in clusters):
-        msg += " (a cluster at tau = 0 was excluded as an artefact; keep it with zero='keep')"
+        msg += " (a cluster at tau = 0 was excluded as an artefact; keep it with --keep-zero)"
     return BadInput(msg)
 
 

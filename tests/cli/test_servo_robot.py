@@ -232,3 +232,14 @@ def test_sigint_is_not_lost_before_the_robot_connects(tmp_path):
     )
     assert res.returncode == 0, res.stderr
     assert os.path.getsize(tmp_path / "r.mcap") > 0
+
+
+def test_bad_desired_values_are_refused_before_the_robot_is_touched(tmp_path):
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 5)
+    with ArcosEmulator() as emu:
+        for bad in (["--desired", "0.01"], ["--desired-bearing", "30,40"]):
+            cmd = [sys.executable, "-m", "soundservo", "servo", str(peaks), "--robot", emu.url, "--init", str(_INIT),
+                   *bad, "-o", str(tmp_path / "run.mcap"), "--overwrite"]  # fmt: skip
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+            assert res.returncode == 2, res.stderr
+        assert emu.received() == []  # no handshake, no ENABLE: nothing reached the robot
