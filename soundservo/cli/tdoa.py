@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import click
 
 from soundservo.cli.options import (
@@ -69,3 +71,9 @@ def command(
         # a file is read in ~1 s batches (same peaks, faster); a stream sample block by block
         stage = TdoaStage(config, batch=0 if input == "-" else 48000)
         run_stage_on_logs(stage, input, writer, passthrough=passthrough)
+    if stage.clock_gaps:
+        logging.getLogger("soundservo").warning(
+            "%s: %d /audio messages off the sample clock (samples lost?); peaks stay on the sample clock",
+            input,
+            stage.clock_gaps,
+        )

@@ -25,10 +25,11 @@ log = logging.getLogger("soundservo")
 
 def load_init(path: str, *, desired: bool | None = None) -> object:
     """The first `/tdoa/init` of the log at `path` (optionally only one marked desired or not)."""
+    from soundservo.log import topics
     from soundservo.log.reader import LogReader
     from soundservo.log.records import TdoaInit
 
-    with LogReader(path, topics={"/tdoa/init"}) as reader:
+    with LogReader(path, topics={topics.INIT}) as reader:
         for msg in reader:
             rec = msg.record
             if isinstance(rec, TdoaInit) and (desired is None or rec.desired == desired):

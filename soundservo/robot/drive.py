@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, Odometry, Transform2D
 from soundservo.robot.base import Robot
 
 __all__ = ["ODOM_TOPIC", "TF_TOPIC", "odometry_messages", "send_commands"]
 
-ODOM_TOPIC, TF_TOPIC = "/odom", "/tf"
+ODOM_TOPIC, TF_TOPIC = topics.ODOM, topics.TF
 
 
 def send_commands(outputs: list[Message], robot: Robot) -> None:

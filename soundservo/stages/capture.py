@@ -14,11 +14,12 @@ import numpy as np
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
+from soundservo.log import topics
 from soundservo.log.records import Audio, Message
 
 __all__ = ["AUDIO_TOPIC", "MIN_RATE", "CaptureConfig", "CaptureStage", "to_int16"]
 
-AUDIO_TOPIC = "/audio"
+AUDIO_TOPIC = topics.AUDIO
 MIN_RATE = 8000  # Hz: below this the speech band and sub-sample TDOAs are gone
 
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from soundservo.errors import BadInput
 from soundservo.log.records import Message, TdoaInit, TdoaPeaks
+from soundservo.log.topics import INIT, PEAKS
 
 __all__ = ["Cluster", "InitClusterConfig", "InitClusterStage", "cluster_peaks", "init_cluster"]
 
@@ -229,7 +230,7 @@ class InitClusterStage:
     """Stage: consume `/tdoa/peaks`, emit one `/tdoa/init` after N windows (or at the end of input)."""
 
     name = "init_cluster"
-    topics = frozenset({"/tdoa/peaks"})
+    topics = frozenset({PEAKS})
 
     def __init__(self, config: InitClusterConfig) -> None:
         self.config = config
@@ -252,7 +253,7 @@ class InitClusterStage:
         # Clusters are kept for the table the command prints, also when init_cluster refuses.
         self.clusters = cluster_peaks(self._peaks, self.config) if self._peaks else []
         self.result = init_cluster(self._peaks, self.config)
-        return [Message("/tdoa/init", self._last_time, self.result)]
+        return [Message(INIT, self._last_time, self.result)]
 
     def parameters(self) -> dict[str, Any]:
         return asdict(self.config)

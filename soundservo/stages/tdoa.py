@@ -28,8 +28,10 @@ from numpy.lib.stride_tricks import as_strided
 from scipy.signal import firwin, get_window
 
 from soundservo.errors import BadInput
+from soundservo.log import topics
 from soundservo.log.records import Audio, Message, TdoaPeaks
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
+from soundservo.stages.capture import MIN_RATE
 
 __all__ = [
     "AUDIO_TOPIC",
@@ -41,9 +43,7 @@ __all__ = [
     "tdoa_of_signal",
 ]
 
-AUDIO_TOPIC = "/audio"
-PEAKS_TOPIC = "/tdoa/peaks"
-MIN_RATE = 8000
+AUDIO_TOPIC, PEAKS_TOPIC = topics.AUDIO, topics.PEAKS
 # Windows per kernel call on the file path: keeps the frame spectra in cache (~1 MB), measured fastest.
 _CHUNK_WINDOWS = 128
 # Output samples per resampler gather: bounds the (chunk, taps) index arrays to a few MB.
@@ -385,6 +385,8 @@ class TdoaStage:
         self.batch = batch
         self._pending: list[np.ndarray] = []
         self._pending_n = 0
+        self.clock_gaps = 0  # /audio whose stamp is off the sample clock by more than its length
+        self._next_stamp: int | None = None
 
     def process(self, msg: Message) -> list[Message]:
         """Consume one `/audio` message; return the `/tdoa/peaks` of the windows it completes."""
@@ -397,9 +399,17 @@ class TdoaStage:
             self._stream = _WindowStream(self.config, audio.rate, audio.stamp)
         elif audio.rate != self._stream.rate_in:
             raise BadInput(f"tdoa: sample rate changed from {self._stream.rate_in} to {audio.rate} Hz")
+        self._check_clock(audio)
         self._pending.append(audio.samples)
         self._pending_n += len(audio.samples)
         return self._drain() if self._pending_n >= self.batch else []
+
+    def _check_clock(self, audio: Audio) -> None:
+        """Count messages whose stamp disagrees with the samples counted (a live capture that lost
+        samples to an overflow): the windows stay on the sample clock, which then lags wall time."""
+        if self._next_stamp is not None and abs(audio.stamp - self._next_stamp) > audio.end - audio.stamp:
+            self.clock_gaps += 1
+        self._next_stamp = audio.end
 
     def _drain(self) -> list[Message]:
         if not self._pending or self._stream is None:

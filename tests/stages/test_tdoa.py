@@ -348,3 +348,12 @@ def test_batched_input_gives_the_same_peaks(batch: int) -> None:
     plain = list(run_stage(TdoaStage(TdoaConfig()), msgs))
     batched = list(run_stage(TdoaStage(TdoaConfig(), batch=batch), msgs))
     assert len(plain) == 18 and [m.record for m in plain] == [m.record for m in batched]
+
+
+def test_a_gap_in_the_audio_clock_is_counted() -> None:
+    x = np.zeros((256, 2), np.int16)
+    stage = TdoaStage(TdoaConfig())
+    stamps = [0, 5_333_333, 10_666_666, 50_000_000, 55_333_333]  # samples lost before the 4th message
+    for t in stamps:
+        stage.process(Message("/audio", t, Audio(t, 48000, x)))
+    assert stage.clock_gaps == 1
