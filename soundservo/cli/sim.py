@@ -6,7 +6,7 @@ import logging
 
 import click
 
-from soundservo.cli.options import output_log, overwrite_option
+from soundservo.cli.options import config_option, output_log, overwrite_option
 from soundservo.errors import BadInput
 
 __all__ = ["command"]
@@ -35,32 +35,59 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @click.option("--realtime", is_flag=True, help="Pace the output like a sound card (for live pipe chains).")
 @click.option("--jobs", type=int, default=1, show_default=True, help="Worker processes for --seeds.")
 @click.option("--scheduler", metavar="tcp://HOST:8786", help="Run --seeds on a Dask cluster.")
+@click.option("--serve-robot", "serve_robot", type=int, metavar="PORT",
+              help="Be the world for an external controller: an ARCOS robot on 127.0.0.1:PORT and the "
+                   "room's audio paced like a sound card (see soundservo.sim.live).")  # fmt: skip
+@config_option
 @output_log
 @overwrite_option
 def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: float | None, realtime: bool,
-            jobs: int, scheduler: str | None, output: str, overwrite: bool) -> None:  # fmt: skip
+            jobs: int, scheduler: str | None, serve_robot: int | None, config_file: str | None, output: str,
+            overwrite: bool) -> None:  # fmt: skip
     """Run SCENARIO.toml in closed loop and log what the live path logs plus /sim/truth/*.
 
     The robot (a kinematic unicycle with the scenario's limits, accelerations and latency) is driven by
     the same capture, tdoa and servo stages as a live run; see data/scenarios/ for the paper's two
-    experiments and a harder one.
+    experiments and a harder one. Stage settings: the paper's defaults, then the scenario's
+    [task.tdoa], [task.track], [task.init_cluster] and [task.control], then the --config file's
+    [tdoa], [track], [init_cluster] and [servo] tables.
     """
     from soundservo.log.writer import LogWriter
-    from soundservo.sim.run import SimJob, run_job, run_to_writer
+    from soundservo.sim.run import SimJob, config_file_layers, run_job, run_to_writer
     from soundservo.sim.scenario import load_scenario
 
-    load_scenario(scenario)  # a bad scenario is reported before any output is made
+    loaded = load_scenario(scenario)  # a bad scenario or config is reported before any output is made
+    config_file_layers(config_file)
+    if serve_robot is not None:
+        _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite)
+        return
     if seeds is None:
-        job = SimJob(scenario, output, seed, duration, overwrite=overwrite, realtime=realtime)
+        job = SimJob(scenario, output, seed, duration, overwrite=overwrite, realtime=realtime, config=config_file)
         with LogWriter(output, overwrite=overwrite) as writer:
             summary = run_to_writer(job, writer)
         log.info("simulated %.1f s in %.1f s", summary["simulated_s"], summary["wall_s"])
         return
-    _sweep(scenario, seeds, duration, output, overwrite, jobs, scheduler, SimJob, run_job)
+    _sweep(scenario, seeds, duration, output, overwrite, jobs, scheduler, config_file, SimJob, run_job)
+
+
+def _serve(scenario: object, seed: int | None, duration: float | None, port: int, seeds: list[int] | None,
+           output: str, overwrite: bool) -> None:  # fmt: skip
+    import dataclasses
+
+    from soundservo.log.writer import LogWriter
+    from soundservo.sim.live import serve_world
+
+    if seeds is not None:
+        raise BadInput("--serve-robot runs one world: it does not take --seeds")
+    if seed is not None:
+        scenario = dataclasses.replace(scenario, seed=seed)  # type: ignore[type-var]
+    seconds = duration if duration is not None else scenario.task.duration  # type: ignore[attr-defined]
+    with LogWriter(output, overwrite=overwrite) as writer:
+        serve_world(scenario, writer, port=port, duration=seconds)  # type: ignore[arg-type]
 
 
 def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str, overwrite: bool, jobs: int,
-           scheduler: str | None, job_type: type, run_job: object) -> None:  # fmt: skip
+           scheduler: str | None, config_file: str | None, job_type: type, run_job: object) -> None:  # fmt: skip
     from pathlib import Path
 
     from soundservo.analysis.batch import map_logs
@@ -68,13 +95,16 @@ def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str,
     if folder == "-":
         raise BadInput("--seeds writes one log per seed: -o must be a folder, not '-'")
     stem = Path(scenario).stem
-    jobs_list = [job_type(scenario, str(Path(folder) / f"{stem}-seed{s:03d}.mcap"), s, duration, overwrite=overwrite)
-                 for s in seeds]  # fmt: skip
+    jobs_list = [job_type(scenario, str(Path(folder) / f"{stem}-seed{s:03d}.mcap"), s, duration, overwrite=overwrite,
+                          config=config_file) for s in seeds]  # fmt: skip
     outcomes = map_logs(run_job, jobs_list, jobs=jobs, scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
         click.echo(f"Error: {o.error}", err=True)
     if failed:
-        raise BadInput(f"{len(failed)} of {len(outcomes)} simulations failed") if all(o.bad_input for o in failed) \
+        raise (
+            BadInput(f"{len(failed)} of {len(outcomes)} simulations failed")
+            if all(o.bad_input for o in failed)
             else click.ClickException(f"{len(failed)} of {len(outcomes)} simulations failed")
+        )
     click.echo(f"{len(outcomes)} logs in {folder}", err=True)

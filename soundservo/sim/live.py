@@ -17,29 +17,15 @@ import time
 
 import numpy as np
 
-from soundservo.log.records import Message, Pose2D, PoseArray2D, TdoaTrack
 from soundservo.log.writer import LogWriter, stage_metadata
 from soundservo.robot.emulator import ArcosEmulator
 from soundservo.sim.scenario import Scenario
+from soundservo.sim.truth import truth_messages
 from soundservo.stages.capture import CaptureConfig, CaptureStage
 
-__all__ = ["serve_world", "truth_messages"]
+__all__ = ["serve_world"]
 
 _NS = 1_000_000_000
-
-
-def truth_messages(
-    scenario: Scenario, t: int, pose: tuple[float, float, float], labels: np.ndarray, desired: tuple[float, ...]
-) -> list[Message]:
-    """`/sim/truth/*` at time t (ns): robot pose, source positions, true TDOAs in label order."""
-    sources = scenario.source_positions(t / _NS)
-    tau = scenario.true_tdoa(pose, t / _NS)[labels]
-    goal = np.array(desired) if len(desired) == tau.size else np.full(tau.size, np.nan)
-    return [
-        Message("/sim/truth/robot", t, Pose2D(t, *pose, frame_id="odom")),
-        Message("/sim/truth/sources", t, PoseArray2D(t, tuple((float(x), float(y), 0.0) for x, y in sources), "odom")),
-        Message("/sim/truth/tdoa", t, TdoaTrack(t, tau, np.ones(tau.size, bool), goal)),
-    ]
 
 
 def serve_world(

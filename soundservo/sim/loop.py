@@ -19,13 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from soundservo.config import build_config, config_dict
+from soundservo.config import build_config
 from soundservo.errors import BadInput
-from soundservo.log.records import Audio, Message, Pose2D, PoseArray2D, TdoaPeaks, TdoaTrack
+from soundservo.log.records import Message, TdoaInit, TdoaPeaks
 from soundservo.robot.base import Limits
-from soundservo.robot.drive import odometry_messages
+from soundservo.robot.drive import odometry_messages, send_commands
 from soundservo.robot.unicycle import Accel, Unicycle
 from soundservo.sim.scenario import Scenario
+from soundservo.sim.truth import truth_messages
 from soundservo.stages.capture import CaptureConfig, CaptureStage
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.servo import ServoConfig, ServoStage
@@ -41,12 +42,13 @@ __all__ = [
     "tracker_config_for",
 ]
 
-TRUTH_ROBOT, TRUTH_SOURCES, TRUTH_TDOA = "/sim/truth/robot", "/sim/truth/sources", "/sim/truth/tdoa"
 _NS = 1_000_000_000
 Layers = list[tuple[str, dict[str, Any] | None]]
 
 
-def servo_config_for(scenario: Scenario, desired: tuple[float, ...], overrides: dict[str, Any] | None = None) -> ServoConfig:
+def servo_config_for(
+    scenario: Scenario, desired: tuple[float, ...], overrides: dict[str, Any] | None = None
+) -> ServoConfig:
     """The servo stage's config: the scenario's [task.control] and robot, then `overrides` (CLI/TOML)."""
     r = scenario.robot
     base = {"d_x": r.d_x, "max_u": r.max_u, "max_omega": r.max_omega, "desired": desired}
@@ -65,7 +67,9 @@ def tdoa_config_for(scenario: Scenario, overrides: Layers | dict[str, Any] | Non
     )  # fmt: skip
 
 
-def tracker_config_for(scenario: Scenario, servo: ServoConfig, overrides: Layers | dict[str, Any] | None = None) -> TrackerConfig:
+def tracker_config_for(
+    scenario: Scenario, servo: ServoConfig, overrides: Layers | dict[str, Any] | None = None
+) -> TrackerConfig:
     """The tracker's config: paper defaults, the control law's l_hat and d_x (the prediction must use the
     same model), the scenario's [task.track], then `overrides`."""
     base = {"l_hat": servo.l_hat, "d_x": servo.d_x}
@@ -108,7 +112,9 @@ def _audio_peaks(scenario: Scenario, pose: tuple[float, float, float], seconds: 
     return peaks
 
 
-def desired_from_goal_pose(scenario: Scenario, tdoa: TdoaConfig, init: InitClusterConfig, rate: int) -> tuple[float, ...]:
+def desired_from_goal_pose(
+    scenario: Scenario, tdoa: TdoaConfig, init: InitClusterConfig, rate: int
+) -> tuple[float, ...]:
     """tau* as in the paper's experiment b: init-cluster on a recording simulated at the goal pose."""
     if scenario.task.goal_pose is None:
         raise BadInput(f"{scenario.path}: [task] desired = 'from_goal_pose' needs goal_pose")
@@ -133,6 +139,8 @@ class SimRun:
             scenario's, as a dict or as build_config layers [(source name, dict), ...].
         tdoa, tracker, init: ready-made stage configs (None: built as above).
         rate: capture rate (Hz).
+        initial_tdoa: the tracker's initial TDOAs (s, ascending), e.g. from `init-cluster` on a
+            recording; None = the servo stage's own init-cluster on its first windows (the paper).
     """
 
     scenario: Scenario
@@ -145,6 +153,7 @@ class SimRun:
     tdoa_overrides: Layers | dict[str, Any] = field(default_factory=dict)
     track_overrides: Layers | dict[str, Any] = field(default_factory=dict)
     init_overrides: Layers | dict[str, Any] = field(default_factory=dict)
+    initial_tdoa: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         s = self.scenario
@@ -160,7 +169,11 @@ class SimRun:
         self.tracker = self.tracker or tracker_config_for(s, c, self.track_overrides)
         if (self.tracker.l_hat, self.tracker.d_x) != (c.l_hat, c.d_x):
             raise BadInput("the tracker and the control law must use the same l_hat and d_x")
-        self.servo = ServoStage(c, self.tracker, init=None, init_config=self.init)
+        given = None
+        if self.initial_tdoa is not None:
+            tau = np.asarray(self.initial_tdoa, dtype=np.float64)
+            given = TdoaInit(0, tau, np.ones(k), np.zeros(k), 0)
+        self.servo = ServoStage(c, self.tracker, init=given, init_config=self.init)
         self.seconds = self.duration if self.duration is not None else s.task.duration
         r = s.robot
         self.robot = Unicycle(s.start_pose(), Limits(c.max_u, c.max_omega), Accel(r.accel_u, r.accel_omega), r.latency)
@@ -183,47 +196,26 @@ class SimRun:
         s, rate, n = self.scenario, self.rate, self.block
         renderer = s.renderer(rate=rate)
         capture = CaptureStage(rate, 2, CaptureConfig())
-        tdoa = TdoaStage(self.tdoa)  # type: ignore[arg-type]
+        # the TDOA stage takes the step's frames as one block: its streaming resampler costs per
+        # call, and the peaks are the same (the window boundaries do not depend on the blocking)
+        tdoa = TdoaStage(self.tdoa, batch=n)  # type: ignore[arg-type]
         for k in range(math.ceil(self.seconds * rate / n)):
             t_mid_ns = ((2 * k + 1) * n * _NS) // (2 * rate)
             odom = self.robot.advance_to(t_mid_ns)
             pose = (odom.x, odom.y, odom.theta)
             sources = s.source_positions(t_mid_ns / _NS)
-            yield from self._truth(t_mid_ns, pose, sources)
-            frames = capture.push(renderer.render(k * n, n, pose, sources))
-            yield from frames  # the ten /audio frames, as a live capture logs them
-            # ... but the TDOA stage gets them as one block: its streaming resampler costs per call,
-            # and the peaks are the same (the window boundaries do not depend on the blocking)
-            for peaks in tdoa.process(_merged(frames)) if frames else []:
-                yield peaks
-                yield from self._control(peaks)
+            yield from truth_messages(s, t_mid_ns, pose, self.labels, self.desired)
+            for frame in capture.push(renderer.render(k * n, n, pose, sources)):
+                yield frame  # the ten /audio frames, as a live capture logs them
+                for peaks in tdoa.process(frame):
+                    yield peaks
+                    yield from self._control(peaks)
             if self.servo.done:
                 break
 
     def _control(self, peaks: Message) -> Iterator[Message]:
         outputs = self.servo.process(peaks)
         yield from outputs
+        send_commands(outputs, self.robot)
         now = peaks.log_time
-        for msg in outputs:
-            if msg.topic == "/cmd_vel":
-                self.robot.command(msg.record.u, msg.record.omega, now)  # type: ignore[union-attr]
         yield from odometry_messages(self.robot.odometry(), now)
-
-    def _truth(self, t: int, pose: tuple[float, float, float], sources: np.ndarray) -> Iterator[Message]:
-        s = self.scenario
-        yield Message(TRUTH_ROBOT, t, Pose2D(t, *pose, frame_id="odom"))
-        yield Message(TRUTH_SOURCES, t, PoseArray2D(t, tuple((float(x), float(y), 0.0) for x, y in sources), "odom"))
-        tau = s.true_tdoa(pose, t / _NS)[self.labels]
-        desired = np.array(self.desired) if len(self.desired) == tau.size else np.full(tau.size, np.nan)
-        yield Message(TRUTH_TDOA, t, TdoaTrack(t, tau, np.ones(tau.size, bool), desired))
-
-    @staticmethod
-    def config_dict(config: Any) -> dict[str, Any]:
-        return config_dict(config)
-
-
-def _merged(frames: list[Message]) -> Message:
-    """One /audio message holding the samples of consecutive frames (stamped at the first)."""
-    first = frames[0].record
-    samples = np.concatenate([f.record.samples for f in frames])  # type: ignore[union-attr]
-    return Message(frames[0].topic, frames[0].log_time, Audio(first.stamp, first.rate, samples))  # type: ignore[union-attr]

@@ -9,16 +9,28 @@ from pathlib import Path
 from typing import Any
 
 from soundservo.cli.runner import stage_metadata
+from soundservo.config import load_toml
+from soundservo.errors import BadInput
 from soundservo.log.writer import LogWriter
 from soundservo.sim.loop import SimRun
 from soundservo.sim.scenario import load_scenario
 
-__all__ = ["SimJob", "run_job", "run_to_writer"]
+__all__ = ["CONFIG_TABLES", "SimJob", "config_file_layers", "run_job", "run_to_writer", "sim_run"]
+
+
+# the tables of a `--config` file that `soundservo sim` reads, and the SimRun layers they feed
+CONFIG_TABLES = {"tdoa": "tdoa_overrides", "track": "track_overrides", "init_cluster": "init_overrides",
+                 "servo": "servo_overrides"}  # fmt: skip
 
 
 @dataclass(frozen=True)
 class SimJob:
-    """One simulation: scenario file, seed (None = the file's), duration override, output path."""
+    """One simulation: scenario file, seed (None = the file's), duration override, output path.
+
+    `config` is a TOML file whose [tdoa], [track], [init_cluster] and [servo] tables apply on top of
+    the scenario's (the same tables as the stages' own `--config`); `servo` holds option overrides
+    applied last.
+    """
 
     scenario: str
     output: str
@@ -27,14 +39,43 @@ class SimJob:
     servo: tuple[tuple[str, Any], ...] = ()
     overwrite: bool = False
     realtime: bool = False
+    config: str | None = None
+
+
+def sim_run(job: SimJob) -> SimRun:
+    """The `SimRun` of a job: its scenario (and seed), the config file's tables, then the options."""
+    scenario = load_scenario(job.scenario)
+    if job.seed is not None:
+        scenario = dataclasses.replace(scenario, seed=job.seed)
+    layers = config_file_layers(job.config)
+    layers["servo_overrides"] = [*layers.get("servo_overrides", []), ("options", dict(job.servo))]
+    return SimRun(scenario, duration=job.duration, **layers)  # type: ignore[arg-type]
+
+
+def config_file_layers(path: str | None) -> dict[str, list[tuple[str, dict[str, Any] | None]]]:
+    """The build_config layers of each SimRun stage from a `--config` TOML file (none without a file).
+
+    Raises:
+        BadInput: the file is missing or malformed, or has a table sim does not know.
+    """
+    if path is None:
+        return {}
+    data = load_toml(path)
+    unknown = sorted(set(data) - set(CONFIG_TABLES))
+    if unknown:
+        raise BadInput(f"{path}: unknown table [{unknown[0]}] (sim reads {', '.join(f'[{t}]' for t in CONFIG_TABLES)})")
+    out: dict[str, list[tuple[str, dict[str, Any] | None]]] = {}
+    for table, layer in CONFIG_TABLES.items():
+        if table in data:
+            if not isinstance(data[table], dict):
+                raise BadInput(f"{path}: [{table}] must be a table")
+            out[layer] = [(f"{path} [{table}]", data[table])]
+    return out
 
 
 def run_to_writer(job: SimJob, writer: LogWriter) -> dict[str, Any]:
     """Run `job` into an open writer; returns a small summary (simulated and wall seconds)."""
-    scenario = load_scenario(job.scenario)
-    if job.seed is not None:
-        scenario = dataclasses.replace(scenario, seed=job.seed)
-    run = SimRun(scenario, duration=job.duration, servo_overrides=dict(job.servo))
+    run = sim_run(job)
     writer.write_metadata(stage_metadata("sim", run.parameters()))
     t0, last = time.monotonic(), 0
     for msg in run.messages():

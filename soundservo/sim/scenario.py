@@ -289,9 +289,7 @@ class _Table:
             return default
         return self.data[key]
 
-    def number(
-        self, key: str, default: Any = _REQUIRED, *, lo: float = -math.inf, positive: bool = False
-    ) -> float:
+    def number(self, key: str, default: Any = _REQUIRED, *, lo: float = -math.inf, positive: bool = False) -> float:
         v = self.raw(key, default)
         if not _is_number(v):
             raise self._error(key, f"must be a number, got {v!r}")

@@ -151,12 +151,13 @@ class ServoStage:
         if self.tracker is None:
             out = self._initialise(msg.log_time, peaks)
             if self.tracker is None:
-                return out + [Message(CMD_TOPIC, msg.log_time, self._cmd)]
+                return [*out, Message(CMD_TOPIC, msg.log_time, self._cmd)]
         else:
             out = []
-        track = self.tracker.step(peaks, self._cmd, window_dt(self._previous, peaks.stamp))
+        dt = window_dt(self._previous, peaks.stamp)
+        track = self.tracker.step(peaks, self._cmd, dt)
         self._previous = peaks.stamp
-        self._cmd = self._command(track, peaks)
+        self._cmd = self._command(track, peaks, dt)
         return [*out, Message(TRACK_TOPIC, msg.log_time, track), Message(CMD_TOPIC, msg.log_time, self._cmd)]
 
     def _initialise(self, t: int, peaks: TdoaPeaks) -> list[Message]:
@@ -173,7 +174,8 @@ class ServoStage:
         self.tracker = Tracker(self.init, self.tracker_config, desired=np.array(self.config.desired), a=peaks.a)
         return out
 
-    def _command(self, track: TdoaTrack, peaks: TdoaPeaks) -> CmdVel:
+    def _command(self, track: TdoaTrack, peaks: TdoaPeaks, dt: float) -> CmdVel:
+        """The law's command for this window; dt (s) since the previous one (for the integral)."""
         if self.done or (self.config.hold_when_lost and bool(np.any(self.tracker.lost))):  # type: ignore[union-attr]
             return CmdVel(0.0, 0.0)
         c = self.config
@@ -184,7 +186,7 @@ class ServoStage:
         )  # fmt: skip
         step = task.step(self._jr, integral=self._integral)
         if c.integral_gain > 0:
-            self._integral = task.integrate(self._integral, step, window_dt(self._previous, peaks.stamp) or 0.0)
+            self._integral = task.integrate(self._integral, step, dt)
         self.last_error = step.error
         if self._stop_reached(float(np.max(np.abs(step.error))), peaks.stamp):
             self.done = True

@@ -21,6 +21,16 @@ Loss: a source predicted for more than `max_lost` consecutive windows is reporte
 range [-A, A]), so a source that comes back is re-acquired; a widened gate never takes the tau = 0
 artefact (a tracked source may still pass through tau = 0).
 
+Beyond the paper, off by default (the "robust" preset of data/scenarios/ turns them on):
+
+- `min_score`: a peak whose GCC-PHAT score is below it is never taken (with p = 5 peaks over [-A, A]
+  a +-1.5-sample gate nearly always holds a random peak, and random peaks score low).
+- The motion-consistency test (`reacquire_windows` > 0, see `Tracker.reacquire`): the strong peaks of
+  the last M windows, each carried to the current window by the robot's own motion (equation 21), are
+  clustered; a cluster that no gate explains and that holds more of those windows than a source's own
+  strong measurements takes that source over (label order kept, the tau = 0 zone excluded). It brings
+  back a source that outran its gate or a track that settled on a spurious peak or a reflection.
+
 Filters (beyond the paper, off by default): "alpha-beta" and "kalman" keep, per source, the TDOA and a
 constant rate of the source's own motion r (s/s); the prediction is equation 21 plus T_e * r, and the
 measurement corrects both (alpha-beta: fixed gains; kalman: the gains of a 2-state Kalman filter).
@@ -33,6 +43,7 @@ log time is before the window's end).
 from __future__ import annotations
 
 import itertools
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
@@ -70,7 +81,18 @@ class TrackerConfig:
         score_weight: w in the cost of taking a peak, (distance / gate)^2 - w * score; 0 (the paper)
             takes the nearest peak, w > 0 prefers strong peaks (GCC-PHAT scores are about 0..1).
         zero_width: half-width of the tau = 0 artefact zone (samples): re-acquisition (a widened
-            gate) never takes a peak there (see init_cluster for the artefact).
+            gate, or the motion-consistency test) never takes a peak there (see init_cluster).
+        min_score: peaks scoring below this are never taken (0, the paper: every peak is a candidate).
+            GCC-PHAT scores of peaks on a source are mostly above 0.3, of spurious ones mostly below.
+        zero_penalty: added to the cost of taking a peak in the tau = 0 zone (0, the paper). Below 1
+            (the cost of taking nothing) a zone peak is still taken when alone, but loses to any other
+            peak within gate * sqrt(zero_penalty) of a prediction at 0: a source just beside the
+            artefact (a fan on the robot) is no longer held by it.
+        reacquire_windows: M, the windows of strong peaks remembered for the motion-consistency test
+            (0, the paper: off). See `Tracker.reacquire`.
+        reacquire_count: N, how many of the M windows must hold a strong peak of one cluster.
+        reacquire_score: a peak is strong when its score is at least this.
+        reacquire_width: cluster half-width of the test (samples).
     """
 
     gate: float = 1.5
@@ -88,6 +110,12 @@ class TrackerConfig:
     model_sigma: float = 0.5
     score_weight: float = 0.0
     zero_width: float = 0.25
+    min_score: float = 0.0
+    zero_penalty: float = 0.0
+    reacquire_windows: int = 0
+    reacquire_count: int = 4
+    reacquire_score: float = 0.4
+    reacquire_width: float = 1.0
 
     def __post_init__(self) -> None:
         if self.filter not in ("paper", "alpha-beta", "kalman"):
@@ -96,6 +124,8 @@ class TrackerConfig:
             raise BadInput(f"gate, rate, l_hat must be positive, got {self.gate}, {self.rate}, {self.l_hat}")
         if self.max_lost < 0 or self.widen_after < 0 or self.widen_rate < 0:
             raise BadInput("max_lost, widen_after and widen_rate must not be negative")
+        if self.reacquire_windows < 0 or not (self.reacquire_count >= 1) or self.reacquire_width <= 0:
+            raise BadInput("reacquire_windows must be >= 0, reacquire_count >= 1, reacquire_width > 0")
 
 
 def window_dt(previous_stamp: int | None, stamp: int) -> float:
@@ -123,6 +153,24 @@ def _check_in_range(values: np.ndarray, a: float, what: str) -> None:
         raise BadInput(f"{what} {us} us outside [-A, A] = [-{a * 1e6:.1f}, +{a * 1e6:.1f}] us")
 
 
+def _best_cluster(windows: Sequence[np.ndarray], width: float) -> tuple[float, np.ndarray] | None:
+    """The cluster of peaks (one array per window) present in the most windows: (centre s, member
+    flag per window), None without peaks.
+
+    Every peak is tried as a centre; its members are, per window, the nearest peak within `width`;
+    the centre is then the members' mean. Ties go to the earliest candidate (deterministic).
+    """
+    candidates = np.concatenate([w for w in windows if w.size]) if any(w.size for w in windows) else np.zeros(0)
+    best: tuple[float, np.ndarray] | None = None
+    for cand in candidates.tolist():
+        near = [(np.abs(w - cand).min() if w.size else np.inf) for w in windows]
+        flags = np.array(near) <= width
+        if best is None or flags.sum() > best[1].sum():
+            chosen = [w[np.argmin(np.abs(w - cand))] for w, f in zip(windows, flags, strict=True) if f]
+            best = (float(np.mean(chosen)), flags)
+    return best
+
+
 def _assign(
     pred: np.ndarray,
     gates: np.ndarray,
@@ -131,18 +179,20 @@ def _assign(
     scores: np.ndarray | None = None,
     weights: np.ndarray | None = None,
     barred: np.ndarray | None = None,
+    extra: np.ndarray | None = None,
 ) -> tuple[int, ...]:
     """Joint, order-keeping assignment: peak index per source, -1 = none (see the module docstring).
 
-    The cost of source i taking peak j is (|peak_j - pred_i| / gate_i)^2 - weights_i * score_j;
-    barred (k x peaks, bool) marks peaks a source may not take.
+    The cost of source i taking peak j is (|peak_j - pred_i| / gate_i)^2 - weights_i * score_j
+    + extra_j; barred (k x peaks, bool) marks peaks a source may not take.
     """
     w = np.zeros(pred.size) if weights is None or scores is None else weights
     s = np.zeros(peaks.size) if scores is None else np.nan_to_num(scores)
+    add = np.zeros(peaks.size) if extra is None else extra
     no = np.zeros((pred.size, peaks.size), dtype=bool) if barred is None else barred
     options = []  # per source: (peak index, value, cost), "none" first, then the cheapest first
     for p, g, wi, bar in zip(pred.tolist(), gates.tolist(), w.tolist(), no, strict=True):
-        cost = (np.abs(peaks - p) / g) ** 2 - wi * s
+        cost = (np.abs(peaks - p) / g) ** 2 - wi * s + add
         near = np.flatnonzero((np.abs(peaks - p) <= g) & ~bar)
         near = near[np.argsort(cost[near], kind="stable")]
         options.append([(-1, p, 1.0), *((int(j), float(peaks[j]), float(cost[j])) for j in near)])
@@ -194,6 +244,10 @@ class Tracker:
         # Initial uncertainty: the gate for the TDOA, one second of source acceleration for its rate.
         self._cov = np.tile(np.diag([(c.gate / c.rate) ** 2, (c.source_accel / c.rate) ** 2]), (self.k, 1, 1))
         self.lost_windows = np.zeros(self.k, dtype=int)
+        # the motion-consistency test's memory: per recent window, its strong peaks (carried to now by
+        # the ego-motion model) and which sources took a strong peak in it
+        self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(self.config.reacquire_windows, 1))
+        self.reacquired = 0
 
     @property
     def lost(self) -> np.ndarray:
@@ -213,11 +267,13 @@ class Tracker:
         """A source re-acquiring (gate widened) may not take a peak of the tau = 0 artefact zone.
 
         A tracked source still passes through tau = 0 (the goal of an orientation task); only the
-        wide gate is kept from locking onto the artefact that sits there in every window.
+        wide gate is kept from locking onto the artefact that sits there in every window. Peaks
+        scoring below `min_score` are barred for every source.
         """
         widened = self.lost_windows > self.config.widen_after
         zone = np.abs(peaks.tdoa) <= self.config.zero_width / self.config.rate
-        return widened[:, None] & zone[None, :]
+        weak = np.nan_to_num(peaks.score, nan=0.0) < self.config.min_score
+        return (widened[:, None] & zone[None, :]) | weak[None, :]
 
     def predict(self, cmd: CmdVel | None, dt: float, a: float) -> np.ndarray:
         """Equation 21 (plus the source's own rate in the filter modes): the TDOAs (s) expected now."""
@@ -232,16 +288,94 @@ class Tracker:
             self._a = a
             self._validate(a)
         pred = self.predict(cmd, dt, a)
+        gates = self.gates(a)
         weights, barred = np.full(self.k, self.config.score_weight), self._barred(peaks)
-        combo = _assign(pred, self.gates(a), peaks.tdoa, scores=peaks.score, weights=weights, barred=barred)
-        measured = np.array(combo) >= 0
+        # a peak in the tau = 0 zone costs zero_penalty more: the artefact there (a fan on the robot)
+        # must not hold a source that sits just beside it, while a source on it is still taken
+        zone = np.abs(peaks.tdoa) <= self.config.zero_width / self.config.rate
+        extra = np.where(zone, self.config.zero_penalty, 0.0)
+        combo = np.array(
+            _assign(pred, gates, peaks.tdoa, scores=peaks.score, weights=weights, barred=barred, extra=extra)
+        )
+        measured = combo >= 0
         z = pred.copy()
-        z[measured] = peaks.tdoa[np.array(combo)[measured]]
+        z[measured] = peaks.tdoa[combo[measured]]
         self._update(pred, z, measured, dt)
         self.lost_windows = np.where(measured, 0, self.lost_windows + 1)
         # Long-lost sources forget their own motion: extrapolating it further would only drift.
         self.rate = np.where(self.lost, 0.0, self.rate)
+        if self.config.reacquire_windows > 0:
+            self._carry(cmd, dt, a)
+            scores = np.nan_to_num(peaks.score, nan=0.0)
+            taken_score = scores[np.maximum(combo, 0)] if scores.size else np.zeros(self.k)  # empty: gated
+            strong_taken = measured & (taken_score >= self.config.reacquire_score)
+            self._recent.append((peaks.tdoa[scores >= self.config.reacquire_score].copy(), strong_taken))
+            jumped = self.reacquire(gates)
+            measured = measured | jumped
         return TdoaTrack(stamp=peaks.stamp, tdoa=self.tau.copy(), measured=measured, desired=self.desired)
+
+    def _carry(self, cmd: CmdVel | None, dt: float, a: float) -> None:
+        """Move the remembered peaks by the TDOA change the robot's own motion caused (equation 21),
+        so that a still source's peaks of the last M windows still line up while the robot turns."""
+        if cmd is None or dt == 0 or not self._recent:
+            return
+        qdot = np.array([cmd.u, cmd.omega], dtype=np.float64)
+        c = self.config
+        for i, (taus, taken) in enumerate(self._recent):
+            if taus.size:
+                moved = taus + dt * (tdoa_jacobian(taus, a, c.l_hat, c.d_x) @ qdot)
+                self._recent[i] = (np.clip(moved, -a, a), taken)
+
+    def reacquire(self, gates: np.ndarray) -> np.ndarray:
+        """The motion-consistency test: move a source onto a cluster of strong peaks it does not follow.
+
+        Strong peaks (score >= reacquire_score) of the last M = reacquire_windows windows, carried to
+        now by the ego-motion model, are clustered (+-reacquire_width samples; one peak per window).
+        A cluster present in N >= reacquire_count of the windows, outside every source's gate and the
+        tau = 0 artefact zone, takes over the source with the fewest strong measurements in those M
+        windows if that number is below the cluster's count and the label order is kept (the nearest
+        such source). This catches a source that outran its gate or a track that settled on a weak,
+        spurious peak; a consistent source is never displaced by a cluster weaker than its own record.
+
+        Returns:
+            per source, whether it was moved (it counts as measured in this window).
+        """
+        c = self.config
+        jumped = np.zeros(self.k, dtype=bool)
+        # peaks a source's gate already explains, and the artefact zone, are no candidates
+        zero = c.zero_width / c.rate
+        free = [
+            taus[(np.abs(taus) > zero) & np.all(np.abs(taus[:, None] - self.tau[None, :]) > gates, axis=1)]
+            for taus, _ in self._recent
+        ]
+        found = _best_cluster(free, c.reacquire_width / c.rate)
+        if found is None or int(found[1].sum()) < c.reacquire_count:
+            return jumped
+        centre, members = found
+        count = int(members.sum())
+        support = np.sum([taken for _, taken in self._recent], axis=0)
+        order = np.argsort(np.abs(self.tau - centre), kind="stable")
+        for i in order:
+            trial = self.tau.copy()
+            trial[i] = centre
+            if support[i] < count and np.all(np.diff(trial) > 0):
+                self._jump(int(i), centre, members)
+                jumped[i] = True
+                break
+        return jumped
+
+    def _jump(self, i: int, centre: float, members: np.ndarray) -> None:
+        """Restart source i at `centre`: no own motion, the initial uncertainty, the cluster's record."""
+        c = self.config
+        self.tau[i], self.rate[i], self.lost_windows[i] = centre, 0.0, 0
+        self._cov[i] = np.diag([(c.gate / c.rate) ** 2, (c.source_accel / c.rate) ** 2])
+        for w, (taus, taken) in enumerate(self._recent):
+            flags = taken.copy()
+            flags[i] = bool(members[w])
+            # the cluster's peaks are spent: they must not pull another source too
+            keep = np.abs(taus - centre) > c.reacquire_width / c.rate
+            self._recent[w] = (taus[keep], flags)
+        self.reacquired += 1
 
     def _update(self, pred: np.ndarray, z: np.ndarray, measured: np.ndarray, dt: float) -> None:
         mode = self.config.filter
@@ -255,8 +389,9 @@ class Tracker:
         else:
             self._kalman(pred, z, measured, dt)
         order = np.argsort(self.tau, kind="stable")
-        if np.any(order != np.arange(self.k)):  # keep the label order even if the filter crossed them
-            self.tau = np.sort(self.tau)
+        if np.any(order != np.arange(self.k)):  # keep the label order even if the filter crossed them:
+            # each state (TDOA, rate, covariance) moves as a whole, so no label keeps another's motion
+            self.tau, self.rate, self._cov = self.tau[order], self.rate[order], self._cov[order]
 
     def _kalman(self, pred: np.ndarray, z: np.ndarray, measured: np.ndarray, dt: float) -> None:
         c = self.config

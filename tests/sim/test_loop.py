@@ -3,6 +3,7 @@ asserted from the simulator's truth, not from the controller's own view."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -71,7 +72,12 @@ def test_same_seed_same_log(tmp_path):
 
 def test_track_replays_the_sim_log(paper_a_log, tmp_path, run_cli):
     replay = tmp_path / "replay.mcap"
-    res = run_cli("track", paper_a_log, "--init", paper_a_log, "--desired", "0", "--no-passthrough", "-o", replay)
+    # the tracker's settings of the run (the scenario's [task.track]) as a --config file for `track`
+    table = load_scenario(SCENARIOS / "paper-a.toml").task.track
+    config = tmp_path / "track.toml"
+    config.write_text("[track]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in table.items()))
+    res = run_cli("track", paper_a_log, "--init", paper_a_log, "--desired", "0", "--no-passthrough",
+                  "--config", config, "-o", replay)  # fmt: skip
     assert res.exit_code == 0, res.output
     sim = [m.record for m in LogReader(paper_a_log, topics={"/track"})]
     again = [m.record for m in LogReader(replay, topics={"/track"})]
@@ -85,3 +91,97 @@ def test_bad_scenario(run_cli, tmp_path):
     res = run_cli("sim", bad, "-o", tmp_path / "x.mcap")
     assert res.exit_code == 2 and "bad.toml" in res.stderr and "rt60" in res.stderr
     assert not (tmp_path / "x.mcap").exists()
+
+
+# ------------------------------------------------------------------ the robust preset, from the truth
+
+
+def _truth_bearing_error(messages, d_x: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t s, |bearing error| deg of the source seen from M, source moving?) per truth sample."""
+    robot = [m.record for m in messages if m.topic == "/sim/truth/robot"]
+    src = np.array([m.record.poses[0][:2] for m in messages if m.topic == "/sim/truth/sources"])
+    pose = np.array([(r.x, r.y, r.theta) for r in robot])
+    t = np.array([r.stamp for r in robot]) * 1e-9
+    mx, my = pose[:, 0] + d_x * np.cos(pose[:, 2]), pose[:, 1] + d_x * np.sin(pose[:, 2])
+    b = np.arctan2(src[:, 1] - my, src[:, 0] - mx) - pose[:, 2]
+    err = np.degrees(np.abs(np.arctan2(np.sin(b), np.cos(b))))
+    moving = np.r_[False, np.linalg.norm(np.diff(src, axis=0), axis=1) > 1e-4]
+    return t, err, moving
+
+
+def test_paper_a_keeps_facing_the_walking_source():
+    """The shipped preset: converged before the source walks (6 s), then the bearing error from the
+    truth stays small along the first leg (1.3 m at 0.25 m/s, about 10 deg/s seen from the robot)."""
+    s = load_scenario(SCENARIOS / "paper-a.toml")
+    messages = [m for m in SimRun(s, duration=12.0).messages() if m.topic.startswith("/sim/truth")]
+    t, err, moving = _truth_bearing_error(messages)
+    assert np.all(err[(t > 5.0) & (t < 6.0)] < 5.0)  # facing the still source
+    lag = err[moving & (t > 6.5)]
+    assert lag.size > 50
+    # measured (seed 1): mean 4.0 deg, 95th percentile 10.8 deg; the paper's tracker: 20-70 deg (bench)
+    assert np.percentile(lag, 95) < 15.0 and lag.mean() < 6.0, (np.percentile(lag, 95), lag.mean())
+
+
+def test_paper_b_reaches_tau_star_from_a_good_init():
+    """paper-b's tracker and control law with the preset: started on the true TDOAs, the robot ends
+    with every true TDOA within one sample (62.5 us) of tau*, tau* taken at the goal pose."""
+    s = load_scenario(SCENARIOS / "paper-b.toml")
+    start = tuple(np.sort(s.true_tdoa(s.start_pose(), 0.0)))
+    run = SimRun(s, duration=35.0, initial_tdoa=start)
+    truth = [m.record for m in run.messages() if m.topic == "/sim/truth/tdoa"]
+    final = truth[-1]
+    assert np.all(np.abs(final.tdoa - final.desired) < 62.5e-6), (final.tdoa - final.desired) * 1e6
+    assert final.desired[0] == pytest.approx(-final.desired[1], abs=30e-6)  # tau1* = -tau2*
+
+
+def test_paper_b_reaches_its_goal_with_its_own_init():
+    """The whole loop: the init at the start pose takes a reflection cluster for the bursts here
+    (seed 1: +454 us where the bursts are at -586 us); the motion-consistency test moves the track
+    onto them while the robot approaches, and the true TDOAs end within one sample of tau*."""
+    s = load_scenario(SCENARIOS / "paper-b.toml")
+    truth = [m.record for m in SimRun(s, duration=35.0).messages() if m.topic == "/sim/truth/tdoa"]
+    assert np.all(np.abs(truth[-1].tdoa - truth[-1].desired) < 62.5e-6), (truth[-1].tdoa - truth[-1].desired) * 1e6
+
+
+def test_the_scenarios_stage_tables_and_a_config_file_reach_the_stages(tmp_path, run_cli):
+    s = load_scenario(SCENARIOS / "paper-a.toml")
+    run = SimRun(s, duration=0.2)
+    assert run.tdoa.pooling == s.task.tdoa["pooling"] == "sum"
+    assert run.tracker.filter == "kalman" and run.tracker.min_score == s.task.track["min_score"]
+    params = run.parameters()
+    assert params["tdoa"]["pooling"] == "sum" and params["track"]["reacquire_windows"] == 10
+    config = tmp_path / "c.toml"
+    config.write_text('[tdoa]\npooling = "max"\n[track]\nfilter = "paper"\ngate = 1.5\n[servo]\ngain_scale = 3.0\n')
+    out = tmp_path / "x.mcap"
+    res = run_cli("sim", SCENARIOS / "paper-a.toml", "--duration", "0.5", "--config", config, "-o", out)
+    assert res.exit_code == 0, res.output
+    from soundservo.analysis.metrics import load_log
+
+    d = load_log(out)
+    assert d.parameter("tdoa.pooling") == "max" and d.parameter("track.filter") == "paper"
+    assert d.parameter("servo.gain_scale") == 3.0 and d.parameter("track.min_score") == 0.35
+    config.write_text("[trak]\ngate = 2\n")
+    res = run_cli("sim", SCENARIOS / "paper-a.toml", "--config", config, "-o", tmp_path / "y.mcap")
+    assert res.exit_code == 2 and "c.toml" in res.stderr and "trak" in res.stderr
+    assert not (tmp_path / "y.mcap").exists()
+
+
+def test_a_step_batched_tdoa_gives_the_peaks_of_ten_frames_at_the_step_end():
+    """SimRun batches a step's frames into the TDOA stage (its resampler costs per call): same peaks,
+    and peaks come out only with a step's last frame. (A window that ends with a step needs the
+    resampler's look-ahead, so it comes out one step later: a 53 ms delay of the loop.)"""
+    from soundservo.stages.capture import CaptureConfig, CaptureStage
+    from soundservo.stages.tdoa import TdoaConfig, TdoaStage
+
+    s = load_scenario(SCENARIOS / "paper-b.toml")
+    r = s.renderer(rate=48000)
+    cap = CaptureStage(48000, 2, CaptureConfig())
+    one, batched = TdoaStage(TdoaConfig()), TdoaStage(TdoaConfig(), batch=2560)
+    a, b = [], []
+    for k in range(12):
+        frames = cap.push(r.render(k * 2560, 2560, s.start_pose(), s.source_positions(0.0)))
+        a += [p for f in frames for p in one.process(f)]
+        out = [batched.process(f) for f in frames]
+        assert all(not o for o in out[:-1])  # nothing before the step's last frame
+        b += out[-1]
+    assert len(a) == len(b) >= 11 and all(x == y for x, y in zip(a, b, strict=True))

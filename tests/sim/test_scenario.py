@@ -161,6 +161,11 @@ _DELETE = object()
         ("task.desired_tdoa_us", [0.0, 1.0], r"\[task\] desired_tdoa_us: must be 1 numbers"),
         ("task.desired", "from_goal_pose", r"\[task\] goal_pose: missing"),
         ("task.control.gains", [1, 2], r"\[task.control\] gains: must be a number"),
+        ("task.tdoa.poolng", "sum", r"\[task.tdoa\]: unknown setting 'poolng'"),
+        ("task.tdoa.pooling", "avg", r"\[task.tdoa\] tdoa: pooling must be 'max' or 'sum'"),
+        ("task.track.gate", "wide", r"\[task.track\]: gate: expected a number"),
+        ("task.track.filter", "ukf", r"\[task.track\] filter must be paper, alpha-beta or kalman"),
+        ("task.track.reacquire_count", 0, r"\[task.track\] .*reacquire_count >= 1"),
         ("seed", -3, r"seed: must be an integer"),
         ("source", [], r"source: a scenario needs at least one"),
     ],
@@ -210,3 +215,13 @@ def test_any_mutation_gives_a_scenario_or_bad_input(mutations) -> None:
         parse_scenario(data, SCENARIOS / "paper-a.toml")
     except BadInput as err:
         assert "paper-a.toml" in str(err)
+
+
+def test_stage_tables_are_kept_as_written_and_default_to_empty() -> None:
+    s = load_scenario(SCENARIOS / "paper-a.toml")
+    assert s.task.tdoa["pooling"] == "sum" and s.task.track["filter"] == "kalman"
+    data = _data()
+    for table in ("tdoa", "track"):
+        del data["task"][table]
+    bare = parse_scenario(data, SCENARIOS / "paper-a.toml")
+    assert dict(bare.task.tdoa) == dict(bare.task.track) == dict(bare.task.init_cluster) == {}

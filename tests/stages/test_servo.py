@@ -36,7 +36,7 @@ def _exact_tdoa(pose, source, d_x=0.1, d=0.31, c=343.0):
 def test_source_on_the_left_turns_left():
     stage = ServoStage(ServoConfig(desired=(0.0,)), init=TdoaInit(0, [3e-4], [1.0], [0.0], 40))
     out = stage.process(_peaks(WINDOW_NS, [3e-4, -2e-4]))
-    cmd = [m.record for m in out if m.topic == "/cmd_vel"][0]
+    cmd = next(m.record for m in out if m.topic == "/cmd_vel")
     assert cmd.omega > 0 and cmd.u == 0.0  # one source: omega only (paper II-C)
     assert cmd.omega <= math.radians(45) + 1e-12
 
@@ -104,11 +104,26 @@ def test_closed_loop_two_sources_reaches_desired_tdoas():
     # the paper's experiment b: tau1* = -tau2* with alpha1 = 50 deg (bearing 40 deg), from 3 m away
     sources = [(3.0, 0.8), (3.0, -0.8)]
     tau1 = A * math.sin(math.radians(40.0))
-    final, stage, odom = _closed_loop(sources, (0.0, 0.0, 0.1), (-tau1, tau1), seconds=40.0, spurious=2)
+    final, _stage, odom = _closed_loop(sources, (0.0, 0.0, 0.1), (-tau1, tau1), seconds=40.0, spurious=2)
     assert np.allclose(final, [-tau1, tau1], atol=0.05 * A), (final / A, odom)
     assert odom.x > 1.0  # it drove towards the sources' circle
 
 
 def test_stop_condition_ends_the_run():
-    _, stage, odom = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), stop_error=0.02 * A)
+    _, stage, _odom = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), stop_error=0.02 * A)
     assert stage.done and stage.windows < 300
+
+
+def test_the_integral_term_accumulates_in_the_stage():
+    init = TdoaInit(0, [1e-5], [1.0], [0.0], 40)
+    plain = ServoStage(ServoConfig(desired=(0.0,)), init=init)
+    integral = ServoStage(ServoConfig(desired=(0.0,), integral_gain=50.0), init=init)
+    for i in range(1, 21):
+        msg = _peaks(i * WINDOW_NS, [1e-5])  # a small constant error: unsaturated, so the integral runs
+        plain.process(msg)
+        out = integral.process(msg)
+    assert integral._integral is not None
+    assert integral._integral[0] == pytest.approx(1e-5 * 19 * WINDOW_NS * 1e-9, rel=0.05)
+    cmd = next(m.record for m in out if m.topic == "/cmd_vel")
+    plain_cmd = plain._cmd
+    assert cmd.omega > plain_cmd.omega > 0  # the integral adds to the turn toward the source

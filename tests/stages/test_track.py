@@ -32,9 +32,7 @@ DT = HOP_NS * 1e-9
 
 
 def _peaks(i: int, tdoa: list[float]) -> TdoaPeaks:
-    return TdoaPeaks(
-        stamp=(i + 1) * HOP_NS, tdoa=tdoa, score=np.linspace(1, 0.5, len(tdoa)), a=A, energy=1e-3
-    )
+    return TdoaPeaks(stamp=(i + 1) * HOP_NS, tdoa=tdoa, score=np.linspace(1, 0.5, len(tdoa)), a=A, energy=1e-3)
 
 
 def _init(tdoa: list[float]) -> TdoaInit:
@@ -115,9 +113,7 @@ def test_a_still_artefact_captures_the_papers_tracker_where_the_source_crosses_i
     peaks = stream(truth, echo=None, spurious=1, jitter=0.1, seed=11)
     after = slice(60, n)
     paper = within(run(Tracker([truth[0, 0]]), peaks), truth, 0.5)[after, 0].mean()
-    kalman = within(run(Tracker([truth[0, 0]], TrackerConfig(filter="kalman")), peaks), truth, 0.5)[
-        after, 0
-    ].mean()
+    kalman = within(run(Tracker([truth[0, 0]], TrackerConfig(filter="kalman")), peaks), truth, 0.5)[after, 0].mean()
     assert paper < 0.5 < kalman, (paper, kalman)
 
 
@@ -161,9 +157,7 @@ def test_lost_source_is_reported_and_reacquired_by_the_widening_gate() -> None:
     assert not stage.lost.any()
     # A narrow gate that never widens does not get it back.
     stuck = TrackStage(_init([-4.0 * SAMPLE]), None, TrackerConfig(widen_rate=0.0))
-    assert not any(
-        stuck.process(Message("/tdoa/peaks", p.stamp, p))[0].record.measured[0] for p in peaks[60:]
-    )
+    assert not any(stuck.process(Message("/tdoa/peaks", p.stamp, p))[0].record.measured[0] for p in peaks[60:])
 
 
 def test_desired_and_error() -> None:
@@ -181,9 +175,7 @@ def test_desired_and_error() -> None:
     peaks=st.lists(st.floats(-12, 12), max_size=6, unique=True),
     gate=st.floats(0.5, 4),
 )
-def test_assignment_is_the_cheapest_order_keeping_one(
-    pred: list[float], peaks: list[float], gate: float
-) -> None:
+def test_assignment_is_the_cheapest_order_keeping_one(pred: list[float], peaks: list[float], gate: float) -> None:
     """Brute force over every map source -> peak or none (no gate pruning) against _assign."""
     p, z = np.sort(pred), np.array(peaks)
     gates = np.full(p.size, gate)
@@ -335,9 +327,7 @@ def test_offline_stage_and_step_by_step_tracker_agree_bit_for_bit(mode: str) -> 
     peaks = stream(truth, seed=8)
     cmds = [(p.stamp, CmdVel(float(rng.uniform(-0.2, 0.3)), float(rng.uniform(-0.5, 0.5)))) for p in peaks]
     config = TrackerConfig(filter=mode)
-    offline = [
-        m.record for m in run_stage(TrackStage(_init(truth[0]), [0.0, 1e-4], config), _log(peaks, cmds))
-    ]
+    offline = [m.record for m in run_stage(TrackStage(_init(truth[0]), [0.0, 1e-4], config), _log(peaks, cmds))]
     servo, last, previous = Tracker(truth[0], config, desired=[0.0, 1e-4]), None, None
     online = []
     for p, (_, c) in zip(peaks, cmds, strict=True):
@@ -512,9 +502,7 @@ def moving_source_runs():
     voice = 0.1 * voice / np.max(np.abs(voice))
     runs = []
     for start in (0, 5):
-        x = render(
-            [path], [voice[start * rate : (start + 5) * rate]], rt60=0.58, snr_db=20.0, rate=rate, block=block
-        )
+        x = render([path], [voice[start * rate : (start + 5) * rate]], rt60=0.58, snr_db=20.0, rate=rate, block=block)
         runs.append((tdoa_of_signal(x, rate, TdoaConfig()), truth_of(path)))
     return runs, block
 
@@ -537,3 +525,118 @@ def test_reverberant_room_moving_source_tracked_within_one_sample(moving_source_
         fractions.append(float(np.mean(err <= SAMPLE)))
     print(f"{mode}: {', '.join(f'{f:.0%}' for f in fractions)} of {len(tracks)} windows within one sample")
     assert min(fractions) >= floor, fractions
+
+
+# --- beyond the paper: weak peaks refused, the motion-consistency test -----------------------------------
+
+
+def _scored(i: int, taus: list[float], scores: list[float]) -> TdoaPeaks:
+    return TdoaPeaks(stamp=(i + 1) * HOP_NS, tdoa=taus, score=scores, a=A, energy=1e-3)
+
+
+def _jump_stream(n: int, before: float, after: float, at: int, seed: int = 0) -> tuple[np.ndarray, list[TdoaPeaks]]:
+    """One source at `before` samples that jumps to `after` at window `at` (faster than any gate):
+    its peak scores 0.8, two spurious peaks score 0.2, an artefact at 0 scores 0.9 (a fan)."""
+    rng = np.random.default_rng(seed)
+    truth = np.where(np.arange(n) < at, before, after) * SAMPLE
+    peaks = []
+    for i, t in enumerate(truth):
+        taus = [t + rng.normal(0, 0.1 * SAMPLE), 0.0, *rng.uniform(-A, A, 2)]
+        peaks.append(_scored(i, taus, [0.8, 0.9, 0.2, 0.2]))
+    return truth, peaks
+
+
+def test_min_score_refuses_weak_peaks_and_predicts_instead() -> None:
+    # the only peak inside the gate is weak: the paper takes it, min_score keeps the prediction
+    peaks = [_scored(i, [3.5 * SAMPLE, -8 * SAMPLE], [0.2, 0.9]) for i in range(5)]
+    paper = run(Tracker([3.0 * SAMPLE]), peaks)
+    strict = run(Tracker([3.0 * SAMPLE], TrackerConfig(min_score=0.3)), peaks)
+    assert all(t.measured[0] for t in paper) and paper[-1].tdoa[0] == pytest.approx(3.5 * SAMPLE)
+    assert not any(t.measured[0] for t in strict) and strict[-1].tdoa[0] == pytest.approx(3.0 * SAMPLE)
+
+
+def test_reacquire_follows_a_source_that_outran_its_gate() -> None:
+    n, at = 60, 20
+    truth, peaks = _jump_stream(n, 3.0, 9.0, at)
+    cfg = TrackerConfig(reacquire_windows=10, reacquire_count=4, widen_rate=0.0)  # no widening: only the test
+    tracks = run(Tracker([truth[0]], cfg), peaks)
+    paper = run(Tracker([truth[0]], TrackerConfig(widen_rate=0.0)), peaks)
+    ok = within(tracks, truth[:, None], 0.5)[:, 0]
+    assert ok[:at].all()
+    first = at + int(np.argmax(ok[at:]))
+    # back on the source once the new place holds more of the last 10 windows' strong peaks than the
+    # old one (6 against 4)
+    assert first <= at + 6, first
+    assert ok[first:].all()
+    assert not within(paper, truth[:, None], 0.5)[at:, 0].any()  # the paper's gate never gets there
+
+
+def test_reacquire_never_takes_the_artefact_nor_displaces_a_consistent_source() -> None:
+    # the strong fan at 0 (score 0.9, every window) and a strong echo at +3 samples (as often as the
+    # source) are consistent clusters too: a source followed just as consistently keeps its track
+    rng = np.random.default_rng(2)
+    truth = 7.0 * SAMPLE
+    peaks = [_scored(i, [truth + rng.normal(0, 0.1 * SAMPLE), 0.0, truth + 3 * SAMPLE], [0.8, 0.9, 0.8])
+             for i in range(40)]  # fmt: skip
+    tracker = Tracker([truth], TrackerConfig(reacquire_windows=10, reacquire_count=4))
+    tracks = run(tracker, peaks)
+    assert tracker.reacquired == 0
+    assert within(tracks, np.full((40, 1), truth), 0.5).all()
+
+
+def test_reacquire_carries_remembered_peaks_by_the_robots_own_turn() -> None:
+    """The robot turns fast (0.8 rad/s, 0.7 sample per window) and a still source's peak outruns a
+    narrow gate: its peaks line up only once each is carried by equation 21 to the current window."""
+    from soundservo.stages.features import tdoa_jacobian
+
+    n, cmd = 40, CmdVel(0.0, 0.8)
+    tau = [2.0 * SAMPLE]
+    for _ in range(n - 1):
+        tau.append(tau[-1] + DT * float(tdoa_jacobian(np.array([tau[-1]]), A, 1.0, 0.1)[0] @ [0.0, 0.8]))
+    truth = np.array(tau)
+    peaks = [_scored(i, [t], [0.8]) for i, t in enumerate(truth)]
+    # the tracker starts 4 samples off, so only the motion-consistency test can bring it onto the source
+    cfg = TrackerConfig(gate=0.5, reacquire_windows=8, reacquire_count=5, widen_rate=0.0)
+    tracks = [Tracker([truth[0] + 4 * SAMPLE], cfg)]
+    out = [tracks[0].step(p, cmd, DT) for p in peaks]
+    ok = within(out, truth[:, None], 0.3)[:, 0]
+    assert ok[10:].all() and tracks[0].reacquired >= 1
+
+
+@given(st.integers(0, 10_000))
+@settings(max_examples=15, deadline=None)
+def test_reacquire_is_deterministic_and_keeps_the_label_order(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    truth = np.array([[-6.0, 4.0]]) * SAMPLE + np.zeros((50, 1))
+    peaks = []
+    for i, row in enumerate(truth):
+        taus = [*(row + rng.normal(0, 0.2 * SAMPLE, 2)), *rng.uniform(-A, A, 3)]
+        peaks.append(_scored(i, taus, [*rng.uniform(0.3, 1.0, 2), *rng.uniform(0.0, 1.0, 3)]))
+    cfg = TrackerConfig(filter="kalman", min_score=0.3, reacquire_windows=10, reacquire_count=4)
+    a = run(Tracker([-2.0 * SAMPLE, 9.0 * SAMPLE], cfg), peaks)
+    b = run(Tracker([-2.0 * SAMPLE, 9.0 * SAMPLE], cfg), peaks)
+    assert a == b
+    assert all(t.tdoa[0] < t.tdoa[1] for t in a)
+
+
+def test_zero_penalty_lets_a_source_beside_the_artefact_go() -> None:
+    """A source walking away from tau = 0 past a fan's peak at 0: the nearest peak stays the fan
+    until the source is half a gate away; with zero_penalty the source's own peak wins at once, and a
+    source alone on the artefact is still measured."""
+    n = 30
+    truth = np.linspace(0.0, 3.0, n) * SAMPLE  # 0.1 sample per window
+    peaks = [_scored(i, [t, 0.0], [0.6, 0.9]) if t > 0.5 * SAMPLE else _scored(i, [0.0], [0.9])
+             for i, t in enumerate(truth)]  # fmt: skip
+    paper = run(Tracker([0.0], TrackerConfig(gate=2.5)), peaks)
+    penalised = run(Tracker([0.0], TrackerConfig(gate=2.5, zero_penalty=0.5)), peaks)
+    assert all(t.measured[0] for t in penalised)
+    assert within(penalised, truth[:, None], 0.5)[:, 0].all()
+    assert not within(paper, truth[:, None], 0.5)[-5:, 0].any()  # still on the fan at 3 samples
+
+
+def test_gated_windows_pass_through_the_motion_consistency_test() -> None:
+    truth, peaks = _jump_stream(30, 3.0, 9.0, 10)
+    peaks[12:15] = [_scored(i, [], []) for i in range(12, 15)]  # the tdoa stage's energy gate
+    tracks = run(Tracker([truth[0]], TrackerConfig(reacquire_windows=10, reacquire_count=4)), peaks)
+    assert not any(t.measured[0] for t in tracks[12:15])
+    assert within(tracks, truth[:, None], 0.5)[-5:, 0].all()
