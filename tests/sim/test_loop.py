@@ -3,7 +3,6 @@ asserted from the simulator's truth, not from the controller's own view."""
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -72,17 +71,20 @@ def test_same_seed_same_log(tmp_path):
 
 def test_track_replays_the_sim_log(paper_a_log, tmp_path, run_cli):
     replay = tmp_path / "replay.mcap"
-    # the tracker's settings of the run (the scenario's [task.track]) as a --config file for `track`
-    table = load_scenario(SCENARIOS / "paper-a.toml").task.track
-    config = tmp_path / "track.toml"
-    config.write_text("[track]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in table.items()))
-    res = run_cli("track", paper_a_log, "--init", paper_a_log, "--desired", "0", "--no-passthrough",
-                  "--config", config, "-o", replay)  # fmt: skip
+    # no --config: `track` takes the run's tracker settings (the scenario's [task.track]) from the log
+    assert load_scenario(SCENARIOS / "paper-a.toml").task.track  # the run's tracker is not the default
+    res = run_cli("track", paper_a_log, "--init", paper_a_log, "--desired", "0", "--no-passthrough", "-o", replay)
     assert res.exit_code == 0, res.output
     sim = [m.record for m in LogReader(paper_a_log, topics={"/track"})]
     again = [m.record for m in LogReader(replay, topics={"/track"})]
     assert len(sim) > 50 and len(again) == len(sim)
     assert all(a == b for a, b in zip(sim, again, strict=True))
+    # and an option still changes them: the paper's tracker instead gives another /track
+    other = tmp_path / "paper.mcap"
+    res = run_cli("track", paper_a_log, "--init", paper_a_log, "--desired", "0", "--filter", "paper", "-o", other)
+    assert res.exit_code == 0, res.output
+    changed = [m.record for m in LogReader(other, topics={"/track"})]
+    assert any(a != b for a, b in zip(sim, changed, strict=True))
 
 
 def test_bad_scenario(run_cli, tmp_path):
