@@ -61,9 +61,7 @@ FORMATS = ("table", "csv", "json")
     show_default=True,
     help="Converged: the true bearing error stays below this (deg) ...",
 )
-@click.option(
-    "--hold-s", type=click.FloatRange(min=0), default=1.0, show_default=True, help="... for this long (s)."
-)
+@click.option("--hold-s", type=click.FloatRange(min=0), default=1.0, show_default=True, help="... for this long (s).")
 def command(
     logs: tuple[str, ...], fmt: str, plots: str | None, jobs: int, scheduler: str | None,
     group_by: tuple[str, ...], outlier_us: float, converge_deg: float, hold_s: float,

@@ -6,11 +6,8 @@ import click
 
 from soundservo.cli.options import (
     config_layers,
-    config_option,
     input_log,
-    output_log,
-    overwrite_option,
-    passthrough_option,
+    stage_options,
 )
 
 __all__ = ["command"]
@@ -30,10 +27,7 @@ __all__ = ["command"]
     default=None,
     help="Mark the result as desired TDOAs tau* (a recording at the goal pose).",
 )
-@config_option
-@output_log
-@overwrite_option
-@passthrough_option
+@stage_options
 def command(
     input: str,
     keep_zero: bool | None,

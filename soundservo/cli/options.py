@@ -19,6 +19,7 @@ __all__ = [
     "output_log",
     "overwrite_option",
     "passthrough_option",
+    "stage_options",
 ]
 
 F = Callable[..., Any]
@@ -81,6 +82,13 @@ def config_option(f: F) -> F:
         type=click.Path(dir_okay=False),
         help="TOML file of parameters, one table per stage ([tdoa], [track], ...); options override it.",
     )(f)
+
+
+def stage_options(f: F) -> F:
+    """The options every log-to-log stage takes: --config, -o/--output, --overwrite, --passthrough."""
+    for option in (passthrough_option, overwrite_option, output_log, config_option):
+        f = option(f)
+    return f
 
 
 def config_layers(

@@ -14,12 +14,9 @@ import click
 
 from soundservo.cli.options import (
     config_layers,
-    config_option,
     float_list,
     input_log,
-    output_log,
-    overwrite_option,
-    passthrough_option,
+    stage_options,
 )
 from soundservo.errors import RunFailure
 
@@ -82,10 +79,7 @@ log = logging.getLogger("soundservo")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
 @click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
-@config_option
-@output_log
-@overwrite_option
-@passthrough_option
+@stage_options
 def command(
     input: str,
     robot_spec: str,

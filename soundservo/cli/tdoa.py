@@ -8,12 +8,9 @@ import click
 
 from soundservo.cli.options import (
     config_layers,
-    config_option,
     float_list,
     input_log,
-    output_log,
-    overwrite_option,
-    passthrough_option,
+    stage_options,
 )
 
 __all__ = ["command"]
@@ -43,10 +40,7 @@ __all__ = ["command"]
 @click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
 @click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")
 @click.option("--c", "c", type=float, help="Speed of sound (m/s) [343].")
-@config_option
-@output_log
-@overwrite_option
-@passthrough_option
+@stage_options
 def command(
     input: str,
     no_gate: bool,

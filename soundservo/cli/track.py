@@ -9,12 +9,9 @@ import click
 
 from soundservo.cli.options import (
     config_layers,
-    config_option,
     float_list,
     input_log,
-    output_log,
-    overwrite_option,
-    passthrough_option,
+    stage_options,
 )
 from soundservo.errors import BadInput
 
@@ -104,10 +101,7 @@ def logged_tracker(path: str) -> dict[str, object] | None:
     type=click.Choice(["paper", "alpha-beta", "kalman"]),
     help="Tracker [paper: nearest peak to the prediction].",
 )
-@config_option
-@output_log
-@overwrite_option
-@passthrough_option
+@stage_options
 def command(
     input: str,
     init_log: str,
