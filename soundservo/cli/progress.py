@@ -13,7 +13,7 @@ __all__ = ["Progress"]
 class Progress:
     """Progress over `total` units (bytes of input); a no-op when disabled or the total is unknown."""
 
-    def __init__(self, total: int | None, *, enabled: bool, label: str) -> None:
+    def __init__(self, total: int | None, *, enabled: bool, label: str, in_bytes: bool = True) -> None:
         self._bar: RichProgress | None = None
         if enabled and total:
             from rich.console import Console

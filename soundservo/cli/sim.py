@@ -64,10 +64,28 @@ def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: 
     if seeds is None:
         job = SimJob(scenario, output, seed, duration, overwrite=overwrite, realtime=realtime, config=config_file)
         with LogWriter(output, overwrite=overwrite) as writer:
-            summary = run_to_writer(job, writer)
+            summary = _with_progress(job, writer, run_to_writer)
         log.info("simulated %.1f s in %.1f s", summary["simulated_s"], summary["wall_s"])
         return
     _sweep(scenario, seeds, duration, output, overwrite, jobs, scheduler, config_file, SimJob, run_job)
+
+
+def _with_progress(job: object, writer: object, run: object) -> dict[str, object]:
+    """Run one simulation with a progress bar (simulated seconds) on a terminal, for a file output."""
+    import sys
+
+    from soundservo.cli.progress import Progress
+
+    show = sys.stderr.isatty() and not writer.streaming  # type: ignore[attr-defined]
+    total = job.duration or load_duration(job.scenario)  # type: ignore[attr-defined]
+    with Progress(round(total * 1000), enabled=show, label="sim: ms simulated", in_bytes=False) as bar:
+        return run(job, writer, progress=lambda t, _total: bar.update(round(t * 1000)))  # type: ignore[operator]
+
+
+def load_duration(path: str) -> float:
+    from soundservo.sim.scenario import load_scenario
+
+    return load_scenario(path).task.duration
 
 
 def _serve(scenario: object, seed: int | None, duration: float | None, port: int, seeds: list[int] | None,

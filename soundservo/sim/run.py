@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from soundservo.cli.runner import stage_metadata
 from soundservo.config import load_toml
 from soundservo.errors import BadInput
-from soundservo.log.writer import LogWriter
+from soundservo.log.writer import LogWriter, stage_metadata
 from soundservo.sim.loop import SimRun
 from soundservo.sim.scenario import load_scenario
 
@@ -73,8 +73,13 @@ def config_file_layers(path: str | None) -> dict[str, list[tuple[str, dict[str, 
     return out
 
 
-def run_to_writer(job: SimJob, writer: LogWriter) -> dict[str, Any]:
-    """Run `job` into an open writer; returns a small summary (simulated and wall seconds)."""
+def run_to_writer(
+    job: SimJob, writer: LogWriter, *, progress: Callable[[float, float], None] | None = None
+) -> dict[str, Any]:
+    """Run `job` into an open writer; returns a small summary (simulated and wall seconds).
+
+    `progress(simulated_s, total_s)` is called about ten times per simulated second.
+    """
     run = sim_run(job)
     writer.write_metadata(stage_metadata("sim", run.parameters()))
     t0, last = time.monotonic(), 0
@@ -82,7 +87,9 @@ def run_to_writer(job: SimJob, writer: LogWriter) -> dict[str, Any]:
         if job.realtime:  # pace like a sound card: a message is written once its time has come
             time.sleep(max(0.0, t0 + msg.log_time * 1e-9 - time.monotonic()))
         writer.write(msg)
-        last = msg.log_time
+        if progress is not None and msg.log_time - last >= 100_000_000:
+            progress(msg.log_time * 1e-9, run.seconds)
+        last = max(last, msg.log_time)
     return {"simulated_s": last * 1e-9, "wall_s": time.monotonic() - t0, "goal_reached": run.servo.done}
 
 
