@@ -46,7 +46,8 @@ class Hook(Protocol):
         ...
 
     def after(self, msg: Message, outputs: list[Message]) -> list[Message]:
-        """Called with the stage's outputs; returns more messages to write (odometry)."""
+        """Called with the stage's outputs; returns what to write instead (servo: the commands as
+        the robot received them, then its odometry)."""
         ...
 
     def done(self) -> bool:
@@ -93,7 +94,7 @@ def run_stage_on_logs(
                     break
                 consumed += 1
                 outputs = _named(source, stage.process, msg)
-                for out in outputs if hook is None else [*outputs, *hook.after(msg, outputs)]:
+                for out in outputs if hook is None else hook.after(msg, outputs):
                     writer.write(out)
                 if hook is not None and hook.done():
                     break

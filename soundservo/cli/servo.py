@@ -158,10 +158,14 @@ class _RobotHook:
         return True
 
     def after(self, msg: Any, outputs: list[Any]) -> list[Any]:
+        from soundservo.log.records import CmdVel
         from soundservo.robot.drive import odometry_messages, send_commands
 
-        send_commands(outputs, self.robot)
-        return odometry_messages(self.robot.odometry(), msg.log_time)
+        sent = send_commands(outputs, self.robot)
+        for out in sent:  # the prediction uses what the robot got, and the log says so
+            if isinstance(out.record, CmdVel):
+                self.stage.applied(out.record)
+        return [*sent, *odometry_messages(self.robot.odometry(), msg.log_time)]
 
     def done(self) -> bool:
         return bool(self.stage.done)

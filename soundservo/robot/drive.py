@@ -11,11 +11,16 @@ __all__ = ["ODOM_TOPIC", "TF_TOPIC", "odometry_messages", "send_commands"]
 ODOM_TOPIC, TF_TOPIC = topics.ODOM, topics.TF
 
 
-def send_commands(outputs: list[Message], robot: Robot) -> None:
-    """Send every `CmdVel` among `outputs` to `robot` (it clamps again to its own limits)."""
-    for msg in outputs:
-        if isinstance(msg.record, CmdVel):
-            robot.command(msg.record.u, msg.record.omega, msg.log_time)
+def send_commands(outputs: list[Message], robot: Robot) -> list[Message]:
+    """Send every `CmdVel` among `outputs` to `robot`; return `outputs` with each `CmdVel` replaced
+    by what the robot was actually sent (clamped to its own limits, rounded to its units)."""
+    return [_send(msg, robot) if isinstance(msg.record, CmdVel) else msg for msg in outputs]
+
+
+def _send(msg: Message, robot: Robot) -> Message:
+    cmd = msg.record
+    assert isinstance(cmd, CmdVel)
+    return Message(msg.topic, msg.log_time, robot.command(cmd.u, cmd.omega, msg.log_time))
 
 
 def odometry_messages(odom: Odometry | None, log_time: int) -> list[Message]:

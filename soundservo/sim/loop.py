@@ -21,7 +21,7 @@ import numpy as np
 
 from soundservo.config import build_config
 from soundservo.errors import BadInput
-from soundservo.log.records import Message, TdoaInit, TdoaPeaks
+from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks
 from soundservo.robot.base import Limits
 from soundservo.robot.drive import odometry_messages, send_commands
 from soundservo.robot.unicycle import Accel, Unicycle
@@ -214,8 +214,9 @@ class SimRun:
                 break
 
     def _control(self, peaks: Message) -> Iterator[Message]:
-        outputs = self.servo.process(peaks)
-        yield from outputs
-        send_commands(outputs, self.robot)
-        now = peaks.log_time
-        yield from odometry_messages(self.robot.odometry(), now)
+        sent = send_commands(self.servo.process(peaks), self.robot)
+        for msg in sent:  # as in `soundservo servo`: the log and the prediction hold what was sent
+            if isinstance(msg.record, CmdVel):
+                self.servo.applied(msg.record)
+        yield from sent
+        yield from odometry_messages(self.robot.odometry(), peaks.log_time)

@@ -193,6 +193,11 @@ class ServoStage:
             return CmdVel(0.0, 0.0)
         return CmdVel(*step.command)
 
+    def applied(self, cmd: CmdVel) -> None:
+        """The command the robot was actually sent for this window (after its own rounding): the
+        next prediction uses it, so that the log's /cmd_vel replays the same /track."""
+        self._cmd = cmd
+
     def _stop_reached(self, err: float, stamp: int) -> bool:
         if self.config.stop_error is None or err >= self.config.stop_error:
             self._small_since = None

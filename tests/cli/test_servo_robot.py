@@ -4,6 +4,7 @@ stalled upstream stage, a lost link)."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -92,6 +93,17 @@ def test_end_of_input_turns_left_within_limits_then_stops(tmp_path):
     assert all(abs(v) <= 300 for v in vel)
     msgs = list(LogReader(out))
     assert sum(m.topic == "/cmd_vel" for m in msgs) == 20 and sum(m.topic == "/odom" for m in msgs) == 20
+    # /cmd_vel holds what the robot was sent: whole deg/s, equal to the RVEL bytes on the wire
+    logged = [round(math.degrees(m.record.omega), 9) for m in msgs if m.topic == "/cmd_vel"]
+    assert all(v == int(v) for v in logged) and [int(v) for v in logged] == rvel[-len(logged):]
+    # and `track` replays servo's /track from that log, bit for bit
+    replay = tmp_path / "replay.mcap"
+    cmd = ["track", str(out), "--init", str(_INIT), "--desired", "0", "--no-passthrough", "-o", str(replay)]
+    res = subprocess.run([sys.executable, "-m", "soundservo", *cmd], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    tracks = [m.record for m in msgs if m.topic == "/track"]
+    again = [m.record for m in LogReader(replay) if m.topic == "/track"]
+    assert len(tracks) == 20 and all(a == b for a, b in zip(tracks, again, strict=True))
 
 
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 1)], ids=["SIGINT", "SIGTERM"])
