@@ -41,7 +41,8 @@ Definitions (thresholds are fields of `Thresholds`):
   with error < `converge_deg` (5 deg) lasting at least `hold_s` (1 s); empty if there is none.
   `steady_error_deg`: RMS error after convergence while every source is still (speed below
   `moving_speed`, or all samples when the source poses are not logged). `lag_max_deg`,
-  `lag_mean_deg`: largest and mean error after convergence while a source moves.
+  `lag_mean_deg`, `lag_p95_deg`: largest, mean and 95th-percentile error after convergence while a
+  source moves.
   `final_error_deg`: error at the last sample.
   `effort_u_m`, `effort_omega_deg`: integral of |u| and |omega| over time (m, deg), each command held
   until the next one (the last command's duration is unknown and not counted).
@@ -127,6 +128,7 @@ METRICS: dict[str, tuple[str, str]] = {
     "steady_error_deg": ("deg", "RMS bearing error after convergence, sources still"),
     "lag_max_deg": ("deg", "largest bearing error after convergence, a source moving"),
     "lag_mean_deg": ("deg", "mean bearing error after convergence, a source moving"),
+    "lag_p95_deg": ("deg", "95th percentile of the bearing error after convergence, a source moving"),
     "final_error_deg": ("deg", "bearing error at the end"),
     "effort_u_m": ("m", "integral of |u| over time"),
     "effort_omega_deg": ("deg", "integral of |omega| over time"),
@@ -584,7 +586,8 @@ def _source_moving(d: LogData, t: np.ndarray, th: Thresholds) -> np.ndarray | No
     return speed[seg] > th.moving_speed
 
 
-_CONTROL = ["converge_time_s", "steady_error_deg", "lag_max_deg", "lag_mean_deg", "final_error_deg"]
+_LAG = ("lag_max_deg", "lag_mean_deg", "lag_p95_deg")
+_CONTROL = ["converge_time_s", "steady_error_deg", *_LAG, "final_error_deg"]
 
 
 def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
@@ -613,11 +616,12 @@ def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
                 m.set(steady_error_deg=float(np.sqrt(np.mean(norm[still] ** 2))))
             m.missing("no still source after convergence", "steady_error_deg")
             if moving is None:
-                m.missing("no /sim/truth/sources (source motion unknown)", "lag_max_deg", "lag_mean_deg")
+                m.missing("no /sim/truth/sources (source motion unknown)", *_LAG)
             elif (after & moving).any():
                 lag = norm[after & moving]
-                m.set(lag_max_deg=float(lag.max()), lag_mean_deg=float(lag.mean()))
-            m.missing("no source moved after convergence", "lag_max_deg", "lag_mean_deg")
+                m.set(lag_max_deg=float(lag.max()), lag_mean_deg=float(lag.mean()),
+                      lag_p95_deg=float(np.percentile(lag, 95)))  # fmt: skip
+            m.missing("no source moved after convergence", *_LAG)
     _motion(d, m)
 
 

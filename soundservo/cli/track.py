@@ -51,7 +51,7 @@ def resolve_desired(
     a: float,
 ) -> tuple[float, ...] | None:
     """tau* from --desired (s), --desired-bearing (deg: tau* = A sin) or --desired-from LOG, checked in [-A, A]."""
-    from soundservo.stages.servo import check_desired
+    from soundservo.stages.features import check_tdoa_range
 
     given = [v for v in (values, bearings, from_log) if v is not None]
     if len(given) > 1:
@@ -61,7 +61,7 @@ def resolve_desired(
     elif from_log is not None:
         values = tuple(float(v) for v in load_init(from_log, desired=True).tdoa)  # type: ignore[attr-defined]
     if values is not None:
-        check_desired(values, a)  # before any robot is opened
+        check_tdoa_range(values, a)  # before any robot is opened
     return values
 
 

@@ -11,6 +11,7 @@ This is the paper's (4) with its axes and sign of omega changed to REP-103.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +19,14 @@ import numpy as np
 from soundservo.errors import BadInput
 from soundservo.robot.kinematics import robot_jacobian
 
-__all__ = ["FeatureError", "TdoaFeature", "interaction_matrix", "nu_of", "tdoa_jacobian"]
+__all__ = [
+    "FeatureError",
+    "TdoaFeature",
+    "check_tdoa_range",
+    "interaction_matrix",
+    "nu_of",
+    "tdoa_jacobian",
+]
 
 
 def nu_of(tau: np.ndarray | float, a: float) -> np.ndarray:
@@ -123,3 +131,16 @@ class TdoaFeature:
         if self.nu < nu:  # move tau inward to where nu = nu_min, keeping its side
             tau = float(np.copysign(np.sqrt(self.a * self.a - nu * nu), self.tau))
         return interaction_matrix(tau, self.a, max(self.l_hat, l_min))
+
+
+def check_tdoa_range(values: np.ndarray | Sequence[float], a: float, what: str = "desired TDOA") -> None:
+    """Refuse TDOAs (s) that are not finite or lie outside [-A, A], the physical range of a TDOA.
+
+    Raises:
+        BadInput: naming the values in us and the range.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    bad = ~np.isfinite(v) | (np.abs(v) > a * (1 + 1e-9))
+    if np.any(bad):
+        us = ", ".join(f"{x * 1e6:+.1f}" for x in v[bad])
+        raise BadInput(f"{what} {us} us outside [-A, A] = [-{a * 1e6:.1f}, +{a * 1e6:.1f}] us")

@@ -23,6 +23,7 @@ from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.robot.kinematics import robot_jacobian
 from soundservo.stages.control import AdaptiveGain, Gain, Inputs, Limits, PaperGain, Task, WhichL, pairs_from_track
+from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt
 
@@ -98,13 +99,6 @@ class ServoConfig:
         return Limits(self.max_u, self.max_omega)
 
 
-def check_desired(desired: tuple[float, ...], a: float, *, where: str = "desired") -> None:
-    """tau* must lie in [-A, A] (the physical range of a TDOA)."""
-    for v in desired:
-        if not (math.isfinite(v) and abs(v) <= a * (1 + 1e-9)):
-            raise BadInput(f"{where}: TDOA {v:g} s is outside [-A, A] = [{-a:.6g}, {a:.6g}] s")
-
-
 @dataclass
 class ServoStage:
     """Stage `/tdoa/peaks` -> `/track`, `/cmd_vel` (and `/tdoa/init` when it initialises itself).
@@ -170,7 +164,7 @@ class ServoStage:
             out = [Message(INIT_TOPIC, t, self.init)]
         else:
             out = []
-        check_desired(self.config.desired, peaks.a)
+        check_tdoa_range(self.config.desired, peaks.a)
         self.tracker = Tracker(self.init, self.tracker_config, desired=np.array(self.config.desired), a=peaks.a)
         return out
 

@@ -52,7 +52,7 @@ import numpy as np
 
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
-from soundservo.stages.features import tdoa_jacobian
+from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 
 __all__ = ["TrackStage", "Tracker", "TrackerConfig", "window_dt"]
 
@@ -144,13 +144,6 @@ def _desired_array(desired: object, k: int) -> np.ndarray:
     if np.any(np.diff(finite) <= 0):
         raise BadInput("desired TDOAs must be ascending: label i goes with the i-th smallest (ordinality)")
     return arr
-
-
-def _check_in_range(values: np.ndarray, a: float, what: str) -> None:
-    bad = np.abs(values) > a * (1 + 1e-9)
-    if np.any(bad):
-        us = ", ".join(f"{v * 1e6:+.1f}" for v in values[bad])
-        raise BadInput(f"{what} {us} us outside [-A, A] = [-{a * 1e6:.1f}, +{a * 1e6:.1f}] us")
 
 
 def _best_cluster(windows: Sequence[np.ndarray], width: float) -> tuple[float, np.ndarray] | None:
@@ -255,7 +248,7 @@ class Tracker:
         return self.lost_windows > self.config.max_lost
 
     def _validate(self, a: float) -> None:
-        _check_in_range(self.desired[np.isfinite(self.desired)], a, "desired TDOA")
+        check_tdoa_range(self.desired[np.isfinite(self.desired)], a)
 
     def gates(self, a: float) -> np.ndarray:
         """Half-width of each source's gate (s) for the next window."""

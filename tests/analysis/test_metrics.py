@@ -216,6 +216,7 @@ def test_steady_state_and_lag_split_on_source_motion():
     assert m["converge_time_s"] == 0.0
     assert m["steady_error_deg"] == pytest.approx(2.0)  # samples at 1, 2, 3 s
     assert m["lag_max_deg"] == pytest.approx(4.0) and m["lag_mean_deg"] == pytest.approx(3.5)  # 4 and 5 s
+    assert m["lag_p95_deg"] == pytest.approx(3.0 + 0.95 * (4.0 - 3.0))  # linear between the two samples
 
 
 def test_effort_path_goal_and_odometry_drift():
