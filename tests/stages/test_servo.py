@@ -94,10 +94,12 @@ def test_closed_loop_faces_one_source():
 
 
 def test_a_fixed_peak_at_zero_captures_the_paper_tracker_near_a_zero_goal():
-    # A documented weakness, not a feature: with tau* = 0 and a fan peak at exactly tau = 0, the nearest-peak
-    # tracker can lock on the fan once the true TDOA is within the gate, and the robot stops short.
-    final, _, _ = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), fixed=0.0)
-    assert abs(final[0]) < 2 / 16000  # within the 2-sample gate of the goal, but not always at it
+    # A documented weakness of the paper's tracker, asserted so that a fix shows up here: with tau* = 0
+    # and a fan peak at exactly tau = 0, the nearest-peak tracker locks on the fan once the true TDOA
+    # is within its gate, reports a zero error, and the robot stops short of facing the source.
+    final, stage, _ = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), fixed=0.0)
+    assert 0.3 / 16000 < abs(final[0]) < 2 / 16000  # short of the goal, inside the gate
+    assert abs(stage.last_error[0]) < 0.1 / 16000  # while the tracker believes it is there
 
 
 def test_closed_loop_two_sources_reaches_desired_tdoas():
@@ -110,8 +112,10 @@ def test_closed_loop_two_sources_reaches_desired_tdoas():
 
 
 def test_stop_condition_ends_the_run():
-    _, stage, _odom = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), stop_error=0.02 * A)
+    _, stage, _ = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), stop_error=0.02 * A)
     assert stage.done and stage.windows < 300
+    assert stage._cmd == CmdVel(0.0, 0.0)  # the last command stops the robot
+    assert np.max(np.abs(stage.last_error)) < 0.02 * A  # and the error was below the threshold
 
 
 def test_the_integral_term_accumulates_in_the_stage():
