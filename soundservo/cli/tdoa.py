@@ -34,7 +34,11 @@ __all__ = ["command"]
 @click.option(
     "--gate-floor-db", type=float, help="Relative gate: windows less than this many dB above the noise floor [off]."
 )
-@click.option("--taper", type=click.Choice(["hann", "rect"]), help="Frame window (rect = no taper) [hann].")
+@click.option(
+    "--taper",
+    type=click.Choice(["hann", "rect"]),
+    help="Frame window [hann; the paper does not say, rect = its plain frames].",
+)
 @click.option("--phat-beta", type=float, help="PHAT-beta exponent (1 = PHAT, the paper) [1].")
 @click.option("--band", callback=float_list, metavar="LO,HI", help="Only these frequencies (Hz) [all].")
 @click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
