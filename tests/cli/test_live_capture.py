@@ -158,3 +158,9 @@ def test_ctrl_c_ends_a_live_capture_with_the_log_complete(pulse, tmp_path):
     assert not reader.truncated and n > 50  # about 1.5 s of 256-sample frames at 48 kHz
     stages = [v["stage"] for name, v in reader.metadata]
     assert stages == ["capture", "capture"]  # the closing record (overflow count) was written too
+
+
+def test_devices_lists_the_pulse_input(pulse):
+    res = subprocess.run([sys.executable, "-m", "soundservo", "devices"], env=pulse, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert any("pulse" in line and "in," in line for line in res.stdout.splitlines())
