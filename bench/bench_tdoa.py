@@ -30,9 +30,7 @@ FS = 16000
 ONE_SAMPLE = 1.0 / FS
 
 
-def gcc_phat(
-    sig: np.ndarray, refsig: np.ndarray, fs: int = 1, max_tau: float | None = None, interp: int = 16
-):
+def gcc_phat(sig: np.ndarray, refsig: np.ndarray, fs: int = 1, max_tau: float | None = None, interp: int = 16):
     """The widely copied GCC-PHAT (numpy FFT, zero padding x interp, argmax); tau = t_sig - t_refsig."""
     n = sig.shape[0] + refsig.shape[0]
     r = np.fft.rfft(sig, n=n) * np.conj(np.fft.rfft(refsig, n=n))
@@ -48,10 +46,7 @@ def gcc_phat(
 def baseline_tdoa(x: np.ndarray, a: float, window: int = 850) -> np.ndarray:
     """Best TDOA (s) of each window by the baseline, right relative to left."""
     return np.array(
-        [
-            gcc_phat(x[i : i + window, 1], x[i : i + window, 0], FS, a)[0]
-            for i in range(0, len(x) - window + 1, window)
-        ]
+        [gcc_phat(x[i : i + window, 1], x[i : i + window, 0], FS, a)[0] for i in range(0, len(x) - window + 1, window)]
     )
 
 
@@ -179,9 +174,7 @@ def multi_ssl_sets() -> list[tuple[np.ndarray, float, float]]:
         src = dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]) + [0, 0, 0.005]
         t = np.linalg.norm(src - MICS, axis=1) / 343.0
         for left, right in [(1, 0), (2, 3), (1, 2), (0, 3), (2, 0), (3, 1)]:
-            out.append(
-                (x[:, [left, right]], t[right] - t[left], float(np.linalg.norm(MICS[left] - MICS[right])))
-            )
+            out.append((x[:, [left, right]], t[right] - t[left], float(np.linalg.norm(MICS[left] - MICS[right]))))
     return out
 
 
@@ -231,6 +224,7 @@ VARIANTS = {
     "sum pooling (eq. 18)": dict(pooling="sum"),
     "PHAT-beta 0.7": dict(phat_beta=0.7),
     "speech band 300-4000 Hz": dict(band=(300.0, 4000.0)),
+    "onset weights, 3 frames (max)": dict(onset_frames=3),
 }
 GATES = {"no gate": dict(gate_dbfs=None), "gate -60 dBFS": {}, "gate floor +6 dB": dict(gate_floor_db=6.0)}
 

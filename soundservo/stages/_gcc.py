@@ -43,6 +43,11 @@ class GccPlan:
         phat_beta: exponent of the PHAT weight |phi|^-beta (1 = the paper's PHAT).
         bin_weight: per-bin weight (nfft // 2 + 1,): 1 everywhere, or 0 outside a frequency band.
         taper: analysis window applied to each frame before its FFT (frame,), or None (rectangular).
+        onset_frames: 0 = off (the paper); L >= 1: onset weighting, each frame's cross-spectrum is
+            weighted before pooling by the fraction of its power that is new, max(0, 1 - P_ref / P_n),
+            with P_ref the mean power of the L frames before it (see `_onset_weights`). The windows
+            then need the L frames before them: `lead` samples ahead of each window's start.
+        onset_band: bins per band over which the onset weights' powers are summed (about 1 kHz).
         a: A = d / c (s); reported TDOAs are clipped into [-A, A].
         workers: threads for scipy.fft.
     """
@@ -63,6 +68,13 @@ class GccPlan:
     taper: np.ndarray | None
     a: float
     workers: int = 1
+    onset_frames: int = 0
+    onset_band: int = 1
+
+    @property
+    def lead(self) -> int:
+        """Samples before a window's start that its onset weights need (0 when onset weighting is off)."""
+        return self.onset_frames * self.frame
 
     @property
     def window(self) -> int:
@@ -76,7 +88,9 @@ class GccPlan:
 
 
 def count_windows(n: int, plan: GccPlan) -> int:
-    """Number of whole windows in n samples (windows start at 0, hop, 2 hop, ...)."""
+    """Number of whole windows in n samples: windows start at lead, lead + hop, ... (lead = the samples
+    the onset weights need before each window; 0 when they are off)."""
+    n -= plan.lead
     return 0 if n < plan.window else (n - plan.window) // plan.hop + 1
 
 
@@ -87,16 +101,18 @@ def check_finite(x: np.ndarray, what: str = "audio") -> None:
 
 
 def _framed(x: np.ndarray, plan: GccPlan) -> np.ndarray:
-    """View of the windows of x (n, 2) as (2, W, window): channel, window, sample."""
+    """View of the windows of x (n, 2), each with its lead, as (2, W, lead + window): channel, window, sample."""
     w = count_windows(x.shape[0], plan)
-    win = sliding_window_view(x[: (w - 1) * plan.hop + plan.window].T, plan.window, axis=-1)
+    span = plan.lead + plan.window
+    win = sliding_window_view(x[: (w - 1) * plan.hop + span].T, span, axis=-1)
     return win[:, :: plan.hop]
 
 
 def _padded_frames(windows: np.ndarray, plan: GccPlan) -> np.ndarray:
-    """Tapered frames zero-padded to nfft, (2, W, N, nfft), written once (no copy inside the FFT)."""
-    out = np.zeros((2, windows.shape[1], plan.frames, plan.nfft))
-    frames = windows.reshape(2, windows.shape[1], plan.frames, plan.frame)
+    """Tapered frames zero-padded to nfft, (2, W, L + N, nfft), written once (no copy inside the FFT)."""
+    n_frames = plan.onset_frames + plan.frames
+    out = np.zeros((2, windows.shape[1], n_frames, plan.nfft))
+    frames = windows.reshape(2, windows.shape[1], n_frames, plan.frame)
     if plan.taper is None:
         out[..., : plan.frame] = frames
     else:
@@ -104,24 +120,60 @@ def _padded_frames(windows: np.ndarray, plan: GccPlan) -> np.ndarray:
     return out
 
 
-def _pooled_cross_spectrum(spec: np.ndarray, pooling: Pooling) -> np.ndarray:
+def _onset_weights(spec: np.ndarray, plan: GccPlan) -> np.ndarray:
+    """Onset weight of each frame and bin (W, N, B) from the frame spectra (2, W, L + N, B).
+
+    P_n = |X_L|^2 + |X_R|^2 of frame n summed over a band of plan.onset_band bins (one bin's power in a
+    5 ms frame is too noisy to tell an onset from a fluctuation), P_ref its mean over the L frames
+    before n (the first L frames of `spec` are the window's lead), and the weight
+    max(0, 1 - P_ref / P_n) in [0, 1]: the fraction of the band's power that was not there before.
+    The reverberation of earlier sound is what P_ref measures, so the frames where a source starts,
+    led by its direct sound, take the window. A band with P_n = 0 weighs 0.
+    """
+    lead, width = plan.onset_frames, plan.onset_band
+    power = spec[0].real ** 2 + spec[0].imag ** 2 + spec[1].real ** 2 + spec[1].imag ** 2
+    bins = power.shape[-1]
+    bands = -(-bins // width)
+    padded = np.zeros((*power.shape[:-1], bands * width))
+    padded[..., :bins] = power
+    # Row sums over contiguous rows of fixed length: the same rounding for one window or many.
+    power = padded.reshape((*power.shape[:-1], bands, width)).sum(axis=-1)
+    n = power.shape[1] - lead
+    # An explicit running sum over the lead: the same order for one window or many.
+    ref = power[:, :n].copy()
+    for k in range(1, lead):
+        ref += power[:, k : k + n]
+    ref /= lead
+    now = power[:, lead:]
+    rise = np.maximum(now - ref, 0.0)
+    weight = np.divide(rise, now, out=np.zeros_like(now), where=now > 0)
+    return np.repeat(weight, width, axis=-1)[..., :bins]
+
+
+def _pooled_cross_spectrum(spec: np.ndarray, pooling: Pooling, weight: np.ndarray | None = None) -> np.ndarray:
     """phi(f) of each window (W, B) from the frame spectra (2, W, N, B).
 
     "sum" (eq. 18): the mean over frames of X_R X_L^*.
     "max" (eq. 19): per window and frequency, the cross-spectrum X_R X_L^* of the ONE frame where its
     magnitude |X_R| |X_L| is largest; a max of complex numbers only means something by magnitude, and
     keeping that frame's phase is what lets a source active in a few frames dominate the window.
+    weight: (W, N, B) or None; each frame's cross-spectrum is multiplied by it before pooling (onsets).
     """
     left, right = spec[0], spec[1]
     if pooling == "sum":
         # An explicit running sum: its order does not depend on how many windows share the call.
         total = right[:, 0] * left[:, 0].conj()
+        if weight is not None:
+            total *= weight[:, 0]
         for n in range(1, spec.shape[2]):
-            total += right[:, n] * left[:, n].conj()
+            term = right[:, n] * left[:, n].conj()
+            total += term if weight is None else term * weight[:, n]
         return total / spec.shape[2]
     mag = np.abs(spec)  # |X_R X_L^*| = |X_R| |X_L|: the product of magnitudes ranks the frames
-    best = (mag[0] * mag[1]).argmax(axis=1)[:, None, :]
-    return (np.take_along_axis(right, best, 1) * np.take_along_axis(left, best, 1).conj())[:, 0]
+    rank = mag[0] * mag[1] if weight is None else mag[0] * mag[1] * weight
+    best = rank.argmax(axis=1)[:, None, :]
+    phi = (np.take_along_axis(right, best, 1) * np.take_along_axis(left, best, 1).conj())[:, 0]
+    return phi if weight is None else phi * np.take_along_axis(weight, best, 1)[:, 0]
 
 
 def _phat(phi: np.ndarray, plan: GccPlan) -> np.ndarray:
@@ -156,11 +208,13 @@ def gcc_windows(x: np.ndarray, plan: GccPlan) -> tuple[np.ndarray, np.ndarray]:
     """Energy and GCC-PHAT correlation of every whole window of x.
 
     Args:
-        x: (n, 2) float64 samples at plan.rate, full scale 1; column 0 left, column 1 right.
+        x: (n, 2) float64 samples at plan.rate, full scale 1; column 0 left, column 1 right. With onset
+            weighting the first plan.lead samples are the lead of the first window (zeros at the start
+            of a stream), not part of it.
         plan: kernel sizes.
 
     Returns:
-        energy: (W,) mean square over both channels of each window (full scale 1).
+        energy: (W,) mean square over both channels of each window (full scale 1, lead excluded).
         corr: (W, 2 max_lag + 1) normalised correlation on the lag grid, lag -max_lag first.
     """
     if count_windows(x.shape[0], plan) == 0:
@@ -168,11 +222,15 @@ def gcc_windows(x: np.ndarray, plan: GccPlan) -> tuple[np.ndarray, np.ndarray]:
     windows = _framed(x, plan)
     # Row dot products over contiguous rows (one per channel and window): the same summation order
     # for one window or many (einsum picks its loop from the strides, so the copy is not optional).
-    rows = np.ascontiguousarray(windows).reshape(-1, plan.window)
+    rows = np.ascontiguousarray(windows[..., plan.lead :]).reshape(-1, plan.window)
     sq = np.einsum("ij,ij->i", rows, rows).reshape(2, -1)
     energy = (sq[0] + sq[1]) / (2 * plan.window)
     spec = scipy.fft.rfft(_padded_frames(windows, plan), axis=-1, workers=plan.workers)
-    phi = _pooled_cross_spectrum(spec, plan.pooling)
+    if plan.onset_frames:
+        weight = _onset_weights(spec, plan)
+        phi = _pooled_cross_spectrum(spec[:, :, plan.onset_frames :], plan.pooling, weight)
+    else:
+        phi = _pooled_cross_spectrum(spec, plan.pooling)
     return energy, _correlation(_phat(phi, plan), plan)
 
 
@@ -204,9 +262,7 @@ def pick_peaks(corr: np.ndarray, plan: GccPlan) -> tuple[np.ndarray, np.ndarray]
     return _refine(corr, picked, found, plan)
 
 
-def _refine(
-    corr: np.ndarray, picked: np.ndarray, found: np.ndarray, plan: GccPlan
-) -> tuple[np.ndarray, np.ndarray]:
+def _refine(corr: np.ndarray, picked: np.ndarray, found: np.ndarray, plan: GccPlan) -> tuple[np.ndarray, np.ndarray]:
     """Parabolic refinement through the three grid values around each picked local maximum."""
     k = np.clip(picked, 1, corr.shape[1] - 2)
     y0 = np.take_along_axis(corr, k - 1, 1)

@@ -2,7 +2,8 @@
 
 `/audio` (records.Audio, int16, channel 0 left, 1 right) -> resampled to the processing rate by a
 streaming polyphase filter -> windows of N consecutive frames -> per frame the cross-spectrum
-X_right X_left^*, pooled over the window ("max", eq. 19, or "sum", eq. 18) -> PHAT -> correlation on a
+X_right X_left^* (optionally weighted by how much the frame's power rose over the frames before it,
+`onset_frames`), pooled over the window ("max", eq. 19, or "sum", eq. 18) -> PHAT -> correlation on a
 zero-padded grid over |tau| <= A plus a margin -> the p best local maxima, parabola-refined ->
 `/tdoa/peaks` (records.TdoaPeaks, log_time = stamp = end of the window on the sample clock).
 
@@ -48,6 +49,8 @@ AUDIO_TOPIC, PEAKS_TOPIC = topics.AUDIO, topics.PEAKS
 _CHUNK_WINDOWS = 128
 # Output samples per resampler gather: bounds the (chunk, taps) index arrays to a few MB.
 _RESAMPLE_CHUNK = 8192
+# Width of the bands the onset weights are measured in (Hz): 8 bins of the paper's 128-point frames.
+_ONSET_BAND_HZ = 1000.0
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,11 @@ class TdoaConfig:
             spectral shape, SPEC section 7). Off (1.0) by default.
         band: (low, high) Hz: only these frequencies take part (speech band weighting, SPEC section 7);
             None = all (the paper).
+        onset_frames: onset weighting of frames (SPEC section 7), off (0) by default: with L >= 1 each
+            frame's cross-spectrum is weighted, per 1 kHz band, by the fraction of its power that is new
+            over the mean of the L frames before it, max(0, 1 - P_ref / P_n), before pooling; in a
+            reverberant room the direct sound dominates the onsets. The L frames before a window are
+            the previous window's last ones (silence before the first), so the stream carries them.
         gate_dbfs: energy gate: a window whose mean square (both channels, full scale 1, so a full-scale
             sine is -3 dBFS) is below this many dB is gated; None = no absolute gate.
         gate_floor_db: relative gate: a window less than this many dB above the running noise floor (the
@@ -99,6 +107,7 @@ class TdoaConfig:
     phat_eps: float = 1e-8
     phat_beta: float = 1.0
     band: tuple[float, float] | None = None
+    onset_frames: int = 0
     gate_dbfs: float | None = -60.0
     gate_floor_db: float | None = None
     gate_floor_window: float = 3.0
@@ -146,6 +155,8 @@ class TdoaConfig:
             taper=None if self.taper == "rect" else get_window("hann", frame),
             a=self.a,
             workers=self.workers,
+            onset_frames=self.onset_frames,
+            onset_band=max(1, round(_ONSET_BAND_HZ * nfft / self.rate)),
         )
 
 
@@ -165,6 +176,7 @@ def _check_config(cfg: TdoaConfig) -> None:
         (cfg.phat_eps >= 0, "phat_eps must be >= 0"),
         (0 <= cfg.phat_beta <= 1, "phat_beta must be in [0, 1]"),
         (cfg.band is None or 0 <= cfg.band[0] < cfg.band[1], "band must be (low, high) with 0 <= low < high"),
+        (cfg.onset_frames >= 0, "onset_frames must be >= 0"),
         (cfg.gate_floor_window > 0, "gate_floor_window must be > 0"),
         (cfg.d > 0 and cfg.c > 0, "d and c must be > 0"),
         (cfg.workers >= 1, "workers must be >= 1"),
@@ -296,21 +308,22 @@ class _WindowStream:
         self.resampler = StreamingResampler(rate_in, cfg.rate)
         self._gate = _EnergyGate(cfg, self.plan)
         self._stamp0 = stamp
-        self._buf = np.zeros((0, 2))
-        self._buf_start = 0  # processing-rate index of _buf[0]
+        lead = self.plan.lead  # samples kept before each window for its onset weights (silence at first)
+        self._buf = np.zeros((lead, 2))
+        self._buf_start = -lead  # processing-rate index of _buf[0]
         self._next = 0  # processing-rate index of the next window's start
 
     def push(self, y: np.ndarray) -> list[TdoaPeaks]:
         """Append resampled samples (n, 2); return the peaks of every window now complete."""
         self._buf = np.concatenate([self._buf, y]) if self._buf.size else y
-        skip = self._next - self._buf_start  # > 0 only when hop > window
+        skip = self._next - self.plan.lead - self._buf_start  # > 0 only when hop > window
         out: list[TdoaPeaks] = []
         while True:
             avail = self._buf.shape[0] - skip
             n_win = min(count_windows(avail, self.plan), _CHUNK_WINDOWS)
             if n_win == 0:
                 break
-            seg = self._buf[skip : skip + (n_win - 1) * self.plan.hop + self.plan.window]
+            seg = self._buf[skip : skip + (n_win - 1) * self.plan.hop + self.plan.lead + self.plan.window]
             out += self._peaks(seg, self._next)
             self._next += n_win * self.plan.hop
             skip += n_win * self.plan.hop

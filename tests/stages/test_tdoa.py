@@ -69,6 +69,7 @@ def test_config_defaults_are_the_papers() -> None:
             "band": st.none() | st.tuples(st.floats(0, 3000), st.floats(3500, 8000)),
             "gate_dbfs": st.none() | st.floats(-120, 0),
             "taper": st.sampled_from(["hann", "rect"]),
+            "onset_frames": st.integers(0, 4),
         }
     )
 )
@@ -92,6 +93,7 @@ def test_config_from_toml_style_keys() -> None:
         ({"d": "far"}, "d: expected a number, got 'far'"),
         ({"nfft": 64}, "nfft 64 < frame 85"),
         ({"band": [9000, 10000]}, "holds no FFT bin"),
+        ({"onset_frames": -1}, "onset_frames must be >= 0"),
     ],
 )
 def test_config_rejects_bad_values(values: dict, match: str) -> None:
@@ -227,14 +229,34 @@ def test_kernel_gives_the_same_numbers_for_one_window_or_many() -> None:
         assert np.array_equal(e1, energy[i : i + 1]) and np.array_equal(c1, corr[i : i + 1])
 
 
+def test_kernel_with_onset_weights_gives_the_same_numbers_for_one_window_or_many() -> None:
+    plan = TdoaConfig(onset_frames=3).plan()
+    assert plan.lead == 3 * plan.frame and plan.onset_band == 8  # 1 kHz bands of the 128-point frames
+    x = tdoa_delayed_pair(plan.lead + 40 * plan.window, FS, 0.0002, 10, seed=12)
+    x[: 10 * plan.window] *= (np.arange(10 * plan.window) % 800 < 400)[:, None]  # onsets
+    energy, corr = gcc_windows(x, plan)
+    assert energy.size == 40
+    for i in [0, 1, 17, 39]:
+        e1, c1 = gcc_windows(x[i * plan.window : (i + 1) * plan.window + plan.lead], plan)
+        assert np.array_equal(e1, energy[i : i + 1]) and np.array_equal(c1, corr[i : i + 1])
+    # the weights matter: the same windows without them differ
+    assert not np.allclose(corr, gcc_windows(x[plan.lead :], TdoaConfig().plan())[1])
+
+
 @settings(max_examples=15, deadline=None)
-@example(blocks=[1], pooling="max").via("one sample per message")
-@example(blocks=[256], pooling="sum").via("the capture's default frame")
-@given(blocks=st.lists(st.integers(1, 3000), min_size=1, max_size=6), pooling=st.sampled_from(["max", "sum"]))
-def test_stage_block_by_block_equals_the_batch_path(blocks: list[int], pooling: str) -> None:
+@example(blocks=[1], pooling="max", onset=0).via("one sample per message")
+@example(blocks=[256], pooling="sum", onset=0).via("the capture's default frame")
+@example(blocks=[1], pooling="max", onset=3).via("one sample per message, onset weights")
+@example(blocks=[256], pooling="sum", onset=1).via("the capture's default frame, onset weights")
+@given(
+    blocks=st.lists(st.integers(1, 3000), min_size=1, max_size=6),
+    pooling=st.sampled_from(["max", "sum"]),
+    onset=st.sampled_from([0, 1, 3]),
+)
+def test_stage_block_by_block_equals_the_batch_path(blocks: list[int], pooling: str, onset: int) -> None:
     rate = 48000
     blocks = [b if b > 40 or i % 2 else b + 40 for i, b in enumerate(blocks)]  # tiny blocks, not only tiny
-    cfg = TdoaConfig(pooling=pooling, gate_floor_db=3.0)
+    cfg = TdoaConfig(pooling=pooling, gate_floor_db=3.0, onset_frames=onset)
     x = tdoa_delayed_pair(rate // 2, rate, 0.0004, 10, seed=8)
     x[: rate // 8] *= 0.01  # quiet start so the gates act on some windows
     msgs = tdoa_audio_messages(x, rate, blocks)
@@ -243,6 +265,48 @@ def test_stage_block_by_block_equals_the_batch_path(blocks: list[int], pooling: 
     ref = tdoa_of_signal(xi, rate, cfg)
     assert [m.record for m in out] == ref  # bit-identical, not merely close
     assert all(m.topic == PEAKS_TOPIC and m.log_time == m.record.stamp for m in out)
+
+
+@pytest.mark.parametrize("hop", [400, 1300])
+def test_onset_weights_stream_with_overlapping_and_spaced_windows(hop: int) -> None:
+    rate = 48000
+    cfg = TdoaConfig(hop=hop / FS, onset_frames=2)
+    x = tdoa_delayed_pair(rate // 2, rate, -0.0003, 10, seed=5)
+    msgs = tdoa_audio_messages(x, rate, [256, 1000, 7])
+    out = [m.record for m in run_stage(TdoaStage(cfg), msgs)]
+    ref = tdoa_of_signal(np.concatenate([m.record.samples for m in msgs]) / 32768.0, rate, cfg)
+    assert len(out) > 5 and out == ref
+    # the first window's lead is silence; the windows (and their stamps) are those of the paper's path
+    plain = tdoa_of_signal(np.concatenate([m.record.samples for m in msgs]) / 32768.0, rate, TdoaConfig(hop=hop / FS))
+    assert [p.stamp for p in out] == [p.stamp for p in plain]
+    assert [p.energy for p in out] == [p.energy for p in plain]
+
+
+def burst_pair_with_late_reflection(n: int, seed: int) -> np.ndarray:
+    """25 ms white-noise bursts with 25 ms pauses at 16 kHz, heard directly at tau = +6 samples and,
+    12.5 ms later, through a reflection 1.3 times stronger at tau = -5 samples (so the reflection's
+    frames outweigh the direct sound's in every window), plus independent noise 20 dB down."""
+    rng = np.random.default_rng(seed)
+    s = rng.standard_normal(n) * (np.arange(n) % 800 < 400)
+
+    def delayed(k: int) -> np.ndarray:
+        return np.concatenate([np.zeros(k), s[: n - k]])
+
+    left = delayed(20) + 1.3 * delayed(220)
+    right = delayed(26) + 1.3 * delayed(215)
+    return 0.05 * np.stack([left, right], axis=1) + 0.005 * rng.standard_normal((n, 2))
+
+
+@pytest.mark.parametrize("pooling", ["max", "sum"])
+def test_onset_weights_find_the_direct_sound_before_a_stronger_reflection(pooling: str) -> None:
+    x = burst_pair_with_late_reflection(2 * FS, seed=0)
+
+    def best_on(tau: float, onset: int) -> float:
+        peaks = tdoa_of_signal(x, FS, TdoaConfig(pooling=pooling, onset_frames=onset))
+        return float(np.mean([abs(p.tdoa[0] * FS - tau) < 0.5 for p in peaks]))
+
+    assert best_on(-5, 0) > 0.95 and best_on(6, 0) < 0.05  # the paper's front end: the reflection
+    assert best_on(6, 3) > 0.35  # with onset weights the direct sound is the best peak in many windows
 
 
 @pytest.mark.parametrize("hop", [400, 850, 1300])
