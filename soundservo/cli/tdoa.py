@@ -41,6 +41,9 @@ __all__ = ["command"]
 )
 @click.option("--phat-beta", type=float, help="PHAT-beta exponent (1 = PHAT, the paper) [1].")
 @click.option("--band", callback=float_list, metavar="LO,HI", help="Only these frequencies (Hz) [all].")
+@click.option(
+    "--onset-frames", type=int, help="Weight frames by their energy rise over this many frames before [0: off]."
+)
 @click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
 @click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")
 @click.option("--c", "c", type=float, help="Speed of sound (m/s) [343].")
