@@ -2,7 +2,8 @@
 
 Two modes, chosen from the target:
 - a file path: chunked, zstd-compressed, indexed; chunks are closed and the file flushed at least once
-  a second (wall time), so a crash loses at most about a second;
+  a second (wall time; a timer thread does it when no message comes), so a crash loses at most about a
+  second;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 from types import TracebackType
@@ -70,7 +72,22 @@ class LogWriter:
         self._schemas: dict[str, int] = {}
         self._last_flush = time.monotonic()
         self._closed = False
+        self._dirty = False
         self.count = 0
+        # A file's open chunk is closed by a timer too, so that what was written before a quiet spell
+        # is on disk within about a second even if no further message comes to trigger the flush.
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
+        if not self.streaming:
+            self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
+            self._flusher.start()
+
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(_FLUSH_PERIOD_S / 2):
+            with self._lock:
+                if self._dirty and not self._closed and time.monotonic() - self._last_flush >= _FLUSH_PERIOD_S:
+                    self._flush()
 
     def _schema_id(self, name: str, data: bytes | None) -> int:
         if name not in self._schemas:
@@ -88,29 +105,40 @@ class LogWriter:
     def write(self, msg: Message, *, data: bytes | None = None, schema_data: bytes | None = None) -> None:
         """Write one message; `data` may carry its CDR bytes already (pass-through, no re-encoding)."""
         record: Record = msg.record
-        cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
         payload = encode(record) if data is None else data
-        self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
-        self.count += 1
-        self._maybe_flush()
+        with self._lock:
+            cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
+            self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
+            self.count += 1
+            self._dirty = True
+            self._maybe_flush()
 
     def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:
         """Write a metadata record; values that are not strings are stored as JSON."""
         data = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
-        self._writer.add_metadata(name, data)
-        self._maybe_flush(force=self.streaming)
+        with self._lock:
+            self._writer.add_metadata(name, data)
+            self._dirty = True
+            self._maybe_flush(force=self.streaming)
 
     def _maybe_flush(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if self.streaming or force or now - self._last_flush >= _FLUSH_PERIOD_S:
-            self._writer.flush()  # closes the chunk in progress (file) and flushes the stream
-            self._last_flush = now
+        if self.streaming or force or time.monotonic() - self._last_flush >= _FLUSH_PERIOD_S:
+            self._flush()
+
+    def _flush(self) -> None:
+        self._writer.flush()  # closes the chunk in progress (file) and flushes the stream
+        self._last_flush = time.monotonic()
+        self._dirty = False
 
     def close(self) -> None:
         """Write the summary and close; safe to call twice. A closed pipe downstream is not an error."""
-        if self._closed:
-            return
-        self._closed = True
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._stop.set()
+        if self._flusher is not None:
+            self._flusher.join()
         try:
             self._writer.finish()
             self._out.flush()

@@ -72,3 +72,20 @@ def test_refuses_to_overwrite(tmp_path, messages):
     with pytest.raises(LogExistsError, match="exists"):
         LogWriter(path)
     LogWriter(path, overwrite=True).close()
+
+
+def test_a_quiet_file_is_on_disk_within_a_second(tmp_path, messages):
+    """A crash after a quiet spell loses nothing written more than about a second before."""
+    import time
+
+    path = tmp_path / "open.mcap"
+    w = LogWriter(path)
+    try:
+        for m in messages[:3]:
+            w.write(m)
+        time.sleep(1.8)  # no more writes: only the timer can close the chunk
+        reader = LogReader(path)  # the writer is still open: this is what a crash would leave
+        got = list(reader)
+        assert reader.truncated and [m.topic for m in got] == [m.topic for m in messages[:3]]
+    finally:
+        w.close()
