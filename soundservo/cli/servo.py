@@ -12,9 +12,9 @@ from typing import Any
 
 import click
 
+from soundservo.cli.goals import desired_options, load_init, pair_a, resolve_desired
 from soundservo.cli.options import (
     config_layers,
-    float_list,
     input_log,
     stage_options,
 )
@@ -40,21 +40,7 @@ log = logging.getLogger("soundservo")
     metavar="LOG",
     help="Initial TDOAs: the /tdoa/init of this log (init-cluster). Default: cluster the first windows.",
 )
-@click.option(
-    "--desired",
-    callback=float_list,
-    metavar="S[,S]",
-    help="Desired TDOAs tau* (s), one per source, in label order [0].",
-)
-@click.option(
-    "--desired-bearing",
-    callback=float_list,
-    metavar="DEG[,DEG]",
-    help="Desired bearings (deg, left > 0); tau* = A sin(bearing).",
-)
-@click.option(
-    "--desired-from", metavar="LOG", help="Desired TDOAs from the /tdoa/init of a log made with init-cluster --desired."
-)
+@desired_options
 @click.option(
     "--keep-zero", is_flag=True, help="Without --init: accept a source at tau = 0 (straight ahead) when initialising."
 )
@@ -107,7 +93,6 @@ def command(
     also stops it when no command came for 0.5 s.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
-    from soundservo.cli.track import load_init, pair_a, resolve_desired
     from soundservo.config import build_config
     from soundservo.robot.base import Limits, open_robot
     from soundservo.stages.init_cluster import InitClusterConfig

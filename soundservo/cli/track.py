@@ -3,78 +3,33 @@
 from __future__ import annotations
 
 import logging
-import math
 
 import click
 
+from soundservo.cli.goals import desired_options, load_init, pair_a, resolve_desired
 from soundservo.cli.options import (
     config_layers,
-    float_list,
     input_log,
     stage_options,
 )
 from soundservo.errors import BadInput
 
-__all__ = ["command", "load_init", "resolve_desired"]
+__all__ = ["command", "logged_tracker"]
 
 log = logging.getLogger("soundservo")
 
 
-def load_init(path: str, *, desired: bool | None = None) -> object:
-    """The first `/tdoa/init` of the log at `path` (optionally only one marked desired or not)."""
-    from soundservo.log import topics
-    from soundservo.log.reader import LogReader
-    from soundservo.log.records import TdoaInit
-
-    with LogReader(path, topics={topics.INIT}) as reader:
-        for msg in reader:
-            rec = msg.record
-            if isinstance(rec, TdoaInit) and (desired is None or rec.desired == desired):
-                return rec
-    kind = "" if desired is None else (" marked desired" if desired else " (not desired)")
-    raise BadInput(f"{path}: no /tdoa/init{kind}; make one with `soundservo init-cluster`")
-
-
-def pair_a(config_file: str | None) -> float:
-    """A = d / c (s) of the microphone pair: the [tdoa] table of --config, or the paper's 0.31 / 343."""
-    from soundservo.config import build_config
-    from soundservo.stages.tdoa import TdoaConfig
-
-    return build_config(TdoaConfig, *config_layers(config_file, "tdoa", {})).a
-
-
-def resolve_desired(
-    values: tuple[float, ...] | None,
-    bearings: tuple[float, ...] | None,
-    from_log: str | None,
-    *,
-    a: float,
-) -> tuple[float, ...] | None:
-    """tau* from --desired (s), --desired-bearing (deg: tau* = A sin) or --desired-from LOG, checked in [-A, A]."""
-    from soundservo.stages.features import check_tdoa_range
-
-    given = [v for v in (values, bearings, from_log) if v is not None]
-    if len(given) > 1:
-        raise click.UsageError("give only one of --desired, --desired-bearing, --desired-from")
-    if bearings is not None:
-        values = tuple(a * math.sin(math.radians(b)) for b in bearings)
-    elif from_log is not None:
-        values = tuple(float(v) for v in load_init(from_log, desired=True).tdoa)  # type: ignore[attr-defined]
-    if values is not None:
-        check_tdoa_range(values, a)  # before any robot is opened
-    return values
-
-
 def logged_tracker(path: str) -> dict[str, object] | None:
-    """The tracker parameters a servo or sim run wrote into the log at `path` (None: there are none)."""
-    from soundservo.log.reader import LogReader, parse_metadata
+    """The tracker parameters a servo or sim run wrote into the log at `path` (None: there are none).
+
+    Read from the file's metadata index, without reading its messages; a log without a summary (cut
+    short) is scanned instead.
+    """
+    from soundservo.log.reader import parse_metadata
 
     if path == "-":
         return None
-    with LogReader(path, topics=frozenset()) as reader:
-        for _ in reader:
-            pass
-    for name, values in reader.metadata:
+    for name, values in _metadata(path):
         meta = parse_metadata(values)
         params = meta.get("parameters")
         if name == "soundservo" and meta.get("stage") in ("servo", "sim") and isinstance(params, dict):
@@ -84,14 +39,26 @@ def logged_tracker(path: str) -> dict[str, object] | None:
     return None
 
 
+def _metadata(path: str) -> list[tuple[str, dict[str, str]]]:
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    from soundservo.log.reader import LogReader
+
+    try:
+        with open(path, "rb") as f:
+            return [(m.name, dict(m.metadata)) for m in make_reader(f).iter_metadata()]
+    except (McapError, OSError, ValueError):
+        with LogReader(path, topics=frozenset()) as reader:
+            for _ in reader:
+                pass
+        return reader.metadata
+
+
 @click.command("track")
 @input_log()
 @click.option("--init", "init_log", required=True, metavar="LOG", help="Initial TDOAs: the /tdoa/init of this log.")
-@click.option("--desired", callback=float_list, metavar="S[,S]", help="Desired TDOAs tau* (s), one per source.")
-@click.option(
-    "--desired-bearing", callback=float_list, metavar="DEG[,DEG]", help="Desired bearings (deg); tau* = A sin(bearing)."
-)
-@click.option("--desired-from", metavar="LOG", help="Desired TDOAs from a log made with init-cluster --desired.")
+@desired_options
 @click.option("--gate", type=float, help="Gate half-width (samples at 16 kHz) [1.5].")
 @click.option("--l-hat", type=float, help="Assumed source range l_hat (m) of the prediction [1].")
 @click.option("--d-x", type=float, help="Microphone midpoint ahead of the drive axle D_x (m) [0.1].")

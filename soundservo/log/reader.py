@@ -127,7 +127,6 @@ class LogReader:
         self.profile: str | None = None
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        self._finished = False
         self._magic_len = 0
 
     @property
@@ -161,7 +160,6 @@ class LogReader:
             entry = self._handle(record)
             if entry is not None:
                 yield entry
-        self._finished = True
 
     def _check_magic(self) -> None:
         magic = self._stream.read(len(MCAP0_MAGIC))
