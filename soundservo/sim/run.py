@@ -82,15 +82,17 @@ def run_to_writer(
     """
     run = sim_run(job)
     writer.write_metadata(stage_metadata("sim", run.parameters()))
-    t0, last = time.monotonic(), 0
+    start, last = time.monotonic(), 0
+    clock: float | None = None  # wall time of sample 0, set by the first message (after the set-up)
     for msg in run.messages():
         if job.realtime:  # pace like a sound card: a message is written once its time has come
-            time.sleep(max(0.0, t0 + msg.log_time * 1e-9 - time.monotonic()))
+            clock = time.monotonic() - msg.log_time * 1e-9 if clock is None else clock
+            time.sleep(max(0.0, clock + msg.log_time * 1e-9 - time.monotonic()))
         writer.write(msg)
         if progress is not None and msg.log_time - last >= 100_000_000:
             progress(msg.log_time * 1e-9, run.seconds)
         last = max(last, msg.log_time)
-    return {"simulated_s": last * 1e-9, "wall_s": time.monotonic() - t0, "goal_reached": run.servo.done}
+    return {"simulated_s": last * 1e-9, "wall_s": time.monotonic() - start, "goal_reached": run.servo.done}
 
 
 def run_job(job: SimJob) -> str:

@@ -187,3 +187,27 @@ def test_a_step_batched_tdoa_gives_the_peaks_of_ten_frames_at_the_step_end():
         assert all(not o for o in out[:-1])  # nothing before the step's last frame
         b += out[-1]
     assert len(a) == len(b) >= 11 and all(x == y for x, y in zip(a, b, strict=True))
+
+
+def test_realtime_streams_audio_at_the_pace_of_a_sound_card():
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "soundservo", "sim", str(SCENARIOS / "paper-a.toml"), "--realtime", "--duration", "1.5",
+         "-o", "-"],
+        stdout=subprocess.PIPE,
+    )  # fmt: skip
+    arrivals = []
+    t0 = None
+    for msg in LogReader(proc.stdout):
+        if msg.topic == "/audio":
+            now = time.monotonic()
+            t0 = t0 if t0 is not None else now - msg.log_time * 1e-9
+            arrivals.append((msg.log_time * 1e-9, now - t0))
+    assert proc.wait(timeout=60) == 0
+    sample_t, wall_t = np.array(arrivals).T
+    assert sample_t[-1] > 1.4
+    # each frame arrives when its time has come, not all at once: wall clock follows the sample clock
+    assert np.all(wall_t >= sample_t - 0.1) and wall_t[-1] > 1.2
