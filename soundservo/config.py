@@ -1,4 +1,4 @@
-"""Stage configurations from TOML files and options: every parameter has the paper's default.
+"""Stage configurations from TOML files and options, checked key by key (see `soundservo.pipeline`).
 
 A config is a frozen dataclass. `build_config` fills it from a mapping (a TOML section, then command
 line options on top), checking every key and type, so a typo in a file is an error that names the
@@ -8,6 +8,7 @@ file and the key instead of a silently ignored setting.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import tomllib
 import types
@@ -47,6 +48,12 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise BadInput(f"{where}: expected a list, got {value!r}")
         return tuple(_coerce(v, inner, where) for v in value)
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(value)
+        except ValueError:
+            choices = ", ".join(repr(m.value) for m in hint)  # type: ignore[var-annotated]
+            raise BadInput(f"{where}: expected one of {choices}, got {value!r}") from None
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise BadInput(f"{where}: expected a number, got {value!r}")
@@ -90,6 +97,12 @@ def build_config(cls: type[C], *layers: tuple[str, dict[str, Any] | None]) -> C:
         raise BadInput(f"{layers[-1][0] if layers else cls.__name__}: {err}") from err
 
 
+def _plain(value: Any) -> Any:
+    if isinstance(value, enum.Enum):
+        return value.value
+    return list(value) if isinstance(value, tuple) else value
+
+
 def config_dict(config: Any) -> dict[str, Any]:
-    """A config as a JSON-friendly dict (for the log's metadata)."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}
+    """A config as a JSON-friendly dict (for the log's metadata); enums as their values."""
+    return {k: _plain(v) for k, v in dataclasses.asdict(config).items()}

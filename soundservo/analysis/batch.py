@@ -87,7 +87,7 @@ def _executor(jobs: int, scheduler: str | None, timeout: float) -> Iterator[cf.E
         try:
             from distributed import Client
         except ImportError as err:
-            raise BadInput("--scheduler needs dask.distributed: pip install 'soundservo[dask]'") from err
+            raise BadInput("a Dask scheduler needs dask.distributed: pip install 'soundservo[dask]'") from err
         try:
             client = Client(scheduler, timeout=f"{timeout}s", set_as_default=False)
         except (OSError, TimeoutError, ValueError) as err:
@@ -368,7 +368,7 @@ def render_table(report: AnalysisReport, console: Any, by: Sequence[str] = ()) -
     from rich.table import Table
 
     cols = [c for c in TABLE_COLUMNS if any(r.values[c] is not None for r in report.rows)]
-    table = Table(title=f"{len(report.rows)} logs ('-': not in this log; see --format json for why)")
+    table = Table(title=f"{len(report.rows)} logs ('-': not in this log; the json format says why)")
     table.add_column("log", overflow="fold")
     for c in cols:
         unit = METRICS[c][0]

@@ -5,7 +5,7 @@ A log is read once into `LogData` (columns of numbers per topic; `/audio` is nev
 its reason is kept, so a table of many logs still lines up and the JSON says why a cell is blank.
 
 Conventions (SPEC section 1): tau = t_right - t_left (s); a TDOA tau maps to the far-field bearing
-beta = asin(tau / A) (A = d / c, from the `/tdoa/peaks` records, else the paper's 0.31 / 343 s);
+beta = asin(tau / A) (A = d / c, from the `/tdoa/peaks` records, else the default model's);
 times are the log's nanoseconds on the audio sample clock.
 
 Definitions (thresholds are fields of `Thresholds`):
@@ -63,6 +63,7 @@ from typing import Any
 
 import numpy as np
 
+from soundservo.log import topics
 from soundservo.log.reader import LogReader, parse_metadata
 from soundservo.log.records import (
     CmdVel,
@@ -74,6 +75,7 @@ from soundservo.log.records import (
     TdoaTrack,
 )
 from soundservo.log.writer import METADATA_NAME
+from soundservo.robot.kinematics import DEFAULT_MODEL
 
 __all__ = [
     "METRICS",
@@ -88,16 +90,16 @@ __all__ = [
     "load_messages",
 ]
 
-PAPER_A = 0.31 / 343.0
+PAPER_A = DEFAULT_MODEL.a
 TOPICS = frozenset(
     {
-        "/tdoa/peaks",
-        "/track",
-        "/cmd_vel",
-        "/odom",
-        "/sim/truth/robot",
-        "/sim/truth/sources",
-        "/sim/truth/tdoa",
+        topics.PEAKS,
+        topics.TRACK,
+        topics.CMD_VEL,
+        topics.ODOM,
+        topics.TRUTH_ROBOT,
+        topics.TRUTH_SOURCES,
+        topics.TRUTH_TDOA,
     }
 )
 
@@ -272,15 +274,15 @@ class _Collector:
         L, r, t = self.lists, msg.record, msg.log_time
         self.first = t if self.first is None else min(self.first, t)
         self.last = t if self.last is None else max(self.last, t)
-        if msg.topic == "/tdoa/peaks" and isinstance(r, TdoaPeaks):
+        if msg.topic == topics.PEAKS and isinstance(r, TdoaPeaks):
             self.a = r.a if self.a is None and r.a > 0 else self.a
             L["peaks_t"].append(r.stamp)
             L["peaks_count"].append(r.tdoa.size)
             L["peaks_best"].append(r.tdoa[0] if r.tdoa.size else np.nan)
             L["dots_t"].extend([r.stamp] * r.tdoa.size)
             L["dots_tau"].extend(r.tdoa.tolist())
-        elif msg.topic in ("/track", "/sim/truth/tdoa") and isinstance(r, TdoaTrack):
-            if msg.topic == "/track":
+        elif msg.topic in (topics.TRACK, topics.TRUTH_TDOA) and isinstance(r, TdoaTrack):
+            if msg.topic == topics.TRACK:
                 L["track_t"].append(r.stamp)
                 L["track_tau"].append(r.tdoa)
                 L["track_measured"].append(r.measured)
@@ -288,16 +290,16 @@ class _Collector:
             else:
                 L["truth_t"].append(r.stamp)
                 L["truth_tau"].append(r.tdoa)
-        elif msg.topic == "/cmd_vel" and isinstance(r, CmdVel):
+        elif msg.topic == topics.CMD_VEL and isinstance(r, CmdVel):
             L["cmd_t"].append(t)
             L["cmd"].append((r.u, r.omega))
-        elif msg.topic == "/odom" and isinstance(r, Odometry):
+        elif msg.topic == topics.ODOM and isinstance(r, Odometry):
             L["odom_t"].append(r.stamp)
             L["odom"].append((r.x, r.y, r.theta, r.u, r.omega))
-        elif msg.topic == "/sim/truth/robot" and isinstance(r, Pose2D):
+        elif msg.topic == topics.TRUTH_ROBOT and isinstance(r, Pose2D):
             L["robot_t"].append(r.stamp)
             L["robot"].append((r.x, r.y, r.theta))
-        elif msg.topic == "/sim/truth/sources" and isinstance(r, PoseArray2D):
+        elif msg.topic == topics.TRUTH_SOURCES and isinstance(r, PoseArray2D):
             L["sources_t"].append(r.stamp)
             L["sources"].append([p[:2] for p in r.poses])
 
@@ -536,7 +538,7 @@ def _bearing_series(d: LogData) -> BearingSeries | None:
         t = d.robot_t[d.robot_t >= d.track_t[0]]
         src = _held(t, d.sources_t, d.sources[:, :1, :])[:, 0, :]
         pose = d.robot[np.searchsorted(d.robot_t, t)]
-        err = np.degrees(_bearing(pose, src, float(d.parameter("d_x", default=0.1))))[:, None]
+        err = np.degrees(_bearing(pose, src, float(d.parameter("d_x", default=DEFAULT_MODEL.d_x))))[:, None]
         return BearingSeries(t, err, start, None, True)
     if d.truth_t.size == 0:
         return None

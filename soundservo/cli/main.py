@@ -54,7 +54,7 @@ class SoundservoGroup(click.Group):
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
         except BadInput as err:
-            _fail(err, 2, debug)
+            _fail(BadInput(f"{err}{_cli_hint(err)}"), 2, debug, err)
         except RunFailure as err:
             _fail(err, 1, debug)
         except KeyboardInterrupt:
@@ -66,6 +66,18 @@ class SoundservoGroup(click.Group):
             if debug:
                 raise
             _fail(RunFailure(f"internal error: {type(err).__name__}: {err} (run with --debug for details)"), 1, debug)
+
+
+def _cli_hint(err: BadInput) -> str:
+    """The command-line words a library error leaves out (the library never names a flag)."""
+    from soundservo.log.errors import LogExistsError
+    from soundservo.stages.init_cluster import TooFewSources
+
+    if isinstance(err, LogExistsError):
+        return " (use --overwrite to replace it)"
+    if isinstance(err, TooFewSources) and err.zero_excluded:
+        return "; keep it with --keep-zero"
+    return ""
 
 
 def _fail(err: Exception, status: int, debug: bool, cause: BaseException | None = None) -> None:

@@ -1,4 +1,7 @@
-"""The topics soundservo writes, with their ROS 2 types (SPEC section 3): one table for every stage."""
+"""The topics soundservo writes (SPEC section 3): one table of names for every module.
+
+Their ROS 2 types are in `soundservo.log.schemas` (from the shipped .msg files).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +12,6 @@ __all__ = [
     "ODOM",
     "PEAKS",
     "TF",
-    "TOPICS",
     "TRACK",
     "TRUTH_ROBOT",
     "TRUTH_SOURCES",
@@ -26,16 +28,3 @@ TF = "/tf"
 TRUTH_ROBOT = "/sim/truth/robot"
 TRUTH_SOURCES = "/sim/truth/sources"
 TRUTH_TDOA = "/sim/truth/tdoa"
-
-TOPICS: dict[str, str] = {
-    AUDIO: "foxglove_msgs/msg/RawAudio",
-    PEAKS: "soundservo_msgs/msg/TdoaPeaks",
-    INIT: "soundservo_msgs/msg/TdoaInit",
-    TRACK: "soundservo_msgs/msg/TdoaTrack",
-    CMD_VEL: "geometry_msgs/msg/Twist",
-    ODOM: "nav_msgs/msg/Odometry",
-    TF: "tf2_msgs/msg/TFMessage",
-    TRUTH_ROBOT: "geometry_msgs/msg/PoseStamped",
-    TRUTH_SOURCES: "geometry_msgs/msg/PoseArray",
-    TRUTH_TDOA: "soundservo_msgs/msg/TdoaTrack",
-}

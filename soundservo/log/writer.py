@@ -59,7 +59,7 @@ class LogWriter:
         else:
             path = Path(target)
             if path.exists() and not overwrite:
-                raise LogExistsError(f"{path}: exists (use --overwrite to replace it)")
+                raise LogExistsError(f"{path}: exists")
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 self._file = open(path, "wb")  # noqa: SIM115 (closed in close())

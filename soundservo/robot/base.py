@@ -20,13 +20,13 @@ Every robot is a context manager whose `__exit__` calls `close()` on every path.
 
 from __future__ import annotations
 
+import importlib
 import inspect
-import math
 import os
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, Self, runtime_checkable
 
 from soundservo.errors import BadInput
+from soundservo.robot.kinematics import DEFAULT_LIMITS, P3DX_LIMITS, Limits, check_limits, clamp
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -35,57 +35,9 @@ if TYPE_CHECKING:
     from soundservo.log.records import CmdVel, Odometry
 
 __all__ = [
-    "DEFAULT_LIMITS", "P3DX_LIMITS", "Limits", "Robot", "RobotContext", "check_limits", "clamp", "open_robot",
+    "DEFAULT_LIMITS", "P3DX_LIMITS", "ROBOT_KINDS", "Limits", "Robot", "RobotContext", "check_limits", "clamp",
+    "open_robot", "robot_kind",
 ]
-
-
-@dataclass(frozen=True, slots=True)
-class Limits:
-    """Velocity limits of a robot command.
-
-    Attributes:
-        max_u: largest |u| (m/s); SPEC default 0.3.
-        max_omega: largest |omega| (rad/s); SPEC default 45 deg/s.
-    """
-
-    max_u: float = 0.3
-    max_omega: float = math.radians(45)
-
-    def __post_init__(self) -> None:
-        for name in ("max_u", "max_omega"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise BadInput(f"robot limit {name} must be a positive number, got {value}")
-
-    def within(self, other: Limits) -> bool:
-        """True when both limits are no larger than `other`'s."""
-        return self.max_u <= other.max_u and self.max_omega <= other.max_omega
-
-    def intersect(self, other: Limits) -> Limits:
-        """The tighter of both limits, component by component."""
-        return Limits(min(self.max_u, other.max_u), min(self.max_omega, other.max_omega))
-
-
-DEFAULT_LIMITS = Limits()  # SPEC section 4: 0.3 m/s, 45 deg/s
-
-# Physical limits of a Pioneer 3-DX: the spec-sheet top speed (~1.2 m/s) and the parameter file's
-# rotation ceiling rounded down to 300 deg/s (reference section 7). The firmware's CONFIGpac maxima
-# tighten these further when the driver reads them.
-P3DX_LIMITS = Limits(max_u=1.2, max_omega=math.radians(300))
-
-
-def clamp(u: float, omega: float, limits: Limits) -> tuple[float, float]:
-    """Scale (u m/s, omega rad/s) by one factor so both fit `limits`, keeping the vector's direction.
-
-    Non-finite inputs give (0, 0): a NaN from a singular law must stop the robot, not move it.
-    """
-    if not (math.isfinite(u) and math.isfinite(omega)):
-        return 0.0, 0.0
-    scale = max(abs(u) / limits.max_u, abs(omega) / limits.max_omega, 1.0)
-    # Divide, then clip against rounding so the result never exceeds a limit by an ulp.
-    u_c = max(-limits.max_u, min(limits.max_u, u / scale))
-    w_c = max(-limits.max_omega, min(limits.max_omega, omega / scale))
-    return u_c, w_c
 
 
 @runtime_checkable
@@ -143,17 +95,34 @@ class RobotContext:
         self.close()
 
 
-def check_limits(limits: Limits) -> None:
-    """Raise BadInput when `limits` exceed the Pioneer 3-DX's physical ones (`P3DX_LIMITS`)."""
-    if not limits.within(P3DX_LIMITS):
-        raise BadInput(
-            f"robot limits {limits.max_u:g} m/s, {math.degrees(limits.max_omega):g} deg/s exceed the "
-            f"Pioneer 3-DX's {P3DX_LIMITS.max_u:g} m/s, {math.degrees(P3DX_LIMITS.max_omega):g} deg/s"
-        )
-
-
 def _is_serial_spec(spec: str) -> bool:
     return "://" in spec or spec.startswith(("/", ".")) or os.sep in spec or spec.upper().startswith("COM")
+
+
+# The robot kinds behind `open_robot`: spec -> "module:factory", imported only when asked for (the
+# driver pulls in pyserial; the unicycle and the driver import this module, never the reverse).
+ROBOT_KINDS: dict[str, str] = {
+    "sim": "soundservo.robot.unicycle:Unicycle",
+    "none": "soundservo.robot.unicycle:NoRobot",
+    "serial": "soundservo.robot.driver:ArcosRobot.connect",
+}
+
+
+def robot_kind(spec: str) -> str:
+    """The `ROBOT_KINDS` key of a robot spec; BadInput for a spec that names none."""
+    if spec in ROBOT_KINDS and spec != "serial":
+        return spec
+    if _is_serial_spec(spec):
+        return "serial"
+    raise BadInput(f"robot {spec!r}: expected 'sim', 'none', a device path or a pyserial URL")
+
+
+def _factory(kind: str) -> Callable[..., Robot]:
+    module, _, attr = ROBOT_KINDS[kind].partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj  # type: ignore[no-any-return]
 
 
 def open_robot(spec: str, *, limits: Limits = DEFAULT_LIMITS, **options: Any) -> Robot:
@@ -171,20 +140,9 @@ def open_robot(spec: str, *, limits: Limits = DEFAULT_LIMITS, **options: Any) ->
         RunFailure: a device or endpoint that does not answer ARCOS after the retries.
     """
     check_limits(limits)
-    # Imported here: unicycle imports this module, and the driver pulls in pyserial.
-    if spec == "sim":
-        from soundservo.robot.unicycle import Unicycle
-
-        return _build(Unicycle, spec, limits=limits, **options)
-    if spec == "none":
-        from soundservo.robot.unicycle import NoRobot
-
-        return _build(NoRobot, spec, limits=limits, **options)
-    if not _is_serial_spec(spec):
-        raise BadInput(f"robot {spec!r}: expected 'sim', 'none', a device path or a pyserial URL")
-    from soundservo.robot.driver import ArcosRobot
-
-    return _build(ArcosRobot.connect, spec, spec, limits=limits, **options)
+    kind = robot_kind(spec)
+    args = (spec,) if kind == "serial" else ()
+    return _build(_factory(kind), spec, *args, limits=limits, **options)
 
 
 def _build(factory: Callable[..., Robot], spec: str, *args: Any, **options: Any) -> Robot:

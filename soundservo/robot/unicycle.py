@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 from soundservo.errors import BadInput, RunFailure
 from soundservo.log.records import CmdVel, Odometry
-from soundservo.robot.base import DEFAULT_LIMITS, Limits, RobotContext, clamp
+from soundservo.robot.base import RobotContext
+from soundservo.robot.kinematics import DEFAULT_LIMITS, Limits, clamp
 
 __all__ = ["Accel", "NoRobot", "Unicycle"]
 

@@ -536,8 +536,3 @@ class Renderer:
     def output_scale(self) -> float:
         """Factor applied to the physical pressure to get the rendered full-scale float (set at start)."""
         return self._scale
-
-    @property
-    def sensor_noise_std(self) -> float:
-        """Sensor noise standard deviation before output scaling (physical units), set at start."""
-        return self._sigma

@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
+from soundservo.robot.kinematics import DEFAULT_MODEL
+
 __all__ = [
     "SPEED_OF_SOUND",
     "bearing",
@@ -24,7 +26,7 @@ __all__ = [
     "robot_to_room",
 ]
 
-SPEED_OF_SOUND = 343.0
+SPEED_OF_SOUND = DEFAULT_MODEL.c
 """c (m/s), SPEC section 4."""
 
 

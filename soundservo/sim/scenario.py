@@ -39,6 +39,7 @@ import numpy as np
 
 from soundservo.config import build_config
 from soundservo.errors import BadInput
+from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.sim.acoustics import Emitter, Renderer, RenderOptions, RoomModel
 from soundservo.sim.geometry import exact_tdoa
 from soundservo.sim.signals import NOISE_KINDS, LoopedSignal, file_signal
@@ -156,8 +157,8 @@ class RobotSpec:
 
     position: tuple[float, float]
     heading: float | None
-    d_x: float = 0.1
-    d: float = 0.31
+    d_x: float = DEFAULT_MODEL.d_x
+    d: float = DEFAULT_MODEL.d
     mic_height: float = 0.5
     max_u: float = 0.3
     max_omega: float = math.radians(45)
@@ -424,8 +425,8 @@ def _robot(t: _Table, room: RoomModel) -> RobotSpec:
     spec = RobotSpec(
         pos,  # type: ignore[arg-type]
         heading,
-        d_x=t.number("d_x", 0.1),
-        d=t.number("d", 0.31, positive=True),
+        d_x=t.number("d_x", DEFAULT_MODEL.d_x),
+        d=t.number("d", DEFAULT_MODEL.d, positive=True),
         mic_height=_height(t, "mic_height", 0.5, room),
         max_u=t.number("max_u", 0.3, positive=True),
         max_omega=math.radians(t.number("max_omega_deg", 45.0, positive=True)),

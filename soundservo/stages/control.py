@@ -21,7 +21,7 @@ robot turns left, toward the source.
 Minimal loop (the servo stage does this once per window):
 
     task = Task(pairs=((TdoaFeature(tau, A), TdoaFeature(0.0, A)),))   # one source, face it
-    step = task.step(robot_jacobian(0.1))
+    step = task.step(RobotModel(d_x=0.1))
     u, omega = step.command                                          # m/s, rad/s, saturated
 """
 
@@ -36,7 +36,7 @@ from typing import Protocol
 import numpy as np
 
 from soundservo.log.records import TdoaTrack
-from soundservo.robot.base import Limits, clamp
+from soundservo.robot.kinematics import Limits, RobotModel, clamp
 from soundservo.stages.features import FeatureError, TdoaFeature
 
 __all__ = [
@@ -56,7 +56,7 @@ __all__ = [
 ]
 
 
-class Inputs(enum.Enum):
+class Inputs(enum.StrEnum):
     """Which robot inputs the law drives."""
 
     OMEGA = "omega"  # turn only, u = 0 (paper eq. 11): enough for any one-source task
@@ -68,7 +68,7 @@ class Inputs(enum.Enum):
         return [1] if self is Inputs.OMEGA else [0, 1]
 
 
-class WhichL(enum.Enum):
+class WhichL(enum.StrEnum):
     """Where the interaction matrix is evaluated.
 
     CURRENT (the default) is what the paper does: L at the measured tau with l_hat (eqs. 9-11), which
@@ -376,15 +376,13 @@ class Task:
             rows.append(np.mean([f.interaction(nu_min=nu_min, l_min=l_min) for f in at], axis=0))
         return np.vstack(rows), bool(singular)
 
-    def step(self, sensor_jacobian: np.ndarray, *, integral: np.ndarray | None = None) -> ServoStep:
-        """Evaluate the law once for the robot Jacobian J_r (3 x 2, `robot_jacobian(d_x)`).
+    def step(self, robot: RobotModel, *, integral: np.ndarray | None = None) -> ServoStep:
+        """Evaluate the law once for the robot carrying the pair (its mounting gives J_r and D_x).
 
-        D_x is read from J_r[1, 1] (v_y of M per unit omega), for the factor_min guard.
         `integral` is the running integral of the error (see `integrate`), used when integral_gain > 0.
         """
-        J_r = np.asarray(sensor_jacobian, dtype=np.float64)
-        L, singular = self.interaction(float(J_r[1, 1]))
-        step = control_law(L, self.error(), J_r, self.gain, inputs=self.mode, rcond=self.rcond,
+        L, singular = self.interaction(robot.d_x)
+        step = control_law(L, self.error(), robot.jacobian, self.gain, inputs=self.mode, rcond=self.rcond,
                            limits=self.limits, integral=integral, integral_gain=self.integral_gain)
         return replace(step, singular=singular)
 

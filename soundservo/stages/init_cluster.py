@@ -27,19 +27,25 @@ e.g. a recording of tau* = 0 at the goal pose of an orientation task).
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log.records import Message, TdoaInit, TdoaPeaks
 from soundservo.log.topics import INIT, PEAKS
 
 __all__ = ["Cluster", "InitClusterConfig", "InitClusterStage", "cluster_peaks", "init_cluster"]
 
-ZeroPolicy = Literal["exclude", "keep"]
+class ZeroPolicy(enum.StrEnum):
+    """What the first step does with a cluster at tau = 0 (a fan on the robot, electrical crosstalk)."""
+
+    EXCLUDE = "exclude"
+    KEEP = "keep"
 _REFINE = 10  # mean-shift iterations per cluster (it settles in 2-3 on real data)
 
 
@@ -70,19 +76,21 @@ class InitClusterConfig:
     rate: float = 16000.0
     min_frequency: float = 0.4
     rank_weight: float = 0.5
-    zero: ZeroPolicy = "exclude"
+    zero: ZeroPolicy = ZeroPolicy.EXCLUDE
     zero_width: float = 0.25
     desired: bool = False
 
     def __post_init__(self) -> None:
         if self.sources < 1:
-            raise BadInput(f"--sources must be at least 1, got {self.sources}")
+            raise BadInput(f"init-cluster: sources must be at least 1, got {self.sources}")
         if self.windows < 1:
-            raise BadInput(f"--windows must be at least 1, got {self.windows}")
+            raise BadInput(f"init-cluster: windows must be at least 1, got {self.windows}")
         if not (self.threshold > 0 and self.rate > 0):
             raise BadInput(f"threshold and rate must be positive, got {self.threshold}, {self.rate}")
-        if self.zero not in ("exclude", "keep"):
-            raise BadInput(f"zero must be 'exclude' or 'keep', got {self.zero!r}")
+        try:
+            object.__setattr__(self, "zero", ZeroPolicy(self.zero))
+        except ValueError:
+            raise BadInput(f"zero must be 'exclude' or 'keep', got {self.zero!r}") from None
 
     @property
     def threshold_s(self) -> float:
@@ -184,15 +192,24 @@ def cluster_peaks(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> list
     return sorted(clusters, key=lambda c: -c.score)
 
 
+class TooFewSources(BadInput):
+    """Fewer consistent clusters than sources; `zero_excluded` when one at tau = 0 was set aside."""
+
+    def __init__(self, message: str, *, zero_excluded: bool) -> None:
+        super().__init__(message)
+        self.zero_excluded = zero_excluded
+
+
 def _not_enough(clusters: list[Cluster], n: int, config: InitClusterConfig) -> BadInput:
     found = [c for c in clusters if c.eligible]
     what = ", ".join(f"{c.tdoa * 1e6:+.1f} us" for c in found)
     msg = f"{len(found)} consistent TDOA{'s' if len(found) != 1 else ''} in {n} windows"
     msg += f" ({what})" if what else ""
     msg += f"; is the {'second ' if config.sources == 2 else ''}source playing?"
-    if any(c.artefact and c.consistent for c in clusters):
-        msg += " (a cluster at tau = 0 was excluded as an artefact; keep it with --keep-zero)"
-    return BadInput(msg)
+    excluded = any(c.artefact and c.consistent for c in clusters)
+    if excluded:
+        msg += " (a cluster at tau = 0 was excluded as an artefact)"
+    return TooFewSources(msg, zero_excluded=excluded)
 
 
 def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> TdoaInit:
@@ -210,7 +227,7 @@ def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> TdoaI
             f"all {len(peaks)} windows are empty (gated): no peaks to cluster; is the source playing?"
         )
     if config.sources > p:
-        raise BadInput(f"--sources {config.sources} is more than the {p} peaks per window in the input")
+        raise BadInput(f"{config.sources} sources is more than the {p} peaks per window in the input")
     clusters = cluster_peaks(peaks, config)
     chosen = [c for c in clusters if c.eligible][: config.sources]
     if len(chosen) < config.sources:
@@ -256,4 +273,4 @@ class InitClusterStage:
         return [Message(INIT, self._last_time, self.result)]
 
     def parameters(self) -> dict[str, Any]:
-        return asdict(self.config)
+        return config_dict(self.config)

@@ -12,6 +12,7 @@ robot and logging odometry is the caller's job (`soundservo servo`, the simulato
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,8 +21,9 @@ import numpy as np
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
+from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
-from soundservo.robot.kinematics import robot_jacobian
+from soundservo.robot.kinematics import DEFAULT_MODEL, RobotModel
 from soundservo.stages.control import AdaptiveGain, Gain, Inputs, Limits, PaperGain, Task, WhichL, pairs_from_track
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
@@ -29,17 +31,33 @@ from soundservo.stages.track import Tracker, TrackerConfig, window_dt
 
 __all__ = ["CMD_TOPIC", "INIT_TOPIC", "TRACK_TOPIC", "ServoConfig", "ServoStage"]
 
-PEAKS_TOPIC, TRACK_TOPIC, CMD_TOPIC, INIT_TOPIC = "/tdoa/peaks", "/track", "/cmd_vel", "/tdoa/init"
+PEAKS_TOPIC, TRACK_TOPIC, CMD_TOPIC, INIT_TOPIC = topics.PEAKS, topics.TRACK, topics.CMD_VEL, topics.INIT
+
+
+class InputsChoice(enum.StrEnum):
+    """The inputs the law drives: AUTO is omega for one source, (u, omega) for more (the paper)."""
+
+    AUTO = "auto"
+    OMEGA = "omega"
+    U_OMEGA = "u-omega"
+
+
+class GainKind(enum.StrEnum):
+    """The gain lambda(||e||_inf): the paper's, ViSP's adaptive form, or a constant."""
+
+    PAPER = "paper"  # gain_scale exp(-gain_rate x)
+    ADAPTIVE = "adaptive"  # gain_zero, gain_infinity, gain_slope
+    CONSTANT = "constant"  # gain_zero
 
 
 @dataclass(frozen=True)
 class ServoConfig:
-    """Parameters of the control law (paper Fig. 4 defaults) and of the run.
+    """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
 
     Attributes:
         desired: tau* of each source (s), in label order (ascending init order).
-        l_hat: approximated range of the sources (m), paper: 1 m.
-        d_x: microphone midpoint ahead of the drive axle (m).
+        l_hat: approximated range of the sources (m); from [model].
+        d_x: microphone midpoint ahead of the drive axle (m); from [model].
         inputs: "auto" (omega only for one source, (u, omega) for more, as in the paper), "omega" or
             "u-omega".
         use_l: where the interaction matrix is evaluated: "current" (paper), "goal" or "mean".
@@ -55,11 +73,11 @@ class ServoConfig:
     """
 
     desired: tuple[float, ...] = (0.0,)
-    l_hat: float = 1.0
-    d_x: float = 0.1
-    inputs: str = "auto"
-    use_l: str = "current"
-    gain: str = "paper"
+    l_hat: float = DEFAULT_MODEL.l_hat
+    d_x: float = DEFAULT_MODEL.d_x
+    inputs: InputsChoice = InputsChoice.AUTO
+    use_l: WhichL = WhichL.CURRENT
+    gain: GainKind = GainKind.PAPER
     gain_scale: float = 5.0
     gain_rate: float = 4000.0
     gain_zero: float = 5.0
@@ -75,12 +93,12 @@ class ServoConfig:
     hold_when_lost: bool = True
 
     def __post_init__(self) -> None:
-        if self.inputs not in ("auto", "omega", "u-omega"):
-            raise ValueError(f"inputs must be auto, omega or u-omega, got {self.inputs!r}")
-        if self.use_l not in ("current", "goal", "mean"):
-            raise ValueError(f"use_l must be current, goal or mean, got {self.use_l!r}")
-        if self.gain not in ("paper", "adaptive", "constant"):
-            raise ValueError(f"gain must be paper, adaptive or constant, got {self.gain!r}")
+        for name, kind in (("inputs", InputsChoice), ("use_l", WhichL), ("gain", GainKind)):
+            try:
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError:
+                choices = ", ".join(m.value for m in kind)
+                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}") from None
         if not self.desired:
             raise ValueError("desired needs one TDOA per source")
         if self.l_hat <= 0:
@@ -134,7 +152,7 @@ class ServoStage:
         self.done = False
         self.windows = 0
         self.last_error: np.ndarray | None = None
-        self._jr = robot_jacobian(self.config.d_x)
+        self._robot = RobotModel(d_x=self.config.d_x, l_hat=self.config.l_hat)
         self._gain = self.config.make_gain()
 
     def process(self, msg: Message) -> list[Message]:
@@ -178,7 +196,7 @@ class ServoStage:
             inputs=None if c.inputs == "auto" else Inputs(c.inputs), limits=c.limits,
             axis_margin=c.axis_margin, integral_gain=c.integral_gain, integral_limit=c.integral_limit,
         )  # fmt: skip
-        step = task.step(self._jr, integral=self._integral)
+        step = task.step(self._robot, integral=self._integral)
         if c.integral_gain > 0:
             self._integral = task.integrate(self._integral, step, dt)
         self.last_error = step.error

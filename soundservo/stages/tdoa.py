@@ -18,7 +18,7 @@ Minimal use:
 
 from __future__ import annotations
 
-import dataclasses
+import enum
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -28,17 +28,21 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided
 from scipy.signal import firwin, get_window
 
+from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import Audio, Message, TdoaPeaks
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
+from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.stages.capture import MIN_RATE
 
 __all__ = [
     "AUDIO_TOPIC",
     "MIN_RATE",
     "PEAKS_TOPIC",
+    "Pooling",
     "StreamingResampler",
+    "Taper",
     "TdoaConfig",
     "TdoaStage",
     "tdoa_of_signal",
@@ -53,9 +57,23 @@ _RESAMPLE_CHUNK = 8192
 _ONSET_BAND_HZ = 1000.0
 
 
+class Pooling(enum.StrEnum):
+    """How the frames' cross-spectra of a window are pooled."""
+
+    MAX = "max"  # eq. 19 (the paper's choice)
+    SUM = "sum"  # eq. 18
+
+
+class Taper(enum.StrEnum):
+    """The analysis window of each frame."""
+
+    HANN = "hann"
+    RECT = "rect"  # the paper's plain frames
+
+
 @dataclass(frozen=True)
 class TdoaConfig:
-    """Parameters of the TDOA stage; defaults are the paper's (SPEC section 4, Fig. 4).
+    """Parameters of the TDOA stage; defaults are the `default` preset, `paper` is SPEC section 4.
 
     Attributes:
         rate: processing rate (Hz) the audio is resampled to (16 kHz in the paper).
@@ -89,7 +107,8 @@ class TdoaConfig:
             smallest window energy of the last gate_floor_window seconds, this window included) is
             gated; None = off. Note it gates a source that never pauses.
         gate_floor_window: length of the noise-floor memory (s).
-        d: microphone distance (m); c: speed of sound (m/s). A = d / c.
+        d: microphone distance (m); c: speed of sound (m/s). A = d / c. Set from the robot model
+            ([model] d, c) by `soundservo.pipeline`.
         workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
     """
 
@@ -97,8 +116,8 @@ class TdoaConfig:
     frames: int = 10
     frame_length: float = 256 / 48000
     hop: float | None = None
-    taper: str = "hann"
-    pooling: str = "max"
+    taper: Taper = Taper.HANN
+    pooling: Pooling = Pooling.SUM
     peaks: int = 5
     min_separation: float = 1 / 16000
     lag_margin: float = 1 / 16000
@@ -111,11 +130,16 @@ class TdoaConfig:
     gate_dbfs: float | None = -60.0
     gate_floor_db: float | None = None
     gate_floor_window: float = 3.0
-    d: float = 0.31
-    c: float = 343.0
+    d: float = DEFAULT_MODEL.d
+    c: float = DEFAULT_MODEL.c
     workers: int = 1
 
     def __post_init__(self) -> None:
+        for name, kind in (("pooling", Pooling), ("taper", Taper)):
+            try:
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError:
+                raise BadInput(f"tdoa: {name} must be {' or '.join(repr(m.value) for m in kind)}") from None
         if self.band is not None:
             object.__setattr__(self, "band", (float(self.band[0]), float(self.band[1])))
         _check_config(self)
@@ -124,12 +148,6 @@ class TdoaConfig:
     def a(self) -> float:
         """A = d / c (s), the largest physical |tau|."""
         return self.d / self.c
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable parameters (for the log metadata); build_config(TdoaConfig, to_dict()) == self."""
-        out = dataclasses.asdict(self)
-        out["band"] = None if self.band is None else list(self.band)
-        return out
 
     def plan(self) -> GccPlan:
         """Integer sizes of the kernel at the processing rate."""
@@ -167,8 +185,6 @@ def _check_config(cfg: TdoaConfig) -> None:
         (cfg.frames >= 1, "frames must be >= 1"),
         (round(cfg.frame_length * cfg.rate) >= 8, "frame_length must be >= 8 samples at the processing rate"),
         (cfg.hop is None or cfg.hop > 0, "hop must be > 0"),
-        (cfg.pooling in ("max", "sum"), "pooling must be 'max' or 'sum'"),
-        (cfg.taper in ("hann", "rect"), "taper must be 'hann' or 'rect'"),
         (cfg.peaks >= 1, "peaks must be >= 1"),
         (cfg.min_separation >= 0, "min_separation must be >= 0"),
         (cfg.lag_margin >= 0, "lag_margin must be >= 0"),
@@ -440,7 +456,7 @@ class TdoaStage:
         return out + self._messages(self._stream.push(self._stream.resampler.flush()))
 
     def parameters(self) -> dict[str, Any]:
-        return self.config.to_dict()
+        return config_dict(self.config)
 
     @staticmethod
     def _messages(peaks: list[TdoaPeaks]) -> list[Message]:

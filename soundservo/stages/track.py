@@ -42,21 +42,29 @@ log time is before the window's end).
 
 from __future__ import annotations
 
+import enum
 import itertools
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from soundservo.errors import BadInput
+from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 
 __all__ = ["TrackStage", "Tracker", "TrackerConfig", "window_dt"]
 
-FilterMode = Literal["paper", "alpha-beta", "kalman"]
+class FilterMode(enum.StrEnum):
+    """How a source's TDOA is estimated from the peak taken in its gate."""
+
+    PAPER = "paper"  # the prediction (eq. 21), then the nearest peak
+    ALPHA_BETA = "alpha-beta"
+    KALMAN = "kalman"  # eq. 21 as input, a constant-velocity model of the source's own rate
 
 
 @dataclass(frozen=True)
@@ -66,8 +74,8 @@ class TrackerConfig:
     Attributes:
         gate: half-width of each source's gate around its prediction (samples).
         rate: the processing rate (Hz) the widths are counted at.
-        l_hat: approximated source range l_hat used by the prediction (m).
-        d_x: microphone midpoint ahead of the drive axle D_x (m).
+        l_hat: approximated source range l_hat used by the prediction (m); from [model].
+        d_x: microphone midpoint ahead of the drive axle D_x (m); from [model].
         max_lost: consecutive predicted windows after which a source is reported lost.
         widen_after: consecutive predicted windows after which the gate starts to widen.
         widen_rate: gate growth per further predicted window (samples), up to the whole range.
@@ -95,14 +103,14 @@ class TrackerConfig:
         reacquire_width: cluster half-width of the test (samples).
     """
 
-    gate: float = 1.5
+    gate: float = 2.5
     rate: float = 16000.0
-    l_hat: float = 1.0
-    d_x: float = 0.1
+    l_hat: float = DEFAULT_MODEL.l_hat
+    d_x: float = DEFAULT_MODEL.d_x
     max_lost: int = 10
     widen_after: int = 3
     widen_rate: float = 2.0
-    filter: FilterMode = "paper"
+    filter: FilterMode = FilterMode.KALMAN
     alpha: float = 0.3
     beta: float = 0.01
     meas_sigma: float = 1.0
@@ -110,16 +118,18 @@ class TrackerConfig:
     model_sigma: float = 0.5
     score_weight: float = 0.0
     zero_width: float = 0.25
-    min_score: float = 0.0
+    min_score: float = 0.35
     zero_penalty: float = 0.0
-    reacquire_windows: int = 0
+    reacquire_windows: int = 10
     reacquire_count: int = 4
-    reacquire_score: float = 0.4
+    reacquire_score: float = 0.35
     reacquire_width: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.filter not in ("paper", "alpha-beta", "kalman"):
-            raise BadInput(f"filter must be paper, alpha-beta or kalman, got {self.filter!r}")
+        try:
+            object.__setattr__(self, "filter", FilterMode(self.filter))
+        except ValueError:
+            raise BadInput(f"filter must be paper, alpha-beta or kalman, got {self.filter!r}") from None
         if not (self.gate > 0 and self.rate > 0 and self.l_hat > 0):
             raise BadInput(f"gate, rate, l_hat must be positive, got {self.gate}, {self.rate}, {self.l_hat}")
         if self.max_lost < 0 or self.widen_after < 0 or self.widen_rate < 0:
@@ -420,7 +430,7 @@ class TrackStage:
     """
 
     name = "track"
-    topics = frozenset({"/tdoa/peaks", "/cmd_vel"})
+    topics = frozenset({topics.PEAKS, topics.CMD_VEL})
 
     def __init__(
         self,
@@ -465,7 +475,7 @@ class TrackStage:
         self.windows += 1
         self.lost_events += int(np.sum(self.tracker.lost & ~was_lost))
         self.lost_windows += int(np.any(self.tracker.lost))
-        return [Message("/track", msg.log_time, track)]
+        return [Message(topics.TRACK, msg.log_time, track)]
 
     def _apply_commands_before(self, t: int) -> None:
         while self._pending and self._pending[0][0] < t:

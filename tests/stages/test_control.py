@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from soundservo.log.records import TdoaTrack
-from soundservo.robot.kinematics import robot_jacobian
+from soundservo.robot.kinematics import RobotModel
 from soundservo.stages.control import (
     AdaptiveGain,
     Inputs,
@@ -32,7 +32,7 @@ from soundservo.stages.features import FeatureError, TdoaFeature, nu_of
 
 D, C, D_X = 0.31, 343.0, 0.1
 A = D / C
-J_R = robot_jacobian(D_X)
+J_R = RobotModel(d_x=D_X)  # the robot carrying the pair: its J_r and D_x
 LIMITS = Limits()
 
 
@@ -240,7 +240,7 @@ def test_on_the_axis_the_robot_turns_toward_the_source_at_the_bounded_rate() -> 
         step = Task(one(tau)).step(J_R)
         assert step.singular and step.saturated
         assert step.command == (0.0, sign * LIMITS.max_omega)
-    raw = control_law(np.zeros((1, 3)), [A], J_R, PaperGain())  # the bare law: bounded, no motion
+    raw = control_law(np.zeros((1, 3)), [A], J_R.jacobian, PaperGain())  # the bare law: bounded, no motion
     assert raw.rank == 0 and raw.command == (0.0, 0.0)
 
 
@@ -263,11 +263,11 @@ def test_task_step_equals_control_law_on_stacked_inputs(k: int, use_l: WhichL, i
     L = {WhichL.CURRENT: cur, WhichL.GOAL: goal, WhichL.MEAN: (cur + goal) / 2}[use_l]
     e = np.array([c.tau - g.tau for c, g in pairs])
     got = task.step(J_R)
-    want = control_law(L, e, J_R, task.gain, inputs=inputs, limits=LIMITS)
+    want = control_law(L, e, J_R.jacobian, task.gain, inputs=inputs, limits=LIMITS)
     assert np.allclose(got.L, L, rtol=1e-14) and np.array_equal(got.error, want.error)
     assert got.command == pytest.approx(want.command, rel=1e-12)
     # ... and control_law is -lambda pinv(J) e, computed here with numpy alone.
-    J = (L @ J_R)[:, inputs.columns]
+    J = (L @ J_R.jacobian)[:, inputs.columns]
     qdot = -task.gain(np.max(np.abs(e))) * np.linalg.pinv(J) @ e
     raw = (0.0, qdot[0]) if inputs is Inputs.OMEGA else tuple(qdot)
     assert got.raw_command == pytest.approx(raw, rel=1e-9)
@@ -332,7 +332,7 @@ def test_three_sources_command_decreases_the_error_norm() -> None:
 )
 def test_singular_inputs_never_give_nan_or_inf(tau, goal, l_hat, d_x, inputs, use_l, limited) -> None:
     task = Task(one(tau * A, goal * A, l_hat), inputs=inputs, use_l=use_l, limits=LIMITS if limited else None)
-    step = task.step(robot_jacobian(d_x))
+    step = task.step(RobotModel(d_x=d_x))
     assert all(math.isfinite(c) for c in step.command + step.raw_command)
     assert np.all(np.isfinite(step.J)) and math.isfinite(step.lam)
     if limited:
@@ -344,7 +344,7 @@ def test_singular_inputs_never_give_nan_or_inf(tau, goal, l_hat, d_x, inputs, us
 
 def test_small_l_hat_with_pair_behind_the_axle_is_guarded() -> None:
     """D_x < 0: 1 + D_x nu / (A l_hat) vanishes at l_hat = -D_x nu / A (paper: l_hat <= D_x nu / A)."""
-    J_back = robot_jacobian(-0.2)
+    J_back = RobotModel(d_x=-0.2)
     tau = 0.1 * A
     l_singular = 0.2 * nu_of(tau, A)[()] / A
     step = Task(one(tau, 0.0, l_singular), limits=None).step(J_back)

@@ -184,7 +184,7 @@ def peaks_of_recording(path: Path, left: int, right: int, front_end: str, window
     pair = np.ascontiguousarray(x[:, [left, right]])
     d = float(np.linalg.norm(MIC[right] - MIC[left]))
     if front_end == "tdoa":
-        cfg = TdoaConfig(d=d, padding=16, lag_margin=0.25 / RATE, gate_floor_db=5.0)
+        cfg = TdoaConfig(d=d, pooling="max", padding=16, lag_margin=0.25 / RATE, gate_floor_db=5.0)
         return tdoa_of_signal(pair, int(rate), cfg)
     energy = [np.mean(pair[s : s + window] ** 2) for s in range(0, len(pair) - window + 1, window)]
     gate = 10 ** (-0.5) * float(np.median(energy))

@@ -11,7 +11,11 @@ import pytest
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks
 from soundservo.robot.unicycle import Unicycle
+from soundservo.pipeline import preset_config
 from soundservo.stages.servo import ServoConfig, ServoStage
+from soundservo.stages.track import TrackerConfig
+
+PAPER_TRACKER = preset_config(TrackerConfig, "paper")
 
 A = 0.31 / 343
 WINDOW_NS = 53_333_333
@@ -64,13 +68,15 @@ def test_validation():
         stage.process(_peaks(WINDOW_NS, [1e-4]))
 
 
-def _closed_loop(source, pose, desired, seconds=20.0, spurious=3, seed=0, stop_error=None, fixed=-0.9 * A):
+def _closed_loop(
+    source, pose, desired, seconds=20.0, spurious=3, seed=0, stop_error=None, fixed=-0.9 * A, tracker=PAPER_TRACKER
+):
     rng = np.random.default_rng(seed)
     robot = Unicycle(pose=pose)
     taus = [_exact_tdoa(pose, s) for s in source]
     order = np.argsort(taus)
     init = TdoaInit(0, np.sort(taus), np.ones(len(taus)), np.zeros(len(taus)), 40)
-    stage = ServoStage(ServoConfig(desired=desired, stop_error=stop_error), init=init)
+    stage = ServoStage(ServoConfig(desired=desired, stop_error=stop_error), tracker, init=init)
     for i in range(1, int(seconds / 0.0533)):
         t = i * WINDOW_NS
         odom = robot.advance_to(t)
@@ -102,6 +108,13 @@ def test_a_fixed_peak_at_zero_captures_the_paper_tracker_near_a_zero_goal():
     assert abs(stage.last_error[0]) < 0.1 / 16000  # while the tracker believes it is there
 
 
+def test_the_default_tracker_is_not_captured_by_a_fixed_peak_at_zero():
+    # the same scene with the default preset's tracker (Kalman, score floor, motion-consistent
+    # re-acquisition): the fan peak never moves with the robot, the source does
+    final, stage, _ = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), fixed=0.0, tracker=TrackerConfig())
+    assert abs(final[0]) < 0.3 / 16000
+
+
 def test_closed_loop_two_sources_reaches_desired_tdoas():
     # the paper's experiment b: tau1* = -tau2* with alpha1 = 50 deg (bearing 40 deg), from 3 m away
     sources = [(3.0, 0.8), (3.0, -0.8)]
@@ -120,8 +133,8 @@ def test_stop_condition_ends_the_run():
 
 def test_the_integral_term_accumulates_in_the_stage():
     init = TdoaInit(0, [1e-5], [1.0], [0.0], 40)
-    plain = ServoStage(ServoConfig(desired=(0.0,)), init=init)
-    integral = ServoStage(ServoConfig(desired=(0.0,), integral_gain=50.0), init=init)
+    plain = ServoStage(ServoConfig(desired=(0.0,)), PAPER_TRACKER, init=init)
+    integral = ServoStage(ServoConfig(desired=(0.0,), integral_gain=50.0), PAPER_TRACKER, init=init)
     for i in range(1, 21):
         msg = _peaks(i * WINDOW_NS, [1e-5])  # a small constant error: unsaturated, so the integral runs
         plain.process(msg)

@@ -10,9 +10,10 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.signal import get_window, resample_poly
 
-from soundservo.config import build_config
+from soundservo.config import build_config, config_dict
 from soundservo.errors import BadInput
 from soundservo.log.records import Audio, Message, TdoaPeaks
+from soundservo.pipeline import preset_config
 from soundservo.stages._gcc import gcc_windows, pick_peaks
 from soundservo.stages.base import run_stage
 from soundservo.stages.tdoa import PEAKS_TOPIC, StreamingResampler, TdoaConfig, TdoaStage, tdoa_of_signal
@@ -49,8 +50,8 @@ def tdoa_audio_messages(x: np.ndarray, rate: int, blocks: list[int]) -> list[Mes
 # ---------------------------------------------------------------- configuration
 
 
-def test_config_defaults_are_the_papers() -> None:
-    cfg = TdoaConfig()
+def test_config_at_the_paper_preset_is_the_papers() -> None:
+    cfg = preset_config(TdoaConfig, "paper")
     plan = cfg.plan()
     assert (cfg.rate, cfg.frames, cfg.pooling, cfg.d, cfg.c) == (16000, 10, "max", 0.31, 343.0)
     assert plan.frame == 85 and plan.window == 850 and plan.hop == 850  # 256 samples at 48 kHz
@@ -75,7 +76,7 @@ def test_config_defaults_are_the_papers() -> None:
 )
 def test_config_round_trips_through_a_mapping(values: dict) -> None:
     cfg = TdoaConfig(**values)
-    assert build_config(TdoaConfig, ("log", cfg.to_dict())) == cfg
+    assert build_config(TdoaConfig, ("log", config_dict(cfg))) == cfg
 
 
 def test_config_from_toml_style_keys() -> None:
@@ -87,7 +88,7 @@ def test_config_from_toml_style_keys() -> None:
     ("values", "match"),
     [
         ({"poolng": "max"}, "unknown setting 'poolng'"),
-        ({"pooling": "mean"}, "pooling must be"),
+        ({"pooling": "mean"}, "pooling: expected one of 'max', 'sum', got 'mean'"),
         ({"rate": 4000}, "rate must be >= 8000"),
         ({"padding": 2.5}, "padding: expected an integer, got 2.5"),
         ({"d": "far"}, "d: expected a number, got 'far'"),

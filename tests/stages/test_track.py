@@ -20,7 +20,25 @@ from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTra
 from soundservo.stages.base import run_stage
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
-from soundservo.stages.track import Tracker, TrackerConfig, TrackStage, _assign, window_dt
+from soundservo.pipeline import preset_config
+from soundservo.stages import track as _track
+from soundservo.stages.track import _assign, window_dt
+
+# These tests were written for the paper's tracker: without a config they get its preset, and a
+# test's changes apply on top of it (the default preset's tracker is tested in tests/test_presets.py).
+
+
+def TrackerConfig(**overrides: object) -> _track.TrackerConfig:
+    return preset_config(_track.TrackerConfig, "paper", **overrides)
+
+
+def Tracker(init, config=None, **kw) -> _track.Tracker:  # noqa: ANN001
+    return _track.Tracker(init, config or TrackerConfig(), **kw)
+
+
+def TrackStage(init, desired=None, config=None, **kw) -> _track.TrackStage:  # noqa: ANN001
+    return _track.TrackStage(init, desired, config or TrackerConfig(), **kw)
+
 
 RATE = 16000.0
 SAMPLE = 1.0 / RATE
@@ -503,7 +521,7 @@ def moving_source_runs():
     runs = []
     for start in (0, 5):
         x = render([path], [voice[start * rate : (start + 5) * rate]], rt60=0.58, snr_db=20.0, rate=rate, block=block)
-        runs.append((tdoa_of_signal(x, rate, TdoaConfig()), truth_of(path)))
+        runs.append((tdoa_of_signal(x, rate, TdoaConfig(pooling="max")), truth_of(path)))  # as measured
     return runs, block
 
 

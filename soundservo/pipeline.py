@@ -1,0 +1,176 @@
+"""One configuration of the whole pipeline, from layers: preset, scenario, `--config` file, options.
+
+`resolve_config` is the one config path of every command and of `soundservo sim`. Each layer is a
+mapping of table -> {field: value} in the shape of a `--config` TOML file:
+
+    preset = "paper"            # optional: the preset to start from (default: "default")
+    [model]     d, c, d_x, l_hat   (the robot's ears: one owner, handed to every stage)
+    [capture]   [tdoa]   [init_cluster]   [track]   [servo]
+
+Layers apply in order, later ones winning; the preset is the first. Unknown tables and keys, wrong
+types and values out of range are `BadInput` naming the layer (a file and its table) and the key.
+A model parameter has one owner: setting d, c, d_x or l_hat in a stage table instead of [model] is an
+error naming both places, and so is a layer that changes a model value `fixed` by an earlier source
+(the simulated robot's geometry in a scenario).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+from soundservo.config import build_config, config_dict, load_toml
+from soundservo.errors import BadInput
+from soundservo.presets import PRESETS, Preset
+from soundservo.robot.kinematics import RobotModel
+from soundservo.stages.capture import CaptureConfig
+from soundservo.stages.init_cluster import InitClusterConfig
+from soundservo.stages.servo import ServoConfig
+from soundservo.stages.tdoa import TdoaConfig
+from soundservo.stages.track import TrackerConfig
+
+__all__ = [
+    "DERIVED", "RUN_FIELDS", "SECTIONS", "Layer", "PipelineConfig", "file_layer", "preset_config", "resolve_config",
+]
+
+# table -> the config it builds
+SECTIONS: dict[str, type] = {
+    "model": RobotModel,
+    "capture": CaptureConfig,
+    "tdoa": TdoaConfig,
+    "init_cluster": InitClusterConfig,
+    "track": TrackerConfig,
+    "servo": ServoConfig,
+}
+
+# Fields a stage config carries but does not own: filled from [model] (and the tracker's sample
+# counts from [tdoa] rate), never set in the stage's own table.
+DERIVED: dict[str, dict[str, str]] = {
+    "tdoa": {"d": "model", "c": "model"},
+    "init_cluster": {"rate": "tdoa"},
+    "track": {"l_hat": "model", "d_x": "model", "rate": "tdoa"},
+    "servo": {"l_hat": "model", "d_x": "model"},
+}
+
+# Fields that belong to one run (the goal, the number of sources), not to a preset.
+RUN_FIELDS: dict[str, frozenset[str]] = {
+    "servo": frozenset({"desired"}),
+    "init_cluster": frozenset({"sources", "desired"}),
+}
+
+Layer = tuple[str, Mapping[str, Any]]
+C = TypeVar("C")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Every stage's configuration, as resolved: the preset it started from and one model."""
+
+    preset: str
+    model: RobotModel
+    capture: CaptureConfig
+    tdoa: TdoaConfig
+    init_cluster: InitClusterConfig
+    track: TrackerConfig
+    servo: ServoConfig
+
+    def parameters(self, *sections: str) -> dict[str, Any]:
+        """The log's metadata: the preset name, the model and each named section's values."""
+        out: dict[str, Any] = {"preset": self.preset, "model": config_dict(self.model)}
+        for name in sections:
+            out[name] = config_dict(getattr(self, name))
+        return out
+
+    def replace(self, section: str, **values: Any) -> PipelineConfig:
+        """A copy with some fields of one section changed (run fields: the goal, K)."""
+        return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **values)})
+
+
+def file_layer(path: str | Path) -> Layer:
+    """A `--config` TOML file as a layer; its tables and keys are checked by `resolve_config`."""
+    return (str(path), load_toml(path))
+
+
+def _preset_name(layers: tuple[Layer, ...], preset: str | None) -> str:
+    name, where = preset, "--preset"
+    if name is None:
+        for source, tables in layers:
+            if "preset" in tables:
+                name, where = tables["preset"], source
+    if name is None:
+        return Preset.DEFAULT.value
+    if name not in PRESETS:
+        raise BadInput(f"{where}: unknown preset {name!r} (known: {', '.join(PRESETS)})")
+    return str(name)
+
+
+def _tables(source: str, tables: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """The tables of a layer, checked: known names, each a table, no model parameter in a stage's."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, table in tables.items():
+        if name == "preset":
+            continue
+        if name not in SECTIONS:
+            known = ", ".join(f"[{t}]" for t in SECTIONS)
+            raise BadInput(f"{source}: unknown table [{name}] (known: {known})")
+        if not isinstance(table, Mapping):
+            raise BadInput(f"{source}: [{name}] must be a table")
+        for key in table:
+            owner = DERIVED.get(name, {}).get(str(key).replace("-", "_"))
+            if owner is not None:
+                raise BadInput(
+                    f"{source}: [{name}] {key}: set it once in [{owner}] ({key} is the same for every stage)"
+                )
+        out[name] = {str(k): v for k, v in table.items()}
+    return out
+
+
+def _check_fixed(fixed: Layer | None, layers: list[tuple[str, dict[str, dict[str, Any]]]]) -> None:
+    """A later layer may not change a model value an earlier source fixed (the simulated robot)."""
+    if fixed is None:
+        return
+    where, values = fixed
+    for source, tables in layers:
+        for key, value in tables.get("model", {}).items():
+            if key in values and value != values[key]:
+                raise BadInput(
+                    f"{source}: [model] {key} = {value!r} conflicts with {where} {key} = {values[key]!r}"
+                )
+
+
+def resolve_config(*layers: Layer, preset: str | None = None, fixed: Layer | None = None) -> PipelineConfig:
+    """Apply the preset, then `layers` in order, and build every section.
+
+    Args:
+        layers: (source name, tables) pairs: a scenario's tables, a `--config` file, the options.
+        preset: the preset to start from (the `--preset` option); None = the last layer's `preset`
+            key, else "default".
+        fixed: (where, {model field: value}) that no layer may change, e.g. the simulated robot's
+            d, c and d_x from a scenario file.
+
+    Raises:
+        BadInput: an unknown preset, table or key, a bad value, or a conflict; naming the source.
+    """
+    name = _preset_name(layers, preset)
+    checked = [(f"preset {name}", _tables(f"preset {name}", PRESETS[name]))]
+    checked += [(source, _tables(source, tables)) for source, tables in layers]
+    _check_fixed(fixed, checked[1:])
+    fixed_values = [(fixed[0], {"model": dict(fixed[1])})] if fixed else []
+    built: dict[str, Any] = {}
+    for section, cls in SECTIONS.items():
+        given = [(f"{src} [{section}]", t.get(section)) for src, t in [*checked, *fixed_values] if section in t]
+        derived = {f: getattr(built[owner], f) for f, owner in DERIVED.get(section, {}).items()}
+        built[section] = build_config(cls, *given, *([("derived", derived)] if derived else []))
+    return PipelineConfig(preset=name, **built)
+
+
+def preset_config(cls: type[C], preset: str = Preset.PAPER, **overrides: Any) -> C:
+    """One section's config at a preset, with fields changed (a notebook's `TdoaConfig` at `paper`).
+
+    Example: `preset_config(TrackerConfig, "paper", gate=2.0)`.
+    """
+    section = next(name for name, kind in SECTIONS.items() if kind is cls)
+    return dataclasses.replace(getattr(resolve_config(preset=preset), section), **overrides)  # type: ignore[no-any-return]

@@ -1,0 +1,82 @@
+"""Named sets of values for every stage's parameters (SPEC section 2, "Presets").
+
+- `default`: the best configuration measured. It is the stage configs' own dataclass defaults, so
+  it is written in one place (the dataclasses) and a notebook's `TdoaConfig()` gets it too; the
+  numbers behind each choice are in the README's benchmark tables.
+- `paper`: exactly the paper's values (SPEC section 4, Magassouba et al. ICRA 2016, Fig. 4 and
+  section IV), every field listed, so a later change of a default never changes it.
+
+A preset is a mapping of table -> {field: value} in the same shape as a `--config` TOML file; the
+tables are those of `soundservo.pipeline.SECTIONS`. Values are in the units of the config fields
+(SI: s, m, m/s, rad/s; `UNITS` names them for `soundservo presets`).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from types import MappingProxyType
+from typing import Any
+
+__all__ = ["PRESETS", "UNITS", "Preset"]
+
+
+class Preset(enum.StrEnum):
+    """The preset names."""
+
+    DEFAULT = "default"
+    PAPER = "paper"
+
+
+_PAPER: dict[str, dict[str, Any]] = {
+    "model": {"d": 0.31, "c": 343.0, "d_x": 0.1, "l_hat": 1.0},
+    "capture": {"frame": 256, "channels": (0, 1)},
+    "tdoa": {
+        "rate": 16000, "frames": 10, "frame_length": 256 / 48000, "hop": None, "taper": "rect", "pooling": "max",
+        "peaks": 5, "min_separation": 1 / 16000, "lag_margin": 1 / 16000, "padding": 4, "nfft": None,
+        "phat_eps": 1e-8, "phat_beta": 1.0, "band": None, "onset_frames": 0, "gate_dbfs": -60.0,
+        "gate_floor_db": None, "gate_floor_window": 3.0, "workers": 1,
+    },
+    "init_cluster": {
+        "windows": 40, "threshold": 1.0, "min_frequency": 0.4, "rank_weight": 0.5, "zero": "exclude",
+        "zero_width": 0.25,
+    },
+    "track": {
+        "gate": 1.5, "max_lost": 10, "widen_after": 3, "widen_rate": 2.0, "filter": "paper", "alpha": 0.3,
+        "beta": 0.01, "meas_sigma": 1.0, "source_accel": 2.0, "model_sigma": 0.5, "score_weight": 0.0,
+        "zero_width": 0.25, "min_score": 0.0, "zero_penalty": 0.0, "reacquire_windows": 0, "reacquire_count": 4,
+        "reacquire_score": 0.4, "reacquire_width": 1.0,
+    },
+    "servo": {
+        "inputs": "auto", "use_l": "current", "gain": "paper", "gain_scale": 5.0, "gain_rate": 4000.0,
+        "gain_zero": 5.0, "gain_infinity": 0.5, "gain_slope": 20000.0, "max_u": 0.3, "max_omega": math.radians(45),
+        "integral_gain": 0.0, "integral_limit": 1e-3, "axis_margin": 0.05, "stop_error": None, "stop_hold": 1.0,
+        "hold_when_lost": True,
+    },
+}  # fmt: skip
+
+PRESETS: MappingProxyType[str, dict[str, dict[str, Any]]] = MappingProxyType(
+    {Preset.DEFAULT: {}, Preset.PAPER: _PAPER}
+)
+
+# The unit of each field, for `soundservo presets` ("" = dimensionless or a choice).
+UNITS: dict[str, str] = {
+    "model.d": "m", "model.c": "m/s", "model.d_x": "m", "model.l_hat": "m",
+    "capture.frame": "samples", "capture.channels": "",
+    "tdoa.rate": "Hz", "tdoa.frames": "", "tdoa.frame_length": "s", "tdoa.hop": "s", "tdoa.taper": "",
+    "tdoa.pooling": "", "tdoa.peaks": "", "tdoa.min_separation": "s", "tdoa.lag_margin": "s", "tdoa.padding": "",
+    "tdoa.nfft": "samples", "tdoa.phat_eps": "", "tdoa.phat_beta": "", "tdoa.band": "Hz", "tdoa.onset_frames": "",
+    "tdoa.gate_dbfs": "dBFS", "tdoa.gate_floor_db": "dB", "tdoa.gate_floor_window": "s", "tdoa.workers": "",
+    "init_cluster.windows": "", "init_cluster.threshold": "samples", "init_cluster.min_frequency": "",
+    "init_cluster.rank_weight": "", "init_cluster.zero": "", "init_cluster.zero_width": "samples",
+    "track.gate": "samples", "track.max_lost": "windows", "track.widen_after": "windows",
+    "track.widen_rate": "samples/window", "track.filter": "", "track.alpha": "", "track.beta": "",
+    "track.meas_sigma": "samples", "track.source_accel": "samples/s^1.5", "track.model_sigma": "samples/s^0.5",
+    "track.score_weight": "", "track.zero_width": "samples", "track.min_score": "", "track.zero_penalty": "",
+    "track.reacquire_windows": "windows", "track.reacquire_count": "windows", "track.reacquire_score": "",
+    "track.reacquire_width": "samples",
+    "servo.inputs": "", "servo.use_l": "", "servo.gain": "", "servo.gain_scale": "1/s", "servo.gain_rate": "1/s",
+    "servo.gain_zero": "1/s", "servo.gain_infinity": "1/s", "servo.gain_slope": "1/s^2", "servo.max_u": "m/s",
+    "servo.max_omega": "rad/s", "servo.integral_gain": "1/s^2", "servo.integral_limit": "s s",
+    "servo.axis_margin": "", "servo.stop_error": "s", "servo.stop_hold": "s", "servo.hold_when_lost": "",
+}  # fmt: skip
