@@ -33,7 +33,14 @@ from soundservo.stages.tdoa import TdoaConfig
 from soundservo.stages.track import TrackerConfig
 
 __all__ = [
-    "DERIVED", "RUN_FIELDS", "SECTIONS", "Layer", "PipelineConfig", "file_layer", "preset_config", "resolve_config",
+    "DERIVED",
+    "RUN_FIELDS",
+    "SECTIONS",
+    "Layer",
+    "PipelineConfig",
+    "file_layer",
+    "preset_config",
+    "resolve_config",
 ]
 
 # table -> the config it builds
@@ -136,9 +143,7 @@ def _check_fixed(fixed: Layer | None, layers: list[tuple[str, dict[str, dict[str
     for source, tables in layers:
         for key, value in tables.get("model", {}).items():
             if key in values and value != values[key]:
-                raise BadInput(
-                    f"{source}: [model] {key} = {value!r} conflicts with {where} {key} = {values[key]!r}"
-                )
+                raise BadInput(f"{source}: [model] {key} = {value!r} conflicts with {where} {key} = {values[key]!r}")
 
 
 def resolve_config(*layers: Layer, preset: str | None = None, fixed: Layer | None = None) -> PipelineConfig:

@@ -55,9 +55,7 @@ _PAPER: dict[str, dict[str, Any]] = {
     },
 }  # fmt: skip
 
-PRESETS: MappingProxyType[str, dict[str, dict[str, Any]]] = MappingProxyType(
-    {Preset.DEFAULT: {}, Preset.PAPER: _PAPER}
-)
+PRESETS: MappingProxyType[str, dict[str, dict[str, Any]]] = MappingProxyType({Preset.DEFAULT: {}, Preset.PAPER: _PAPER})
 
 # The unit of each field, for `soundservo presets` ("" = dimensionless or a choice).
 UNITS: dict[str, str] = {

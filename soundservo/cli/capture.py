@@ -7,9 +7,16 @@ from pathlib import Path
 
 import click
 
-from soundservo.cli.options import config_layers, config_option, output_log, overwrite_option
+from soundservo.cli.options import (
+    config_option,
+    field_option,
+    output_log,
+    overwrite_option,
+    pipeline_config,
+    pipeline_options,
+    preset_option,
+)
 from soundservo.cli.runner import open_output, stage_metadata
-from soundservo.config import build_config
 from soundservo.errors import BadInput
 from soundservo.log.writer import LogWriter
 from soundservo.stages.capture import CaptureConfig, CaptureStage
@@ -35,9 +42,10 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @click.option("--device", metavar="NAME|INDEX", help="Capture live from a sound card (see `soundservo devices`).")
 @click.option("--rate", type=int, default=48000, show_default=True, help="Live sample rate (Hz).")
 @click.option("--duration", type=float, help="Live: stop after this many seconds (default: until Ctrl-C).")
-@click.option("--channels", callback=_channels, metavar="L,R", help="Channels of the left and right mics [0,1].")
-@click.option("--frame", type=int, help="Samples per /audio message [256].")
+@field_option("capture", "channels", callback=_channels, metavar="L,R", help="Channels of the left and right mics.")
+@field_option("capture", "frame", help="Samples per /audio message.")
 @config_option
+@preset_option
 @output_log
 @overwrite_option
 def command(
@@ -45,11 +53,11 @@ def command(
     device: str | None,
     rate: int,
     duration: float | None,
-    channels: tuple[int, int] | None,
-    frame: int | None,
     config_file: str | None,
+    preset: str | None,
     output: str,
     overwrite: bool,
+    **options: object,
 ) -> None:
     """Write `/audio` (foxglove_msgs/msg/RawAudio, pcm-s16, 2 channels) from --wav FILE or --device.
 
@@ -57,16 +65,17 @@ def command(
     """
     if (wav is None) == (device is None):
         raise click.UsageError("give exactly one of --wav FILE or --device NAME|INDEX")
-    config = build_config(CaptureConfig, *config_layers(config_file, "capture", {"frame": frame, "channels": channels}))
+    pipeline = pipeline_config(preset, config_file, pipeline_options(options))
+    config = pipeline.capture
     if wav is not None:
-        _from_file(wav, config, output, overwrite)
+        _from_file(wav, config, output, overwrite, preset=pipeline.preset)
     else:
         from soundservo.cli._live import capture_live
 
         capture_live(device or "", rate, duration, config, output, overwrite)
 
 
-def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool) -> None:
+def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool, *, preset: str) -> None:
     import soundfile as sf
 
     if not Path(path).is_file():
@@ -81,7 +90,7 @@ def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool) -
         stage = CaptureStage(f.samplerate, f.channels, config, where=path)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
         with open_output(output, overwrite=overwrite) as writer:
-            writer.write_metadata(stage_metadata("capture", stage.parameters(), source=path))
+            writer.write_metadata(stage_metadata("capture", {"preset": preset, **stage.parameters()}, source=path))
             _write_file(f, stage, writer, dtype)
 
 

@@ -8,10 +8,10 @@ from typing import Any
 
 import click
 
-from soundservo.cli.options import config_layers, float_list
+from soundservo.cli.options import float_list
 from soundservo.errors import BadInput
 
-__all__ = ["desired_options", "load_init", "pair_a", "resolve_desired"]
+__all__ = ["desired_options", "load_init", "resolve_desired"]
 
 F = Callable[..., Any]
 
@@ -27,7 +27,7 @@ def desired_options(f: F) -> F:
         "--desired-bearing",
         callback=float_list,
         metavar="DEG[,DEG]",
-        help="Desired bearings (deg, left > 0); tau* = A sin(bearing), A from [tdoa] d, c of --config.",
+        help="Desired bearings (deg, left > 0); tau* = A sin(bearing), A = d / c of the [model].",
     )(f)
     return click.option(
         "--desired",
@@ -50,14 +50,6 @@ def load_init(path: str, *, desired: bool | None = None) -> object:
                 return rec
     kind = "" if desired is None else (" marked desired" if desired else " (not desired)")
     raise BadInput(f"{path}: no /tdoa/init{kind}; make one with `soundservo init-cluster`")
-
-
-def pair_a(config_file: str | None) -> float:
-    """A = d / c (s) of the microphone pair: the [tdoa] table of --config, or the paper's 0.31 / 343."""
-    from soundservo.config import build_config
-    from soundservo.stages.tdoa import TdoaConfig
-
-    return build_config(TdoaConfig, *config_layers(config_file, "tdoa", {})).a
 
 
 def resolve_desired(

@@ -4,20 +4,16 @@ from __future__ import annotations
 
 import click
 
-from soundservo.cli.options import (
-    config_layers,
-    input_log,
-    stage_options,
-)
+from soundservo.cli.options import field_option, input_log, pipeline_config, pipeline_options, stage_options
 
 __all__ = ["command"]
 
 
 @click.command("init-cluster")
 @input_log()
-@click.option("--sources", type=int, help="K, the number of sources [1].")
-@click.option("--windows", type=int, help="N, windows to cluster [40, about 2 s].")
-@click.option("--threshold", type=float, help="Clustering distance (samples at 16 kHz) [1].")
+@field_option("init_cluster", "sources", help="K, the number of sources.")
+@field_option("init_cluster", "windows", help="N, windows to cluster (40 is about 2 s).")
+@field_option("init_cluster", "threshold", help="Clustering distance (samples at the processing rate).")
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -31,6 +27,8 @@ __all__ = ["command"]
 def command(
     input: str,
     keep_zero: bool | None,
+    desired: bool | None,
+    preset: str | None,
     config_file: str | None,
     output: str,
     overwrite: bool,
@@ -43,16 +41,18 @@ def command(
     among a window's peaks. The K best consistent clusters, ascending, are the sources' labels. A
     cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
     """
-    from soundservo.cli.runner import open_output, run_stage_on_logs
-    from soundservo.config import build_config
-    from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage
+    from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
+    from soundservo.stages.init_cluster import InitClusterStage
 
-    opts = {**options, "zero": "keep" if keep_zero else None}
-    config = build_config(InitClusterConfig, *config_layers(config_file, "init_cluster", opts))
-    stage = InitClusterStage(config)
+    tables = pipeline_options(options)
+    run = {"zero": "keep" if keep_zero else None, "desired": desired}
+    tables.setdefault("init_cluster", {}).update({k: v for k, v in run.items() if v is not None})
+    config = pipeline_config(preset, config_file, tables)
+    stage = InitClusterStage(config.init_cluster)
     try:
         with open_output(output, overwrite=overwrite) as writer:
-            run_stage_on_logs(stage, input, writer, passthrough=passthrough)
+            meta = stage_metadata(stage.name, config.parameters("init_cluster"))
+            run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)
     finally:
         _print_table(stage)
 

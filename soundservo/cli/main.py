@@ -28,6 +28,7 @@ COMMANDS: dict[str, str] = {
     "devices": "devices",
     "info": "info",
     "init-cluster": "init_cluster",
+    "presets": "presets",
     "servo": "servo",
     "sim": "sim",
     "track": "track",

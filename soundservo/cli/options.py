@@ -2,23 +2,32 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+import enum
+import typing
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
-from soundservo.config import load_toml
 from soundservo.errors import BadInput
+from soundservo.presets import PRESETS, UNITS
+
+if TYPE_CHECKING:
+    from soundservo.pipeline import Layer, PipelineConfig
 
 __all__ = [
-    "config_layers",
     "config_option",
+    "field_option",
     "float_list",
     "input_log",
     "output_log",
     "overwrite_option",
     "passthrough_option",
+    "pipeline_config",
+    "pipeline_options",
+    "preset_option",
     "stage_options",
 ]
 
@@ -84,22 +93,81 @@ def config_option(f: F) -> F:
     )(f)
 
 
+def preset_option(f: F) -> F:
+    return click.option(
+        "--preset",
+        type=click.Choice([p.value for p in PRESETS]),
+        help="Start from this preset: default (the best measured) or paper (the paper's values); "
+        'a --config file may say preset = "..."; `soundservo presets` lists them. [default: default]',
+    )(f)
+
+
 def stage_options(f: F) -> F:
-    """The options every log-to-log stage takes: --config, -o/--output, --overwrite, --passthrough."""
-    for option in (passthrough_option, overwrite_option, output_log, config_option):
+    """The options every log-to-log stage takes: --preset, --config, -o/--output, --overwrite, --passthrough."""
+    for option in (passthrough_option, overwrite_option, output_log, config_option, preset_option):
         f = option(f)
     return f
 
 
-def config_layers(
-    config_file: str | None, section: str, options: dict[str, Any]
-) -> list[tuple[str, dict[str, Any] | None]]:
-    """The layers for `build_config`: the TOML table `section` of `config_file`, then the options."""
-    layers: list[tuple[str, dict[str, Any] | None]] = []
-    if config_file:
-        table = load_toml(config_file).get(section, {})
-        if not isinstance(table, dict):
-            raise BadInput(f"{config_file}: [{section}] must be a table")
-        layers.append((f"{config_file} [{section}]", table))
-    layers.append(("options", {k: v for k, v in options.items() if v is not None}))
-    return layers
+def _section_class(section: str) -> type:
+    from soundservo.pipeline import SECTIONS
+
+    return SECTIONS[section]
+
+
+def _default_text(value: Any, unit: str) -> str:
+    if value is None:
+        return "off"
+    if isinstance(value, enum.Enum):
+        return str(value.value)
+    if isinstance(value, tuple):
+        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
+    text = f"{value:g}" if isinstance(value, float) else str(value).lower() if isinstance(value, bool) else str(value)
+    return f"{text} {unit}".rstrip() if unit and unit not in ("samples", "windows") else text
+
+
+def field_option(section: str, name: str, *flags: str, help: str, **kwargs: Any) -> Callable[[F], F]:
+    """A click option for one config field: its type (choices from the field's enum) and its
+    `[default: ...]` (from the `default` preset) generated from the code, so `--help` cannot drift.
+
+    The option's value goes to `options[section][name]` via `pipeline_options`; None = not given.
+    """
+    cls = _section_class(section)
+    field = next(f for f in dataclasses.fields(cls) if f.name == name)
+    hint = typing.get_type_hints(cls)[name]
+    args = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
+    kind = args[0]
+    if isinstance(kind, type) and issubclass(kind, enum.Enum):
+        kwargs.setdefault("type", click.Choice([m.value for m in kind]))
+    elif kind in (int, float) and "callback" not in kwargs:
+        kwargs.setdefault("type", kind)
+    default = field.default if field.default is not dataclasses.MISSING else None
+    text = f"{help} [default: {_default_text(default, UNITS.get(f'{section}.{name}', ''))}]"
+    dest = f"{section}__{name}"
+    return click.option(*(flags or (f"--{name.replace('_', '-')}",)), dest, help=text, **kwargs)
+
+
+def pipeline_options(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The `field_option` values of a command, as tables: {"tdoa": {"pooling": "sum"}, ...}, None dropped."""
+    tables: dict[str, dict[str, Any]] = {}
+    for key, value in options.items():
+        section, sep, name = key.partition("__")
+        if sep and value is not None:
+            tables.setdefault(section, {})[name] = value
+    return tables
+
+
+def pipeline_config(
+    preset: str | None,
+    config_file: str | None,
+    options: Mapping[str, Mapping[str, Any]],
+    *,
+    before: tuple[Layer, ...] = (),
+    fixed: Layer | None = None,
+) -> PipelineConfig:
+    """The one config path of a command: preset, `before` (a scenario, a log's own parameters), the
+    `--config` file, then the options; checked before any output exists."""
+    from soundservo.pipeline import file_layer, resolve_config
+
+    layers = [*before, *([file_layer(config_file)] if config_file else []), ("options", options)]
+    return resolve_config(*layers, preset=preset, fixed=fixed)

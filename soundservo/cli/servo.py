@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import signal
 import time
 from collections.abc import Iterator
@@ -12,12 +11,8 @@ from typing import Any
 
 import click
 
-from soundservo.cli.goals import desired_options, load_init, pair_a, resolve_desired
-from soundservo.cli.options import (
-    config_layers,
-    input_log,
-    stage_options,
-)
+from soundservo.cli.goals import desired_options, load_init, resolve_desired
+from soundservo.cli.options import field_option, input_log, pipeline_config, pipeline_options, stage_options
 from soundservo.errors import RunFailure
 
 __all__ = ["command"]
@@ -44,22 +39,14 @@ log = logging.getLogger("soundservo")
 @click.option(
     "--keep-zero", is_flag=True, help="Without --init: accept a source at tau = 0 (straight ahead) when initialising."
 )
-@click.option("--l-hat", type=float, help="Assumed source range l_hat (m) [1].")
-@click.option("--d-x", type=float, help="Microphone midpoint ahead of the drive axle D_x (m) [0.1].")
-@click.option(
-    "--inputs",
-    type=click.Choice(["auto", "omega", "u-omega"]),
-    help="Inputs driven [auto: omega for one source, u-omega for more].",
-)
-@click.option(
-    "--gain",
-    type=click.Choice(["paper", "adaptive", "constant"]),
-    help="Gain: paper 5 exp(-4000 x), ViSP adaptive, constant [paper].",
-)
-@click.option("--integral-gain", type=float, help="Integral term k_i (1/s^2) [0: off].")
-@click.option("--max-u", type=float, help="Largest |u| (m/s) [0.3].")
-@click.option("--max-omega", type=float, help="Largest |omega| (deg/s) [45]; in --config [servo] max_omega is rad/s.")
-@click.option("--stop-error", type=float, help="Stop when ||e||_inf stays below this (s) for 1 s [never].")
+@field_option("model", "l_hat", help="Assumed source range l_hat (m).")
+@field_option("model", "d_x", help="Microphone midpoint ahead of the drive axle D_x (m).")
+@field_option("servo", "inputs", help="Inputs driven: auto = omega for one source, u-omega for more.")
+@field_option("servo", "gain", help="Gain: paper gain_scale exp(-gain_rate x), ViSP adaptive, constant.")
+@field_option("servo", "integral_gain", help="Integral term k_i (1/s^2); 0 = off.")
+@field_option("servo", "max_u", help="Largest |u| (m/s).")
+@field_option("servo", "max_omega", help="Largest |omega| (rad/s, as in [servo] max_omega; 45 deg/s = 0.785).")
+@field_option("servo", "stop_error", help="Stop when ||e||_inf stays below this (s) for stop_hold; off = never.")
 @click.option("--duration", type=float, help="Stop after this many seconds of input [never].")
 @click.option("--realtime/--no-realtime", default=None, help="Pace a file at its log times [on for serial robots].")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
@@ -74,12 +61,12 @@ def command(
     desired_bearing: tuple[float, ...] | None,
     desired_from: str | None,
     keep_zero: bool,
-    max_omega: float | None,
     duration: float | None,
     realtime: bool | None,
     baud: int | None,
     retries: int | None,
     sync_timeout: float | None,
+    preset: str | None,
     config_file: str | None,
     output: str,
     overwrite: bool,
@@ -93,33 +80,28 @@ def command(
     also stops it when no command came for 0.5 s.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
-    from soundservo.config import build_config
     from soundservo.robot.base import Limits, open_robot
-    from soundservo.stages.init_cluster import InitClusterConfig
-    from soundservo.stages.servo import ServoConfig, ServoStage
-    from soundservo.stages.track import TrackerConfig
+    from soundservo.stages.servo import ServoStage
 
-    tau_star = resolve_desired(desired, desired_bearing, desired_from, a=pair_a(config_file))
-    servo_opts = {**options, "desired": tau_star, "max_omega": None if max_omega is None else math.radians(max_omega)}
-    config = build_config(ServoConfig, *config_layers(config_file, "servo", servo_opts))
-    tracker = build_config(
-        TrackerConfig, *config_layers(config_file, "track", {"l_hat": config.l_hat, "d_x": config.d_x})
-    )
-    zero = {"zero": "keep" if keep_zero else None}
-    init_config = build_config(
-        InitClusterConfig,
-        ("servo", {"sources": len(config.desired)}),
-        *config_layers(config_file, "init_cluster", zero),
-    )
-    stage = ServoStage(config, tracker, init=load_init(init_log) if init_log else None, init_config=init_config)
+    tables = pipeline_options(options)
+    if keep_zero:
+        tables.setdefault("init_cluster", {})["zero"] = "keep"
+    config = pipeline_config(preset, config_file, tables)
+    tau_star = resolve_desired(desired, desired_bearing, desired_from, a=config.model.a)
+    if tau_star is not None:
+        config = config.replace("servo", desired=tau_star)
+    config = config.replace("init_cluster", sources=len(config.servo.desired))
+    init = load_init(init_log) if init_log else None
+    stage = ServoStage(config.servo, config.track, init=init, init_config=config.init_cluster)
     given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
     with open_output(output, overwrite=overwrite) as writer, _terminate_on_sigterm():
-        robot = open_robot(robot_spec, limits=Limits(config.max_u, config.max_omega), **robot_options)
+        robot = open_robot(robot_spec, limits=Limits(config.servo.max_u, config.servo.max_omega), **robot_options)
         with robot:
             hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)
-            meta = stage_metadata(stage.name, stage.parameters(), robot=type(robot).__name__)
+            params = {**stage.parameters(), **config.parameters()}
+            meta = stage_metadata(stage.name, params, robot=type(robot).__name__)
             report = run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta, hook=hook)
             if report.truncated:
                 raise RunFailure(f"{input}: input {report.problem} (upstream stage gone?); robot stopped")

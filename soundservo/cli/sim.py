@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import click
 
-from soundservo.cli.options import config_option, output_log, overwrite_option
+from soundservo.cli.options import config_option, output_log, overwrite_option, preset_option
 from soundservo.errors import BadInput
 
 __all__ = ["command"]
@@ -39,35 +40,40 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
               help="Be the world for an external controller: an ARCOS robot on 127.0.0.1:PORT and the "
                    "room's audio paced like a sound card (see soundservo.sim.live).")  # fmt: skip
 @config_option
+@preset_option
 @output_log
 @overwrite_option
 def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: float | None, realtime: bool,
-            jobs: int, scheduler: str | None, serve_robot: int | None, config_file: str | None, output: str,
-            overwrite: bool) -> None:  # fmt: skip
+            jobs: int, scheduler: str | None, serve_robot: int | None, config_file: str | None,
+            preset: str | None, output: str, overwrite: bool) -> None:  # fmt: skip
     """Run SCENARIO.toml in closed loop and log what the live path logs plus /sim/truth/*.
 
     The robot (a kinematic unicycle with the scenario's limits, accelerations and latency) is driven by
     the same capture, tdoa and servo stages as a live run; see data/scenarios/ for the paper's two
-    experiments and a harder one. Stage settings: the paper's defaults, then the scenario's
-    [task.tdoa], [task.track], [task.init_cluster] and [task.control], then the --config file's
-    [tdoa], [track], [init_cluster] and [servo] tables.
+    experiments and a harder one. Stage settings: the preset (--preset, else the scenario's
+    `preset`, else default), then the scenario's [task.servo], [task.tdoa], [task.track],
+    [task.init_cluster] and [task.model], then the --config file's tables ([model], [tdoa], [track],
+    [init_cluster], [servo]). The model's d, c and D_x are the simulated robot's.
     """
     from soundservo.log.writer import LogWriter
-    from soundservo.sim.run import SimJob, config_file_layers, run_job, run_to_writer
+    from soundservo.sim.loop import sim_config
+    from soundservo.sim.run import SimJob, job_layers, run_job, run_to_writer
     from soundservo.sim.scenario import load_scenario
 
     loaded = load_scenario(scenario)  # a bad scenario or config is reported before any output is made
-    config_file_layers(config_file)
+    sim_config(loaded, *job_layers(SimJob(scenario, output, config=config_file)), preset=preset)
     if serve_robot is not None:
         _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite)
         return
     if seeds is None:
-        job = SimJob(scenario, output, seed, duration, overwrite=overwrite, realtime=realtime, config=config_file)
+        job = SimJob(scenario, output, seed, duration, overwrite=overwrite, realtime=realtime, config=config_file,
+                     preset=preset)  # fmt: skip
         with LogWriter(output, overwrite=overwrite) as writer:
             summary = _with_progress(job, writer, run_to_writer)
         log.info("simulated %.1f s in %.1f s", summary["simulated_s"], summary["wall_s"])
         return
-    _sweep(scenario, seeds, duration, output, overwrite, jobs, scheduler, config_file, SimJob, run_job)
+    make = functools.partial(SimJob, config=config_file, preset=preset, overwrite=overwrite)
+    _sweep(scenario, seeds, duration, output, jobs, scheduler, make, run_job)
 
 
 def _with_progress(job: object, writer: object, run: object) -> dict[str, object]:
@@ -104,8 +110,8 @@ def _serve(scenario: object, seed: int | None, duration: float | None, port: int
         serve_world(scenario, writer, port=port, duration=seconds)  # type: ignore[arg-type]
 
 
-def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str, overwrite: bool, jobs: int,
-           scheduler: str | None, config_file: str | None, job_type: type, run_job: object) -> None:  # fmt: skip
+def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str, jobs: int,
+           scheduler: str | None, make_job: object, run_job: object) -> None:  # fmt: skip
     from pathlib import Path
 
     from soundservo.analysis.batch import map_logs
@@ -113,8 +119,8 @@ def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str,
     if folder == "-":
         raise BadInput("--seeds writes one log per seed: -o must be a folder, not '-'")
     stem = Path(scenario).stem
-    jobs_list = [job_type(scenario, str(Path(folder) / f"{stem}-seed{s:03d}.mcap"), s, duration, overwrite=overwrite,
-                          config=config_file) for s in seeds]  # fmt: skip
+    jobs_list = [make_job(scenario, str(Path(folder) / f"{stem}-seed{s:03d}.mcap"), s, duration)  # type: ignore[operator]
+                 for s in seeds]  # fmt: skip
     outcomes = map_logs(run_job, jobs_list, jobs=jobs, scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
     failed = [o for o in outcomes if not o.ok]
     for o in failed:

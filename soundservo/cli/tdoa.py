@@ -6,51 +6,35 @@ import logging
 
 import click
 
-from soundservo.cli.options import (
-    config_layers,
-    float_list,
-    input_log,
-    stage_options,
-)
+from soundservo.cli.options import field_option, float_list, input_log, pipeline_config, pipeline_options, stage_options
 
 __all__ = ["command"]
 
 
 @click.command("tdoa")
 @input_log()
-@click.option(
-    "--pooling",
-    type=click.Choice(["max", "sum"]),
-    help="Pool the frames' cross-spectra: max (eq. 19) or sum (eq. 18) [max].",
-)
-@click.option("--frames", type=int, help="Frames per window [10].")
-@click.option("--frame-length", type=float, help="Frame length (s) [256/48000].")
-@click.option("--hop", type=float, help="Time between windows (s) [one window].")
-@click.option("--peaks", type=int, help="Peaks kept per window, p [5].")
-@click.option("--padding", type=int, help="Zero-padding factor before the parabolic refinement [4].")
-@click.option("--rate", type=int, help="Processing rate (Hz) [16000].")
-@click.option("--gate-dbfs", type=float, help="Energy gate: windows quieter than this (dBFS) give no peaks [-60].")
+@field_option("tdoa", "pooling", help="Pool the frames' cross-spectra: max (eq. 19) or sum (eq. 18).")
+@field_option("tdoa", "frames", help="Frames per window.")
+@field_option("tdoa", "frame_length", help="Frame length (s).")
+@field_option("tdoa", "hop", help="Time between windows (s); off = one window.")
+@field_option("tdoa", "peaks", help="Peaks kept per window, p.")
+@field_option("tdoa", "padding", help="Zero-padding factor before the parabolic refinement.")
+@field_option("tdoa", "rate", help="Processing rate (Hz).")
+@field_option("tdoa", "gate_dbfs", help="Energy gate: windows quieter than this (dBFS) give no peaks.")
 @click.option("--no-gate", is_flag=True, help="No absolute energy gate (every window gives peaks).")
-@click.option(
-    "--gate-floor-db", type=float, help="Relative gate: windows less than this many dB above the noise floor [off]."
-)
-@click.option(
-    "--taper",
-    type=click.Choice(["hann", "rect"]),
-    help="Frame window [hann; the paper does not say, rect = its plain frames].",
-)
-@click.option("--phat-beta", type=float, help="PHAT-beta exponent (1 = PHAT, the paper) [1].")
-@click.option("--band", callback=float_list, metavar="LO,HI", help="Only these frequencies (Hz) [all].")
-@click.option(
-    "--onset-frames", type=int, help="Weight frames by their energy rise over this many frames before [0: off]."
-)
-@click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
-@click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")
-@click.option("--c", "c", type=float, help="Speed of sound (m/s) [343].")
+@field_option("tdoa", "gate_floor_db", help="Relative gate: windows less than this many dB above the noise floor.")
+@field_option("tdoa", "taper", help="Frame window (the paper's plain frames are rect).")
+@field_option("tdoa", "phat_beta", help="PHAT-beta exponent (1 = PHAT, the paper).")
+@field_option("tdoa", "band", callback=float_list, metavar="LO,HI", help="Only these frequencies (Hz); off = all.")
+@field_option("tdoa", "onset_frames", help="Weight frames by their energy rise over this many frames before; 0 = off.")
+@field_option("tdoa", "min_separation", help="Smallest distance between two peaks (s).")
+@field_option("model", "d", "--d", help="Microphone distance (m).")
+@field_option("model", "c", "--c", help="Speed of sound (m/s).")
 @stage_options
 def command(
     input: str,
     no_gate: bool,
+    preset: str | None,
     config_file: str | None,
     output: str,
     overwrite: bool,
@@ -59,19 +43,21 @@ def command(
 ) -> None:
     """Write `/tdoa/peaks` (soundservo_msgs/msg/TdoaPeaks) from the `/audio` of LOG ('-' = stdin).
 
-    Each window (10 frames, about 53 ms) gives its p best GCC-PHAT peaks, best first; a silent window
+    Each window (about 53 ms) gives its p best GCC-PHAT peaks, best first; a silent window
     (energy gate) gives an empty list so that the tracker predicts instead of jumping.
     """
-    from soundservo.cli.runner import open_output, run_stage_on_logs
-    from soundservo.config import build_config
-    from soundservo.stages.tdoa import TdoaConfig, TdoaStage
+    from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
+    from soundservo.stages.tdoa import TdoaStage
 
-    layers = config_layers(config_file, "tdoa", options)
-    config = build_config(TdoaConfig, *layers, *([("--no-gate", {"gate_dbfs": None})] if no_gate else []))
+    tables = pipeline_options(options)
+    if no_gate:
+        tables.setdefault("tdoa", {})["gate_dbfs"] = None
+    config = pipeline_config(preset, config_file, tables)
     with open_output(output, overwrite=overwrite) as writer:
         # a file is read in ~1 s batches (same peaks, faster); a stream sample block by block
-        stage = TdoaStage(config, batch=0 if input == "-" else 48000)
-        run_stage_on_logs(stage, input, writer, passthrough=passthrough)
+        stage = TdoaStage(config.tdoa, batch=0 if input == "-" else 48000)
+        meta = stage_metadata(stage.name, config.parameters("tdoa"))
+        run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)
     if stage.clock_gaps:
         logging.getLogger("soundservo").warning(
             "%s: %d /audio messages off the sample clock (samples lost?); peaks stay on the sample clock",

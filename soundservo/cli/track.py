@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import click
 
-from soundservo.cli.goals import desired_options, load_init, pair_a, resolve_desired
-from soundservo.cli.options import (
-    config_layers,
-    input_log,
-    stage_options,
-)
+from soundservo.cli.goals import desired_options, load_init, resolve_desired
+from soundservo.cli.options import field_option, input_log, pipeline_config, pipeline_options, stage_options
 from soundservo.errors import BadInput
 
 __all__ = ["command", "logged_tracker"]
@@ -19,8 +16,9 @@ __all__ = ["command", "logged_tracker"]
 log = logging.getLogger("soundservo")
 
 
-def logged_tracker(path: str) -> dict[str, object] | None:
-    """The tracker parameters a servo or sim run wrote into the log at `path` (None: there are none).
+def logged_tracker(path: str) -> dict[str, Any] | None:
+    """The tracker and model parameters a servo or sim run wrote into the log at `path`, as config
+    tables {"model": ..., "track": ...} (None: there are none).
 
     Read from the file's metadata index, without reading its messages; a log without a summary (cut
     short) is scanned instead.
@@ -35,8 +33,18 @@ def logged_tracker(path: str) -> dict[str, object] | None:
         if name == "soundservo" and meta.get("stage") in ("servo", "sim") and isinstance(params, dict):
             track = params.get("track")
             if isinstance(track, dict):
-                return track
+                return _replay_tables(track, params.get("model"))
     return None
+
+
+def _replay_tables(track: dict[str, Any], model: Any) -> dict[str, Any]:
+    """A logged tracker's settings as layer tables: its model fields go to [model], where they live."""
+    from soundservo.pipeline import DERIVED
+
+    own = {k: v for k, v in track.items() if k not in DERIVED["track"]}
+    logged_model = dict(model) if isinstance(model, dict) else {}
+    logged_model.update({k: track[k] for k in ("l_hat", "d_x") if k in track})
+    return {"model": logged_model, "track": own}
 
 
 def _metadata(path: str) -> list[tuple[str, dict[str, str]]]:
@@ -59,15 +67,11 @@ def _metadata(path: str) -> list[tuple[str, dict[str, str]]]:
 @input_log()
 @click.option("--init", "init_log", required=True, metavar="LOG", help="Initial TDOAs: the /tdoa/init of this log.")
 @desired_options
-@click.option("--gate", type=float, help="Gate half-width (samples at 16 kHz) [1.5].")
-@click.option("--l-hat", type=float, help="Assumed source range l_hat (m) of the prediction [1].")
-@click.option("--d-x", type=float, help="Microphone midpoint ahead of the drive axle D_x (m) [0.1].")
-@click.option("--max-lost", type=int, help="Windows predicted before a source is reported lost [10].")
-@click.option(
-    "--filter",
-    type=click.Choice(["paper", "alpha-beta", "kalman"]),
-    help="Tracker [paper: nearest peak to the prediction].",
-)
+@field_option("track", "gate", help="Gate half-width (samples at the processing rate).")
+@field_option("model", "l_hat", help="Assumed source range l_hat (m) of the prediction.")
+@field_option("model", "d_x", help="Microphone midpoint ahead of the drive axle D_x (m).")
+@field_option("track", "max_lost", help="Windows predicted before a source is reported lost.")
+@field_option("track", "filter", help="Tracker: paper = the nearest peak to the eq. 21 prediction.")
 @stage_options
 def command(
     input: str,
@@ -75,6 +79,7 @@ def command(
     desired: tuple[float, ...] | None,
     desired_bearing: tuple[float, ...] | None,
     desired_from: str | None,
+    preset: str | None,
     config_file: str | None,
     output: str,
     overwrite: bool,
@@ -87,24 +92,24 @@ def command(
     log the tracker starts from the parameters recorded in it, so the replay gives its /track bit for
     bit; options and --config change them on top.
     """
-    from soundservo.cli.runner import open_output, run_stage_on_logs
-    from soundservo.config import build_config
-    from soundservo.stages.track import TrackerConfig, TrackStage
+    from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
+    from soundservo.stages.track import TrackStage
 
+    # a servo or sim log says how its tracker was set: replaying it reproduces its /track
+    logged = logged_tracker(input)
+    before = [(f"{input} (its tracker parameters)", logged)] if logged else []
+    config = pipeline_config(preset, config_file, pipeline_options(options), before=tuple(before))
     init = load_init(init_log, desired=False)
-    tau_star = resolve_desired(desired, desired_bearing, desired_from, a=pair_a(config_file))
+    tau_star = resolve_desired(desired, desired_bearing, desired_from, a=config.model.a)
     if tau_star is not None and len(tau_star) != init.tdoa.size:  # type: ignore[attr-defined]
         raise BadInput(
             f"{init_log}: the init holds {init.tdoa.size} TDOA(s) but {len(tau_star)} desired value(s) were given"
         )  # type: ignore[attr-defined]
-    # a servo or sim log says how its tracker was set: replaying it reproduces its /track
-    logged = logged_tracker(input)
-    base = [(f"{input} (its tracker parameters)", logged)] if logged else []
-    config = build_config(TrackerConfig, *base, *config_layers(config_file, "track", options))
     # tracking starts at the window that completed the init (as servo does when it clusters itself)
-    stage = TrackStage(init, tau_star, config, start=init.stamp)  # type: ignore[arg-type,attr-defined]
+    stage = TrackStage(init, tau_star, config.track, start=init.stamp)  # type: ignore[arg-type,attr-defined]
     with open_output(output, overwrite=overwrite) as writer:
-        run_stage_on_logs(stage, input, writer, passthrough=passthrough)
+        meta = stage_metadata(stage.name, {**stage.parameters(), **config.parameters()})
+        run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)
     if stage.lost_events:
         log.warning(
             "a source was lost %d time(s) (%d windows with a lost source)", stage.lost_events, stage.lost_windows

@@ -14,14 +14,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from soundservo.config import build_config
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks
+from soundservo.pipeline import Layer, PipelineConfig, resolve_config
 from soundservo.robot.base import Limits
 from soundservo.robot.drive import odometry_messages, send_commands
 from soundservo.robot.unicycle import Accel, Unicycle
@@ -29,72 +29,30 @@ from soundservo.sim.scenario import Scenario
 from soundservo.sim.truth import truth_messages
 from soundservo.stages.capture import CaptureConfig, CaptureStage
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
-from soundservo.stages.servo import ServoConfig, ServoStage
+from soundservo.stages.servo import ServoStage
 from soundservo.stages.tdoa import TdoaConfig, TdoaStage
-from soundservo.stages.track import TrackerConfig
 
-__all__ = [
-    "SimRun",
-    "desired_from_goal_pose",
-    "init_config_for",
-    "servo_config_for",
-    "tdoa_config_for",
-    "tracker_config_for",
-]
+__all__ = ["SimRun", "desired_from_goal_pose", "sim_config"]
 
 _NS = 1_000_000_000
-Layers = list[tuple[str, dict[str, Any] | None]]
 
 
-def servo_config_for(
-    scenario: Scenario, desired: tuple[float, ...], overrides: dict[str, Any] | None = None
-) -> ServoConfig:
-    """The servo stage's config: the scenario's [task.control] and robot, then `overrides` (CLI/TOML)."""
-    r = scenario.robot
-    base = {"d_x": r.d_x, "max_u": r.max_u, "max_omega": r.max_omega, "desired": desired}
-    return build_config(
-        ServoConfig, ("scenario", base), (f"{scenario.path} [task.control]", dict(scenario.task.control)),
-        *_layers(overrides),
-    )  # fmt: skip
-
-
-def tdoa_config_for(scenario: Scenario, overrides: Layers | dict[str, Any] | None = None) -> TdoaConfig:
-    """The TDOA stage's config: paper defaults, the scenario's robot (d) and [task.tdoa], then `overrides`."""
-    base = {"d": scenario.robot.d, "c": scenario.room.c}
-    return build_config(
-        TdoaConfig, ("scenario", base), (f"{scenario.path} [task.tdoa]", dict(scenario.task.tdoa)),
-        *_layers(overrides),
-    )  # fmt: skip
-
-
-def tracker_config_for(
-    scenario: Scenario, servo: ServoConfig, overrides: Layers | dict[str, Any] | None = None
-) -> TrackerConfig:
-    """The tracker's config: paper defaults, the control law's l_hat and d_x (the prediction must use the
-    same model), the scenario's [task.track], then `overrides`."""
-    base = {"l_hat": servo.l_hat, "d_x": servo.d_x}
-    return build_config(
-        TrackerConfig, ("scenario", base), (f"{scenario.path} [task.track]", dict(scenario.task.track)),
-        *_layers(overrides),
-    )  # fmt: skip
-
-
-def init_config_for(scenario: Scenario, overrides: Layers | dict[str, Any] | None = None) -> InitClusterConfig:
-    """init-cluster's config: paper defaults, K = the scenario's sources, [task.init_cluster], `overrides`."""
-    base = {"sources": len(scenario.sources)}
-    return build_config(
-        InitClusterConfig, ("scenario", base),
-        (f"{scenario.path} [task.init_cluster]", dict(scenario.task.init_cluster)), *_layers(overrides),
-    )  # fmt: skip
-
-
-def _layers(overrides: Layers | dict[str, Any] | None) -> Layers:
-    """Override layers: a plain dict is one layer named "options"; a list of (source, dict) is kept."""
-    if overrides is None:
-        return []
-    if isinstance(overrides, dict):
-        return [("options", overrides)]
-    return list(overrides)
+def sim_config(
+    scenario: Scenario, *layers: Layer, preset: str | None = None, desired: tuple[float, ...] | None = None
+) -> PipelineConfig:
+    """The run's configuration: the preset (the scenario's `preset`, or `preset`), the scenario's
+    [task.*] tables, then `layers` (a `--config` file, options). The model's d, c and D_x are the
+    simulated robot's (`[robot]`, `[room]`): a layer that changes them is an error naming both.
+    K = the scenario's sources; `desired` (tau*, s) fills [servo] desired when given."""
+    r, path = scenario.robot, scenario.path
+    tables: dict[str, Any] = {name: dict(t) for name, t in scenario.task.tables.items()}
+    tables["servo"] = {"max_u": r.max_u, "max_omega": r.max_omega, **tables.get("servo", {})}
+    if scenario.task.preset is not None:
+        tables["preset"] = scenario.task.preset
+    fixed = (f"{path} [robot]", {"d": r.d, "c": scenario.room.c, "d_x": r.d_x})
+    config = resolve_config((str(path), tables), *layers, preset=preset, fixed=fixed)
+    config = config.replace("init_cluster", sources=len(scenario.sources))
+    return config if desired is None else config.replace("servo", desired=desired)
 
 
 def _audio_peaks(scenario: Scenario, pose: tuple[float, float, float], seconds: float,
@@ -128,16 +86,15 @@ def desired_from_goal_pose(
 class SimRun:
     """One closed-loop run of a scenario; iterate `messages()` to run it.
 
-    Each stage's config is the paper's defaults, then the scenario's [task.tdoa], [task.track],
-    [task.init_cluster] and [task.control] tables, then the override layers (`soundservo sim --config`
-    tables [tdoa], [track], [init_cluster], [servo]). A config given ready-made replaces all that.
+    The configuration is `sim_config`: the preset, the scenario's [task.*] tables, then `layers`
+    (`soundservo sim --config` and options); a ready-made `config` replaces all that.
 
     Args:
         scenario: the scenario (seed included).
         duration: simulated time (s); None = the scenario's.
-        servo_overrides, tdoa_overrides, track_overrides, init_overrides: settings on top of the
-            scenario's, as a dict or as build_config layers [(source name, dict), ...].
-        tdoa, tracker, init: ready-made stage configs (None: built as above).
+        layers: config layers on top of the scenario's, [(source name, tables), ...].
+        preset: the preset to start from (None: the scenario's, else "default").
+        config: a ready-made configuration (its [servo] desired is replaced by the scenario's goal).
         rate: capture rate (Hz).
         initial_tdoa: the tracker's initial TDOAs (s, ascending), e.g. from `init-cluster` on a
             recording; None = the servo stage's own init-cluster on its first windows (the paper).
@@ -145,49 +102,48 @@ class SimRun:
 
     scenario: Scenario
     duration: float | None = None
-    servo_overrides: Layers | dict[str, Any] = field(default_factory=dict)
-    tdoa: TdoaConfig | None = None
-    tracker: TrackerConfig | None = None
-    init: InitClusterConfig | None = None
+    layers: tuple[Layer, ...] = ()
+    preset: str | None = None
+    config: PipelineConfig | None = None
     rate: int = 48000
-    tdoa_overrides: Layers | dict[str, Any] = field(default_factory=dict)
-    track_overrides: Layers | dict[str, Any] = field(default_factory=dict)
-    init_overrides: Layers | dict[str, Any] = field(default_factory=dict)
     initial_tdoa: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         s = self.scenario
         k = len(s.sources)
-        self.tdoa = self.tdoa or tdoa_config_for(s, self.tdoa_overrides)
-        self.init = dataclasses.replace(self.init or init_config_for(s, self.init_overrides), sources=k)
+        config = self.config or sim_config(s, *self.layers, preset=self.preset)
+        config = config.replace("init_cluster", sources=k)
         if s.task.desired_tdoa is not None:
             self.desired = tuple(s.task.desired_tdoa)
         else:
-            self.desired = desired_from_goal_pose(s, self.tdoa, self.init, self.rate)
-        self.servo_config = servo_config_for(s, self.desired, self.servo_overrides)
-        c = self.servo_config
-        self.tracker = self.tracker or tracker_config_for(s, c, self.track_overrides)
-        if (self.tracker.l_hat, self.tracker.d_x) != (c.l_hat, c.d_x):
-            raise BadInput("the tracker and the control law must use the same l_hat and d_x")
+            self.desired = desired_from_goal_pose(s, config.tdoa, config.init_cluster, self.rate)
+        self.config = config.replace("servo", desired=self.desired)
+        c = self.config
         given = None
         if self.initial_tdoa is not None:
             tau = np.asarray(self.initial_tdoa, dtype=np.float64)
             given = TdoaInit(0, tau, np.ones(k), np.zeros(k), 0)
-        self.servo = ServoStage(c, self.tracker, init=given, init_config=self.init)
+        self.servo = ServoStage(c.servo, c.track, init=given, init_config=c.init_cluster)
         self.seconds = self.duration if self.duration is not None else s.task.duration
         r = s.robot
-        self.robot = Unicycle(s.start_pose(), Limits(c.max_u, c.max_omega), Accel(r.accel_u, r.accel_omega), r.latency)
-        self.block = round(self.tdoa.frames * self.tdoa.frame_length * self.rate)
+        limits = Limits(c.servo.max_u, c.servo.max_omega)
+        self.robot = Unicycle(s.start_pose(), limits, Accel(r.accel_u, r.accel_omega), r.latency)
+        self.block = round(c.tdoa.frames * c.tdoa.frame_length * self.rate)
         # labels: ascending true TDOA at the start (the order init-cluster gives them)
         self.labels = np.argsort(s.true_tdoa(s.start_pose(), 0.0), kind="stable")
 
+    @property
+    def tdoa(self) -> TdoaConfig:
+        return self.config.tdoa  # type: ignore[union-attr]
+
     def parameters(self) -> dict[str, Any]:
-        """The run's metadata: scenario, seed, and every stage's config as used (tdoa, track, servo, init)."""
+        """The run's metadata: scenario, seed, the preset, the model and every stage's config as used."""
         s = self.scenario
         return {
             "scenario": str(s.path), "seed": s.seed, "duration": self.seconds, "rate": self.rate,
-            "desired": list(self.desired), "tdoa": self.tdoa.to_dict(),  # type: ignore[union-attr]
+            "desired": list(self.desired),
             "goal_pose": None if s.task.goal_pose is None else list(s.task.goal_pose),
+            **self.config.parameters("tdoa"),  # type: ignore[union-attr]
             **self.servo.parameters(),
         }  # fmt: skip
 
@@ -198,7 +154,7 @@ class SimRun:
         capture = CaptureStage(rate, 2, CaptureConfig())
         # the TDOA stage takes the step's frames as one block: its streaming resampler costs per
         # call, and the peaks are the same (the window boundaries do not depend on the blocking)
-        tdoa = TdoaStage(self.tdoa, batch=n)  # type: ignore[arg-type]
+        tdoa = TdoaStage(self.tdoa, batch=n)
         for k in range(math.ceil(self.seconds * rate / n)):
             t_mid_ns = ((2 * k + 1) * n * _NS) // (2 * rate)
             odom = self.robot.advance_to(t_mid_ns)

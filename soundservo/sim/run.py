@@ -9,68 +9,46 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from soundservo.config import load_toml
-from soundservo.errors import BadInput
 from soundservo.log.writer import LogWriter, stage_metadata
+from soundservo.pipeline import Layer, file_layer
 from soundservo.sim.loop import SimRun
 from soundservo.sim.scenario import load_scenario
 
-__all__ = ["CONFIG_TABLES", "SimJob", "config_file_layers", "run_job", "run_to_writer", "sim_run"]
-
-
-# the tables of a `--config` file that `soundservo sim` reads, and the SimRun layers they feed
-CONFIG_TABLES = {"tdoa": "tdoa_overrides", "track": "track_overrides", "init_cluster": "init_overrides",
-                 "servo": "servo_overrides"}  # fmt: skip
+__all__ = ["SimJob", "job_layers", "run_job", "run_to_writer", "sim_run"]
 
 
 @dataclass(frozen=True)
 class SimJob:
     """One simulation: scenario file, seed (None = the file's), duration override, output path.
 
-    `config` is a TOML file whose [tdoa], [track], [init_cluster] and [servo] tables apply on top of
-    the scenario's (the same tables as the stages' own `--config`); `servo` holds option overrides
-    applied last.
+    `preset` replaces the scenario's preset; `config` is a TOML file of [model], [tdoa], [track],
+    [init_cluster] and [servo] tables applied on top of the scenario's (the same tables as the stages'
+    own `--config`); `options` holds {table: {field: value}} applied last.
     """
 
     scenario: str
     output: str
     seed: int | None = None
     duration: float | None = None
-    servo: tuple[tuple[str, Any], ...] = ()
+    options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     overwrite: bool = False
     realtime: bool = False
     config: str | None = None
+    preset: str | None = None
+
+
+def job_layers(job: SimJob) -> tuple[Layer, ...]:
+    """The config layers of a job on top of its scenario: its --config file, then its options."""
+    options = {table: dict(values) for table, values in job.options}
+    return (*([file_layer(job.config)] if job.config else []), ("options", options))
 
 
 def sim_run(job: SimJob) -> SimRun:
-    """The `SimRun` of a job: its scenario (and seed), the config file's tables, then the options."""
+    """The `SimRun` of a job: its scenario (and seed), preset, the config file's tables, the options."""
     scenario = load_scenario(job.scenario)
     if job.seed is not None:
         scenario = dataclasses.replace(scenario, seed=job.seed)
-    layers = config_file_layers(job.config)
-    layers["servo_overrides"] = [*layers.get("servo_overrides", []), ("options", dict(job.servo))]
-    return SimRun(scenario, duration=job.duration, **layers)  # type: ignore[arg-type]
-
-
-def config_file_layers(path: str | None) -> dict[str, list[tuple[str, dict[str, Any] | None]]]:
-    """The build_config layers of each SimRun stage from a `--config` TOML file (none without a file).
-
-    Raises:
-        BadInput: the file is missing or malformed, or has a table sim does not know.
-    """
-    if path is None:
-        return {}
-    data = load_toml(path)
-    unknown = sorted(set(data) - set(CONFIG_TABLES))
-    if unknown:
-        raise BadInput(f"{path}: unknown table [{unknown[0]}] (sim reads {', '.join(f'[{t}]' for t in CONFIG_TABLES)})")
-    out: dict[str, list[tuple[str, dict[str, Any] | None]]] = {}
-    for table, layer in CONFIG_TABLES.items():
-        if table in data:
-            if not isinstance(data[table], dict):
-                raise BadInput(f"{path}: [{table}] must be a table")
-            out[layer] = [(f"{path} [{table}]", data[table])]
-    return out
+    return SimRun(scenario, duration=job.duration, layers=job_layers(job), preset=job.preset)
 
 
 def run_to_writer(

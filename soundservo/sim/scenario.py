@@ -12,11 +12,11 @@ Layout of a scenario file (every key is listed in `data/scenarios/paper-a.toml`,
       [[source.waypoint]]  position (m), speed (m/s, to reach it), pause (s, still there after)
     [[noise]]   name, kind ("fan", "ventilation", "white", "bursts") or signal (a path), level_db,
                 position (m), height (m), frame ("room" or "robot": a robot-frame noise moves with it)
+    preset = "default"            # the stages' preset (`soundservo presets`); --preset replaces it
     [task]    duration (s), desired ("tdoa" or "from_goal_pose"), desired_tdoa_us (one per source),
-              goal_pose ([x m, y m, heading deg]), [task.control] (scalars passed to the servo stage),
-              [task.tdoa], [task.track], [task.init_cluster] (the TDOA stage's, the tracker's and its
-              init's settings on top of the paper defaults, checked against TdoaConfig, TrackerConfig
-              and InitClusterConfig)
+              goal_pose ([x m, y m, heading deg]); and the stage tables on top of the preset, in the
+              shape of a --config file: [task.servo], [task.tdoa], [task.track], [task.init_cluster],
+              [task.model] (l_hat only: d, c and D_x are the simulated robot's, [robot] and [room])
 
 Any problem raises `BadInput` naming the file and the key ("paper-a.toml: [room] rt60: must be > 0").
 Unknown keys are errors too, so that a typo does not silently fall back to a default.
@@ -27,6 +27,7 @@ Random heading: with heading_deg = "random" the start heading is uniform in [-18
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from collections.abc import Mapping
@@ -37,15 +38,11 @@ from typing import Any, Literal
 
 import numpy as np
 
-from soundservo.config import build_config
 from soundservo.errors import BadInput
 from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.sim.acoustics import Emitter, Renderer, RenderOptions, RoomModel
 from soundservo.sim.geometry import exact_tdoa
 from soundservo.sim.signals import NOISE_KINDS, LoopedSignal, file_signal
-from soundservo.stages.init_cluster import InitClusterConfig
-from soundservo.stages.tdoa import TdoaConfig
-from soundservo.stages.track import TrackerConfig
 
 __all__ = [
     "Motion",
@@ -182,19 +179,16 @@ class TaskSpec:
         duration: simulated time (s).
         desired_tdoa: tau* of each source (s), or None when taken from a recording at `goal_pose`.
         goal_pose: (x m, y m, theta rad) where tau* is measured, for desired = "from_goal_pose".
-        control: scalar settings for the servo stage, passed through as written.
-        tdoa: settings of the TDOA stage ([task.tdoa]), validated against TdoaConfig.
-        track: settings of the tracker ([task.track]), validated against TrackerConfig.
-        init_cluster: settings of the tracker's init ([task.init_cluster]; `sources` is the scenario's).
+        tables: the stage tables ([task.servo], [task.tdoa], ...) as written, by config table name
+            ("servo", "tdoa", "track", "init_cluster", "model"); checked when the file is loaded.
+        preset: the file's `preset` (None: not given).
     """
 
     duration: float
     desired_tdoa: tuple[float, ...] | None
     goal_pose: tuple[float, float, float] | None
-    control: Mapping[str, float | int | bool | str]
-    tdoa: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
-    track: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
-    init_cluster: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    tables: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: MappingProxyType({}))
+    preset: str | None = None
 
 
 @dataclass(frozen=True)
@@ -449,29 +443,36 @@ def _task(t: _Table, n_sources: int, room: RoomModel) -> TaskSpec:
         g = t.vector("goal_pose", 3)
         _inside(t, "goal_pose", g[:2], room, _ROBOT_MARGIN)
         goal = (g[0], g[1], math.radians(g[2]))
-    control = t.table("control")
-    values: dict[str, float | int | bool | str] = {}
-    for key, v in control.data.items():
-        if not isinstance(v, int | float | bool | str):
-            raise control.fail(str(key), f"must be a number, a boolean or a string, got {v!r}")
-        values[str(key)] = v
-    tdoa = _stage_table(t.table("tdoa"), TdoaConfig)
-    track = _stage_table(t.table("track"), TrackerConfig)
-    init = _stage_table(t.table("init_cluster"), InitClusterConfig, {"sources": n_sources})
+    tables = {name: dict(t.table(name).data) for name in _TASK_TABLES if name in t.data}
     t.done()
-    return TaskSpec(duration, desired, goal, MappingProxyType(values), tdoa, track, init)
+    return TaskSpec(duration, desired, goal, MappingProxyType(tables))
 
 
-def _stage_table(t: _Table, cls: type, base: dict[str, Any] | None = None) -> Mapping[str, Any]:
-    """A stage's settings table, checked now by building the config (unknown keys, types, ranges), so
-    that a typo is reported when the scenario is loaded, naming the file and the table."""
-    values = {str(k): v for k, v in t.data.items()}
-    where = f"{t.path}: [{t.where}]"
+# the stage tables a scenario's [task] may hold (config table names); the model's d, c, D_x are [robot]'s
+_TASK_TABLES = ("servo", "tdoa", "track", "init_cluster", "model")
+
+
+def _check_tables(path: Path, task: TaskSpec, robot: RobotSpec, preset: str | None) -> None:
+    """Resolve the run's configuration now, so that a bad table, key or value is reported when the
+    scenario is loaded, naming the file and the table ([task.tdoa], not [tdoa])."""
+    from soundservo.pipeline import resolve_config
+
+    tables: dict[str, Any] = {}
+    for name, table in task.tables.items():
+        if not isinstance(table, Mapping):
+            raise BadInput(f"{path}: [task.{name}] must be a table")
+        tables[name] = table
+    for key in tables.get("model", {}):
+        if key != "l_hat":
+            raise BadInput(f"{path}: [task.model] {key}: the simulated robot's; set it in [robot] (or [room] for c)")
+    tables["servo"] = {"max_u": robot.max_u, "max_omega": robot.max_omega, **tables.get("servo", {})}
     try:
-        build_config(cls, ("scenario", base), (where, values))
-    except BadInput as err:  # the configs' own range checks do not know the file
-        raise err if str(err).startswith(where) else BadInput(f"{where} {err}") from err
-    return MappingProxyType(values)
+        resolve_config((str(path), tables), preset=preset)
+    except BadInput as err:
+        message = str(err)
+        for name in _TASK_TABLES:
+            message = message.replace(f"[{name}]", f"[task.{name}]")
+        raise BadInput(message) from err
 
 
 def parse_scenario(data: Mapping[str, Any], path: Path | str) -> Scenario:
@@ -487,7 +488,11 @@ def parse_scenario(data: Mapping[str, Any], path: Path | str) -> Scenario:
         raise top.fail("source", "a scenario needs at least one [[source]]")
     noises = tuple(_noise(t, i, room) for i, t in enumerate(top.tables("noise")))
     robot = _robot(top.table("robot"), room)
-    task = _task(top.table("task"), len(sources), room)
+    preset = top.raw("preset", None)
+    if preset is not None and not isinstance(preset, str):
+        raise top.fail("preset", f"must be a preset name, got {preset!r}")
+    task = dataclasses.replace(_task(top.table("task"), len(sources), room), preset=preset)
+    _check_tables(p, task, robot, preset)
     top.done()
     return Scenario(p, description, seed, room, sources, noises, robot, task)
 

@@ -10,8 +10,8 @@ import pytest
 
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks
-from soundservo.robot.unicycle import Unicycle
 from soundservo.pipeline import preset_config
+from soundservo.robot.unicycle import Unicycle
 from soundservo.stages.servo import ServoConfig, ServoStage
 from soundservo.stages.track import TrackerConfig
 
@@ -111,7 +111,7 @@ def test_a_fixed_peak_at_zero_captures_the_paper_tracker_near_a_zero_goal():
 def test_the_default_tracker_is_not_captured_by_a_fixed_peak_at_zero():
     # the same scene with the default preset's tracker (Kalman, score floor, motion-consistent
     # re-acquisition): the fan peak never moves with the robot, the source does
-    final, stage, _ = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), fixed=0.0, tracker=TrackerConfig())
+    final, _, _ = _closed_loop([(1.0, 1.3)], (0.0, 0.0, -0.3), (0.0,), fixed=0.0, tracker=TrackerConfig())
     assert abs(final[0]) < 0.3 / 16000
 
 

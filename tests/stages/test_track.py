@@ -17,26 +17,26 @@ from scipy.signal import fftconvolve
 
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.pipeline import preset_config
+from soundservo.stages import track as _track
 from soundservo.stages.base import run_stage
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
-from soundservo.pipeline import preset_config
-from soundservo.stages import track as _track
 from soundservo.stages.track import _assign, window_dt
 
 # These tests were written for the paper's tracker: without a config they get its preset, and a
 # test's changes apply on top of it (the default preset's tracker is tested in tests/test_presets.py).
 
 
-def TrackerConfig(**overrides: object) -> _track.TrackerConfig:
+def TrackerConfig(**overrides: object) -> _track.TrackerConfig:  # noqa: N802
     return preset_config(_track.TrackerConfig, "paper", **overrides)
 
 
-def Tracker(init, config=None, **kw) -> _track.Tracker:  # noqa: ANN001
+def Tracker(init, config=None, **kw) -> _track.Tracker:  # noqa: N802
     return _track.Tracker(init, config or TrackerConfig(), **kw)
 
 
-def TrackStage(init, desired=None, config=None, **kw) -> _track.TrackStage:  # noqa: ANN001
+def TrackStage(init, desired=None, config=None, **kw) -> _track.TrackStage:  # noqa: N802
     return _track.TrackStage(init, desired, config or TrackerConfig(), **kw)
 
 
