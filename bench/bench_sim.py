@@ -12,22 +12,24 @@ analysis.batch.map_logs) and measured from the simulator's truth with analysis.m
     tdoa err: final |true TDOA - tau*| (us), median over seeds and sources (paper-b's goal);
     wall/sim: wall time over simulated time of one run (speed; must be <= 1/3).
 
-Presets:
-    paper:  every stage at the paper's values (the code defaults; the scenario's [task.tdoa] and
-            [task.track] tables, and any slower speed limit of [task.control], are reset by a
-            --config file);
-    robust: the scenario files as shipped (their [task.tdoa] and [task.track] tables, see the files).
-The last column block gives robust / paper ratios from the same run.
+Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario, nothing copied):
+    default: the scenario files as shipped (they name the `default` preset, and may change single
+             settings of it, each with its reason in the file);
+    paper:   `--preset paper`, with the robot's own speed limits (the Pioneer's, SPEC section 4) in
+             place of a scenario's slower [task.servo] limits: every stage at the paper's values.
+The ratios line gives default / paper from the same run.
 
-Run: python bench/bench_sim.py [--seeds 20] [--jobs 2] [--duration S] [--scenarios paper-a,paper-b]
-[--details] (20 seeds x 3 scenarios x 2 presets: about 5 min on 2 cores).
+Seeds: `--first-seed N --seeds K` runs seeds N .. N+K-1. Settings were tuned on seeds 0-39; report on
+a disjoint set (the README's table: --first-seed 1000 --seeds 40).
+
+Run: python bench/bench_sim.py [--first-seed 1000] [--seeds 40] [--jobs 2] [--duration S]
+[--scenarios paper-a,paper-b] [--variants default,paper] [--details] (40 seeds x 3 scenarios x 2
+variants: about 15 min on 2 cores).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import math
 import sys
 import tempfile
@@ -44,26 +46,28 @@ from soundservo.analysis.batch import map_logs  # noqa: E402
 from soundservo.analysis.metrics import Thresholds, _source_moving, compute_metrics, load_log  # noqa: E402
 from soundservo.sim.run import SimJob, run_job  # noqa: E402
 from soundservo.sim.scenario import load_scenario  # noqa: E402
-from soundservo.stages.tdoa import TdoaConfig  # noqa: E402
-from soundservo.stages.track import TrackerConfig  # noqa: E402
 
 SCENARIOS = ROOT / "data" / "scenarios"
 ONE_SAMPLE_US = 1e6 / 16000
 
 
-def paper_config(folder: Path, scenario: str) -> str:
-    """A --config file that puts back the paper's value of every key the scenario's tables set, and
-    the robot's own speed limits (the Pioneer's, SPEC section 4) in place of a slower [task.control]."""
-    s = load_scenario(SCENARIOS / f"{scenario}.toml")
-    lines = []
-    for table, cls, keys in (("tdoa", TdoaConfig, s.task.tdoa), ("track", TrackerConfig, s.task.track)):
-        defaults = {f.name: f.default for f in dataclasses.fields(cls)}
-        lines.append(f"[{table}]")
-        lines += [f"{k} = {json.dumps(defaults[k])}" for k in keys]
-    lines += ["[servo]", f"max_u = {s.robot.max_u!r}", f"max_omega = {s.robot.max_omega!r}"]
-    path = folder / f"paper-{scenario}.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return str(path)
+def _pioneer_limits(scenario: str) -> dict[str, dict[str, float]]:
+    r = load_scenario(SCENARIOS / f"{scenario}.toml").robot
+    return {"servo": {"max_u": r.max_u, "max_omega": r.max_omega}}
+
+
+# name -> (preset, function of the scenario name giving option tables on top of the scenario)
+VARIANTS: dict[str, tuple[str | None, Any]] = {
+    "default": (None, lambda scenario: {}),
+    "paper": ("paper", _pioneer_limits),
+}
+
+
+def _job(name: str, variant: str, seed: int, folder: Path, duration: float | None) -> SimJob:
+    preset, options = VARIANTS[variant]
+    tables = tuple((t, tuple(v.items())) for t, v in options(name).items())
+    out = str(folder / f"{name}-{variant}-{seed:04d}.mcap")
+    return SimJob(str(SCENARIOS / f"{name}.toml"), out, seed, duration, options=tables, preset=preset)
 
 
 def measure(job: SimJob) -> dict[str, Any]:
@@ -122,6 +126,8 @@ def summarise(rows: list[dict[str, Any]], scenario: str) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=1000, help="first seed (tuning used 0-39)")
+    ap.add_argument("--variants", default="default,paper")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--duration", type=float, default=None, help="simulated seconds [each scenario's]")
     ap.add_argument("--scenarios", default="paper-a,paper-b,hard-behind")
@@ -131,13 +137,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         jobs, keys = [], []
+        variants = args.variants.split(",")
         for name in names:
-            configs = {"paper": paper_config(folder, name), "robust": None}
-            for preset, config in configs.items():
-                for seed in range(args.seeds):
-                    out = str(folder / f"{name}-{preset}-{seed:03d}.mcap")
-                    jobs.append(SimJob(str(SCENARIOS / f"{name}.toml"), out, seed, args.duration, config=config))
-                    keys.append((name, preset))
+            for variant in variants:
+                for seed in range(args.first_seed, args.first_seed + args.seeds):
+                    jobs.append(_job(name, variant, seed, folder, args.duration))
+                    keys.append((name, variant))
         t0 = time.monotonic()
         outcomes = map_logs(measure, jobs, jobs=args.jobs, label="bench_sim")
         elapsed = time.monotonic() - t0
@@ -149,20 +154,22 @@ def main() -> None:
         results.setdefault(key, []).append(o.value)
         if args.details:
             print(key, o.value)
-    print(f"{args.seeds} seeds per scenario and preset, {len(jobs)} runs in {elapsed:.0f} s\n")
-    print("| scenario | preset | success | converge s | lag mean deg | lag p95 deg | tdoa err us | wall/sim |")
+    seeds = f"seeds {args.first_seed}-{args.first_seed + args.seeds - 1}"
+    print(f"{args.seeds} seeds per scenario and variant ({seeds}), {len(jobs)} runs in {elapsed:.0f} s\n")
+    print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | tdoa err us | wall/sim |")
     print("|---|---|---|---|---|---|---|---|")
     for name in names:
-        s = {p: summarise(results.get((name, p), []), name) for p in ("paper", "robust")}
-        for p in ("paper", "robust"):
+        s = {p: summarise(results.get((name, p), []), name) for p in variants}
+        for p in variants:
             r = s[p]
             print(f"| {name} | {p} | {r['success']:.0%} | {r['converge']:.2f} | {r['lag_mean']:.1f} | "
                   f"{r['lag_p95']:.1f} | {r['tdoa_err']:.0f} | {r['speed']:.3f} |")  # fmt: skip
-        ratio = {k: s["robust"][k] / s["paper"][k] if s["paper"][k] else math.nan for k in s["paper"]}
-        cells = " | ".join(
-            f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
-        )
-        print(f"| {name} | robust/paper | {cells} |")
+        if "default" in s and "paper" in s:
+            ratio = {k: s["default"][k] / s["paper"][k] if s["paper"][k] else math.nan for k in s["paper"]}
+            cells = " | ".join(
+                f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
+            )
+            print(f"| {name} | default/paper | {cells} |")
 
 
 if __name__ == "__main__":

@@ -91,10 +91,14 @@ def build_config(cls: type[C], *layers: tuple[str, dict[str, Any] | None]) -> C:
                 raise BadInput(f"{source}: unknown setting {key!r} (known: {', '.join(sorted(fields))})")
             # an explicit None (a log's parameters) is kept; options not given are dropped before
             values[name] = None if value is None else _coerce(value, hints[name], f"{source}: {key}")
+    given = [source for source, mapping in layers if mapping]
+    where = given[-1] if given else cls.__name__
     try:
         return cls(**values)
+    except BadInput as err:  # the config's own range checks do not know where the values came from
+        raise err if str(err).startswith(where) else BadInput(f"{where}: {err}") from err
     except (ValueError, TypeError) as err:
-        raise BadInput(f"{layers[-1][0] if layers else cls.__name__}: {err}") from err
+        raise BadInput(f"{where}: {err}") from err
 
 
 def _plain(value: Any) -> Any:

@@ -166,9 +166,10 @@ def resolve_config(*layers: Layer, preset: str | None = None, fixed: Layer | Non
     fixed_values = [(fixed[0], {"model": dict(fixed[1])})] if fixed else []
     built: dict[str, Any] = {}
     for section, cls in SECTIONS.items():
-        given = [(f"{src} [{section}]", t.get(section)) for src, t in [*checked, *fixed_values] if section in t]
+        given = [(f"{src}: [{section}]", t.get(section)) for src, t in [*checked, *fixed_values] if section in t]
         derived = {f: getattr(built[owner], f) for f, owner in DERIVED.get(section, {}).items()}
-        built[section] = build_config(cls, *given, *([("derived", derived)] if derived else []))
+        # derived values first: no table may set them (checked above), and errors then name a real layer
+        built[section] = build_config(cls, *([("derived", derived)] if derived else []), *given)
     return PipelineConfig(preset=name, **built)
 
 

@@ -467,7 +467,7 @@ def _check_tables(path: Path, task: TaskSpec, robot: RobotSpec, preset: str | No
             raise BadInput(f"{path}: [task.model] {key}: the simulated robot's; set it in [robot] (or [room] for c)")
     tables["servo"] = {"max_u": robot.max_u, "max_omega": robot.max_omega, **tables.get("servo", {})}
     try:
-        resolve_config((str(path), tables), preset=preset)
+        resolve_config((str(path), {**tables, **({"preset": preset} if preset is not None else {})}))
     except BadInput as err:
         message = str(err)
         for name in _TASK_TABLES:

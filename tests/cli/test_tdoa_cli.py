@@ -63,11 +63,13 @@ def test_options_and_config_reach_the_log(stereo_wav, tmp_path, run_cli):
     reader = LogReader(out)
     list(reader)
     params = __import__("json").loads(dict(reader.metadata[0][1])["parameters"])
-    assert (params["pooling"], params["peaks"], params["gate_dbfs"]) == ("sum", 4, None)  # option over file
+    tdoa = params["tdoa"]
+    assert params["preset"] == "default"
+    assert (tdoa["pooling"], tdoa["peaks"], tdoa["gate_dbfs"]) == ("sum", 4, None)  # option over file
     bad = tmp_path / "bad.toml"
     bad.write_text("[tdoa]\npoolng = 'sum'\n")
     res = run_cli("tdoa", audio, "--config", bad, "-o", tmp_path / "q.mcap")
-    assert res.exit_code == 2 and "bad.toml [tdoa]: unknown setting 'poolng'" in res.stderr
+    assert res.exit_code == 2 and "bad.toml: [tdoa]: unknown setting 'poolng'" in res.stderr
 
 
 def _audio_log(path, samples, rate):

@@ -71,9 +71,10 @@ def test_same_seed_same_log(tmp_path):
 
 def test_track_replays_the_sim_log(paper_a_log, tmp_path, run_cli):
     replay = tmp_path / "replay.mcap"
-    # no --config: `track` takes the run's tracker settings (the scenario's [task.track]) from the log
-    assert load_scenario(SCENARIOS / "paper-a.toml").task.track  # the run's tracker is not the default
-    res = run_cli("track", paper_a_log, "--init", paper_a_log, "--desired", "0", "--no-passthrough", "-o", replay)
+    # no --config: `track` takes the run's tracker settings from the log; run at the paper preset,
+    # whose tracker is not the default, it still replays the default preset's run
+    res = run_cli("track", paper_a_log, "--init", paper_a_log, "--desired", "0", "--no-passthrough", "--preset",
+                  "paper", "-o", replay)  # fmt: skip
     assert res.exit_code == 0, res.output
     sim = [m.record for m in LogReader(paper_a_log, topics={"/track"})]
     again = [m.record for m in LogReader(replay, topics={"/track"})]
@@ -147,11 +148,14 @@ def test_paper_b_reaches_its_goal_with_its_own_init():
 
 def test_the_scenarios_stage_tables_and_a_config_file_reach_the_stages(tmp_path, run_cli):
     s = load_scenario(SCENARIOS / "paper-a.toml")
-    run = SimRun(s, duration=0.2)
-    assert run.tdoa.pooling == s.task.tdoa["pooling"] == "sum"
-    assert run.tracker.filter == "kalman" and run.tracker.min_score == s.task.track["min_score"]
+    run = SimRun(s, duration=0.2)  # the scenario names the default preset
+    assert run.tdoa.pooling == "sum" and run.config.servo.inputs == s.task.tables["servo"]["inputs"] == "omega"
+    assert run.config.track.filter == "kalman" and run.config.track.min_score == 0.35
     params = run.parameters()
-    assert params["tdoa"]["pooling"] == "sum" and params["track"]["reacquire_windows"] == 10
+    assert params["preset"] == "default" and params["tdoa"]["pooling"] == "sum"
+    assert params["track"]["reacquire_windows"] == 10
+    paper = SimRun(s, duration=0.2, preset="paper")
+    assert (paper.tdoa.pooling, paper.config.track.filter, paper.config.servo.inputs) == ("max", "paper", "omega")
     config = tmp_path / "c.toml"
     config.write_text('[tdoa]\npooling = "max"\n[track]\nfilter = "paper"\ngate = 1.5\n[servo]\ngain_scale = 3.0\n')
     out = tmp_path / "x.mcap"

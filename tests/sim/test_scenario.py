@@ -130,7 +130,7 @@ def _set(data: dict, dotted: str, value: object) -> dict:
     *path, last = dotted.split(".")
     node = d
     for k in path:
-        node = node[int(k)] if k.isdigit() else node[k]
+        node = node[int(k)] if k.isdigit() else node.setdefault(k, {})
     if value is _DELETE:
         del node[last]
     else:
@@ -160,12 +160,18 @@ _DELETE = object()
         ("noise.0.frame", "world", r"\[noise 1\] frame: must be 'room' or 'robot'"),
         ("task.desired_tdoa_us", [0.0, 1.0], r"\[task\] desired_tdoa_us: must be 1 numbers"),
         ("task.desired", "from_goal_pose", r"\[task\] goal_pose: missing"),
-        ("task.control.gains", [1, 2], r"\[task.control\] gains: must be a number"),
+        ("task.control.gain", "paper", r"\[task\] control: unknown key"),
+        ("task.servo.gains", [1, 2], r"\[task.servo\]: unknown setting 'gains'"),
+        ("task.servo.gain", "fast", r"\[task.servo\]: gain: expected one of 'paper', 'adaptive', 'constant'"),
+        ("task.servo.l_hat", 2.0, r"\[task.servo\] l_hat: set it once in \[task.model\]"),
+        ("task.model.d_x", 0.2, r"\[task.model\] d_x: the simulated robot's; set it in \[robot\]"),
         ("task.tdoa.poolng", "sum", r"\[task.tdoa\]: unknown setting 'poolng'"),
-        ("task.tdoa.pooling", "avg", r"\[task.tdoa\] tdoa: pooling must be 'max' or 'sum'"),
+        ("task.tdoa.pooling", "avg", r"\[task.tdoa\]: pooling: expected one of 'max', 'sum', got 'avg'"),
         ("task.track.gate", "wide", r"\[task.track\]: gate: expected a number"),
-        ("task.track.filter", "ukf", r"\[task.track\] filter must be paper, alpha-beta or kalman"),
-        ("task.track.reacquire_count", 0, r"\[task.track\] .*reacquire_count >= 1"),
+        ("task.track.filter", "ukf", r"\[task.track\]: filter: expected one of 'paper', 'alpha-beta', 'kalman'"),
+        ("task.track.reacquire_count", 0, r"\[task.track\]: .*reacquire_count >= 1"),
+        ("task.tdaa.pooling", "sum", r"\[task\] tdaa: unknown key"),
+        ("preset", "robust", r"unknown preset 'robust' \(known: default, paper\)"),
         ("seed", -3, r"seed: must be an integer"),
         ("source", [], r"source: a scenario needs at least one"),
     ],
@@ -218,10 +224,10 @@ def test_any_mutation_gives_a_scenario_or_bad_input(mutations) -> None:
 
 
 def test_stage_tables_are_kept_as_written_and_default_to_empty() -> None:
-    s = load_scenario(SCENARIOS / "paper-a.toml")
-    assert s.task.tdoa["pooling"] == "sum" and s.task.track["filter"] == "kalman"
+    s = load_scenario(SCENARIOS / "paper-b.toml")
+    assert s.task.preset == "default" and dict(s.task.tables["servo"]) == {"inputs": "u-omega", "max_u": 0.15,
+                                                                            "max_omega": 0.35}  # fmt: skip
     data = _data()
-    for table in ("tdoa", "track"):
-        del data["task"][table]
+    del data["task"]["servo"], data["preset"]
     bare = parse_scenario(data, SCENARIOS / "paper-a.toml")
-    assert dict(bare.task.tdoa) == dict(bare.task.track) == dict(bare.task.init_cluster) == {}
+    assert dict(bare.task.tables) == {} and bare.task.preset is None
