@@ -102,7 +102,7 @@ def file_layer(path: str | Path) -> Layer:
 
 
 def _preset_name(layers: tuple[Layer, ...], preset: str | None) -> str:
-    name, where = preset, "--preset"
+    name, where = preset, "preset"
     if name is None:
         for source, tables in layers:
             if "preset" in tables:

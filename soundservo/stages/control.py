@@ -36,7 +36,7 @@ from typing import Protocol
 import numpy as np
 
 from soundservo.log.records import TdoaTrack
-from soundservo.robot.kinematics import Limits, RobotModel, clamp
+from soundservo.robot.kinematics import DEFAULT_MODEL, Limits, RobotModel, clamp
 from soundservo.stages.features import FeatureError, TdoaFeature
 
 __all__ = [
@@ -391,7 +391,9 @@ class Task:
         return integrate_error(integral, step, dt, limit=self.integral_limit)
 
 
-def pairs_from_track(track: TdoaTrack, a: float, l_hat: float | Sequence[float] = 1.0) -> tuple[Pair, ...]:
+def pairs_from_track(
+    track: TdoaTrack, a: float, l_hat: float | Sequence[float] = DEFAULT_MODEL.l_hat
+) -> tuple[Pair, ...]:
     """(current, goal) pairs from a `/track` record: tau clipped into [-A, A], tau* checked.
 
     Args:

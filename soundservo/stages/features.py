@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soundservo.errors import BadInput
-from soundservo.robot.kinematics import robot_jacobian
+from soundservo.robot.kinematics import DEFAULT_MODEL, robot_jacobian
 
 __all__ = [
     "FeatureError",
@@ -83,7 +83,7 @@ class TdoaFeature:
 
     tau: float
     a: float
-    l_hat: float = 1.0
+    l_hat: float = DEFAULT_MODEL.l_hat
 
     def __post_init__(self) -> None:
         for name in ("tau", "a", "l_hat"):
@@ -99,7 +99,7 @@ class TdoaFeature:
             raise FeatureError(f"TdoaFeature: |tau| = {abs(self.tau):.9g} s exceeds A = {self.a:.9g} s")
 
     @classmethod
-    def clipped(cls, tau: float, a: float, l_hat: float = 1.0) -> TdoaFeature:
+    def clipped(cls, tau: float, a: float, l_hat: float = DEFAULT_MODEL.l_hat) -> TdoaFeature:
         """Build from a measured tau (s) that may overshoot A slightly (peak interpolation): clip it."""
         return cls(float(np.clip(tau, -a, a)), a, l_hat)
 
