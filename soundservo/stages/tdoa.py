@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
-from scipy.signal import firwin, get_window
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
@@ -170,12 +169,21 @@ class TdoaConfig:
             phat_eps=self.phat_eps,
             phat_beta=self.phat_beta,
             bin_weight=_band_weight(nfft, self.rate, self.band),
-            taper=None if self.taper == "rect" else get_window("hann", frame),
+            taper=None if self.taper == "rect" else _hann(frame),
             a=self.a,
             workers=self.workers,
             onset_frames=self.onset_frames,
             onset_band=max(1, round(_ONSET_BAND_HZ * nfft / self.rate)),
         )
+
+
+def _hann(n: int) -> np.ndarray:
+    """The periodic Hann window of n samples, computed as scipy.signal.get_window("hann", n) does
+    (a general cosine window over n + 1 points, the last dropped), so that it is the same bits."""
+    if n <= 1:
+        return np.ones(n)
+    fac = np.linspace(-np.pi, np.pi, n + 1)
+    return (0.5 * np.cos(0.0 * fac) + 0.5 * np.cos(fac))[:-1]
 
 
 def _check_config(cfg: TdoaConfig) -> None:
@@ -235,6 +243,8 @@ class StreamingResampler:
             return
         max_rate = max(self.up, self.down)
         half_len = 10 * max_rate
+        from scipy.signal import firwin  # here: scipy.signal costs ~0.5 s to import, a stage must start fast
+
         h = firwin(2 * half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
         pre_pad = self.down - half_len % self.down
         self._offset = (half_len + pre_pad) // self.down  # output j sits at input time j * down / up
