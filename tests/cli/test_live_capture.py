@@ -77,7 +77,7 @@ def pulse(tmp_path):
 
 def test_live_capture_recovers_the_delay(pulse, tmp_path):
     rng = np.random.default_rng(0)
-    n = 48000 * 5
+    n = 48000 * 60  # plays for far longer than the capture, however late it starts on a loaded machine
     s = 0.2 * rng.standard_normal(n + DELAY)
     wav = tmp_path / "delay.wav"
     sf.write(wav, np.stack([s[DELAY:], s[:n]], axis=1), 48000, subtype="PCM_16")  # right = left delayed
@@ -93,6 +93,7 @@ def test_live_capture_recovers_the_delay(pulse, tmp_path):
             timeout=60,
         )
     finally:
+        player.kill()
         player.wait(timeout=30)
     assert cap.returncode == 0, cap.stderr
     msgs = [m for m in LogReader(audio) if m.topic == "/audio"]
@@ -135,11 +136,25 @@ def test_device_that_does_not_exist(pulse, tmp_path, run_cli):
     assert res.returncode == 2 and "no such input device" in res.stderr
 
 
+def _wait_for_audio(path, count: int, proc, timeout: float = 120.0) -> None:
+    """Wait until the log being written at `path` holds `count` /audio messages (read as truncated)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if path.exists():
+            try:
+                if sum(1 for m in LogReader(path) if m.topic == "/audio") >= count:
+                    return
+            except Exception:  # the header is not written yet
+                pass
+        time.sleep(0.1)
+    raise AssertionError(f"no {count} /audio messages in {path} (capture exit status {proc.poll()})")
+
+
 def test_ctrl_c_ends_a_live_capture_with_the_log_complete(pulse, tmp_path):
     import signal as _signal
 
     wav = tmp_path / "noise.wav"
-    sf.write(wav, 0.1 * np.random.default_rng(1).standard_normal((48000 * 6, 2)), 48000, subtype="PCM_16")
+    sf.write(wav, 0.1 * np.random.default_rng(1).standard_normal((48000 * 60, 2)), 48000, subtype="PCM_16")
     player = subprocess.Popen(["paplay", str(wav)], env=pulse)  # an idle null sink's monitor sends nothing
     out = tmp_path / "a.mcap"
     proc = subprocess.Popen(
@@ -148,7 +163,7 @@ def test_ctrl_c_ends_a_live_capture_with_the_log_complete(pulse, tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(2.5)
+    _wait_for_audio(out, 60, proc)  # the capture runs (however long it took to start), then Ctrl-C
     proc.send_signal(_signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     player.kill()
