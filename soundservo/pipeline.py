@@ -5,7 +5,7 @@ mapping of table -> {field: value} in the shape of a `--config` TOML file:
 
     preset = "paper"            # optional: the preset to start from (default: "default")
     [model]     d, c, d_x, l_hat   (the robot's ears: one owner, handed to every stage)
-    [capture]   [tdoa]   [init_cluster]   [track]   [servo]
+    [capture]   [tdoa]   [init_cluster]   [track]   [servo]   [distance]
 
 Layers apply in order, later ones winning; the preset is the first. Unknown tables and keys, wrong
 types and values out of range are `BadInput` naming the layer (a file and its table) and the key.
@@ -27,6 +27,7 @@ from soundservo.errors import BadInput
 from soundservo.presets import PRESETS, Preset
 from soundservo.robot.kinematics import RobotModel
 from soundservo.stages.capture import CaptureConfig
+from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.init_cluster import InitClusterConfig
 from soundservo.stages.servo import ServoConfig
 from soundservo.stages.tdoa import TdoaConfig
@@ -51,6 +52,7 @@ SECTIONS: dict[str, type] = {
     "init_cluster": InitClusterConfig,
     "track": TrackerConfig,
     "servo": ServoConfig,
+    "distance": DistanceConfig,  # issue 17: the distance feature and its task
 }
 
 # Fields a stage config carries but does not own: filled from [model] (and the tracker's sample
@@ -60,12 +62,14 @@ DERIVED: dict[str, dict[str, str]] = {
     "init_cluster": {"rate": "tdoa"},
     "track": {"l_hat": "model", "d_x": "model", "rate": "tdoa"},
     "servo": {"l_hat": "model", "d_x": "model"},
+    "distance": {"d": "model", "c": "model"},
 }
 
 # Fields that belong to one run (the goal, the number of sources), not to a preset.
 RUN_FIELDS: dict[str, frozenset[str]] = {
     "servo": frozenset({"desired"}),
     "init_cluster": frozenset({"sources", "desired"}),
+    "distance": frozenset({"desired"}),
 }
 
 Layer = tuple[str, Mapping[str, Any]]
@@ -83,6 +87,7 @@ class PipelineConfig:
     init_cluster: InitClusterConfig
     track: TrackerConfig
     servo: ServoConfig
+    distance: DistanceConfig
 
     def parameters(self, *sections: str) -> dict[str, Any]:
         """The log's metadata: the preset name, the model and each named section's values."""

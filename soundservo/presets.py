@@ -53,6 +53,11 @@ _PAPER: dict[str, dict[str, Any]] = {
         "integral_gain": 0.0, "integral_limit": 1e-3, "axis_margin": 0.05, "stop_error": None, "stop_hold": 1.0,
         "hold_when_lost": True,
     },
+    # issue 17, beyond the paper: the feature is measured but the servo does not use it (servo = false)
+    "distance": {
+        "feature": "drr", "frame": 512 / 48000, "window": 850 / 16000, "smoothing": 1.0, "band": (300.0, 8000.0),
+        "servo": False, "gain": 0.5, "slope": 1.0, "gate": 5e-5, "deadband": 0.0,
+    },
 }  # fmt: skip
 
 PRESETS: MappingProxyType[str, dict[str, dict[str, Any]]] = MappingProxyType({Preset.DEFAULT: {}, Preset.PAPER: _PAPER})
@@ -77,4 +82,7 @@ UNITS: dict[str, str] = {
     "servo.gain_zero": "1/s", "servo.gain_infinity": "1/s", "servo.gain_slope": "1/s^2", "servo.max_u": "m/s",
     "servo.max_omega": "rad/s", "servo.integral_gain": "1/s^2", "servo.integral_limit": "s s",
     "servo.axis_margin": "", "servo.stop_error": "s", "servo.stop_hold": "s", "servo.hold_when_lost": "",
+    "distance.feature": "", "distance.frame": "s", "distance.window": "s", "distance.smoothing": "s",
+    "distance.band": "Hz", "distance.servo": "", "distance.gain": "1/s", "distance.slope": "",
+    "distance.gate": "s", "distance.deadband": "dB",
 }  # fmt: skip

@@ -10,6 +10,7 @@ from soundservo.cli.main import cli
 from soundservo.log.records import (
     Audio,
     CmdVel,
+    Distance,
     Message,
     Odometry,
     Pose2D,
@@ -28,6 +29,7 @@ def sample_messages() -> list[Message]:
     return [
         Message("/audio", 0, Audio(0, 48000, audio)),
         Message("/tdoa/peaks", 53_333_333, TdoaPeaks(53_333_333, [3.1e-4, -1e-4], [0.61, 0.2], 0.31 / 343, 1e-3)),
+        Message("/distance", 53_333_333, Distance(53_333_333, 2.5, 2.5, -31.25, -33.0)),
         Message("/tdoa/peaks", 106_666_666, TdoaPeaks(106_666_666, [], [], 0.31 / 343, 0.0)),
         Message("/tdoa/init", 2_000_000_000, TdoaInit(2_000_000_000, [-4e-4, 2e-4], [0.9, 0.7], [0.1, 1.2], 40, True)),
         Message("/track", 2_050_000_000, TdoaTrack(2_050_000_000, [-4e-4, 2e-4], [True, False], [-3e-4, 3e-4])),

@@ -16,6 +16,7 @@ import numpy as np
 from soundservo.log.records import (
     Audio,
     CmdVel,
+    Distance,
     Odometry,
     Pose2D,
     PoseArray2D,
@@ -34,6 +35,7 @@ ROS_TYPE: dict[type, str] = {
     Audio: "foxglove_msgs/msg/RawAudio",
     TdoaPeaks: "soundservo_msgs/msg/TdoaPeaks",
     TdoaInit: "soundservo_msgs/msg/TdoaInit",
+    Distance: "soundservo_msgs/msg/Distance",
     TdoaTrack: "soundservo_msgs/msg/TdoaTrack",
     CmdVel: "geometry_msgs/msg/Twist",
     Odometry: "nav_msgs/msg/Odometry",
@@ -117,6 +119,16 @@ def _to_peaks(r: TdoaPeaks) -> Any:
 
 def _from_peaks(m: Any) -> TdoaPeaks:
     return TdoaPeaks(stamp=_ns(m.header.stamp), tdoa=m.tdoa, score=m.score, a=m.a, energy=m.energy)
+
+
+def _to_distance(r: Distance) -> Any:
+    return _t("soundservo_msgs/msg/Distance")(
+        header=_header(r.stamp, "mic"), value=r.value, drr=r.drr, level=r.level, direct=r.direct
+    )
+
+
+def _from_distance(m: Any) -> Distance:
+    return Distance(_ns(m.header.stamp), float(m.value), float(m.drr), float(m.level), float(m.direct))
 
 
 def _to_init(r: TdoaInit) -> Any:
@@ -237,6 +249,7 @@ _TO: dict[type, Callable[[Any], Any]] = {
     Audio: _to_audio,
     TdoaPeaks: _to_peaks,
     TdoaInit: _to_init,
+    Distance: _to_distance,
     TdoaTrack: _to_track,
     CmdVel: _to_twist,
     Odometry: _to_odom,
@@ -250,6 +263,7 @@ _FROM: dict[str, Callable[[Any], Record]] = {
         Audio: _from_audio,
         TdoaPeaks: _from_peaks,
         TdoaInit: _from_init,
+        Distance: _from_distance,
         TdoaTrack: _from_track,
         CmdVel: _from_twist,
         Odometry: _from_odom,

@@ -15,6 +15,7 @@ import numpy as np
 __all__ = [
     "Audio",
     "CmdVel",
+    "Distance",
     "Message",
     "Odometry",
     "Pose2D",
@@ -136,6 +137,25 @@ class TdoaInit:
         )
 
 
+@dataclass(frozen=True, slots=True)
+class Distance:
+    """The distance feature of one window (`soundservo_msgs/msg/Distance`, issue 17).
+
+    Attributes:
+        stamp: end of the window (ns).
+        value: the servo feature (dB): drr, level or direct, as the stage's config names.
+        drr: direct-to-reverberant ratio from the pair's coherence (dB).
+        level: band level of the two microphones (dB re full scale).
+        direct: level of the direct part, level + 10 log10 of the direct share (dB).
+    """
+
+    stamp: int
+    value: float
+    drr: float
+    level: float
+    direct: float
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class TdoaTrack:
     """Tracked TDOA of each source in label order (`soundservo_msgs/msg/TdoaTrack`).
@@ -241,7 +261,9 @@ class Raw:
     data: bytes
 
 
-Record = Audio | TdoaPeaks | TdoaInit | TdoaTrack | CmdVel | Odometry | Transform2D | Pose2D | PoseArray2D | Raw
+Record = (
+    Audio | TdoaPeaks | Distance | TdoaInit | TdoaTrack | CmdVel | Odometry | Transform2D | Pose2D | PoseArray2D | Raw
+)
 
 
 @dataclass(frozen=True, slots=True)

@@ -8,6 +8,7 @@ from __future__ import annotations
 __all__ = [
     "AUDIO",
     "CMD_VEL",
+    "DISTANCE",
     "INIT",
     "ODOM",
     "PEAKS",
@@ -21,6 +22,7 @@ __all__ = [
 AUDIO = "/audio"
 PEAKS = "/tdoa/peaks"
 INIT = "/tdoa/init"
+DISTANCE = "/distance"
 TRACK = "/track"
 CMD_VEL = "/cmd_vel"
 ODOM = "/odom"

@@ -25,9 +25,11 @@ from soundservo.pipeline import Layer, PipelineConfig, resolve_config
 from soundservo.robot.base import Limits
 from soundservo.robot.drive import odometry_messages, send_commands
 from soundservo.robot.unicycle import Accel, Unicycle
+from soundservo.sim.approach import desired_distance
 from soundservo.sim.scenario import Scenario
 from soundservo.sim.truth import truth_messages
 from soundservo.stages.capture import CaptureConfig, CaptureStage
+from soundservo.stages.distance import DistanceStage
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.servo import ServoStage
 from soundservo.stages.tdoa import TdoaConfig, TdoaStage
@@ -118,12 +120,14 @@ class SimRun:
         else:
             self.desired = desired_from_goal_pose(s, config.tdoa, config.init_cluster, self.rate)
         self.config = config.replace("servo", desired=self.desired)
+        if config.distance.servo and config.distance.desired is None:  # issue 17: s* from the goal pose
+            self.config = self.config.replace("distance", desired=desired_distance(s, config.distance, self.rate))
         c = self.config
         given = None
         if self.initial_tdoa is not None:
             tau = np.asarray(self.initial_tdoa, dtype=np.float64)
             given = TdoaInit(0, tau, np.ones(k), np.zeros(k), 0)
-        self.servo = ServoStage(c.servo, c.track, init=given, init_config=c.init_cluster)
+        self.servo = ServoStage(c.servo, c.track, init=given, init_config=c.init_cluster, distance=c.distance)
         self.seconds = self.duration if self.duration is not None else s.task.duration
         r = s.robot
         limits = Limits(c.servo.max_u, c.servo.max_omega)
@@ -143,7 +147,7 @@ class SimRun:
             "scenario": str(s.path), "seed": s.seed, "duration": self.seconds, "rate": self.rate,
             "desired": list(self.desired),
             "goal_pose": None if s.task.goal_pose is None else list(s.task.goal_pose),
-            **self.config.parameters("tdoa"),  # type: ignore[union-attr]
+            **self.config.parameters("tdoa", "distance"),  # type: ignore[union-attr]
             **self.servo.parameters(),
         }  # fmt: skip
 
@@ -155,6 +159,8 @@ class SimRun:
         # the TDOA stage takes the step's frames as one block: its streaming resampler costs per
         # call, and the peaks are the same (the window boundaries do not depend on the blocking)
         tdoa = TdoaStage(self.tdoa, batch=n)
+        # issue 17: the distance feature, only when the servo stacks it (a paper-a run is unchanged)
+        distance = DistanceStage(self.config.distance) if self.servo.approach is not None else None  # type: ignore[union-attr]
         for k in range(math.ceil(self.seconds * rate / n)):
             t_mid_ns = ((2 * k + 1) * n * _NS) // (2 * rate)
             odom = self.robot.advance_to(t_mid_ns)
@@ -163,6 +169,9 @@ class SimRun:
             yield from truth_messages(s, t_mid_ns, pose, self.labels, self.desired)
             for frame in capture.push(renderer.render(k * n, n, pose, sources)):
                 yield frame  # the ten /audio frames, as a live capture logs them
+                for d in distance.process(frame) if distance is not None else ():
+                    yield d  # /distance before the window's peaks: the servo uses it for this window
+                    self.servo.process(d)
                 for peaks in tdoa.process(frame):
                     yield peaks
                     yield from self._control(peaks)

@@ -180,7 +180,7 @@ class TaskSpec:
         desired_tdoa: tau* of each source (s), or None when taken from a recording at `goal_pose`.
         goal_pose: (x m, y m, theta rad) where tau* is measured, for desired = "from_goal_pose".
         tables: the stage tables ([task.servo], [task.tdoa], ...) as written, by config table name
-            ("servo", "tdoa", "track", "init_cluster", "model"); checked when the file is loaded.
+            ("servo", "tdoa", "track", "init_cluster", "model", "distance"); checked when the file is loaded.
         preset: the file's `preset` (None: not given).
     """
 
@@ -449,7 +449,7 @@ def _task(t: _Table, n_sources: int, room: RoomModel) -> TaskSpec:
 
 
 # the stage tables a scenario's [task] may hold (config table names); the model's d, c, D_x are [robot]'s
-_TASK_TABLES = ("servo", "tdoa", "track", "init_cluster", "model")
+_TASK_TABLES = ("servo", "tdoa", "track", "init_cluster", "model", "distance")
 
 
 def _check_tables(path: Path, task: TaskSpec, robot: RobotSpec, preset: str | None) -> None:

@@ -22,9 +22,11 @@ import numpy as np
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
-from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.log.records import CmdVel, Distance, Message, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.robot.kinematics import DEFAULT_MODEL, RobotModel
+from soundservo.stages.approach import Approach
 from soundservo.stages.control import AdaptiveGain, Gain, Inputs, Limits, PaperGain, Task, WhichL, pairs_from_track
+from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt
@@ -126,6 +128,8 @@ class ServoStage:
         tracker_config: the tracker's (shared with `soundservo track`).
         init: the initial TDOAs (from `init-cluster`); None = cluster the first windows.
         init_config: used when init is None.
+        distance: the distance task (issue 17, `stages.approach`): with distance.servo on, the stage
+            also takes `/distance` and stacks that feature with the TDOA; None or off = the paper's task.
     """
 
     config: ServoConfig = field(default_factory=ServoConfig)
@@ -134,8 +138,12 @@ class ServoStage:
     init_config: InitClusterConfig | None = None
     name: str = "servo"
     topics: frozenset[str] = frozenset({PEAKS_TOPIC})
+    distance: DistanceConfig | None = None
 
     def __post_init__(self) -> None:
+        self.approach = Approach(self.distance) if self.distance is not None and self.distance.servo else None
+        if self.approach is not None:
+            self.topics = self.topics | {topics.DISTANCE}
         k = len(self.config.desired)
         if self.init is not None and self.init.tdoa.size != k:
             raise BadInput(f"the init holds {self.init.tdoa.size} TDOA(s) but {k} desired value(s) were given")
@@ -157,6 +165,9 @@ class ServoStage:
 
     def process(self, msg: Message) -> list[Message]:
         peaks = msg.record
+        if isinstance(peaks, Distance) and self.approach is not None:
+            self.approach.observe(peaks)
+            return []
         if not isinstance(peaks, TdoaPeaks):
             return []
         self.windows += 1
@@ -203,6 +214,8 @@ class ServoStage:
         if self._stop_reached(float(np.max(np.abs(step.error))), peaks.stamp):
             self.done = True
             return CmdVel(0.0, 0.0)
+        if self.approach is not None:  # issue 17: face the speaker, then approach to the goal distance
+            return self.approach.command(step, float(track.tdoa[0]), peaks.a, self._robot, c.limits)
         return CmdVel(*step.command)
 
     def applied(self, cmd: CmdVel) -> None:

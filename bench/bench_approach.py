@@ -1,0 +1,120 @@
+"""Bench: come to the speaker and stop 1 m in front of it, by ear (issue 17), on `approach.toml`.
+
+Each seed is one closed-loop run of the simulator (its own random start heading, noise and tail
+draws), 3 m from the speaker; s* and tau* come from a recording simulated at the goal pose. Measured
+from the simulator's truth at the end of the run: the range from the pair's midpoint M to the speaker
+and the bearing of the speaker seen from M.
+
+    success: |range - 1 m| <= 0.25 m and |bearing| <= 5 deg at the end (the issue's target: >= 90 %);
+    range err: |range - goal| at the end (m), median and 90th percentile over the seeds;
+    bearing: |bearing| at the end (deg), median and 90th percentile;
+    t reach: first time within 0.25 m and 5 deg (s), median over the seeds that got there.
+
+Variants are option layers on top of the scenario (`--set table.key=value`, repeatable: each --variant
+is a name followed by its settings), e.g.
+
+    python bench/bench_approach.py --seeds 0-7 --variant base --variant s05 distance.smoothing=0.5
+
+Tuning seeds: 0-19; report seeds: 1000-1039 (disjoint). Runs in parallel with --jobs (default 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from soundservo.log.records import Pose2D  # noqa: E402
+from soundservo.log.topics import TRUTH_ROBOT  # noqa: E402
+from soundservo.sim.geometry import bearing, mic_midpoint  # noqa: E402
+from soundservo.sim.loop import SimRun  # noqa: E402
+from soundservo.sim.scenario import load_scenario  # noqa: E402
+
+GOAL_M, RANGE_TOL, BEARING_TOL = 1.0, 0.25, 5.0
+
+
+def seeds_of(text: str) -> list[int]:
+    lo, _, hi = text.partition("-")
+    return list(range(int(lo), int(hi or lo) + 1))
+
+
+def layer(settings: list[str]) -> dict[str, dict[str, Any]]:
+    """`table.key=value` settings as a config layer (values parsed as TOML)."""
+    tables: dict[str, dict[str, Any]] = {}
+    for item in settings:
+        key, _, value = item.partition("=")
+        table, _, field = key.partition(".")
+        tables.setdefault(table, {})[field] = tomllib.loads(f"v = {value}")["v"]
+    return tables
+
+
+def run_one(args: tuple[str, int, dict[str, dict[str, Any]], float | None]) -> dict[str, Any]:
+    path, seed, tables, duration = args
+    s = dataclasses.replace(load_scenario(path), seed=seed)
+    t0 = time.perf_counter()
+    run = SimRun(s, duration=duration, layers=(("bench", tables),) if tables else ())
+    src = s.source_positions(0.0)[0]
+    d_x = s.robot.d_x
+    reach, pose = None, s.start_pose()
+    for m in run.messages():
+        if m.topic == TRUTH_ROBOT and isinstance(m.record, Pose2D):
+            pose = (m.record.x, m.record.y, m.record.theta)
+            ell = float(np.linalg.norm(src - mic_midpoint(np.array(pose), d_x)))
+            beta = math.degrees(float(bearing(np.array(pose), src, d_x)))
+            if reach is None and abs(ell - GOAL_M) <= RANGE_TOL and abs(beta) <= BEARING_TOL:
+                reach = m.log_time * 1e-9
+    ell = float(np.linalg.norm(src - mic_midpoint(np.array(pose), d_x)))
+    beta = math.degrees(float(bearing(np.array(pose), src, d_x)))
+    return {
+        "seed": seed, "range": ell, "bearing": beta, "reach": reach, "wall": time.perf_counter() - t0,
+        "ok": abs(ell - GOAL_M) <= RANGE_TOL and abs(beta) <= BEARING_TOL, "s_star": run.config.distance.desired,
+    }  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default=str(ROOT / "data/scenarios/approach.toml"))
+    ap.add_argument("--seeds", default="0-7")
+    ap.add_argument("--duration", type=float, default=None, help="s (default: the scenario's)")
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--variant", nargs="+", action="append", metavar="NAME [table.key=value ...]")
+    ap.add_argument("--details", action="store_true")
+    args = ap.parse_args()
+    variants = args.variant or [["default"]]
+    seeds = seeds_of(args.seeds)
+    print(f"scenario {Path(args.scenario).name}, seeds {args.seeds}, goal {GOAL_M} m")
+    print(f"{'variant':12} {'success':>8} {'range err med/p90 (m)':>22} {'bearing med/p90 (deg)':>22} {'t reach':>8}")
+    for name, *settings in variants:
+        tables = layer(settings)
+        jobs = [(args.scenario, seed, tables, args.duration) for seed in seeds]
+        with ProcessPoolExecutor(args.jobs) as pool:
+            rows = list(pool.map(run_one, jobs))
+        err = np.array([abs(r["range"] - GOAL_M) for r in rows])
+        bear = np.array([abs(r["bearing"]) for r in rows])
+        reach = [r["reach"] for r in rows if r["reach"] is not None]
+        ok = sum(r["ok"] for r in rows)
+        print(
+            f"{name:12} {ok:>3}/{len(rows):<4} {np.median(err):10.2f} / {np.percentile(err, 90):5.2f}     "
+            f"{np.median(bear):10.1f} / {np.percentile(bear, 90):5.1f}     "
+            f"{np.median(reach) if reach else math.nan:6.1f}   {' '.join(settings)}"
+        )
+        if args.details:
+            for r in rows:
+                print(f"    seed {r['seed']:5d}: range {r['range']:.2f} m, bearing {r['bearing']:+6.1f} deg, "
+                      f"reach {r['reach']}, s* {r['s_star']:.2f} dB, wall {r['wall']:.0f} s")  # fmt: skip
+        sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

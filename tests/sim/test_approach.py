@@ -1,0 +1,78 @@
+"""The distance feature in the simulated room (issue 17): monotone in distance for a still robot, the
+fixed-gain recording, and the approach scenario's wiring (the switch, the goal's s*, the log)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from soundservo.errors import BadInput
+from soundservo.log.records import Distance
+from soundservo.pipeline import resolve_config
+from soundservo.sim.approach import desired_distance, still_recording
+from soundservo.sim.loop import SimRun, sim_config
+from soundservo.sim.scenario import load_scenario
+from soundservo.stages.distance import DistanceConfig, distance_of_signal
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "data" / "scenarios"
+
+
+def _facing(source: np.ndarray, r: float, d_x: float = 0.1) -> tuple[float, float, float]:
+    """The axle pose with M at r (m) in front of the source (on -y of it), facing it (+y)."""
+    return (float(source[0]), float(source[1]) - r - d_x, math.pi / 2)
+
+
+@pytest.fixture(scope="module")
+def approach():
+    return load_scenario(SCENARIOS / "approach.toml")
+
+
+def test_feature_is_monotone_in_distance_in_the_paper_a_room(approach):
+    """Still robot facing the speaker at 0.5 .. 3 m (RT60 0.58 s): the DRR, averaged over windows, falls
+    with distance; the band level does not fall beyond about 1 m (the critical distance: the reverberant
+    level is the same everywhere), which is why the DRR is the servo's feature."""
+    source = approach.source_positions(0.0)[0]
+    drr, level = [], []
+    for r in (0.5, 1.0, 2.0, 3.0):
+        x = still_recording(approach, _facing(source, r), 3.0)
+        recs = [q for q in distance_of_signal(x, 48000, DistanceConfig()) if q.stamp > 1.5e9]
+        drr.append(np.mean([q.drr for q in recs]))
+        level.append(np.mean([q.level for q in recs]))
+    assert np.all(np.diff(drr) < -0.3), drr
+    assert drr[0] - drr[-1] > 4.0, drr
+    assert level[1] - level[-1] < 2.5, level  # 1 m -> 3 m: far less than the 9.5 dB of a free field
+
+
+def test_recording_gain_is_the_start_pose_s(approach):
+    """Two poses recorded with one calibration differ in level as the geometry says; a fresh renderer
+    at each pose (the simulator's own normalisation) would put both at -30 dBFS."""
+    source = approach.source_positions(0.0)[0]
+    near, far = (still_recording(approach, _facing(source, r), 0.5) for r in (0.5, 2.9))
+    assert 10 * math.log10(np.mean(near**2) / np.mean(far**2)) > 2.0
+
+
+def test_switch_is_off_in_the_presets_and_on_in_the_scenario(approach):
+    for preset in ("paper", "default"):
+        assert resolve_config(preset=preset).distance.servo is False
+    assert sim_config(approach).distance.servo is True
+    assert sim_config(load_scenario(SCENARIOS / "paper-a.toml")).distance.servo is False
+
+
+def test_goal_needs_a_goal_pose():
+    paper_a = load_scenario(SCENARIOS / "paper-a.toml")
+    with pytest.raises(BadInput, match="goal_pose"):
+        desired_distance(paper_a, DistanceConfig(servo=True))
+
+
+def test_run_logs_the_feature_and_takes_s_star_from_the_goal(approach):
+    s = dataclasses.replace(approach, seed=3)
+    run = SimRun(s, duration=2.0)
+    assert run.config.distance.desired is not None and math.isfinite(run.config.distance.desired)
+    assert run.parameters()["distance"]["servo"] is True
+    got = [m for m in run.messages() if isinstance(m.record, Distance)]
+    assert len(got) >= 35 and all(m.topic == "/distance" for m in got)
+    assert run.servo.approach is not None and run.servo.approach.latest is not None
