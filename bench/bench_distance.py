@@ -34,18 +34,24 @@ def seeds_of(text: str) -> list[int]:
     return list(range(int(lo), int(hi or lo) + 1))
 
 
-def facing_pose(source: np.ndarray, r: float, d_x: float, heading_offset: float = 0.0) -> tuple[float, float, float]:
-    """The axle pose with M at distance r (m) straight below the source (+y), facing it, turned by an offset."""
-    m = (float(source[0]), float(source[1]) - r)
-    theta = math.pi / 2 + heading_offset
+def facing_pose(
+    source: np.ndarray, start: tuple[float, float], r: float, d_x: float, heading_offset: float = 0.0
+) -> tuple[float, float, float]:
+    """The axle pose with M at r (m) from the source on the line to the `start` position (m), facing the
+    source, then turned by `heading_offset` (rad)."""
+    toward = math.atan2(source[1] - start[1], source[0] - start[0])
+    m = (float(source[0]) - r * math.cos(toward), float(source[1]) - r * math.sin(toward))
+    theta = toward + heading_offset
     return (m[0] - d_x * math.cos(theta), m[1] - d_x * math.sin(theta), theta)
 
 
 def recording(scenario, r: float, seconds: float, cache: Path, offset_deg: float) -> np.ndarray:
-    path = cache / f"{scenario.name}-s{scenario.seed}-r{r:.2f}-o{offset_deg:.0f}-{seconds:g}s.npy"
+    source, start = scenario.source_positions(0.0)[0], scenario.robot.position
+    tag = f"{source[0]:.2f},{source[1]:.2f}-{start[0]:.2f},{start[1]:.2f}"
+    path = cache / f"{scenario.name}-{tag}-s{scenario.seed}-r{r:.2f}-o{offset_deg:.0f}-{seconds:g}s.npy"
     if path.exists():
         return np.load(path)
-    pose = facing_pose(scenario.source_positions(0.0)[0], r, scenario.robot.d_x, math.radians(offset_deg))
+    pose = facing_pose(source, start, r, scenario.robot.d_x, math.radians(offset_deg))
     x = still_recording(scenario, pose, seconds).astype(np.float32)
     cache.mkdir(parents=True, exist_ok=True)
     np.save(path, x)

@@ -21,9 +21,12 @@ from soundservo.stages.distance import DistanceConfig, distance_of_signal
 SCENARIOS = Path(__file__).resolve().parents[2] / "data" / "scenarios"
 
 
-def _facing(source: np.ndarray, r: float, d_x: float = 0.1) -> tuple[float, float, float]:
-    """The axle pose with M at r (m) in front of the source (on -y of it), facing it (+y)."""
-    return (float(source[0]), float(source[1]) - r - d_x, math.pi / 2)
+def _facing(scenario, r: float) -> tuple[float, float, float]:
+    """The axle pose with M at r (m) from the speaker on the line to the start position, facing it."""
+    source, start, d_x = scenario.source_positions(0.0)[0], scenario.robot.position, scenario.robot.d_x
+    toward = math.atan2(source[1] - start[1], source[0] - start[0])
+    c, s = math.cos(toward), math.sin(toward)
+    return (float(source[0]) - (r + d_x) * c, float(source[1]) - (r + d_x) * s, toward)
 
 
 @pytest.fixture(scope="module")
@@ -35,10 +38,9 @@ def test_feature_is_monotone_in_distance_in_the_paper_a_room(approach):
     """Still robot facing the speaker at 0.5 .. 3 m (RT60 0.58 s): the DRR, averaged over windows, falls
     with distance; the band level does not fall beyond about 1 m (the critical distance: the reverberant
     level is the same everywhere), which is why the DRR is the servo's feature."""
-    source = approach.source_positions(0.0)[0]
     drr, level = [], []
     for r in (0.5, 1.0, 2.0, 3.0):
-        x = still_recording(approach, _facing(source, r), 3.0)
+        x = still_recording(approach, _facing(approach, r), 3.0)
         recs = [q for q in distance_of_signal(x, 48000, DistanceConfig()) if q.stamp > 1.5e9]
         drr.append(np.mean([q.drr for q in recs]))
         level.append(np.mean([q.level for q in recs]))
@@ -50,8 +52,7 @@ def test_feature_is_monotone_in_distance_in_the_paper_a_room(approach):
 def test_recording_gain_is_the_start_pose_s(approach):
     """Two poses recorded with one calibration differ in level as the geometry says; a fresh renderer
     at each pose (the simulator's own normalisation) would put both at -30 dBFS."""
-    source = approach.source_positions(0.0)[0]
-    near, far = (still_recording(approach, _facing(source, r), 0.5) for r in (0.5, 2.9))
+    near, far = (still_recording(approach, _facing(approach, r), 0.5) for r in (0.5, 2.9))
     assert 10 * math.log10(np.mean(near**2) / np.mean(far**2)) > 2.0
 
 

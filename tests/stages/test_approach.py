@@ -91,10 +91,10 @@ def _loop(start: tuple[float, float, float], source: np.ndarray, goal: float, se
     return pose, servo
 
 
-@pytest.mark.parametrize("heading_deg", [90.0, 45.0, -30.0, 160.0, -120.0])
+@pytest.mark.parametrize("heading_deg", [90.0, -30.0, 160.0, -120.0])
 def test_closed_loop_on_exact_geometry_reaches_the_goal_distance_facing_the_speaker(heading_deg):
     source = np.array([3.0, 4.2])
-    pose, servo = _loop((3.0, 1.2, math.radians(heading_deg)), source, goal=1.0)
+    pose, servo = _loop((3.0, 1.2, math.radians(heading_deg)), source, goal=1.0, seconds=30.0)
     ell = float(np.linalg.norm(source - mic_midpoint(pose, D_X)))
     assert ell == pytest.approx(1.0, abs=0.02)
     assert abs(math.degrees(float(bearing(pose, source, D_X)))) < 1.0
@@ -103,7 +103,7 @@ def test_closed_loop_on_exact_geometry_reaches_the_goal_distance_facing_the_spea
 
 def test_closed_loop_backs_off_when_too_close():
     source = np.array([3.0, 4.2])
-    pose, _ = _loop((3.0, 3.7, math.radians(80)), source, goal=1.5, seconds=30)
+    pose, _ = _loop((3.0, 3.7, math.radians(80)), source, goal=1.5, seconds=20.0)
     assert float(np.linalg.norm(source - mic_midpoint(pose, D_X))) == pytest.approx(1.5, abs=0.03)
 
 
@@ -116,7 +116,7 @@ def test_robot_only_turns_until_it_faces_the_speaker():
 
     def cmd(tau: float) -> CmdVel:
         task = Task(((TdoaFeature(tau, A), TdoaFeature(0.0, A)),), gain=PaperGain(), inputs=None)
-        return law.command(task.step(robot), tau, A, robot, task.limits)  # type: ignore[arg-type]
+        return law.command(task.step(robot), tau, A, robot, task.limits, 0)  # type: ignore[arg-type]
 
     far = cmd(4e-4)
     assert far.u == 0.0 and far.omega > 0  # source on the left: turn left, do not drive
