@@ -22,12 +22,6 @@ before that the robot only turns (the TDOA law, u = 0), because behind the pair 
 cos beta is wrong and driving would take the robot away. The command is clipped per component (u to
 max_u, omega to max_omega): a far goal saturates u, and scaling omega down with it would slow the
 turn that keeps the speaker in front.
-
-Front or back: a TDOA cannot tell a speaker in front from one behind, and a tracker that holds the
-robot's own fan (tau = 0) can take the robot for facing the speaker when its back is to it. Driving
-then takes it away, and the distance feature says so: after `_CHECK_TRAVEL` m of commanded forward
-travel, a feature that fell by `_CHECK_DROP` dB (it should have risen) turns the robot half a turn
-in place, and the task starts again from the TDOA law.
 """
 
 from __future__ import annotations
@@ -45,8 +39,6 @@ from soundservo.stages.features import nu_of, tdoa_jacobian
 __all__ = ["Approach", "distance_interaction", "distance_jacobian", "stacked_command"]
 
 _DB = 20.0 / math.log(10.0)  # d(20 log10 l) / d(ln l)
-_CHECK_TRAVEL = 0.6  # m of commanded forward travel before the front/back check
-_CHECK_DROP = 0.5  # dB: the feature fell by this much while driving toward the speaker: it is behind
 
 
 def distance_interaction(tau: float, a: float, l_hat: float, slope: float = 1.0) -> np.ndarray:
@@ -104,54 +96,24 @@ class Approach:
         self.latest: Distance | None = None
         self.active = False
         self.last_error: float | None = None
-        self._start: float | None = None  # the feature when the distance row came on (dB)
-        self._travel = 0.0  # commanded forward travel since then (m)
-        self._stamp: int | None = None
-        self._u = 0.0
-        self._turn_until: int | None = None  # turning around until this stamp (ns)
-        self.turns = 0
 
     def observe(self, record: Distance) -> None:
         """Keep the newest finite /distance value."""
         if math.isfinite(record.value):
             self.latest = record
 
-    def command(self, step: ServoStep, tau: float, a: float, robot: RobotModel, limits: Limits, stamp: int) -> CmdVel:
-        """The command for the window ending at `stamp` (ns), given the TDOA law's step (its error, gain
-        and command).
+    def command(self, step: ServoStep, tau: float, a: float, robot: RobotModel, limits: Limits) -> CmdVel:
+        """The command for this window, given the TDOA law's step (its error, gain and command).
 
         Until the speaker is faced (|e_tau| < gate) or while no /distance has come, the TDOA law's own
-        command with u = 0 stands; while turning around (see the module doc), a turn in place.
+        command with u = 0 stands.
         """
-        dt = 0.0 if self._stamp is None else (stamp - self._stamp) * 1e-9
-        self._stamp = stamp
-        cmd = self._command(step, tau, a, robot, limits, dt)
-        self._u = cmd.u
-        return cmd
-
-    def _command(self, step: ServoStep, tau: float, a: float, robot: RobotModel, limits: Limits, dt: float) -> CmdVel:
         c = self.config
-        if self._turn_until is not None:
-            if self._stamp < self._turn_until:  # type: ignore[operator]
-                return CmdVel(0.0, limits.max_omega)
-            self._turn_until = None
         e_tau = float(step.error[0])
         self.active = abs(e_tau) < (2.0 if self.active else 1.0) * c.gate
         if self.latest is None or not self.active:
-            self._start, self._travel = None, 0.0
             return CmdVel(0.0, step.command[1])
-        s = self.latest.value
-        if self._start is None:
-            self._start = s
-        self._travel += max(self._u, 0.0) * dt
-        if self._travel >= _CHECK_TRAVEL:
-            if s - self._start < -_CHECK_DROP:  # driving away: the speaker is behind
-                self._turn_until = self._stamp + round(math.pi / limits.max_omega * 1e9)  # type: ignore[operator]
-                self.turns += 1
-                self.active, self._start, self._travel = False, None, 0.0
-                return CmdVel(0.0, limits.max_omega)
-            self._start, self._travel = s, 0.0
-        e_s = s - c.desired  # type: ignore[operator]
+        e_s = self.latest.value - c.desired  # type: ignore[operator]
         self.last_error = e_s
         if abs(e_s) < c.deadband:
             e_s = 0.0

@@ -215,7 +215,7 @@ class ServoStage:
             self.done = True
             return CmdVel(0.0, 0.0)
         if self.approach is not None:  # issue 17: face the speaker, then approach to the goal distance
-            return self.approach.command(step, float(track.tdoa[0]), peaks.a, self._robot, c.limits, peaks.stamp)
+            return self.approach.command(step, float(track.tdoa[0]), peaks.a, self._robot, c.limits)
         return CmdVel(*step.command)
 
     def applied(self, cmd: CmdVel) -> None:

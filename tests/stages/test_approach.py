@@ -116,7 +116,7 @@ def test_robot_only_turns_until_it_faces_the_speaker():
 
     def cmd(tau: float) -> CmdVel:
         task = Task(((TdoaFeature(tau, A), TdoaFeature(0.0, A)),), gain=PaperGain(), inputs=None)
-        return law.command(task.step(robot), tau, A, robot, task.limits, 0)  # type: ignore[arg-type]
+        return law.command(task.step(robot), tau, A, robot, task.limits)  # type: ignore[arg-type]
 
     far = cmd(4e-4)
     assert far.u == 0.0 and far.omega > 0  # source on the left: turn left, do not drive
@@ -143,3 +143,4 @@ def test_switch_off_leaves_the_servo_as_it_was():
 def test_a_distance_task_needs_its_goal():
     with pytest.raises(ValueError, match="desired"):
         ServoStage(ServoConfig(desired=(0.0,)), distance=DistanceConfig(servo=True))
+
