@@ -178,7 +178,8 @@ class TaskSpec:
     Attributes:
         duration: simulated time (s).
         desired_tdoa: tau* of each source (s), or None when taken from a recording at `goal_pose`.
-        goal_pose: (x m, y m, theta rad) where tau* is measured, for desired = "from_goal_pose".
+        goal_pose: (x m, y m, theta rad) where tau* is measured, for desired = "from_goal_pose"; with
+            desired = "tdoa" it may be given too, for the distance feature's s* (issue 17).
         tables: the stage tables ([task.servo], [task.tdoa], ...) as written, by config table name
             ("servo", "tdoa", "track", "init_cluster", "model", "distance"); checked when the file is loaded.
         preset: the file's `preset` (None: not given).
@@ -439,7 +440,7 @@ def _task(t: _Table, n_sources: int, room: RoomModel) -> TaskSpec:
     if mode == "tdoa":
         us = t.vector("desired_tdoa_us", n_sources, [0.0] * n_sources)
         desired = tuple(v * 1e-6 for v in us)
-    else:
+    if mode == "from_goal_pose" or "goal_pose" in t.data:  # with "tdoa": where [distance] s* is measured
         g = t.vector("goal_pose", 3)
         _inside(t, "goal_pose", g[:2], room, _ROBOT_MARGIN)
         goal = (g[0], g[1], math.radians(g[2]))

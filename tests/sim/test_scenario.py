@@ -215,8 +215,8 @@ def test_any_mutation_gives_a_scenario_or_bad_input(mutations) -> None:
     for dotted, value in mutations:
         try:
             data = _set(data, dotted, value)
-        except (KeyError, IndexError, TypeError, ValueError):
-            continue  # the path no longer exists after an earlier mutation
+        except (KeyError, IndexError, TypeError, ValueError, AttributeError):
+            continue  # the path no longer exists after an earlier mutation (or runs through a string)
     try:
         parse_scenario(data, SCENARIOS / "paper-a.toml")
     except BadInput as err:
@@ -231,3 +231,10 @@ def test_stage_tables_are_kept_as_written_and_default_to_empty() -> None:
     del data["task"]["servo"], data["preset"]
     bare = parse_scenario(data, SCENARIOS / "paper-a.toml")
     assert dict(bare.task.tables) == {} and bare.task.preset is None
+
+
+def test_goal_pose_may_come_with_stated_tdoas() -> None:
+    """approach.toml: tau* stated, the goal pose only for the distance feature's s* (issue 17)."""
+    s = load_scenario(SCENARIOS / "approach.toml")
+    assert s.task.desired_tdoa == (0.0,)
+    assert s.task.goal_pose == pytest.approx((3.499, 3.269, math.radians(35.0)))
