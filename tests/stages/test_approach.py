@@ -143,4 +143,3 @@ def test_switch_off_leaves_the_servo_as_it_was():
 def test_a_distance_task_needs_its_goal():
     with pytest.raises(ValueError, match="desired"):
         ServoStage(ServoConfig(desired=(0.0,)), distance=DistanceConfig(servo=True))
-
