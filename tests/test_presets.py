@@ -256,3 +256,16 @@ def test_an_option_is_layered_over_the_file_and_a_conflict_names_both(run_cli, p
     cfg.write_text("[track]\nl_hat = 2.0\n")
     res = run_cli("servo", peaks_log, "--robot", "sim", "--desired", "0", "--config", cfg, "-o", tmp_path / "x.mcap")
     assert res.exit_code == 2 and "[track] l_hat" in res.stderr and "[model]" in res.stderr
+
+
+def test_the_presets_command_prints_every_value_with_its_unit(run_cli, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "120")  # one row per line
+    res = run_cli("presets")
+    assert res.exit_code == 0, res.output
+    rows = {line.split("│")[1].strip(): [c.strip() for c in line.split("│")[2:-1]] for line in res.output.splitlines()
+            if line.startswith("│")}  # fmt: skip
+    assert rows["[tdoa] pooling"] == ["", "sum", "max"]
+    assert rows["[servo] max_omega"] == ["rad/s", "0.785398", "0.785398"]
+    assert rows["[model] l_hat"] == ["m", "1", "1"]
+    assert "[track] d_x" not in rows  # the model's, listed once under [model]
+    assert run_cli("presets", "--table", "tdaa").exit_code == 2
