@@ -25,7 +25,7 @@ def test_info_summarises(run_cli, log_path):
     assert res.exit_code == 0
     summary = json.loads(res.stdout)
     counts = {t["topic"]: t["count"] for t in summary["topics"]}
-    assert counts["/tdoa/peaks"] == 2 and counts["/track"] == 2 and len(counts) == 9
+    assert counts["/tdoa/peaks"] == 2 and counts["/track"] == 2 and len(counts) == 10
     peaks = next(t for t in summary["topics"] if t["topic"] == "/tdoa/peaks")
     assert peaks["rate_hz"] == pytest.approx(1 / 0.053333333, rel=1e-6)
     assert summary["stages"][0]["parameters"] == {"pooling": "max"}
