@@ -50,10 +50,20 @@ def test_feature_is_monotone_in_distance_in_the_paper_a_room(approach):
 
 
 def test_recording_gain_is_the_start_pose_s(approach):
-    """Two poses recorded with one calibration differ in level as the geometry says; a fresh renderer
-    at each pose (the simulator's own normalisation) would put both at -30 dBFS."""
-    near, far = (still_recording(approach, _facing(approach, r), 0.5) for r in (0.5, 2.9))
-    assert 10 * math.log10(np.mean(near**2) / np.mean(far**2)) > 2.0
+    """Two poses recorded with one calibration differ in level as the geometry says; fresh renderers at
+    each pose (the simulator's own normalisation of the speech to -30 dBFS) would hide that."""
+
+    def db(x: np.ndarray) -> float:
+        return 10 * math.log10(float(np.mean(x[12000:] ** 2)))  # after the first 0.25 s
+
+    def fresh(pose: tuple[float, float, float]) -> np.ndarray:
+        r, src = approach.renderer(), approach.source_positions(0.0)
+        return np.concatenate([r.render(k, 2400, pose, src) for k in range(0, 48000, 2400)])
+
+    near, far = _facing(approach, 0.5), _facing(approach, 2.9)
+    fixed = db(still_recording(approach, near, 1.0)) - db(still_recording(approach, far, 1.0))
+    normalised = db(fresh(near)) - db(fresh(far))
+    assert fixed > 1.0 and fixed - normalised > 1.0, (fixed, normalised)
 
 
 def test_switch_is_off_in_the_presets_and_on_in_the_scenario(approach):
