@@ -1,11 +1,21 @@
 """The Pioneer 3-DX driver: ARCOS over pyserial, with the safety behaviours of SPEC section 6.
 
 `ArcosRobot.connect(spec)` opens a serial device (9600 baud by default) or any pyserial URL
-(`socket://HOST:8101`), then follows the reference's connection lifecycle (`arcos-protocol.md` 4.1):
-SYNC0, SYNC1, SYNC2 with retries and recovery, OPEN, CONFIG (limits), optional HOSTBAUD, ENABLE.
+(`socket://HOST:8101`), retrying a refused connection for `connect_timeout` (10 s: a robot still
+booting, a bridge that comes up late, or a chain whose stages start together), then follows the
+reference's connection lifecycle (`arcos-protocol.md` 4.1): SYNC0, SYNC1, SYNC2 with retries and
+recovery, OPEN, CONFIG (limits), optional HOSTBAUD, ENABLE.
 
 Three threads share the robot: the caller (`command`, `stop`, `estop`, `close`), a reader that parses
-SIPs into odometry, and a watchdog. One lock serialises every write, so packets never interleave.
+SIPs into odometry, and a writer (the watchdog). One lock serialises every write, so packets never
+interleave.
+
+Pacing: the robot reads its input once per cycle (100 ms) and only ever acts on the latest VEL/RVEL,
+so commands are coalesced: at most one VEL/RVEL pair goes out per `command_cycle` (0.1 s, or one per
+SIP received with "sip"); a command arriving inside a cycle waits for the next one and a newer command
+replaces it (the latest wins). `command()` returns the pair the robot has been sent, which is what
+`/cmd_vel` logs. Stops (VEL 0, RVEL 0 after motion, `stop()`, the command timeout, ESTOP, a lost link,
+`close()`) are never held back.
 
 Safety, and what each failure does:
 
@@ -16,13 +26,18 @@ Safety, and what each failure does:
 - link lost: no SIP for `link_timeout` (1 s), a dropped connection, a controller reset packet or a
   failed write -> VEL 0, RVEL 0 are sent (best effort) and every later `command()` raises RunFailure.
 - bad checksums and garbage bytes are dropped and counted (`counters()`), never raised.
-- `close()` (also `__exit__`, and at interpreter exit): VEL 0, RVEL 0, ENABLE 0, CLOSE, in that order,
-  with no command after them; idempotent.
+- `close()` (also `__exit__`, and at interpreter exit): VEL 0, RVEL 0, ENABLE 0, a 0.1 s pause, CLOSE,
+  then the SIPs are still read (and discarded) until the peer closes the connection, falls silent for
+  0.5 s, or 1 s has passed; only then is the port closed. Closing a TCP socket with unread data in
+  its receive buffer sends a reset, and a robot drops what it has queued on a reset: without this
+  wait CLOSE, and after a burst the stop itself, never arrived. Idempotent; SIGINT and SIGTERM wait.
+
+Odometry stamps are on one clock: ns since the first SIP (time.monotonic), so they never go back.
 
 Errors of `connect`: a device path that does not exist or cannot be opened, or a malformed URL ->
-BadInput naming it; an endpoint that refuses the connection, or answers nothing or garbage through
-`retries` SYNC attempts of `sync_timeout` each, or sends no SIP after OPEN, or whose motors do not
-enable -> RunFailure naming it.
+BadInput naming it; an endpoint that still refuses the connection after `connect_timeout`, or answers
+nothing or garbage through `retries` SYNC attempts of `sync_timeout` each, or sends no SIP after OPEN,
+or whose motors do not enable -> RunFailure naming it.
 """
 
 from __future__ import annotations
@@ -38,6 +53,7 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import serial
 
@@ -55,6 +71,9 @@ HOSTBAUD_CODES = {9600: 0, 19200: 1, 38400: 2, 57600: 3, 115200: 4}
 _POLL = 0.02  # s: port read timeout, so threads notice a stop request quickly
 _WATCHDOG_PERIOD = 0.02  # s
 _CLOSE_DELAY = 0.1  # s between ENABLE 0 and CLOSE, as ARIA's disconnect()
+_CLOSE_WAIT = 1.0  # s of reading after CLOSE at most (ARIA sleeps 1 s before closing the port)
+_CLOSE_QUIET = 0.5  # s without a byte after CLOSE: the peer has stopped its SIPs (5 SIP cycles)
+_CONNECT_RETRY = 0.2  # s between two attempts to open a URL that refused
 _HOSTBAUD_WAIT = 0.9  # s to wait for a packet at the new baud before reverting (ARIA)
 
 
@@ -63,7 +82,7 @@ class RobotStatus:
     """Robot state from the latest SIP, in SI units.
 
     Attributes:
-        stamp: receive time of the SIP (ns, on the command clock, see `ArcosRobot.odometry`).
+        stamp: receive time of the SIP (ns since the first SIP, see `ArcosRobot.odometry`).
         battery: volts. motors_enabled, estop_pressed: FLAGS bits 0 and 5/6.
         left_stall, right_stall: wheel stall bits. front_bumpers, rear_bumpers: bumper bits (0..6).
         sip: the raw packet.
@@ -82,7 +101,11 @@ class RobotStatus:
 
 @dataclass(frozen=True, slots=True)
 class LinkCounters:
-    """Link statistics: packets received, what was dropped, what the driver sent by itself."""
+    """Link statistics: packets received, what was dropped, what the driver sent by itself.
+
+    commands: command() calls; pairs: VEL/RVEL motion pairs written (at most one per cycle);
+    coalesced: commands replaced by a newer one before their cycle came (never sent).
+    """
 
     packets: int
     sips: int
@@ -93,6 +116,8 @@ class LinkCounters:
     commands: int
     timeout_stops: int
     pulses: int
+    pairs: int = 0
+    coalesced: int = 0
 
 
 def _sign_extend15(raw: int) -> int:
@@ -126,31 +151,54 @@ class _Odometer:
         self._last = sip
         u = 0.5 * (sip.left_vel + sip.right_vel) * p.vel_conv / 1000.0
         rot = sip.rot_vel_x10
-        omega = (math.radians(rot / 10.0) if rot is not None
-                 else 0.5 * (sip.right_vel - sip.left_vel) * p.vel_conv * p.diff_conv)
+        omega = (
+            math.radians(rot / 10.0)
+            if rot is not None
+            else 0.5 * (sip.right_vel - sip.left_vel) * p.vel_conv * p.diff_conv
+        )
         return self.x_mm / 1000.0, self.y_mm / 1000.0, self.theta, u, omega
 
 
 # ---------------------------------------------------------------------------------------------- opening
 
 
-def _open_port(spec: str, baud: int, write_timeout: float) -> serial.SerialBase:
+def _open_port(spec: str, baud: int, write_timeout: float, connect_timeout: float) -> serial.SerialBase:
+    """Open the device or URL; a URL that refuses (or cannot be reached) is retried for `connect_timeout` s."""
     is_url = "://" in spec
     if not is_url and not os.path.exists(spec):
         raise BadInput(f"serial device {spec} does not exist")
-    try:
-        port = serial.serial_for_url(spec, baudrate=baud, timeout=_POLL, write_timeout=write_timeout)
-    except ValueError as err:
-        raise BadInput(f"robot {spec}: {err}") from err
-    except (serial.SerialException, OSError) as err:
-        if is_url:
-            raise RunFailure(f"robot {spec}: cannot connect: {err}") from err
-        raise BadInput(f"serial device {spec} cannot be opened: {err}") from err
+    deadline = time.monotonic() + connect_timeout
+    waited = False
+    while True:
+        try:
+            port = serial.serial_for_url(spec, baudrate=baud, timeout=_POLL, write_timeout=write_timeout)
+            break
+        except ValueError as err:
+            raise BadInput(f"robot {spec}: {err}") from err
+        except (serial.SerialException, OSError) as err:
+            if not is_url:
+                raise BadInput(f"serial device {spec} cannot be opened: {err}") from err
+            left = deadline - time.monotonic()
+            if left <= 0:
+                within = f" within {connect_timeout:g} s" if waited else ""
+                raise RunFailure(f"robot {spec}: cannot connect{within}: {err}") from err
+            if not waited:  # one line, so a user knows what the pause is
+                log.warning(
+                    "robot %s: %s; waiting up to %g s for it to accept a connection", spec, _why(err), connect_timeout
+                )
+                waited = True
+            time.sleep(min(_CONNECT_RETRY, left))
     sock = getattr(port, "_socket", None)  # pyserial's socket:// handler keeps its socket here
     if isinstance(sock, socket.socket):
         # Without this, Nagle's algorithm holds a command behind an unacknowledged one (~20-40 ms).
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     return port
+
+
+def _why(err: BaseException) -> str:
+    """The OS reason inside pyserial's 'Could not open port ...: [Errno 111] Connection refused'."""
+    text = str(err)
+    return text.rsplit("] ", 1)[-1].lower() if "] " in text else text
 
 
 def _read_bodies(port: serial.SerialBase, rx: arcos.PacketReceiver) -> list[bytes]:
@@ -191,8 +239,13 @@ def _sync_once(port: serial.SerialBase, rx: arcos.PacketReceiver, timeout: float
 
 
 def _handshake(
-    port: serial.SerialBase, rx: arcos.PacketReceiver, spec: str, *, bauds: Sequence[int],
-    sync_timeout: float, retries: int,
+    port: serial.SerialBase,
+    rx: arcos.PacketReceiver,
+    spec: str,
+    *,
+    bauds: Sequence[int],
+    sync_timeout: float,
+    retries: int,
 ) -> Sync2Reply:
     """SYNC0/1/2 with ARIA's recovery: restart on a wrong echo, CLOSE an open server, scan bauds."""
     outcomes: list[str] = []
@@ -225,16 +278,25 @@ class ArcosRobot(RobotContext):
 
     Commands go out as VEL (mm/s) and RVEL (deg/s, +CCW), clamped to `limits` (the user's limits
     tightened by the CONFIGpac's TransVelMax/RotVelMax) keeping the direction of (u, omega), then
-    rounded to the wire's 1 mm/s and 1 deg/s resolution.
+    rounded to the wire's 1 mm/s and 1 deg/s resolution, at most one pair per `command_cycle`.
 
     Attributes:
         limits: the effective limits. identity: the SYNC2 reply. config: the CONFIGpac, if one came.
-        params: conversion factors for the robot's subclass.
+        params: conversion factors for the robot's subclass. command_cycle: s between pairs, or "sip".
     """
 
     def __init__(
-        self, port: serial.SerialBase, identity: Sync2Reply, spec: str, *, limits: Limits,
-        command_timeout: float, link_timeout: float, pulse_interval: float, receiver: arcos.PacketReceiver,
+        self,
+        port: serial.SerialBase,
+        identity: Sync2Reply,
+        spec: str,
+        *,
+        limits: Limits,
+        command_timeout: float,
+        link_timeout: float,
+        pulse_interval: float,
+        receiver: arcos.PacketReceiver,
+        command_cycle: float | Literal["sip"] = 0.1,
     ) -> None:
         self.spec = spec
         self.limits = limits
@@ -244,27 +306,42 @@ class ArcosRobot(RobotContext):
         self.command_timeout = command_timeout
         self.link_timeout = link_timeout
         self.pulse_interval = pulse_interval
+        self.command_cycle = command_cycle
         self._port = port
         self._rx = receiver
         self._io = threading.Lock()  # serialises writes and the closing/lost/motion state
+        self._wake = threading.Condition(self._io)  # the writer sleeps on it until a pair falls due
         self._state = threading.Lock()  # odometry and status
-        self._stop_threads = threading.Event()
+        self._stop_reader = threading.Event()
+        self._reader_done = threading.Event()
+        self._stop_writer = False
         self._config_event = threading.Event()
         self._sip_event = threading.Event()
         self._odometer = _Odometer(self.params)
         self._odom: Odometry | None = None
         self._status: RobotStatus | None = None
-        now = time.monotonic_ns()
-        self._clock_offset = -now  # odometry stamps start at 0 at connection until a command sets it
-        self._last_sip = self._last_write = self._last_command = now / 1e9
-        self._last_sip_ns = now
-        self._motion = False
+        self._first_sip_ns: int | None = None  # the odometry clock's zero
+        now = time.monotonic()
+        self._last_sip = self._last_write = self._last_command = self._last_rx = now
+        self._last_sip_ns = time.monotonic_ns()
+        self._sent: tuple[int, int] = (0, 0)  # the VEL/RVEL pair the robot has (it starts stopped)
+        self._pending: tuple[int, int] | None = None  # the latest command, waiting for its cycle
+        self._last_pair = -math.inf  # monotonic s of the last motion pair written
+        self._sip_since_pair = True
         self._estopped = False
         self._closing = False
         self._closed = False
         self._lost: str | None = None
-        self._counts = {"sips": 0, "malformed": 0, "other_packets": 0, "commands": 0,
-                        "timeout_stops": 0, "pulses": 0}
+        self._counts = {
+            "sips": 0,
+            "malformed": 0,
+            "other_packets": 0,
+            "commands": 0,
+            "timeout_stops": 0,
+            "pulses": 0,
+            "pairs": 0,
+            "coalesced": 0,
+        }
         self._reader = threading.Thread(target=self._read_loop, name="arcos-reader", daemon=True)
         self._watchdog = threading.Thread(target=self._watch_loop, name="arcos-watchdog", daemon=True)
 
@@ -279,11 +356,13 @@ class ArcosRobot(RobotContext):
         baud: int = 9600,
         bauds: Sequence[int] | None = None,
         hostbaud: int | None = None,
+        connect_timeout: float = 10.0,
         sync_timeout: float = 1.0,
         retries: int = 5,
         config_timeout: float = 1.0,
         enable_timeout: float = 1.0,
         command_timeout: float = 0.5,
+        command_cycle: float | Literal["sip"] = 0.1,
         link_timeout: float = 1.0,
         pulse_interval: float = 0.5,
         write_timeout: float = 1.0,
@@ -297,10 +376,13 @@ class ArcosRobot(RobotContext):
                 the handshake scan them in turn, one per try. Ignored by socket:// URLs.
             hostbaud: after connecting, ask the controller to switch to this baud (HOSTBAUD), if its
                 CONFIGpac allows it; reverts when nothing arrives at the new speed within 0.9 s.
+            connect_timeout: seconds a URL that refuses the connection is retried (0: once).
             sync_timeout: seconds to wait for each SYNC reply; retries: SYNC attempts before giving up.
             config_timeout: seconds to wait for the CONFIGpac (without one the user limits stand).
             enable_timeout: seconds to wait for a SIP with the motors-enabled flag after ENABLE 1.
             command_timeout: seconds without command() before the driver sends VEL 0, RVEL 0.
+            command_cycle: seconds between two VEL/RVEL pairs (the robot's 100 ms input cycle), or
+                "sip": one pair per SIP received.
             link_timeout: seconds without a SIP before the link is declared lost.
             pulse_interval: seconds of write silence before a PULSE.
             write_timeout: seconds a write may block (a stuck serial port) before the link is lost.
@@ -310,16 +392,30 @@ class ArcosRobot(RobotContext):
             raise BadInput(f"robot {spec}: retries must be >= 1 and sync_timeout > 0")
         if hostbaud is not None and hostbaud not in HOSTBAUD_CODES:
             raise BadInput(f"robot {spec}: hostbaud must be one of {sorted(HOSTBAUD_CODES)}, got {hostbaud}")
-        port = _open_port(spec, baud, write_timeout)
+        if not (connect_timeout >= 0):
+            raise BadInput(f"robot {spec}: connect_timeout must be >= 0 s, got {connect_timeout}")
+        if command_cycle != "sip" and not (isinstance(command_cycle, int | float) and 0 <= command_cycle < 1):
+            raise BadInput(f"robot {spec}: command_cycle must be 'sip' or 0 to 1 s, got {command_cycle!r}")
+        port = _open_port(spec, baud, write_timeout, connect_timeout)
         rx = arcos.PacketReceiver()
         try:
-            identity = _handshake(port, rx, spec, bauds=tuple(bauds or (baud,)),
-                                  sync_timeout=sync_timeout, retries=retries)
+            identity = _handshake(
+                port, rx, spec, bauds=tuple(bauds or (baud,)), sync_timeout=sync_timeout, retries=retries
+            )
         except BaseException:
             port.close()
             raise
-        robot = cls(port, identity, spec, limits=limits, command_timeout=command_timeout,
-                    link_timeout=link_timeout, pulse_interval=pulse_interval, receiver=rx)
+        robot = cls(
+            port,
+            identity,
+            spec,
+            limits=limits,
+            command_timeout=command_timeout,
+            link_timeout=link_timeout,
+            pulse_interval=pulse_interval,
+            receiver=rx,
+            command_cycle=command_cycle,
+        )
         try:
             robot._start(config_timeout=config_timeout, enable_timeout=enable_timeout, hostbaud=hostbaud)
         except BaseException:
@@ -373,8 +469,9 @@ class ArcosRobot(RobotContext):
             log.warning("robot %s: HOSTBAUD needs a serial device and a CONFIGpac; skipped", self.spec)
             return
         if self.config.get("reset_baud") != 2:
-            log.warning("robot %s: the controller does not allow HOSTBAUD; staying at %d",
-                        self.spec, self._port.baudrate)
+            log.warning(
+                "robot %s: the controller does not allow HOSTBAUD; staying at %d", self.spec, self._port.baudrate
+            )
             return
         old = self._port.baudrate
         before = self._rx.packets
@@ -395,24 +492,54 @@ class ArcosRobot(RobotContext):
         self._port.write(data)
         self._last_write = time.monotonic()
 
+    # -- pacing (all under self._io) ----------------------------------------------------------------
+
+    def _slot_open(self, now: float) -> bool:
+        """May a motion pair go out now? One per command_cycle, or one per SIP received."""
+        if self.command_cycle == "sip":
+            return self._sip_since_pair
+        return now >= self._last_pair + self.command_cycle
+
+    def _send_pair(self, pair: tuple[int, int], now: float, *, motion: bool = True) -> None:
+        """Write VEL, RVEL. A motion pair uses up the cycle; a stop is never held back and does not."""
+        self._send(arcos.encode(Command.VEL, pair[0]) + arcos.encode(Command.RVEL, pair[1]))
+        self._sent = pair
+        if motion:
+            self._last_pair = now
+            self._sip_since_pair = False
+            self._counts["pairs"] += 1
+
+    def _moving(self) -> bool:
+        return self._sent != (0, 0) or self._pending not in (None, (0, 0))
+
+    def _writer_wait(self, now: float) -> float:
+        """Seconds the writer may sleep: its watchdog period, or less when a pending pair falls due."""
+        if self._pending is not None and self.command_cycle != "sip":
+            return max(0.0, min(_WATCHDOG_PERIOD, self._last_pair + self.command_cycle - now))
+        return _WATCHDOG_PERIOD
+
     # -- threads -----------------------------------------------------------------------------------
 
     def _read_loop(self) -> None:
         try:
-            while not self._stop_threads.is_set():
+            while not self._stop_reader.is_set():
                 try:
                     bodies = _read_bodies(self._port, self._rx)
                 except (serial.SerialException, OSError, TypeError, AttributeError) as err:
                     # TypeError/AttributeError: pyserial's handlers after the port was closed under them.
-                    if not self._stop_threads.is_set():
+                    if not self._stop_reader.is_set():
                         self._lose(f"connection dropped ({err})")
                     return
                 t_ns = time.monotonic_ns()
+                if bodies:
+                    self._last_rx = t_ns / 1e9
                 for body in bodies:
                     self._handle(body, t_ns)
         except Exception as err:  # a bug here must stop the robot now, not a link timeout later
             log.exception("robot %s: reader thread failed", self.spec)
             self._lose(f"reader thread failed ({type(err).__name__}: {err})")
+        finally:
+            self._reader_done.set()
 
     def _handle(self, body: bytes, t_ns: int) -> None:
         kind = body[0]
@@ -438,37 +565,66 @@ class ArcosRobot(RobotContext):
     def _on_sip(self, sip: Sip, t_ns: int) -> None:
         with self._state:
             x, y, theta, u, omega = self._odometer.update(sip)
-            stamp = t_ns + self._clock_offset
+            if self._first_sip_ns is None:
+                self._first_sip_ns = t_ns
+            stamp = t_ns - self._first_sip_ns
             self._odom = Odometry(stamp, x, y, math.remainder(theta, 2 * math.pi), u, omega)
             self._status = RobotStatus(
-                stamp, sip.battery / 10.0, sip.motors_enabled, sip.estop, sip.left_stall, sip.right_stall,
-                sip.front_bumpers, sip.rear_bumpers, sip,
+                stamp,
+                sip.battery / 10.0,
+                sip.motors_enabled,
+                sip.estop,
+                sip.left_stall,
+                sip.right_stall,
+                sip.front_bumpers,
+                sip.rear_bumpers,
+                sip,
             )
             self._last_sip = t_ns / 1e9
             self._last_sip_ns = t_ns
             self._counts["sips"] += 1
         self._sip_event.set()
+        if self.command_cycle == "sip":
+            with self._io:
+                self._sip_since_pair = True
+                self._wake.notify()
 
     def _watch_loop(self) -> None:
-        while not self._stop_threads.wait(_WATCHDOG_PERIOD):
-            now = time.monotonic()
-            if self._lost is None and now - self._last_sip > self.link_timeout:
-                self._lose(f"no SIP for {now - self._last_sip:.2f} s (link timeout {self.link_timeout:g} s)")
+        while True:
             with self._io:
-                if self._closing or self._lost is not None:
-                    continue
-                try:
-                    if self._motion and now - self._last_command > self.command_timeout:
-                        self._send(_STOP_PACKETS)
-                        self._motion = False
-                        self._counts["timeout_stops"] += 1
-                        log.warning("robot %s: no command for %.2f s; stopped", self.spec,
-                                    now - self._last_command)
-                    elif now - self._last_write > self.pulse_interval:
-                        self._send(arcos.encode(Command.PULSE))
-                        self._counts["pulses"] += 1
-                except (serial.SerialException, OSError) as err:
-                    self._lost = f"write failed ({err})"
+                if self._stop_writer:
+                    return
+                self._wake.wait(self._writer_wait(time.monotonic()))
+                if self._stop_writer:
+                    return
+                lost = self._watch_tick(time.monotonic())
+            if lost is not None:
+                self._lose(lost)
+
+    def _watch_tick(self, now: float) -> str | None:
+        """One writer step under self._io: link timeout, command timeout, a due pair, or a PULSE.
+
+        Returns why the link is lost (the caller declares it outside the lock), or None.
+        """
+        if self._lost is None and now - self._last_sip > self.link_timeout:
+            return f"no SIP for {now - self._last_sip:.2f} s (link timeout {self.link_timeout:g} s)"
+        if self._closing or self._lost is not None:
+            return None
+        try:
+            if self._moving() and now - self._last_command > self.command_timeout:
+                self._pending = None
+                self._send_pair((0, 0), now, motion=False)
+                self._counts["timeout_stops"] += 1
+                log.warning("robot %s: no command for %.2f s; stopped", self.spec, now - self._last_command)
+            elif self._pending is not None and self._slot_open(now):
+                pair, self._pending = self._pending, None
+                self._send_pair(pair, now)
+            elif now - self._last_write > self.pulse_interval:
+                self._send(arcos.encode(Command.PULSE))
+                self._counts["pulses"] += 1
+        except (serial.SerialException, OSError) as err:
+            self._lost = f"write failed ({err})"
+        return None
 
     def _lose(self, reason: str) -> None:
         """Declare the link lost: stop the motors (best effort) and refuse further commands."""
@@ -476,9 +632,9 @@ class ArcosRobot(RobotContext):
             if self._lost is not None or self._closing:
                 return
             self._lost = reason
-            self._motion = False
+            self._pending = None
             with contextlib.suppress(serial.SerialException, OSError, AttributeError, TypeError):
-                self._send(_STOP_PACKETS)
+                self._send_pair((0, 0), time.monotonic(), motion=False)
         log.error("robot %s: link lost: %s", self.spec, reason)
 
     # -- the Robot protocol ------------------------------------------------------------------------
@@ -493,34 +649,48 @@ class ArcosRobot(RobotContext):
         return vel, rvel
 
     def command(self, u: float, omega: float, stamp: int) -> CmdVel:
-        """Send VEL and RVEL for (u m/s, omega rad/s); return the (quantised) command sent.
+        """Command (u m/s, omega rad/s); return the pair the robot has been sent, as a CmdVel.
+
+        The pair goes out now when this cycle has no pair yet (and at once when it stops a moving
+        robot); otherwise it waits for the next cycle, replaced by any newer command. The return
+        value is what the robot is executing after this call: this command when it went out, else
+        the last one that did. `stamp` (ns) is not used by the driver (odometry has its own clock).
 
         Raises:
             RunFailure: the link is lost, or the robot is closed.
         """
-        vel, rvel = self._wire(u, omega)
+        pair = self._wire(u, omega)
         with self._io:
             if self._closing:
                 raise RunFailure(f"robot {self.spec} is closed")
             if self._lost is not None:
                 raise RunFailure(f"robot {self.spec}: link lost: {self._lost}")
+            now = time.monotonic()
+            self._last_command = now
+            self._counts["commands"] += 1
+            stopping = pair == (0, 0) and self._moving()
             try:
-                self._send(arcos.encode(Command.VEL, vel) + arcos.encode(Command.RVEL, rvel))
+                if stopping:
+                    self._pending = None
+                    self._send_pair(pair, now, motion=False)
+                elif self._slot_open(now):
+                    self._pending = None
+                    self._send_pair(pair, now)
+                else:
+                    self._counts["coalesced"] += self._pending is not None
+                    self._pending = pair
+                    self._wake.notify()
             except (serial.SerialException, OSError) as err:
                 self._lost = f"write failed ({err})"
                 raise RunFailure(f"robot {self.spec}: link lost: {self._lost}") from err
-            now_ns = time.monotonic_ns()
-            self._last_command = now_ns / 1e9
-            self._motion = (vel, rvel) != (0, 0)
-            self._clock_offset = stamp - now_ns
-            self._counts["commands"] += 1
+            vel, rvel = self._sent
         return CmdVel(vel / 1000.0, math.radians(rvel))
 
     def odometry(self) -> Odometry | None:
         """The pose and twist of the latest SIP (m, rad, m/s, rad/s; frame `odom`), None before one.
 
-        The stamp is the SIP's receive time mapped onto the clock of the `stamp`s given to
-        `command()` (offset taken at the latest command; before any command, ns since connection).
+        The stamp is the SIP's receive time in ns since the first SIP (time.monotonic): one clock
+        from the first SIP on, so stamps never go backwards.
         """
         with self._state:
             return self._odom
@@ -533,9 +703,19 @@ class ArcosRobot(RobotContext):
     def counters(self) -> LinkCounters:
         """Link statistics so far."""
         c = self._counts
-        return LinkCounters(self._rx.packets, c["sips"], self._rx.bad_checksums, self._rx.dropped_bytes,
-                            c["malformed"], c["other_packets"], c["commands"], c["timeout_stops"],
-                            c["pulses"])
+        return LinkCounters(
+            self._rx.packets,
+            c["sips"],
+            self._rx.bad_checksums,
+            self._rx.dropped_bytes,
+            c["malformed"],
+            c["other_packets"],
+            c["commands"],
+            c["timeout_stops"],
+            c["pulses"],
+            c["pairs"],
+            c["coalesced"],
+        )
 
     @property
     def lost(self) -> str | None:
@@ -543,11 +723,15 @@ class ArcosRobot(RobotContext):
         return self._lost
 
     def stop(self) -> None:
-        """Send VEL 0, RVEL 0. Does nothing once closed or lost (the loss already sent them)."""
-        if self._closing or self._lost is not None:
-            return
-        with contextlib.suppress(RunFailure):  # lost or closed by another thread meanwhile
-            self.command(0.0, 0.0, self._clock_offset + time.monotonic_ns())
+        """Send VEL 0, RVEL 0 now. Does nothing once closed or lost (the loss already sent them)."""
+        with self._io:
+            if self._closing or self._lost is not None:
+                return
+            self._pending = None
+            try:
+                self._send_pair((0, 0), time.monotonic(), motion=False)
+            except (serial.SerialException, OSError) as err:
+                self._lost = f"write failed ({err})"
 
     def estop(self) -> None:
         """Send ESTOP (maximum deceleration) then VEL 0, RVEL 0; later commands send zeros."""
@@ -555,39 +739,78 @@ class ArcosRobot(RobotContext):
         with self._io:
             if self._closing:
                 return
+            self._pending = None
             with contextlib.suppress(serial.SerialException, OSError):
                 self._send(arcos.encode(Command.ESTOP) + _STOP_PACKETS)
-            self._motion = False
+                self._sent = (0, 0)
 
     def close(self) -> None:
-        """VEL 0, RVEL 0, ENABLE 0, CLOSE, then release the port; idempotent, never raises on I/O.
+        """VEL 0, RVEL 0, ENABLE 0, CLOSE; read until the peer is done; release the port.
 
-        Ctrl-C or SIGTERM arriving during close waits until the sequence is on the wire (it is
-        delivered after), so a signal can never leave the robot enabled.
+        Idempotent, never raises on I/O. Ctrl-C or SIGTERM arriving during close waits until the
+        sequence is delivered (it is raised after), so a signal can never leave the robot enabled.
         """
         with _signals_deferred():
             with self._io:
                 if self._closing:
                     return
                 self._closing = True  # from here on no thread and no caller writes a motion command
-            self._stop_threads.set()
-            if self._watchdog.is_alive():
+                self._pending = None
+                self._stop_writer = True
+                self._wake.notify_all()
+            if self._watchdog.is_alive() and threading.current_thread() is not self._watchdog:
                 self._watchdog.join()
-            with self._io:
-                try:
-                    self._port.write(_STOP_PACKETS + arcos.encode(Command.ENABLE, 0))
-                    self._port.flush()
-                    time.sleep(_CLOSE_DELAY)
-                    self._port.write(arcos.encode(Command.CLOSE, 1))
-                    self._port.flush()
-                except (serial.SerialException, OSError) as err:
-                    log.warning("robot %s: shutdown sequence not sent: %s", self.spec, err)
-            if self._reader.is_alive():
+            t_close = self._send_shutdown()
+            if t_close is not None:
+                self._wait_peer_done(t_close)
+            self._stop_reader.set()
+            if self._reader.is_alive() and threading.current_thread() is not self._reader:
                 self._reader.join(timeout=1.0)
-            with contextlib.suppress(serial.SerialException, OSError):
-                self._port.close()
-            self._closed = True
+            self._release_port()
             atexit.unregister(self.close)
+
+    def _send_shutdown(self) -> float | None:
+        """Write VEL 0, RVEL 0, ENABLE 0, pause, CLOSE (flushed); the monotonic time of CLOSE, or None.
+
+        No lock is held through the pause: `_closing` already keeps every other writer out, and the
+        reader must not wait on the lock (it keeps reading meanwhile).
+        """
+        try:
+            with self._io:
+                self._port.write(_STOP_PACKETS + arcos.encode(Command.ENABLE, 0))
+                self._port.flush()  # a serial port: drained onto the line before the pause
+                self._sent = (0, 0)
+            time.sleep(_CLOSE_DELAY)
+            with self._io:
+                self._port.write(arcos.encode(Command.CLOSE, 1))
+                self._port.flush()
+        except (serial.SerialException, OSError, AttributeError, TypeError) as err:
+            log.warning("robot %s: shutdown sequence not sent: %s", self.spec, err)
+            return None
+        return time.monotonic()
+
+    def _wait_peer_done(self, t_close: float) -> None:
+        """Keep the reader reading (and discarding) after CLOSE until the peer closes the connection,
+        falls silent for `_CLOSE_QUIET`, or `_CLOSE_WAIT` has passed: a peer that still sends SIPs
+        has not handled CLOSE yet, and a SIP hitting a closed socket resets the connection."""
+        deadline = t_close + _CLOSE_WAIT
+        while not self._reader_done.is_set():
+            now = time.monotonic()
+            if now >= deadline or now - max(self._last_rx, t_close) >= _CLOSE_QUIET:
+                return
+            self._reader_done.wait(min(_POLL, deadline - now))
+
+    def _release_port(self) -> None:
+        """Read what is left in the receive buffer (so the close sends FIN, not a reset), then close."""
+        with contextlib.suppress(serial.SerialException, OSError, AttributeError, TypeError):
+            for _ in range(100):
+                waiting = self._port.in_waiting
+                if not waiting:
+                    break
+                self._port.read(waiting)
+        with contextlib.suppress(serial.SerialException, OSError, AttributeError, TypeError):
+            self._port.close()
+        self._closed = True
 
 
 _STOP_PACKETS = arcos.encode(Command.VEL, 0) + arcos.encode(Command.RVEL, 0)

@@ -7,12 +7,18 @@ describes a real ARCOS robot (`arcos-protocol.md` sections 4 and 6), not as AMRI
 
 - wait mode: echoes SYNC0 and SYNC1 verbatim, answers SYNC2 with name, class and subclass strings;
   an out-of-order SYNC restarts the handshake (no reply);
-- OPEN starts a standard SIP every `sip_period` (100 ms) from a `Unicycle` with acceleration limits;
-  CONFIG answers a CONFIGpac; VEL/RVEL set the velocity (clamped to TransVelMax/RotVelMax); ENABLE
+- OPEN starts the server cycle (`sip_period`, 100 ms): each cycle the packets that arrived since the
+  last one are handled, in order, then a standard SIP goes out, from a `Unicycle` with acceleration
+  limits. So a burst is handled at once and only its latest VEL/RVEL counts, as on the robot;
+- CONFIG answers a CONFIGpac; VEL/RVEL set the velocity (clamped to TransVelMax/RotVelMax); ENABLE
   switches the motors (no motion while disabled); ESTOP stops at once; CLOSE stops and ends the
-  session; the 2 s watchdog halts motion when no command arrives, and motion resumes with the next
-  command (the firmware's behaviour, section 4.2);
-- every packet received is recorded with its time (`received()`), bad checksums are counted.
+  session (on TCP the emulator then closes the connection, as AMRISim); the 2 s watchdog halts motion
+  when no command arrives, and motion resumes with the next command (the firmware's behaviour, 4.2);
+- a TCP reset drops what is queued: a client that closes its socket with SIPs unread makes its kernel
+  send RST, and the packets that arrived but were not handled yet are lost (`dropped`), as with the
+  vendor simulator; a pty has no reset (its bytes stay queued until handled);
+- every packet is recorded when it arrives (`wire()`: the bytes on the wire) and when it is handled
+  (`received()`: what the robot acted on, with both times); bad checksums are counted.
 
 Faults on request: `corrupt(n)` (the next n packets sent get bad checksums), `inject_garbage(data)`,
 `silence()` / `resume()` (SIPs stop, the connection stays), `drop()` (the connection is cut),
@@ -26,6 +32,7 @@ read with random bytes). Use it as a context manager: it always shuts down.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import queue
@@ -50,7 +57,8 @@ _NS = 1_000_000_000
 
 @dataclass(frozen=True, slots=True)
 class Received:
-    """A packet the emulator received: when (time.monotonic s, perf_counter ns), what, the bytes.
+    """A packet the emulator received: when it arrived (time.monotonic s, perf_counter ns), what, the
+    bytes, and when the server handled it (time.monotonic s; None while it waits for its cycle).
 
     `name` is the command as the server understood it: SYNC0/1/2 during the handshake, PULSE, OPEN
     and CLOSE for the same numbers once open (OPEN also when it follows SYNC2).
@@ -61,7 +69,11 @@ class Received:
     cmd: int
     arg: int | str | None
     raw: bytes
-    name: str
+    name: str = ""
+    handled: float | None = None
+
+
+_EOF, _RESET = "eof", "reset"
 
 
 class _Link:
@@ -73,16 +85,29 @@ class _Link:
     def fileno(self) -> int:
         return self._obj if isinstance(self._obj, int) else self._obj.fileno()
 
-    def recv(self, timeout: float) -> bytes | None:
-        """Bytes received within timeout (b"" if none), None once the client has gone."""
+    def recv(self, timeout: float) -> bytes | str:
+        """Bytes received within timeout (b"" if none); `_EOF` once the client has closed, `_RESET`
+        when the connection was reset (the client closed with data unread)."""
         try:
             ready, _, _ = select.select([self.fileno()], [], [], max(0.0, timeout))
             if not ready:
                 return b""
             data = os.read(self._obj, 4096) if isinstance(self._obj, int) else self._obj.recv(4096)
+        except ConnectionResetError:
+            return _RESET
         except OSError:
-            return None
-        return data or None
+            return _EOF
+        return data or _EOF
+
+    def was_reset(self) -> bool:
+        """Has the client reset the connection? A reset after its FIN shows only as the socket's
+        pending error (EPIPE or ECONNRESET), not to recv(); a pty has no reset."""
+        if isinstance(self._obj, int):
+            return False
+        try:
+            return self._obj.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) != 0
+        except OSError:
+            return True
 
     def send(self, data: bytes) -> bool:
         try:
@@ -109,7 +134,8 @@ class ArcosEmulator:
     Args:
         transport: "tcp" (socket on 127.0.0.1) or "pty".
         name, subclass: strings of the SYNC2 reply (class is "Pioneer").
-        sip_period: seconds between SIPs. watchdog: firmware watchdog (s).
+        sip_period: the server cycle (s): input handled, then a SIP sent. watchdog: firmware watchdog (s).
+        input_cycle: handle input once per cycle (True, as the robot) or as soon as it arrives.
         trans_vel_max, rot_vel_max: CONFIGpac maxima (mm/s, deg/s), also the emulator's clamps.
         accel: acceleration limits of the simulated robot.
         motors_enabled, refuse_enable, start_open, behaviour: faults, see the module docstring.
@@ -127,6 +153,7 @@ class ArcosEmulator:
         name: str = "Emulator",
         subclass: str = "p3dx-sh",
         sip_period: float = 0.1,
+        input_cycle: bool = True,
         watchdog: float = 2.0,
         trans_vel_max: int = 1500,
         rot_vel_max: int = 300,
@@ -143,6 +170,7 @@ class ArcosEmulator:
         self.identity = Sync2Reply(name, "Pioneer", subclass)
         self.params = arcos.ROBOT_PARAMS[subclass]
         self.sip_period = sip_period
+        self.input_cycle = input_cycle
         self.watchdog = watchdog
         self.trans_vel_max, self.rot_vel_max = trans_vel_max, rot_vel_max
         self.accel = accel or Accel(0.3, math.radians(100))
@@ -159,8 +187,12 @@ class ArcosEmulator:
         self.sips_sent = 0
         self.sessions = 0
         self.watchdog_halts = 0
+        self.resets = 0
         self._lock = threading.Lock()
         self._received: list[Received] = []
+        self._wire: list[Received] = []
+        self._queue: list[Received] = []  # arrived, waiting for the next cycle
+        self.dropped: list[Received] = []  # arrived, lost when the connection was reset
         self._outbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._corrupt = 0
         self._silent = False
@@ -211,9 +243,14 @@ class ArcosEmulator:
     # -- what the tests look at ----------------------------------------------------------------------
 
     def received(self) -> list[Received]:
-        """Every valid packet received so far, in order."""
+        """Every valid packet the server handled so far (what the robot acted on), in order."""
         with self._lock:
             return list(self._received)
+
+    def wire(self) -> list[Received]:
+        """Every valid packet as it arrived (handled or not), in order: the bytes on the wire."""
+        with self._lock:
+            return list(self._wire)
 
     def names(self) -> list[str]:
         """Names of the commands received, in order (handshake packets as SYNC0/1/2)."""
@@ -312,6 +349,9 @@ class ArcosEmulator:
         return _Link(conn)
 
     def _session(self, link: _Link) -> None:
+        with self._lock:
+            self._queue = []
+        eof = False  # the client has closed: what it sent is handled at the next cycle, unless reset
         while self._running.is_set():
             if self._drop.is_set():
                 if self._pty is not None:
@@ -320,14 +360,32 @@ class ArcosEmulator:
                 return
             now = time.monotonic()
             wait = min(0.01, max(0.0, self._next_sip - now)) if self._open else 0.01
-            data = link.recv(wait)
-            if data is None:
-                return  # the client went away: stop, as AMRISim does on a dropped connection
+            if eof:
+                time.sleep(wait)
+                data: bytes | str = b""
+            else:
+                data = link.recv(wait)
+            if data == _RESET:
+                self._on_reset()
+                return
+            if data == _EOF:
+                eof, data = True, b""
             if data:
-                self._on_bytes(link, data)
-            while not self._outbox.empty():
+                self._on_bytes(link, data)  # type: ignore[arg-type]
+            while not eof and not self._outbox.empty():
                 link.send(self._outbox.get())
-            self._tick(link)
+            if eof and not (self._open and self.input_cycle):
+                self._handle_queue(link)
+                return  # stop, as AMRISim does on a dropped connection
+            if not self._tick(link, eof):
+                return
+
+    def _on_reset(self) -> None:
+        """The robot drops what it has not handled yet."""
+        with self._lock:
+            self.resets += 1
+            self.dropped += self._queue
+            self._queue = []
 
     def _on_bytes(self, link: _Link, data: bytes) -> None:
         if self.behaviour == "mute":
@@ -341,9 +399,31 @@ class ArcosEmulator:
                 cmd, arg = arcos.decode_command(body)
             except arcos.MalformedPacketError:
                 continue
+            packet = Received(t, t_ns, cmd, arg, arcos.frame(body))
             with self._lock:
-                self._received.append(Received(t, t_ns, cmd, arg, arcos.frame(body), self._name(cmd)))
-            self._on_command(link, cmd, arg)
+                self._wire.append(packet)
+                self._queue.append(packet)
+            if not (self._open and self.input_cycle):  # wait mode answers at once
+                self._handle_queue(link)
+
+    def _handle_queue(self, link: _Link) -> bool:
+        """Handle the packets that arrived, in order; False once a reset or a CLOSE ended a TCP session."""
+        if link.was_reset():
+            self._on_reset()
+            return False
+        cycle = time.monotonic()
+        while True:
+            with self._lock:
+                if not self._queue:
+                    return True
+                packet = self._queue.pop(0)
+                handled = dataclasses.replace(packet, name=self._name(packet.cmd), handled=cycle)
+                self._received.append(handled)
+            self._on_command(link, packet.cmd, packet.arg)
+            if handled.name == "CLOSE" and self._pty is None:  # TCP: the server hangs up
+                with self._lock:
+                    self._queue = []
+                return False
 
     def _name(self, cmd: int) -> str:
         if cmd <= Command.SYNC2:
@@ -378,8 +458,12 @@ class ArcosEmulator:
             elif cmd in (Command.ESTOP, Command.STOP):
                 self._setpoint = (0.0, 0.0)
                 if cmd == Command.ESTOP:  # maximum deceleration: stop now
-                    self._robot = Unicycle((self._robot.x, self._robot.y, self._robot.theta),
-                                           self._robot.limits, self.accel, start=self._robot.time)
+                    self._robot = Unicycle(
+                        (self._robot.x, self._robot.y, self._robot.theta),
+                        self._robot.limits,
+                        self.accel,
+                        start=self._robot.time,
+                    )
             elif cmd == Command.SETO:
                 self._robot.x = self._robot.y = self._robot.theta = 0.0
             elif cmd == Command.CLOSE:
@@ -407,18 +491,33 @@ class ArcosEmulator:
 
     def _config_fields(self) -> dict[str, int | str]:
         return {
-            "type": "Pioneer", "subtype": self.identity.subclass, "serial_num": "EMU",
-            "rot_vel_top": 9999, "trans_vel_top": 9999, "rot_acc_top": 9999, "trans_acc_top": 9999,
-            "pwm_max": 400, "name": self.identity.name, "sip_cycle": round(self.sip_period * 1000),
-            "host_baud": 0, "watchdog": round(self.watchdog * 1000), "rot_vel_max": self.rot_vel_max,
-            "trans_vel_max": self.trans_vel_max, "rot_accel": round(math.degrees(self.accel.angular)),
+            "type": "Pioneer",
+            "subtype": self.identity.subclass,
+            "serial_num": "EMU",
+            "rot_vel_top": 9999,
+            "trans_vel_top": 9999,
+            "rot_acc_top": 9999,
+            "trans_acc_top": 9999,
+            "pwm_max": 400,
+            "name": self.identity.name,
+            "sip_cycle": round(self.sip_period * 1000),
+            "host_baud": 0,
+            "watchdog": round(self.watchdog * 1000),
+            "rot_vel_max": self.rot_vel_max,
+            "trans_vel_max": self.trans_vel_max,
+            "rot_accel": round(math.degrees(self.accel.angular)),
             "rot_decel": round(math.degrees(self.accel.angular)),
-            "trans_accel": round(self.accel.linear * 1000), "trans_decel": round(self.accel.linear * 1000),
-            "reset_baud": 2, "firmware_version": "E.0",
+            "trans_accel": round(self.accel.linear * 1000),
+            "trans_decel": round(self.accel.linear * 1000),
+            "reset_baud": 2,
+            "firmware_version": "E.0",
         }
 
-    def _tick(self, link: _Link) -> None:
+    def _tick(self, link: _Link, eof: bool = False) -> bool:
+        """Advance the robot; at each cycle handle the input, then send the SIP. False: session over."""
         now = time.monotonic()
+        if self._open and now >= self._next_sip and (not self._handle_queue(link) or eof):
+            return False
         with self._lock:
             if self._open and not self._halted and now - self._last_cmd > self.watchdog:
                 self._halted = True
@@ -433,6 +532,7 @@ class ArcosEmulator:
             if not self._silent:
                 self._send(link, arcos.encode_sip(sip))
                 self.sips_sent += 1
+        return True
 
     def _sip(self) -> Sip:
         """The standard SIP of the robot's current state (raw units; 15-bit positions)."""
@@ -444,10 +544,26 @@ class ArcosEmulator:
         rot_x10 = round(math.degrees(r.omega) * 10)
         flags = (0x01 if self._motors else 0) | (0x20 if self._estop_button else 0)
         return Sip(
-            x=round(r.x * 1000.0 / p.dist_conv) & 0x7FFF, y=round(r.y * 1000.0 / p.dist_conv) & 0x7FFF,
-            theta=arcos.heading_units(r.theta, p), left_vel=left, right_vel=right, battery=self.battery,
-            flags=flags, grip_state=0, anport=0, analog=0, digin=0xFF, digout=0xFF,
-            tail=(("battery_x10", self.battery), ("charge_state", 0), ("rot_vel_x10", rot_x10),
-                  ("fault_flags", 0), ("lat_vel", 0), ("temperature", -127), ("state_of_charge", 0)),
+            x=round(r.x * 1000.0 / p.dist_conv) & 0x7FFF,
+            y=round(r.y * 1000.0 / p.dist_conv) & 0x7FFF,
+            theta=arcos.heading_units(r.theta, p),
+            left_vel=left,
+            right_vel=right,
+            battery=self.battery,
+            flags=flags,
+            grip_state=0,
+            anport=0,
+            analog=0,
+            digin=0xFF,
+            digout=0xFF,
+            tail=(
+                ("battery_x10", self.battery),
+                ("charge_state", 0),
+                ("rot_vel_x10", rot_x10),
+                ("fault_flags", 0),
+                ("lat_vel", 0),
+                ("temperature", -127),
+                ("state_of_charge", 0),
+            ),
             moving=(left, right) != (0, 0),
         )

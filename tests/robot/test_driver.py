@@ -8,17 +8,36 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 
 import pytest
 
 from soundservo.errors import RunFailure
-from soundservo.log.records import CmdVel
+from soundservo.log.records import CmdVel, Odometry
 from soundservo.robot.base import Limits, Robot, open_robot
 from soundservo.robot.driver import ArcosRobot
 from soundservo.robot.emulator import ArcosEmulator, Received
 
 FAST = {"sync_timeout": 0.5, "retries": 2}
 MOTION = ("VEL", "RVEL")
+
+
+@pytest.fixture(autouse=True)
+def _odometry_stamps_never_go_back(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """Every odometry() a test reads, before and after its first command: stamps never go back."""
+    seen: dict[int, list[int]] = {}
+    original = ArcosRobot.odometry
+
+    def recording(self: ArcosRobot) -> Odometry | None:
+        odom = original(self)
+        if odom is not None:
+            seen.setdefault(id(self), []).append(odom.stamp)
+        return odom
+
+    monkeypatch.setattr(ArcosRobot, "odometry", recording)
+    yield
+    for stamps in seen.values():
+        assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False)), stamps
 
 
 def motion(received: list[Received]) -> list[tuple[str, int]]:
@@ -48,14 +67,21 @@ def test_motors_that_start_disabled_are_enabled_before_motion() -> None:
 
 
 def test_commands_are_clamped_keeping_direction_and_converted_to_mm_and_degrees() -> None:
-    with ArcosEmulator() as emu, open_robot(emu.url, limits=Limits(0.3, math.radians(45)), **FAST) as robot:
+    limits = Limits(0.3, math.radians(45))
+    with ArcosEmulator() as emu, open_robot(emu.url, limits=limits, command_cycle=0, **FAST) as robot:
         sent = robot.command(0.6, math.radians(30), 0)  # u over its limit by 2: both halve
         assert sent == CmdVel(0.3, math.radians(15))
         robot.command(-0.1, -math.radians(20), 1)
         robot.command(0.05, math.radians(200), 2)  # omega over by 200/45: u shrinks with it
         assert emu.wait_for(lambda r: len(motion(r)) == 6)
-        assert motion(emu.received()) == [("VEL", 300), ("RVEL", 15), ("VEL", -100), ("RVEL", -20),
-                                          ("VEL", 11), ("RVEL", 45)]
+        assert motion(emu.received()) == [
+            ("VEL", 300),
+            ("RVEL", 15),
+            ("VEL", -100),
+            ("RVEL", -20),
+            ("VEL", 11),
+            ("RVEL", 45),
+        ]
 
 
 def test_configpac_maxima_tighten_the_limits() -> None:
@@ -79,8 +105,8 @@ def test_odometry_follows_the_robot_in_si_units() -> None:
         assert odom.u == pytest.approx(emu.velocity[0], abs=0.04)
         assert odom.omega == pytest.approx(math.radians(40), abs=0.02)
         assert (odom.frame_id, odom.child_frame_id) == ("odom", "base_link")
-        # Stamps are on the command clock: close to the last stamp sent, not to the wall clock.
-        assert abs(odom.stamp - 1.2e9) < 0.3e9
+        # Stamps count from the first SIP (before the commands): at least the 1.2 s of driving.
+        assert odom.stamp >= 1.1e9
         status = robot.status()
         assert status.battery == 13.0 and status.motors_enabled and not status.estop_pressed
 
@@ -153,10 +179,12 @@ def test_close_while_another_thread_commands_sends_nothing_after_close() -> None
                 k += 1
 
         threads = [threading.Thread(target=spam) for _ in range(2)]
+        t0 = time.monotonic()
         for t in threads:
             t.start()
         time.sleep(0.3)
         robot.close()
+        elapsed = time.monotonic() - t0
         stop.set()
         for t in threads:
             t.join()
@@ -166,7 +194,10 @@ def test_close_while_another_thread_commands_sends_nothing_after_close() -> None
         assert len(failures) == 2  # both threads were refused once the robot closed
         # Two writers at once never interleaved bytes: every packet arrived whole.
         assert emu.rx.bad_checksums == 0 and emu.rx.dropped_bytes == 0
-        assert sum(1 for r in emu.received() if r.name == "VEL") > 50
+        # coalesced: at most one pair per 100 ms cycle, however fast the threads command
+        pairs = [r for r in emu.received() if r.name == "VEL" and r.arg != 0]
+        assert 2 <= len(pairs) == robot.counters().pairs <= elapsed / 0.1 + 1
+        assert robot.counters().commands > 10 * len(pairs)
 
 
 def test_estop_is_sent_and_later_commands_are_zero() -> None:
@@ -238,3 +269,104 @@ def test_ctrl_c_in_a_controlling_process_shuts_the_robot_down() -> None:
             child.kill()
         assert emu.wait_for(lambda r: close_sequence(r) == SHUTDOWN)
         assert child.returncode != 0  # KeyboardInterrupt went through the with block
+
+
+# ---------------------------------------------------------------------------------------------- pacing
+
+
+def test_a_burst_is_coalesced_to_the_cycle_and_the_latest_wins() -> None:
+    with ArcosEmulator() as emu, open_robot(emu.url, **FAST) as robot:
+        t0 = time.monotonic()
+        returns = [robot.command(0.001 * k, 0.0, k) for k in range(1, 201)]
+        elapsed = time.monotonic() - t0
+        # the latest command reaches the robot at the next cycle, whatever came between
+        assert emu.wait_for(lambda r: ("VEL", 200) in motion(r), timeout=2.0)
+        wire = [a for n, a in motion(emu.received()) if n == "VEL"]
+        assert wire[0] == 1 and wire[-1] == 200 and wire == sorted(wire)
+        assert len(wire) == robot.counters().pairs <= elapsed / 0.1 + 2  # one pair per 100 ms cycle
+        # command() returned what the robot had been sent at that moment: always a pair on the wire
+        assert {round(r.u * 1000) for r in returns} <= set(wire) and returns[0] == CmdVel(0.001, 0.0)
+        assert robot.counters().commands == 200
+
+
+def test_sip_pacing_and_stops_that_are_never_held_back() -> None:
+    # command_cycle="sip": a pair per SIP; with the SIPs silenced no cycle ever comes, so whatever goes
+    # out meanwhile was not held back by the pacing.
+    with ArcosEmulator() as emu, open_robot(emu.url, command_cycle="sip", link_timeout=5.0, **FAST) as robot:
+        emu.silence()
+        time.sleep(0.15)  # any SIP in flight has arrived
+        first = robot.command(0.2, 0.0, 0)  # no pair since the last SIP yet: goes now
+        assert first == CmdVel(0.2, 0.0)
+        assert robot.command(0.1, 0.0, 1) == first  # waits for a SIP: the robot still has 0.2
+        assert robot.command(0.0, 0.0, 2) == CmdVel(0.0, 0.0)  # a stop goes at once
+        assert emu.wait_for(lambda r: motion(r)[-2:] == [("VEL", 0), ("RVEL", 0)])
+        assert ("VEL", 100) not in motion(emu.wire())  # replaced by the stop, never sent
+        robot.command(0.15, 0.0, 3)  # pending until a SIP...
+        emu.resume()
+        assert emu.wait_for(lambda r: motion(r)[-2:] == [("VEL", 150), ("RVEL", 0)])  # ...which came
+        emu.silence()
+        time.sleep(0.15)
+        robot.command(0.25, 0.0, 4)  # moving, then no command: the 0.5 s timeout needs no SIP either
+        assert emu.wait_for(lambda r: motion(r)[-2:] == [("VEL", 0), ("RVEL", 0)], timeout=2.0)
+        assert robot.counters().timeout_stops == 1
+
+
+# ---------------------------------------------------------------------------------------------- delivery
+
+BURST_CHILD = """
+import sys
+from soundservo.robot.base import open_robot
+robot = open_robot(sys.argv[1], sync_timeout=0.5)
+for k in range(200):
+    robot.command(0.2 + 0.001 * (k % 50), 0.1, k)
+if sys.argv[2] == "atexit":
+    sys.exit(0)  # no close(): the interpreter's exit hook delivers the shutdown
+with robot:
+    print("ready", flush=True)
+    while True:
+        robot.command(0.2, 0.1, 0)
+"""
+
+
+def _burst(robot: ArcosRobot) -> None:
+    for k in range(200):
+        robot.command(0.2 + 0.001 * (k % 50), -0.1, k)
+
+
+def _exit(path: str, emu: ArcosEmulator) -> None:
+    """Connect, send a burst of 200 commands, leave by `path`."""
+    if path in ("ctrl-c", "atexit"):
+        child = subprocess.Popen([sys.executable, "-c", BURST_CHILD, emu.url, path], stdout=subprocess.PIPE, text=True)
+        try:
+            if path == "ctrl-c":
+                assert child.stdout.readline().strip() == "ready"
+                child.send_signal(signal.SIGINT)
+            child.wait(timeout=20)
+        finally:
+            child.kill()
+        assert (child.returncode == 0) == (path == "atexit")  # Ctrl-C: KeyboardInterrupt through the with
+        return
+    robot = open_robot(emu.url, **FAST)
+    if path == "close":
+        _burst(robot)
+        robot.close()
+    elif path == "exception":
+        with pytest.raises(ZeroDivisionError), robot:
+            _burst(robot)
+            _ = 1 / 0
+    elif path == "lost link":
+        _burst(robot)
+        emu.silence()
+        assert emu.wait_for(lambda r: robot.lost is not None, timeout=3.0)
+        robot.close()
+
+
+@pytest.mark.parametrize("transport", ["tcp", "pty"])
+@pytest.mark.parametrize("path", ["close", "exception", "lost link", "ctrl-c", "atexit"])
+def test_after_a_burst_every_exit_path_delivers_the_shutdown(transport: str, path: str) -> None:
+    """The emulator handles its input every 100 ms and drops what is queued on a TCP reset, as the
+    vendor's simulator: the last commands it handled must be VEL 0, RVEL 0, ENABLE 0, CLOSE."""
+    with ArcosEmulator(transport=transport) as emu:
+        _exit(path, emu)
+        assert emu.wait_for(lambda r: close_sequence(r) == SHUTDOWN, timeout=3.0), (emu.names()[-6:], emu.dropped)
+        assert emu.dropped == [] and emu.resets == 0

@@ -56,6 +56,7 @@ def test_a_silent_link_is_lost_after_a_second_with_the_motors_stopped() -> None:
         assert "no SIP" in robot.lost
         with pytest.raises(RunFailure, match="link lost: no SIP"):
             robot.command(0.2, 0.0, 2)
+
         def last_motion(received: list) -> list:
             return [(r.name, r.arg) for r in received if r.name in ("VEL", "RVEL")][-2:]
 
@@ -95,7 +96,9 @@ def test_motors_that_refuse_to_enable_are_a_run_failure() -> None:
 
 
 def test_a_server_left_open_is_closed_and_resynced() -> None:
-    with ArcosEmulator(start_open=True) as emu, open_robot(emu.url, **FAST) as robot:
+    # A serial robot left open by a client that died (over TCP a new connection is a new session, and
+    # CLOSE ends it: AMRISim "Got CLOSE command, closing connection").
+    with ArcosEmulator(start_open=True, transport="pty") as emu, open_robot(emu.url, **FAST) as robot:
         names = emu.names()
         assert names[:2] == ["PULSE", "CLOSE"]  # SYNC0 hit an open server: it answered with SIPs
         assert names[2:6] == ["SYNC0", "SYNC1", "SYNC2", "OPEN"]

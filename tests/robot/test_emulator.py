@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import time
 
 import serial
@@ -72,3 +73,68 @@ def test_a_dropped_client_can_be_followed_by_a_new_one() -> None:
             port.close()
             time.sleep(0.05)
         assert emu.sessions == 2
+
+
+def _open_session(emu: ArcosEmulator) -> tuple[serial.SerialBase, PacketReceiver]:
+    port = serial.serial_for_url(emu.url, timeout=0.02)
+    rx = PacketReceiver()
+    handshake(port, rx)
+    port.write(arcos.encode(Command.OPEN, 1))
+    return port, rx
+
+
+def _next_sip(port: serial.SerialBase, rx: PacketReceiver) -> None:
+    """Read until a SIP arrives: the server's cycle has just run."""
+    while not any(b[0] in arcos.SIP_TYPES for b in rx.feed(port.read(256))):
+        pass
+
+
+def test_input_is_handled_once_per_cycle_in_arrival_order() -> None:
+    with ArcosEmulator(sip_period=0.5) as emu:
+        port, rx = _open_session(emu)
+        _next_sip(port, rx)
+        for v in range(1, 6):  # five commands spread inside one cycle
+            port.write(arcos.encode(Command.VEL, 10 * v))
+            time.sleep(0.02)
+        assert emu.wait_for(lambda r: sum(x.name == "VEL" for x in r) == 5, timeout=3)
+        vel = [r for r in emu.received() if r.name == "VEL"]
+        assert [r.arg for r in vel] == [10, 20, 30, 40, 50]
+        assert len({r.handled for r in vel}) == 1  # all at one cycle...
+        assert vel[0].handled >= vel[-1].t > vel[0].t  # ...after the last had arrived
+        port.close()
+
+
+def test_a_reset_drops_what_is_queued_and_a_clean_close_does_not() -> None:
+    with ArcosEmulator(sip_period=1.0) as emu:
+        port, rx = _open_session(emu)
+        _next_sip(port, rx)  # a cycle just ran: the next one is a second away
+        emu.wait_for(lambda r: r[-1].name == "OPEN")
+        port.write(arcos.encode(Command.VEL, 123))
+        sock = port._socket
+        # data unread in our receive buffer (the next SIP is a second away, so put some there first)
+        emu.inject_garbage(b"\x00" * 8)
+        while not port.in_waiting:
+            time.sleep(0.005)
+        sock.close()  # unread data: the kernel sends RST instead of FIN
+        assert emu.wait_for(lambda r: emu.resets == 1, timeout=3)
+        assert [(p.name or "VEL", p.arg) for p in emu.dropped] == [("VEL", 123)]
+        assert "VEL" not in emu.names() and any(p.arg == 123 for p in emu.wire())
+        # the same command, then a close with nothing unread: it is handled
+        port, rx = _open_session(emu)
+        _next_sip(port, rx)
+        port.write(arcos.encode(Command.VEL, 77))
+        port._socket.shutdown(socket.SHUT_WR)  # FIN; keep reading so nothing stays unread
+        assert emu.wait_for(lambda r: ("VEL", 77) in [(x.name, x.arg) for x in r], timeout=3)
+        assert emu.resets == 1
+        port.close()
+
+
+def test_on_a_pty_a_closed_client_is_still_handled() -> None:
+    with ArcosEmulator(transport="pty", sip_period=1.0) as emu:
+        port, rx = _open_session(emu)
+        _next_sip(port, rx)
+        port.write(arcos.encode(Command.VEL, 55))
+        port.flush()
+        port.close()  # SIPs unread: a tty has no reset
+        assert emu.wait_for(lambda r: ("VEL", 55) in [(x.name, x.arg) for x in r], timeout=3)
+        assert emu.dropped == []
