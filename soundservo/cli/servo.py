@@ -7,7 +7,7 @@ import math
 import signal
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from typing import Any
 
 import click
@@ -65,6 +65,7 @@ log = logging.getLogger("soundservo")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
 @click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
+@click.option("--connect-timeout", type=float, help="Seconds to keep retrying a robot URL that refuses [10].")
 @stage_options
 def command(
     input: str,
@@ -80,6 +81,7 @@ def command(
     baud: int | None,
     retries: int | None,
     sync_timeout: float | None,
+    connect_timeout: float | None,
     config_file: str | None,
     output: str,
     overwrite: bool,
@@ -112,12 +114,13 @@ def command(
         *config_layers(config_file, "init_cluster", zero),
     )
     stage = ServoStage(config, tracker, init=load_init(init_log) if init_log else None, init_config=init_config)
-    given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout}
+    given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout, "connect_timeout": connect_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
-    with open_output(output, overwrite=overwrite) as writer, _terminate_on_sigterm():
+    with _terminate_on_sigterm():
+        # the robot first: no log file is left when it never connects; it closes (stops) before the log
         robot = open_robot(robot_spec, limits=Limits(config.max_u, config.max_omega), **robot_options)
-        with robot:
+        with closing(robot), open_output(output, overwrite=overwrite) as writer, robot:
             hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)
             meta = stage_metadata(stage.name, stage.parameters(), robot=type(robot).__name__)
             report = run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta, hook=hook)

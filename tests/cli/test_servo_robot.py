@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -64,6 +65,11 @@ def _init_log(tmp_path):
     _INIT = _write_peaks(tmp_path / "init.mcap", 1)
 
 
+def _runs(values):
+    """values with consecutive repeats collapsed."""
+    return [v for i, v in enumerate(values) if i == 0 or v != values[i - 1]]
+
+
 def _sequence(emu):
     return [(r.name, r.arg) for r in emu.received() if r.name not in ("PULSE",)]
 
@@ -93,9 +99,17 @@ def test_end_of_input_turns_left_within_limits_then_stops(tmp_path):
     assert all(abs(v) <= 300 for v in vel)
     msgs = list(LogReader(out))
     assert sum(m.topic == "/cmd_vel" for m in msgs) == 20 and sum(m.topic == "/odom" for m in msgs) == 20
-    # /cmd_vel holds what the robot was sent: whole deg/s, equal to the RVEL bytes on the wire
-    logged = [round(math.degrees(m.record.omega), 9) for m in msgs if m.topic == "/cmd_vel"]
-    assert all(v == int(v) for v in logged) and [int(v) for v in logged] == rvel[-len(logged):]
+    # /cmd_vel holds what the robot had been sent at each window: whole mm/s and deg/s, the pairs on
+    # the wire in their order (commands are coalesced to the robot's 100 ms cycle, so a pair is logged
+    # at every window until the next one goes; the last may go after the last window was logged)
+    logged = [(round(m.record.u * 1000, 9), round(math.degrees(m.record.omega), 9)) for m in msgs
+              if m.topic == "/cmd_vel"]  # fmt: skip
+    assert all(v == int(v) and w == int(w) for v, w in logged)
+    on_wire, in_log = _runs(list(zip(vel, rvel, strict=True))), _runs([(int(v), int(w)) for v, w in logged])
+    assert in_log == on_wire[: len(in_log)] and len(on_wire) - len(in_log) <= 1, (in_log, on_wire)
+    assert len(rvel) < 20  # fewer pairs than windows: one per cycle
+    stamps = [m.record.stamp for m in msgs if m.topic == "/odom"]
+    assert stamps == sorted(stamps)  # one clock: never backwards
     # and `track` replays servo's /track from that log, bit for bit
     replay = tmp_path / "replay.mcap"
     cmd = ["track", str(out), "--init", str(_INIT), "--desired", "0", "--no-passthrough", "-o", str(replay)]
@@ -244,6 +258,18 @@ def test_sigint_is_not_lost_before_the_robot_connects(tmp_path):
     )
     assert res.returncode == 0, res.stderr
     assert os.path.getsize(tmp_path / "r.mcap") > 0
+
+
+def test_nothing_listening_fails_after_the_connect_timeout_and_leaves_no_log(tmp_path):
+    peaks = _write_peaks(tmp_path / "peaks.mcap", 5)
+    out = tmp_path / "run.mcap"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))  # bound, not listening: refused
+        proc = _servo(f"socket://127.0.0.1:{s.getsockname()[1]}", peaks, out, "--connect-timeout", "1")
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "cannot connect within 1 s" in err, err
+    assert "connection refused; waiting up to 1 s" in err and "Traceback" not in err
+    assert not out.exists()
 
 
 def test_bad_desired_values_are_refused_before_the_robot_is_touched(tmp_path):

@@ -169,8 +169,15 @@ def test_live_amrisim_sip_checksum_and_fields() -> None:
     assert sip.flags == 0x1F and sip.motors_enabled and sip.battery == 130
     assert sip.sonar == tuple((i, 5000) for i in range(16))
     assert (sip.digin, sip.digout) == (0xFF, 0xFF)
-    assert dict(sip.tail) == {"battery_x10": 130, "charge_state": 0, "rot_vel_x10": 0, "fault_flags": 0,
-                              "lat_vel": 0, "temperature": -127, "state_of_charge": 0}
+    assert dict(sip.tail) == {
+        "battery_x10": 130,
+        "charge_state": 0,
+        "rot_vel_x10": 0,
+        "fault_flags": 0,
+        "lat_vel": 0,
+        "temperature": -127,
+        "state_of_charge": 0,
+    }
     assert arcos.encode_sip(sip) == AMRISIM_SIP
 
 
@@ -196,12 +203,24 @@ def sips(draw: st.DrawFn) -> Sip:
     ranges = {"H": st.integers(0, 65535), "h": i16, "b": st.integers(-128, 127), "B": u8}
     tail = tuple((name, draw(ranges[code])) for name, code in arcos.SIP_TAIL[:n_tail])
     return Sip(
-        x=draw(st.integers(0, 0x7FFF)), y=draw(st.integers(0, 0x7FFF)), theta=draw(i16),
-        left_vel=draw(i16), right_vel=draw(i16), battery=draw(u8), stall_bumpers=draw(st.integers(0, 65535)),
-        control=draw(i16), flags=draw(st.integers(0, 65535)), compass=draw(u8),
+        x=draw(st.integers(0, 0x7FFF)),
+        y=draw(st.integers(0, 0x7FFF)),
+        theta=draw(i16),
+        left_vel=draw(i16),
+        right_vel=draw(i16),
+        battery=draw(u8),
+        stall_bumpers=draw(st.integers(0, 65535)),
+        control=draw(i16),
+        flags=draw(st.integers(0, 65535)),
+        compass=draw(u8),
         sonar=tuple(draw(st.lists(st.tuples(st.integers(0, 31), st.integers(0, 65535)), max_size=16))),
-        grip_state=io_values[0], anport=io_values[1], analog=io_values[2], digin=io_values[3],
-        digout=io_values[4], tail=tail, moving=draw(st.booleans()),
+        grip_state=io_values[0],
+        anport=io_values[1],
+        analog=io_values[2],
+        digin=io_values[3],
+        digout=io_values[4],
+        tail=tail,
+        moving=draw(st.booleans()),
     )
 
 
@@ -236,11 +255,8 @@ def test_receiver_never_raises_on_random_bytes(data: bytes, cuts: list[int]) -> 
 no_header_garbage = st.binary(max_size=40).map(lambda b: b.replace(b"\xfa", b"\x00"))
 
 
-@given(st.lists(st.tuples(no_header_garbage, st.binary(min_size=1, max_size=60)), max_size=12),
-       st.integers(1, 50))
-def test_packets_survive_garbage_between_them_and_any_chunking(
-    items: list[tuple[bytes, bytes]], chunk: int
-) -> None:
+@given(st.lists(st.tuples(no_header_garbage, st.binary(min_size=1, max_size=60)), max_size=12), st.integers(1, 50))
+def test_packets_survive_garbage_between_them_and_any_chunking(items: list[tuple[bytes, bytes]], chunk: int) -> None:
     stream = b"".join(garbage + arcos.frame(body) for garbage, body in items)
     rx = PacketReceiver()
     got = [b for i in range(0, len(stream), chunk) for b in rx.feed(stream[i : i + chunk])]
@@ -270,7 +286,7 @@ def test_a_header_split_across_reads_is_kept() -> None:
 # ---------------------------------------------------------------------------------------------- positions
 
 
-@given(st.integers(-10**7, 10**7), st.integers(-0x1000, 0x1000))
+@given(st.integers(-(10**7), 10**7), st.integers(-0x1000, 0x1000))
 def test_unwrap15_recovers_any_step_within_4096_units(position: int, step: int) -> None:
     assert arcos.unwrap15(position & 0x7FFF, (position + step) & 0x7FFF) == step
 
@@ -294,10 +310,25 @@ def test_heading_units_wrap_to_one_turn(theta: float) -> None:
 
 
 AMRISIM_CONFIG = {
-    "type": "Pioneer", "subtype": "p3dx-sh", "serial_num": "SIM", "rot_vel_top": 9999, "trans_vel_top": 9999,
-    "rot_acc_top": 9999, "trans_acc_top": 9999, "pwm_max": 400, "name": "AMRISim", "sip_cycle": 100,
-    "watchdog": 2000, "rot_vel_max": 150, "trans_vel_max": 3000, "rot_accel": 100, "rot_decel": 100,
-    "trans_accel": 300, "trans_decel": 300, "reset_baud": 2, "firmware_version": "S.0",
+    "type": "Pioneer",
+    "subtype": "p3dx-sh",
+    "serial_num": "SIM",
+    "rot_vel_top": 9999,
+    "trans_vel_top": 9999,
+    "rot_acc_top": 9999,
+    "trans_acc_top": 9999,
+    "pwm_max": 400,
+    "name": "AMRISim",
+    "sip_cycle": 100,
+    "watchdog": 2000,
+    "rot_vel_max": 150,
+    "trans_vel_max": 3000,
+    "rot_accel": 100,
+    "rot_decel": 100,
+    "trans_accel": 300,
+    "trans_decel": 300,
+    "reset_baud": 2,
+    "firmware_version": "S.0",
 }
 
 
@@ -314,8 +345,9 @@ def test_config_layout_reproduces_amrisims_127_byte_packet() -> None:
 
 
 def test_config_full_layout_and_truncated_tail() -> None:
-    full = arcos.encode_config({**AMRISIM_CONFIG, "bootloader_version": "B1", "gyro_fw_version": -3},
-                               upto="gyro_fw_version")
+    full = arcos.encode_config(
+        {**AMRISIM_CONFIG, "bootloader_version": "B1", "gyro_fw_version": -3}, upto="gyro_fw_version"
+    )
     (body,) = PacketReceiver().feed(full)
     assert arcos.decode_config(body).fields["gyro_fw_version"] == -3
     # Older firmware ends early: a body that stops at a field boundary decodes to the fields present

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import signal
 import subprocess
@@ -37,7 +38,7 @@ def _odometry_stamps_never_go_back(monkeypatch: pytest.MonkeyPatch) -> Iterator[
     monkeypatch.setattr(ArcosRobot, "odometry", recording)
     yield
     for stamps in seen.values():
-        assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False)), stamps
+        assert all(b >= a for a, b in itertools.pairwise(stamps)), stamps
 
 
 def motion(received: list[Received]) -> list[tuple[str, int]]:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import threading
 import time
 
 import pytest
@@ -131,12 +133,40 @@ def test_a_malformed_url_is_bad_input() -> None:
         open_robot("nosuch://x")
 
 
-def test_an_endpoint_that_refuses_is_a_run_failure() -> None:
+def test_an_endpoint_that_refuses_is_a_run_failure_after_the_connect_timeout(caplog) -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # bound but not listening: connections are refused
-        with pytest.raises(RunFailure, match=f"127.0.0.1:{port}: cannot connect"):
-            open_robot(f"socket://127.0.0.1:{port}")
+        t0 = time.monotonic()
+        with pytest.raises(RunFailure, match=f"127.0.0.1:{port}: cannot connect within 0.5 s"):
+            open_robot(f"socket://127.0.0.1:{port}", connect_timeout=0.5)
+        assert time.monotonic() - t0 >= 0.5  # it kept trying for the whole timeout
+        with pytest.raises(RunFailure, match=f"127.0.0.1:{port}: cannot connect: "):
+            open_robot(f"socket://127.0.0.1:{port}", connect_timeout=0)  # 0: one attempt
+    waits = [r.getMessage() for r in caplog.records if "waiting up to" in r.getMessage()]
+    assert waits == [f"robot socket://127.0.0.1:{port}: connection refused; waiting up to 0.5 s for it to accept "
+                     "a connection"]  # fmt: skip
+
+
+def test_a_robot_that_starts_listening_late_is_connected() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    emu = ArcosEmulator(port=port)
+    started = threading.Event()
+
+    def start_late() -> None:
+        time.sleep(0.5)  # refused meanwhile
+        emu.__enter__()
+        started.set()
+
+    threading.Thread(target=start_late).start()
+    try:
+        with open_robot(f"socket://127.0.0.1:{port}", connect_timeout=20, **FAST) as robot:
+            assert started.is_set() and robot.identity.name == "Emulator"
+    finally:
+        started.wait(20)
+        emu.close()
 
 
 def test_a_port_that_answers_nothing_fails_after_the_retries() -> None:
@@ -209,26 +239,29 @@ class _Interrupted(Exception):
     pass
 
 
-def test_a_signal_during_close_waits_until_the_shutdown_sequence_is_sent() -> None:
-    """SIGTERM in the middle of close() (during the pause before CLOSE) must not cut the sequence."""
-    import signal
-    import threading
+@pytest.mark.parametrize("transport", ["tcp", "pty"])
+@pytest.mark.parametrize("delay", [0.05, 0.3], ids=["before CLOSE", "after CLOSE"])
+def test_a_signal_during_close_waits_until_the_shutdown_sequence_is_delivered(transport: str, delay: float) -> None:
+    """SIGTERM in the middle of close(), in the pause before CLOSE or while it reads after CLOSE, must
+    not cut the sequence: the robot handles VEL 0, RVEL 0, ENABLE 0, CLOSE last, nothing dropped."""
 
     def handler(signum: int, frame: object) -> None:
         raise _Interrupted
 
     previous = signal.signal(signal.SIGTERM, handler)
     try:
-        with ArcosEmulator() as emu:
+        with ArcosEmulator(transport=transport) as emu:
             robot = open_robot(emu.url, **FAST)
-            robot.command(0.1, 0.2, 0)
-            # ENABLE 0 goes out first, then a 0.1 s pause, then CLOSE: signal inside the pause
-            threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGTERM)).start()
+            for k in range(200):
+                robot.command(0.1, 0.2 + 0.001 * k, k)
+            # ENABLE 0 goes out first, then a 0.1 s pause, then CLOSE, then the reading
+            threading.Timer(delay, os.kill, (os.getpid(), signal.SIGTERM)).start()
             with pytest.raises(_Interrupted):
                 robot.close()
-                time.sleep(1.0)  # the deferred signal is delivered here at the latest
+                time.sleep(2.0)  # the deferred signal is delivered here at the latest
             assert emu.wait_for(lambda r: r and r[-1].name == "CLOSE", timeout=2.0)
             names = [r.name for r in emu.received()]
             assert names[-4:] == ["VEL", "RVEL", "ENABLE", "CLOSE"]
+            assert emu.dropped == []
     finally:
         signal.signal(signal.SIGTERM, previous)
