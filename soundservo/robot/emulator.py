@@ -42,6 +42,7 @@ import socket
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal, Self
 
@@ -144,6 +145,8 @@ class ArcosEmulator:
         pose: the robot's initial (x m, y m, theta rad) in the controller's frame, e.g. near the
             15-bit wrap of XPOS at 32.767 m.
         port: TCP port on 127.0.0.1 (0: an ephemeral one; 8101 is the vendor simulator's).
+        clock: the simulated robot's time (ns, never decreasing), e.g. a world's audio clock; None:
+            the wall clock. The server's cycle, watchdog and SIPs always run on the wall clock.
     """
 
     def __init__(
@@ -166,6 +169,7 @@ class ArcosEmulator:
         battery: int = 130,
         pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
         port: int = 0,
+        clock: Callable[[], int] | None = None,
     ) -> None:
         self.identity = Sync2Reply(name, "Pioneer", subclass)
         self.params = arcos.ROBOT_PARAMS[subclass]
@@ -198,11 +202,15 @@ class ArcosEmulator:
         self._silent = False
         self._drop = threading.Event()
         self._running = threading.Event()
+        self._idle = threading.Event()  # no client session in progress
+        self._idle.set()
         self._thread: threading.Thread | None = None
         self._listener: socket.socket | None = None
         self._pty: tuple[int, int] | None = None
         self.url = ""
         self._t0 = time.monotonic()
+        self._clock = clock
+        self._enabled = threading.Event()  # a client has enabled the motors in this session
         self._estop_button = False
         self._reset_robot()
 
@@ -265,10 +273,24 @@ class ArcosEmulator:
             time.sleep(0.005)
         return False
 
+    def wait_client_gone(self, timeout: float) -> bool:
+        """Wait until a client has had its session and ended it (CLOSE, or the connection went away)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.sessions and self._idle.is_set():
+                return True
+            self._idle.wait(0.05)
+        return False
+
+    def wait_enabled(self, timeout: float) -> bool:
+        """Wait until a client has opened a session and enabled the motors; whether it did."""
+        return self._enabled.wait(timeout)
+
     @property
     def pose(self) -> tuple[float, float, float]:
-        """The simulated robot's (x m, y m, theta rad)."""
+        """The simulated robot's (x m, y m, theta rad), now (on its clock)."""
         with self._lock:
+            self._robot.advance_to(self._now_ns())
             return self._robot.x, self._robot.y, self._robot.theta
 
     @property
@@ -317,6 +339,8 @@ class ArcosEmulator:
         self._next_sip = time.monotonic()
 
     def _now_ns(self) -> int:
+        if self._clock is not None:
+            return self._clock()
         return round((time.monotonic() - self._t0) * _NS)
 
     def _serve(self) -> None:
@@ -326,6 +350,7 @@ class ArcosEmulator:
                 continue
             self.sessions += 1
             self._drop.clear()
+            self._idle.clear()
             with self._lock:
                 self._reset_robot()
             try:
@@ -333,6 +358,7 @@ class ArcosEmulator:
             finally:
                 if self.transport == "tcp":
                     link.close()
+                self._idle.set()
 
     def _accept(self) -> _Link | None:
         if self._pty is not None:
@@ -455,6 +481,8 @@ class ArcosEmulator:
                 self._setpoint = (self._setpoint[0], math.radians(arg))
             elif cmd == Command.ENABLE and isinstance(arg, int):
                 self._motors = bool(arg) and not self.refuse_enable
+                if self._motors:
+                    self._enabled.set()
             elif cmd in (Command.ESTOP, Command.STOP):
                 self._setpoint = (0.0, 0.0)
                 if cmd == Command.ESTOP:  # maximum deceleration: stop now

@@ -12,7 +12,14 @@ ground truth. So the whole live path except the sound card is exercised:
 
 from __future__ import annotations
 
+import array
+import fcntl
+import logging
 import math
+import os
+import stat
+import sys
+import termios
 import time
 
 import numpy as np
@@ -26,6 +33,10 @@ from soundservo.stages.capture import CaptureConfig, CaptureStage
 __all__ = ["serve_world"]
 
 _NS = 1_000_000_000
+_CLIENT_GONE_TIMEOUT = 30.0  # s the robot is served after the audio ended, for the client to CLOSE it
+_MAX_UNREAD_BLOCKS = 1  # blocks of audio the world may have in its output pipe, unread by the chain
+
+log = logging.getLogger(__name__)
 
 
 def serve_world(
@@ -37,10 +48,16 @@ def serve_world(
     rate: int = 48000,
     block: int = 2560,
     on_ready: object = None,
+    wait_controller: float = 60.0,
 ) -> int:
     """Serve the robot on `port` and stream the room's audio for `duration` s; returns the blocks written.
 
-    The emulator's frame is the room's: it starts at the scenario's start pose.
+    The emulator's frame is the room's: it starts at the scenario's start pose. Its robot moves on the
+    world's clock (the audio rendered so far), not the wall clock: when the chain downstream cannot
+    keep up with real time, the pipes fill, the world waits on them, and the robot waits with it, so
+    the scenario plays out the same (up to the loop's delay) however loaded the machine. The audio
+    starts once a controller has enabled the robot (at most `wait_controller` s). After the audio the
+    robot is still served until its client has closed it, so the controller can stop it.
     """
     desired = tuple(scenario.task.desired_tdoa or ())
     labels = np.argsort(scenario.true_tdoa(scenario.start_pose(), 0.0), kind="stable")
@@ -49,15 +66,23 @@ def serve_world(
             "sim", {"scenario": str(scenario.path), "seed": scenario.seed, "serve_robot": port, "rate": rate}
         )
     )
-    with ArcosEmulator(port=port, pose=scenario.start_pose()) as emu:
+    world = [0]  # ns: the world's clock, the audio rendered so far; the robot moves on it
+    with ArcosEmulator(port=port, pose=scenario.start_pose(), clock=lambda: world[0]) as emu:
         if callable(on_ready):
             on_ready(emu)
         renderer = scenario.renderer(rate=rate)
         capture = CaptureStage(rate, 2, CaptureConfig())
+        # The world starts when a controller has enabled the robot: a controller that is slow to
+        # start (a loaded machine) then misses none of the scenario.
+        if not emu.wait_enabled(wait_controller):
+            log.warning("sim: no controller enabled the robot on port %d within %g s; starting", port, wait_controller)
         t0 = time.monotonic()
         steps = math.ceil(duration * rate / block)
+        pipe = _output_pipe(writer)
         for k in range(steps):
             t_mid = ((2 * k + 1) * block * _NS) // (2 * rate)
+            world[0] = (k * block * _NS) // rate
+            _wait_drained(pipe, _MAX_UNREAD_BLOCKS * block * 4)  # 4 bytes a stereo int16 frame
             pose = emu.pose
             for msg in truth_messages(scenario, t_mid, pose, labels, desired):
                 writer.write(msg)
@@ -66,4 +91,42 @@ def serve_world(
             time.sleep(max(0.0, t0 + (k + 1) * block / rate - time.monotonic()))
             for msg in capture.push(y):
                 writer.write(msg)
+            world[0] = ((k + 1) * block * _NS) // rate
+        # The audio ends here, the robot does not: the chain downstream is still working through what
+        # is in the pipes, and its controller must be able to stop and CLOSE the robot. So end the
+        # stream (downstream sees the end of its input) and keep serving until the client has gone.
+        writer.close()
+        if emu.sessions and not emu.wait_client_gone(_CLIENT_GONE_TIMEOUT):
+            log.warning("sim: the robot's client did not close within %g s of the end", _CLIENT_GONE_TIMEOUT)
     return steps
+
+
+def _output_pipe(writer: LogWriter) -> int | None:
+    """The file descriptor of the writer's output when it is a pipe (standard output), else None."""
+    if not (writer.streaming and writer.name == "-"):
+        return None
+    try:
+        fd = sys.stdout.fileno()
+        return fd if stat.S_ISFIFO(os.fstat(fd).st_mode) else None
+    except (OSError, ValueError):
+        return None
+
+
+def _wait_drained(fd: int | None, limit: int) -> None:
+    """Wait until at most `limit` bytes written to the pipe `fd` are still unread downstream.
+
+    Without it a chain that falls behind real time holds up to a pipe's worth (64 KiB, 0.33 s of
+    48 kHz stereo) of old sound, and the controller steers from it: a loop delay that depends on the
+    machine's load, not on the scenario. With it the world waits for the chain, as its robot does.
+    """
+    if fd is None:
+        return
+    unread = array.array("i", [0])
+    while True:
+        try:
+            fcntl.ioctl(fd, termios.FIONREAD, unread)
+        except OSError:
+            return
+        if unread[0] <= limit:
+            return
+        time.sleep(0.002)

@@ -1,21 +1,29 @@
 """The whole live path but the sound card: the simulated world streams the room's audio for a robot
 behind the ARCOS emulator; `tdoa` and `servo` in a pipe chain drive that robot through the real
-driver, and the world's truth says the robot turned to face the speaker."""
+driver, and the world's truth says the robot turned to face the speaker.
+
+The chain is the README's, run by a shell as written: all three stages start at once, so `servo`
+may try the robot before the world listens (it retries), and the world waits for the controller to
+enable the robot before its audio starts. The world's robot moves on the world's clock (the audio
+rendered so far), so a loaded machine on which the chain falls behind real time slows the world,
+the robot and the chain together, and what is asserted depends on the scenario and the durations the
+test sets, not on the machine's speed.
+"""
 
 from __future__ import annotations
 
+import os
+import re
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from soundservo.log.reader import LogReader
 
-SCENARIO = Path(__file__).resolve().parents[2] / "data" / "scenarios" / "paper-a.toml"
-SS = [sys.executable, "-m", "soundservo"]
+ROOT = Path(__file__).resolve().parents[2]
 A = 0.31 / 343
 
 
@@ -25,45 +33,40 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _wait_listening(port: int, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-            return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on {port}")
+def readme_chain() -> str:
+    """The live chain's command line as the README shows it (one shell line)."""
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"```\n(soundservo sim data/scenarios/paper-a\.toml --serve-robot[^`]*)```", text)
+    assert block, "the README's live chain is missing"
+    return " ".join(block.group(1).split())
 
 
-def test_live_chain_faces_the_speaker(tmp_path):
-    port = _free_port()
-    run = tmp_path / "run.mcap"
-    # the world outlives the controller: servo stops after 6 s of input and closes the robot itself
-    world = subprocess.Popen(
-        [*SS, "sim", str(SCENARIO), "--serve-robot", str(port), "--duration", "12", "-o", "-"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+def test_the_readme_shows_the_chain_this_test_runs() -> None:
+    assert readme_chain() == (
+        "soundservo sim data/scenarios/paper-a.toml --serve-robot 8101 -o - | soundservo tdoa - -o - | "
+        "soundservo servo - --robot socket://127.0.0.1:8101 --desired 0 -o run.mcap"
     )
-    try:
-        _wait_listening(port)
-        tdoa = subprocess.Popen([*SS, "tdoa", "-", "-o", "-"], stdin=world.stdout, stdout=subprocess.PIPE)
-        world.stdout.close()
-        servo = subprocess.run(
-            [*SS, "servo", "-", "--robot", f"socket://127.0.0.1:{port}", "--desired", "0", "--duration", "6",
-             "-o", str(run)],
-            stdin=tdoa.stdout, capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        tdoa.stdout.close()
-        tdoa.kill()
-    finally:
-        world.kill()
-    assert servo.returncode == 0, servo.stderr
-    by = {}
-    for m in LogReader(run):
+
+
+def test_live_chain_as_written_faces_the_speaker(tmp_path: Path) -> None:
+    port = str(_free_port())
+    # As written, but for a free port, and 6 s of world (the source starts moving at 6 s): the audio
+    # ends, tdoa and servo see the end of their input, servo stops and closes the robot, all exit 0.
+    chain = readme_chain().replace("8101", port).replace("-o run.mcap", f"-o {tmp_path / 'run.mcap'}")
+    chain = chain.replace("paper-a.toml ", "paper-a.toml --duration 6 ", 1)
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    script = f"{chain}\necho status ${{PIPESTATUS[*]}} >&2\n"
+    res = subprocess.run(["bash", "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert "status 0 0 0" in res.stderr, res.stderr
+    assert "Error" not in res.stderr and "Traceback" not in res.stderr, res.stderr
+    by: dict[str, list] = {}
+    for m in LogReader(tmp_path / "run.mcap"):
         by.setdefault(m.topic, []).append(m.record)
     assert {"/audio", "/tdoa/peaks", "/tdoa/init", "/track", "/cmd_vel", "/odom", "/sim/truth/tdoa"} <= set(by)
     bearings = np.degrees(np.arcsin(np.clip([t.tdoa[0] / A for t in by["/sim/truth/tdoa"]], -1, 1)))
+    assert len(bearings) == 113  # the whole 6 s of world reached the log: ceil(6 * 48000 / 2560) blocks
     assert abs(bearings[0]) > 20
     assert np.all(np.abs(bearings[-10:]) < 8), bearings[-10:]  # faced the speaker, from the world's truth
     assert any(abs(c.omega) > 0.1 for c in by["/cmd_vel"])  # and it was the servo's commands that turned it
+    stamps = [o.stamp for o in by["/odom"]]
+    assert stamps == sorted(stamps)
