@@ -1,59 +1,94 @@
-"""Bench: ARCOS driver latency and command rate against the emulator (TCP and pty).
+"""Bench: the ARCOS driver's pacing against the emulator (TCP and pty): rate on the wire, latency.
 
-    python bench/bench_driver.py [--seconds 2]
+    python bench/bench_driver.py [--seconds 2] [--n 60]
 
-Latency = time from calling `command()` to the emulator having read the whole RVEL packet (the
-second of the pair), both clocks `time.perf_counter_ns` in one process, so it includes the emulator
-thread's wake-up. The sustained rate is how many command() calls per second complete, with every
-pair arriving whole at the emulator. A pty has no baud-rate pacing: a real 9600-baud line carries
-18 bytes per command in about 19 ms, i.e. at most ~53 commands/s (~213/s at 38400).
+The driver coalesces commands to the robot's cycle (at most one VEL/RVEL pair per `command_cycle`,
+the latest command wins; stops are never held back). For each transport and cycle this prints:
+
+- pairs/s: motion pairs that reached the emulator per second while the caller commands as fast as it
+  can (`--seconds`), against the configured rate (1 / cycle, or the SIPs/s for "sip");
+- latency: from a `command()` call to its RVEL bytes read by the emulator, for n commands issued at
+  random moments (uniform over 0 to 1.5 cycles apart) with distinct values; a command replaced by a
+  newer one before its cycle never goes out (counted as replaced). It must stay under the cycle;
+- stop: from a `command(0, 0)` after motion to its RVEL on the wire (never held back).
+
+Both clocks are `time.perf_counter_ns` in one process, so latency includes the emulator thread's
+wake-up. A pty has no baud-rate pacing: a real 9600-baud line carries 18 bytes per pair in ~19 ms.
 """
 
 from __future__ import annotations
 
 import argparse
+import random
 import statistics
 import time
+from typing import Literal
 
 import numpy as np
 
 from soundservo.log.records import Message, TdoaInit, TdoaPeaks
 from soundservo.robot.base import open_robot
 from soundservo.robot.drive import send_commands
-from soundservo.robot.emulator import ArcosEmulator
+from soundservo.robot.emulator import ArcosEmulator, Received
 from soundservo.stages.servo import ServoConfig, ServoStage
 
 A = 0.31 / 343
+Cycle = float | Literal["sip"]
 
 
-def latency(transport: str, n: int = 300, period: float = 0.02) -> tuple[list[float], list[float]]:
-    """Latencies (ms) on the wire and durations (ms) of the command() call, n commands at `period` s."""
-    out, calls = [], []
-    with ArcosEmulator(transport=transport) as emu, open_robot(emu.url, sync_timeout=0.5) as robot:
-        for k in range(n):
-            before = len(emu.received())
-            t0 = time.perf_counter_ns()
-            robot.command(0.1 + 0.001 * (k % 50), 0.1, k)
-            calls.append((time.perf_counter_ns() - t0) / 1e6)
-            emu.wait_for(lambda r, b=before: len(r) >= b + 2 and r[-1].name == "RVEL", timeout=1.0)
-            out.append((emu.received()[-1].t_ns - t0) / 1e6)
-            time.sleep(period)
-    return out, calls
+def _pairs(emu: ArcosEmulator) -> list[Received]:
+    """Motion VEL packets on the wire (VEL is command 11), in arrival order."""
+    return [r for r in emu.wire() if r.cmd == 11 and r.arg != 0]
 
 
-def rate(transport: str, seconds: float) -> tuple[float, float, int]:
-    """(commands/s sent, commands/s received whole, bad checksums at the emulator)."""
-    with ArcosEmulator(transport=transport) as emu, open_robot(emu.url, sync_timeout=0.5) as robot:
-        before = sum(1 for r in emu.received() if r.name == "RVEL")
+def rate(transport: str, cycle: Cycle, seconds: float) -> tuple[float, float]:
+    """(motion pairs/s on the wire under a flood of commands, the configured rate in pairs/s)."""
+    with ArcosEmulator(transport=transport) as emu, open_robot(emu.url, command_cycle=cycle) as robot:
+        before, sips0 = len(_pairs(emu)), emu.sips_sent
         t0 = time.perf_counter()
         k = 0
         while time.perf_counter() - t0 < seconds:
-            robot.command(0.2, 0.1 * (k % 3), k)
+            robot.command(0.1 + 0.001 * (k % 100), 0.1, k)
             k += 1
         elapsed = time.perf_counter() - t0
-        time.sleep(0.2)
-        got = sum(1 for r in emu.received() if r.name == "RVEL") - before
-        return k / elapsed, got / elapsed, emu.rx.bad_checksums
+        got = len(_pairs(emu)) - before
+        target = (emu.sips_sent - sips0) / elapsed if cycle == "sip" else 1.0 / cycle
+        return got / elapsed, target
+
+
+def latency(transport: str, cycle: Cycle, n: int) -> tuple[list[float], int, list[float]]:
+    """(ms from command() to its VEL on the wire for those sent, how many were replaced, stop ms)."""
+    period = 0.1 if cycle == "sip" else cycle
+    rng = random.Random(1)
+    out, stops, replaced = [], [], 0
+    with ArcosEmulator(transport=transport) as emu, open_robot(emu.url, command_cycle=cycle) as robot:
+        calls: dict[int, int] = {}
+        for k in range(n):
+            vel = 100 + k  # distinct, so each packet on the wire names its command
+            calls[vel] = time.perf_counter_ns()
+            robot.command(vel / 1000.0, 0.1, k)
+            time.sleep(rng.uniform(0.0, 1.5 * period))
+        time.sleep(2 * period)
+        arrived = {r.arg: r.t_ns for r in emu.wire() if r.cmd == 11}
+        for vel, t_call in calls.items():
+            if vel in arrived:
+                out.append((arrived[vel] - t_call) / 1e6)
+            else:
+                replaced += 1
+        for _ in range(10):  # stops, each after motion
+            robot.command(0.2, 0.0, 0)
+            time.sleep(period)
+            since = len(emu.wire())
+            t0 = time.perf_counter_ns()
+            robot.command(0.0, 0.0, 0)
+            emu_wait = time.monotonic() + 1.0
+            while time.monotonic() < emu_wait:
+                zero = [r for r in emu.wire()[since:] if r.cmd == 11 and r.arg == 0]
+                if zero:
+                    stops.append((zero[0].t_ns - t0) / 1e6)
+                    break
+                time.sleep(0.0005)
+    return out, replaced, stops
 
 
 def _servo_and_peaks(n: int) -> tuple[ServoStage, list[Message]]:
@@ -68,25 +103,10 @@ def _servo_and_peaks(n: int) -> tuple[ServoStage, list[Message]]:
     return stage, msgs
 
 
-def servo_latency(transport: str, n: int = 300, period: float = 0.02) -> list[float]:
-    """ms from a window's peaks entering the servo stage to its RVEL read by the emulator."""
-    stage, msgs = _servo_and_peaks(n)
-    out = []
-    with ArcosEmulator(transport=transport) as emu, open_robot(emu.url, sync_timeout=0.5) as robot:
-        for msg in msgs:
-            before = len(emu.received())
-            t0 = time.perf_counter_ns()
-            send_commands(stage.process(msg), robot)
-            emu.wait_for(lambda r, b=before: len(r) >= b + 2 and r[-1].name == "RVEL", timeout=1.0)
-            out.append((emu.received()[-1].t_ns - t0) / 1e6)
-            time.sleep(period)
-    return out
-
-
 def servo_rate(transport: str, seconds: float) -> float:
     """Windows per second the servo stage plus the driver sustain, back to back."""
     stage, msgs = _servo_and_peaks(20000)
-    with ArcosEmulator(transport=transport) as emu, open_robot(emu.url, sync_timeout=0.5) as robot:
+    with ArcosEmulator(transport=transport) as emu, open_robot(emu.url) as robot:
         t0 = time.perf_counter()
         k = 0
         while time.perf_counter() - t0 < seconds and k < len(msgs):
@@ -103,23 +123,27 @@ def p99(values: list[float]) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=2.0)
-    parser.add_argument("--n", type=int, default=300)
+    parser.add_argument("--n", type=int, default=60)
     args = parser.parse_args()
-    header = ("transport", "median ms", "p99 ms", "max ms", "call p99", "sent/s", "recv/s", "bad")
-    print("{:<10} {:>10} {:>8} {:>8} {:>9} {:>9} {:>9} {:>4}".format(*header))
+    print("| transport | cycle | pairs/s on the wire | configured | ratio | latency median ms | p99 ms | max ms "
+          "| max / cycle | replaced | stop median ms | stop max ms |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for transport in ("tcp", "pty"):
-        lat, calls = latency(transport, args.n)
-        sent, got, bad = rate(transport, args.seconds)
-        print(
-            f"{transport:<10} {statistics.median(lat):>10.3f} {p99(lat):>8.3f} {max(lat):>8.3f} "
-            f"{p99(calls):>9.3f} {sent:>9.0f} {got:>9.0f} {bad:>4}"
-        )
-    print("\n| servo: peaks in -> RVEL on the wire | median ms | p99 ms | sustained control rate | x paper's 12 Hz |")
-    print("|---|---:|---:|---:|---:|")
+        for cycle in (0.1, 0.05, "sip"):
+            got, target = rate(transport, cycle, args.seconds)
+            lat, replaced, stops = latency(transport, cycle, args.n)
+            period_ms = 100.0 if cycle == "sip" else cycle * 1000
+            label = "sip" if cycle == "sip" else f"{cycle * 1000:g} ms"
+            print(
+                f"| {transport} | {label} | {got:.2f} | {target:.2f} | {got / target:.3f} | "
+                f"{statistics.median(lat):.1f} | {p99(lat):.1f} | {max(lat):.1f} | {max(lat) / period_ms:.2f} | "
+                f"{replaced}/{args.n} | {statistics.median(stops):.3f} | {max(stops):.3f} |"
+            )
+    print("\n| servo + driver, back to back | sustained control rate | x paper's 12 Hz |")
+    print("|---|---:|---:|")
     for transport in ("tcp", "pty"):
-        lat = servo_latency(transport, args.n)
         hz = servo_rate(transport, args.seconds)
-        print(f"| {transport} | {statistics.median(lat):.3f} | {p99(lat):.3f} | {hz:,.0f} Hz | {hz / 12:,.0f} |")
+        print(f"| {transport} | {hz:,.0f} Hz | {hz / 12:,.0f} |")
 
 
 if __name__ == "__main__":

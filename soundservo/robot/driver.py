@@ -326,7 +326,7 @@ class ArcosRobot(RobotContext):
         self._last_sip_ns = time.monotonic_ns()
         self._sent: tuple[int, int] = (0, 0)  # the VEL/RVEL pair the robot has (it starts stopped)
         self._pending: tuple[int, int] | None = None  # the latest command, waiting for its cycle
-        self._last_pair = -math.inf  # monotonic s of the last motion pair written
+        self._next_slot = -math.inf  # monotonic s from which the next motion pair may go
         self._sip_since_pair = True
         self._estopped = False
         self._closing = False
@@ -498,14 +498,19 @@ class ArcosRobot(RobotContext):
         """May a motion pair go out now? One per command_cycle, or one per SIP received."""
         if self.command_cycle == "sip":
             return self._sip_since_pair
-        return now >= self._last_pair + self.command_cycle
+        return now >= self._next_slot
 
     def _send_pair(self, pair: tuple[int, int], now: float, *, motion: bool = True) -> None:
         """Write VEL, RVEL. A motion pair uses up the cycle; a stop is never held back and does not."""
         self._send(arcos.encode(Command.VEL, pair[0]) + arcos.encode(Command.RVEL, pair[1]))
         self._sent = pair
         if motion:
-            self._last_pair = now
+            if self.command_cycle != "sip":
+                # Slots on a grid, so a writer woken late does not slow the rate below 1 / cycle;
+                # after an idle spell the grid restarts now.
+                late = now - self._next_slot
+                cycle = float(self.command_cycle)
+                self._next_slot = self._next_slot + cycle if 0 <= late < cycle else now + cycle
             self._sip_since_pair = False
             self._counts["pairs"] += 1
 
@@ -515,7 +520,7 @@ class ArcosRobot(RobotContext):
     def _writer_wait(self, now: float) -> float:
         """Seconds the writer may sleep: its watchdog period, or less when a pending pair falls due."""
         if self._pending is not None and self.command_cycle != "sip":
-            return max(0.0, min(_WATCHDOG_PERIOD, self._last_pair + self.command_cycle - now))
+            return max(0.0, min(_WATCHDOG_PERIOD, self._next_slot - now))
         return _WATCHDOG_PERIOD
 
     # -- threads -----------------------------------------------------------------------------------

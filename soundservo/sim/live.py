@@ -4,10 +4,13 @@
 emulator on 127.0.0.1:PORT (the vendor simulator's protocol), which any `soundservo servo --robot
 socket://127.0.0.1:PORT` drives through the real driver; every 53 ms the room's audio is rendered
 for the emulated robot's current pose and written as `/audio`, paced like a sound card, with the
-ground truth. So the whole live path except the sound card is exercised:
+ground truth. So the whole live path except the sound card is exercised, all three started at once:
 
     soundservo sim paper-a.toml --serve-robot 8101 -o - | soundservo tdoa - -o - |
-        soundservo servo - --robot socket://127.0.0.1:8101 -o run.mcap
+        soundservo servo - --robot socket://127.0.0.1:8101 --desired 0 -o run.mcap
+
+The world's time is its own (see `serve_world`): it starts when the controller has enabled the robot,
+the robot moves on it, and it waits for the chain rather than run ahead of it.
 """
 
 from __future__ import annotations
