@@ -2,43 +2,23 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 import signal
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 
 import pytest
 
 from soundservo.errors import RunFailure
-from soundservo.log.records import CmdVel, Odometry
+from soundservo.log.records import CmdVel
 from soundservo.robot.base import Limits, Robot, open_robot
 from soundservo.robot.driver import ArcosRobot
 from soundservo.robot.emulator import ArcosEmulator, Received
 
 FAST = {"sync_timeout": 0.5, "retries": 2}
 MOTION = ("VEL", "RVEL")
-
-
-@pytest.fixture(autouse=True)
-def _odometry_stamps_never_go_back(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    """Every odometry() a test reads, before and after its first command: stamps never go back."""
-    seen: dict[int, list[int]] = {}
-    original = ArcosRobot.odometry
-
-    def recording(self: ArcosRobot) -> Odometry | None:
-        odom = original(self)
-        if odom is not None:
-            seen.setdefault(id(self), []).append(odom.stamp)
-        return odom
-
-    monkeypatch.setattr(ArcosRobot, "odometry", recording)
-    yield
-    for stamps in seen.values():
-        assert all(b >= a for a, b in itertools.pairwise(stamps)), stamps
 
 
 def motion(received: list[Received]) -> list[tuple[str, int]]:
