@@ -256,7 +256,10 @@ class ArcosEmulator:
             return list(self._received)
 
     def wire(self) -> list[Received]:
-        """Every valid packet as it arrived (handled or not), in order: the bytes on the wire."""
+        """Every valid packet as it arrived (handled or not), in order: the bytes on the wire.
+
+        Their `name` is empty and `handled` None: the server names a packet when it handles it.
+        """
         with self._lock:
             return list(self._wire)
 
