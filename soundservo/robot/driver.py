@@ -500,17 +500,20 @@ class ArcosRobot(RobotContext):
             return self._sip_since_pair
         return now >= self._next_slot
 
-    def _send_pair(self, pair: tuple[int, int], now: float, *, motion: bool = True) -> None:
-        """Write VEL, RVEL. A motion pair uses up the cycle; a stop is never held back and does not."""
+    def _send_pair(self, pair: tuple[int, int], now: float, *, motion: bool = True, due: bool = False) -> None:
+        """Write VEL, RVEL. A motion pair uses up the cycle; a stop is never held back and does not.
+
+        `due`: the writer sends a pending pair at its slot; the next slot then follows on the grid,
+        so a writer woken late does not slow the rate below 1 / cycle. A pair sent by `command()` into
+        an idle cycle starts the grid anew.
+        """
         self._send(arcos.encode(Command.VEL, pair[0]) + arcos.encode(Command.RVEL, pair[1]))
         self._sent = pair
         if motion:
             if self.command_cycle != "sip":
-                # Slots on a grid, so a writer woken late does not slow the rate below 1 / cycle;
-                # after an idle spell the grid restarts now.
-                late = now - self._next_slot
                 cycle = float(self.command_cycle)
-                self._next_slot = self._next_slot + cycle if 0 <= late < cycle else now + cycle
+                on_grid = due and now - self._next_slot < cycle
+                self._next_slot = self._next_slot + cycle if on_grid else now + cycle
             self._sip_since_pair = False
             self._counts["pairs"] += 1
 
@@ -623,7 +626,7 @@ class ArcosRobot(RobotContext):
                 log.warning("robot %s: no command for %.2f s; stopped", self.spec, now - self._last_command)
             elif self._pending is not None and self._slot_open(now):
                 pair, self._pending = self._pending, None
-                self._send_pair(pair, now)
+                self._send_pair(pair, now, due=True)
             elif now - self._last_write > self.pulse_interval:
                 self._send(arcos.encode(Command.PULSE))
                 self._counts["pulses"] += 1
