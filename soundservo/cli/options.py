@@ -70,7 +70,8 @@ def passthrough_option(f: F) -> F:
         "--passthrough/--no-passthrough",
         default=True,
         show_default=True,
-        help="Copy the input log's topics to the output, so the last log of a chain holds every stage.",
+        help="Copy the input log's topics to the output, so the last log of a chain holds every stage; "
+        "the topics this stage writes are not copied but replaced by its own.",
     )(f)
 
 

@@ -1,5 +1,8 @@
 """Run a stage from an input log to an output log: read, pass through, process, write, report.
 
+The pass-through copies every input topic but the ones the stage writes (`stage.writes`): running a
+stage again on a log that holds its topics replaces them, so no channel carries two runs.
+
 The output log is closed on every exit path (end of input, error, Ctrl-C, a closed downstream pipe),
 so whatever was written stays readable. Upstream metadata records are copied, and the stage's own
 parameters are added as one more `soundservo` record.
@@ -81,12 +84,16 @@ def run_stage_on_logs(
     writer.write_metadata(metadata or stage_metadata(stage.name, stage.parameters()))
     reader = LogReader(source, on_metadata=lambda name, values: writer.write_metadata(values, name=name))
     read = consumed = 0
+    replaced: dict[str, int] = {}  # the input's copies of the stage's own topics, dropped
+    writes = frozenset(getattr(stage, "writes", ()))
     show = not writer.streaming and sys.stderr.isatty()
     with reader, Progress(_size(source), enabled=show, label=f"{stage.name} {Path(source).name}") as bar:
         for entry in reader.entries():
             read += 1
             msg = entry.message if entry.topic in stage.topics else None  # a bad message is not copied
-            if passthrough:
+            if passthrough and entry.topic in writes:
+                replaced[entry.topic] = replaced.get(entry.topic, 0) + 1
+            elif passthrough:
                 raw = Raw(entry.schema_name, entry.data)  # copied as stored, never re-encoded
                 writer.write(Message(entry.topic, entry.log_time, raw), schema_data=entry.schema_data)
             if msg is not None:
@@ -102,6 +109,8 @@ def run_stage_on_logs(
                 bar.update(reader.bytes_read)
         for out in _named(source, stage.finish):
             writer.write(out)
+    for topic, n in sorted(replaced.items()):
+        log.info("%s: its %d %s messages replaced by this %s run's", reader.name, n, topic, stage.name)
     if reader.truncated:
         log.warning("%s: %s; read %d messages up to there", reader.name, reader.problem, read)
     if consumed == 0:

@@ -3,7 +3,11 @@
 Two modes, chosen from the target:
 - a file path: chunked, zstd-compressed, indexed; chunks are closed and the file flushed at least once
   a second (wall time; a timer thread does it when no message comes), so a crash loses at most about a
-  second;
+  second. The log is written beside its target (`TARGET.<random>.part`) and renamed onto the target
+  when it is closed, so a target is never half-replaced: a run that ends normally, or fails at run time
+  after writing messages (the partial log is the evidence), puts its log there; a run refused as bad
+  input, or one that wrote no message, leaves the target (and the folders) as they were. A crash
+  (SIGKILL, power) leaves the `.part` file, readable up to its last whole record;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
 """
@@ -11,7 +15,9 @@ Two modes, chosen from the target:
 from __future__ import annotations
 
 import json
+import os
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -22,6 +28,7 @@ from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 import soundservo
+from soundservo.errors import BadInput
 from soundservo.log._streams import CountingStream
 from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.errors import LogError, LogExistsError
@@ -51,20 +58,19 @@ class LogWriter:
     def __init__(self, target: str | Path | BinaryIO, *, overwrite: bool = False, chunk_size: int = 1 << 20) -> None:
         self.name = str(target) if isinstance(target, (str, Path)) else getattr(target, "name", "<stream>")
         self._file: BinaryIO | None = None
+        self.target: Path | None = None  # the file the log goes to when it is closed (file mode)
+        self.partial: Path | None = None  # the file being written (file mode), beside the target
+        self._made_dirs: list[Path] = []  # folders created for the output, removed if it is discarded
         self.streaming = not isinstance(target, (str, Path)) or str(target) == "-"
         if self.streaming:
+            if str(target) == "-" and sys.stdout.isatty():
+                raise LogError("-o -: standard output is a terminal, not a pipe; give -o FILE or pipe it to a stage")
             raw = sys.stdout.buffer if str(target) == "-" else target
             self._out: Any = CountingStream(raw)  # type: ignore[arg-type]
             self._writer = Writer(self._out, use_chunking=False, compression=CompressionType.NONE)
         else:
-            path = Path(target)
-            if path.exists() and not overwrite:
-                raise LogExistsError(f"{path}: exists (use --overwrite to replace it)")
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                self._file = open(path, "wb")  # noqa: SIM115 (closed in close())
-            except OSError as err:
-                raise LogError(f"{path}: cannot write ({err.strerror})") from err
+            self.target = Path(target)
+            self._file = self._open_partial(self.target, overwrite)
             self._out = self._file
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=Profile.ROS2, library=f"soundservo {soundservo.__version__}")
@@ -82,6 +88,35 @@ class LogWriter:
         if not self.streaming:
             self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
             self._flusher.start()
+
+    def _open_partial(self, path: Path, overwrite: bool) -> BinaryIO:
+        """Create the folders and the `.part` file beside `path` that the log is written into."""
+        if path.exists() and not overwrite:
+            raise LogExistsError(f"{path}: exists (use --overwrite to replace it)")
+        if path.is_dir():
+            raise LogError(f"{path}: is a directory, not a log file")
+        missing = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
+        try:
+            for folder in reversed(missing):
+                folder.mkdir()
+                self._made_dirs.insert(0, folder)
+            fd, name = tempfile.mkstemp(prefix=f"{path.name}.", suffix=".part", dir=path.parent)
+        except OSError as err:
+            self._remove_made_dirs()
+            raise LogError(f"{path}: cannot write ({err.strerror})") from err
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # the mode open() would have given it, not mkstemp's 0600
+        self.partial = Path(name)
+        return os.fdopen(fd, "wb")
+
+    def _remove_made_dirs(self) -> None:
+        for folder in self._made_dirs:  # innermost first; a folder something else wrote into stays
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        self._made_dirs = []
 
     def _flush_loop(self) -> None:
         while not self._stop.wait(_FLUSH_PERIOD_S / 2):
@@ -130,8 +165,11 @@ class LogWriter:
         self._last_flush = time.monotonic()
         self._dirty = False
 
-    def close(self) -> None:
-        """Write the summary and close; safe to call twice. A closed pipe downstream is not an error."""
+    def close(self, *, keep: bool = True) -> None:
+        """Write the summary and close; safe to call twice. A closed pipe downstream is not an error.
+
+        A file is renamed onto its target if `keep`, else deleted with any folder made for it.
+        """
         with self._lock:
             if self._closed:
                 return
@@ -147,6 +185,19 @@ class LogWriter:
         finally:
             if self._file is not None:
                 self._file.close()
+                self._settle(keep)
+
+    def _settle(self, keep: bool) -> None:
+        assert self.partial is not None and self.target is not None
+        if keep:
+            os.replace(self.partial, self.target)  # atomic: the target is the old log or the new one
+            return
+        self.partial.unlink(missing_ok=True)
+        self._remove_made_dirs()
+
+    def discard(self) -> None:
+        """Close without keeping the file: the target stays as it was."""
+        self.close(keep=False)
 
     def __enter__(self) -> LogWriter:
         return self
@@ -154,4 +205,6 @@ class LogWriter:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        self.close()
+        # kept: a run that ended; or one that failed at run time (robot lost, upstream gone, Ctrl-C)
+        # after writing messages, as the evidence. Bad input, or nothing written: the target is untouched.
+        self.close(keep=exc is None or (not isinstance(exc, BadInput) and self.count > 0))

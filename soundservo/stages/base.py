@@ -20,10 +20,12 @@ class Stage(Protocol):
     Attributes:
         name: the stage's name (the key of its parameters in the log metadata).
         topics: the topics it consumes; others pass by it.
+        writes: the topics it produces; a pass-through of its input drops these (they are replaced).
     """
 
     name: str
     topics: frozenset[str]
+    writes: frozenset[str]
 
     def process(self, msg: Message) -> list[Message]:
         """Consume one message of `topics`, return what it produces (possibly nothing)."""

@@ -75,6 +75,7 @@ class CaptureStage:
     where: str = "input"
     name: str = "capture"
     topics: frozenset[str] = frozenset()
+    writes: frozenset[str] = frozenset({AUDIO_TOPIC})
 
     def __post_init__(self) -> None:
         if self.rate < MIN_RATE:

@@ -20,6 +20,7 @@ import numpy as np
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
+from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.robot.kinematics import robot_jacobian
 from soundservo.stages.control import AdaptiveGain, Gain, Inputs, Limits, PaperGain, Task, WhichL, pairs_from_track
@@ -125,6 +126,7 @@ class ServoStage:
             self.init_config = InitClusterConfig(sources=k, rate=self.tracker_config.rate)
         elif self.init_config.sources != k:
             raise BadInput(f"init-cluster is set for {self.init_config.sources} sources, desired values for {k}")
+        self._init_given = self.init is not None
         self.tracker: Tracker | None = None
         self._first: list[TdoaPeaks] = []
         self._previous: int | None = None
@@ -136,6 +138,12 @@ class ServoStage:
         self.last_error: np.ndarray | None = None
         self._jr = robot_jacobian(self.config.d_x)
         self._gain = self.config.make_gain()
+
+    @property
+    def writes(self) -> frozenset[str]:
+        """Its topics, with the robot's odometry the CLI adds; `/tdoa/init` only when it clusters itself."""
+        own = {TRACK_TOPIC, CMD_TOPIC, topics.ODOM, topics.TF}
+        return frozenset(own if self._init_given else {*own, INIT_TOPIC})
 
     def process(self, msg: Message) -> list[Message]:
         peaks = msg.record

@@ -390,6 +390,7 @@ class TdoaStage:
 
     name = "tdoa"
     topics = frozenset({AUDIO_TOPIC})
+    writes = frozenset({PEAKS_TOPIC})
 
     def __init__(self, config: TdoaConfig | None = None, *, batch: int = 0) -> None:
         self.config = config or TdoaConfig()

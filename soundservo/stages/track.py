@@ -421,6 +421,7 @@ class TrackStage:
 
     name = "track"
     topics = frozenset({"/tdoa/peaks", "/cmd_vel"})
+    writes = frozenset({"/track"})
 
     def __init__(
         self,

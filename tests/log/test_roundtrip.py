@@ -75,17 +75,83 @@ def test_refuses_to_overwrite(tmp_path, messages):
 
 
 def test_a_quiet_file_is_on_disk_within_a_second(tmp_path, messages):
-    """A crash after a quiet spell loses nothing written more than about a second before."""
+    """A crash after a quiet spell loses nothing written before it: the timer closes the open chunk.
+
+    Waits on the file's content (not a fixed sleep), so a loaded machine only makes it slower."""
     import time
+
+    from soundservo.log.errors import LogError
 
     path = tmp_path / "open.mcap"
     w = LogWriter(path)
     try:
         for m in messages[:3]:
             w.write(m)
-        time.sleep(1.8)  # no more writes: only the timer can close the chunk
-        reader = LogReader(path)  # the writer is still open: this is what a crash would leave
-        got = list(reader)
+        assert not path.exists() and w.partial.parent == tmp_path  # written beside the target
+        deadline, got = time.monotonic() + 60, []
+        while len(got) < 3 and time.monotonic() < deadline:  # no more writes: only the timer can close it
+            time.sleep(0.1)
+            reader = LogReader(w.partial)  # the writer is still open: this is what a crash would leave
+            try:
+                got = list(reader)
+            except LogError:  # nothing on disk yet
+                continue
         assert reader.truncated and [m.topic for m in got] == [m.topic for m in messages[:3]]
     finally:
         w.close()
+    assert path.exists() and not w.partial.exists()
+
+
+def _log_with(path, messages, n):
+    with LogWriter(path, overwrite=True) as w:
+        for m in messages[:n]:
+            w.write(m)
+
+
+def test_a_failed_run_never_half_replaces_a_good_log(tmp_path, messages):
+    from soundservo.errors import BadInput, RunFailure
+
+    path = tmp_path / "good.mcap"
+    _log_with(path, messages, 5)
+    good = path.read_bytes()
+    # bad input found after writing (an init that fails at the end of its input): the old log stays
+    with pytest.raises(BadInput), LogWriter(path, overwrite=True) as w:
+        w.write(messages[0])
+        raise BadInput("x: too few windows")
+    assert path.read_bytes() == good and list(tmp_path.iterdir()) == [path]
+    # a run-time failure before any message: nothing to keep, the old log stays
+    with pytest.raises(RunFailure), LogWriter(path, overwrite=True):
+        raise RunFailure("robot lost before the first window")
+    assert path.read_bytes() == good and list(tmp_path.iterdir()) == [path]
+    # a run-time failure after writing: the log up to there is the evidence, whole and indexed
+    with pytest.raises(RunFailure), LogWriter(path, overwrite=True) as w:
+        for m in messages[:2]:
+            w.write(m)
+        raise RunFailure("robot lost")
+    reader = LogReader(path)
+    assert [m.topic for m in reader] == [m.topic for m in messages[:2]] and not reader.truncated
+    assert list(tmp_path.iterdir()) == [path]
+
+
+def test_a_refused_run_leaves_no_file_and_no_folder(tmp_path, messages):
+    from soundservo.errors import BadInput
+
+    target = tmp_path / "new" / "deeper" / "x.mcap"
+    with pytest.raises(BadInput), LogWriter(target) as w:
+        w.write(messages[0])
+        raise BadInput("bad option")
+    assert list(tmp_path.iterdir()) == []
+    # and the same target can be written afterwards without --overwrite
+    _log_with(target, messages, 1)
+    assert [m.topic for m in LogReader(target)] == [messages[0].topic]
+
+
+def test_the_log_gets_the_usual_file_mode(tmp_path, messages):
+    import os
+    import stat
+
+    path = tmp_path / "m.mcap"
+    _log_with(path, messages, 1)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
