@@ -51,6 +51,7 @@ __all__ = [
     "render_csv",
     "render_json",
     "render_table",
+    "resolve_group_by",
 ]
 
 T = TypeVar("T")
@@ -347,48 +348,131 @@ def render_json(report: AnalysisReport, by: Sequence[str] = ()) -> str:
     return json.dumps(doc, indent=2, default=str)
 
 
-# the columns a terminal can hold; CSV and JSON have every metric
+# the metrics a terminal table shows, in this order; CSV and JSON have every metric
 TABLE_COLUMNS = (
-    "windows", "peaks_per_window", "measured_fraction", "predicted_fraction", "best_peak_median_us",
-    "best_peak_outlier_rate", "track_median_us", "track_outlier_rate", "label_swaps", "converge_time_s",
-    "steady_error_deg", "lag_max_deg", "final_error_deg", "effort_omega_deg", "path_length_m",
+    "success", "converge_time_s", "final_error_deg", "steady_error_deg", "lag_max_deg", "track_median_us",
+    "track_outlier_rate", "best_peak_median_us", "best_peak_outlier_rate", "label_swaps", "windows",
+    "peaks_per_window", "measured_fraction", "predicted_fraction", "effort_omega_deg", "path_length_m",
 )  # fmt: skip
+# the few a one-line-per-log summary of many logs shows: short header, metric
+SUMMARY_COLUMNS = (
+    ("ok", "success"), ("conv s", "converge_time_s"), ("final deg", "final_error_deg"),
+    ("track us", "track_median_us"), ("outliers", "track_outlier_rate"),
+)  # fmt: skip
+_LOG_COLUMN = 14  # widest a log's column may be in the metrics-by-logs table (its name folds)
 
 
-def _fmt(v: Any) -> str:
+def _fmt(v: Any, metric: str = "") -> str:
     if v is None:
         return "-"
+    if metric == "success":
+        return "yes" if v else "no"
     if isinstance(v, float):
         return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.0f}"
     return str(v)
 
 
+def _label(metric: str) -> tuple[str, str]:
+    """('converge time', 's'): the metric's name without its unit suffix, and the unit."""
+    unit = METRICS[metric][0]
+    bare = metric.removesuffix(f"_{unit}") if unit else metric
+    return bare.replace("_", " "), unit
+
+
+def _log_names(rows: Sequence[LogRow]) -> tuple[str, list[str]]:
+    """The logs' names without the prefix they share (cut at a '-', '_' or '.'), and that prefix:
+    ('sim-paper-a-', ['seed000', 'seed001']); a truncated log says '(cut)'."""
+    stems = [Path(r.log).stem for r in rows]
+    common = min(stems, key=len) if len(stems) > 1 else ""  # then cut to the characters all names start with
+    for i, chars in enumerate(zip(*stems, strict=False)):
+        if len(set(chars)) > 1:
+            common = common[:i]
+            break
+    cut = max(common.rfind(c) for c in "-_.") + 1
+    prefix = common[:cut] if all(len(s) > cut for s in stems) else ""
+    return prefix, [s[len(prefix) :] + (" (cut)" if r.truncated else "") for s, r in zip(stems, rows, strict=True)]
+
+
+def _by_logs_width(rows: Sequence[LogRow], names: Sequence[str], metrics: Sequence[str]) -> int:
+    """Characters the metrics-by-logs table needs: label and unit, then a column per log (padding 1+1)."""
+    label = max(len(_label(m)[0]) for m in metrics)
+    unit = max(4, *(len(_label(m)[1]) for m in metrics))
+    cells = [max(min(len(n), _LOG_COLUMN), *(len(_fmt(r.values[m], m)) for m in metrics))
+             for n, r in zip(names, rows, strict=True)]  # fmt: skip
+    return label + unit + sum(cells) + 2 * (2 + len(cells)) + 2
+
+
 def render_table(report: AnalysisReport, console: Any, by: Sequence[str] = ()) -> None:
-    """Print the rows (main metrics) and, for several logs, each metric's mean and spread (rich)."""
+    """Print the logs' metrics laid out for the console's width, then, for several logs, the mean
+    and spread of each metric (per group of `by` values).
+
+    Few logs: a metric per row and a log per column. Too many for the width: one line per log with
+    the main control and tracking metrics (the full rows are in --format csv or json).
+    """
+    from rich import box
     from rich.table import Table
 
-    cols = [c for c in TABLE_COLUMNS if any(r.values[c] is not None for r in report.rows)]
-    table = Table(title=f"{len(report.rows)} logs ('-': not in this log; see --format json for why)")
-    table.add_column("log", overflow="fold")
-    for c in cols:
-        unit = METRICS[c][0]
-        bare = c.removesuffix(f"_{unit}") if unit else c  # the unit goes in brackets, not twice
-        table.add_column(bare.replace("_", " ") + (f" ({unit})" if unit else ""), justify="right")
-    for r in report.rows:
-        name = Path(r.log).name + (" (truncated)" if r.truncated else "")
-        table.add_row(name, *(_fmt(r.values[c]) for c in cols))
+    rows = report.rows
+    metrics = [c for c in TABLE_COLUMNS if any(r.values[c] is not None for r in rows)] or ["windows"]
+    prefix, names = _log_names(rows)
+    logs = f"{len(rows)} log{'s' * (len(rows) != 1)}" + (f" {prefix}*" if prefix else "")
+    title = f"{logs}, '-': not in the log (--format json says why)"
+    if _by_logs_width(rows, names, metrics) <= console.width:
+        table = Table(title=title, box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left")
+        table.add_column("metric", no_wrap=True)
+        table.add_column("unit", no_wrap=True)
+        for name in names:
+            table.add_column(name, justify="right", overflow="fold", max_width=_LOG_COLUMN)
+        for m in metrics:
+            table.add_row(*_label(m), *(_fmt(r.values[m], m) for r in rows))
+    else:
+        table = Table(title=title, box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left")
+        table.add_column("log", overflow="fold", ratio=1)
+        shown = [(h, m) for h, m in SUMMARY_COLUMNS if any(r.values[m] is not None for r in rows)]
+        for header, _ in shown:
+            table.add_column(header, justify="right", no_wrap=True)
+        for name, r in zip(names, rows, strict=True):
+            table.add_row(name, *(_fmt(r.values[m], m) for _, m in shown))
     console.print(table)
-    if len(report.rows) < 2:
+    if len(rows) < 2:
         return
-    for key, sums in aggregate(report.rows, by).items():
-        title = ", ".join(f"{k} = {v}" for k, v in zip(by, key, strict=True)) or "all logs"
-        st = Table(title=f"Mean and spread over {title}")
+    for key, sums in aggregate(rows, by).items():
+        where = ", ".join(f"{k} = {v}" for k, v in zip(by, key, strict=True)) or "all logs"
+        st = Table(title=f"Mean and spread over {where}", box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left")
         for c in ("metric", "unit", "logs", "mean", "std", "min", "max"):
-            st.add_column(c, justify="left" if c in ("metric", "unit") else "right")
-        for s in sums:
-            spread = (_fmt(x) for x in (s.mean, s.std, s.min, s.max))
-            st.add_row(s.metric, METRICS[s.metric][0], str(s.n), *spread)
+            st.add_column(c, justify="left" if c in ("metric", "unit") else "right", no_wrap=True)
+        for sm in sorted(sums, key=lambda x: TABLE_COLUMNS.index(x.metric) if x.metric in TABLE_COLUMNS else 0):
+            if sm.metric in TABLE_COLUMNS:
+                spread = (_fmt(x) for x in (sm.mean, sm.std, sm.min, sm.max))
+                st.add_row(*_label(sm.metric), str(sm.n), *spread)
         console.print(st)
+
+
+def resolve_group_by(rows: Sequence[LogRow], names: Sequence[str]) -> list[str]:
+    """Each --group-by name as the logs spell it: 'tdoa.pooling' is also 'sim.tdoa.pooling' in a sim log.
+
+    Raises:
+        BadInput: a name that no log has (the message lists the names that exist), or that is ambiguous.
+    """
+    import difflib
+
+    have = sorted({k for r in rows for k in r.parameters})
+    out = []
+    for name in names:
+        if name in have:
+            out.append(name)
+            continue
+        hits = [k for k in have if k.endswith(f".{name}")]
+        if len(hits) == 1:
+            out.append(hits[0])
+            continue
+        if hits:
+            raise BadInput(f"--group-by {name}: ambiguous in these logs, say which: {', '.join(hits)}")
+        near = difflib.get_close_matches(name, have, n=6, cutoff=0.5) or have[:6]
+        more = f" (and {len(have) - len(near)} more: --format json lists them)" if len(have) > len(near) else ""
+        listed = ", ".join(near) if near else "none"
+        raise BadInput(f"--group-by {name}: no such parameter in these logs; they have {listed}{more}")
+    return out
 
 
 def default_jobs() -> int:

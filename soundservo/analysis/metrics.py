@@ -44,6 +44,8 @@ Definitions (thresholds are fields of `Thresholds`):
   `lag_mean_deg`, `lag_p95_deg`: largest, mean and 95th-percentile error after convergence while a
   source moves.
   `final_error_deg`: error at the last sample.
+  `success`: 1 when it converged and the final error is under `converge_deg`, else 0 (the success
+  of bench/bench_sim.py, whose paper-b also asks every final TDOA within one sample of tau*).
   `effort_u_m`, `effort_omega_deg`: integral of |u| and |omega| over time (m, deg), each command held
   until the next one (the last command's duration is unknown and not counted).
   `path_length_m`: length of the robot's path (truth `/sim/truth/robot` when present, else `/odom`).
@@ -63,6 +65,7 @@ from typing import Any
 
 import numpy as np
 
+from soundservo.log.errors import LogError
 from soundservo.log.reader import LogReader, parse_metadata
 from soundservo.log.records import (
     CmdVel,
@@ -124,6 +127,7 @@ METRICS: dict[str, tuple[str, str]] = {
     "track_outlier_rate": ("", "fraction of tracked values off by more than the outlier threshold"),
     "label_swaps": ("", "changes of the labels' assignment to the sources"),
     "swapped_fraction": ("", "fraction of deciding windows with swapped labels"),
+    "success": ("", "1 if it converged and the final bearing error is under the same threshold, else 0"),
     "converge_time_s": ("s", "control start to |bearing error| < 5 deg held for 1 s"),
     "steady_error_deg": ("deg", "RMS bearing error after convergence, sources still"),
     "lag_max_deg": ("deg", "largest bearing error after convergence, a source moving"),
@@ -349,6 +353,9 @@ def load_log(source: str | Path) -> LogData:
         c = _Collector(reader.name)
         for msg in reader:
             c.add(msg)
+    if not reader.counts:
+        cut = f" ({reader.problem})" if reader.truncated and reader.problem else ""
+        raise LogError(f"{reader.name}: holds no messages{cut}, nothing to analyse")
     stages = [parse_metadata(v) for n, v in reader.metadata if n == METADATA_NAME]
     return c.freeze(stages, reader.truncated, reader.problem)
 
@@ -587,7 +594,7 @@ def _source_moving(d: LogData, t: np.ndarray, th: Thresholds) -> np.ndarray | No
 
 
 _LAG = ("lag_max_deg", "lag_mean_deg", "lag_p95_deg")
-_CONTROL = ["converge_time_s", "steady_error_deg", *_LAG, "final_error_deg"]
+_CONTROL = ["success", "converge_time_s", "steady_error_deg", *_LAG, "final_error_deg"]
 
 
 def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
@@ -604,6 +611,8 @@ def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
         series = BearingSeries(series.t, series.error_deg, start, conv, series.geometric)
         m.bearing = series
         m.set(final_error_deg=float(norm[-1]))
+        # bench/bench_sim.py's success (its paper-b also asks every final TDOA within one sample of tau*)
+        m.set(success=int(conv is not None and float(norm[-1]) < th.converge_deg))
         if conv is None:
             why = f"did not converge (error < {th.converge_deg:g} deg not held {th.hold_s:g} s)"
             m.missing(why, *_CONTROL)

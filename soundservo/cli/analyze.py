@@ -85,16 +85,23 @@ def command(
         render_csv,
         render_json,
         render_table,
+        resolve_group_by,
     )
     from soundservo.analysis.metrics import Thresholds
 
     th = Thresholds(outlier_s=outlier_us * 1e-6, converge_deg=converge_deg, hold_s=hold_s)
     report = analyze_logs(logs, plots=plots, thresholds=th, jobs=jobs or default_jobs(), scheduler=scheduler)
+    group_by = tuple(resolve_group_by(report.rows, group_by)) if report.rows else group_by
     for row in report.rows:
         if row.truncated:
             click.echo(f"Warning: {row.log}: {row.problem}; analysed up to there.", err=True)
+        if all(v is None for v in row.values.values()):
+            click.echo(f"Warning: {row.log}: none of the topics analyze measures (/tdoa/peaks, /track, ...)", err=True)
     for o in report.errors:
         click.echo(f"Error: {o.error}", err=True)
+    if plots is not None:
+        n = sum(len(r.figures) for r in report.rows)
+        click.echo(f"{n} figure{'s' * (n != 1)} written in {plots}", err=True)
     if fmt == "csv":
         click.echo(render_csv(report), nl=False)
     elif fmt == "json":
@@ -102,7 +109,7 @@ def command(
     elif report.rows:
         from rich.console import Console
 
-        tty = sys.stdout.isatty()
-        render_table(report, Console(file=sys.stdout, width=None if tty else 200), group_by)
+        # the terminal's width (COLUMNS, else 80, when not a terminal): the layout follows it
+        render_table(report, Console(file=sys.stdout), group_by)
     if report.errors:
         sys.exit(1 if any(not o.bad_input for o in report.errors) else 2)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from soundservo.cli.options import config_layers, config_option, output_log, overwrite_option
+from soundservo.cli.options import SECONDS, config_layers, config_option, output_log, overwrite_option
 from soundservo.cli.runner import open_output, stage_metadata
 from soundservo.config import build_config
 from soundservo.errors import BadInput
@@ -34,7 +34,7 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @click.option("--wav", "wav", metavar="FILE", help="Read a sound file (WAV, FLAC, OGG; any rate, >= 2 channels).")
 @click.option("--device", metavar="NAME|INDEX", help="Capture live from a sound card (see `soundservo devices`).")
 @click.option("--rate", type=int, default=48000, show_default=True, help="Live sample rate (Hz).")
-@click.option("--duration", type=float, help="Live: stop after this many seconds (default: until Ctrl-C).")
+@click.option("--duration", type=SECONDS, help="Stop after this many seconds [live: until Ctrl-C; a file: its end].")
 @click.option("--channels", callback=_channels, metavar="L,R", help="Channels of the left and right mics [0,1].")
 @click.option("--frame", type=int, help="Samples per /audio message [256].")
 @config_option
@@ -59,14 +59,14 @@ def command(
         raise click.UsageError("give exactly one of --wav FILE or --device NAME|INDEX")
     config = build_config(CaptureConfig, *config_layers(config_file, "capture", {"frame": frame, "channels": channels}))
     if wav is not None:
-        _from_file(wav, config, output, overwrite)
+        _from_file(wav, config, output, overwrite, duration)
     else:
         from soundservo.cli._live import capture_live
 
         capture_live(device or "", rate, duration, config, output, overwrite)
 
 
-def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool) -> None:
+def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool, duration: float | None = None) -> None:
     import soundfile as sf
 
     if not Path(path).is_file():
@@ -80,13 +80,15 @@ def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool) -
             raise BadInput(f"{path}: no samples")
         stage = CaptureStage(f.samplerate, f.channels, config, where=path)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
+        frames = f.frames if duration is None else min(f.frames, max(1, round(duration * f.samplerate)))
         with open_output(output, overwrite=overwrite) as writer:
             writer.write_metadata(stage_metadata("capture", stage.parameters(), source=path))
-            _write_file(f, stage, writer, dtype)
+            _write_file(f, stage, writer, dtype, frames)
 
 
-def _write_file(f: object, stage: CaptureStage, writer: LogWriter, dtype: str) -> None:
-    for block in f.blocks(blocksize=_BLOCK, dtype=dtype, always_2d=True):  # type: ignore[attr-defined]
+def _write_file(f: object, stage: CaptureStage, writer: LogWriter, dtype: str, frames: int) -> None:
+    """Write the file's first `frames` samples."""
+    for block in f.blocks(blocksize=_BLOCK, dtype=dtype, always_2d=True, frames=frames):  # type: ignore[attr-defined]
         for msg in stage.push(block):
             writer.write(msg)
     for msg in stage.finish():

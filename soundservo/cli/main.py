@@ -44,28 +44,53 @@ class SoundservoGroup(click.Group):
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         if name not in COMMANDS:
             return None
-        module = importlib.import_module(f"soundservo.cli.{COMMANDS[name]}")
-        return module.command  # type: ignore[no-any-return]
+        command: click.Command = importlib.import_module(f"soundservo.cli.{COMMANDS[name]}").command
+        if not any(p.name == "debug" for p in command.params):  # `--debug` after the subcommand too
+            command.params.append(
+                click.Option(["--debug"], is_flag=True, expose_value=False, callback=_set_debug, is_eager=True,
+                             help="Show the traceback of an error (also before the subcommand).")
+            )  # fmt: skip
+        return command
 
     def invoke(self, ctx: click.Context) -> Any:
-        debug = bool(ctx.params.get("debug"))
         try:
             return super().invoke(ctx)
+        except click.exceptions.NoArgsIsHelpError:
+            raise
+        except click.UsageError as err:  # one line, like every other error (the usage is in -h)
+            where = err.ctx.command_path if err.ctx is not None else "soundservo"
+            _fail(RuntimeError(f"{err.format_message()} (see '{where} -h')"), 2, _debug(ctx))
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
         except BadInput as err:
-            _fail(err, 2, debug)
+            _fail(err, 2, _debug(ctx))
         except RunFailure as err:
-            _fail(err, 1, debug)
+            _fail(err, 1, _debug(ctx))
         except KeyboardInterrupt:
             click.echo("Interrupted.", err=True)
             ctx.exit(130)
         except BrokenPipeError as err:
-            _fail(RunFailure("the output pipe was closed by the next stage"), 1, debug, err)
+            _fail(RunFailure("the output pipe was closed by the next stage"), 1, _debug(ctx), err)
         except Exception as err:
-            if debug:
+            if _debug(ctx):
                 raise
-            _fail(RunFailure(f"internal error: {type(err).__name__}: {err} (run with --debug for details)"), 1, debug)
+            _fail(RunFailure(f"internal error: {type(err).__name__}: {err} (run with --debug for details)"), 1, False)
+
+
+def _set_debug(ctx: click.Context, param: click.Parameter, value: bool) -> None:
+    if value:
+        ctx.meta["soundservo.debug"] = True  # meta is shared by the group's context and its subcommand's
+
+
+def _debug(ctx: click.Context) -> bool:
+    return bool(ctx.params.get("debug") or ctx.meta.get("soundservo.debug"))
+
+
+class _Prefix(logging.Formatter):
+    """`Error: ...`, `Warning: ...`: the style of the one-line errors, for every logged message."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"{record.levelname.capitalize()}: {record.getMessage()}"
 
 
 def _fail(err: Exception, status: int, debug: bool, cause: BaseException | None = None) -> None:
@@ -91,7 +116,9 @@ def cli(verbose: int, quiet: bool, debug: bool) -> None:
       soundservo capture --wav rec.wav -o - | soundservo tdoa - -o peaks.mcap
     """
     level = logging.ERROR if quiet else [logging.WARNING, logging.INFO, logging.DEBUG][min(verbose, 2)]
-    logging.basicConfig(level=level, format="%(levelname)s: %(message)s", stream=sys.stderr)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Prefix())
+    logging.basicConfig(level=level, handlers=[handler])
 
 
 def main() -> None:

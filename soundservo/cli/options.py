@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -12,6 +13,7 @@ from soundservo.config import load_toml
 from soundservo.errors import BadInput
 
 __all__ = [
+    "SECONDS",
     "config_layers",
     "config_option",
     "float_list",
@@ -34,6 +36,24 @@ def _check_input(ctx: click.Context, param: click.Parameter, value: str | None) 
     if p.is_dir():
         raise BadInput(f"{value}: is a directory, not a log")
     return value
+
+
+class PositiveSeconds(click.ParamType):
+    """A duration in seconds: a finite number above 0 (-5, 0, nan and inf are refused)."""
+
+    name = "seconds"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
+        try:
+            seconds = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number of seconds", param, ctx)
+        if not (math.isfinite(seconds) and seconds > 0):
+            self.fail(f"{value!r} is not a positive, finite number of seconds", param, ctx)
+        return seconds
+
+
+SECONDS = PositiveSeconds()
 
 
 def input_log(name: str = "input", required: bool = True) -> Callable[[F], F]:

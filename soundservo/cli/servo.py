@@ -14,6 +14,7 @@ import click
 
 from soundservo.cli.goals import desired_options, load_init, pair_a, resolve_desired
 from soundservo.cli.options import (
+    SECONDS,
     config_layers,
     input_log,
     stage_options,
@@ -60,7 +61,7 @@ log = logging.getLogger("soundservo")
 @click.option("--max-u", type=float, help="Largest |u| (m/s) [0.3].")
 @click.option("--max-omega", type=float, help="Largest |omega| (deg/s) [45]; in --config [servo] max_omega is rad/s.")
 @click.option("--stop-error", type=float, help="Stop when ||e||_inf stays below this (s) for 1 s [never].")
-@click.option("--duration", type=float, help="Stop after this many seconds of input [never].")
+@click.option("--duration", type=SECONDS, help="Stop after this many seconds of input [never].")
 @click.option("--realtime/--no-realtime", default=None, help="Pace a file at its log times [on for serial robots].")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")

@@ -6,7 +6,7 @@ import logging
 
 import click
 
-from soundservo.cli.options import config_option, output_log, overwrite_option
+from soundservo.cli.options import SECONDS, config_option, output_log, overwrite_option
 from soundservo.errors import BadInput
 
 __all__ = ["command"]
@@ -21,6 +21,8 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
         seeds: list[int] = []
         for part in value.split(","):
             lo, _, hi = part.partition("-")
+            if hi and int(hi) < int(lo):
+                raise click.BadParameter(f"{part!r} is an empty range (A-B needs A <= B)")
             seeds += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
     except ValueError:
         raise click.BadParameter(f"expected seeds like 0-99 or 1,5,7; got {value!r}") from None
@@ -31,9 +33,10 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @click.argument("scenario", metavar="SCENARIO.toml", type=click.Path(dir_okay=False))
 @click.option("--seed", type=int, help="Replace the scenario's seed (start heading, noises, sensor noise).")
 @click.option("--seeds", callback=_seeds, metavar="A-B", help="Sweep seeds: one log per seed in the -o folder.")
-@click.option("--duration", type=float, help="Simulated seconds [the scenario's].")
+@click.option("--duration", type=SECONDS, help="Simulated seconds [the scenario's].")
 @click.option("--realtime", is_flag=True, help="Pace the output like a sound card (for live pipe chains).")
-@click.option("--jobs", type=int, default=1, show_default=True, help="Worker processes for --seeds.")
+@click.option("--jobs", type=click.IntRange(min=0), default=1, show_default=True,
+              help="Worker processes for --seeds (0: one per core).")  # fmt: skip
 @click.option("--scheduler", metavar="tcp://HOST:8786", help="Run --seeds on a Dask cluster.")
 @click.option("--serve-robot", "serve_robot", type=int, metavar="PORT",
               help="Be the world for an external controller: an ARCOS robot on 127.0.0.1:PORT and the "
@@ -115,7 +118,9 @@ def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str,
     stem = Path(scenario).stem
     jobs_list = [job_type(scenario, str(Path(folder) / f"{stem}-seed{s:03d}.mcap"), s, duration, overwrite=overwrite,
                           config=config_file) for s in seeds]  # fmt: skip
-    outcomes = map_logs(run_job, jobs_list, jobs=jobs, scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
+    from soundservo.analysis.batch import default_jobs
+
+    outcomes = map_logs(run_job, jobs_list, jobs=jobs or default_jobs(), scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
         click.echo(f"Error: {o.error}", err=True)

@@ -43,7 +43,8 @@ def test_json_rows_with_reasons_and_parameters(run_cli, runs):
 def test_table_and_csv(run_cli, runs):
     res = run_cli("analyze", runs / "a.mcap", runs / "b.mcap")
     assert res.exit_code == 0
-    assert "a.mcap" in res.stdout and "b.mcap" in res.stdout and "Mean and spread" in res.stdout
+    header = next(line for line in res.stdout.splitlines() if line.strip().startswith("metric"))
+    assert header.split() == ["metric", "unit", "a", "b"] and "Mean and spread" in res.stdout
     res = run_cli("analyze", "--format", "csv", runs / "a.mcap", runs / "b.mcap")
     rows = list(csv.DictReader(io.StringIO(res.stdout)))
     assert [Path(r["log"]).name for r in rows] == ["a.mcap", "b.mcap"]
@@ -111,3 +112,64 @@ def test_a_truncated_log_is_analysed_to_its_end_with_a_warning(run_cli, runs, tm
     row = _logs(res)[0]
     assert row["truncated"] and 0 < row["metrics"]["windows"] < 76
     assert res.stderr.startswith(f"Warning: {cut}: cut off") and "analysed up to there" in res.stderr
+
+
+def _table_lines(res) -> list[str]:
+    return [line.rstrip() for line in res.stdout.splitlines()]
+
+
+def test_the_table_fits_80_columns_with_every_number_whole(run_cli, runs, tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")
+    doc = json.loads(run_cli("analyze", "--format", "json", runs).stdout)
+    res = run_cli("analyze", runs)
+    lines = _table_lines(res)
+    assert res.exit_code == 0 and max(len(line) for line in lines) <= 80 and "…" not in res.stdout
+    # few logs: a metric per row, a log per column, each row holds the logs' values in full
+    success = next(line for line in lines if line.strip().startswith("success")).split()
+    assert success == ["success", "yes", "-", "yes"]  # b has no truth: success unknown, not "no"
+    converge = next(line for line in lines if line.strip().startswith("converge time")).split()
+    logs = {Path(r["log"]).stem: r["metrics"] for r in doc["logs"]}
+    assert converge[-3:] == [f"{logs['a']['converge_time_s']:.3g}", "-", f"{logs['c']['converge_time_s']:.3g}"]
+    assert logs["a"]["success"] == 1 and logs["b"]["success"] is None
+
+
+def test_many_logs_get_one_line_each_within_80_columns(run_cli, tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")
+    for seed in range(8):
+        write_run(tmp_path / f"sim-paper-a-seed{seed:03d}.mcap", seed, seconds=3.0)
+    res = run_cli("analyze", tmp_path)
+    lines = _table_lines(res)
+    assert res.exit_code == 0 and max(len(line) for line in lines) <= 80 and "…" not in res.stdout
+    assert "8 logs sim-paper-a-*" in res.stdout  # the shared prefix once, in the title
+    per_log = [line.split() for line in lines if line.strip().startswith("seed")]
+    assert [r[0] for r in per_log] == [f"seed{s:03d}" for s in range(8)] and {r[1] for r in per_log} <= {"yes", "no"}
+
+
+def test_group_by_takes_the_stage_name_or_lists_the_names(run_cli, runs):
+    res = run_cli("analyze", "--format", "json", "--group-by", "truth", runs)  # = sim.truth in these logs
+    assert res.exit_code == 0, res.stderr
+    assert {json.dumps(g["group"]) for g in json.loads(res.stdout)["summary"]} == {
+        '{"sim.truth": true}',
+        '{"sim.truth": false}',
+    }
+    res = run_cli("analyze", "--group-by", "tdoa.pooling", runs)
+    assert res.exit_code == 2 and len(res.stderr.splitlines()) == 1
+    assert res.stderr.startswith("Error: --group-by tdoa.pooling: no such parameter") and "sim.seed" in res.stderr
+
+
+def test_a_log_without_messages_is_reported(run_cli, runs, tmp_path):
+    from soundservo.log.writer import LogWriter
+
+    empty = tmp_path / "empty.mcap"
+    LogWriter(empty).close()
+    res = run_cli("analyze", "--format", "csv", empty, runs / "a.mcap")
+    assert res.exit_code == 2
+    assert res.stderr.splitlines() == [f"Error: {empty}: holds no messages, nothing to analyse"]
+    assert [Path(r["log"]).name for r in csv.DictReader(io.StringIO(res.stdout))] == ["a.mcap"]
+
+
+def test_it_says_where_the_figures_went(run_cli, runs, tmp_path):
+    res = run_cli("analyze", "--plots", tmp_path / "plots", runs / "a.mcap", runs / "b.mcap")
+    assert res.exit_code == 0
+    n = len(list((tmp_path / "plots").glob("*.png")))
+    assert n > 0 and f"{n} figures written in {tmp_path / 'plots'}" in res.stderr
