@@ -3,32 +3,39 @@
 from __future__ import annotations
 
 from types import TracebackType
+from typing import Any
 
-from rich.progress import BarColumn, DownloadColumn, TextColumn, TimeRemainingColumn
+from rich.progress import BarColumn, DownloadColumn, ProgressColumn, TextColumn, TimeRemainingColumn
 from rich.progress import Progress as RichProgress
 
 __all__ = ["Progress"]
 
 
 class Progress:
-    """Progress over `total` units (bytes of input); a no-op when disabled or the total is unknown."""
+    """Progress over `total` units: bytes of input, or with `unit` ("s") an amount of that unit;
+    a no-op when disabled or the total is unknown."""
 
-    def __init__(self, total: int | None, *, enabled: bool, label: str, in_bytes: bool = True) -> None:
+    def __init__(
+        self, total: float | None, *, enabled: bool, label: str, unit: str | None = None, console: Any = None
+    ) -> None:
         self._bar: RichProgress | None = None
         if enabled and total:
             from rich.console import Console
 
+            amount: ProgressColumn = (
+                DownloadColumn() if unit is None else TextColumn(f"{{task.completed:.1f}}/{{task.total:.1f}} {unit}")
+            )
             self._bar = RichProgress(
                 TextColumn(label),
                 BarColumn(),
-                DownloadColumn(),
+                amount,
                 TimeRemainingColumn(),
-                console=Console(stderr=True),
+                console=console or Console(stderr=True),
                 transient=True,
             )
             self._task = self._bar.add_task(label, total=total)
 
-    def update(self, done: int) -> None:
+    def update(self, done: float) -> None:
         if self._bar is not None:
             self._bar.update(self._task, completed=done)
 

@@ -95,7 +95,7 @@ def run_stage_on_logs(
                 replaced[entry.topic] = replaced.get(entry.topic, 0) + 1
             elif passthrough:
                 raw = Raw(entry.schema_name, entry.data)  # copied as stored, never re-encoded
-                writer.write(Message(entry.topic, entry.log_time, raw), schema_data=entry.schema_data)
+                writer.write(Message(entry.topic, entry.log_time, raw), schema_data=entry.schema_data, copied=True)
             if msg is not None:
                 if hook is not None and not hook.before(msg):
                     break

@@ -124,6 +124,9 @@ def command(
             report = run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta, hook=hook)
             if report.truncated:
                 raise RunFailure(f"{input}: input {report.problem} (upstream stage gone?); robot stopped")
+            lost = getattr(robot, "lost", None)  # lost after the last command: the run did not end well
+            if lost:
+                raise RunFailure(f"robot {robot_spec}: the link was lost during the run ({lost}); log kept")
         _report(stage)
 
 

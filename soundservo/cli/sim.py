@@ -81,8 +81,8 @@ def _with_progress(job: object, writer: object, run: object) -> dict[str, object
 
     show = sys.stderr.isatty() and not writer.streaming  # type: ignore[attr-defined]
     total = job.duration or load_duration(job.scenario)  # type: ignore[attr-defined]
-    with Progress(round(total * 1000), enabled=show, label="sim: ms simulated", in_bytes=False) as bar:
-        return run(job, writer, progress=lambda t, _total: bar.update(round(t * 1000)))  # type: ignore[operator]
+    with Progress(total, enabled=show, label="sim: simulated", unit="s") as bar:
+        return run(job, writer, progress=lambda t, _total: bar.update(t))  # type: ignore[operator]
 
 
 def load_duration(path: str) -> float:

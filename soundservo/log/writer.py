@@ -4,9 +4,10 @@ Two modes, chosen from the target:
 - a file path: chunked, zstd-compressed, indexed; chunks are closed and the file flushed at least once
   a second (wall time; a timer thread does it when no message comes), so a crash loses at most about a
   second. The log is written beside its target (`TARGET.<random>.part`) and renamed onto the target
-  when it is closed, so a target is never half-replaced: a run that ends normally, or fails at run time
-  after writing messages (the partial log is the evidence), puts its log there; a run refused as bad
-  input, or one that wrote no message, leaves the target (and the folders) as they were. A crash
+  when it is closed, so a target is never half-replaced: a run that ends normally, or fails after
+  writing messages of its own (the partial log is the evidence: a robot lost, an upstream stage gone,
+  a bad message in mid-run), puts its log there; a run that fails before (bad input or options, or
+  having only copied its input through) leaves the target (and the folders) as they were. A crash
   (SIGKILL, power) leaves the `.part` file, readable up to its last whole record;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
@@ -28,7 +29,6 @@ from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 import soundservo
-from soundservo.errors import BadInput
 from soundservo.log._streams import CountingStream
 from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.errors import LogError, LogExistsError
@@ -79,7 +79,8 @@ class LogWriter:
         self._last_flush = time.monotonic()
         self._closed = False
         self._dirty = False
-        self.count = 0
+        self.count = 0  # messages written
+        self.produced = 0  # of which the run's own (not copied from its input)
         # A file's open chunk is closed by a timer too, so that what was written before a quiet spell
         # is on disk within about a second even if no further message comes to trigger the flush.
         self._lock = threading.Lock()
@@ -137,14 +138,20 @@ class LogWriter:
             self._channels[key] = self._writer.register_channel(topic, MessageEncoding.CDR, sid)
         return self._channels[key]
 
-    def write(self, msg: Message, *, data: bytes | None = None, schema_data: bytes | None = None) -> None:
-        """Write one message; `data` may carry its CDR bytes already (pass-through, no re-encoding)."""
+    def write(
+        self, msg: Message, *, data: bytes | None = None, schema_data: bytes | None = None, copied: bool = False
+    ) -> None:
+        """Write one message; `data` may carry its CDR bytes already (pass-through, no re-encoding).
+
+        `copied`: the message is the input's, passed through (it does not count as the run's own data).
+        """
         record: Record = msg.record
         payload = encode(record) if data is None else data
         with self._lock:
             cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
             self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
             self.count += 1
+            self.produced += not copied
             self._dirty = True
             self._maybe_flush()
 
@@ -205,6 +212,6 @@ class LogWriter:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        # kept: a run that ended; or one that failed at run time (robot lost, upstream gone, Ctrl-C)
-        # after writing messages, as the evidence. Bad input, or nothing written: the target is untouched.
-        self.close(keep=exc is None or (not isinstance(exc, BadInput) and self.count > 0))
+        # kept: a run that ended; or one that failed (robot lost, upstream gone, Ctrl-C, a bad message)
+        # after writing data of its own, as the evidence. Failed before that: the target is untouched.
+        self.close(keep=exc is None or self.produced > 0)

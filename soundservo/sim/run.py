@@ -78,20 +78,23 @@ def run_to_writer(
 ) -> dict[str, Any]:
     """Run `job` into an open writer; returns a small summary (simulated and wall seconds).
 
-    `progress(simulated_s, total_s)` is called about ten times per simulated second.
+    `progress(simulated_s, total_s)` is called every 0.1 simulated second (log time), and at the end.
     """
     run = sim_run(job)
     writer.write_metadata(stage_metadata("sim", run.parameters()))
-    start, last = time.monotonic(), 0
+    start, last, reported = time.monotonic(), 0, 0
     clock: float | None = None  # wall time of sample 0, set by the first message (after the set-up)
     for msg in run.messages():
         if job.realtime:  # pace like a sound card: a message is written once its time has come
             clock = time.monotonic() - msg.log_time * 1e-9 if clock is None else clock
             time.sleep(max(0.0, clock + msg.log_time * 1e-9 - time.monotonic()))
         writer.write(msg)
-        if progress is not None and msg.log_time - last >= 100_000_000:
-            progress(msg.log_time * 1e-9, run.seconds)
         last = max(last, msg.log_time)
+        if progress is not None and last - reported >= 100_000_000:
+            reported = last
+            progress(last * 1e-9, run.seconds)
+    if progress is not None:
+        progress(last * 1e-9, run.seconds)
     return {"simulated_s": last * 1e-9, "wall_s": time.monotonic() - start, "goal_reached": run.servo.done}
 
 

@@ -114,23 +114,24 @@ def test_a_failed_run_never_half_replaces_a_good_log(tmp_path, messages):
     path = tmp_path / "good.mcap"
     _log_with(path, messages, 5)
     good = path.read_bytes()
-    # bad input found after writing (an init that fails at the end of its input): the old log stays
+    # bad input found after copying the input through (an init that fails at its end): the old log stays
     with pytest.raises(BadInput), LogWriter(path, overwrite=True) as w:
-        w.write(messages[0])
+        w.write(messages[0], copied=True)
         raise BadInput("x: too few windows")
     assert path.read_bytes() == good and list(tmp_path.iterdir()) == [path]
     # a run-time failure before any message: nothing to keep, the old log stays
     with pytest.raises(RunFailure), LogWriter(path, overwrite=True):
         raise RunFailure("robot lost before the first window")
     assert path.read_bytes() == good and list(tmp_path.iterdir()) == [path]
-    # a run-time failure after writing: the log up to there is the evidence, whole and indexed
-    with pytest.raises(RunFailure), LogWriter(path, overwrite=True) as w:
-        for m in messages[:2]:
-            w.write(m)
-        raise RunFailure("robot lost")
-    reader = LogReader(path)
-    assert [m.topic for m in reader] == [m.topic for m in messages[:2]] and not reader.truncated
-    assert list(tmp_path.iterdir()) == [path]
+    # a failure after writing data of its own: the log up to there is the evidence, whole and indexed
+    for error in (RunFailure("robot lost"), BadInput("bad message in mid-run"), KeyboardInterrupt()):
+        with pytest.raises(type(error)), LogWriter(path, overwrite=True) as w:
+            w.write(messages[0], copied=True)
+            w.write(messages[1])
+            raise error
+        reader = LogReader(path)
+        assert [m.topic for m in reader] == [m.topic for m in messages[:2]] and not reader.truncated
+        assert list(tmp_path.iterdir()) == [path]
 
 
 def test_a_refused_run_leaves_no_file_and_no_folder(tmp_path, messages):
@@ -138,7 +139,7 @@ def test_a_refused_run_leaves_no_file_and_no_folder(tmp_path, messages):
 
     target = tmp_path / "new" / "deeper" / "x.mcap"
     with pytest.raises(BadInput), LogWriter(target) as w:
-        w.write(messages[0])
+        w.write(messages[0], copied=True)
         raise BadInput("bad option")
     assert list(tmp_path.iterdir()) == []
     # and the same target can be written afterwards without --overwrite
