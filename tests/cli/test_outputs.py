@@ -49,9 +49,7 @@ def test_a_failing_init_with_overwrite_keeps_the_good_log(run_cli, peaks_log, tm
     assert good.read_bytes() == before and _files(tmp_path) == {"peaks.mcap", "existing.mcap"}
 
 
-@pytest.mark.parametrize(
-    "case", ["robot-bogus", "max-u-negative", "config-typo", "empty-stdin", "duration-negative"]
-)
+@pytest.mark.parametrize("case", ["robot-bogus", "max-u-negative", "config-typo", "empty-stdin", "duration-negative"])
 def test_refused_runs_leave_nothing_and_can_be_rerun(run_cli, peaks_log, tmp_path, case):
     out = tmp_path / "out" / "run.mcap"  # its folder does not exist yet either
     typo = tmp_path / "typo.toml"
@@ -89,7 +87,7 @@ class _LostAtTheEnd:
 
 
 def test_a_link_lost_at_the_end_is_exit_1_with_the_log_kept(run_cli, peaks_log, tmp_path, monkeypatch):
-    import soundservo.robot.base as base
+    from soundservo.robot import base
 
     real = base.open_robot
     monkeypatch.setattr(base, "open_robot", lambda spec, **kw: _LostAtTheEnd(real("sim", **kw)))

@@ -47,8 +47,15 @@ def wav(tmp_path):
         (["servo", "PEAKS", "--robot", "sim", "--duration", "-1"], "'-1' is not a positive, finite number"),
         (["capture", "--wav", "WAV", "--duration", "-3"], "'-3' is not a positive, finite number"),
     ],
-    ids=["sim-duration-neg", "sim-duration-0", "sim-duration-nan", "sim-seeds-empty", "sim-jobs-neg",
-         "servo-duration-neg", "capture-duration-neg"],  # fmt: skip
+    ids=[
+        "sim-duration-neg",
+        "sim-duration-0",
+        "sim-duration-nan",
+        "sim-seeds-empty",
+        "sim-jobs-neg",
+        "servo-duration-neg",
+        "capture-duration-neg",
+    ],
 )
 def test_bad_values_are_one_line_and_exit_2(run_cli, tmp_path, peaks_log, wav, args, expected):
     args = [{"PEAKS": peaks_log, "WAV": wav}.get(a, a) for a in args]

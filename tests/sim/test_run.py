@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 from pathlib import Path
 
 import pytest
@@ -23,7 +24,7 @@ def test_progress_moves_every_tenth_of_a_simulated_second(tmp_path):
     done = [t for t, _ in calls]
     assert {total for _, total in calls} == {1.0}
     assert done == sorted(done) and 9 <= len(done) <= 12  # about ten calls per simulated second
-    assert all(b - a >= 0.1 - 1e-9 for a, b in zip(done[:-2], done[1:-1], strict=True))
+    assert all(b - a >= 0.1 - 1e-9 for a, b in itertools.pairwise(done[:-1]))  # the last one: the end
     assert done[0] < 0.25 and done[-1] == pytest.approx(summary["simulated_s"]) and done[-1] > 0.9
 
 
