@@ -50,3 +50,61 @@ def test_a_figure_without_its_topics_is_not_drawn(tmp_path):
     assert made["path"].startswith("not drawn") and made["error"] == "not drawn: no /track"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["peaks_tdoa.png"]
     assert np.isfinite(imread(made["tdoa"])).all()
+
+
+def _legend(fig) -> list[str]:
+    return [t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
+
+
+def test_the_path_has_the_source_walk_in_its_legend():
+    from soundservo.analysis.figures import draw_figure
+
+    d = load_messages(closed_loop_run(3, seconds=6.0), name="run.mcap")  # the source walks after 2 s
+    labels = _legend(draw_figure("path", d, compute_metrics(d)))
+    assert "source path (true)" in labels and "path, true (room frame)" in labels
+
+
+def test_a_robot_that_only_turns_is_drawn_as_a_pose():
+    from soundservo.analysis.figures import draw_figure
+    from soundservo.log.records import CmdVel, Odometry, TdoaTrack
+
+    msgs = []
+    for i in range(1, 40):
+        t = i * 50_000_000
+        msgs += [Message("/track", t, TdoaTrack(t, [1e-4], [True], [0.0])), Message("/cmd_vel", t, CmdVel(0.0, 0.3)),
+                 Message("/odom", t, Odometry(t, 0.0, 0.0, 0.015 * i, 0.0, 0.3))]  # fmt: skip
+    d = load_messages(msgs, name="turn.mcap")
+    fig = draw_figure("path", d, compute_metrics(d))
+    labels = _legend(fig)
+    assert "position, odometry (frame odom) (turned in place)" in labels
+    assert not any(label.startswith("path,") for label in labels)
+    # every entry of the legend is something drawn: no line without a point in it
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            assert np.isfinite(np.asarray(line.get_xydata(), dtype=float)).any()
+
+
+def test_the_converged_mark_counts_from_the_control_start_like_the_table():
+    from soundservo.analysis.figures import draw_figure
+
+    d = load_messages(closed_loop_run(3, seconds=6.0), name="run.mcap")
+    m = compute_metrics(d)
+    labels = _legend(draw_figure("error", d, m))
+    assert f"converged, {m.values['converge_time_s']:.2f} s after the control start" in labels
+    assert any(label.startswith("control starts (t = ") for label in labels)
+
+
+def test_no_desired_value_and_no_truth_draws_no_error_figure_and_no_empty_entries():
+    from soundservo.analysis.figures import draw_figure
+    from soundservo.log.records import TdoaTrack
+
+    msgs = []
+    for i in range(1, 30):
+        t = i * 53_333_333
+        msgs += [Message("/tdoa/peaks", t, TdoaPeaks(t, [1e-4, -3e-4], [0.9, 0.4], 0.31 / 343)),
+                 Message("/track", t, TdoaTrack(t, [1e-4], [True], [float("nan")]))]  # fmt: skip
+    d = load_messages(msgs, name="track.mcap")
+    m = compute_metrics(d)
+    assert draw_figure("error", d, m) == "no desired TDOA in /track and no truth: no error to show"
+    labels = _legend(draw_figure("tdoa", d, m))
+    assert labels == ["GCC-PHAT peaks (all)", "tracked, source 1"]
