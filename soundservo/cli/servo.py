@@ -173,11 +173,9 @@ class Terminated(RunFailure):
 
 @contextmanager
 def _terminate_on_sigterm() -> Iterator[None]:
-    def handler(signum: int, frame: object) -> None:
-        raise Terminated("terminated by SIGTERM; robot stopped, log closed")
+    """SIGTERM raises Terminated, and Ctrl-C KeyboardInterrupt, between two writes of the log."""
+    from soundservo.signals import deferred
 
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
+    with deferred(signal.SIGTERM, lambda: Terminated("terminated by SIGTERM; robot stopped, log closed")), \
+            deferred(signal.SIGINT, KeyboardInterrupt):  # fmt: skip
         yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)

@@ -29,6 +29,7 @@ from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 import soundservo
+from soundservo import signals
 from soundservo.log._streams import CountingStream
 from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.errors import LogError, LogExistsError
@@ -147,21 +148,29 @@ class LogWriter:
         """
         record: Record = msg.record
         payload = encode(record) if data is None else data
-        with self._lock:
-            cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
-            self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
-            self.count += 1
-            self.produced += not copied
-            self._dirty = True
-            self._maybe_flush()
+        signals.enter()  # Ctrl-C or SIGTERM: raised after this message, not inside the chunk
+        try:
+            with self._lock:
+                cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
+                self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
+                self.count += 1
+                self.produced += not copied
+                self._dirty = True
+                self._maybe_flush()
+        finally:
+            signals.leave()
 
     def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:
         """Write a metadata record; values that are not strings are stored as JSON."""
         data = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
-        with self._lock:
-            self._writer.add_metadata(name, data)
-            self._dirty = True
-            self._maybe_flush(force=self.streaming)
+        signals.enter()
+        try:
+            with self._lock:
+                self._writer.add_metadata(name, data)
+                self._dirty = True
+                self._maybe_flush(force=self.streaming)
+        finally:
+            signals.leave()
 
     def _maybe_flush(self, force: bool = False) -> None:
         if self.streaming or force or time.monotonic() - self._last_flush >= _FLUSH_PERIOD_S:
@@ -177,6 +186,13 @@ class LogWriter:
 
         A file is renamed onto its target if `keep`, else deleted with any folder made for it.
         """
+        signals.enter()  # the summary is written whole even if Ctrl-C or SIGTERM comes now
+        try:
+            self._close(keep)
+        finally:
+            signals.leave()
+
+    def _close(self, keep: bool) -> None:
         with self._lock:
             if self._closed:
                 return
