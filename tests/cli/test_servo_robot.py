@@ -99,7 +99,7 @@ def test_end_of_input_turns_left_within_limits_then_stops(tmp_path):
     assert sum(m.topic == "/cmd_vel" for m in msgs) == 20 and sum(m.topic == "/odom" for m in msgs) == 20
     # /cmd_vel holds what the robot was sent: whole deg/s, equal to the RVEL bytes on the wire
     logged = [round(math.degrees(m.record.omega), 9) for m in msgs if m.topic == "/cmd_vel"]
-    assert all(v == int(v) for v in logged) and [int(v) for v in logged] == rvel[-len(logged):]
+    assert all(v == int(v) for v in logged) and [int(v) for v in logged] == rvel[-len(logged) :]
     # and `track` replays servo's /track from that log, bit for bit
     replay = tmp_path / "replay.mcap"
     cmd = ["track", str(out), "--init", str(_INIT), "--desired", "0", "--no-passthrough", "-o", str(replay)]
