@@ -7,9 +7,13 @@ log closed); 130 after Ctrl-C (same guarantees).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from typing import Any
 
 import click
@@ -54,7 +58,8 @@ class SoundservoGroup(click.Group):
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
-            return super().invoke(ctx)
+            with _ctrl_c_between_writes():
+                return super().invoke(ctx)
         except click.exceptions.NoArgsIsHelpError:
             raise
         except click.UsageError as err:  # one line, like every other error (the usage is in -h)
@@ -75,6 +80,21 @@ class SoundservoGroup(click.Group):
             if _debug(ctx):
                 raise
             _fail(RunFailure(f"internal error: {type(err).__name__}: {err} (run with --debug for details)"), 1, False)
+
+
+@contextlib.contextmanager
+def _ctrl_c_between_writes() -> Iterator[None]:
+    """Ctrl-C raises KeyboardInterrupt as usual, but never inside a write of a log (see signals)."""
+    if (
+        threading.current_thread() is not threading.main_thread()  # only the main thread has handlers
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler  # ignored (nohup, &): kept so
+    ):
+        yield
+        return
+    from soundservo.signals import deferred
+
+    with deferred(signal.SIGINT, KeyboardInterrupt):
+        yield
 
 
 def _set_debug(ctx: click.Context, param: click.Parameter, value: bool) -> None:
