@@ -4,6 +4,9 @@ The test starts its own PulseAudio server (null sink at 48 kHz, its monitor as t
 plays a stereo noise whose right channel lags the left by 7 samples with paplay, captures it through
 sounddevice, and checks that `soundservo tdoa` finds tau = +7 samples (a source on the left). It stops
 the server it started, by its pid.
+
+A loaded machine may take many seconds to start a Python process: the sound plays in a loop until the
+capture is done, and Ctrl-C is sent once the capture's log holds data (events, not a fixed sleep).
 """
 
 from __future__ import annotations
@@ -14,6 +17,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,6 +81,31 @@ def pulse(tmp_path):
             time.sleep(0.1)
 
 
+HANG = 180  # s: only guards against a hang
+
+
+@contextmanager
+def _playing(wav: Path, env: dict[str, str]) -> Iterator[None]:
+    """Play `wav` again and again until the block ends (a capture may start late on a loaded machine)."""
+    player = subprocess.Popen(["sh", "-c", f"while paplay '{wav}'; do :; done"], env=env, start_new_session=True)
+    try:
+        yield
+    finally:
+        os.killpg(player.pid, signal.SIGTERM)
+        player.wait(timeout=HANG)
+
+
+def _wait_for_data(out: Path, proc: subprocess.Popen, size: int = 100_000) -> None:
+    """Until the log being written beside `out` holds `size` bytes (about 0.5 s of audio: it is flushed
+    every second)."""
+    deadline = time.monotonic() + HANG
+    while time.monotonic() < deadline and proc.poll() is None:
+        if any(p.stat().st_size >= size for p in out.parent.glob(f"{out.name}.*.part")):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"no data in {out}'s .part file (capture exited {proc.poll()})")
+
+
 def test_live_capture_recovers_the_delay(pulse, tmp_path):
     rng = np.random.default_rng(0)
     n = 48000 * 5
@@ -82,18 +113,15 @@ def test_live_capture_recovers_the_delay(pulse, tmp_path):
     wav = tmp_path / "delay.wav"
     sf.write(wav, np.stack([s[DELAY:], s[:n]], axis=1), 48000, subtype="PCM_16")  # right = left delayed
     audio, peaks = tmp_path / "audio.mcap", tmp_path / "peaks.mcap"
-    player = subprocess.Popen(["paplay", str(wav)], env=pulse)
-    try:
+    with _playing(wav, pulse):
         time.sleep(0.5)  # let playback start: the first windows would be silence
         cap = subprocess.run(
             [sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "--duration", "2", "-o", str(audio)],
             env=pulse,
             capture_output=True,
             text=True,
-            timeout=60,
+            timeout=HANG,
         )
-    finally:
-        player.wait(timeout=30)
     assert cap.returncode == 0, cap.stderr
     msgs = [m for m in LogReader(audio) if m.topic == "/audio"]
     assert sum(len(m.record.samples) for m in msgs) == 2 * 48000
@@ -140,18 +168,17 @@ def test_ctrl_c_ends_a_live_capture_with_the_log_complete(pulse, tmp_path):
 
     wav = tmp_path / "noise.wav"
     sf.write(wav, 0.1 * np.random.default_rng(1).standard_normal((48000 * 6, 2)), 48000, subtype="PCM_16")
-    player = subprocess.Popen(["paplay", str(wav)], env=pulse)  # an idle null sink's monitor sends nothing
     out = tmp_path / "a.mcap"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "-o", str(out)],
-        env=pulse,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    time.sleep(2.5)
-    proc.send_signal(_signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
-    player.kill()
+    with _playing(wav, pulse):  # an idle null sink's monitor sends nothing
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "-o", str(out)],
+            env=pulse,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        _wait_for_data(out, proc)
+        proc.send_signal(_signal.SIGINT)
+        _, err = proc.communicate(timeout=HANG)
     assert proc.returncode == 130, err
     reader = LogReader(out)
     n = sum(1 for m in reader if m.topic == "/audio")
