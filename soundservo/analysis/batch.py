@@ -88,7 +88,7 @@ def _executor(jobs: int, scheduler: str | None, timeout: float) -> Iterator[cf.E
         try:
             from distributed import Client
         except ImportError as err:
-            raise BadInput("--scheduler needs dask.distributed: pip install 'soundservo[dask]'") from err
+            raise BadInput("a Dask scheduler needs dask.distributed: pip install 'soundservo[dask]'") from err
         try:
             client = Client(scheduler, timeout=f"{timeout}s", set_as_default=False)
         except (OSError, TimeoutError, ValueError) as err:
@@ -416,7 +416,7 @@ def render_table(report: AnalysisReport, console: Any, by: Sequence[str] = ()) -
     metrics = [c for c in TABLE_COLUMNS if any(r.values[c] is not None for r in rows)] or ["windows"]
     prefix, names = _log_names(rows)
     logs = f"{len(rows)} log{'s' * (len(rows) != 1)}" + (f" {prefix}*" if prefix else "")
-    title = f"{logs}, '-': not in the log (--format json says why)"
+    title = f"{logs}, '-': not in the log (the json format says why)"
     if _by_logs_width(rows, names, metrics) <= console.width:
         table = Table(title=title, box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left")
         table.add_column("metric", no_wrap=True)
@@ -449,7 +449,7 @@ def render_table(report: AnalysisReport, console: Any, by: Sequence[str] = ()) -
 
 
 def resolve_group_by(rows: Sequence[LogRow], names: Sequence[str]) -> list[str]:
-    """Each --group-by name as the logs spell it: 'tdoa.pooling' is also 'sim.tdoa.pooling' in a sim log.
+    """Each group-by name as the logs spell it: 'tdoa.pooling' is also 'sim.tdoa.pooling' in a sim log.
 
     Raises:
         BadInput: a name that no log has (the message lists the names that exist), or that is ambiguous.
@@ -467,11 +467,11 @@ def resolve_group_by(rows: Sequence[LogRow], names: Sequence[str]) -> list[str]:
             out.append(hits[0])
             continue
         if hits:
-            raise BadInput(f"--group-by {name}: ambiguous in these logs, say which: {', '.join(hits)}")
+            raise BadInput(f"{name}: ambiguous in these logs, say which: {', '.join(hits)}")
         near = difflib.get_close_matches(name, have, n=6, cutoff=0.5) or have[:6]
-        more = f" (and {len(have) - len(near)} more: --format json lists them)" if len(have) > len(near) else ""
+        more = f" (and {len(have) - len(near)} more: the json format lists them)" if len(have) > len(near) else ""
         listed = ", ".join(near) if near else "none"
-        raise BadInput(f"--group-by {name}: no such parameter in these logs; they have {listed}{more}")
+        raise BadInput(f"{name}: no such parameter in these logs; they have {listed}{more}")
     return out
 
 

@@ -6,6 +6,8 @@ import sys
 
 import click
 
+from soundservo.errors import BadInput
+
 __all__ = ["command"]
 
 FORMATS = ("table", "csv", "json")
@@ -91,7 +93,10 @@ def command(
 
     th = Thresholds(outlier_s=outlier_us * 1e-6, converge_deg=converge_deg, hold_s=hold_s)
     report = analyze_logs(logs, plots=plots, thresholds=th, jobs=jobs or default_jobs(), scheduler=scheduler)
-    group_by = tuple(resolve_group_by(report.rows, group_by)) if report.rows else group_by
+    try:
+        group_by = tuple(resolve_group_by(report.rows, group_by)) if report.rows else group_by
+    except BadInput as err:
+        raise BadInput(f"--group-by {err}") from err
     for row in report.rows:
         if row.truncated:
             click.echo(f"Warning: {row.log}: {row.problem}; analysed up to there.", err=True)

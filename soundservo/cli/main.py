@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "devices": "devices",
     "info": "info",
     "init-cluster": "init_cluster",
+    "presets": "presets",
     "servo": "servo",
     "sim": "sim",
     "track": "track",
@@ -68,7 +69,7 @@ class SoundservoGroup(click.Group):
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
         except BadInput as err:
-            _fail(err, 2, _debug(ctx))
+            _fail(BadInput(f"{err}{_cli_hint(err)}"), 2, _debug(ctx), err)
         except RunFailure as err:
             _fail(err, 1, _debug(ctx))
         except KeyboardInterrupt:
@@ -111,6 +112,18 @@ class _Prefix(logging.Formatter):
 
     def format(self, record: logging.LogRecord) -> str:
         return f"{record.levelname.capitalize()}: {record.getMessage()}"
+
+
+def _cli_hint(err: BadInput) -> str:
+    """The command-line words a library error leaves out (the library never names a flag)."""
+    from soundservo.log.errors import LogExistsError
+    from soundservo.stages.init_cluster import TooFewSources
+
+    if isinstance(err, LogExistsError):
+        return " (use --overwrite to replace it)"
+    if isinstance(err, TooFewSources) and err.zero_excluded:
+        return "; keep it with --keep-zero"
+    return ""
 
 
 def _fail(err: Exception, status: int, debug: bool, cause: BaseException | None = None) -> None:

@@ -94,7 +94,7 @@ class LogWriter:
     def _open_partial(self, path: Path, overwrite: bool) -> BinaryIO:
         """Create the folders and the `.part` file beside `path` that the log is written into."""
         if path.exists() and not overwrite:
-            raise LogExistsError(f"{path}: exists (use --overwrite to replace it)")
+            raise LogExistsError(f"{path}: exists")
         if path.is_dir():
             raise LogError(f"{path}: is a directory, not a log file")
         missing = [p for p in (path.parent, *path.parent.parents) if not p.exists()]

@@ -95,20 +95,9 @@ def _playing(wav: Path, env: dict[str, str]) -> Iterator[None]:
         player.wait(timeout=HANG)
 
 
-def _wait_for_data(out: Path, proc: subprocess.Popen, size: int = 100_000) -> None:
-    """Until the log being written beside `out` holds `size` bytes (about 0.5 s of audio: it is flushed
-    every second)."""
-    deadline = time.monotonic() + HANG
-    while time.monotonic() < deadline and proc.poll() is None:
-        if any(p.stat().st_size >= size for p in out.parent.glob(f"{out.name}.*.part")):
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"no data in {out}'s .part file (capture exited {proc.poll()})")
-
-
 def test_live_capture_recovers_the_delay(pulse, tmp_path):
     rng = np.random.default_rng(0)
-    n = 48000 * 5
+    n = 48000 * 5  # looped by _playing until the capture is done
     s = 0.2 * rng.standard_normal(n + DELAY)
     wav = tmp_path / "delay.wav"
     sf.write(wav, np.stack([s[DELAY:], s[:n]], axis=1), 48000, subtype="PCM_16")  # right = left delayed
@@ -163,6 +152,20 @@ def test_device_that_does_not_exist(pulse, tmp_path, run_cli):
     assert res.returncode == 2 and "no such input device" in res.stderr
 
 
+def _wait_for_audio(path: Path, count: int, proc: subprocess.Popen) -> None:
+    """Wait until the log being written beside `path` (its .part file) holds `count` /audio messages."""
+    deadline = time.monotonic() + HANG
+    while time.monotonic() < deadline and proc.poll() is None:
+        for part in path.parent.glob(f"{path.name}.*.part"):
+            try:
+                if sum(1 for m in LogReader(part) if m.topic == "/audio") >= count:
+                    return
+            except Exception:  # the header is not written yet, or the file was just renamed
+                pass
+        time.sleep(0.1)
+    raise AssertionError(f"no {count} /audio messages beside {path} (capture exit status {proc.poll()})")
+
+
 def test_ctrl_c_ends_a_live_capture_with_the_log_complete(pulse, tmp_path):
     import signal as _signal
 
@@ -176,7 +179,7 @@ def test_ctrl_c_ends_a_live_capture_with_the_log_complete(pulse, tmp_path):
             stderr=subprocess.PIPE,
             text=True,
         )
-        _wait_for_data(out, proc)
+        _wait_for_audio(out, 60, proc)  # the capture runs (however long it took to start), then Ctrl-C
         proc.send_signal(_signal.SIGINT)
         _, err = proc.communicate(timeout=HANG)
     assert proc.returncode == 130, err
