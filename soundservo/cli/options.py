@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 import typing
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -18,6 +19,7 @@ if TYPE_CHECKING:
     from soundservo.pipeline import Layer, PipelineConfig
 
 __all__ = [
+    "SECONDS",
     "config_option",
     "field_option",
     "float_list",
@@ -43,6 +45,24 @@ def _check_input(ctx: click.Context, param: click.Parameter, value: str | None) 
     if p.is_dir():
         raise BadInput(f"{value}: is a directory, not a log")
     return value
+
+
+class PositiveSeconds(click.ParamType):
+    """A duration in seconds: a finite number above 0 (-5, 0, nan and inf are refused)."""
+
+    name = "seconds"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
+        try:
+            seconds = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number of seconds", param, ctx)
+        if not (math.isfinite(seconds) and seconds > 0):
+            self.fail(f"{value!r} is not a positive, finite number of seconds", param, ctx)
+        return seconds
+
+
+SECONDS = PositiveSeconds()
 
 
 def input_log(name: str = "input", required: bool = True) -> Callable[[F], F]:
@@ -79,7 +99,8 @@ def passthrough_option(f: F) -> F:
         "--passthrough/--no-passthrough",
         default=True,
         show_default=True,
-        help="Copy the input log's topics to the output, so the last log of a chain holds every stage.",
+        help="Copy the input log's topics to the output, so the last log of a chain holds every stage; "
+        "the topics this stage writes are not copied but replaced by its own.",
     )(f)
 
 

@@ -12,7 +12,7 @@ from typing import Any
 import click
 
 from soundservo.cli.goals import desired_options, load_init, resolve_desired
-from soundservo.cli.options import field_option, input_log, pipeline_config, pipeline_options, stage_options
+from soundservo.cli.options import SECONDS, field_option, input_log, pipeline_config, pipeline_options, stage_options
 from soundservo.errors import RunFailure
 
 __all__ = ["command"]
@@ -47,7 +47,7 @@ log = logging.getLogger("soundservo")
 @field_option("servo", "max_u", help="Largest |u| (m/s).")
 @field_option("servo", "max_omega", help="Largest |omega| (rad/s, as in [servo] max_omega; 45 deg/s = 0.785).")
 @field_option("servo", "stop_error", help="Stop when ||e||_inf stays below this (s) for stop_hold; off = never.")
-@click.option("--duration", type=float, help="Stop after this many seconds of input [never].")
+@click.option("--duration", type=SECONDS, help="Stop after this many seconds of input [never].")
 @click.option("--realtime/--no-realtime", default=None, help="Pace a file at its log times [on for serial robots].")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
@@ -108,6 +108,9 @@ def command(
             report = run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta, hook=hook)
             if report.truncated:
                 raise RunFailure(f"{input}: input {report.problem} (upstream stage gone?); robot stopped")
+            lost = getattr(robot, "lost", None)  # lost after the last command: the run did not end well
+            if lost:
+                raise RunFailure(f"robot {robot_spec}: the link was lost during the run ({lost}); log kept")
         _report(stage)
 
 
@@ -154,11 +157,9 @@ class Terminated(RunFailure):
 
 @contextmanager
 def _terminate_on_sigterm() -> Iterator[None]:
-    def handler(signum: int, frame: object) -> None:
-        raise Terminated("terminated by SIGTERM; robot stopped, log closed")
+    """SIGTERM raises Terminated, and Ctrl-C KeyboardInterrupt, between two writes of the log."""
+    from soundservo.signals import deferred
 
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
+    with deferred(signal.SIGTERM, lambda: Terminated("terminated by SIGTERM; robot stopped, log closed")), \
+            deferred(signal.SIGINT, KeyboardInterrupt):  # fmt: skip
         yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)

@@ -3,7 +3,12 @@
 Two modes, chosen from the target:
 - a file path: chunked, zstd-compressed, indexed; chunks are closed and the file flushed at least once
   a second (wall time; a timer thread does it when no message comes), so a crash loses at most about a
-  second;
+  second. The log is written beside its target (`TARGET.<random>.part`) and renamed onto the target
+  when it is closed, so a target is never half-replaced: a run that ends normally, or fails after
+  writing messages of its own (the partial log is the evidence: a robot lost, an upstream stage gone,
+  a bad message in mid-run), puts its log there; a run that fails before (bad input or options, or
+  having only copied its input through) leaves the target (and the folders) as they were. A crash
+  (SIGKILL, power) leaves the `.part` file, readable up to its last whole record;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
 """
@@ -11,7 +16,9 @@ Two modes, chosen from the target:
 from __future__ import annotations
 
 import json
+import os
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -22,6 +29,7 @@ from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 import soundservo
+from soundservo import signals
 from soundservo.log._streams import CountingStream
 from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.errors import LogError, LogExistsError
@@ -51,20 +59,19 @@ class LogWriter:
     def __init__(self, target: str | Path | BinaryIO, *, overwrite: bool = False, chunk_size: int = 1 << 20) -> None:
         self.name = str(target) if isinstance(target, (str, Path)) else getattr(target, "name", "<stream>")
         self._file: BinaryIO | None = None
+        self.target: Path | None = None  # the file the log goes to when it is closed (file mode)
+        self.partial: Path | None = None  # the file being written (file mode), beside the target
+        self._made_dirs: list[Path] = []  # folders created for the output, removed if it is discarded
         self.streaming = not isinstance(target, (str, Path)) or str(target) == "-"
         if self.streaming:
+            if str(target) == "-" and sys.stdout.isatty():
+                raise LogError("-o -: standard output is a terminal, not a pipe; give -o FILE or pipe it to a stage")
             raw = sys.stdout.buffer if str(target) == "-" else target
             self._out: Any = CountingStream(raw)  # type: ignore[arg-type]
             self._writer = Writer(self._out, use_chunking=False, compression=CompressionType.NONE)
         else:
-            path = Path(target)
-            if path.exists() and not overwrite:
-                raise LogExistsError(f"{path}: exists")
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                self._file = open(path, "wb")  # noqa: SIM115 (closed in close())
-            except OSError as err:
-                raise LogError(f"{path}: cannot write ({err.strerror})") from err
+            self.target = Path(target)
+            self._file = self._open_partial(self.target, overwrite)
             self._out = self._file
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=Profile.ROS2, library=f"soundservo {soundservo.__version__}")
@@ -73,7 +80,8 @@ class LogWriter:
         self._last_flush = time.monotonic()
         self._closed = False
         self._dirty = False
-        self.count = 0
+        self.count = 0  # messages written
+        self.produced = 0  # of which the run's own (not copied from its input)
         # A file's open chunk is closed by a timer too, so that what was written before a quiet spell
         # is on disk within about a second even if no further message comes to trigger the flush.
         self._lock = threading.Lock()
@@ -82,6 +90,35 @@ class LogWriter:
         if not self.streaming:
             self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
             self._flusher.start()
+
+    def _open_partial(self, path: Path, overwrite: bool) -> BinaryIO:
+        """Create the folders and the `.part` file beside `path` that the log is written into."""
+        if path.exists() and not overwrite:
+            raise LogExistsError(f"{path}: exists")
+        if path.is_dir():
+            raise LogError(f"{path}: is a directory, not a log file")
+        missing = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
+        try:
+            for folder in reversed(missing):
+                folder.mkdir()
+                self._made_dirs.insert(0, folder)
+            fd, name = tempfile.mkstemp(prefix=f"{path.name}.", suffix=".part", dir=path.parent)
+        except OSError as err:
+            self._remove_made_dirs()
+            raise LogError(f"{path}: cannot write ({err.strerror})") from err
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # the mode open() would have given it, not mkstemp's 0600
+        self.partial = Path(name)
+        return os.fdopen(fd, "wb")
+
+    def _remove_made_dirs(self) -> None:
+        for folder in self._made_dirs:  # innermost first; a folder something else wrote into stays
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        self._made_dirs = []
 
     def _flush_loop(self) -> None:
         while not self._stop.wait(_FLUSH_PERIOD_S / 2):
@@ -102,24 +139,38 @@ class LogWriter:
             self._channels[key] = self._writer.register_channel(topic, MessageEncoding.CDR, sid)
         return self._channels[key]
 
-    def write(self, msg: Message, *, data: bytes | None = None, schema_data: bytes | None = None) -> None:
-        """Write one message; `data` may carry its CDR bytes already (pass-through, no re-encoding)."""
+    def write(
+        self, msg: Message, *, data: bytes | None = None, schema_data: bytes | None = None, copied: bool = False
+    ) -> None:
+        """Write one message; `data` may carry its CDR bytes already (pass-through, no re-encoding).
+
+        `copied`: the message is the input's, passed through (it does not count as the run's own data).
+        """
         record: Record = msg.record
         payload = encode(record) if data is None else data
-        with self._lock:
-            cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
-            self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
-            self.count += 1
-            self._dirty = True
-            self._maybe_flush()
+        signals.enter()  # Ctrl-C or SIGTERM: raised after this message, not inside the chunk
+        try:
+            with self._lock:
+                cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
+                self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
+                self.count += 1
+                self.produced += not copied
+                self._dirty = True
+                self._maybe_flush()
+        finally:
+            signals.leave()
 
     def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:
         """Write a metadata record; values that are not strings are stored as JSON."""
         data = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
-        with self._lock:
-            self._writer.add_metadata(name, data)
-            self._dirty = True
-            self._maybe_flush(force=self.streaming)
+        signals.enter()
+        try:
+            with self._lock:
+                self._writer.add_metadata(name, data)
+                self._dirty = True
+                self._maybe_flush(force=self.streaming)
+        finally:
+            signals.leave()
 
     def _maybe_flush(self, force: bool = False) -> None:
         if self.streaming or force or time.monotonic() - self._last_flush >= _FLUSH_PERIOD_S:
@@ -130,8 +181,18 @@ class LogWriter:
         self._last_flush = time.monotonic()
         self._dirty = False
 
-    def close(self) -> None:
-        """Write the summary and close; safe to call twice. A closed pipe downstream is not an error."""
+    def close(self, *, keep: bool = True) -> None:
+        """Write the summary and close; safe to call twice. A closed pipe downstream is not an error.
+
+        A file is renamed onto its target if `keep`, else deleted with any folder made for it.
+        """
+        signals.enter()  # the summary is written whole even if Ctrl-C or SIGTERM comes now
+        try:
+            self._close(keep)
+        finally:
+            signals.leave()
+
+    def _close(self, keep: bool) -> None:
         with self._lock:
             if self._closed:
                 return
@@ -147,6 +208,19 @@ class LogWriter:
         finally:
             if self._file is not None:
                 self._file.close()
+                self._settle(keep)
+
+    def _settle(self, keep: bool) -> None:
+        assert self.partial is not None and self.target is not None
+        if keep:
+            os.replace(self.partial, self.target)  # atomic: the target is the old log or the new one
+            return
+        self.partial.unlink(missing_ok=True)
+        self._remove_made_dirs()
+
+    def discard(self) -> None:
+        """Close without keeping the file: the target stays as it was."""
+        self.close(keep=False)
 
     def __enter__(self) -> LogWriter:
         return self
@@ -154,4 +228,6 @@ class LogWriter:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        self.close()
+        # kept: a run that ended; or one that failed (robot lost, upstream gone, Ctrl-C, a bad message)
+        # after writing data of its own, as the evidence. Failed before that: the target is untouched.
+        self.close(keep=exc is None or self.produced > 0)

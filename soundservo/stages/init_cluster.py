@@ -248,6 +248,7 @@ class InitClusterStage:
 
     name = "init_cluster"
     topics = frozenset({PEAKS})
+    writes = frozenset({INIT})
 
     def __init__(self, config: InitClusterConfig) -> None:
         self.config = config

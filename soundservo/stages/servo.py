@@ -143,6 +143,7 @@ class ServoStage:
             self.init_config = InitClusterConfig(sources=k, rate=self.tracker_config.rate)
         elif self.init_config.sources != k:
             raise BadInput(f"init-cluster is set for {self.init_config.sources} sources, desired values for {k}")
+        self._init_given = self.init is not None
         self.tracker: Tracker | None = None
         self._first: list[TdoaPeaks] = []
         self._previous: int | None = None
@@ -154,6 +155,12 @@ class ServoStage:
         self.last_error: np.ndarray | None = None
         self._robot = RobotModel(d_x=self.config.d_x, l_hat=self.config.l_hat)
         self._gain = self.config.make_gain()
+
+    @property
+    def writes(self) -> frozenset[str]:
+        """Its topics, with the robot's odometry the CLI adds; `/tdoa/init` only when it clusters itself."""
+        own = {TRACK_TOPIC, CMD_TOPIC, topics.ODOM, topics.TF}
+        return frozenset(own if self._init_given else {*own, INIT_TOPIC})
 
     def process(self, msg: Message) -> list[Message]:
         peaks = msg.record

@@ -430,6 +430,7 @@ class TrackStage:
     """
 
     name = "track"
+    writes = frozenset({topics.TRACK})  # before `topics` names the class attribute below
     topics = frozenset({topics.PEAKS, topics.CMD_VEL})
 
     def __init__(

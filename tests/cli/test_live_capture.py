@@ -4,6 +4,9 @@ The test starts its own PulseAudio server (null sink at 48 kHz, its monitor as t
 plays a stereo noise whose right channel lags the left by 7 samples with paplay, captures it through
 sounddevice, and checks that `soundservo tdoa` finds tau = +7 samples (a source on the left). It stops
 the server it started, by its pid.
+
+A loaded machine may take many seconds to start a Python process: the sound plays in a loop until the
+capture is done, and Ctrl-C is sent once the capture's log holds data (events, not a fixed sleep).
 """
 
 from __future__ import annotations
@@ -14,6 +17,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,26 +81,36 @@ def pulse(tmp_path):
             time.sleep(0.1)
 
 
+HANG = 180  # s: only guards against a hang
+
+
+@contextmanager
+def _playing(wav: Path, env: dict[str, str]) -> Iterator[None]:
+    """Play `wav` again and again until the block ends (a capture may start late on a loaded machine)."""
+    player = subprocess.Popen(["sh", "-c", f"while paplay '{wav}'; do :; done"], env=env, start_new_session=True)
+    try:
+        yield
+    finally:
+        os.killpg(player.pid, signal.SIGTERM)
+        player.wait(timeout=HANG)
+
+
 def test_live_capture_recovers_the_delay(pulse, tmp_path):
     rng = np.random.default_rng(0)
-    n = 48000 * 60  # plays for far longer than the capture, however late it starts on a loaded machine
+    n = 48000 * 5  # looped by _playing until the capture is done
     s = 0.2 * rng.standard_normal(n + DELAY)
     wav = tmp_path / "delay.wav"
     sf.write(wav, np.stack([s[DELAY:], s[:n]], axis=1), 48000, subtype="PCM_16")  # right = left delayed
     audio, peaks = tmp_path / "audio.mcap", tmp_path / "peaks.mcap"
-    player = subprocess.Popen(["paplay", str(wav)], env=pulse)
-    try:
+    with _playing(wav, pulse):
         time.sleep(0.5)  # let playback start: the first windows would be silence
         cap = subprocess.run(
             [sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "--duration", "2", "-o", str(audio)],
             env=pulse,
             capture_output=True,
             text=True,
-            timeout=60,
+            timeout=HANG,
         )
-    finally:
-        player.kill()
-        player.wait(timeout=30)
     assert cap.returncode == 0, cap.stderr
     msgs = [m for m in LogReader(audio) if m.topic == "/audio"]
     assert sum(len(m.record.samples) for m in msgs) == 2 * 48000
@@ -136,37 +152,36 @@ def test_device_that_does_not_exist(pulse, tmp_path, run_cli):
     assert res.returncode == 2 and "no such input device" in res.stderr
 
 
-def _wait_for_audio(path, count: int, proc, timeout: float = 120.0) -> None:
-    """Wait until the log being written at `path` holds `count` /audio messages (read as truncated)."""
-    deadline = time.monotonic() + timeout
+def _wait_for_audio(path: Path, count: int, proc: subprocess.Popen) -> None:
+    """Wait until the log being written beside `path` (its .part file) holds `count` /audio messages."""
+    deadline = time.monotonic() + HANG
     while time.monotonic() < deadline and proc.poll() is None:
-        if path.exists():
+        for part in path.parent.glob(f"{path.name}.*.part"):
             try:
-                if sum(1 for m in LogReader(path) if m.topic == "/audio") >= count:
+                if sum(1 for m in LogReader(part) if m.topic == "/audio") >= count:
                     return
-            except Exception:  # the header is not written yet
+            except Exception:  # the header is not written yet, or the file was just renamed
                 pass
         time.sleep(0.1)
-    raise AssertionError(f"no {count} /audio messages in {path} (capture exit status {proc.poll()})")
+    raise AssertionError(f"no {count} /audio messages beside {path} (capture exit status {proc.poll()})")
 
 
 def test_ctrl_c_ends_a_live_capture_with_the_log_complete(pulse, tmp_path):
     import signal as _signal
 
     wav = tmp_path / "noise.wav"
-    sf.write(wav, 0.1 * np.random.default_rng(1).standard_normal((48000 * 60, 2)), 48000, subtype="PCM_16")
-    player = subprocess.Popen(["paplay", str(wav)], env=pulse)  # an idle null sink's monitor sends nothing
+    sf.write(wav, 0.1 * np.random.default_rng(1).standard_normal((48000 * 6, 2)), 48000, subtype="PCM_16")
     out = tmp_path / "a.mcap"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "-o", str(out)],
-        env=pulse,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    _wait_for_audio(out, 60, proc)  # the capture runs (however long it took to start), then Ctrl-C
-    proc.send_signal(_signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
-    player.kill()
+    with _playing(wav, pulse):  # an idle null sink's monitor sends nothing
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "soundservo", "capture", "--device", "pulse", "-o", str(out)],
+            env=pulse,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        _wait_for_audio(out, 60, proc)  # the capture runs (however long it took to start), then Ctrl-C
+        proc.send_signal(_signal.SIGINT)
+        _, err = proc.communicate(timeout=HANG)
     assert proc.returncode == 130, err
     reader = LogReader(out)
     n = sum(1 for m in reader if m.topic == "/audio")
