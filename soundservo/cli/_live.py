@@ -8,6 +8,7 @@ import time
 from typing import Any
 
 from soundservo.cli.runner import open_output, stage_metadata
+from soundservo.cli.view import open_view
 from soundservo.errors import BadInput, RunFailure
 from soundservo.stages.capture import CaptureConfig, CaptureStage
 
@@ -37,7 +38,14 @@ def _device(sd: Any, spec: str) -> int | str:
 
 
 def capture_live(
-    spec: str, rate: int, duration: float | None, config: CaptureConfig, output: str, overwrite: bool
+    spec: str,
+    rate: int,
+    duration: float | None,
+    config: CaptureConfig,
+    output: str,
+    overwrite: bool,
+    view: object = None,
+    view_wait: bool = False,
 ) -> None:
     """Capture until `duration` seconds of samples (or Ctrl-C), then close the log."""
     sd = import_sounddevice()
@@ -52,7 +60,7 @@ def capture_live(
         blocks.put(indata.copy())
 
     wanted = None if duration is None else round(duration * rate)
-    with open_output(output, overwrite=overwrite) as writer:
+    with open_view(open_output(output, overwrite=overwrite), view, command="capture", wait=view_wait) as writer:
         stage = CaptureStage(rate, n_ch, config, start_ns=time.time_ns(), where=f"device {spec}")
         writer.write_metadata(stage_metadata("capture", stage.parameters(), source=f"device {spec}"))
         got = 0

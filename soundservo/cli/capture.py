@@ -9,6 +9,7 @@ import click
 
 from soundservo.cli.options import config_layers, config_option, output_log, overwrite_option
 from soundservo.cli.runner import open_output, stage_metadata
+from soundservo.cli.view import open_view, view_options
 from soundservo.config import build_config
 from soundservo.errors import BadInput
 from soundservo.log.writer import LogWriter
@@ -40,6 +41,7 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @config_option
 @output_log
 @overwrite_option
+@view_options()
 def command(
     wav: str | None,
     device: str | None,
@@ -50,6 +52,8 @@ def command(
     config_file: str | None,
     output: str,
     overwrite: bool,
+    view: object,
+    view_wait: bool,
 ) -> None:
     """Write `/audio` (foxglove_msgs/msg/RawAudio, pcm-s16, 2 channels) from --wav FILE or --device.
 
@@ -59,14 +63,16 @@ def command(
         raise click.UsageError("give exactly one of --wav FILE or --device NAME|INDEX")
     config = build_config(CaptureConfig, *config_layers(config_file, "capture", {"frame": frame, "channels": channels}))
     if wav is not None:
-        _from_file(wav, config, output, overwrite)
+        _from_file(wav, config, output, overwrite, view, view_wait)
     else:
         from soundservo.cli._live import capture_live
 
-        capture_live(device or "", rate, duration, config, output, overwrite)
+        capture_live(device or "", rate, duration, config, output, overwrite, view, view_wait)
 
 
-def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool) -> None:
+def _from_file(
+    path: str, config: CaptureConfig, output: str, overwrite: bool, view: object = None, view_wait: bool = False
+) -> None:
     import soundfile as sf
 
     if not Path(path).is_file():
@@ -80,7 +86,7 @@ def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool) -
             raise BadInput(f"{path}: no samples")
         stage = CaptureStage(f.samplerate, f.channels, config, where=path)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
-        with open_output(output, overwrite=overwrite) as writer:
+        with open_view(open_output(output, overwrite=overwrite), view, command="capture", wait=view_wait) as writer:
             writer.write_metadata(stage_metadata("capture", stage.parameters(), source=path))
             _write_file(f, stage, writer, dtype)
 

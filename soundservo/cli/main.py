@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "sim": "sim",
     "track": "track",
     "tdoa": "tdoa",
+    "view": "view",
 }
 
 

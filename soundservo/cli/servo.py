@@ -18,6 +18,7 @@ from soundservo.cli.options import (
     input_log,
     stage_options,
 )
+from soundservo.cli.view import open_view, view_options
 from soundservo.errors import RunFailure
 
 __all__ = ["command"]
@@ -65,6 +66,7 @@ log = logging.getLogger("soundservo")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
 @click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
+@view_options(stop=True)
 @stage_options
 def command(
     input: str,
@@ -84,6 +86,9 @@ def command(
     output: str,
     overwrite: bool,
     passthrough: bool,
+    view: Any,
+    view_wait: bool,
+    view_stop: bool,
     **options: Any,
 ) -> None:
     """Drive the robot until the tracked TDOAs of LOG's /tdoa/peaks reach their desired values.
@@ -115,7 +120,8 @@ def command(
     given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
-    with open_output(output, overwrite=overwrite) as writer, _terminate_on_sigterm():
+    out = open_view(open_output(output, overwrite=overwrite), view, command="servo", wait=view_wait, stop=view_stop)
+    with out as writer, _terminate_on_sigterm():
         robot = open_robot(robot_spec, limits=Limits(config.max_u, config.max_omega), **robot_options)
         with robot:
             hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)

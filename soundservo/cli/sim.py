@@ -7,6 +7,7 @@ import logging
 import click
 
 from soundservo.cli.options import config_option, output_log, overwrite_option
+from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
 
 __all__ = ["command"]
@@ -41,9 +42,10 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @config_option
 @output_log
 @overwrite_option
+@view_options()
 def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: float | None, realtime: bool,
             jobs: int, scheduler: str | None, serve_robot: int | None, config_file: str | None, output: str,
-            overwrite: bool) -> None:  # fmt: skip
+            overwrite: bool, view: object, view_wait: bool) -> None:  # fmt: skip
     """Run SCENARIO.toml in closed loop and log what the live path logs plus /sim/truth/*.
 
     The robot (a kinematic unicycle with the scenario's limits, accelerations and latency) is driven by
@@ -58,12 +60,14 @@ def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: 
 
     loaded = load_scenario(scenario)  # a bad scenario or config is reported before any output is made
     config_file_layers(config_file)
+    if view is not None and seeds is not None:
+        raise BadInput("--view serves one run: it does not take --seeds")
     if serve_robot is not None:
-        _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite)
+        _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite, view, view_wait)
         return
     if seeds is None:
         job = SimJob(scenario, output, seed, duration, overwrite=overwrite, realtime=realtime, config=config_file)
-        with LogWriter(output, overwrite=overwrite) as writer:
+        with open_view(LogWriter(output, overwrite=overwrite), view, command="sim", wait=view_wait) as writer:
             summary = _with_progress(job, writer, run_to_writer)
         log.info("simulated %.1f s in %.1f s", summary["simulated_s"], summary["wall_s"])
         return
@@ -89,7 +93,7 @@ def load_duration(path: str) -> float:
 
 
 def _serve(scenario: object, seed: int | None, duration: float | None, port: int, seeds: list[int] | None,
-           output: str, overwrite: bool) -> None:  # fmt: skip
+           output: str, overwrite: bool, view: object = None, view_wait: bool = False) -> None:  # fmt: skip
     import dataclasses
 
     from soundservo.log.writer import LogWriter
@@ -100,7 +104,7 @@ def _serve(scenario: object, seed: int | None, duration: float | None, port: int
     if seed is not None:
         scenario = dataclasses.replace(scenario, seed=seed)  # type: ignore[type-var]
     seconds = duration if duration is not None else scenario.task.duration  # type: ignore[attr-defined]
-    with LogWriter(output, overwrite=overwrite) as writer:
+    with open_view(LogWriter(output, overwrite=overwrite), view, command="sim-world", wait=view_wait) as writer:
         serve_world(scenario, writer, port=port, duration=seconds)  # type: ignore[arg-type]
 
 

@@ -12,6 +12,7 @@ from soundservo.cli.options import (
     input_log,
     stage_options,
 )
+from soundservo.cli.view import open_view, view_options
 
 __all__ = ["command"]
 
@@ -47,10 +48,13 @@ __all__ = ["command"]
 @click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
 @click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")
 @click.option("--c", "c", type=float, help="Speed of sound (m/s) [343].")
+@view_options()
 @stage_options
 def command(
     input: str,
     no_gate: bool,
+    view: object,
+    view_wait: bool,
     config_file: str | None,
     output: str,
     overwrite: bool,
@@ -68,7 +72,7 @@ def command(
 
     layers = config_layers(config_file, "tdoa", options)
     config = build_config(TdoaConfig, *layers, *([("--no-gate", {"gate_dbfs": None})] if no_gate else []))
-    with open_output(output, overwrite=overwrite) as writer:
+    with open_view(open_output(output, overwrite=overwrite), view, command="tdoa", wait=view_wait) as writer:
         # a file is read in ~1 s batches (same peaks, faster); a stream sample block by block
         stage = TdoaStage(config, batch=0 if input == "-" else 48000)
         run_stage_on_logs(stage, input, writer, passthrough=passthrough)
