@@ -1,22 +1,23 @@
 """A Foxglove WebSocket server fed off the control path: a bounded queue and one publishing thread.
 
-The command's thread only puts (topic, schema, log time, CDR bytes) on a bounded queue and never
-waits: when the queue is full the message is dropped for the view (the log still has it) and
-counted. The publishing thread hands each message to foxglove-sdk, whose server sends it to every
-subscribed client from its own (Rust) threads; a slow or stalled client loses its oldest messages
-there or is disconnected, it never holds up the publisher. Channels carry the log's encoding (`cdr`)
-and schema (`ros2msg`, from the shipped `.msg` files), and each message its log time.
+The command's thread only appends (topic, schema, log time, CDR bytes) to a bounded queue (a deque
+append: no lock, no wake-up) and never waits: when the queue is full the message is dropped for the
+view (the log still has it) and counted. The publishing thread wakes on its own every 20 ms, not on
+each message, so that it is not woken in the middle of the control step that wrote the message, and
+hands the batch to foxglove-sdk, whose server sends it to every subscribed client from its own (Rust)
+threads; a slow or stalled client loses its oldest messages there or is disconnected, it never holds
+up the publisher. Channels carry the log's encoding (`cdr`) and schema (`ros2msg`, from the shipped
+`.msg` files), and each message its log time.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import queue
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -32,7 +33,7 @@ log = logging.getLogger("soundservo")
 DEFAULT_HOST = "127.0.0.1"
 STOP_TOPIC = "/soundservo/stop"
 EXTRA_HINT = "pip install 'soundservo[view]'"
-_SENTINEL = None
+PUBLISH_PERIOD_S = 0.02  # the publishing thread's wake-up period: what the view lags behind the log at most
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,9 @@ class LiveView:
         self._fg = fg
         self._context = fg.Context()
         self._channels: dict[tuple[str, str], Any] = {}
-        self._queue: queue.Queue[tuple[str, str, bytes | None, int, bytes] | None] = queue.Queue(queue_size)
+        self._pending: deque[tuple[str, str, bytes | None, int, bytes]] = deque()
+        self._capacity = queue_size
+        self._closing = threading.Event()
         self.dropped = 0
         self.published = 0
         self.subscribed = threading.Event()
@@ -144,11 +147,12 @@ class LiveView:
 
         Never waits unless `block` (a replay, which has no control loop to protect).
         """
-        try:
-            self._queue.put((topic, schema_name, schema_data, log_time, payload), block=block)
-        except queue.Full:
-            self.dropped += 1
-            return False
+        while len(self._pending) >= self._capacity:
+            if not block or self._closing.is_set():
+                self.dropped += 1
+                return False
+            time.sleep(PUBLISH_PERIOD_S)
+        self._pending.append((topic, schema_name, schema_data, log_time, payload))
         return True
 
     def wait_for_viewer(self, poll_s: float = 0.25) -> None:
@@ -157,11 +161,16 @@ class LiveView:
             pass
 
     def close(self, drain_s: float = 2.0) -> None:
-        """Publish what is queued (for at most about `drain_s` s), then stop the server."""
-        with contextlib.suppress(queue.Full):  # a stalled publisher: stop anyway
-            self._queue.put(_SENTINEL, timeout=drain_s)
+        """Publish what is queued, then stop the server; each waits at most about `drain_s` s."""
+        self._closing.set()
         self._thread.join(drain_s)
-        self._server.stop()
+        # foxglove-sdk's stop() waits for each client's close handshake, which a viewer that stopped
+        # reading never completes: stop from a helper thread and wait for it a bounded time only
+        stopper = threading.Thread(target=self._server.stop, name="view-stop", daemon=True)
+        stopper.start()
+        stopper.join(drain_s)
+        if stopper.is_alive():
+            log.warning("view: a viewer stopped reading; not waiting for it to disconnect")
         if self.dropped:
             log.warning("view: %d messages not served (the view fell behind; the log has them all)", self.dropped)
 
@@ -181,14 +190,17 @@ class LiveView:
         return channel
 
     def _publish_loop(self) -> None:
-        while (item := self._queue.get()) is not _SENTINEL:
-            topic, schema_name, schema_data, log_time, payload = item
-            try:
-                self._channel(topic, schema_name, schema_data).log(payload, log_time=log_time)
-                self.published += 1
-            except Exception as err:  # the view must never take the command down
-                log.warning("view: cannot serve %s (%s)", topic, err)
-            time.sleep(0)  # hand the GIL back at once if the control loop is waiting for it
+        while True:
+            closing = self._closing.wait(PUBLISH_PERIOD_S)
+            while self._pending:
+                topic, schema_name, schema_data, log_time, payload = self._pending.popleft()
+                try:
+                    self._channel(topic, schema_name, schema_data).log(payload, log_time=log_time)
+                    self.published += 1
+                except Exception as err:  # the view must never take the command down
+                    log.warning("view: cannot serve %s (%s)", topic, err)
+            if closing:
+                return
 
 
 def _interrupt_self() -> None:

@@ -1,0 +1,141 @@
+"""--view, end to end: a Foxglove WebSocket client that is not soundservo's code (websockets +
+mcap-ros2-support, see foxglove_ws_client.py) watches `sim` and `servo` run, and what it receives is
+what the log holds: same topics, schemas, CDR bytes and log times."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from foxglove_ws_client import SUBPROTOCOLS, Session, Viewer, view_url
+
+from soundservo.log.reader import LogReader
+from soundservo.log.records import Message, TdoaInit, TdoaPeaks
+from soundservo.log.schemas import schema_text
+from soundservo.log.topics import TOPICS
+from soundservo.log.writer import LogWriter
+from soundservo.robot.emulator import ArcosEmulator
+
+pytest.importorskip("foxglove")
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "data" / "scenarios"
+A = 0.31 / 343
+WINDOW_NS = 53_333_333
+WATCHED = {"/track", "/cmd_vel"}
+
+
+def _soundservo(*args: object) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "soundservo", *(str(a) for a in args)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _watch(proc: subprocess.Popen, topics: set[str]) -> Session:
+    """Connect once the command says where it serves, subscribe, collect until it stops serving."""
+    viewer = Viewer(view_url(proc))
+    viewer.subscribe(topics)
+    session = viewer.collect()
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    return session
+
+
+def _logged(path: Path, topic: str) -> list[tuple[int, bytes]]:
+    return [(e.log_time, e.data) for e in LogReader(path, topics={topic}).entries()]
+
+
+def _assert_served_as_logged(session: Session, log: Path) -> None:
+    assert session.subprotocol in SUBPROTOCOLS
+    for topic in WATCHED:
+        ch = session.channels[topic]
+        # the log's schema (the shipped .msg files) and encoding, the same ros2msg text
+        assert (ch["encoding"], ch["schemaEncoding"], ch["schemaName"]) == ("cdr", "ros2msg", TOPICS[topic])
+        assert ch["schema"].encode() == schema_text(TOPICS[topic])
+        got = [(m.log_time, m.data) for m in session.on(topic)]
+        assert got == _logged(log, topic) and len(got) > 5, topic  # every message, in order, same stamp and bytes
+    # decoded with the advertised schema by an independent decoder, the fields are the log's records
+    records = {(m.topic, m.log_time): m.record for m in LogReader(log) if m.topic in WATCHED}
+    for m in session.messages:
+        decoded, record = session.decode(m), records[(m.topic, m.log_time)]
+        if m.topic == "/track":
+            assert (decoded.header.stamp.sec * 10**9 + decoded.header.stamp.nanosec) == record.stamp
+            assert np.array_equal(decoded.tdoa, record.tdoa) and list(decoded.measured) == list(record.measured)
+            assert np.array_equal(decoded.desired, record.desired, equal_nan=True)
+        else:
+            assert (decoded.linear.x, decoded.angular.z) == (record.u, record.omega)
+
+
+def test_sim_view_serves_track_and_cmd_vel_as_logged(tmp_path):
+    out = tmp_path / "sim.mcap"
+    proc = _soundservo("sim", SCENARIOS / "paper-a.toml", "--duration", 3, "--view", "127.0.0.1:0", "--view-wait",
+                       "-o", out)  # fmt: skip
+    session = _watch(proc, WATCHED)
+    _assert_served_as_logged(session, out)
+    # every topic the command writes is offered, each with its log type
+    assert {t: ch["schemaName"] for t, ch in session.channels.items()} == TOPICS
+
+
+def _write_peaks(path: Path, n: int) -> Path:
+    rng = np.random.default_rng(5)
+    with LogWriter(path) as w:
+        w.write(Message("/tdoa/init", 0, TdoaInit(0, [3e-4], [1.0], [0.0], 40)))
+        for i in range(1, n + 1):
+            t = i * WINDOW_NS
+            w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, [3e-4 + rng.normal(0, 3e-6), -5e-4], [0.8, 0.2], A)))
+    return path
+
+
+def _servo(url: str, peaks: Path, out: Path, *extra: object) -> subprocess.Popen:
+    return _soundservo("servo", peaks, "--robot", url, "--init", peaks, "--desired", 0, "-o", out, *extra)
+
+
+def test_servo_view_serves_what_it_sends_the_robot(tmp_path):
+    peaks, out = _write_peaks(tmp_path / "peaks.mcap", 40), tmp_path / "run.mcap"
+    with ArcosEmulator() as emu:
+        proc = _servo(emu.url, peaks, out, "--no-realtime", "--view", "0", "--view-wait")
+        session = _watch(proc, WATCHED)
+        rvel = [r.arg for r in emu.received() if r.name == "RVEL"]
+    _assert_served_as_logged(session, out)
+    # what the viewer saw on /cmd_vel is what went down the wire (whole deg/s), then the final stop
+    served = [round(math.degrees(session.decode(m).angular.z)) for m in session.on("/cmd_vel")]
+    assert served == rvel[-len(served) - 1 : -1] and rvel[-1] == 0
+
+
+def test_a_viewer_can_stop_servo_like_ctrl_c(tmp_path):
+    peaks, out = _write_peaks(tmp_path / "peaks.mcap", 400), tmp_path / "run.mcap"  # ~21 s at the log's pace
+    with ArcosEmulator() as emu:
+        proc = _servo(emu.url, peaks, out, "--view", "0", "--view-stop")
+        viewer = Viewer(view_url(proc))
+        viewer.subscribe({"/cmd_vel"})
+        while len(viewer.session.on("/cmd_vel")) < 3:  # the robot is moving
+            viewer.collect(max_messages=len(viewer.session.messages) + 1)
+        channel = {"id": 1, "topic": "/soundservo/stop", "encoding": "json", "schemaName": "std_msgs/msg/Empty"}
+        viewer.send_json({"op": "advertise", "channels": [channel]})
+        viewer.ws.send(struct.pack("<BI", 0x01, 1) + json.dumps({}).encode())  # client message data
+        _, err = proc.communicate(timeout=60)
+        viewer.close()
+        assert proc.returncode == 130, err
+        names = [r.name for r in emu.received() if r.name != "PULSE"]
+    assert names[-4:] == ["VEL", "RVEL", "ENABLE", "CLOSE"]  # stopped exactly as after Ctrl-C
+    reader = LogReader(out)
+    assert sum(m.topic == "/cmd_vel" for m in reader) < 400 and not reader.truncated
+
+
+def test_stop_topic_is_ignored_without_view_stop(tmp_path):
+    peaks, out = _write_peaks(tmp_path / "peaks.mcap", 30), tmp_path / "run.mcap"
+    proc = _servo("sim", peaks, out, "--view", "0", "--view-wait")
+    viewer = Viewer(view_url(proc))
+    viewer.subscribe({"/cmd_vel"})
+    assert "clientPublish" not in viewer.session.server_info["capabilities"]
+    channel = {"id": 1, "topic": "/soundservo/stop", "encoding": "json", "schemaName": "std_msgs/msg/Empty"}
+    viewer.send_json({"op": "advertise", "channels": [channel]})
+    viewer.ws.send(struct.pack("<BI", 0x01, 1) + b"{}")
+    viewer.collect()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert len(viewer.session.on("/cmd_vel")) == 30
