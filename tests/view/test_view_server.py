@@ -24,7 +24,12 @@ pytest.importorskip("foxglove")
 
 @pytest.mark.parametrize(
     ("text", "host", "port"),
-    [("8765", "127.0.0.1", 8765), ("0.0.0.0:9000", "0.0.0.0", 9000), ("[::1]:0", "::1", 0), ("localhost:1", "localhost", 1)],
+    [
+        ("8765", "127.0.0.1", 8765),
+        ("0.0.0.0:9000", "0.0.0.0", 9000),
+        ("[::1]:0", "::1", 0),
+        ("localhost:1", "localhost", 1),
+    ],
 )
 def test_address(text, host, port):
     assert parse_address(text) == ViewAddress(host, port)
@@ -117,7 +122,19 @@ def test_a_stalled_client_does_not_hold_up_the_command(tmp_path):
     wav, out = tmp_path / "noise.wav", tmp_path / "audio.mcap"
     rng = np.random.default_rng(0)
     sf.write(wav, rng.integers(-3000, 3000, size=(48000 * 60, 2)).astype(np.int16), 48000)  # 11 MB of /audio
-    cmd = [sys.executable, "-m", "soundservo", "capture", "--wav", str(wav), "--view", "0", "--view-wait", "-o", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "soundservo",
+        "capture",
+        "--wav",
+        str(wav),
+        "--view",
+        "0",
+        "--view-wait",
+        "-o",
+        str(out),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     viewer = Viewer(view_url(proc))
     viewer.subscribe({"/audio"})  # ... and then reads nothing while the command runs
