@@ -49,7 +49,7 @@ CLIENT = r"""
 import json, sys, time
 from websockets.sync.client import connect
 url, stall = sys.argv[1], sys.argv[2] == "stall"
-with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max_size=None) as ws:
+with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], max_size=None, ping_interval=None) as ws:
     n = 0
     while True:
         frame = ws.recv()

@@ -53,7 +53,9 @@ def connect_retrying(url: str, attempts: int = 100) -> Any:
     """Connect (the server may be starting); returns the open websockets connection (close() it)."""
     for _ in range(attempts):
         try:
-            return connect(url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=10).__enter__()
+            return connect(
+                url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=10, ping_interval=None
+            ).__enter__()
         except OSError:
             time.sleep(0.1)
     raise AssertionError(f"no server at {url}")
