@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 import struct
 import subprocess
 import sys
@@ -139,3 +140,32 @@ def test_stop_topic_is_ignored_without_view_stop(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     assert len(viewer.session.on("/cmd_vel")) == 30
+
+
+def test_tdoa_view_serves_its_peaks(tmp_path):
+    import soundfile as sf
+
+    wav, audio, out = tmp_path / "a.wav", tmp_path / "audio.mcap", tmp_path / "peaks.mcap"
+    rng = np.random.default_rng(1)
+    x = rng.normal(0, 3000, 48000)
+    sf.write(wav, np.stack([x, np.roll(x, 10)], axis=1).astype(np.int16), 48000)  # 1 s, right mic 10 samples late
+    assert _soundservo("capture", "--wav", wav, "-o", audio).wait(timeout=60) == 0
+    session = _watch(_soundservo("tdoa", audio, "--view", "0", "--view-wait", "-o", out), {"/tdoa/peaks"})
+    got = [(m.log_time, m.data) for m in session.on("/tdoa/peaks")]
+    assert got == _logged(out, "/tdoa/peaks") and len(got) >= 15
+    best = [session.decode(m).tdoa[0] for m in session.on("/tdoa/peaks")]
+    assert np.median(best) == pytest.approx(10 / 48000, abs=1 / 48000)  # right later: tau = t_right - t_left > 0
+
+
+def test_sim_serve_robot_view_serves_the_world(tmp_path):
+    out = tmp_path / "world.mcap"
+    with socket.socket() as s:  # a free port for the world's ARCOS robot
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = _soundservo("sim", SCENARIOS / "paper-a.toml", "--serve-robot", port, "--duration", 1, "--view", "0",
+                       "--view-wait", "-o", out)  # fmt: skip
+    session = _watch(proc, {"/audio", "/sim/truth/robot"})
+    for topic in ("/audio", "/sim/truth/robot"):
+        got = [(m.log_time, m.data) for m in session.on(topic)]
+        assert got == _logged(out, topic) and got, topic
+    assert "/track" not in session.channels  # the world writes no controller's topics
