@@ -123,6 +123,20 @@ def p99(values: list[float]) -> float:
     return ordered[min(len(ordered) - 1, round(0.99 * (len(ordered) - 1)))]
 
 
+def ratio_interval(a: list[float], base: list[float], block: int, draws: int = 2000) -> tuple[float, float]:
+    """95 % interval of p99(a) / p99(base), resampling whole blocks (windows within a block are correlated)."""
+    rng = np.random.default_rng(0)
+    blocks_a = [a[i : i + block] for i in range(0, len(a), block)]
+    blocks_b = [base[i : i + block] for i in range(0, len(base), block)]
+    ratios = []
+    for _ in range(draws):
+        ra = [v for j in rng.integers(0, len(blocks_a), len(blocks_a)) for v in blocks_a[j]]
+        rb = [v for j in rng.integers(0, len(blocks_b), len(blocks_b)) for v in blocks_b[j]]
+        ratios.append(p99(ra) / p99(rb))
+    lo, hi = np.percentile(ratios, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=1000, help="windows per condition")
@@ -155,14 +169,15 @@ def main() -> None:
     print(f"\n{n} windows per condition, in blocks of {args.block} taking turns, {args.period * 1e3:.0f} ms apart,")
     print(f"{AUDIO_PER_WINDOW} /audio + 1 /tdoa/peaks passed through per window")
     print(
-        "\n| servo: peaks in -> RVEL on the wire (tcp) | median ms | p99 ms | max ms | p99 vs log only | view dropped |"
+        "\n| servo: peaks in -> RVEL on the wire (tcp) | median ms | p99 ms | max ms | p99 vs log only (95 % CI) "
+        "| view dropped |"
     )
     print("|---|---:|---:|---:|---:|---:|")
     for c in CONDITIONS:
         v = lat[c]
-        print(
-            f"| {c} | {statistics.median(v):.3f} | {p99(v):.3f} | {max(v):.3f} | {p99(v) / base:.2f} | {dropped[c]} |"
-        )
+        lo, hi = ratio_interval(v, lat["log only"], args.block - 2)
+        ratio = f"{p99(v) / base:.2f} ({lo:.2f}-{hi:.2f})"
+        print(f"| {c} | {statistics.median(v):.3f} | {p99(v):.3f} | {max(v):.3f} | {ratio} | {dropped[c]} |")
 
 
 if __name__ == "__main__":
