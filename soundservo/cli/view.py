@@ -118,10 +118,13 @@ def command(input: str, address: Any, rate: float, wait: bool) -> None:
         raise BadInput(f"--rate {rate}: must be > 0")
     view = LiveView(address, name="soundservo view")
     try:
-        for topic, schema_name, schema_data in log_channels(input):
+        channels = log_channels(input)
+        for topic, schema_name, schema_data in channels:
             view.advertise(topic, schema_name, schema_data)
         click.echo(f"view: serving {input} on {view.url} (Foxglove: Open connection > Foxglove WebSocket)", err=True)
-        if wait:
+        if wait and not channels:  # nothing to subscribe to before the first message: waiting would never end
+            click.echo(f"view: {input} has no summary (a stream or a cut log): starting without a viewer", err=True)
+        elif wait:
             click.echo("view: waiting for a viewer to subscribe", err=True)
             view.wait_for_viewer()
         served = replay(input, view, rate=rate)

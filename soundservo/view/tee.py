@@ -11,7 +11,7 @@ from typing import Any
 
 from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.records import Message
-from soundservo.log.writer import LogWriter
+from soundservo.log.writer import METADATA_NAME, LogWriter
 from soundservo.view.server import LiveView
 
 __all__ = ["ViewTee"]
@@ -34,7 +34,8 @@ class ViewTee:
         self.writer.write(msg, data=payload, schema_data=schema_data)
         self.view.offer(msg.topic, ros_type_of(msg.record), schema_data, msg.log_time, payload)
 
-    def write_metadata(self, values: dict[str, Any], *, name: str = "soundservo") -> None:
+    def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:
+        """Metadata goes to the log only (the WebSocket protocol has no place for it)."""
         self.writer.write_metadata(values, name=name)
 
     def close(self) -> None:
