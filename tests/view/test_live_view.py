@@ -169,3 +169,63 @@ def test_sim_serve_robot_view_serves_the_world(tmp_path):
         got = [(m.log_time, m.data) for m in session.on(topic)]
         assert got == _logged(out, topic) and got, topic
     assert "/track" not in session.channels  # the world writes no controller's topics
+
+
+class _FakeSoundcard:
+    """Stands in for sounddevice: one input device whose stream calls back with 256-frame blocks."""
+
+    class PortAudioError(Exception):
+        pass
+
+    def __init__(self, blocks: list[np.ndarray]) -> None:
+        self.blocks = blocks
+
+    def query_devices(self, dev, kind):
+        return {"index": 0}
+
+    def InputStream(self, *, callback, **kwargs):  # noqa: N802 (sounddevice's name)
+        import threading
+        from contextlib import contextmanager
+        from types import SimpleNamespace
+
+        @contextmanager
+        def stream():
+            status = SimpleNamespace(input_overflow=False)
+            t = threading.Thread(target=lambda: [callback(b, len(b), None, status) for b in self.blocks], daemon=True)
+            t.start()
+            yield
+            t.join()
+
+        return stream()
+
+
+def test_capture_device_view_serves_the_audio(tmp_path, monkeypatch, run_cli):
+    import threading
+
+    from soundservo.cli import _live
+
+    rng = np.random.default_rng(2)
+    blocks = [rng.integers(-1000, 1000, size=(256, 2), dtype=np.int16) for _ in range(40)]
+    monkeypatch.setattr(_live, "import_sounddevice", lambda: _FakeSoundcard(blocks))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    seen: list[Session] = []
+
+    def watch():
+        viewer = Viewer(f"ws://127.0.0.1:{port}")
+        viewer.subscribe({"/audio"})
+        seen.append(viewer.collect())
+
+    t = threading.Thread(target=watch)
+    t.start()
+    out = tmp_path / "live.mcap"
+    res = run_cli("capture", "--device", "0", "--duration", 40 * 256 / 48000, "--view", port, "--view-wait", "-o", out)
+    t.join(60)
+    assert res.exit_code == 0, res.stderr
+    got = [(m.log_time, m.data) for m in seen[0].on("/audio")]
+    assert got == _logged(out, "/audio") and len(got) == 40
+    samples = np.concatenate(
+        [np.frombuffer(seen[0].decode(m).data, dtype="<i2").reshape(-1, 2) for m in seen[0].on("/audio")]
+    )
+    assert np.array_equal(samples, np.concatenate(blocks))
