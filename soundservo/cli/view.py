@@ -14,7 +14,7 @@ import click
 
 from soundservo.cli.options import input_log
 from soundservo.errors import BadInput
-from soundservo.log.topics import AUDIO, CMD_VEL, INIT, ODOM, PEAKS, TF, TOPICS, TRACK
+from soundservo.log import topics as t
 
 __all__ = ["WRITES", "command", "open_view", "view_options"]
 
@@ -22,12 +22,14 @@ F = Callable[..., Any]
 
 # the table topics each command writes (passed-through inputs included), advertised as soon as the
 # view starts so that a viewer can subscribe to all of them at once; others come with their first message
+_TRUTH = (t.TRUTH_ROBOT, t.TRUTH_SOURCES, t.TRUTH_TDOA)
+_CONTROL = (t.INIT, t.TRACK, t.CMD_VEL, t.ODOM, t.TF)
 WRITES: dict[str, tuple[str, ...]] = {
-    "capture": (AUDIO,),
-    "tdoa": (AUDIO, PEAKS),
-    "servo": (PEAKS, INIT, TRACK, CMD_VEL, ODOM, TF),
-    "sim": tuple(TOPICS),
-    "sim-world": tuple(t for t in TOPICS if t == AUDIO or t.startswith("/sim/")),
+    "capture": (t.AUDIO,),
+    "tdoa": (t.AUDIO, t.PEAKS),
+    "servo": (t.PEAKS, *_CONTROL),
+    "sim": (t.AUDIO, t.PEAKS, *_CONTROL, *_TRUTH),
+    "sim-world": (t.AUDIO, *_TRUTH),
 }
 
 

@@ -23,16 +23,45 @@ from dataclasses import dataclass
 from typing import Any
 
 from soundservo.errors import BadInput
+from soundservo.log import topics as t
+from soundservo.log.codec import ROS_TYPE
+from soundservo.log.records import (
+    Audio,
+    CmdVel,
+    Odometry,
+    Pose2D,
+    PoseArray2D,
+    TdoaInit,
+    TdoaPeaks,
+    TdoaTrack,
+    Transform2D,
+)
 from soundservo.log.schemas import schema_text
-from soundservo.log.topics import TOPICS
 
-__all__ = ["EXTRA_HINT", "STOP_TOPIC", "LiveView", "ViewAddress", "import_foxglove", "parse_address"]
+__all__ = ["EXTRA_HINT", "STOP_TOPIC", "TOPIC_TYPES", "LiveView", "ViewAddress", "import_foxglove", "parse_address"]
 
 log = logging.getLogger("soundservo")
 
 DEFAULT_HOST = "127.0.0.1"
 STOP_TOPIC = "/soundservo/stop"
 EXTRA_HINT = "pip install 'soundservo[view]'"
+# the ROS 2 type of each topic of the topic table (SPEC section 3), from the record it carries and the
+# codec's record -> type map, so that a channel can be advertised before its first message
+TOPIC_TYPES: dict[str, str] = {
+    topic: ROS_TYPE[record]
+    for topic, record in {
+        t.AUDIO: Audio,
+        t.PEAKS: TdoaPeaks,
+        t.INIT: TdoaInit,
+        t.TRACK: TdoaTrack,
+        t.CMD_VEL: CmdVel,
+        t.ODOM: Odometry,
+        t.TF: Transform2D,
+        t.TRUTH_ROBOT: Pose2D,
+        t.TRUTH_SOURCES: PoseArray2D,
+        t.TRUTH_TDOA: TdoaTrack,
+    }.items()
+}
 PUBLISH_PERIOD_S = 0.02  # the publishing thread's wake-up period: what the view lags behind the log at most
 
 
@@ -124,7 +153,7 @@ class LiveView:
             raise BadInput(f"--view {address}: cannot serve there ({err})") from err
         self.address = ViewAddress(address.host, int(self._server.port))
         for topic in topics:
-            self.advertise(topic, TOPICS[topic])
+            self.advertise(topic, TOPIC_TYPES[topic])
         self._thread = threading.Thread(target=self._publish_loop, name="view-publish", daemon=True)
         self._thread.start()
 

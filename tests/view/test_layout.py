@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from soundservo.log.schemas import typestore
-from soundservo.log.topics import TOPICS
 from soundservo.view.server import STOP_TOPIC
+from soundservo.view.server import TOPIC_TYPES as TOPICS
 
 LAYOUT = Path(__file__).resolve().parents[2] / "data" / "foxglove-layout.json"
 

@@ -19,9 +19,9 @@ from foxglove_ws_client import SUBPROTOCOLS, Session, Viewer, view_url
 from soundservo.log.reader import LogReader
 from soundservo.log.records import Message, TdoaInit, TdoaPeaks
 from soundservo.log.schemas import schema_text
-from soundservo.log.topics import TOPICS
 from soundservo.log.writer import LogWriter
 from soundservo.robot.emulator import ArcosEmulator
+from soundservo.view.replay import log_channels
 
 pytest.importorskip("foxglove")
 
@@ -55,8 +55,10 @@ def _assert_served_as_logged(session: Session, log: Path) -> None:
     for topic in WATCHED:
         ch = session.channels[topic]
         # the log's schema (the shipped .msg files) and encoding, the same ros2msg text
-        assert (ch["encoding"], ch["schemaEncoding"], ch["schemaName"]) == ("cdr", "ros2msg", TOPICS[topic])
-        assert ch["schema"].encode() == schema_text(TOPICS[topic])
+        logged = {t: (name, data) for t, name, data in log_channels(str(log))}
+        assert (ch["encoding"], ch["schemaEncoding"]) == ("cdr", "ros2msg")
+        assert (ch["schemaName"], ch["schema"].encode()) == logged[topic]
+        assert ch["schema"].encode() == schema_text(ch["schemaName"])
         got = [(m.log_time, m.data) for m in session.on(topic)]
         assert got == _logged(log, topic) and len(got) > 5, topic  # every message, in order, same stamp and bytes
     # decoded with the advertised schema by an independent decoder, the fields are the log's records
@@ -78,7 +80,8 @@ def test_sim_view_serves_track_and_cmd_vel_as_logged(tmp_path):
     session = _watch(proc, WATCHED)
     _assert_served_as_logged(session, out)
     # every topic the command writes is offered, each with its log type
-    assert {t: ch["schemaName"] for t, ch in session.channels.items()} == TOPICS
+    logged = {topic: (name, data) for topic, name, data in log_channels(str(out))}
+    assert {t: (ch["schemaName"], ch["schema"].encode()) for t, ch in session.channels.items()} == logged
 
 
 def _write_peaks(path: Path, n: int) -> Path:
