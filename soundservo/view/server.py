@@ -62,6 +62,7 @@ TOPIC_TYPES: dict[str, str] = {
         t.TRUTH_TDOA: TdoaTrack,
     }.items()
 }
+LINGER_S = 1.0  # s the server stays up after the last message when a viewer is subscribed
 PUBLISH_PERIOD_S = 0.02  # the publishing thread's wake-up period: what the view lags behind the log at most
 
 
@@ -190,9 +191,12 @@ class LiveView:
             pass
 
     def close(self, drain_s: float = 2.0) -> None:
-        """Publish what is queued, then stop the server; each waits at most about `drain_s` s."""
+        """Publish what is queued, let the server send it (LINGER_S, if a viewer subscribed), then stop the
+        server; the drain and the stop each wait at most about `drain_s` s."""
         self._closing.set()
         self._thread.join(drain_s)
+        if self.subscribed.is_set():  # stop() drops what the server has not sent yet: give it time to send
+            time.sleep(LINGER_S)
         # foxglove-sdk's stop() waits for each client's close handshake, which a viewer that stopped
         # reading never completes: stop from a helper thread and wait for it a bounded time only
         stopper = threading.Thread(target=self._server.stop, name="view-stop", daemon=True)
