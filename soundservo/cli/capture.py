@@ -18,6 +18,7 @@ from soundservo.cli.options import (
     preset_option,
 )
 from soundservo.cli.runner import open_output, stage_metadata
+from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
 from soundservo.log.writer import LogWriter
 from soundservo.stages.capture import CaptureConfig, CaptureStage
@@ -49,6 +50,7 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @preset_option
 @output_log
 @overwrite_option
+@view_options()
 def command(
     wav: str | None,
     device: str | None,
@@ -58,6 +60,8 @@ def command(
     preset: str | None,
     output: str,
     overwrite: bool,
+    view: object,
+    view_wait: bool,
     **options: object,
 ) -> None:
     """Write `/audio` (foxglove_msgs/msg/RawAudio, pcm-s16, 2 channels) from --wav FILE or --device.
@@ -69,15 +73,25 @@ def command(
     pipeline = pipeline_config(preset, config_file, pipeline_options(options))
     config = pipeline.capture
     if wav is not None:
-        _from_file(wav, config, output, overwrite, preset=pipeline.preset, duration=duration)
+        _from_file(
+            wav, config, output, overwrite, preset=pipeline.preset, duration=duration, view=view, view_wait=view_wait
+        )
     else:
         from soundservo.cli._live import capture_live
 
-        capture_live(device or "", rate, duration, config, output, overwrite)
+        capture_live(device or "", rate, duration, config, output, overwrite, view, view_wait)
 
 
 def _from_file(
-    path: str, config: CaptureConfig, output: str, overwrite: bool, *, preset: str, duration: float | None = None
+    path: str,
+    config: CaptureConfig,
+    output: str,
+    overwrite: bool,
+    *,
+    preset: str,
+    view: object,
+    view_wait: bool,
+    duration: float | None = None,
 ) -> None:
     import soundfile as sf
 
@@ -93,7 +107,7 @@ def _from_file(
         stage = CaptureStage(f.samplerate, f.channels, config, where=path)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
         frames = f.frames if duration is None else min(f.frames, max(1, round(duration * f.samplerate)))
-        with open_output(output, overwrite=overwrite) as writer:
+        with open_view(open_output(output, overwrite=overwrite), view, command="capture", wait=view_wait) as writer:
             writer.write_metadata(stage_metadata("capture", {"preset": preset, **stage.parameters()}, source=path))
             _write_file(f, stage, writer, dtype, frames)
 

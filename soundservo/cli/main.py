@@ -37,6 +37,7 @@ COMMANDS: dict[str, str] = {
     "sim": "sim",
     "track": "track",
     "tdoa": "tdoa",
+    "view": "view",
 }
 
 

@@ -13,6 +13,7 @@ import click
 
 from soundservo.cli.goals import desired_options, load_init, resolve_desired
 from soundservo.cli.options import SECONDS, field_option, input_log, pipeline_config, pipeline_options, stage_options
+from soundservo.cli.view import open_view, view_options
 from soundservo.errors import RunFailure
 
 __all__ = ["command"]
@@ -53,6 +54,7 @@ log = logging.getLogger("soundservo")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
 @click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
 @click.option("--connect-timeout", type=float, help="Seconds to keep retrying a robot URL that refuses [10].")
+@view_options(stop=True)
 @stage_options
 def command(
     input: str,
@@ -73,6 +75,9 @@ def command(
     output: str,
     overwrite: bool,
     passthrough: bool,
+    view: Any,
+    view_wait: bool,
+    view_stop: bool,
     **options: Any,
 ) -> None:
     """Drive the robot until the tracked TDOAs of LOG's /tdoa/peaks reach their desired values.
@@ -101,7 +106,12 @@ def command(
     with _terminate_on_sigterm():
         # the robot first: no log file is left when it never connects; it closes (stops) before the log
         robot = open_robot(robot_spec, limits=Limits(config.servo.max_u, config.servo.max_omega), **robot_options)
-        with closing(robot), open_output(output, overwrite=overwrite) as writer, robot:
+        with (
+            closing(robot),
+            open_view(open_output(output, overwrite=overwrite), view, command="servo", wait=view_wait, stop=view_stop)
+            as writer,
+            robot,
+        ):
             hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)
             params = {**stage.parameters(), **config.parameters()}
             meta = stage_metadata(stage.name, params, robot=type(robot).__name__)

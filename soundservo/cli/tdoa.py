@@ -7,6 +7,7 @@ import logging
 import click
 
 from soundservo.cli.options import field_option, float_list, input_log, pipeline_config, pipeline_options, stage_options
+from soundservo.cli.view import open_view, view_options
 
 __all__ = ["command"]
 
@@ -30,10 +31,13 @@ __all__ = ["command"]
 @field_option("tdoa", "min_separation", help="Smallest distance between two peaks (s).")
 @field_option("model", "d", "--d", help="Microphone distance (m).")
 @field_option("model", "c", "--c", help="Speed of sound (m/s).")
+@view_options()
 @stage_options
 def command(
     input: str,
     no_gate: bool,
+    view: object,
+    view_wait: bool,
     preset: str | None,
     config_file: str | None,
     output: str,
@@ -53,7 +57,7 @@ def command(
     if no_gate:
         tables.setdefault("tdoa", {})["gate_dbfs"] = None
     config = pipeline_config(preset, config_file, tables)
-    with open_output(output, overwrite=overwrite) as writer:
+    with open_view(open_output(output, overwrite=overwrite), view, command="tdoa", wait=view_wait) as writer:
         # a file is read in ~1 s batches (same peaks, faster); a stream sample block by block
         stage = TdoaStage(config.tdoa, batch=0 if input == "-" else 48000)
         meta = stage_metadata(stage.name, config.parameters("tdoa"))
