@@ -26,12 +26,12 @@ from typing import Any
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
-from scipy.signal import firwin, get_window
 
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import Audio, Message, TdoaPeaks
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
+from soundservo.stages._windows import firwin, get_window
 from soundservo.stages.capture import MIN_RATE
 
 __all__ = [
