@@ -1,13 +1,18 @@
 """The MCAP reader: a path or a stream, messages in file order, truncated files read to their end.
 
-Reading is sequential (mcap's StreamReader), so a stream yields each message as soon as its record
-arrives, and a file cut by a crash yields every whole record before the cut (`truncated` says so).
+Reading is sequential, so a stream yields each message as soon as its record arrives, and a file cut by
+a crash yields every whole record before the cut (`truncated` says so). The record loop is our own
+(mcap's StreamReader builds a dataclass for every record, message indexes included, and spent ~1.8 s
+on 10 minutes of `/audio`): records are split with `struct` on the bytes as read, the summary and
+index records are skipped unparsed, and a message of a topic not asked for is counted and skipped
+without copying its data. Schema, Channel, Header and Metadata records are parsed by mcap's classes.
 Only `ros2` logs with `cdr` messages and `ros2msg` schemas are accepted; a known type whose schema
 differs from soundservo's definition is refused rather than decoded wrongly.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import struct
@@ -19,10 +24,10 @@ from types import TracebackType
 from typing import Any, BinaryIO
 
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
+from mcap.opcode import Opcode
 from mcap.records import Channel, Header, Metadata, Schema
-from mcap.records import Message as McapMessage
-from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import MCAP0_MAGIC
 
@@ -37,6 +42,40 @@ log = logging.getLogger("soundservo")
 _KNOWN = set(ROS_TYPE.values())
 _RECORD_LIMIT = 1 << 28  # 256 MiB: anything larger is garbage, not a record we wrote
 _CUT_ERRORS = (EndOfFile, struct.error, zstandard.ZstdError, McapError, ValueError, UnicodeDecodeError)
+_OP_LEN = struct.Struct("<BQ")  # a record's opcode and body length
+_MSG = struct.Struct("<HIQQ")  # Message: channel id, sequence, log time, publish time; then the data
+_MSG_AT = struct.Struct("<BQHIQQ")  # a Message record inside a chunk, opcode and length included
+_CHUNK = struct.Struct("<QQQII")  # Chunk: start, end, uncompressed size, crc, compression name length
+_U64 = struct.Struct("<Q")
+_PARSED = {Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata}
+
+
+class _Cut(Exception):
+    """The input ended inside a record."""
+
+
+def _parse(opcode: int, body: bytes) -> object:
+    """A Header, Schema, Channel or Metadata record by mcap's own parser."""
+    return _PARSED[opcode].read(ReadDataStream(io.BytesIO(body)))  # type: ignore[attr-defined]
+
+
+def _chunk_records(body: bytes) -> bytes:
+    """The uncompressed records of a Chunk record's body."""
+    _, _, size, _, n = _CHUNK.unpack_from(body, 0)
+    compression = body[32 : 32 + n].decode()
+    (length,) = _U64.unpack_from(body, 32 + n)
+    data = body[40 + n : 40 + n + length]
+    if len(data) != length:
+        raise _Cut
+    if compression == "zstd":
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    if compression:
+        raise McapError(f"unsupported chunk compression {compression!r}")
+    return data
 
 
 def _normalise(schema: bytes) -> list[str]:
@@ -55,7 +94,7 @@ def parse_metadata(values: dict[str, str]) -> dict[str, Any]:
     return out
 
 
-@dataclass
+@dataclass(slots=True)
 class LogEntry:
     """One message as stored: its topic, time, type and CDR bytes; decoded on first use."""
 
@@ -115,8 +154,7 @@ class LogReader:
         else:
             stream = sys.stdin.buffer if str(source) == "-" else source  # type: ignore[assignment]
         self._stream = stream
-        # the magic is checked here (to tell "not MCAP" from "cut short"), so StreamReader skips it
-        self._reader = StreamReader(stream, skip_magic=True, record_size_limit=_RECORD_LIMIT)
+        self._count = 0  # bytes consumed after the magic
         self.topics = topics
         self.start, self.end = start, end
         self.on_metadata = on_metadata
@@ -127,12 +165,14 @@ class LogReader:
         self.profile: str | None = None
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
+        # channel id -> (topic, schema name, schema text, wanted), filled as Channel records come
+        self._routes: dict[int, tuple[str, str, bytes, bool]] = {}
         self._magic_len = 0
 
     @property
     def bytes_read(self) -> int:
         """Bytes consumed so far, magic included."""
-        return self._magic_len + self._reader._stream.count
+        return self._magic_len + self._count
 
     def __iter__(self) -> Iterator[Message]:
         for entry in self.entries():
@@ -141,25 +181,92 @@ class LogReader:
     def entries(self) -> Iterator[LogEntry]:
         """The log's messages in file order, undecoded until `.message` is asked for."""
         self._check_magic()
-        records = self._reader.records
+        records = self._records()
         try:
             first = next(records)
-        except _CUT_ERRORS as err:
+            if first[0] != Opcode.HEADER:
+                raise LogError(f"{self.name}: MCAP without a header record")
+            header = _parse(*first)
+        except (_Cut, StopIteration, *_CUT_ERRORS) as err:
             raise LogError(f"{self.name}: truncated in its header, not a readable MCAP log") from err
-        self._check_header(first)
+        self._check_header(header)
+        try:
+            for opcode, body in records:
+                if opcode == Opcode.MESSAGE:
+                    entry = self._message(body, 0, len(body))
+                    if entry is not None:
+                        yield entry
+                elif opcode == Opcode.CHUNK:
+                    yield from self._chunk(_chunk_records(body))
+                elif opcode in _PARSED:
+                    self._handle(_parse(opcode, body))
+        except (_Cut, *_CUT_ERRORS) as err:
+            self.truncated = True
+            self.problem = f"cut off inside a record after {self.bytes_read} bytes"
+            log.debug("%s: stopped reading: %r", self.name, err)
+
+    def _records(self) -> Iterator[tuple[int, bytes]]:
+        """(opcode, body) of each top-level record up to the footer (and the closing magic)."""
+        read = self._stream.read
         while True:
-            try:
-                record = next(records)
-            except StopIteration:
-                break
-            except _CUT_ERRORS as err:
-                self.truncated = True
-                self.problem = f"cut off inside a record after {self.bytes_read} bytes"
-                log.debug("%s: stopped reading: %r", self.name, err)
-                break
-            entry = self._handle(record)
-            if entry is not None:
-                yield entry
+            head = read(9)
+            if len(head) < 9:
+                raise _Cut
+            opcode, length = _OP_LEN.unpack(head)
+            if length > _RECORD_LIMIT:
+                raise McapError(f"record of {length} bytes")
+            body = read(length) if length else b""
+            self._count += 9 + len(body)
+            if len(body) < length:
+                raise _Cut
+            if opcode == Opcode.FOOTER:
+                magic = read(len(MCAP0_MAGIC))
+                self._count += len(magic)
+                if magic != MCAP0_MAGIC:
+                    raise _Cut
+                return
+            yield opcode, body
+
+    def _chunk(self, data: bytes) -> Iterator[LogEntry]:
+        """The wanted messages of a chunk's records (schemas and channels inside it are registered)."""
+        o, end = 0, len(data)
+        unpack = _OP_LEN.unpack_from
+        while o < end:
+            opcode, length = unpack(data, o)
+            start, o = o + 9, o + 9 + length
+            if o > end:
+                raise _Cut
+            if opcode == Opcode.MESSAGE:
+                entry = self._message(data, start, o)
+                if entry is not None:
+                    yield entry
+            elif opcode in _PARSED:
+                self._handle(_parse(opcode, data[start:o]))
+
+    def _message(self, data: bytes, start: int, end: int) -> LogEntry | None:
+        """The entry of the Message record data[start:end] (its body), or None if filtered out."""
+        channel_id, _, log_time, _ = _MSG.unpack_from(data, start)
+        route = self._routes.get(channel_id)
+        if route is None:
+            route = self._route(channel_id)
+        topic, schema_name, schema_data, wanted = route
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        if not wanted or (self.start is not None and log_time < self.start):
+            return None
+        if self.end is not None and log_time >= self.end:
+            return None
+        return LogEntry(topic, log_time, schema_name, data[start + 22 : end], schema_data, self.name)
+
+    def _route(self, channel_id: int) -> tuple[str, str, bytes, bool]:
+        channel = self._channels.get(channel_id)
+        if channel is None:
+            raise LogError(f"{self.name}: message on unknown channel {channel_id}")
+        schema = self._schemas.get(channel.schema_id)
+        if schema is None:
+            raise LogError(f"{self.name}: topic {channel.topic} has no schema")
+        wanted = self.topics is None or channel.topic in self.topics
+        self._routes[channel_id] = route = (channel.topic, schema.name, schema.data, wanted)
+        return route
 
     def _check_magic(self) -> None:
         magic = self._stream.read(len(MCAP0_MAGIC))
@@ -178,7 +285,7 @@ class LogReader:
         if record.profile != Profile.ROS2:
             raise LogError(f"{self.name}: MCAP profile {record.profile!r}, soundservo reads 'ros2' logs")
 
-    def _handle(self, record: object) -> LogEntry | None:
+    def _handle(self, record: object) -> None:
         if isinstance(record, Schema):
             self._check_schema(record)
             self._schemas[record.id] = record
@@ -186,35 +293,17 @@ class LogReader:
             if record.message_encoding != MessageEncoding.CDR:
                 raise LogError(f"{self.name}: topic {record.topic} is encoded {record.message_encoding!r}, not 'cdr'")
             self._channels[record.id] = record
+            self._routes.pop(record.id, None)
         elif isinstance(record, Metadata):
             self.metadata.append((record.name, dict(record.metadata)))
             if self.on_metadata is not None:
                 self.on_metadata(record.name, dict(record.metadata))
-        elif isinstance(record, McapMessage):
-            return self._entry(record)
-        return None
 
     def _check_schema(self, schema: Schema) -> None:
         if schema.encoding != SchemaEncoding.ROS2:
             raise LogError(f"{self.name}: schema {schema.name!r} is {schema.encoding!r}, not 'ros2msg'")
         if schema.name in _KNOWN and _normalise(schema.data) != _normalise(schema_text(schema.name)):
             raise LogError(f"{self.name}: schema {schema.name!r} differs from soundservo's definition")
-
-    def _entry(self, msg: McapMessage) -> LogEntry | None:
-        channel = self._channels.get(msg.channel_id)
-        if channel is None:
-            raise LogError(f"{self.name}: message on unknown channel {msg.channel_id}")
-        schema = self._schemas.get(channel.schema_id)
-        if schema is None:
-            raise LogError(f"{self.name}: topic {channel.topic} has no schema")
-        self.counts[channel.topic] = self.counts.get(channel.topic, 0) + 1
-        if self.topics is not None and channel.topic not in self.topics:
-            return None
-        if (self.start is not None and msg.log_time < self.start) or (
-            self.end is not None and msg.log_time >= self.end
-        ):
-            return None
-        return LogEntry(channel.topic, msg.log_time, schema.name, msg.data, schema.data, self.name)
 
     def close(self) -> None:
         if self._file is not None:
