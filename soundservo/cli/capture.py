@@ -36,7 +36,8 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @click.option("--rate", type=int, default=48000, show_default=True, help="Live sample rate (Hz).")
 @click.option("--duration", type=float, help="Live: stop after this many seconds (default: until Ctrl-C).")
 @click.option("--channels", callback=_channels, metavar="L,R", help="Channels of the left and right mics [0,1].")
-@click.option("--frame", type=int, help="Samples per /audio message [256].")
+@click.option("--frame", type=int, help="Samples per /audio message, live [256]; from a file too when given.")
+@click.option("--file-frame", type=int, help="Samples per /audio message from a sound file [48000; none: --frame].")
 @config_option
 @output_log
 @overwrite_option
@@ -47,6 +48,7 @@ def command(
     duration: float | None,
     channels: tuple[int, int] | None,
     frame: int | None,
+    file_frame: int | None,
     config_file: str | None,
     output: str,
     overwrite: bool,
@@ -57,7 +59,11 @@ def command(
     """
     if (wav is None) == (device is None):
         raise click.UsageError("give exactly one of --wav FILE or --device NAME|INDEX")
-    config = build_config(CaptureConfig, *config_layers(config_file, "capture", {"frame": frame, "channels": channels}))
+    options = {"frame": frame, "channels": channels, "file_frame": file_frame}
+    layers = config_layers(config_file, "capture", options)
+    if frame is not None and file_frame is None:  # --frame alone: the messages of a file too
+        layers.append(("--frame", {"file_frame": None}))
+    config = build_config(CaptureConfig, *layers)
     if wav is not None:
         _from_file(wav, config, output, overwrite)
     else:
@@ -78,7 +84,7 @@ def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool) -
     with f:
         if f.frames == 0:
             raise BadInput(f"{path}: no samples")
-        stage = CaptureStage(f.samplerate, f.channels, config, where=path)
+        stage = CaptureStage(f.samplerate, f.channels, config, where=path, from_file=True)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
         with open_output(output, overwrite=overwrite) as writer:
             writer.write_metadata(stage_metadata("capture", stage.parameters(), source=path))

@@ -30,14 +30,21 @@ class CaptureConfig:
     Attributes:
         frame: samples per `/audio` message (the paper's sound card gives 256 at 48 kHz).
         channels: indices of the (left, right) microphones among the input channels.
+        file_frame: samples per `/audio` message when the samples come from a sound file (offline,
+            where nothing waits for 256-sample messages); None = `frame`. The stages downstream cut
+            their own frames (the TDOA frame is `TdoaConfig.frame_length`), so their results do not
+            depend on it; 48000 (1 s at 48 kHz) makes reading and writing the log ~100x fewer messages.
     """
 
     frame: int = 256
     channels: tuple[int, int] = (0, 1)
+    file_frame: int | None = 48000
 
     def __post_init__(self) -> None:
         if self.frame < 1:
             raise ValueError(f"frame must be >= 1 sample, got {self.frame}")
+        if self.file_frame is not None and self.file_frame < 1:
+            raise ValueError(f"file_frame must be >= 1 sample, got {self.file_frame}")
         if len(self.channels) != 2 or len(set(self.channels)) != 2 or min(self.channels) < 0:
             raise ValueError(f"channels must be two different indices L,R, got {self.channels}")
 
@@ -66,6 +73,7 @@ class CaptureStage:
         config: frame length and channel pair.
         start_ns: time of the first sample (0 for files; wall time for live capture).
         where: the input's name, for error messages.
+        from_file: the samples come from a sound file: messages of `config.file_frame` samples.
     """
 
     rate: int
@@ -73,6 +81,7 @@ class CaptureStage:
     config: CaptureConfig = field(default_factory=CaptureConfig)
     start_ns: int = 0
     where: str = "input"
+    from_file: bool = False
     name: str = "capture"
     topics: frozenset[str] = frozenset()
 
@@ -88,6 +97,8 @@ class CaptureStage:
             )
         self._pending = np.zeros((0, 2), dtype=np.int16)
         self._samples = 0  # samples emitted so far (the sample clock)
+        file_frame = self.config.file_frame
+        self._frame = file_frame if self.from_file and file_frame is not None else self.config.frame
 
     def _stamp(self, sample: int) -> int:
         return self.start_ns + (sample * 1_000_000_000) // self.rate
@@ -99,7 +110,7 @@ class CaptureStage:
             raise BadInput(f"{self.where}: block of shape {b.shape}, expected (n, {self.input_channels})")
         pair = to_int16(b[:, list(self.config.channels)], where=self.where)
         data = np.concatenate([self._pending, pair]) if len(self._pending) else pair
-        n = self.config.frame
+        n = self._frame
         whole = len(data) // n
         out = [self._message(data[i * n : (i + 1) * n]) for i in range(whole)]
         self._pending = data[whole * n :]
@@ -122,4 +133,9 @@ class CaptureStage:
         return out
 
     def parameters(self) -> dict[str, Any]:
-        return {**config_dict(self.config), "rate": self.rate, "input_channels": self.input_channels}
+        return {
+            **config_dict(self.config),
+            "rate": self.rate,
+            "input_channels": self.input_channels,
+            "message_frames": self._frame,
+        }

@@ -22,7 +22,7 @@ def test_capture_formats_and_channel_pair(run_cli, tmp_path, fmt, subtype):
     src = tmp_path / f"in.{fmt.lower()}"
     sf.write(src, x, 48000, format=fmt, subtype=subtype)
     out = tmp_path / "a.mcap"
-    res = run_cli("capture", "--wav", src, "--channels", "3,1", "-o", out)
+    res = run_cli("capture", "--wav", src, "--channels", "3,1", "--file-frame", "256", "-o", out)
     assert res.exit_code == 0, res.output
     msgs = list(LogReader(out))
     assert [m.log_time for m in msgs[:3]] == [0, 5_333_333, 10_666_666]  # 256 samples at 48 kHz
@@ -43,6 +43,22 @@ def test_capture_other_rate_and_frame(run_cli, tmp_path):
     msgs = list(LogReader(tmp_path / "a.mcap"))
     assert [len(m.record.samples) for m in msgs] == [300, 300, 300, 100]
     assert msgs[1].log_time == 300 * 1_000_000_000 // 16000
+
+
+def test_file_messages_are_file_frame_long_unless_frame_is_given(run_cli, tmp_path):
+    src = tmp_path / "in.wav"
+    sf.write(src, _tone(100_000, 2), 48000)
+    sizes = {}
+    for args in ([], ["--file-frame", "30000"], ["--frame", "512"], ["--frame", "512", "--file-frame", "40000"]):
+        out = tmp_path / f"{len(sizes)}.mcap"
+        assert run_cli("capture", "--wav", src, *args, "-o", out).exit_code == 0
+        reader = LogReader(out)
+        sizes[" ".join(args)] = [len(m.record.samples) for m in reader]
+        assert reader.metadata[0][1]["parameters"].count(f'"message_frames": {sizes[" ".join(args)][0]}') == 1
+    assert sizes[""] == [48000, 48000, 4000]  # the default: 1 s messages from a file
+    assert sizes["--file-frame 30000"] == [30000] * 3 + [10000]
+    assert sizes["--frame 512"] == [512] * 195 + [160]
+    assert sizes["--frame 512 --file-frame 40000"] == [40000, 40000, 20000]
 
 
 @pytest.mark.parametrize(
@@ -74,7 +90,7 @@ def test_capture_nan_keeps_what_was_written(run_cli, tmp_path):
     res = run_cli("capture", "--wav", src, "-o", out)
     assert res.exit_code == 2 and "NaN" in res.stderr and str(src) in res.stderr
     msgs = list(LogReader(out))  # the log is closed and valid, with the audio before the bad block
-    assert len(msgs) == 65536 // 256  # the first block (65536 samples) precedes the NaN at 96000
+    assert len(msgs) == 65536 // 48000  # the first block (65536 samples) precedes the NaN at 96000
 
 
 def test_capture_unreadable_and_usage(run_cli, tmp_path):

@@ -51,6 +51,20 @@ def test_pipe_chain_gives_exactly_the_file_peaks(stereo_wav, tmp_path):
     assert [v["stage"] for n, v in reader.metadata] == ["tdoa", "capture"]
 
 
+def test_peaks_do_not_depend_on_the_audio_message_size(stereo_wav, tmp_path, run_cli):
+    """1 s messages (the file default), the sound card's 256 and an odd size give the same peaks, bit for bit."""
+    peaks = []
+    for frames in ("48000", "256", "1001"):
+        audio, out = tmp_path / f"a{frames}.mcap", tmp_path / f"p{frames}.mcap"
+        assert run_cli("capture", "--wav", stereo_wav, "--file-frame", frames, "-o", audio).exit_code == 0
+        assert {len(m.record.samples) for m in LogReader(audio)} >= {int(frames)}
+        assert run_cli("tdoa", audio, "-o", out).exit_code == 0
+        peaks.append(_peaks(out))
+    assert len(peaks[0]) == 56
+    for other in peaks[1:]:
+        assert len(other) == len(peaks[0]) and all(x == y for x, y in zip(peaks[0], other, strict=True))
+
+
 def test_options_and_config_reach_the_log(stereo_wav, tmp_path, run_cli):
     audio = tmp_path / "a.mcap"
     assert run_cli("capture", "--wav", stereo_wav, "-o", audio).exit_code == 0
