@@ -502,13 +502,21 @@ def _enc_audio(r: Audio) -> bytes:
     )  # fmt: skip
 
 
+_MIC = b"\x04\x00\x00\x00mic\x00"  # frame_id "mic": the header is then 16 bytes, a multiple of 8
+_COUNT_PAD = struct.Struct("<I4x")  # a sequence's count, then the padding to its float64 elements
+
+
 def _enc_peaks(r: TdoaPeaks) -> bytes:
-    out = _Out()
-    out.header(r.stamp, "mic")
-    out.f64_seq(r.tdoa)
-    out.f64_seq(r.score)
-    out.doubles(r.a, r.energy)
-    return out.bytes()
+    # The layout of _Out's general path with frame "mic", in one join: this message is written per window.
+    sec, nsec = divmod(int(r.stamp), 1_000_000_000)
+    n = r.tdoa.size
+    if n == 0:
+        body = (_TIME.pack(sec, nsec), _MIC, bytes(8))
+    else:
+        count = _COUNT_PAD.pack(n)
+        body = (_TIME.pack(sec, nsec), _MIC, count, r.tdoa.astype("<f8").tobytes(),
+                _COUNT_PAD.pack(r.score.size), r.score.astype("<f8").tobytes())  # fmt: skip
+    return b"".join((_LE, *body, _D2.pack(r.a, r.energy)))
 
 
 def _enc_track(r: TdoaTrack) -> bytes:

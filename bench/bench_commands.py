@@ -1,0 +1,155 @@
+"""Benchmark of the commands end to end: `capture --wav` then `tdoa` on long 48 kHz stereo, vs a plain script.
+
+Every row is a fresh process, timed from outside (start-up and imports included), one thread
+(OMP/BLAS/numexpr threads 1; scipy.fft workers 1): wall time, and the CPU time of the process
+(user + sys), which is what one core spends on it whatever else runs on a shared machine.
+
+- `soundservo capture --wav long.wav -o a.mcap`, then `soundservo tdoa a.mcap -o p.mcap` (with and
+  without --passthrough), and `tdoa` on a log of 256-sample messages (what a live capture writes);
+- the kernel: `tdoa_of_signal` on the same samples, in a process that has already read them (its
+  CPU time around the call only): what `tdoa` could cost without reading and writing logs;
+- the import of the TDOA stage alone;
+- the baseline: a plain script that reads the file, resamples it to 16 kHz (scipy.signal.resample_poly)
+  and runs the widely copied per-window gcc_phat (bench/bench_tdoa.py) on every 53 ms window.
+
+    python bench/bench_commands.py [--minutes 10] [--cache DIR] [--skip-baseline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import soundfile as sf
+
+RATE = 48000
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+SS = [sys.executable, "-m", "soundservo"]
+
+KERNEL = """
+import sys, time, numpy as np, soundfile as sf
+from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
+x, rate = sf.read(sys.argv[1], dtype="int16")
+x = x / 32768.0
+best = min(
+    (lambda t: (tdoa_of_signal(x, rate, TdoaConfig()), time.process_time() - t)[1])(time.process_time())
+    for _ in range(int(sys.argv[2]))
+)
+print(best)
+"""
+
+BASELINE = """
+import sys, numpy as np, soundfile as sf
+from scipy.signal import resample_poly
+
+def gcc_phat(sig, refsig, fs=1, max_tau=None, interp=16):
+    n = sig.shape[0] + refsig.shape[0]
+    r = np.fft.rfft(sig, n=n) * np.conj(np.fft.rfft(refsig, n=n))
+    cc = np.fft.irfft(r / np.abs(r), n=interp * n)
+    max_shift = int(interp * n / 2)
+    if max_tau:
+        max_shift = min(int(interp * fs * max_tau), max_shift)
+    cc = np.concatenate((cc[-max_shift:], cc[: max_shift + 1]))
+    shift = np.argmax(np.abs(cc)) - max_shift
+    return shift / float(interp * fs), cc
+
+x, rate = sf.read(sys.argv[1])
+y = resample_poly(x, 1, rate // 16000, axis=0)
+w = 850
+tau = [gcc_phat(y[i : i + w, 1], y[i : i + w, 0], 16000, 0.31 / 343)[0] for i in range(0, len(y) - w + 1, w)]
+np.save(sys.argv[2], np.array(tau))
+"""
+
+
+def _wav(path: Path, minutes: float) -> None:
+    """Noise bursts from one source on the left (the right channel 8 samples late), 48 kHz int16."""
+    rng = np.random.default_rng(1)
+    n = int(minutes * 60 * RATE)
+    s = rng.standard_normal(n + 8) * 0.1
+    env = (np.sin(np.arange(n) / RATE * 2 * np.pi * 1.7) > -0.2).astype(float)
+    x = np.stack([s[8:] * env, s[:n] * env], 1) + rng.standard_normal((n, 2)) * 0.003
+    sf.write(path, x, RATE, subtype="PCM_16")
+
+
+def _run(args: list[str]) -> tuple[float, float, str]:
+    """Run a command; its wall time, its CPU time (user + sys, s) and its standard output."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    out = subprocess.run(args, env=ENV, check=True, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+    return wall, cpu, out.stdout
+
+
+def _peak_count(path: Path) -> int:
+    from soundservo.log.reader import LogReader
+
+    with LogReader(path, topics={"/tdoa/peaks"}) as r:
+        return sum(1 for _ in r.entries())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--cache", help="folder to keep the generated sound file in (default: a temporary one)")
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each command; the best is kept")
+    ap.add_argument("--skip-baseline", action="store_true")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(args.cache or tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        wav = folder / f"bench_{args.minutes:g}min.wav"
+        if not wav.exists():
+            _wav(wav, args.minutes)
+        a, a256, p = Path(tmp) / "a.mcap", Path(tmp) / "a256.mcap", Path(tmp) / "p.mcap"
+        runs = {
+            "capture --wav (1 s messages)": [*SS, "capture", "--wav", str(wav), "-o", str(a), "--overwrite"],
+            "tdoa": [*SS, "tdoa", str(a), "-o", str(p), "--overwrite"],
+            "tdoa --no-passthrough": [*SS, "tdoa", str(a), "--no-passthrough", "-o", str(p), "--overwrite"],
+            "capture --wav --file-frame 256": [*SS, "capture", "--wav", str(wav), "--file-frame", "256", "-o",
+                                               str(a256), "--overwrite"],
+            "tdoa on 256-sample messages": [*SS, "tdoa", str(a256), "-o", str(p), "--overwrite"],
+            "import soundservo.stages.tdoa": [sys.executable, "-c", "import soundservo.stages.tdoa"],
+        }  # fmt: skip
+        best: dict[str, tuple[float, float]] = {}
+        for _ in range(args.repeat):
+            for name, cmd in runs.items():
+                wall, cpu, _ = _run(cmd)
+                old = best.get(name, (np.inf, np.inf))
+                best[name] = (min(old[0], wall), min(old[1], cpu))
+        windows = _peak_count(p)
+        kernel_cpu = float(_run([sys.executable, "-c", KERNEL, str(wav), str(args.repeat)])[2])
+        base = None
+        if not args.skip_baseline:
+            wall, cpu, _ = _run([sys.executable, "-c", BASELINE, str(wav), str(Path(tmp) / "tau.npy")])
+            base = (wall, cpu)
+            assert abs(len(np.load(Path(tmp) / "tau.npy")) - windows) <= 1
+    audio_s = args.minutes * 60
+    pair = tuple(best["capture --wav (1 s messages)"][i] + best["tdoa"][i] for i in range(2))
+    rows = [*best.items(), ("capture --wav then tdoa", pair)]
+    print(f"\n### Commands end to end, {args.minutes:g} min of 48 kHz stereo, one thread each, best of {args.repeat}\n")
+    print("| run | wall (s) | CPU (s) | x real time (CPU) | baseline CPU / this CPU |")
+    print("|---|---:|---:|---:|---:|")
+    for name, (wall, cpu) in rows:
+        ratio = f"{base[1] / cpu:.1f}" if base else "-"
+        print(f"| {name} | {wall:.2f} | {cpu:.2f} | {audio_s / cpu:,.0f} | {ratio} |")
+    print(f"| kernel: tdoa_of_signal (in-process, CPU around the call) | - | {kernel_cpu:.2f} "
+          f"| {audio_s / kernel_cpu:,.0f} | {base[1] / kernel_cpu:.1f} |" if base else "")  # fmt: skip
+    if base:
+        print(f"| baseline script: resample_poly + per-window gcc_phat | {base[0]:.2f} | {base[1]:.2f} "
+              f"| {audio_s / base[1]:,.0f} | 1.0 |")  # fmt: skip
+    print(f"\n{windows} windows. tdoa / kernel (CPU): {best['tdoa'][1] / kernel_cpu:.2f}; "
+          f"tdoa --no-passthrough / kernel: {best['tdoa --no-passthrough'][1] / kernel_cpu:.2f}")  # fmt: skip
+    print(f"cores available: {len(os.sched_getaffinity(0))}; load average {os.getloadavg()[0]:.2f} (1 min)")
+
+
+if __name__ == "__main__":
+    main()
