@@ -63,7 +63,9 @@ from typing import Any
 
 import numpy as np
 
-from soundservo.log.reader import LogReader, parse_metadata
+from soundservo.log import topics
+from soundservo.log.codec import decode_columns, yaw_of
+from soundservo.log.reader import LogEntry, LogReader, parse_metadata
 from soundservo.log.records import (
     CmdVel,
     Message,
@@ -100,6 +102,8 @@ TOPICS = frozenset(
         "/sim/truth/tdoa",
     }
 )
+# the type of each topic the metrics read (a message of another type on it is ignored)
+TOPIC_TYPES = {t: topics.TOPICS[t] for t in TOPICS}
 
 # name -> (unit, one-line meaning); the order is the column order of every output
 METRICS: dict[str, tuple[str, str]] = {
@@ -301,6 +305,86 @@ class _Collector:
             L["sources_t"].append(r.stamp)
             L["sources"].append([p[:2] for p in r.poses])
 
+    def add_many(self, topic: str, schema_name: str, entries: list[LogEntry]) -> None:
+        """Add the messages of one topic and type, in log order: as `add` one by one would, but
+        decoded into columns at once when they share one CDR layout (analyze's hot path)."""
+        if entries and self._columns(topic, schema_name, entries):
+            times = [e.log_time for e in entries]
+            self.first = min(times) if self.first is None else min(self.first, *times)
+            self.last = max(times) if self.last is None else max(self.last, *times)
+            return
+        for e in entries:
+            self.add(e.message)
+
+    def _columns(self, topic: str, schema_name: str, entries: list[LogEntry]) -> bool:
+        """Fill the lists from columns; False (nothing added) when the fast path does not apply."""
+        if TOPIC_TYPES.get(topic) != schema_name:
+            return False
+        if topic == "/tdoa/peaks":
+            return self._peak_columns(entries)
+        cols = decode_columns(schema_name, [e.data for e in entries])
+        if cols is None:
+            return False
+        L = self.lists
+        stamps = (cols["sec"][:, 0].astype(np.int64) * 1_000_000_000 + cols["nanosec"][:, 0]).tolist() if (
+            "sec" in cols) else []  # fmt: skip
+        if topic == "/cmd_vel":
+            L["cmd_t"].extend(e.log_time for e in entries)
+            L["cmd"].extend(zip(cols["linear"][:, 0].tolist(), cols["angular"][:, 2].tolist(), strict=True))
+        elif topic in ("/track", "/sim/truth/tdoa"):
+            prefix = "track" if topic == "/track" else "truth"
+            L[f"{prefix}_t"].extend(stamps)
+            L[f"{prefix}_tau"].extend(cols["tdoa"])
+            if topic == "/track":
+                L["track_measured"].extend(cols["measured"].view(bool))
+                L["track_desired"].extend(cols["desired"])
+        elif topic == "/odom":
+            pose, twist = cols["pose"], cols["twist"]
+            yaw = yaw_of(pose[:, 3:7])
+            L["odom_t"].extend(stamps)
+            L["odom"].extend(zip(pose[:, 0].tolist(), pose[:, 1].tolist(), yaw, twist[:, 0].tolist(),
+                                 twist[:, 5].tolist(), strict=True))  # fmt: skip
+        elif topic == "/sim/truth/robot":
+            pose = cols["pose"]
+            L["robot_t"].extend(stamps)
+            L["robot"].extend(zip(pose[:, 0].tolist(), pose[:, 1].tolist(), yaw_of(pose[:, 3:7]), strict=True))
+        elif topic == "/sim/truth/sources":
+            poses = cols["poses"].reshape(len(entries), -1, 7)
+            L["sources_t"].extend(stamps)
+            L["sources"].extend([tuple(p) for p in row] for row in poses[:, :, :2].tolist())
+        return True
+
+    def _peak_columns(self, entries: list[LogEntry]) -> bool:
+        """/tdoa/peaks: windows differ in their number of peaks, so one column decode per size."""
+        groups: dict[int, list[int]] = {}
+        for i, e in enumerate(entries):
+            groups.setdefault(len(e.data), []).append(i)
+        n = len(entries)
+        decoded = []
+        for idx in groups.values():
+            cols = decode_columns(TOPIC_TYPES["/tdoa/peaks"], [entries[i].data for i in idx])
+            if cols is None:
+                return False
+            decoded.append((np.asarray(idx), cols))
+        width = max(1, *(c["tdoa"].shape[1] for _, c in decoded))  # one NaN column at least
+        stamps, counts = np.zeros(n, np.int64), np.zeros(n, np.int64)
+        a, tdoa = np.zeros(n), np.full((n, width), np.nan)
+        for idx, c in decoded:
+            stamps[idx] = c["sec"][:, 0].astype(np.int64) * 1_000_000_000 + c["nanosec"][:, 0]
+            counts[idx] = c["tdoa"].shape[1]
+            a[idx] = c["a"][:, 0]
+            tdoa[idx, : c["tdoa"].shape[1]] = c["tdoa"]
+        positive = np.flatnonzero(a > 0)
+        if self.a is None and positive.size:
+            self.a = float(a[positive[0]])
+        L = self.lists
+        L["peaks_t"].extend(stamps.tolist())
+        L["peaks_count"].extend(counts.tolist())
+        L["peaks_best"].extend(np.where(counts > 0, tdoa[:, 0], np.nan).tolist())
+        L["dots_t"].extend(np.repeat(stamps, counts).tolist())
+        L["dots_tau"].extend(tdoa[np.arange(width) < counts[:, None]].tolist())
+        return True
+
     def freeze(self, stages: list[dict[str, Any]], truncated: bool, problem: str | None) -> LogData:
         L = self.lists
         k_track = max((len(x) for x in L["track_tau"]), default=0)
@@ -308,7 +392,8 @@ class _Collector:
         n_src = max((len(x) for x in L["sources"]), default=0)
         sources = np.full((len(L["sources"]), n_src, 2), np.nan)
         for i, s in enumerate(L["sources"]):
-            sources[i, : len(s)] = s
+            if len(s):  # a record of no source leaves its row NaN
+                sources[i, : len(s)] = s
         i64 = np.int64
         return LogData(
             name=self.name, a=self.a or PAPER_A, a_known=self.a is not None,
@@ -345,10 +430,18 @@ def load_log(source: str | Path) -> LogData:
     Raises:
         LogError: the file cannot be read as a soundservo log (a BadInput).
     """
+    groups: dict[tuple[str, str], list[LogEntry]] = {}
     with LogReader(source, topics=TOPICS) as reader:
         c = _Collector(reader.name)
-        for msg in reader:
-            c.add(msg)
+        for e in reader.entries():
+            key = (e.topic, e.schema_name)
+            group = groups.get(key)
+            if group is None:
+                groups[key] = group = []
+            group.append(e)
+    # each topic's lists are in its own message order, whatever the order of the topics
+    for (topic, schema_name), entries in groups.items():
+        c.add_many(topic, schema_name, entries)
     stages = [parse_metadata(v) for n, v in reader.metadata if n == METADATA_NAME]
     return c.freeze(stages, reader.truncated, reader.problem)
 
@@ -452,9 +545,7 @@ def _perception(d: LogData, m: MetricResult) -> None:
     m.missing("no /track", "predicted_fraction")
 
 
-def _error_cells(
-    m: MetricResult, prefix: str, err_s: np.ndarray, err_deg: np.ndarray, th: Thresholds
-) -> None:
+def _error_cells(m: MetricResult, prefix: str, err_s: np.ndarray, err_deg: np.ndarray, th: Thresholds) -> None:
     med, rms, p95 = _stats(err_s)
     dmed, drms, dp95 = _stats(err_deg)
     rate = float(np.mean(np.abs(err_s) > th.outlier_s)) if err_s.size else math.nan

@@ -604,3 +604,108 @@ def decode(schema_name: str, data: bytes) -> Record:
         except _FAST_ERRORS:
             pass  # not the layout the fast path knows: the generic decoder accepts or refuses it
     return decode_generic(schema_name, data)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Many messages of one layout at once (what `analyze` reads): the numbers straight into numpy columns.
+
+Field = tuple[str, int, str, int]  # name, offset, dtype, count
+
+
+def _seq_field(b: bytes, o: int, name: str, dtype: str, fields: list[Field]) -> int:
+    """Append the elements of the sequence at o to `fields`; return the offset after it."""
+    o = _a4(o)
+    (n,) = _U32.unpack_from(b, o)
+    if n == 0:
+        fields.append((name, o + 4, dtype, 0))
+        return o + 4
+    size = np.dtype(dtype).itemsize
+    start = _a8(o + 4) if size == 8 else o + 4
+    fields.append((name, start, dtype, n))
+    return start + size * n
+
+
+def _layout(schema: str, b: bytes) -> list[Field]:
+    """The numeric fields of the message b (offsets in b); raises _Mismatch for any other layout."""
+    if schema == ROS_TYPE[CmdVel]:
+        if b[:4] != _LE or len(b) != 52:
+            raise _Mismatch
+        return [("linear", 4, "<f8", 3), ("angular", 28, "<f8", 3)]
+    if schema not in _COLUMN_TYPES:
+        raise _Mismatch
+    _, _, o = _read_header(b)
+    fields: list[Field] = [("sec", 4, "<i4", 1), ("nanosec", 8, "<u4", 1)]
+    if schema == ROS_TYPE[Odometry]:
+        _, o = _string(b, o)
+        o = _a8(o)
+        fields += [("pose", o, "<f8", 7), ("pose_cov", o + 56, "<f8", 36)]
+        fields += [("twist", o + 344, "<f8", 6), ("twist_cov", o + 392, "<f8", 36)]
+        o += 85 * 8
+    elif schema == ROS_TYPE[Pose2D]:
+        o = _a8(o)
+        fields.append(("pose", o, "<f8", 7))
+        o += 56
+    elif schema == ROS_TYPE[PoseArray2D]:
+        o = _seq_field(b, o, "poses", "<f8", fields)
+        name, start, dtype, n = fields[-1]
+        fields[-1] = (name, start, dtype, 7 * n)  # each Pose is 7 float64 in a row
+        o = start + 56 * n if n else o
+    elif schema == ROS_TYPE[TdoaTrack]:
+        for name, dtype in (("tdoa", "<f8"), ("measured", "u1"), ("desired", "<f8"), ("error", "<f8")):
+            o = _seq_field(b, o, name, dtype, fields)
+    elif schema == ROS_TYPE[TdoaPeaks]:
+        o = _seq_field(b, o, "tdoa", "<f8", fields)
+        o = _seq_field(b, o, "score", "<f8", fields)
+        if fields[-1][3] != fields[-2][3]:
+            raise _Mismatch  # the record refuses it: leave the error to the per-message path
+        o = _a8(o)
+        fields += [("a", o, "<f8", 1), ("energy", o + 8, "<f8", 1)]
+        o += 16
+    _done(b, o)
+    return fields
+
+
+_COLUMN_TYPES = {ROS_TYPE[c] for c in (Odometry, Pose2D, PoseArray2D, TdoaTrack, TdoaPeaks)}
+
+
+def decode_columns(schema_name: str, datas: list[bytes]) -> dict[str, np.ndarray] | None:
+    """The numeric fields of many messages of one type, one (messages, count) array per field.
+
+    Only when every message has the first one's layout byte for byte (same length, strings, sequence
+    counts and padding; only the numbers differ), so that each would decode (generic decoder) to the
+    same values: the arrays hold exactly those values. Otherwise None: decode them one by one.
+    Fields: 'sec', 'nanosec' (the header stamp), then per type 'linear', 'angular' (Twist), 'pose'
+    (x, y, z, qx, qy, qz, qw), 'poses' (7 per pose), 'tdoa', 'measured' (uint8 0/1), 'desired',
+    'error', 'score', 'a', 'energy'.
+    """
+    if not datas:
+        return None
+    try:
+        fields = _layout(schema_name, datas[0])
+        _FAST_FROM[schema_name](datas[0])  # the first message decodes (strings included)
+    except _FAST_ERRORS:
+        return None
+    size = len(datas[0])
+    if any(len(d) != size for d in datas):
+        return None
+    rows = np.frombuffer(b"".join(datas), np.uint8).reshape(len(datas), size)
+    fixed = np.ones(size, bool)
+    for _, off, dtype, n in fields:
+        fixed[off : off + np.dtype(dtype).itemsize * n] = False
+    if not (rows[:, fixed] == rows[0, fixed]).all():
+        return None
+    out = {
+        name: rows[:, off : off + np.dtype(dtype).itemsize * n].copy().view(dtype)
+        for name, off, dtype, n in fields
+    }
+    measured = out.get("measured")
+    if measured is not None and measured.size and measured.max() > 1:
+        return None
+    return out
+
+
+def yaw_of(q: np.ndarray) -> list[float]:
+    """Heading (rad) of each quaternion row (x, y, z, w), computed as the per-message decoder does."""
+    x, y, z, w = (q[:, i] for i in range(4))
+    num, den = 2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)
+    return [math.atan2(a, b) for a, b in zip(num.tolist(), den.tolist(), strict=True)]

@@ -44,7 +44,6 @@ _RECORD_LIMIT = 1 << 28  # 256 MiB: anything larger is garbage, not a record we 
 _CUT_ERRORS = (EndOfFile, struct.error, zstandard.ZstdError, McapError, ValueError, UnicodeDecodeError)
 _OP_LEN = struct.Struct("<BQ")  # a record's opcode and body length
 _MSG = struct.Struct("<HIQQ")  # Message: channel id, sequence, log time, publish time; then the data
-_MSG_AT = struct.Struct("<BQHIQQ")  # a Message record inside a chunk, opcode and length included
 _CHUNK = struct.Struct("<QQQII")  # Chunk: start, end, uncompressed size, crc, compression name length
 _U64 = struct.Struct("<Q")
 _PARSED = {Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata}
@@ -228,18 +227,25 @@ class LogReader:
             yield opcode, body
 
     def _chunk(self, data: bytes) -> Iterator[LogEntry]:
-        """The wanted messages of a chunk's records (schemas and channels inside it are registered)."""
+        """The wanted messages of a chunk's records (schemas and channels inside it are registered).
+
+        The message case of `_message` is written out here: this loop runs once per message.
+        """
         o, end = 0, len(data)
-        unpack = _OP_LEN.unpack_from
+        unpack, unpack_msg = _OP_LEN.unpack_from, _MSG.unpack_from
+        routes, counts, first, stop = self._routes, self.counts, self.start, self.end
         while o < end:
             opcode, length = unpack(data, o)
             start, o = o + 9, o + 9 + length
             if o > end:
                 raise _Cut
             if opcode == Opcode.MESSAGE:
-                entry = self._message(data, start, o)
-                if entry is not None:
-                    yield entry
+                channel_id, _, log_time, _ = unpack_msg(data, start)
+                route = routes.get(channel_id) or self._route(channel_id)
+                topic = route[0]
+                counts[topic] = counts.get(topic, 0) + 1
+                if route[3] and (first is None or log_time >= first) and (stop is None or log_time < stop):
+                    yield LogEntry(topic, log_time, route[1], data[start + 22 : o], route[2], self.name)
             elif opcode in _PARSED:
                 self._handle(_parse(opcode, data[start:o]))
 
