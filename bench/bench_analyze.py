@@ -7,7 +7,7 @@ of 2 worker processes, and with figures on a few logs. The peak resident memory 
 (ru_maxrss) is measured after 10 % of the logs and after all of them, in fresh pools: it should not
 grow with the number of logs.
 
-    python bench/bench_analyze.py [--logs 100] [--seconds 30] [--dask] [--plots 10]
+    python bench/bench_analyze.py [--logs 100] [--seconds 30] [--dask] [--plots 10] [--repeat 1]
 """
 
 from __future__ import annotations
@@ -39,12 +39,18 @@ def _rss_after(path: str) -> tuple[int, float]:
     return os.getpid(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _timed(label: str, paths: list[str], **kw: object) -> tuple[str, int, float]:
-    t0 = time.perf_counter()
+def _timed(label: str, paths: list[str], **kw: object) -> tuple[str, int, float, float]:
+    """Wall time, and CPU time of this process and its finished children (s)."""
+    t0, c0 = time.perf_counter(), _cpu()
     report = analyze_logs(paths, progress=False, **kw)  # type: ignore[arg-type]
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, _cpu() - c0
     assert len(report.rows) == len(paths) and not report.errors, report.errors[:1]
-    return label, len(paths), dt
+    return label, len(paths), dt, cpu
+
+
+def _cpu() -> float:
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def _peak_worker_mib(paths: list[str]) -> float:
@@ -57,8 +63,10 @@ def main() -> None:
     ap.add_argument("--logs", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--plots", type=int, default=10, help="logs to analyse with figures (0: skip)")
+    ap.add_argument("--repeat", type=int, default=1, help="analyse each log this many times (a longer run)")
     ap.add_argument("--dask", action="store_true", help="also run on a local Dask cluster (2 processes)")
     args = ap.parse_args()
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         items = [(os.path.join(tmp, f"seed{s:03d}.mcap"), s) for s in range(args.logs)]
         t0 = time.perf_counter()
@@ -67,24 +75,30 @@ def main() -> None:
         size = sum(os.path.getsize(p) for p in paths) / len(paths) / 1e6
         print(f"wrote {len(paths)} logs of {args.seconds:g} s ({size:.2f} MB each) "
               f"in {time.perf_counter() - t0:.1f} s with 2 workers")  # fmt: skip
-        rows = [_timed("in-process (jobs 1)", paths, jobs=1), _timed("pool, 2 workers", paths, jobs=2)]
+        _timed("warm-up", paths[:2], jobs=1)
+        work = paths * args.repeat
+        rows = [_timed("in-process (jobs 1)", work, jobs=1), _timed("pool, 2 workers", work, jobs=2)]
         if args.dask:
             from distributed import LocalCluster
 
             with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
-                rows.append(_timed("dask LocalCluster, 2 procs", paths, scheduler=cluster.scheduler_address))
+                rows.append(_timed("dask LocalCluster, 2 procs", work, scheduler=cluster.scheduler_address))
         if args.plots:
             plots = os.path.join(tmp, "plots")
             rows.append(_timed("pool 2, with figures", paths[: args.plots], jobs=2, plots=plots))
         few = paths[: max(2, len(paths) // 10)]
         rss_few, rss_all = _peak_worker_mib(few), _peak_worker_mib(paths)
     base = rows[0][1] / rows[0][2]
-    print(f"\n{'executor':28s} {'logs':>5s} {'seconds':>8s} {'logs/s':>8s} {'speed-up':>8s}")
-    for label, n, dt in rows:
-        print(f"{label:28s} {n:5d} {dt:8.2f} {n / dt:8.2f} {n / dt / base:8.2f}")
+    print("\n| executor | logs | wall (s) | logs/s | speed-up | CPU (s) | logs per CPU-second |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for label, n, dt, cpu in rows:
+        # the CPU of pool workers (children of the fork server) is not visible from here
+        per_cpu = f"{cpu:.2f} | {n / cpu:.1f}" if label.startswith("in-process") else "- | -"
+        print(f"| {label} | {n} | {dt:.2f} | {n / dt:.1f} | {n / dt / base:.2f} | {per_cpu} |")
     print(f"\npeak memory of one worker: {rss_few:.0f} MiB after {len(few)} logs, "
           f"{rss_all:.0f} MiB after {len(paths)} logs (2 workers, ru_maxrss)")  # fmt: skip
-    print(f"cores available: {len(os.sched_getaffinity(0))}; load average {os.getloadavg()[0]:.2f}")
+    print(f"cores available: {len(os.sched_getaffinity(0))}; load average (1 min) {load_before:.2f} before, "
+          f"{os.getloadavg()[0]:.2f} after")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -3,7 +3,9 @@
 Writes and reads it in file mode (chunked, zstd) and in stream mode (through a real OS pipe), and
 reports seconds, times real time and bytes per second of audio on disk; then the per-message latency
 through a pipe (median, p99). The baseline, in the same run, is mcap-ros2-support's own ROS 2 writer
-and decoder on the same messages (its Python CDR codec), measured on a shorter stretch.
+and decoder on the same messages (its Python CDR codec), measured on a shorter stretch. Then the CDR
+codec alone per message, soundservo's fast path against rosbags' generic (de)serialiser (which
+soundservo used before), and a file of 1 s messages (what `capture --wav` writes).
 
     python bench/bench_log.py [--minutes 60]
 """
@@ -111,6 +113,44 @@ def bench_latency(n=2000):
     return np.array(lat) / 1e3
 
 
+def bench_codec(block, n=20000):
+    """Microseconds per /audio message: encode and decode, fast path and generic rosbags path."""
+    from soundservo.log import codec
+
+    msgs = [m.record for _, m in zip(range(n), messages(block, 1), strict=False)]
+    data = [codec.encode(r) for r in msgs]
+    name = "foxglove_msgs/msg/RawAudio"
+    out = {}
+    for label, fn, args in [
+        ("encode, fast", codec.encode, msgs),
+        ("encode, rosbags", codec.encode_generic, msgs),
+        ("decode, fast", lambda d: codec.decode(name, d), data),
+        ("decode, rosbags", lambda d: codec.decode_generic(name, d), data),
+    ]:
+        t0 = time.perf_counter()
+        for a in args:
+            fn(a)
+        out[label] = (time.perf_counter() - t0) / len(args) * 1e6
+    return out
+
+
+def bench_big_messages(block, repeat, path):
+    """Write and read the same audio as 1 s messages (capture --wav's default)."""
+    t0 = time.perf_counter()
+    with LogWriter(path, overwrite=True) as w:
+        k = 0
+        for _ in range(repeat):
+            for i in range(0, len(block), RATE):
+                t = k * 1_000_000_000
+                w.write(Message("/audio", t, Audio(t, RATE, block[i : i + RATE])))
+                k += 1
+    t_write = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    frames = sum(m.record.samples.shape[0] for m in LogReader(path))
+    assert frames == repeat * len(block)
+    return t_write, time.perf_counter() - t0
+
+
 def bench_baseline(block, repeat, path):
     """mcap-ros2-support's writer and decoder on the same messages (the obvious alternative)."""
     from mcap.reader import make_reader
@@ -163,6 +203,9 @@ def main() -> None:
         assert n2 == n
         rows.append(("soundservo stream write", sw, audio_s / sw, float("nan")))
         rows.append(("soundservo stream pipe write->read+decode", sp, audio_s / sp, float("nan")))
+        bigw, bigr = bench_big_messages(block, args.minutes, os.path.join(tmp, "big.mcap"))
+        rows.append(("soundservo file write, 1 s messages", bigw, audio_s / bigw, float("nan")))
+        rows.append(("soundservo file read+decode, 1 s messages", bigr, audio_s / bigr, float("nan")))
         bw, br, _ = bench_baseline(block, args.baseline_minutes, os.path.join(tmp, "b.mcap"))
         base_s = 60.0 * args.baseline_minutes
         rows.append((f"baseline mcap-ros2 write ({args.baseline_minutes} min)", bw, base_s / bw, float("nan")))
@@ -174,9 +217,13 @@ def main() -> None:
         print(f"| {name} | {s:.1f} | {x:.0f} | {'' if math.isnan(b) else f'{b:,.0f}'} |")
     raw = 48000 * 2 * 2
     print(
-        f"\nraw pcm-s16 is {raw:,} bytes/s. Against the baseline: write {rows[0][2] / rows[4][2]:.2f}x, "
-        f"read+decode {rows[1][2] / rows[5][2]:.2f}x its speed"
+        f"\nraw pcm-s16 is {raw:,} bytes/s. Against the baseline: write {rows[0][2] / rows[-2][2]:.2f}x, "
+        f"read+decode {rows[1][2] / rows[-1][2]:.2f}x its speed"
     )
+    codec_us = bench_codec(block)
+    print("\n| CDR codec, one 256-sample /audio message | us |\n|---|---:|")
+    for label, us in codec_us.items():
+        print(f"| {label} | {us:.2f} |")
     print(
         f"pipe latency per message (us): median {np.median(lat):.0f}, p99 {np.percentile(lat, 99):.0f} (n={len(lat)})"
     )

@@ -6,13 +6,16 @@ its outcome and the others still run. The same function runs the analysis (`anal
 simulator's seed sweeps. Backends:
 
 - jobs = 1, no scheduler: in this process, one item after another (no start-up cost);
-- jobs > 1: a process pool (forkserver: safe beside the progress bar's thread, cheap per worker);
+- jobs > 1: a process pool (forkserver: safe beside the progress bar's thread, cheap per worker: the
+  server imports the work's module once, so workers start without importing it);
 - scheduler = 'tcp://HOST:8786': the workers of a Dask cluster, through dask.distributed's
   concurrent.futures interface (`Client.get_executor`). dask is imported only then; it is the
   optional extra `soundservo[dask]`, and the workers need soundservo installed too. `fn` and the
   items must be picklable (module-level functions, `functools.partial`).
 
-A rich progress bar (items done of total) shows on standard error when it is a terminal.
+Items travel to the workers in batches (about 8 per worker, at most 64 items), so that thousands of
+short logs do not each pay a round trip. A rich progress bar (items done of total) shows on standard
+error when it is a terminal.
 """
 
 from __future__ import annotations
@@ -71,6 +74,17 @@ class Outcome(Generic[R]):
         return self.error is None
 
 
+def _call_many(fn: Callable[[Any], R], items: list[Any]) -> list[Outcome[R]]:
+    """Several items in one task: one round trip to a worker for many short logs."""
+    return [_call(fn, item) for item in items]
+
+
+def _batches(n: int, workers: int) -> list[range]:
+    """Consecutive index ranges, ~8 per worker (load balance) and at most 64 items (progress)."""
+    size = max(1, min(64, math.ceil(n / (8 * max(1, workers)))))
+    return [range(i, min(n, i + size)) for i in range(0, n, size)]
+
+
 def _call(fn: Callable[[Any], R], item: Any) -> Outcome[R]:
     """Run one item where the work runs (a worker), so that its errors travel back as text."""
     try:
@@ -82,7 +96,7 @@ def _call(fn: Callable[[Any], R], item: Any) -> Outcome[R]:
 
 
 @contextmanager
-def _executor(jobs: int, scheduler: str | None, timeout: float) -> Iterator[cf.Executor]:
+def _executor(jobs: int, scheduler: str | None, timeout: float, preload: str | None = None) -> Iterator[cf.Executor]:
     if scheduler is not None:
         try:
             from distributed import Client
@@ -99,6 +113,9 @@ def _executor(jobs: int, scheduler: str | None, timeout: float) -> Iterator[cf.E
         return
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if preload and preload != "__main__" and "forkserver" in methods:
+        # the fork server imports the work's module once; each worker then starts without importing
+        ctx.set_forkserver_preload([preload])  # type: ignore[attr-defined]
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
         yield pool
 
@@ -155,12 +172,15 @@ def map_logs(
                 results[i] = _call(fn, item)
                 advance()
         else:
-            with _executor(jobs, scheduler, connect_timeout) as ex:
-                futures = {ex.submit(_call, fn, item): i for i, item in enumerate(items)}
+            module = getattr(getattr(fn, "func", fn), "__module__", None)
+            with _executor(jobs, scheduler, connect_timeout, module) as ex:
+                batches = _batches(len(items), 64 if scheduler is not None else jobs)
+                futures = {ex.submit(_call_many, fn, [items[i] for i in b]): b for b in batches}
                 try:
                     for fut in cf.as_completed(futures):
-                        results[futures[fut]] = fut.result()
-                        advance()
+                        for i, outcome in zip(futures[fut], fut.result(), strict=True):
+                            results[i] = outcome
+                            advance()
                 except BaseException:
                     for fut in futures:
                         fut.cancel()
