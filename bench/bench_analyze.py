@@ -39,6 +39,24 @@ def _rss_after(path: str) -> tuple[int, float]:
     return os.getpid(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _cpu_after(path: str) -> tuple[int, float]:
+    """Analyse one log in a worker; report the worker's pid and the CPU time it has used so far (s)."""
+    analyze_log(path)
+    return os.getpid(), time.process_time()
+
+
+def _pool_cpu(paths: list[str]) -> tuple[float, float]:
+    """Wall time and total worker CPU time (s) of analysing `paths` in a pool of 2."""
+    t0 = time.perf_counter()
+    out = map_logs(_cpu_after, paths, jobs=2, progress=False)
+    wall = time.perf_counter() - t0
+    per_pid: dict[int, float] = {}
+    for o in out:
+        if o.value is not None:
+            per_pid[o.value[0]] = max(per_pid.get(o.value[0], 0.0), o.value[1])
+    return wall, sum(per_pid.values())
+
+
 def _timed(label: str, paths: list[str], **kw: object) -> tuple[str, int, float, float]:
     """Wall time, and CPU time of this process and its finished children (s)."""
     t0, c0 = time.perf_counter(), _cpu()
@@ -86,6 +104,7 @@ def main() -> None:
         if args.plots:
             plots = os.path.join(tmp, "plots")
             rows.append(_timed("pool 2, with figures", paths[: args.plots], jobs=2, plots=plots))
+        pool_wall, pool_cpu = _pool_cpu(work)
         few = paths[: max(2, len(paths) // 10)]
         rss_few, rss_all = _peak_worker_mib(few), _peak_worker_mib(paths)
     base = rows[0][1] / rows[0][2]
@@ -95,6 +114,11 @@ def main() -> None:
         # the CPU of pool workers (children of the fork server) is not visible from here
         per_cpu = f"{cpu:.2f} | {n / cpu:.1f}" if label.startswith("in-process") else "- | -"
         print(f"| {label} | {n} | {dt:.2f} | {n / dt:.1f} | {n / dt / base:.2f} | {per_cpu} |")
+    in_cpu = rows[0][3]
+    print(f"\npool of 2, CPU time of its workers: {pool_cpu:.2f} s for {len(work)} logs ({len(work) / pool_cpu:.1f} "
+          f"logs per CPU-second, {pool_cpu / in_cpu:.2f}x the in-process CPU time; wall {pool_wall:.2f} s). "
+          f"With two free cores the pool's speed-up is at most 2 x {in_cpu / pool_cpu:.2f} = "
+          f"{2 * in_cpu / pool_cpu:.2f}.")  # fmt: skip
     print(f"\npeak memory of one worker: {rss_few:.0f} MiB after {len(few)} logs, "
           f"{rss_all:.0f} MiB after {len(paths)} logs (2 workers, ru_maxrss)")  # fmt: skip
     print(f"cores available: {len(os.sched_getaffinity(0))}; load average (1 min) {load_before:.2f} before, "

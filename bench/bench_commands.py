@@ -12,7 +12,7 @@ Every row is a fresh process, timed from outside (start-up and imports included)
 - the baseline: a plain script that reads the file, resamples it to 16 kHz (scipy.signal.resample_poly)
   and runs the widely copied per-window gcc_phat (bench/bench_tdoa.py) on every 53 ms window.
 
-    python bench/bench_commands.py [--minutes 10] [--cache DIR] [--skip-baseline]
+    python bench/bench_commands.py [--minutes 10] [--cache DIR] [--skip-baseline] [--before OLD_TREE]
 """
 
 from __future__ import annotations
@@ -78,11 +78,11 @@ def _wav(path: Path, minutes: float) -> None:
     sf.write(path, x, RATE, subtype="PCM_16")
 
 
-def _run(args: list[str]) -> tuple[float, float, str]:
+def _run(args: list[str], env: dict[str, str] | None = None) -> tuple[float, float, str]:
     """Run a command; its wall time, its CPU time (user + sys, s) and its standard output."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    out = subprocess.run(args, env=ENV, check=True, capture_output=True, text=True)
+    out = subprocess.run(args, env=env or ENV, check=True, capture_output=True, text=True)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
@@ -102,6 +102,7 @@ def main() -> None:
     ap.add_argument("--cache", help="folder to keep the generated sound file in (default: a temporary one)")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each command; the best is kept")
     ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--before", help="a source tree of an older soundservo (its `soundservo/` inside): time it too")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(args.cache or tmp)
@@ -119,10 +120,15 @@ def main() -> None:
             "tdoa on 256-sample messages": [*SS, "tdoa", str(a256), "-o", str(p), "--overwrite"],
             "import soundservo.stages.tdoa": [sys.executable, "-c", "import soundservo.stages.tdoa"],
         }  # fmt: skip
+        old_env = {**ENV, "PYTHONPATH": str(Path(args.before).resolve())} if args.before else None
+        old = Path(tmp) / "old.mcap"
+        if args.before:
+            runs["before: capture --wav"] = [*SS, "capture", "--wav", str(wav), "-o", str(old), "--overwrite"]
+            runs["before: tdoa"] = [*SS, "tdoa", str(old), "-o", str(p) + ".old", "--overwrite"]
         best: dict[str, tuple[float, float]] = {}
         for _ in range(args.repeat):
             for name, cmd in runs.items():
-                wall, cpu, _ = _run(cmd)
+                wall, cpu, _ = _run(cmd, old_env if name.startswith("before") else None)
                 old = best.get(name, (np.inf, np.inf))
                 best[name] = (min(old[0], wall), min(old[1], cpu))
         windows = _peak_count(p)
@@ -135,6 +141,9 @@ def main() -> None:
     audio_s = args.minutes * 60
     pair = tuple(best["capture --wav (1 s messages)"][i] + best["tdoa"][i] for i in range(2))
     rows = [*best.items(), ("capture --wav then tdoa", pair)]
+    if args.before:
+        rows.append(("before: capture --wav then tdoa",
+                     tuple(best["before: capture --wav"][i] + best["before: tdoa"][i] for i in range(2))))  # fmt: skip
     print(f"\n### Commands end to end, {args.minutes:g} min of 48 kHz stereo, one thread each, best of {args.repeat}\n")
     print("| run | wall (s) | CPU (s) | x real time (CPU) | baseline CPU / this CPU |")
     print("|---|---:|---:|---:|---:|")
