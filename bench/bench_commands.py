@@ -79,10 +79,13 @@ def _wav(path: Path, minutes: float) -> None:
 
 
 def _run(args: list[str], env: dict[str, str] | None = None) -> tuple[float, float, str]:
-    """Run a command; its wall time, its CPU time (user + sys, s) and its standard output."""
+    """Run a command; its wall time, its CPU time (user + sys, s) and its standard output.
+
+    It runs in a neutral folder: `python -m` puts the working folder first on the path, which must not
+    be a source tree (the --before rows would run this one)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    out = subprocess.run(args, env=env or ENV, check=True, capture_output=True, text=True)
+    out = subprocess.run(args, env=env or ENV, check=True, capture_output=True, text=True, cwd=tempfile.gettempdir())
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
