@@ -30,7 +30,7 @@ class Preset(enum.StrEnum):
 
 _PAPER: dict[str, dict[str, Any]] = {
     "model": {"d": 0.31, "c": 343.0, "d_x": 0.1, "l_hat": 1.0},
-    "capture": {"frame": 256, "channels": (0, 1)},
+    "capture": {"frame": 256, "channels": (0, 1), "file_frame": None},
     "tdoa": {
         "rate": 16000, "frames": 10, "frame_length": 256 / 48000, "hop": None, "taper": "rect", "pooling": "max",
         "peaks": 5, "min_separation": 1 / 16000, "lag_margin": 1 / 16000, "padding": 4, "nfft": None,
@@ -60,7 +60,7 @@ PRESETS: MappingProxyType[str, dict[str, dict[str, Any]]] = MappingProxyType({Pr
 # The unit of each field, for `soundservo presets` ("" = dimensionless or a choice).
 UNITS: dict[str, str] = {
     "model.d": "m", "model.c": "m/s", "model.d_x": "m", "model.l_hat": "m",
-    "capture.frame": "samples", "capture.channels": "",
+    "capture.frame": "samples", "capture.channels": "", "capture.file_frame": "samples",
     "tdoa.rate": "Hz", "tdoa.frames": "", "tdoa.frame_length": "s", "tdoa.hop": "s", "tdoa.taper": "",
     "tdoa.pooling": "", "tdoa.peaks": "", "tdoa.min_separation": "s", "tdoa.lag_margin": "s", "tdoa.padding": "",
     "tdoa.nfft": "samples", "tdoa.phat_eps": "", "tdoa.phat_beta": "", "tdoa.band": "Hz", "tdoa.onset_frames": "",

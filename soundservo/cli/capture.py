@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -45,7 +46,8 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @click.option("--rate", type=int, default=48000, show_default=True, help="Live sample rate (Hz).")
 @click.option("--duration", type=SECONDS, help="Stop after this many seconds [live: until Ctrl-C; a file: its end].")
 @field_option("capture", "channels", callback=_channels, metavar="L,R", help="Channels of the left and right mics.")
-@field_option("capture", "frame", help="Samples per /audio message.")
+@field_option("capture", "frame", help="Samples per /audio message, live; from a file too when given alone.")
+@field_option("capture", "file_frame", type=int, help="Samples per /audio message from a sound file.")
 @config_option
 @preset_option
 @output_log
@@ -72,6 +74,8 @@ def command(
         raise click.UsageError("give exactly one of --wav FILE or --device NAME|INDEX")
     pipeline = pipeline_config(preset, config_file, pipeline_options(options))
     config = pipeline.capture
+    if options.get("capture__frame") is not None and options.get("capture__file_frame") is None:
+        config = dataclasses.replace(config, file_frame=None)  # --frame alone: a file's messages too
     if wav is not None:
         _from_file(
             wav, config, output, overwrite, preset=pipeline.preset, duration=duration, view=view, view_wait=view_wait
@@ -104,7 +108,7 @@ def _from_file(
     with f:
         if f.frames == 0:
             raise BadInput(f"{path}: no samples")
-        stage = CaptureStage(f.samplerate, f.channels, config, where=path)
+        stage = CaptureStage(f.samplerate, f.channels, config, where=path, from_file=True)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
         frames = f.frames if duration is None else min(f.frames, max(1, round(duration * f.samplerate)))
         with open_view(open_output(output, overwrite=overwrite), view, command="capture", wait=view_wait) as writer:

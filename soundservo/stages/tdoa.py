@@ -33,6 +33,7 @@ from soundservo.log import topics
 from soundservo.log.records import Audio, Message, TdoaPeaks
 from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
+from soundservo.stages._windows import firwin  # numpy, bit-identical to scipy.signal's (~0.8 s to import)
 from soundservo.stages.capture import MIN_RATE
 
 __all__ = [
@@ -243,8 +244,6 @@ class StreamingResampler:
             return
         max_rate = max(self.up, self.down)
         half_len = 10 * max_rate
-        from scipy.signal import firwin  # here: scipy.signal costs ~0.5 s to import, a stage must start fast
-
         h = firwin(2 * half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
         pre_pad = self.down - half_len % self.down
         self._offset = (half_len + pre_pad) // self.down  # output j sits at input time j * down / up
