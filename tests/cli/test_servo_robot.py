@@ -189,11 +189,15 @@ def test_a_dead_upstream_stops_the_robot_right_after_its_last_window(tmp_path):
         up.wait(timeout=HANG)
         assert proc.returncode == 1 and "upstream" in err
         seq = _assert_stopped_last(emu)
-    # one command per window it received, then only stops: nothing driven on a dead input
+    # commands for the windows it received (coalesced to the robot's cycle: at most one pair per
+    # window, the latest wins), then only stops: nothing driven on a dead input
     motion = [i for i, (n, a) in enumerate(seq) if n in MOTION and a]
-    assert sum(seq[i][0] == "RVEL" for i in motion) == 30
+    assert 1 <= sum(seq[i][0] == "RVEL" for i in motion) <= 30
     assert set(seq[motion[-1] + 1 :]) <= {("VEL", 0), ("RVEL", 0), ("ENABLE", 0), ("CLOSE", seq[-1][1])}
-    assert sum(m.topic == "/cmd_vel" for m in LogReader(out)) == 30  # and its log, up to there
+    cmds = [m.record for m in LogReader(out) if m.topic == "/cmd_vel"]
+    assert len(cmds) == 30  # and its log, up to there
+    last_rvel = next(a for n, a in reversed([seq[i] for i in motion]) if n == "RVEL")
+    assert last_rvel in {round(math.degrees(c.omega)) for c in cmds}  # what went out was logged
 
 
 def test_stalled_upstream_is_stopped_by_the_driver_watchdog(tmp_path):
