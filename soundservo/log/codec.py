@@ -369,15 +369,18 @@ def _yaw_of(x: float, y: float, z: float, w: float) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+_AUDIO_TAIL = struct.Struct("<I8sII")  # after the data: format length, "pcm-s16\0", rate, channels
+
+
 def _fast_audio(b: bytes) -> Audio:
     if b[:4] != _LE:
         raise _Mismatch
     sec, nsec, n = _HEAD.unpack_from(b, 4)
-    o = _a4(16 + n)
-    if b[o : o + 12] != b"\x08\x00\x00\x00" + _PCM:
+    o = 16 + n + (-n % 4)  # the format string is aligned to 4 after the data
+    if o + 20 != len(b):
         raise _Mismatch
-    rate, ch = struct.unpack_from("<II", b, o + 12)
-    if o + 20 != len(b) or ch < 1 or n % (2 * ch):
+    length, fmt, rate, ch = _AUDIO_TAIL.unpack_from(b, o)
+    if length != 8 or fmt != _PCM or ch < 1 or n % (2 * ch):
         raise _Mismatch
     samples = np.frombuffer(b, "<i2", n // 2, 16).reshape(-1, ch)
     return Audio(stamp=sec * 1_000_000_000 + nsec, rate=rate, samples=samples)
@@ -694,10 +697,7 @@ def decode_columns(schema_name: str, datas: list[bytes]) -> dict[str, np.ndarray
         fixed[off : off + np.dtype(dtype).itemsize * n] = False
     if not (rows[:, fixed] == rows[0, fixed]).all():
         return None
-    out = {
-        name: rows[:, off : off + np.dtype(dtype).itemsize * n].copy().view(dtype)
-        for name, off, dtype, n in fields
-    }
+    out = {name: rows[:, off : off + np.dtype(dtype).itemsize * n].copy().view(dtype) for name, off, dtype, n in fields}
     measured = out.get("measured")
     if measured is not None and measured.size and measured.max() > 1:
         return None
