@@ -96,7 +96,10 @@ def _call(fn: Callable[[Any], R], item: Any) -> Outcome[R]:
 
 
 @contextmanager
-def _executor(jobs: int, scheduler: str | None, timeout: float, preload: str | None = None) -> Iterator[cf.Executor]:
+def _executor(
+    jobs: int, scheduler: str | None, timeout: float, preload: str | None = None
+) -> Iterator[tuple[cf.Executor, int]]:
+    """An executor and its number of workers (a Dask cluster's at connection time)."""
     if scheduler is not None:
         try:
             from distributed import Client
@@ -107,7 +110,8 @@ def _executor(jobs: int, scheduler: str | None, timeout: float, preload: str | N
         except (OSError, TimeoutError, ValueError) as err:
             raise BadInput(f"{scheduler}: cannot reach the Dask scheduler ({err})") from err
         try:
-            yield client.get_executor(pure=False)  # pure=False: the same log twice is analysed twice
+            workers = len(client.scheduler_info().get("workers", {})) or 8  # none yet: assume a few
+            yield client.get_executor(pure=False), workers  # pure=False: the same log twice is analysed twice
         finally:
             client.close()
         return
@@ -117,7 +121,7 @@ def _executor(jobs: int, scheduler: str | None, timeout: float, preload: str | N
         # the fork server imports the work's module once; each worker then starts without importing
         ctx.set_forkserver_preload([preload])  # type: ignore[attr-defined]
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        yield pool
+        yield pool, jobs
 
 
 @contextmanager
@@ -173,8 +177,8 @@ def map_logs(
                 advance()
         else:
             module = getattr(getattr(fn, "func", fn), "__module__", None)
-            with _executor(jobs, scheduler, connect_timeout, module) as ex:
-                batches = _batches(len(items), 64 if scheduler is not None else jobs)
+            with _executor(jobs, scheduler, connect_timeout, module) as (ex, workers):
+                batches = _batches(len(items), workers)
                 futures = {ex.submit(_call_many, fn, [items[i] for i in b]): b for b in batches}
                 try:
                     for fut in cf.as_completed(futures):
