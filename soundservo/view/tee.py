@@ -28,10 +28,14 @@ class ViewTee:
         self.writer = writer
         self.view = view
 
-    def write(self, msg: Message, *, data: bytes | None = None, schema_data: bytes | None = None) -> None:
-        """Write one message to the log, then queue it for the view (never waits for the view)."""
+    def write(
+        self, msg: Message, *, data: bytes | None = None, schema_data: bytes | None = None, copied: bool = False
+    ) -> None:
+        """Write one message to the log, then queue it for the view (never waits for the view).
+
+        `copied`: the input's message passed through (see `LogWriter.write`)."""
         payload = encode(msg.record) if data is None else data
-        self.writer.write(msg, data=payload, schema_data=schema_data)
+        self.writer.write(msg, data=payload, schema_data=schema_data, copied=copied)
         self.view.offer(msg.topic, ros_type_of(msg.record), schema_data, msg.log_time, payload)
 
     def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:

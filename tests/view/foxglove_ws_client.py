@@ -61,6 +61,10 @@ def connect_retrying(url: str, attempts: int = 100) -> Any:
     raise AssertionError(f"no server at {url}")
 
 
+# a server that goes silent fails the test (TimeoutError) instead of hanging it; generous for a loaded CI
+RECV_TIMEOUT = 120.0
+
+
 class Viewer:
     """One client connection: subscribe to topics once advertised, then collect messages."""
 
@@ -83,13 +87,13 @@ class Viewer:
                 self.ws.send(json.dumps({"op": "subscribe", "subscriptions": requests}))
             if topics <= set(self._subscriptions.values()):
                 return
-            self._handle(self.ws.recv())
+            self._handle(self.ws.recv(timeout=RECV_TIMEOUT))
 
     def collect(self, max_messages: int | None = None) -> Session:
         """Read messages until the server closes the connection (or `max_messages` arrived)."""
         while max_messages is None or len(self.session.messages) < max_messages:
             try:
-                self._handle(self.ws.recv())
+                self._handle(self.ws.recv(timeout=RECV_TIMEOUT))
             except ConnectionClosed:
                 break
         return self.session

@@ -105,9 +105,13 @@ def test_servo_view_serves_what_it_sends_the_robot(tmp_path):
         session = _watch(proc, WATCHED)
         rvel = [r.arg for r in emu.received() if r.name == "RVEL"]
     _assert_served_as_logged(session, out)
-    # what the viewer saw on /cmd_vel is what went down the wire (whole deg/s), then the final stop
+    # what the viewer saw on /cmd_vel is what went down the wire (whole deg/s; the driver coalesces
+    # commands to the robot's cycle, so a value is served at every window until the next goes out),
+    # then the final stop
     served = [round(math.degrees(session.decode(m).angular.z)) for m in session.on("/cmd_vel")]
-    assert served == rvel[-len(served) - 1 : -1] and rvel[-1] == 0
+    runs = [v for i, v in enumerate(served) if i == 0 or v != served[i - 1]]
+    wire = [v for i, v in enumerate(rvel[:-1]) if i == 0 or v != rvel[i - 1]]
+    assert runs == wire[-len(runs) :] and rvel[-1] == 0
 
 
 def test_a_viewer_can_stop_servo_like_ctrl_c(tmp_path):

@@ -132,6 +132,8 @@ def test_a_stalled_client_does_not_hold_up_the_command(tmp_path):
         "--view",
         "0",
         "--view-wait",
+        "--file-frame",
+        "256",  # many small messages, as a sound card gives them
         "-o",
         str(out),
     ]
