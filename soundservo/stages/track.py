@@ -49,6 +49,7 @@ from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
@@ -56,7 +57,7 @@ from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 
 __all__ = ["TrackStage", "Tracker", "TrackerConfig", "window_dt"]
 
-FilterMode = Literal["paper", "alpha-beta", "kalman"]
+FilterMode = Literal["paper", "alpha-beta", "kalman", "grid"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,21 @@ class TrackerConfig:
         reacquire_count: N, how many of the M windows must hold a strong peak of one cluster.
         reacquire_score: a peak is strong when its score is at least this.
         reacquire_width: cluster half-width of the test (samples).
+        max_rate: largest source rate the filters keep (samples/s; inf, the paper: no bound). One peak
+            taken at the edge of the gate moves a Kalman rate by several samples/s; with the track then
+            predicted for many windows (min_score refuses most peaks in a reverberant room) it coasts
+            at that rate to +-A. A person walking at 1 m/s 1.5 m away changes the TDOA by at most about
+            A v / l, 10 samples/s at 16 kHz. With a bound, a track held at +-A also stops its rate.
+        rate_decay: time constant (s) with which a predicted source's own rate decays to 0 (0, the
+            paper: no decay, the rate is held). A stale rate is extrapolated less the longer no peak
+            confirms it; with the Kalman filter the rate's variance decays with it.
+        grid_step: TDOA cell of the "grid" filter (samples).
+        grid_rate: largest source rate of the grid filter (samples/s); grid_rate_step its cell.
+        grid_diffusion: random walk of the TDOA per source (samples / s^0.5), grid filter.
+        grid_rate_diffusion: random walk of the source rate (samples/s / s^0.5), grid filter.
+        grid_sigma: width of one peak's likelihood (samples), grid filter.
+        grid_contrast: c in a peak's likelihood 1 + c * score^2 * exp(-d^2 / 2 sigma^2) (1: the peak is
+            clutter or the source is silent), grid filter.
     """
 
     gate: float = 1.5
@@ -116,16 +132,32 @@ class TrackerConfig:
     reacquire_count: int = 4
     reacquire_score: float = 0.4
     reacquire_width: float = 1.0
+    max_rate: float = float("inf")
+    rate_decay: float = 0.0
+    grid_step: float = 0.25
+    grid_rate: float = 8.0
+    grid_rate_step: float = 1.0
+    grid_diffusion: float = 0.65
+    grid_rate_diffusion: float = 2.2
+    grid_sigma: float = 0.7
+    grid_contrast: float = 5.0
 
     def __post_init__(self) -> None:
-        if self.filter not in ("paper", "alpha-beta", "kalman"):
-            raise BadInput(f"filter must be paper, alpha-beta or kalman, got {self.filter!r}")
+        if self.filter not in ("paper", "alpha-beta", "kalman", "grid"):
+            raise BadInput(f"filter must be paper, alpha-beta, kalman or grid, got {self.filter!r}")
+        grid = (self.grid_step, self.grid_rate, self.grid_rate_step, self.grid_sigma)
+        if not all(v > 0 for v in grid) or self.grid_diffusion < 0 or self.grid_rate_diffusion < 0:
+            raise BadInput("grid_step, grid_rate, grid_rate_step, grid_sigma must be > 0, the diffusions >= 0")
+        if self.grid_contrast < 0:
+            raise BadInput(f"grid_contrast must be >= 0, got {self.grid_contrast}")
         if not (self.gate > 0 and self.rate > 0 and self.l_hat > 0):
             raise BadInput(f"gate, rate, l_hat must be positive, got {self.gate}, {self.rate}, {self.l_hat}")
         if self.max_lost < 0 or self.widen_after < 0 or self.widen_rate < 0:
             raise BadInput("max_lost, widen_after and widen_rate must not be negative")
         if self.reacquire_windows < 0 or not (self.reacquire_count >= 1) or self.reacquire_width <= 0:
             raise BadInput("reacquire_windows must be >= 0, reacquire_count >= 1, reacquire_width > 0")
+        if not (self.max_rate > 0) or not (self.rate_decay >= 0):
+            raise BadInput(f"max_rate must be > 0 and rate_decay >= 0, got {self.max_rate}, {self.rate_decay}")
 
 
 def window_dt(previous_stamp: int | None, stamp: int) -> float:
@@ -203,6 +235,79 @@ def _assign(
     return best
 
 
+class _Grid:
+    """The "grid" filter of one source: a histogram Bayes filter over (TDOA, source rate).
+
+    The posterior lives on cells of grid_step samples over [-A, A] times grid_rate_step samples/s over
+    [-grid_rate, grid_rate]. Prediction: each rate row is shifted by (ego-motion of equation 21 + rate)
+    * T_e (linear interpolation), then blurred by the random walks. Update: the posterior is multiplied
+    by the likelihood of all the window's peaks, 1 + contrast * sum_j score_j^2 N(tau - peak_j; sigma)
+    (1: every peak may be clutter and the source may be silent). So no single peak is ever "taken":
+    a spurious peak near the track only bends the posterior a little, while the peaks of the source
+    pile up over the windows; the Kalman filter instead follows whatever peak its gate holds.
+    """
+
+    def __init__(self, tau0: float, a: float, c: TrackerConfig) -> None:
+        self.c = c
+        self.step = c.grid_step / c.rate
+        n = int(np.ceil(a / self.step))
+        self.t = np.arange(-n, n + 1) * self.step
+        m = int(np.floor(c.grid_rate / c.grid_rate_step))
+        self.v = np.arange(-m, m + 1) * (c.grid_rate_step / c.rate)
+        prior_t = np.exp(-0.5 * ((self.t - tau0) / (c.gate / c.rate)) ** 2)
+        prior_v = np.exp(-0.5 * (self.v / (c.source_accel / c.rate)) ** 2)
+        self.p = prior_v[:, None] * prior_t[None, :]
+        self.p /= self.p.sum()
+        self.half = max(1, round(1.0 / c.grid_step))  # the estimate: mean over +-1 sample of the mode
+
+    def predict(self, ego: np.ndarray, dt: float) -> None:
+        """Move the posterior by ego (s per cell, the robot's own motion over dt) plus rate * dt."""
+        if dt <= 0:
+            return
+        c = self.c
+        src = (self.t[None, :] - ego[None, :] - self.v[:, None] * dt - self.t[0]) / self.step
+        i0 = np.floor(src).astype(int)
+        w = src - i0
+        size = self.t.size
+        rows = np.arange(self.v.size)[:, None]
+
+        def at(i: np.ndarray) -> np.ndarray:
+            ok = (i >= 0) & (i < size)
+            return np.where(ok, self.p[rows, np.clip(i, 0, size - 1)], 0.0)
+
+        p = (1.0 - w) * at(i0) + w * at(i0 + 1)
+        sig_t = c.grid_diffusion * np.sqrt(dt) / c.grid_step
+        sig_v = c.grid_rate_diffusion * np.sqrt(dt) / c.grid_rate_step
+        if sig_t > 0:
+            p = gaussian_filter1d(p, sig_t, axis=1, mode="constant", truncate=3.0)
+        if sig_v > 0:
+            p = gaussian_filter1d(p, sig_v, axis=0, mode="nearest", truncate=3.0)
+        total = p.sum()
+        self.p = p / total if total > 0 else np.full_like(p, 1.0 / p.size)
+
+    def mode(self) -> tuple[float, float]:
+        """(TDOA s, own rate s/s): the mean of the +-1 sample around the marginal's highest cell."""
+        m = self.p.sum(axis=0)
+        j = int(np.argmax(m))
+        lo, hi = max(0, j - self.half), min(m.size, j + self.half + 1)
+        part = self.p[:, lo:hi]
+        mass = float(part.sum())
+        tau = float(np.sum(self.t[lo:hi] * m[lo:hi]) / mass)
+        rate = float(np.sum(self.v * part.sum(axis=1)) / mass)
+        return tau, rate
+
+    def update(self, peaks: np.ndarray, scores: np.ndarray) -> None:
+        """Multiply by the likelihood of the peaks (s) with their scores."""
+        c = self.c
+        if peaks.size == 0:
+            return
+        sigma = c.grid_sigma / c.rate
+        d = (self.t[None, :] - peaks[:, None]) / sigma
+        like = 1.0 + c.grid_contrast * np.sum((scores**2)[:, None] * np.exp(-0.5 * d * d), axis=0)
+        p = self.p * like[None, :]
+        self.p = p / p.sum()
+
+
 class Tracker:
     """Step-by-step tracker of K TDOAs, called by `servo` each window and by `TrackStage` offline.
 
@@ -241,6 +346,7 @@ class Tracker:
         # the ego-motion model) and which sources took a strong peak in it
         self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(self.config.reacquire_windows, 1))
         self.reacquired = 0
+        self._grids: list[_Grid] | None = None  # the grid filter's posteriors, made at the first window
 
     @property
     def lost(self) -> np.ndarray:
@@ -280,6 +386,8 @@ class Tracker:
         if self._a is None:
             self._a = a
             self._validate(a)
+        if self.config.filter == "grid":
+            return self._grid_step(peaks, cmd, dt, a)
         pred = self.predict(cmd, dt, a)
         gates = self.gates(a)
         weights, barred = np.full(self.k, self.config.score_weight), self._barred(peaks)
@@ -294,6 +402,7 @@ class Tracker:
         z = pred.copy()
         z[measured] = peaks.tdoa[combo[measured]]
         self._update(pred, z, measured, dt)
+        self._bound_rate(measured, dt, a)
         self.lost_windows = np.where(measured, 0, self.lost_windows + 1)
         # Long-lost sources forget their own motion: extrapolating it further would only drift.
         self.rate = np.where(self.lost, 0.0, self.rate)
@@ -306,6 +415,68 @@ class Tracker:
             jumped = self.reacquire(gates)
             measured = measured | jumped
         return TdoaTrack(stamp=peaks.stamp, tdoa=self.tau.copy(), measured=measured, desired=self.desired)
+
+    def _grid_step(self, peaks: TdoaPeaks, cmd: CmdVel | None, dt: float, a: float) -> TdoaTrack:
+        """One window of the grid filter (see `_Grid`); the motion-consistency test is not used.
+
+        Peaks below min_score are no evidence; for source i the peaks within the gate of another
+        source's prediction are that source's, so two labels do not merge on the stronger source.
+        A source is measured when an evidence peak lies within its gate of the new estimate.
+        """
+        c = self.config
+        if self._grids is None:
+            self._grids = [_Grid(float(t), a, c) for t in self.tau]
+        qdot = np.zeros(2) if cmd is None else np.array([cmd.u, cmd.omega], dtype=np.float64)
+        for g in self._grids:
+            g.predict(dt * (tdoa_jacobian(g.t, a, c.l_hat, c.d_x) @ qdot), dt)
+        pred = np.array([g.mode()[0] for g in self._grids])
+        scores = np.nan_to_num(peaks.score, nan=0.0)
+        evidence = scores >= c.min_score
+        gate = c.gate / c.rate
+        measured = np.zeros(self.k, dtype=bool)
+        for i, g in enumerate(self._grids):
+            others = np.delete(pred, i)
+            own = evidence & np.all(np.abs(peaks.tdoa[:, None] - others[None, :]) > gate, axis=1)
+            g.update(peaks.tdoa[own], scores[own])
+            self.tau[i], self.rate[i] = g.mode()
+            measured[i] = bool(np.any(np.abs(peaks.tdoa[own] - self.tau[i]) <= gate))
+        self.tau = np.clip(self.tau, -a, a)
+        order = np.argsort(self.tau, kind="stable")
+        if np.any(order != np.arange(self.k)):  # the label order is kept: the posteriors move as a whole
+            self.tau, self.rate = self.tau[order], self.rate[order]
+            self._grids = [self._grids[j] for j in order]
+        self.lost_windows = np.where(measured, 0, self.lost_windows + 1)
+        return TdoaTrack(stamp=peaks.stamp, tdoa=self.tau.copy(), measured=measured, desired=self.desired)
+
+    def _bound_rate(self, measured: np.ndarray, dt: float, a: float) -> None:
+        """Keep the source rates plausible: decay a predicted source's rate (rate_decay), bound every
+        rate (max_rate), and stop a track held at +-A from pushing on (its rate says nothing there)."""
+        c = self.config
+        if c.filter == "paper":
+            return
+        if c.rate_decay > 0 and dt > 0:
+            phi = np.where(measured, 1.0, np.exp(-dt / c.rate_decay))
+            self.rate = self.rate * phi
+            self._cov[:, 1, :] *= phi[:, None]
+            self._cov[:, :, 1] *= phi[:, None]
+        if np.isfinite(c.max_rate):
+            self.rate = np.clip(self.rate, -c.max_rate / c.rate, c.max_rate / c.rate)
+            edge = np.abs(self.tau) >= a
+            self.tau = np.clip(self.tau, -a, a)
+            self.rate = np.where(edge & (np.sign(self.rate) == np.sign(self.tau)), 0.0, self.rate)
+
+    def source_rate(self) -> np.ndarray:
+        """Per source, the part of its TDOA rate that the robot's own motion does not explain (s/s).
+
+        The filters' estimate of the source's own motion (0 for the paper's tracker, which has none,
+        and for a lost source). Read-only: a copy. `predicted()` says which sources were not measured
+        in the last window, `lost` which have been predicted for more than max_lost windows.
+        """
+        return np.where(self.lost, 0.0, self.rate).copy()
+
+    def predicted(self) -> np.ndarray:
+        """Per source: not measured in the last window (the track is the prediction)."""
+        return self.lost_windows > 0
 
     def _carry(self, cmd: CmdVel | None, dt: float, a: float) -> None:
         """Move the remembered peaks by the TDOA change the robot's own motion caused (equation 21),

@@ -1,0 +1,197 @@
+"""Generated rooms with exact truth for the first-step and tracker benchmarks (issue 11).
+
+Every room is drawn from `numpy.random.default_rng([seed, 11])`, so a seed names one room; the audio
+is rendered by the simulator's `Renderer` (image sources up to 50 ms, a diffuse statistical tail,
+sensor noise, the paper-b robot fan and a ventilation noise) with the robot still, at 16 kHz, and
+cached on disk (`CACHE`): the peaks of any TDOA settings are then computed from the cached audio.
+
+Two kinds of rooms:
+    still(seed): two still sources, real speech (one of three speakers' recordings, random start) and
+        the paper's noise bursts (25 ms on / 25 ms off) 3 to 9 dB below it, each 1 to 3 m from the
+        microphones, TDOAs at least 4 samples apart; room 5-9 x 4-7 x 2.6-3.4 m, RT60 0.3-0.9 s, SNR
+        10-25 dB.
+    arc(seed, rt60): one speech source (optionally the bursts too, still) moving on an arc around the
+        still robot: 1 s still, then 4-20 deg/s over 40-100 deg of arc, radius 1-2.5 m.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from soundservo.log.records import TdoaPeaks
+from soundservo.sim.acoustics import Emitter, Renderer, RoomModel
+from soundservo.sim.geometry import exact_tdoa
+from soundservo.sim.signals import LoopedSignal, fan_noise, file_signal, noise_bursts, ventilation_noise
+from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
+
+ROOT = Path(__file__).resolve().parents[1]
+CACHE = Path("/tmp/i11b-cache")
+RATE = 16000
+SAMPLE = 1.0 / RATE
+D, D_X, MIC_HEIGHT, C = 0.31, 0.1, 0.8, 343.0
+SPEECH = [
+    ROOT / "data" / "speech" / "librispeech_198-209-0000.ogg",
+    ROOT / "data" / "speech" / "cmu_arctic_us_axb_a0004.wav",
+    ROOT / "data" / "speech" / "cmu_arctic_us_axb_a0006.wav",
+]
+BLOCK = 0.05  # s of audio rendered per geometry (a moving source is held over a block)
+
+
+@dataclass(frozen=True)
+class Room:
+    """One generated room: geometry, levels, and what the sources do (SI units, angles in deg)."""
+
+    seed: int
+    size: tuple[float, float, float]
+    rt60: float
+    snr_db: float
+    robot: tuple[float, float, float]  # drive axle x, y (m), heading (rad)
+    speech: int  # index into SPEECH
+    speech_start: float  # s into the recording (the loop is rolled)
+    bursts_db: float | None  # level of the burst source re the speech, None: no burst source
+    speech_path: tuple[tuple[float, float], ...]  # speech position per block (m, room)
+    bursts_xy: tuple[float, float] | None
+    seconds: float
+    heights: tuple[float, float]  # speech, bursts (m)
+
+    def key(self) -> str:
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _mid(robot: tuple[float, float, float]) -> np.ndarray:
+    x, y, th = robot
+    return np.array([x + D_X * math.cos(th), y + D_X * math.sin(th)])
+
+
+def _at(robot: tuple[float, float, float], bearing_deg: float, r: float) -> np.ndarray:
+    """Room (x, y) at bearing (deg, CCW from the heading) and range r (m) from the microphone midpoint."""
+    b = robot[2] + math.radians(bearing_deg)
+    return _mid(robot) + r * np.array([math.cos(b), math.sin(b)])
+
+
+def _inside(p: np.ndarray, size: tuple[float, ...], margin: float = 0.3) -> bool:
+    return bool(margin <= p[0] <= size[0] - margin and margin <= p[1] <= size[1] - margin)
+
+
+def _base(rng: np.random.Generator, rt60: tuple[float, float]) -> tuple:
+    size = (float(rng.uniform(5, 9)), float(rng.uniform(4, 7)), float(rng.uniform(2.6, 3.4)))
+    robot = (float(rng.uniform(1.0, size[0] - 1.0)), float(rng.uniform(1.0, size[1] - 1.0)),
+             float(rng.uniform(-math.pi, math.pi)))  # fmt: skip
+    return size, float(rng.uniform(*rt60)), float(rng.uniform(10, 25)), robot
+
+
+def truth(room: Room) -> np.ndarray:
+    """Exact TDOA (s) per block: (blocks, 2) speech then bursts (NaN without bursts)."""
+    dz = np.array(room.heights) - MIC_HEIGHT
+    sp = exact_tdoa(room.robot, np.array(room.speech_path), D_X, D, C, dz=dz[0])
+    if room.bursts_xy is None:
+        bu = np.full(sp.size, np.nan)
+    else:
+        bu = np.full(sp.size, float(exact_tdoa(room.robot, np.array(room.bursts_xy), D_X, D, C, dz=dz[1])))
+    return np.column_stack([sp, bu])
+
+
+def still(seed: int, seconds: float = 6.0) -> Room:
+    """A room with two still sources (speech and bursts), see the module docstring."""
+    rng = np.random.default_rng([seed, 11])
+    while True:
+        size, rt60, snr, robot = _base(rng, (0.3, 0.9))
+        b1, b2 = rng.uniform(-80, 80, 2)
+        r1, r2 = rng.uniform(1.0, 3.0, 2)
+        p1, p2 = _at(robot, b1, r1), _at(robot, b2, r2)
+        if not (_inside(p1, size) and _inside(p2, size)):
+            continue
+        room = Room(seed, size, rt60, snr, robot, int(rng.integers(len(SPEECH))), float(rng.uniform(0, 10)),
+                    float(rng.uniform(-9, -3)), (tuple(p1),), tuple(p2), seconds,
+                    (float(rng.uniform(1.0, 1.7)), float(rng.uniform(1.0, 1.7))))  # fmt: skip
+        tau = truth(room)[0]
+        if abs(tau[0] - tau[1]) >= 4 * SAMPLE:
+            return room
+
+
+def arc(seed: int, rt60: float | None = 0.58, bursts: bool = False, seconds: float = 8.0) -> Room:
+    """A room with a speech source on an arc around the still robot (and still bursts if `bursts`)."""
+    rng = np.random.default_rng([seed, 12])
+    while True:
+        size, rt60_drawn, snr, robot = _base(rng, (0.3, 0.9))
+        r = float(rng.uniform(1.0, 2.5))
+        speed = float(rng.uniform(4, 20)) * rng.choice([-1, 1])  # deg/s
+        span = float(rng.uniform(40, 100))
+        start = float(rng.uniform(-80, 80 - span)) if speed > 0 else float(rng.uniform(-80 + span, 80))
+        blocks = round(seconds / BLOCK)
+        t = np.arange(blocks) * BLOCK + BLOCK / 2
+        bearing = start + speed * np.clip(t - 1.0, 0.0, span / abs(speed))
+        path = [_at(robot, b, r) for b in bearing]
+        if not all(_inside(p, size) for p in path):
+            continue
+        bxy = None
+        if bursts:
+            bxy = _at(robot, float(rng.uniform(-80, 80)), float(rng.uniform(1.0, 3.0)))
+            if not _inside(bxy, size):
+                continue
+        room = Room(seed, size, rt60 if rt60 is not None else rt60_drawn, snr, robot,
+                    int(rng.integers(len(SPEECH))), float(rng.uniform(0, 10)),
+                    float(rng.uniform(-9, -3)) if bursts else None, tuple(tuple(p) for p in path),
+                    None if bxy is None else tuple(bxy), seconds,
+                    (float(rng.uniform(1.0, 1.7)), float(rng.uniform(1.0, 1.7))))  # fmt: skip
+        return room
+
+
+def _speech(room: Room) -> LoopedSignal:
+    sig = file_signal(SPEECH[room.speech], RATE)
+    shift = round(room.speech_start * RATE) % sig.period.size
+    return LoopedSignal(np.roll(sig.period, -shift), RATE, sig.name)
+
+
+def render(room: Room) -> np.ndarray:
+    """The room's two-channel audio (n, 2) at 16 kHz, cached in CACHE."""
+    path = CACHE / f"audio-{room.key()}.npy"
+    if path.exists():
+        return np.load(path)
+    sources = [Emitter(_speech(room), 0.0, room.heights[0])]
+    xy = [np.array(room.speech_path)]
+    if room.bursts_xy is not None:
+        sources.append(Emitter(noise_bursts(RATE, room.seed + 7), room.bursts_db, room.heights[1]))
+        xy.append(np.tile(room.bursts_xy, (len(room.speech_path), 1)))
+    corner = (room.size[0] - 0.4, 0.4)
+    noises = [
+        Emitter(fan_noise(RATE, room.seed + 8), -22.0, 0.3, (-0.1, 0.0), True, False),
+        Emitter(ventilation_noise(RATE, room.seed + 9), -10.0, room.size[2] - 0.3, corner, False, False),
+    ]
+    model = RoomModel(room.size, room.rt60, room.snr_db, True)
+    r = Renderer(model, sources, noises, d_x=D_X, d=D, mic_height=MIC_HEIGHT, rate=RATE, seed=room.seed)
+    n = round(room.seconds * RATE)
+    step = round(BLOCK * RATE)
+    out = np.zeros((n, 2))
+    if len(room.speech_path) == 1:  # still: one block, one geometry
+        out[:] = r.render(0, n, room.robot, np.array([x[0] for x in xy]))
+    else:
+        for b in range(len(room.speech_path)):
+            lo = b * step
+            m = min(step, n - lo)
+            if m > 0:
+                out[lo : lo + m] = r.render(lo, m, room.robot, np.array([x[b] for x in xy]))
+    out = out.astype(np.float32)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    np.save(path, out)
+    return out
+
+
+def peaks_of(room: Room, tdoa: TdoaConfig) -> list[TdoaPeaks]:
+    """The TDOA stage's peaks of the room's audio (int16-quantised as captured; streaming = batch)."""
+    audio = np.round(np.clip(render(room).astype(np.float64), -1, 1) * 32767) / 32768
+    return tdoa_of_signal(audio, RATE, tdoa)
+
+
+def window_truth(peaks: list[TdoaPeaks], room: Room, tdoa: TdoaConfig) -> np.ndarray:
+    """Truth (windows, 2) of each window: the block holding the window's centre."""
+    tr = truth(room)
+    length = tdoa.frames * tdoa.frame_length
+    centre = np.array([p.stamp for p in peaks]) * 1e-9 - length / 2
+    return tr[np.clip((centre / BLOCK).astype(int), 0, len(tr) - 1)]
