@@ -13,10 +13,13 @@ Clustering (deterministic, 1-D, greedy mode seeking):
     3. every remaining peak within the threshold of the centre is removed, and 1-2 repeat until no peak
        is left.
 
-Score of a cluster: `score = frequency / (1 + rank_weight * mean_rank)` where `frequency` is the fraction
-of the N windows (empty windows included) in which the cluster has a peak and `mean_rank` the mean rank
-of its member peaks (0 = a window's best peak). A cluster is *consistent* when
-`frequency >= min_frequency`; the K consistent clusters with the best scores are kept.
+Score of a cluster (`weighting="rank"`, the paper): `score = frequency / (1 + rank_weight * mean_rank)`
+where `frequency` is the fraction of the N windows (empty windows included) in which the cluster has a
+peak and `mean_rank` the mean rank of its member peaks (0 = a window's best peak). With
+`weighting="score"` (beyond the paper) the peaks' GCC-PHAT scores are the confidences instead:
+`score = sum of the members' GCC-PHAT scores / N`, so a cluster of strong peaks beats a cluster of as
+many weak ones whatever their ranks. A cluster is *consistent* when `frequency >= min_frequency`; the K
+consistent clusters with the best scores are kept.
 
 The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both microphones gives a
 peak at exactly tau = 0 in almost every window (the paper sees it "at alpha = 90 deg during all the
@@ -40,6 +43,7 @@ from soundservo.log.topics import INIT, PEAKS
 __all__ = ["Cluster", "InitClusterConfig", "InitClusterStage", "cluster_peaks", "init_cluster"]
 
 ZeroPolicy = Literal["exclude", "keep"]
+Weighting = Literal["rank", "score"]
 _REFINE = 10  # mean-shift iterations per cluster (it settles in 2-3 on real data)
 
 
@@ -62,6 +66,8 @@ class InitClusterConfig:
             typical artefact; "keep" treats it like any other cluster.
         zero_width: half-width (samples at `rate`) of the artefact zone around tau = 0.
         desired: mark the result as desired TDOAs tau* (a recording made at the goal pose).
+        weighting: "rank" (the paper: frequency / (1 + rank_weight * mean rank)) or "score" (the sum of
+            the members' GCC-PHAT scores over N, the peaks' confidences); see the module docstring.
     """
 
     sources: int = 1
@@ -73,6 +79,7 @@ class InitClusterConfig:
     zero: ZeroPolicy = "exclude"
     zero_width: float = 0.25
     desired: bool = False
+    weighting: Weighting = "rank"
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -83,6 +90,8 @@ class InitClusterConfig:
             raise BadInput(f"threshold and rate must be positive, got {self.threshold}, {self.rate}")
         if self.zero not in ("exclude", "keep"):
             raise BadInput(f"zero must be 'exclude' or 'keep', got {self.zero!r}")
+        if self.weighting not in ("rank", "score"):
+            raise BadInput(f"weighting must be 'rank' or 'score', got {self.weighting!r}")
 
     @property
     def threshold_s(self) -> float:
@@ -103,7 +112,7 @@ class Cluster:
         tdoa: centre, the mean of the members (s).
         frequency: fraction of the windows in which it appears (0..1).
         mean_rank: mean rank of its members (0 = best peak of a window).
-        score: frequency / (1 + rank_weight * mean_rank).
+        score: frequency / (1 + rank_weight * mean_rank), or the members' summed GCC-PHAT scores / N.
         consistent: frequency >= min_frequency.
         artefact: centred in the tau = 0 zone (excluded unless zero="keep").
     """
@@ -121,16 +130,17 @@ class Cluster:
         return self.consistent and not self.artefact
 
 
-def _flatten(peaks: Sequence[TdoaPeaks]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """All peaks as (tau s, rank, window index), grouped by window in input order."""
+def _flatten(peaks: Sequence[TdoaPeaks]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All peaks as (tau s, rank, window index, GCC-PHAT score), grouped by window in input order."""
     tau = [p.tdoa for p in peaks]
     rank = [np.arange(p.tdoa.size, dtype=np.float64) for p in peaks]
     win = [np.full(p.tdoa.size, i) for i, p in enumerate(peaks)]
+    score = [np.nan_to_num(np.broadcast_to(p.score, p.tdoa.shape), nan=0.0) for p in peaks]
     if not tau:
-        return np.empty(0), np.empty(0), np.empty(0, dtype=int)
-    t, r, w = np.concatenate(tau), np.concatenate(rank), np.concatenate(win)
+        return np.empty(0), np.empty(0), np.empty(0, dtype=int), np.empty(0)
+    t, r, w, s = np.concatenate(tau), np.concatenate(rank), np.concatenate(win), np.concatenate(score)
     ok = np.isfinite(t)  # NaN marks a missing peak; it keeps its place in the ranks
-    return t[ok], r[ok], w[ok]
+    return t[ok], r[ok], w[ok], s[ok]
 
 
 def _members(centres: np.ndarray, tau: np.ndarray, win: np.ndarray, thr: float) -> np.ndarray:
@@ -149,34 +159,38 @@ def _members(centres: np.ndarray, tau: np.ndarray, win: np.ndarray, thr: float) 
     return out
 
 
-def _score(idx: np.ndarray, rank: np.ndarray, n_windows: int, w: float) -> tuple[np.ndarray, ...]:
+def _score(
+    idx: np.ndarray, rank: np.ndarray, gcc: np.ndarray, n_windows: int, config: InitClusterConfig
+) -> tuple[np.ndarray, ...]:
     """Frequency, mean rank and score of candidate member sets `idx` (candidates x windows)."""
     hit = idx >= 0
     count = hit.sum(axis=1)
     ranks = np.where(hit, rank[np.maximum(idx, 0)], 0.0).sum(axis=1)
     mean_rank = ranks / np.maximum(count, 1)
     freq = count / n_windows
-    return freq, mean_rank, freq / (1.0 + w * mean_rank)
+    if config.weighting == "score":
+        return freq, mean_rank, np.where(hit, gcc[np.maximum(idx, 0)], 0.0).sum(axis=1) / n_windows
+    return freq, mean_rank, freq / (1.0 + config.rank_weight * mean_rank)
 
 
 def cluster_peaks(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> list[Cluster]:
     """Cluster the peaks of `peaks` (all of them; empty windows count), best score first."""
-    tau, rank, win = _flatten(peaks)
+    tau, rank, win, gcc = _flatten(peaks)
     n = len(peaks)
     thr = config.threshold_s
     left = np.ones(tau.size, dtype=bool)
     clusters: list[Cluster] = []
     while left.any():
-        t, r, w = tau[left], rank[left], win[left]
+        t, r, w, g = tau[left], rank[left], win[left], gcc[left]
         idx = _members(t, t, w, thr)
-        best = int(np.argmax(_score(idx, r, n, config.rank_weight)[2]))
+        best = int(np.argmax(_score(idx, r, g, n, config)[2]))
         idx, centre = idx[best : best + 1], float(t[best])
         for _ in range(_REFINE):  # mean shift: move to the members' mean until the members stay
             new = float(np.mean(t[idx[0][idx[0] >= 0]]))
             if new == centre:
                 break
             centre, idx = new, _members(np.array([new]), t, w, thr)
-        freq, mean_rank, score = (float(v[0]) for v in _score(idx, r, n, config.rank_weight))
+        freq, mean_rank, score = (float(v[0]) for v in _score(idx, r, g, n, config))
         artefact = config.zero == "exclude" and abs(centre) <= config.zero_width_s
         clusters.append(Cluster(centre, freq, mean_rank, score, freq >= config.min_frequency, artefact))
         # Never empty: some member lies within the threshold of the members' mean, so the loop ends.

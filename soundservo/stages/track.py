@@ -49,7 +49,6 @@ from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
@@ -94,10 +93,10 @@ class TrackerConfig:
         reacquire_count: N, how many of the M windows must hold a strong peak of one cluster.
         reacquire_score: a peak is strong when its score is at least this.
         reacquire_width: cluster half-width of the test (samples).
-        max_rate: largest source rate the filters keep (samples/s; inf, the paper: no bound). One peak
-            taken at the edge of the gate moves a Kalman rate by several samples/s; with the track then
-            predicted for many windows (min_score refuses most peaks in a reverberant room) it coasts
-            at that rate to +-A. A person walking at 1 m/s 1.5 m away changes the TDOA by at most about
+        max_rate: largest source rate the filters keep (samples/s; inf, the paper: no bound). A peak
+            taken at the edge of the gate moves a Kalman rate by about 1.5-2 samples/s; a few wrong
+            takes in a row reach 10-18 samples/s (measured in reverberant rooms), and with the track
+            then predicted for many windows (min_score refuses most peaks) it coasts to +-A. A person walking at 1 m/s 1.5 m away changes the TDOA by at most about
             A v / l, 10 samples/s at 16 kHz. With a bound, a track held at +-A also stops its rate.
         rate_decay: time constant (s) with which a predicted source's own rate decays to 0 (0, the
             paper: no decay, the rate is held). A stale rate is extrapolated less the longer no peak
@@ -109,6 +108,9 @@ class TrackerConfig:
         grid_sigma: width of one peak's likelihood (samples), grid filter.
         grid_contrast: c in a peak's likelihood 1 + c * score^2 * exp(-d^2 / 2 sigma^2) (1: the peak is
             clutter or the source is silent), grid filter.
+        grid_zero_weight: factor on the likelihood of a peak in the tau = 0 artefact zone (zero_width),
+            grid filter: 1 counts it like any peak; below 1 the artefact (a fan on the robot, in every
+            window) pulls less on a source that passes beside it, and a source on it is followed less.
     """
 
     gate: float = 1.5
@@ -141,6 +143,7 @@ class TrackerConfig:
     grid_rate_diffusion: float = 2.2
     grid_sigma: float = 0.7
     grid_contrast: float = 5.0
+    grid_zero_weight: float = 0.3
 
     def __post_init__(self) -> None:
         if self.filter not in ("paper", "alpha-beta", "kalman", "grid"):
@@ -148,8 +151,11 @@ class TrackerConfig:
         grid = (self.grid_step, self.grid_rate, self.grid_rate_step, self.grid_sigma)
         if not all(v > 0 for v in grid) or self.grid_diffusion < 0 or self.grid_rate_diffusion < 0:
             raise BadInput("grid_step, grid_rate, grid_rate_step, grid_sigma must be > 0, the diffusions >= 0")
-        if self.grid_contrast < 0:
-            raise BadInput(f"grid_contrast must be >= 0, got {self.grid_contrast}")
+        if self.grid_contrast < 0 or not (0 <= self.grid_zero_weight <= 1):
+            raise BadInput(
+                f"grid_contrast must be >= 0 and grid_zero_weight in [0, 1], got {self.grid_contrast}, "
+                f"{self.grid_zero_weight}"
+            )
         if not (self.gate > 0 and self.rate > 0 and self.l_hat > 0):
             raise BadInput(f"gate, rate, l_hat must be positive, got {self.gate}, {self.rate}, {self.l_hat}")
         if self.max_lost < 0 or self.widen_after < 0 or self.widen_rate < 0:
@@ -235,6 +241,17 @@ def _assign(
     return best
 
 
+def _gauss_matrix(n: int, sigma: float) -> np.ndarray:
+    """(n, n) matrix M with M[i, j] = Gaussian weight of moving from cell j to cell i (3 sigma, sums 1
+    over i away from the edges); the identity for sigma = 0."""
+    if sigma <= 0:
+        return np.eye(n)
+    r = int(max(1.0, 3.0 * sigma))
+    d = np.arange(n)[:, None] - np.arange(n)[None, :]
+    k = np.exp(-0.5 * (d / sigma) ** 2) * (np.abs(d) <= r)
+    return k / np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2).sum()
+
+
 class _Grid:
     """The "grid" filter of one source: a histogram Bayes filter over (TDOA, source rate).
 
@@ -259,6 +276,7 @@ class _Grid:
         self.p = prior_v[:, None] * prior_t[None, :]
         self.p /= self.p.sum()
         self.half = max(1, round(1.0 / c.grid_step))  # the estimate: mean over +-1 sample of the mode
+        self._blur_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     def predict(self, ego: np.ndarray, dt: float) -> None:
         """Move the posterior by ego (s per cell, the robot's own motion over dt) plus rate * dt."""
@@ -276,14 +294,26 @@ class _Grid:
             return np.where(ok, self.p[rows, np.clip(i, 0, size - 1)], 0.0)
 
         p = (1.0 - w) * at(i0) + w * at(i0 + 1)
-        sig_t = c.grid_diffusion * np.sqrt(dt) / c.grid_step
-        sig_v = c.grid_rate_diffusion * np.sqrt(dt) / c.grid_rate_step
-        if sig_t > 0:
-            p = gaussian_filter1d(p, sig_t, axis=1, mode="constant", truncate=3.0)
-        if sig_v > 0:
-            p = gaussian_filter1d(p, sig_v, axis=0, mode="nearest", truncate=3.0)
+        blur_v, blur_t = self._blurs(dt)
+        p = blur_v @ p @ blur_t
         total = p.sum()
         self.p = p / total if total > 0 else np.full_like(p, 1.0 / p.size)
+
+    def _blurs(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The random walks over dt as matrices (rate rows: v x v; TDOA: t x t), cached per dt.
+
+        Gaussian kernels truncated at 3 sigma; the TDOA's mass leaving [-A, A] is lost (and the
+        posterior renormalised), the rate's is folded back at the edges (the bound is a limit).
+        """
+        if dt not in self._blur_cache:
+            c = self.c
+            sig_t = c.grid_diffusion * np.sqrt(dt) / c.grid_step
+            sig_v = c.grid_rate_diffusion * np.sqrt(dt) / c.grid_rate_step
+            bt = _gauss_matrix(self.t.size, sig_t).T
+            bv = _gauss_matrix(self.v.size, sig_v)
+            bv /= bv.sum(axis=0, keepdims=True)  # columns sum to 1: no rate mass is lost
+            self._blur_cache = {dt: (bv, bt)}  # one dt in practice (fixed windows); keep one
+        return self._blur_cache[dt]
 
     def mode(self) -> tuple[float, float]:
         """(TDOA s, own rate s/s): the mean of the +-1 sample around the marginal's highest cell."""
@@ -303,7 +333,8 @@ class _Grid:
             return
         sigma = c.grid_sigma / c.rate
         d = (self.t[None, :] - peaks[:, None]) / sigma
-        like = 1.0 + c.grid_contrast * np.sum((scores**2)[:, None] * np.exp(-0.5 * d * d), axis=0)
+        weight = scores**2 * np.where(np.abs(peaks) <= c.zero_width / c.rate, c.grid_zero_weight, 1.0)
+        like = 1.0 + c.grid_contrast * np.sum(weight[:, None] * np.exp(-0.5 * d * d), axis=0)
         p = self.p * like[None, :]
         self.p = p / p.sum()
 

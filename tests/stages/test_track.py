@@ -320,7 +320,7 @@ def test_command_stamped_at_a_window_applies_to_the_next_one() -> None:
     assert [m.record for m in run_stage(TrackStage(_init([1e-4])), msgs)] == out
 
 
-@pytest.mark.parametrize("mode", ["paper", "alpha-beta", "kalman"])
+@pytest.mark.parametrize("mode", ["paper", "alpha-beta", "kalman", "grid"])
 def test_offline_stage_and_step_by_step_tracker_agree_bit_for_bit(mode: str) -> None:
     rng = np.random.default_rng(7)
     truth = np.column_stack([np.linspace(-6, -2, 80), np.linspace(5, 3, 80)]) * SAMPLE
@@ -369,11 +369,12 @@ def test_filter_uses_the_commanded_velocity_and_smooths_jitter() -> None:
     truth = np.array([exact_tdoa(source, 0, 0, omega * DT * (i + 1), d_x) for i in range(n)])[:, None]
     peaks = stream(truth, jitter=0.5, spurious=1, echo=None, zero=False, seed=9)
     rms = {}
-    for mode in ("paper", "kalman", "alpha-beta"):
+    for mode in ("paper", "kalman", "alpha-beta", "grid"):
         tracks = run(Tracker([truth[0, 0]], TrackerConfig(filter=mode, l_hat=2.0)), peaks, CmdVel(0.0, omega))
         rms[mode] = float(np.sqrt(np.mean((np.array([t.tdoa for t in tracks]) - truth)[20:] ** 2)) / SAMPLE)
     assert rms["kalman"] < 0.8 * rms["paper"], rms
     assert rms["alpha-beta"] < rms["paper"], rms
+    assert rms["grid"] < 0.8 * rms["paper"], rms
 
 
 def test_bad_inputs() -> None:
@@ -512,7 +513,7 @@ def moving_source_runs():
 # and 35 % of the windows, the truth among its 5 peaks in 76 % and 66 %. So the paper's nearest-peak
 # tracker does not reach "most windows" on real speech in this room (SPEC section 7 found the same);
 # the Kalman filter (beyond the paper), which bridges the windows without the true peak, does.
-@pytest.mark.parametrize(("mode", "floor"), [("paper", 0.3), ("kalman", 0.8)])
+@pytest.mark.parametrize(("mode", "floor"), [("paper", 0.3), ("kalman", 0.8), ("grid", 0.8)])
 def test_reverberant_room_moving_source_tracked_within_one_sample(moving_source_runs, mode, floor) -> None:
     runs, block = moving_source_runs
     fractions = []
@@ -640,3 +641,118 @@ def test_gated_windows_pass_through_the_motion_consistency_test() -> None:
     tracks = run(Tracker([truth[0]], TrackerConfig(reacquire_windows=10, reacquire_count=4)), peaks)
     assert not any(t.measured[0] for t in tracks[12:15])
     assert within(tracks, truth[:, None], 0.5)[-5:, 0].all()
+
+
+# --- beyond the paper: bounded source rates, the grid filter, the source-rate accessor -------------------
+
+
+def _clutter_stream(truth: np.ndarray, seed: int, presence: float = 0.4, spurious: int = 5) -> list[TdoaPeaks]:
+    """A reverberant room's peaks in miniature: the true peak (jitter 0.2 sample) in only `presence` of
+    the windows, `spurious` peaks uniform over [-A, A] in every window, all with the same score
+    distribution (0.2-0.5, so a score says little), in a random order."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, t in enumerate(truth[:, 0]):
+        taus = list(rng.uniform(-A, A, spurious))
+        if rng.random() < presence:
+            taus.append(t + rng.normal(0, 0.2 * SAMPLE))
+        taus = [taus[j] for j in rng.permutation(len(taus))]
+        out.append(_scored(i, taus, list(rng.uniform(0.2, 0.5, len(taus)))))
+    return out
+
+
+def test_grid_filter_follows_a_moving_source_through_clutter_where_kalman_is_dragged_off() -> None:
+    """The source in 40 % of the windows, five spurious peaks in each: the Kalman filter takes
+    whatever its gate holds and, once a spurious peak has moved it, may follow the clutter (measured,
+    seeds 0-3: 0.61, 0.93, 0.81, 0.25 of the windows within one sample); the grid filter, which lets
+    the evidence pile up over the windows, stays on the source (0.90, 0.93, 0.91, 0.79). (A persistent
+    echo as frequent as the source, 2 samples away, defeats both: nothing tells them apart.)"""
+    n = 150
+    truth = (np.r_[np.full(20, -6.0), np.linspace(-6, 6, n - 20)] * SAMPLE)[:, None]  # ~0.09 sample/window
+    grid, kalman = [], []
+    for seed in range(4):
+        peaks = _clutter_stream(truth, seed)
+        grid.append(within(run(Tracker([truth[0, 0]], TrackerConfig(filter="grid")), peaks), truth, 1.0)[:, 0].mean())
+        kalman.append(
+            within(run(Tracker([truth[0, 0]], TrackerConfig(filter="kalman")), peaks), truth, 1.0)[:, 0].mean()
+        )
+    assert min(grid) >= 0.75 and np.mean(grid) >= 0.85, grid
+    assert min(kalman) < 0.5 and np.mean(kalman) < np.mean(grid) - 0.15, (grid, kalman)
+
+
+def test_grid_filter_estimates_the_sources_own_rate() -> None:
+    """A source whose TDOA moves at a constant 3 samples/s (robot still): source_rate() approaches
+    that rate (the cell is 1 sample/s; within 1 sample/s); the paper's tracker reports 0."""
+    n, r = 100, 3.0
+    truth = ((-6.0 + r * DT * np.arange(n)) * SAMPLE)[:, None]
+    peaks = stream(truth, spurious=1, zero=False, echo=None, jitter=0.1, seed=3)
+    for mode in ("grid", "kalman"):
+        tracker = Tracker([truth[0, 0]], TrackerConfig(filter=mode))
+        run(tracker, peaks)
+        assert abs(tracker.source_rate()[0] / SAMPLE - r) < 1.0, (mode, tracker.source_rate() / SAMPLE)
+        assert not tracker.predicted()[0]
+    paper = Tracker([truth[0, 0]])
+    run(paper, peaks)
+    assert paper.source_rate()[0] == 0.0
+
+
+def test_grid_filter_two_sources_keep_their_labels_and_do_not_merge() -> None:
+    n = 160
+    s = np.linspace(0, 1, n)
+    gap = 3.0 + 5.0 * np.abs(2 * s - 1)  # samples: 8 -> 3 at mid-run -> 8
+    centre = 5.0 + 3.0 * s
+    truth = np.column_stack([centre - gap / 2, centre + gap / 2]) * SAMPLE
+    tracks = run(Tracker(truth[0], TrackerConfig(filter="grid")), stream(truth, echo=None, spurious=3, seed=4))
+    tdoa = np.array([t.tdoa for t in tracks])
+    assert np.all(tdoa[:, 0] < tdoa[:, 1])
+    assert within(tracks, truth, 1.0).all(axis=1).mean() >= 0.95
+
+
+def test_grid_filter_follows_the_robots_own_turn() -> None:
+    """A still source, the robot turning at 0.3 rad/s with no peak at all for 20 windows: the grid
+    posterior is carried by equation 21 like the Kalman prediction (same TDOA within 0.3 sample)."""
+    d_x, omega, n = 0.1, 0.3, 60
+    source = np.array([d_x + 2.0, 0.4])
+    truth = np.array([exact_tdoa(source, 0, 0, omega * DT * (i + 1), d_x) for i in range(n)])[:, None]
+    peaks = stream(truth, jitter=0.1, spurious=0, echo=None, zero=False, dropouts=(range(30, 50),), seed=2)
+    cmd = CmdVel(0.0, omega)
+    grid = np.array([t.tdoa[0] for t in run(Tracker([truth[0, 0]], TrackerConfig(filter="grid", l_hat=2.0)), peaks, cmd)])
+    paper = np.array([t.tdoa[0] for t in run(Tracker([truth[0, 0]], TrackerConfig(l_hat=2.0)), peaks, cmd)])
+    assert np.max(np.abs(grid[30:50] - paper[30:50])) < 0.3 * SAMPLE
+    assert np.max(np.abs(grid - truth[:, 0])) < 1.0 * SAMPLE
+
+
+def _kicked(config: TrackerConfig, kicks: int = 4) -> Tracker:
+    """A still source at 2 samples for 10 windows, then `kicks` spurious peaks, each 2.3 samples ahead
+    of the tracker's prediction (inside a 2.5-sample gate): wrong takes in a row."""
+    tracker = Tracker([2 * SAMPLE], config)
+    run(tracker, [_scored(i, [2 * SAMPLE], [0.9]) for i in range(10)])
+    for i in range(kicks):
+        ahead = tracker.predict(None, DT, A)[0] + 2.3 * SAMPLE
+        tracker.step(_scored(10 + i, [ahead], [0.9]), None, DT)
+    return tracker
+
+
+def test_max_rate_bounds_the_rate_and_rate_decay_is_exponential() -> None:
+    """Wrong takes in a row drive the Kalman rate up (one peak at the gate's edge moves it by about
+    1.4-2.2 samples/s, measured); max_rate bounds it; with rate_decay T a predicted source's rate
+    then decays as exp(-t / T) (closed form)."""
+    free = _kicked(TrackerConfig(filter="kalman", gate=2.5))
+    assert free.rate[0] / SAMPLE > 5.0
+    bounded = _kicked(TrackerConfig(filter="kalman", gate=2.5, max_rate=3.0))
+    assert bounded.rate[0] / SAMPLE == pytest.approx(3.0)
+    decaying = _kicked(TrackerConfig(filter="kalman", gate=2.5, rate_decay=0.5))
+    r0 = decaying.rate[0]
+    run(decaying, [_scored(20 + i, [], []) for i in range(10)])
+    assert decaying.rate[0] == pytest.approx(r0 * np.exp(-10 * DT / 0.5), rel=1e-9)
+    assert decaying.predicted()[0] and not decaying.lost[0]
+    assert decaying.source_rate()[0] == decaying.rate[0]
+
+
+def test_new_fields_refuse_bad_values() -> None:
+    with pytest.raises(BadInput, match="max_rate"):
+        TrackerConfig(max_rate=0.0)
+    with pytest.raises(BadInput, match="grid_step"):
+        TrackerConfig(grid_step=0.0)
+    with pytest.raises(BadInput, match="grid_contrast"):
+        TrackerConfig(grid_contrast=-1.0)

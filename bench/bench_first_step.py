@@ -1,0 +1,132 @@
+"""Bench: the first step (init-cluster) on still two-source rooms with exact truth (issue 11).
+
+Conditions (the robot still; see bench/rooms.py):
+    rooms:   generated rooms, speech and the paper's 25 ms noise bursts (3 to 9 dB below the speech),
+             sources 1-3 m away, RT60 0.3-0.9 s, SNR 10-25 dB (seed s = room s);
+    paper-b: data/scenarios/paper-b.toml at its start pose (3 m from the sources), scenario seed s
+             (signals, tail and sensor noise change with the seed, the geometry does not).
+Each room's audio is rendered once at 16 kHz and cached in /tmp/i11b-cache; the TDOA stage runs with
+the settings given by --tdoa (so a new front end is measured by passing its settings).
+
+Per init-cluster variant: both found = each true TDOA has a chosen TDOA within 2 samples (125 us at
+16 kHz; the K chosen ascending against the truth ascending); also the share of rooms where init-cluster
+refused (fewer than K consistent clusters), and per source how often its truth is within one sample of
+some peak (what any clustering can work with).
+
+Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa pooling=sum ...] [--condition rooms paper-b]
+Tuning seeds: 0-39; report seeds: 1000-1039 (say which in the README).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench import rooms  # noqa: E402
+from soundservo.errors import BadInput  # noqa: E402
+from soundservo.log.records import TdoaPeaks  # noqa: E402
+from soundservo.sim.scenario import load_scenario  # noqa: E402
+from soundservo.stages.init_cluster import InitClusterConfig, init_cluster  # noqa: E402
+from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
+
+SAMPLE = rooms.SAMPLE
+VARIANTS = {  # name: InitClusterConfig fields on top of sources=2
+    "paper N=40": {},
+    "paper N=100": {"windows": 100},
+    "paper N=100 thr 2": {"windows": 100, "threshold": 2.0},
+    "score N=40": {"weighting": "score"},
+    "score N=100": {"weighting": "score", "windows": 100},
+    "score N=100 thr 2": {"weighting": "score", "windows": 100, "threshold": 2.0},
+}
+
+
+def parse_settings(items: list[str]) -> dict[str, object]:
+    """KEY=VALUE pairs (numbers, true/false, none, or strings) as TdoaConfig fields."""
+    out: dict[str, object] = {}
+    for item in items:
+        key, _, raw = item.partition("=")
+        value: object = raw
+        if raw.lower() in ("none", "null"):
+            value = None
+        elif raw.lower() in ("true", "false"):
+            value = raw.lower() == "true"
+        else:
+            for cast in (int, float):
+                try:
+                    value = cast(raw)
+                    break
+                except ValueError:
+                    pass
+        out[key.replace("-", "_")] = value
+    return out
+
+
+def paper_b(seed: int, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Audio (n, 2) at 16 kHz of paper-b at its start pose with scenario seed `seed`, and the truth (2,)."""
+    s = dataclasses.replace(load_scenario(ROOT / "data" / "scenarios" / "paper-b.toml"), seed=seed)
+    pose = s.start_pose()
+    path = rooms.CACHE / f"paper-b-{seed}-{seconds:g}.npy"
+    if path.exists():
+        audio = np.load(path)
+    else:
+        audio = s.renderer(rate=rooms.RATE).render(0, round(seconds * rooms.RATE), pose, s.source_positions(0.0))
+        rooms.CACHE.mkdir(parents=True, exist_ok=True)
+        np.save(path, audio.astype(np.float32))
+    return audio, s.true_tdoa(pose, 0.0)
+
+
+def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[list[TdoaPeaks], np.ndarray]:
+    """Peaks of one still room and its true TDOAs (2,) in scenario order (speech, bursts)."""
+    if condition == "rooms":
+        room = rooms.still(seed, seconds)
+        return rooms.peaks_of(room, tdoa), rooms.truth(room)[0]
+    audio, truth = paper_b(seed, seconds)
+    audio = np.round(np.clip(audio.astype(np.float64), -1, 1) * 32767) / 32768
+    return tdoa_of_signal(audio, rooms.RATE, tdoa), truth
+
+
+def both_found(peaks: list[TdoaPeaks], truth: np.ndarray, config: InitClusterConfig) -> tuple[bool, bool]:
+    """(both within 2 samples, refused)."""
+    try:
+        init = init_cluster(peaks[: config.windows], config)
+    except BadInput:
+        return False, True
+    return bool(np.all(np.abs(np.sort(init.tdoa) - np.sort(truth)) <= 2 * SAMPLE)), False
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
+    ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings")
+    ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b"])
+    ap.add_argument("--seconds", type=float, default=6.0, help="audio per room (s); N=100 needs 5.4 s")
+    args = ap.parse_args()
+    lo, hi = (int(v) for v in args.seeds.split(":"))
+    tdoa = TdoaConfig(**parse_settings(args.tdoa))  # type: ignore[arg-type]
+    print(f"tdoa settings: {parse_settings(args.tdoa) or 'the paper (code defaults)'}; seeds {lo}-{hi - 1}")
+    for condition in args.condition:
+        results = {name: [] for name in VARIANTS}
+        present = []
+        for seed in range(lo, hi):
+            peaks, truth = scene(condition, seed, tdoa, args.seconds)
+            present.append([np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p in peaks[:100]]) for t in truth])
+            for name, over in VARIANTS.items():
+                results[name].append(both_found(peaks, truth, InitClusterConfig(sources=2, **over)))  # type: ignore[arg-type]
+        pres = np.mean(present, axis=0)
+        print(f"\n{condition}: {hi - lo} rooms; truth within 1 sample of a peak: speech {pres[0]:.0%} of windows, "
+              f"bursts {pres[1]:.0%}")  # fmt: skip
+        print(f"{'init-cluster':>20} {'both found':>10} {'refused':>8}")
+        for name, r in results.items():
+            arr = np.array(r)
+            print(f"{name:>20} {arr[:, 0].mean():10.0%} {arr[:, 1].mean():8.0%}")
+
+
+if __name__ == "__main__":
+    main()
