@@ -19,6 +19,12 @@ __all__ = ["command"]
 @click.option("--windows", type=int, help="N, windows to cluster [40, about 2 s].")
 @click.option("--threshold", type=float, help="Clustering distance (samples at 16 kHz) [1].")
 @click.option(
+    "--weighting",
+    type=click.Choice(["rank", "score"]),
+    help="Cluster score: rank = frequency / (1 + 0.5 mean rank) (the paper); score = the members' summed "
+    "GCC-PHAT scores / N (their confidences) [rank].",
+)
+@click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
 @click.option(
@@ -40,7 +46,8 @@ def command(
     """Cluster the /tdoa/peaks of LOG (robot and sources still) and write /tdoa/init.
 
     Clusters are scored by frequency / (1 + 0.5 mean rank): how often a TDOA appears, and how high
-    among a window's peaks. The K best consistent clusters, ascending, are the sources' labels. A
+    among a window's peaks (or, with --weighting score, by the summed GCC-PHAT scores of their peaks).
+    The robot must stay still during the N windows. The K best consistent clusters, ascending, are the sources' labels. A
     cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs

@@ -65,9 +65,12 @@ def _metadata(path: str) -> list[tuple[str, dict[str, str]]]:
 @click.option("--max-lost", type=int, help="Windows predicted before a source is reported lost [10].")
 @click.option(
     "--filter",
-    type=click.Choice(["paper", "alpha-beta", "kalman"]),
-    help="Tracker [paper: nearest peak to the prediction].",
+    type=click.Choice(["paper", "alpha-beta", "kalman", "grid"]),
+    help="Tracker [paper: nearest peak to the prediction; grid: a histogram Bayes filter over TDOA and "
+    "source rate that weighs every peak by its score instead of taking one].",
 )
+@click.option("--max-rate", type=float, help="Bound on a source's own TDOA rate (samples/s), filters [none].")
+@click.option("--rate-decay", type=float, help="Decay time (s) of a predicted source's own rate, filters [0: held].")
 @stage_options
 def command(
     input: str,

@@ -104,6 +104,26 @@ def test_more_frequent_beats_better_ranked_as_documented() -> None:
     assert init_cluster(peaks, InitClusterConfig(rank_weight=3.0)).tdoa[0] != -6 * SAMPLE
 
 
+def test_score_weighting_prefers_strong_peaks_and_sums_the_scores() -> None:
+    """weighting="score": a cluster's score is its members' summed GCC-PHAT scores over N. Q (-6) is
+    in every window with score 0.3 (cluster score 0.3); P (+4) in about 60 % of the windows with score
+    0.8 (about 0.48): P wins, while the paper's rank weighting prefers the ever-present Q."""
+    rng = np.random.default_rng(5)
+    peaks = []
+    for i in range(100):
+        taus, scores = [-6 * SAMPLE], [0.3]
+        if rng.random() < 0.6:
+            taus, scores = [4 * SAMPLE, -6 * SAMPLE], [0.8, 0.3]
+        peaks.append(TdoaPeaks(stamp=(i + 1) * 53_125_000, tdoa=taus, score=scores, a=A, energy=1e-3))
+    clusters = cluster_peaks(peaks, InitClusterConfig(weighting="score"))
+    present = np.mean([p.tdoa.size == 2 for p in peaks])
+    assert clusters[0].tdoa == 4 * SAMPLE and clusters[0].score == pytest.approx(0.8 * present)
+    assert clusters[1].tdoa == -6 * SAMPLE and clusters[1].score == pytest.approx(0.3)
+    assert cluster_peaks(peaks, InitClusterConfig(weighting="rank"))[0].tdoa == -6 * SAMPLE
+    with pytest.raises(BadInput, match="weighting"):
+        InitClusterConfig(weighting="votes")  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize(
     ("config", "message"),
     [

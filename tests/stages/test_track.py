@@ -716,7 +716,9 @@ def test_grid_filter_follows_the_robots_own_turn() -> None:
     truth = np.array([exact_tdoa(source, 0, 0, omega * DT * (i + 1), d_x) for i in range(n)])[:, None]
     peaks = stream(truth, jitter=0.1, spurious=0, echo=None, zero=False, dropouts=(range(30, 50),), seed=2)
     cmd = CmdVel(0.0, omega)
-    grid = np.array([t.tdoa[0] for t in run(Tracker([truth[0, 0]], TrackerConfig(filter="grid", l_hat=2.0)), peaks, cmd)])
+    grid = np.array(
+        [t.tdoa[0] for t in run(Tracker([truth[0, 0]], TrackerConfig(filter="grid", l_hat=2.0)), peaks, cmd)]
+    )
     paper = np.array([t.tdoa[0] for t in run(Tracker([truth[0, 0]], TrackerConfig(l_hat=2.0)), peaks, cmd)])
     assert np.max(np.abs(grid[30:50] - paper[30:50])) < 0.3 * SAMPLE
     assert np.max(np.abs(grid - truth[:, 0])) < 1.0 * SAMPLE
