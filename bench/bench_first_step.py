@@ -13,7 +13,8 @@ Per init-cluster variant: both found = each true TDOA has a chosen TDOA within 2
 refused (fewer than K consistent clusters), and per source how often its truth is within one sample of
 some peak (what any clustering can work with).
 
-Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa pooling=sum ...] [--condition rooms paper-b]
+Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
+[--condition rooms paper-b]
 Tuning seeds: 0-39; report seeds: 1000-1039 (say which in the README).
 """
 
@@ -32,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 from bench import rooms  # noqa: E402
 from soundservo.errors import BadInput  # noqa: E402
 from soundservo.log.records import TdoaPeaks  # noqa: E402
+from soundservo.presets import PRESETS  # noqa: E402
 from soundservo.sim.scenario import load_scenario  # noqa: E402
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster  # noqa: E402
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
@@ -66,6 +68,14 @@ def parse_settings(items: list[str]) -> dict[str, object]:
                     pass
         out[key.replace("-", "_")] = value
     return out
+
+
+def tdoa_config(preset: str, items: list[str]) -> TdoaConfig:
+    """The TDOA stage's config: a preset's values ("default" = the code's), then KEY=VALUE settings."""
+    base = dict(PRESETS[preset].get("tdoa", {}))
+    if preset == "paper":
+        base |= {k: v for k, v in PRESETS[preset]["model"].items() if k in ("d", "c")}
+    return TdoaConfig(**{**base, **parse_settings(items)})  # type: ignore[arg-type]
 
 
 def paper_b(seed: int, seconds: float) -> tuple[np.ndarray, np.ndarray]:
@@ -104,13 +114,14 @@ def both_found(peaks: list[TdoaPeaks], truth: np.ndarray, config: InitClusterCon
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
-    ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings")
+    ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
+    ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
     ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b"])
     ap.add_argument("--seconds", type=float, default=6.0, help="audio per room (s); N=100 needs 5.4 s")
     args = ap.parse_args()
     lo, hi = (int(v) for v in args.seeds.split(":"))
-    tdoa = TdoaConfig(**parse_settings(args.tdoa))  # type: ignore[arg-type]
-    print(f"tdoa settings: {parse_settings(args.tdoa) or 'the paper (code defaults)'}; seeds {lo}-{hi - 1}")
+    tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
+    print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}; seeds {lo}-{hi - 1}")
     for condition in args.condition:
         results = {name: [] for name in VARIANTS}
         present = []

@@ -11,7 +11,8 @@ Init: the true TDOAs (--init truth: the tracker alone) or init-cluster on the st
 one sample (62.5 us) of the exact TDOA (mean over rooms), rooms where it is under 50 %, the 10th
 percentile over rooms, and the CPU time of one Tracker.step (us; ratios between rows are what count).
 
-Run: python bench/bench_track.py [--seeds 0:40] [--tdoa pooling=sum] [--condition arc arc+bursts]
+Run: python bench/bench_track.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
+[--condition arc arc+bursts] [--init truth cluster]
 Tuning seeds: 0-39; report seeds: 1000-1039.
 """
 
@@ -28,26 +29,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench import rooms  # noqa: E402
-from bench.bench_first_step import parse_settings  # noqa: E402
+from bench.bench_first_step import parse_settings, tdoa_config  # noqa: E402
 from soundservo.errors import BadInput  # noqa: E402
 from soundservo.log.records import TdoaPeaks  # noqa: E402
+from soundservo.presets import PRESETS  # noqa: E402
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster  # noqa: E402
 from soundservo.stages.tdoa import TdoaConfig  # noqa: E402
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt  # noqa: E402
 
 SAMPLE = rooms.SAMPLE
 GEOMETRY = {"d_x": rooms.D_X, "l_hat": 1.5}
+PAPER = dict(PRESETS["paper"]["track"])  # every field at the paper's value
 ROBUST = {"gate": 2.5, "min_score": 0.35, "reacquire_windows": 10, "reacquire_count": 4, "reacquire_score": 0.35}
-TRACKERS = {
-    "paper": {"filter": "paper"},
-    "alpha-beta": {"filter": "alpha-beta"},
-    "kalman": {"filter": "kalman"},
-    "alpha-beta robust": {"filter": "alpha-beta", **ROBUST},
-    "kalman robust": {"filter": "kalman", **ROBUST},
-    "kalman robust max_rate 8": {"filter": "kalman", **ROBUST, "max_rate": 8.0},
-    "grid": {"filter": "grid"},
-    "grid robust": {"filter": "grid", **ROBUST},
-    "default (code)": {},
+TRACKERS = {  # rows: the paper preset with these fields changed ("default" = the code's dataclass defaults)
+    "paper": PAPER,
+    "alpha-beta": {**PAPER, "filter": "alpha-beta"},
+    "kalman": {**PAPER, "filter": "kalman"},
+    "alpha-beta robust": {**PAPER, "filter": "alpha-beta", **ROBUST},
+    "kalman robust": {**PAPER, "filter": "kalman", **ROBUST},
+    "kalman robust max_rate 8": {**PAPER, "filter": "kalman", **ROBUST, "max_rate": 8.0},
+    "grid": {**PAPER, "filter": "grid"},
+    "grid robust": {**PAPER, "filter": "grid", **ROBUST},
+    "default": {},
 }
 
 
@@ -89,8 +92,10 @@ def table(condition: str, seeds: range, rt60: float, tdoa: TdoaConfig, how: str,
     front = []
     for seed in seeds:
         peaks, truth, label = scene(condition, seed, rt60, tdoa)
-        best = np.mean([p.tdoa.size > 0 and abs(p.tdoa[0] - t) <= SAMPLE for p, t in zip(peaks, truth[:, label])])
-        in5 = np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p, t in zip(peaks, truth[:, label])])
+        best = np.mean(
+            [p.tdoa.size > 0 and abs(p.tdoa[0] - t) <= SAMPLE for p, t in zip(peaks, truth[:, label], strict=True)]
+        )
+        in5 = np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p, t in zip(peaks, truth[:, label], strict=True)])
         front.append((best, in5))
         init = initial(peaks, truth, how)
         for name in names:
@@ -101,7 +106,8 @@ def table(condition: str, seeds: range, rt60: float, tdoa: TdoaConfig, how: str,
             within[name].append(float(np.mean(np.abs(est[:, label] - truth[:, label]) <= SAMPLE)))
             cost[name].append(c)
     fb, f5 = np.mean(front, axis=0)
-    print(f"\n{condition}, RT60 {rt60:g} s, init from {how}, {len(seeds)} rooms (seeds {seeds.start}-{seeds.stop - 1}); "
+    print(f"\n{condition}, RT60 {rt60:g} s, init from {how}, {len(seeds)} rooms "
+          f"(seeds {seeds.start}-{seeds.stop - 1}); "
           f"front end: best peak within 1 sample {fb:.0%}, truth among the peaks {f5:.0%}")  # fmt: skip
     print(f"{'tracker':>26} {'within 1':>8} {'rooms <50%':>10} {'p10':>5} {'us/step':>7}")
     for name in names:
@@ -113,18 +119,19 @@ def table(condition: str, seeds: range, rt60: float, tdoa: TdoaConfig, how: str,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
-    ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings")
+    ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
+    ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
     ap.add_argument("--condition", nargs="*", default=["arc", "arc+bursts"], choices=["arc", "arc+bursts"])
     ap.add_argument("--rt60", type=float, default=0.58)
     ap.add_argument("--init", nargs="*", default=["truth", "cluster"], choices=["truth", "cluster"])
     ap.add_argument("--trackers", nargs="*", default=list(TRACKERS), choices=list(TRACKERS))
     args = ap.parse_args()
     lo, hi = (int(v) for v in args.seeds.split(":"))
-    settings = parse_settings(args.tdoa)
-    print(f"tdoa settings: {settings or 'the paper (code defaults)'}")
+    tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
+    print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}")
     for condition in args.condition:
         for how in args.init:
-            table(condition, range(lo, hi), args.rt60, TdoaConfig(**settings), how, args.trackers)  # type: ignore[arg-type]
+            table(condition, range(lo, hi), args.rt60, tdoa, how, args.trackers)
 
 
 if __name__ == "__main__":

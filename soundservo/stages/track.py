@@ -42,21 +42,31 @@ log time is before the window's end).
 
 from __future__ import annotations
 
+import enum
 import itertools
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from soundservo.errors import BadInput
+from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 
 __all__ = ["TrackStage", "Tracker", "TrackerConfig", "window_dt"]
 
-FilterMode = Literal["paper", "alpha-beta", "kalman", "grid"]
+
+class FilterMode(enum.StrEnum):
+    """How a source's TDOA is estimated from the window's peaks."""
+
+    PAPER = "paper"  # the prediction (eq. 21), then the nearest peak
+    ALPHA_BETA = "alpha-beta"
+    KALMAN = "kalman"  # eq. 21 as input, a constant-velocity model of the source's own rate
+    GRID = "grid"  # a histogram Bayes filter over (TDOA, own rate): every peak weighed, none taken
 
 
 @dataclass(frozen=True)
@@ -66,8 +76,8 @@ class TrackerConfig:
     Attributes:
         gate: half-width of each source's gate around its prediction (samples).
         rate: the processing rate (Hz) the widths are counted at.
-        l_hat: approximated source range l_hat used by the prediction (m).
-        d_x: microphone midpoint ahead of the drive axle D_x (m).
+        l_hat: approximated source range l_hat used by the prediction (m); from [model].
+        d_x: microphone midpoint ahead of the drive axle D_x (m); from [model].
         max_lost: consecutive predicted windows after which a source is reported lost.
         widen_after: consecutive predicted windows after which the gate starts to widen.
         widen_rate: gate growth per further predicted window (samples), up to the whole range.
@@ -93,11 +103,12 @@ class TrackerConfig:
         reacquire_count: N, how many of the M windows must hold a strong peak of one cluster.
         reacquire_score: a peak is strong when its score is at least this.
         reacquire_width: cluster half-width of the test (samples).
-        max_rate: largest source rate the filters keep (samples/s; inf, the paper: no bound). A peak
+        max_rate: largest source rate the filters keep (samples/s; 0, the paper: no bound). A peak
             taken at the edge of the gate moves a Kalman rate by about 1.5-2 samples/s; a few wrong
             takes in a row reach 10-18 samples/s (measured in reverberant rooms), and with the track
-            then predicted for many windows (min_score refuses most peaks) it coasts to +-A. A person walking at 1 m/s 1.5 m away changes the TDOA by at most about
-            A v / l, 10 samples/s at 16 kHz. With a bound, a track held at +-A also stops its rate.
+            then predicted for many windows (min_score refuses most peaks) it coasts to +-A. A person
+            walking at 1 m/s 1.5 m away changes the TDOA by at most about A v / l, 10 samples/s. With
+            a bound, a track held at +-A also stops its rate.
         rate_decay: time constant (s) with which a predicted source's own rate decays to 0 (0, the
             paper: no decay, the rate is held). A stale rate is extrapolated less the longer no peak
             confirms it; with the Kalman filter the rate's variance decays with it.
@@ -113,14 +124,14 @@ class TrackerConfig:
             window) pulls less on a source that passes beside it, and a source on it is followed less.
     """
 
-    gate: float = 1.5
+    gate: float = 2.5
     rate: float = 16000.0
-    l_hat: float = 1.0
-    d_x: float = 0.1
+    l_hat: float = DEFAULT_MODEL.l_hat
+    d_x: float = DEFAULT_MODEL.d_x
     max_lost: int = 10
     widen_after: int = 3
     widen_rate: float = 2.0
-    filter: FilterMode = "paper"
+    filter: FilterMode = FilterMode.GRID
     alpha: float = 0.3
     beta: float = 0.01
     meas_sigma: float = 1.0
@@ -128,13 +139,13 @@ class TrackerConfig:
     model_sigma: float = 0.5
     score_weight: float = 0.0
     zero_width: float = 0.25
-    min_score: float = 0.0
+    min_score: float = 0.35
     zero_penalty: float = 0.0
-    reacquire_windows: int = 0
+    reacquire_windows: int = 10
     reacquire_count: int = 4
-    reacquire_score: float = 0.4
+    reacquire_score: float = 0.35
     reacquire_width: float = 1.0
-    max_rate: float = float("inf")
+    max_rate: float = 0.0
     rate_decay: float = 0.0
     grid_step: float = 0.25
     grid_rate: float = 8.0
@@ -146,8 +157,10 @@ class TrackerConfig:
     grid_zero_weight: float = 0.3
 
     def __post_init__(self) -> None:
-        if self.filter not in ("paper", "alpha-beta", "kalman", "grid"):
-            raise BadInput(f"filter must be paper, alpha-beta, kalman or grid, got {self.filter!r}")
+        try:
+            object.__setattr__(self, "filter", FilterMode(self.filter))
+        except ValueError:
+            raise BadInput(f"filter must be paper, alpha-beta, kalman or grid, got {self.filter!r}") from None
         grid = (self.grid_step, self.grid_rate, self.grid_rate_step, self.grid_sigma)
         if not all(v > 0 for v in grid) or self.grid_diffusion < 0 or self.grid_rate_diffusion < 0:
             raise BadInput("grid_step, grid_rate, grid_rate_step, grid_sigma must be > 0, the diffusions >= 0")
@@ -162,8 +175,8 @@ class TrackerConfig:
             raise BadInput("max_lost, widen_after and widen_rate must not be negative")
         if self.reacquire_windows < 0 or not (self.reacquire_count >= 1) or self.reacquire_width <= 0:
             raise BadInput("reacquire_windows must be >= 0, reacquire_count >= 1, reacquire_width > 0")
-        if not (self.max_rate > 0) or not (self.rate_decay >= 0):
-            raise BadInput(f"max_rate must be > 0 and rate_decay >= 0, got {self.max_rate}, {self.rate_decay}")
+        if not (self.max_rate >= 0) or not (self.rate_decay >= 0):
+            raise BadInput(f"max_rate and rate_decay must be >= 0, got {self.max_rate}, {self.rate_decay}")
 
 
 def window_dt(previous_stamp: int | None, stamp: int) -> float:
@@ -282,7 +295,6 @@ class _Grid:
         """Move the posterior by ego (s per cell, the robot's own motion over dt) plus rate * dt."""
         if dt <= 0:
             return
-        c = self.c
         src = (self.t[None, :] - ego[None, :] - self.v[:, None] * dt - self.t[0]) / self.step
         i0 = np.floor(src).astype(int)
         w = src - i0
@@ -490,7 +502,7 @@ class Tracker:
             self.rate = self.rate * phi
             self._cov[:, 1, :] *= phi[:, None]
             self._cov[:, :, 1] *= phi[:, None]
-        if np.isfinite(c.max_rate):
+        if c.max_rate > 0:
             self.rate = np.clip(self.rate, -c.max_rate / c.rate, c.max_rate / c.rate)
             edge = np.abs(self.tau) >= a
             self.tau = np.clip(self.tau, -a, a)
@@ -622,7 +634,7 @@ class TrackStage:
     """
 
     name = "track"
-    topics = frozenset({"/tdoa/peaks", "/cmd_vel"})
+    topics = frozenset({topics.PEAKS, topics.CMD_VEL})
 
     def __init__(
         self,
@@ -667,7 +679,7 @@ class TrackStage:
         self.windows += 1
         self.lost_events += int(np.sum(self.tracker.lost & ~was_lost))
         self.lost_windows += int(np.any(self.tracker.lost))
-        return [Message("/track", msg.log_time, track)]
+        return [Message(topics.TRACK, msg.log_time, track)]
 
     def _apply_commands_before(self, t: int) -> None:
         while self._pending and self._pending[0][0] < t:
