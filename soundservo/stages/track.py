@@ -284,7 +284,8 @@ class _Grid:
         self.t = np.arange(-n, n + 1) * self.step
         m = int(np.floor(c.grid_rate / c.grid_rate_step))
         self.v = np.arange(-m, m + 1) * (c.grid_rate_step / c.rate)
-        prior_t = np.exp(-0.5 * ((self.t - tau0) / (c.gate / c.rate)) ** 2)
+        # the init is as certain as one peak (grid_sigma); the gate's width made it too loose (measured)
+        prior_t = np.exp(-0.5 * ((self.t - tau0) / (c.grid_sigma / c.rate)) ** 2)
         prior_v = np.exp(-0.5 * (self.v / (c.source_accel / c.rate)) ** 2)
         self.p = prior_v[:, None] * prior_t[None, :]
         self.p /= self.p.sum()
