@@ -99,9 +99,9 @@ def test_empty_windows_count_as_windows_without_peaks() -> None:
 def test_more_frequent_beats_better_ranked_as_documented() -> None:
     # Cluster P: rank 0 in 50 % of windows (score 0.5); Q: rank 1 in every window (1 / 1.5 = 0.67).
     peaks = [_window(i, [2 * SAMPLE, -6 * SAMPLE] if i % 2 else [9 * SAMPLE, -6 * SAMPLE]) for i in range(40)]
-    best = cluster_peaks(peaks, InitClusterConfig(rank_weight=0.5))
+    best = cluster_peaks(peaks, InitClusterConfig(rank_weight=0.5, weighting="rank"))
     assert best[0].tdoa == -6 * SAMPLE and best[0].score == pytest.approx(1 / 1.5)
-    assert init_cluster(peaks, InitClusterConfig(rank_weight=3.0)).tdoa[0] != -6 * SAMPLE
+    assert init_cluster(peaks, InitClusterConfig(rank_weight=3.0, weighting="rank")).tdoa[0] != -6 * SAMPLE
 
 
 def test_score_weighting_prefers_strong_peaks_and_sums_the_scores() -> None:
