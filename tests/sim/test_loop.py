@@ -150,7 +150,7 @@ def test_the_scenarios_stage_tables_and_a_config_file_reach_the_stages(tmp_path,
     s = load_scenario(SCENARIOS / "paper-a.toml")
     run = SimRun(s, duration=0.2)  # the scenario names the default preset
     assert run.tdoa.pooling == "sum" and run.config.servo.inputs == s.task.tables["servo"]["inputs"] == "omega"
-    assert run.config.track.filter == "kalman" and run.config.track.min_score == 0.35
+    assert run.config.track.filter == "grid" and run.config.track.min_score == 0.35
     params = run.parameters()
     assert params["preset"] == "default" and params["tdoa"]["pooling"] == "sum"
     assert params["track"]["reacquire_windows"] == 10
