@@ -21,7 +21,7 @@ Loss: a source predicted for more than `max_lost` consecutive windows is reporte
 range [-A, A]), so a source that comes back is re-acquired; a widened gate never takes the tau = 0
 artefact (a tracked source may still pass through tau = 0).
 
-Beyond the paper, off by default (the "robust" preset of data/scenarios/ turns them on):
+Beyond the paper (the `default` preset turns them on; `--preset paper` turns them off):
 
 - `min_score`: a peak whose GCC-PHAT score is below it is never taken (with p = 5 peaks over [-A, A]
   a +-1.5-sample gate nearly always holds a random peak, and random peaks score low).
@@ -31,9 +31,17 @@ Beyond the paper, off by default (the "robust" preset of data/scenarios/ turns t
   strong measurements takes that source over (label order kept, the tau = 0 zone excluded). It brings
   back a source that outran its gate or a track that settled on a spurious peak or a reflection.
 
-Filters (beyond the paper, off by default): "alpha-beta" and "kalman" keep, per source, the TDOA and a
-constant rate of the source's own motion r (s/s); the prediction is equation 21 plus T_e * r, and the
-measurement corrects both (alpha-beta: fixed gains; kalman: the gains of a 2-state Kalman filter).
+Filters (beyond the paper): "alpha-beta" and "kalman" keep, per source, the TDOA and a constant rate of
+the source's own motion r (s/s); the prediction is equation 21 plus T_e * r, and the taken peak corrects
+both (alpha-beta: fixed gains; kalman: the gains of a 2-state Kalman filter). `max_rate` and
+`rate_decay` bound that rate (off: measured no gain). "grid" (the default) takes no peak at all: a
+histogram Bayes filter per source over (TDOA, r), predicted the same way, updated with the likelihood of
+every peak weighted by its score (see `_Grid`). Measured (bench/bench_track.py, a source on an arc
+around the still robot, RT60 0.58 s, 40 report rooms): within one sample in 82 % of windows against
+55 % for kalman with min_score and the motion-consistency test; kalman fails by association (it follows
+the clutter its gate holds once a few wrong peaks moved it), not by its dynamics. `source_rate()` gives
+r (the part of each TDOA's rate the robot's own motion does not explain), `predicted()` which sources
+were not measured in the last window.
 
 Determinism: the same inputs give bit-identical outputs; `servo` and the offline `TrackStage` share
 this code, and both use `window_dt` and the command rule of `TrackStage` (the latest `/cmd_vel` whose
