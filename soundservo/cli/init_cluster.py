@@ -14,6 +14,12 @@ __all__ = ["command"]
 @field_option("init_cluster", "sources", help="K, the number of sources.")
 @field_option("init_cluster", "windows", help="N, windows to cluster (40 is about 2 s).")
 @field_option("init_cluster", "threshold", help="Clustering distance (samples at the processing rate).")
+@field_option(
+    "init_cluster",
+    "weighting",
+    help="Cluster score: rank = frequency / (1 + 0.5 mean rank) (the paper); score = the members' summed "
+    "GCC-PHAT scores / N (their confidences).",
+)
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -38,8 +44,10 @@ def command(
     """Cluster the /tdoa/peaks of LOG (robot and sources still) and write /tdoa/init.
 
     Clusters are scored by frequency / (1 + 0.5 mean rank): how often a TDOA appears, and how high
-    among a window's peaks. The K best consistent clusters, ascending, are the sources' labels. A
-    cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
+    among a window's peaks (or, with --weighting score, by the summed GCC-PHAT scores of their peaks).
+    The robot must stay still during the N windows. The K best consistent clusters, ascending, are the
+    sources' labels. A cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless
+    --keep-zero.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
     from soundservo.stages.init_cluster import InitClusterStage
