@@ -28,6 +28,8 @@ from soundservo.stages.tdoa import TdoaConfig, TdoaStage, tdoa_of_signal
 DATA = Path(__file__).resolve().parents[1] / "data"
 FS = 16000
 ONE_SAMPLE = 1.0 / FS
+# The paper's front end (85-sample contiguous frames, one window, max pooling, PHAT; the `paper` preset).
+PAPER = dict(taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat")
 
 
 def gcc_phat(sig: np.ndarray, refsig: np.ndarray, fs: int = 1, max_tau: float | None = None, interp: int = 16):
@@ -70,9 +72,10 @@ def throughput(minutes: float) -> None:
     rng = np.random.default_rng(0)
     s = rng.standard_normal(n + 7) * 0.1
     x = np.stack([s[7:], s[:-7]], axis=1)  # right delayed by 7 samples
-    cfg = TdoaConfig()
+    cfg = TdoaConfig(**PAPER)
     plan = cfg.plan()
     ours = _best_of(lambda: tdoa_of_signal(x, FS, cfg))
+    default = _best_of(lambda: tdoa_of_signal(x, FS, TdoaConfig()))
     base_n = n // 20  # the baseline is slow: time 1/20 of the audio and scale
     base = _best_of(lambda: baseline_tdoa(x[:base_n], cfg.a), repeat=1) * 20
     w = n // plan.window
@@ -81,24 +84,31 @@ def throughput(minutes: float) -> None:
     fwd = _best_of(lambda: scipy.fft.rfft(frames, n=plan.nfft, axis=-1))
     inv = _best_of(lambda: scipy.fft.irfft(spec[0, :w], n=plan.nfft * plan.padding, axis=-1))
     audio_s = n / FS
-    print(f"\n### Throughput, {minutes:g} min of 16 kHz stereo, paper settings, one core\n")
-    print("| path | time (s) | x real time | ours vs it |")
+    print(f"\n### Throughput, {minutes:g} min of 16 kHz stereo, one core\n")
+    print("| path | time (s) | x real time | paper's form vs it |")
     print("|---|---:|---:|---:|")
     for name, t in [
-        ("soundservo tdoa_of_signal (file path)", ours),
+        ("soundservo tdoa_of_signal, paper's form (file path)", ours),
+        ("soundservo tdoa_of_signal, defaults (file path)", default),
         ("baseline per-window gcc_phat (x16 interp, argmax)", base),
         ("FFT floor: forward rfft of all frames", fwd),
         ("FFT floor: forward + padded inverse per window", fwd + inv),
     ]:
         print(f"| {name} | {t:.3f} | {audio_s / t:,.0f} | {t / ours:.2f} |")
-    stage_throughput(cfg)
+    stage_throughput(cfg, "paper's form")
+    stage_throughput(TdoaConfig(), "defaults")
     exact_delay_accuracy(cfg)
 
 
 def exact_delay_accuracy(cfg: TdoaConfig) -> None:
     """RMS error (samples) on exact fractional delays at 20 dB SNR over 37 directions."""
     rng = np.random.default_rng(5)
-    errs: dict[str, list[float]] = {"ours, max pooling": [], "ours, sum pooling": [], "baseline gcc_phat": []}
+    errs: dict[str, list[float]] = {
+        "ours, paper's form, max pooling": [],
+        "ours, paper's form, sum pooling": [],
+        "ours, defaults": [],
+        "baseline gcc_phat": [],
+    }
     for beta in np.radians(np.linspace(-90, 90, 37)):
         tau = cfg.a * np.sin(beta)
         s = rng.standard_normal(2 * FS)
@@ -106,8 +116,10 @@ def exact_delay_accuracy(cfg: TdoaConfig) -> None:
         x = 0.1 * np.stack([s, np.fft.irfft(np.fft.rfft(s) * np.exp(-2j * np.pi * f * tau), s.size)], 1)
         x += 0.01 * rng.standard_normal(x.shape)
         for pooling in ("max", "sum"):
-            peaks = tdoa_of_signal(x, FS, TdoaConfig(pooling=pooling))
-            errs[f"ours, {pooling} pooling"] += [(p.tdoa[0] - tau) * FS for p in peaks]
+            peaks = tdoa_of_signal(x, FS, TdoaConfig(**{**PAPER, "taper": "hann", "pooling": pooling}))
+            errs[f"ours, paper's form, {pooling} pooling"] += [(p.tdoa[0] - tau) * FS for p in peaks]
+        peaks = tdoa_of_signal(x, FS, TdoaConfig())[TdoaConfig().context :]  # once the context is full
+        errs["ours, defaults"] += [(p.tdoa[0] - tau) * FS for p in peaks]
         errs["baseline gcc_phat"] += list((baseline_tdoa(x, cfg.a) - tau) * FS)
     print("\n### Exact fractional delays, 20 dB SNR, 37 directions: TDOA error RMS (samples at 16 kHz)\n")
     print("| estimator | RMS | max |")
@@ -124,7 +136,7 @@ def _messages(x: np.ndarray, rate: int, frame: int = 256) -> list[Message]:
     ]
 
 
-def stage_throughput(cfg: TdoaConfig) -> None:
+def stage_throughput(cfg: TdoaConfig, name: str) -> None:
     rate = 48000
     rng = np.random.default_rng(1)
     x = rng.standard_normal((60 * rate, 2)) * 0.1
@@ -143,7 +155,7 @@ def stage_throughput(cfg: TdoaConfig) -> None:
     # The file path of the CLI can merge messages into big blocks: same peaks, less overhead per call.
     big = _messages(x, rate, frame=rate)
     t_big = _best_of(lambda: list(run_stage(TdoaStage(cfg), big)), repeat=3)
-    print("\n### Stage, live-like: 48 kHz int16 in 256-sample messages (resampling included)\n")
+    print(f"\n### Stage, live-like, {name}: 48 kHz int16 in 256-sample messages (resampling included)\n")
     print("| measure | value |")
     print("|---|---:|")
     print(f"| stream throughput, 256-sample messages (x real time) | {60 / t_all:,.0f} |")
@@ -218,13 +230,15 @@ def room_sets(speech: np.ndarray, rt60: float, snr_db: float = 20.0) -> list[tup
     return out
 
 
+HANN = {**PAPER, "taper": "hann"}
 VARIANTS = {
-    "paper form (rect frames, max)": dict(taper="rect"),
-    "default (hann, max)": {},
-    "sum pooling (eq. 18)": dict(pooling="sum"),
-    "PHAT-beta 0.7": dict(phat_beta=0.7),
-    "speech band 300-4000 Hz": dict(band=(300.0, 4000.0)),
-    "onset weights, 3 frames (max)": dict(onset_frames=3),
+    "paper form (rect frames, max)": PAPER,
+    "paper frames, hann, max": HANN,
+    "paper frames, sum pooling (eq. 18)": {**HANN, "pooling": "sum"},
+    "paper frames, PHAT-beta 0.7": {**HANN, "phat_beta": 0.7},
+    "paper frames, speech band 300-4000 Hz": {**HANN, "band": (300.0, 4000.0)},
+    "paper frames, onset weights, 3 frames (max)": {**HANN, "onset_frames": 3},
+    "defaults (340-sample frames, 50 % overlap, 3 windows, MSC)": {},
 }
 GATES = {"no gate": dict(gate_dbfs=None), "gate -60 dBFS": {}, "gate floor +6 dB": dict(gate_floor_db=6.0)}
 

@@ -21,7 +21,7 @@ __all__ = ["command"]
 @click.option(
     "--pooling",
     type=click.Choice(["max", "sum"]),
-    help="Pool the frames' cross-spectra: max (eq. 19) or sum (eq. 18) [max].",
+    help="Pool the frames' cross-spectra: max (eq. 19, the paper) or sum (eq. 18) [sum].",
 )
 @click.option("--frames", type=int, help="Frames per window [10].")
 @click.option("--frame-length", type=float, help="Frame length (s) [256/48000].")
@@ -44,6 +44,18 @@ __all__ = ["command"]
 @click.option(
     "--onset-frames", type=int, help="Weight frames by their energy rise over this many frames before [0: off]."
 )
+@click.option(
+    "--analysis-frame", type=float, help="Length (s) of the frames whose cross-spectra are pooled [340/16000]."
+)
+@click.option("--frame-overlap", type=float, help="Share of an analysis frame overlapped by the next [0.5].")
+@click.option("--context", type=int, help="Windows a window's frame statistics span, itself included (past only) [3].")
+@click.option(
+    "--weighting",
+    type=click.Choice(["phat", "msc", "cdr"]),
+    help="Per-bin weight on PHAT: phat (the paper), msc (coherence), cdr (direct share) [msc].",
+)
+@click.option("--coherence-power", type=float, help="Exponent of the coherence weight [1].")
+@click.option("--gate-score", type=float, help="Confidence gate: windows whose best peak scores below this [off].")
 @click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
 @click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")
 @click.option("--c", "c", type=float, help="Speed of sound (m/s) [343].")
@@ -59,8 +71,11 @@ def command(
 ) -> None:
     """Write `/tdoa/peaks` (soundservo_msgs/msg/TdoaPeaks) from the `/audio` of LOG ('-' = stdin).
 
-    Each window (10 frames, about 53 ms) gives its p best GCC-PHAT peaks, best first; a silent window
-    (energy gate) gives an empty list so that the tracker predicts instead of jumping.
+    Each window (10 x 256 samples at 48 kHz, about 53 ms) gives its p best GCC-PHAT peaks, best first;
+    a silent window (energy gate) gives an empty list so that the tracker predicts instead of jumping.
+    By default the cross-spectra of 21 ms frames at 50 % overlap are pooled over the window and the two
+    before it (160 ms, past only) and weighted by their coherence. The paper's form: --taper rect
+    --pooling max --analysis-frame 0.005333 --frame-overlap 0 --context 1 --weighting phat.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs
     from soundservo.config import build_config

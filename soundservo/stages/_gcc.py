@@ -23,15 +23,25 @@ from soundservo.errors import BadInput
 __all__ = ["GccPlan", "count_windows", "gcc_windows", "pick_peaks"]
 
 Pooling = Literal["max", "sum"]
+Weighting = Literal["phat", "msc", "cdr"]
 
 
 @dataclass(frozen=True, eq=False)
 class GccPlan:
     """Integer sizes and weights of the kernel at the processing rate (built from a `TdoaConfig`).
 
+    Frames and windows live on one grid of the stream (sample 0 = its first sample at the processing
+    rate): window k covers [k hop, k hop + window); analysis frame j covers [window + j step - frame,
+    window + j step), so frame 0 ends with window 0. Window k pools the `frames` latest frames that end
+    inside it or before it (the last one is j_k = floor(k hop / step)): with overlapping frames and
+    `frames` larger than one window's worth, its statistics reach back over earlier windows (never
+    forward), so the stream stays causal and its latency is that of one window.
+
     Attributes:
         rate: processing rate (Hz).
-        frame: samples per frame; frames: frames per window (N of eq. 18-19); hop: samples between
+        frame: samples per analysis frame; step: samples between frame starts; frames: frames pooled
+            per window (N of eq. 18-19; the paper: step = frame, frames * frame = window).
+        window: samples per window (the output's period when hop = window); hop: samples between
             window starts.
         nfft: FFT size of one frame (>= frame + largest searched lag, so no circular wrap-around).
         padding: interpolation factor of the correlation (zero-padding of the spectrum).
@@ -45,9 +55,16 @@ class GccPlan:
         taper: analysis window applied to each frame before its FFT (frame,), or None (rectangular).
         onset_frames: 0 = off (the paper); L >= 1: onset weighting, each frame's cross-spectrum is
             weighted before pooling by the fraction of its power that is new, max(0, 1 - P_ref / P_n),
-            with P_ref the mean power of the L frames before it (see `_onset_weights`). The windows
-            then need the L frames before them: `lead` samples ahead of each window's start.
+            with P_ref the mean power of the L frames before it on the grid (see `_onset_weights`).
         onset_band: bins per band over which the onset weights' powers are summed (about 1 kHz).
+        weighting: "phat" (the paper); "msc": the PHAT cross-spectrum times the magnitude-squared
+            coherence of the window's frames, |S_RL|^2 / (S_LL S_RR), raised to `coherence_power`;
+            "cdr": times the direct share CDR / (1 + CDR) of the coherent-to-diffuse ratio (Schwarz and
+            Kellermann 2015, the DOA-independent estimator) with the diffuse coherence `diffuse`.
+        coherence_power: exponent of the coherence weight.
+        pool_frames: frames whose cross-spectra are pooled into phi, the latest ones (<= frames); the
+            coherence statistics always use all `frames`.
+        diffuse: coherence of a diffuse field at each bin, sinc(2 pi f d / c) ("cdr" only).
         a: A = d / c (s); reported TDOAs are clipped into [-A, A].
         workers: threads for scipy.fft.
     """
@@ -70,26 +87,45 @@ class GccPlan:
     workers: int = 1
     onset_frames: int = 0
     onset_band: int = 1
+    step: int = 0  # 0: = frame (the paper's contiguous frames)
+    window: int = 0  # 0: = frames * frame
+    weighting: Weighting = "phat"
+    coherence_power: float = 1.0
+    pool_frames: int = 0  # 0: = frames
+    diffuse: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.step <= 0:
+            object.__setattr__(self, "step", self.frame)
+        if self.window <= 0:
+            object.__setattr__(self, "window", self.frames * self.frame)
+        if not 0 < self.pool_frames <= self.frames:
+            object.__setattr__(self, "pool_frames", self.frames)
+
+    @property
+    def span(self) -> int:
+        """Frames computed per window: the pooled ones and the onset weights' reference frames."""
+        return self.frames + self.onset_frames
 
     @property
     def lead(self) -> int:
-        """Samples before a window's start that its onset weights need (0 when onset weighting is off)."""
-        return self.onset_frames * self.frame
-
-    @property
-    def window(self) -> int:
-        """Samples per analysis window (frames * frame)."""
-        return self.frames * self.frame
+        """Samples before a window's start that its frames may need (the stream starts with that many
+        zeros): the reach of its earliest frame, plus step - 1 when windows and frames are out of phase."""
+        phase = 0 if self.hop % self.step == 0 else self.step - 1
+        return max(0, self.frame + (self.span - 1) * self.step - self.window + phase)
 
     @property
     def grid_step(self) -> float:
         """Spacing of the correlation grid (s)."""
         return 1.0 / (self.rate * self.padding)
 
+    def last_frame(self, k: np.ndarray) -> np.ndarray:
+        """Index j of the latest frame that window k pools (frame j ends at window + j step)."""
+        return (np.asarray(k, dtype=np.int64) * self.hop) // self.step
+
 
 def count_windows(n: int, plan: GccPlan) -> int:
-    """Number of whole windows in n samples: windows start at lead, lead + hop, ... (lead = the samples
-    the onset weights need before each window; 0 when they are off)."""
+    """Number of whole windows in n samples that start `plan.lead` samples before the first window."""
     n -= plan.lead
     return 0 if n < plan.window else (n - plan.window) // plan.hop + 1
 
@@ -100,80 +136,187 @@ def check_finite(x: np.ndarray, what: str = "audio") -> None:
         raise BadInput(f"{what} contains NaN or infinite samples")
 
 
-def _framed(x: np.ndarray, plan: GccPlan) -> np.ndarray:
-    """View of the windows of x (n, 2), each with its lead, as (2, W, lead + window): channel, window, sample."""
-    w = count_windows(x.shape[0], plan)
-    span = plan.lead + plan.window
-    win = sliding_window_view(x[: (w - 1) * plan.hop + span].T, span, axis=-1)
-    return win[:, :: plan.hop]
+def _frame_spectra(x: np.ndarray, first: int, count: int, plan: GccPlan) -> tuple[np.ndarray, np.ndarray]:
+    """Spectra of the frames windows first .. first + count - 1 need, and each window's frame rows.
 
-
-def _padded_frames(windows: np.ndarray, plan: GccPlan) -> np.ndarray:
-    """Tapered frames zero-padded to nfft, (2, W, L + N, nfft), written once (no copy inside the FFT)."""
-    n_frames = plan.onset_frames + plan.frames
-    out = np.zeros((2, windows.shape[1], n_frames, plan.nfft))
-    frames = windows.reshape(2, windows.shape[1], n_frames, plan.frame)
+    x[0] is the stream's sample first * hop - lead. Returns spec (2, J, B), each frame once, and
+    rows (count, span): the row in spec of each window's frames, oldest first (the onset weights'
+    reference frames, then the pooled ones).
+    """
+    last = plan.last_frame(first + np.arange(count))
+    j0 = int(last[0]) - (plan.span - 1)
+    n_frames = int(last[-1]) - j0 + 1
+    offset = plan.window + j0 * plan.step - plan.frame - (first * plan.hop - plan.lead)
+    frames = sliding_window_view(x.T, plan.frame, axis=-1)[:, offset :: plan.step][:, :n_frames]
+    padded = np.zeros((2, n_frames, plan.nfft))
     if plan.taper is None:
-        out[..., : plan.frame] = frames
+        padded[..., : plan.frame] = frames
     else:
-        np.multiply(frames, plan.taper, out=out[..., : plan.frame])
-    return out
+        np.multiply(frames, plan.taper, out=padded[..., : plan.frame])
+    spec = scipy.fft.rfft(padded, axis=-1, workers=plan.workers)
+    rows = (last - j0)[:, None] + np.arange(-(plan.span - 1), 1)
+    return spec, rows
 
 
-def _onset_weights(spec: np.ndarray, plan: GccPlan) -> np.ndarray:
-    """Onset weight of each frame and bin (W, N, B) from the frame spectra (2, W, L + N, B).
+def _onset_weights(power: np.ndarray, rows: np.ndarray, plan: GccPlan) -> np.ndarray:
+    """Onset weight of each pooled frame and bin (W, N, B) from the frame powers (J, B).
 
     P_n = |X_L|^2 + |X_R|^2 of frame n summed over a band of plan.onset_band bins (one bin's power in a
     5 ms frame is too noisy to tell an onset from a fluctuation), P_ref its mean over the L frames
-    before n (the first L frames of `spec` are the window's lead), and the weight
-    max(0, 1 - P_ref / P_n) in [0, 1]: the fraction of the band's power that was not there before.
-    The reverberation of earlier sound is what P_ref measures, so the frames where a source starts,
-    led by its direct sound, take the window. A band with P_n = 0 weighs 0.
+    before n on the grid, and the weight max(0, 1 - P_ref / P_n) in [0, 1]: the fraction of the band's
+    power that was not there before. The reverberation of earlier sound is what P_ref measures, so the
+    frames where a source starts, led by its direct sound, take the window. A band with P_n = 0 weighs 0.
     """
     lead, width = plan.onset_frames, plan.onset_band
-    power = spec[0].real ** 2 + spec[0].imag ** 2 + spec[1].real ** 2 + spec[1].imag ** 2
     bins = power.shape[-1]
     bands = -(-bins // width)
-    padded = np.zeros((*power.shape[:-1], bands * width))
-    padded[..., :bins] = power
+    padded = np.zeros((power.shape[0], bands * width))
+    padded[:, :bins] = power
     # Row sums over contiguous rows of fixed length: the same rounding for one window or many.
-    power = padded.reshape((*power.shape[:-1], bands, width)).sum(axis=-1)
-    n = power.shape[1] - lead
+    band_power = padded.reshape(power.shape[0], bands, width).sum(axis=-1)[rows]  # (W, L + N, bands)
+    n = band_power.shape[1] - lead
     # An explicit running sum over the lead: the same order for one window or many.
-    ref = power[:, :n].copy()
+    ref = band_power[:, :n].copy()
     for k in range(1, lead):
-        ref += power[:, k : k + n]
+        ref += band_power[:, k : k + n]
     ref /= lead
-    now = power[:, lead:]
+    now = band_power[:, lead:]
     rise = np.maximum(now - ref, 0.0)
     weight = np.divide(rise, now, out=np.zeros_like(now), where=now > 0)
     return np.repeat(weight, width, axis=-1)[..., :bins]
 
 
-def _pooled_cross_spectrum(spec: np.ndarray, pooling: Pooling, weight: np.ndarray | None = None) -> np.ndarray:
-    """phi(f) of each window (W, B) from the frame spectra (2, W, N, B).
+def _cross(right: np.ndarray, left: np.ndarray) -> np.ndarray:
+    """right * conj(left), from real products and sums: numpy's complex multiply may fuse them
+    (FMA) in its vector loop but not in the loop's tail, which would make a window's numbers depend on
+    where its frames sit in the array, i.e. on how many windows share the call."""
+    out = np.empty(np.broadcast_shapes(right.shape, left.shape), dtype=np.complex128)
+    tmp = np.empty(out.shape)
+    np.multiply(right.real, left.real, out=out.real)
+    out.real += np.multiply(right.imag, left.imag, out=tmp)
+    np.multiply(right.imag, left.real, out=out.imag)
+    out.imag -= np.multiply(right.real, left.imag, out=tmp)
+    return out
+
+
+def _scaled(z: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Complex z times real w, part by part (see `_cross`)."""
+    out = np.empty(np.broadcast_shapes(z.shape, w.shape), dtype=np.complex128)
+    out.real = z.real * w
+    out.imag = z.imag * w
+    return out
+
+
+def _frame_sum(per_frame: np.ndarray, rows: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """Sum over each window's frames (W, B) of a per-frame quantity (J, B), frame by frame in order
+    (so the rounding does not depend on how many windows share the call); weight (W, n, B) or None."""
+    scale = _scaled if np.iscomplexobj(per_frame) else np.multiply
+    total = per_frame[rows[:, 0]]
+    if weight is not None:
+        total = scale(total, weight[:, 0])
+    for n in range(1, rows.shape[1]):
+        term = per_frame[rows[:, n]]
+        total += term if weight is None else scale(term, weight[:, n])
+    return total
+
+
+def _window_sums(per_frame: np.ndarray, rows: np.ndarray, plan: GccPlan) -> np.ndarray:
+    """Sum over each window's frames (W, B) of a per-frame quantity (J, B), rows (W, n) consecutive.
+
+    When the window hop is b frame steps and n a multiple of b, consecutive windows share all but b
+    frames: the sums of blocks of b frames are formed once and each window adds its n / b blocks, in a
+    fixed order (oldest first), so the rounding is the same for one window or many. Otherwise frame
+    by frame (`_frame_sum`).
+    """
+    b = plan.hop // plan.step if plan.hop % plan.step == 0 else 0
+    n = rows.shape[1]
+    if b == 0 or n % b or n == b:
+        return _frame_sum(per_frame, rows)
+    blocks = n // b
+    w = rows.shape[0]
+    ends = rows[0, -1] - (blocks - 1) * b + b * np.arange(w + blocks - 1)  # last frame of each block
+    part = per_frame[ends - b + 1]
+    for t in range(1, b):
+        part += per_frame[ends - b + 1 + t]
+    total = part[:w].copy()
+    for i in range(1, blocks):
+        total += part[i : i + w]
+    return total
+
+
+def _pooled_cross_spectrum(
+    spec: np.ndarray,
+    rows: np.ndarray,
+    pooling: Pooling,
+    weight: np.ndarray | None = None,
+    cross: np.ndarray | None = None,
+    plan: GccPlan | None = None,
+) -> np.ndarray:
+    """phi(f) of each window (W, B) from the frame spectra (2, J, B) and its frames' rows (W, n).
 
     "sum" (eq. 18): the mean over frames of X_R X_L^*.
     "max" (eq. 19): per window and frequency, the cross-spectrum X_R X_L^* of the ONE frame where its
     magnitude |X_R| |X_L| is largest; a max of complex numbers only means something by magnitude, and
     keeping that frame's phase is what lets a source active in a few frames dominate the window.
-    weight: (W, N, B) or None; each frame's cross-spectrum is multiplied by it before pooling (onsets).
+    weight: (W, n, B) or None; each frame's cross-spectrum is multiplied by it before pooling (onsets).
+    cross: the frames' X_R X_L^* (J, B) when already computed; plan: for block sums (unweighted only).
     """
     left, right = spec[0], spec[1]
     if pooling == "sum":
-        # An explicit running sum: its order does not depend on how many windows share the call.
-        total = right[:, 0] * left[:, 0].conj()
-        if weight is not None:
-            total *= weight[:, 0]
-        for n in range(1, spec.shape[2]):
-            term = right[:, n] * left[:, n].conj()
-            total += term if weight is None else term * weight[:, n]
-        return total / spec.shape[2]
+        cross = _cross(right, left) if cross is None else cross
+        if weight is None and plan is not None:
+            return _window_sums(cross, rows, plan) / rows.shape[1]
+        return _frame_sum(cross, rows, weight) / rows.shape[1]
     mag = np.abs(spec)  # |X_R X_L^*| = |X_R| |X_L|: the product of magnitudes ranks the frames
-    rank = mag[0] * mag[1] if weight is None else mag[0] * mag[1] * weight
-    best = rank.argmax(axis=1)[:, None, :]
-    phi = (np.take_along_axis(right, best, 1) * np.take_along_axis(left, best, 1).conj())[:, 0]
-    return phi if weight is None else phi * np.take_along_axis(weight, best, 1)[:, 0]
+    rank = (mag[0] * mag[1])[rows]
+    if weight is not None:
+        rank *= weight
+    choice = rank.argmax(axis=1)[:, None, :]  # (W, 1, B): which of the window's frames
+    best = np.take_along_axis(rows[:, :, None], choice, 1)[:, 0]  # (W, B): its row in spec
+    bins = np.arange(spec.shape[-1])
+    phi = _cross(right[best, bins], left[best, bins])
+    return phi if weight is None else _scaled(phi, np.take_along_axis(weight, choice, 1)[:, 0])
+
+
+def _coherence_weight(spec: np.ndarray, rows: np.ndarray, plan: GccPlan, s_rl: np.ndarray) -> np.ndarray:
+    """Per window and bin (W, B), in [0, 1]: how much of the pair's power is one plane wave.
+
+    From the frames' auto- and cross-power sums S_LL, S_RR, S_RL over all the window's frames (the
+    complex coherence Gamma = S_RL / sqrt(S_LL S_RR); s_rl (W, B) is given, the caller has it):
+    "msc": |Gamma|^2, the magnitude-squared coherence (1 for one source without reverberation or
+    noise, near 0 for uncorrelated noise, sinc^2(2 pi f d / c) for a diffuse field);
+    "cdr": CDR / (1 + CDR), CDR the coherent-to-diffuse ratio of Schwarz and Kellermann's estimator
+    that needs no direction (IEEE/ACM TASLP 2015, arXiv:1502.03784) with the diffuse coherence
+    Gamma_n = sinc(2 pi f d / c): the share of the power that is direct sound.
+    """
+    parts = spec.view(np.float64)  # (2, J, 2B): real and imaginary parts interleaved
+    sq = parts * parts
+    power = np.moveaxis(sq[..., 0::2] + sq[..., 1::2], 0, 1)  # (J, 2, B): |X_L|^2, |X_R|^2 per frame
+    sums = _window_sums(power, rows, plan)  # (W, 2, B)
+    norm = sums[:, 0] * sums[:, 1]
+    tiny = np.finfo(np.float64).tiny
+    if plan.weighting == "msc":
+        msc = np.divide(s_rl.real**2 + s_rl.imag**2, norm, out=np.zeros_like(norm), where=norm > tiny)
+        weight = np.minimum(msc, 1.0)
+    else:
+        inv = np.divide(1.0, np.sqrt(norm), out=np.zeros_like(norm), where=norm > tiny)
+        gamma = _scaled(s_rl, inv)
+        weight = _direct_share(gamma, plan.diffuse)
+    return weight if plan.coherence_power == 1.0 else weight**plan.coherence_power
+
+
+def _direct_share(gamma: np.ndarray, diffuse: np.ndarray | None) -> np.ndarray:
+    """CDR / (1 + CDR) from the complex coherence (W, B) and the diffuse coherence (B,), in [0, 1].
+
+    CDR = (Gn Re G - |G|^2 - sqrt(Gn^2 Re(G)^2 - Gn^2 |G|^2 + Gn^2 - 2 Gn Re G + |G|^2)) / (|G|^2 - 1),
+    floored at 0 (Schwarz and Kellermann's DOA-independent estimator; |G| is kept just below 1).
+    """
+    gn = np.zeros(gamma.shape[-1]) if diffuse is None else diffuse
+    mag2 = np.minimum(gamma.real**2 + gamma.imag**2, 1.0 - 1e-6)
+    re = gamma.real
+    root = np.sqrt(np.maximum(gn**2 * re**2 - gn**2 * mag2 + gn**2 - 2.0 * gn * re + mag2, 0.0))
+    cdr = np.maximum((gn * re - mag2 - root) / (mag2 - 1.0), 0.0)
+    return cdr / (1.0 + cdr)
 
 
 def _phat(phi: np.ndarray, plan: GccPlan) -> np.ndarray:
@@ -188,50 +331,75 @@ def _phat(phi: np.ndarray, plan: GccPlan) -> np.ndarray:
     return phi / (denom if plan.phat_beta == 1.0 else denom**plan.phat_beta)
 
 
-def _correlation(weighted: np.ndarray, plan: GccPlan) -> np.ndarray:
+def _correlation(weighted: np.ndarray, plan: GccPlan, coherence: np.ndarray | None = None) -> np.ndarray:
     """GCC R(tau) on the grid tau = k / (rate * padding), |k| <= max_lag, normalised (W, 2 max_lag + 1).
 
     The spectrum is zero-padded to nfft * padding (band-limited interpolation of the nfft-point
     correlation; the Nyquist bin is halved because it becomes an interior bin). The value is scaled so
-    that a perfectly coherent delay under PHAT scores 1.
+    that a perfectly coherent delay under PHAT scores 1. With coherence weights (W, B) the scale is
+    their weighted sum instead of the number of bins: the score is then the coherence-weighted mean of
+    cos(phase error) over the bins, 1 for a pure delay whatever the coherence, and a window whose bins
+    are all incoherent still scores by how well its phases agree.
     """
     g = weighted * plan.bin_weight
     g[..., -1] *= 0.5
     n = plan.nfft * plan.padding
     r = scipy.fft.irfft(g, n=n, axis=-1, workers=plan.workers)
-    norm = n / float(np.sum(plan.bin_weight[1:-1]) * 2 + plan.bin_weight[0] + plan.bin_weight[-1])
+    mass = plan.bin_weight * 2.0
+    mass[0], mass[-1] = plan.bin_weight[0], plan.bin_weight[-1]
+    if coherence is None:
+        norm: float | np.ndarray = n / float(np.sum(mass))
+    else:
+        # Row dot products over contiguous rows: the same rounding for one window or many.
+        total = np.einsum("ij,j->i", np.ascontiguousarray(coherence), mass)
+        ok = total > n * np.finfo(np.float64).tiny
+        norm = np.divide(n, total, out=np.zeros_like(total), where=ok)[:, None]  # all-incoherent: no peak
     k = plan.max_lag
     return np.concatenate([r[:, n - k :], r[:, : k + 1]], axis=1) * norm
 
 
-def gcc_windows(x: np.ndarray, plan: GccPlan) -> tuple[np.ndarray, np.ndarray]:
+def gcc_windows(x: np.ndarray, plan: GccPlan, first: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Energy and GCC-PHAT correlation of every whole window of x.
 
     Args:
-        x: (n, 2) float64 samples at plan.rate, full scale 1; column 0 left, column 1 right. With onset
-            weighting the first plan.lead samples are the lead of the first window (zeros at the start
-            of a stream), not part of it.
+        x: (n, 2) float64 samples at plan.rate, full scale 1; column 0 left, column 1 right. x[0] is
+            plan.lead samples before the start of window `first` (zeros before the stream's start):
+            the frames of a window may reach back before it.
         plan: kernel sizes.
+        first: index of x's first window on the stream's grid (it fixes where the frames fall when
+            the window hop is not a multiple of the frame step).
 
     Returns:
         energy: (W,) mean square over both channels of each window (full scale 1, lead excluded).
         corr: (W, 2 max_lag + 1) normalised correlation on the lag grid, lag -max_lag first.
     """
-    if count_windows(x.shape[0], plan) == 0:
+    count = count_windows(x.shape[0], plan)
+    if count == 0:
         return np.zeros(0), np.zeros((0, 2 * plan.max_lag + 1))
-    windows = _framed(x, plan)
     # Row dot products over contiguous rows (one per channel and window): the same summation order
     # for one window or many (einsum picks its loop from the strides, so the copy is not optional).
-    rows = np.ascontiguousarray(windows[..., plan.lead :]).reshape(-1, plan.window)
+    own = sliding_window_view(x[plan.lead :].T, plan.window, axis=-1)[:, :: plan.hop][:, :count]
+    rows = np.ascontiguousarray(own).reshape(-1, plan.window)
     sq = np.einsum("ij,ij->i", rows, rows).reshape(2, -1)
     energy = (sq[0] + sq[1]) / (2 * plan.window)
-    spec = scipy.fft.rfft(_padded_frames(windows, plan), axis=-1, workers=plan.workers)
+    spec, frame_rows = _frame_spectra(x, first, count, plan)
+    pooled = frame_rows[:, -plan.pool_frames :]
+    coherent = plan.weighting != "phat"
+    cross = _cross(spec[1], spec[0]) if coherent or plan.pooling == "sum" else None
+    s_rl = _window_sums(cross, frame_rows[:, plan.onset_frames :], plan) if coherent else None
     if plan.onset_frames:
-        weight = _onset_weights(spec, plan)
-        phi = _pooled_cross_spectrum(spec[:, :, plan.onset_frames :], plan.pooling, weight)
+        power = spec[0].real ** 2 + spec[0].imag ** 2 + spec[1].real ** 2 + spec[1].imag ** 2
+        weight = _onset_weights(power, frame_rows, plan)[:, -plan.pool_frames :]
+        phi = _pooled_cross_spectrum(spec, pooled, plan.pooling, weight, cross)
+    elif s_rl is not None and plan.pooling == "sum" and plan.pool_frames == plan.frames:
+        phi = s_rl / plan.frames  # the pooled cross-spectrum is the coherence's own sum
     else:
-        phi = _pooled_cross_spectrum(spec, plan.pooling)
-    return energy, _correlation(_phat(phi, plan), plan)
+        phi = _pooled_cross_spectrum(spec, pooled, plan.pooling, None, cross, plan)
+    weighted = _phat(phi, plan)
+    if s_rl is None:
+        return energy, _correlation(weighted, plan)
+    coherence = _coherence_weight(spec, frame_rows[:, plan.onset_frames :], plan, s_rl)
+    return energy, _correlation(_scaled(weighted, coherence), plan, coherence)
 
 
 def pick_peaks(corr: np.ndarray, plan: GccPlan) -> tuple[np.ndarray, np.ndarray]:

@@ -55,7 +55,14 @@ _ONSET_BAND_HZ = 1000.0
 
 @dataclass(frozen=True)
 class TdoaConfig:
-    """Parameters of the TDOA stage; defaults are the paper's (SPEC section 4, Fig. 4).
+    """Parameters of the TDOA stage; defaults are the best measured (bench/bench_perception.py, issue 11).
+
+    The paper's front end (SPEC section 4, Fig. 4) is: taper "rect", pooling "max", analysis_frame
+    None, frame_overlap 0, context 1, weighting "phat" (the `paper` preset). The defaults keep its
+    53 ms window and its output rate, but pool 21 ms frames at 50 % overlap over the current window
+    and the two before it (160 ms, past samples only) and weight each bin by its magnitude-squared
+    coherence: in reverberant rooms nobody tuned on this puts the best peak within one sample far more
+    often than the paper's form or one plain 53 ms GCC-PHAT window (README, "TDOA stage").
 
     Attributes:
         rate: processing rate (Hz) the audio is resampled to (16 kHz in the paper).
@@ -65,7 +72,7 @@ class TdoaConfig:
         taper: analysis window of each frame, "hann" or "rect". The paper does not say; "rect" leaks
             the strong low frequencies of speech into every bin of a short (5 ms) frame, where PHAT
             turns the leakage (nearly in phase at both microphones) into a false peak at tau = 0.
-        pooling: "max" (eq. 19) or "sum" (eq. 18) of the frames' cross-spectra.
+        pooling: "max" (eq. 19, the paper's choice) or "sum" (eq. 18) of the frames' cross-spectra.
         peaks: p, the number of peaks kept per window (p > k sources).
         min_separation: smallest distance between two reported peaks (s).
         lag_margin: searched beyond |tau| = A (s), so that a source on the axis still makes a local
@@ -83,12 +90,29 @@ class TdoaConfig:
             over the mean of the L frames before it, max(0, 1 - P_ref / P_n), before pooling; in a
             reverberant room the direct sound dominates the onsets. The L frames before a window are
             the previous window's last ones (silence before the first), so the stream carries them.
+        analysis_frame: length (s) of the frames whose cross-spectra are pooled; None = frame_length
+            (the paper). The window (frames x frame_length, the output's period) stays what it is.
+        frame_overlap: fraction of an analysis frame shared with the next one (0: the paper's
+            contiguous frames); the frame step is analysis_frame x (1 - frame_overlap).
+        context: windows whose frames a window's statistics span, the current one and context - 1
+            before it (1: the paper); past samples only, so the latency stays one window.
+        pool_context: True: phi pools every frame of the context; False: only the frames of the
+            current window (the coherence weight still uses the whole context).
+        weighting: "phat" (the paper); "msc": PHAT times the magnitude-squared coherence of the
+            context's frames per bin; "cdr": PHAT times the direct share CDR / (1 + CDR) of the
+            coherent-to-diffuse ratio (Schwarz and Kellermann 2015, DOA-independent estimator,
+            diffuse coherence sinc(2 pi f d / c)). Bins that reverberation or noise make incoherent
+            then count little, and a peak's score is the share of coherent power at its lag.
+        coherence_power: exponent of the coherence weight (1 = the weight as it is).
         gate_dbfs: energy gate: a window whose mean square (both channels, full scale 1, so a full-scale
             sine is -3 dBFS) is below this many dB is gated; None = no absolute gate.
         gate_floor_db: relative gate: a window less than this many dB above the running noise floor (the
             smallest window energy of the last gate_floor_window seconds, this window included) is
             gated; None = off. Note it gates a source that never pauses.
         gate_floor_window: length of the noise-floor memory (s).
+        gate_score: confidence gate: a window whose best peak scores below this gives no peaks; None =
+            off (the paper). With coherence weighting the score is the coherence-weighted agreement
+            of the bins' phases at the peak's lag (README: how often a window above a score is right).
         d: microphone distance (m); c: speed of sound (m/s). A = d / c.
         workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
     """
@@ -98,7 +122,7 @@ class TdoaConfig:
     frame_length: float = 256 / 48000
     hop: float | None = None
     taper: str = "hann"
-    pooling: str = "max"
+    pooling: str = "sum"
     peaks: int = 5
     min_separation: float = 1 / 16000
     lag_margin: float = 1 / 16000
@@ -108,9 +132,16 @@ class TdoaConfig:
     phat_beta: float = 1.0
     band: tuple[float, float] | None = None
     onset_frames: int = 0
+    analysis_frame: float | None = 340 / 16000
+    frame_overlap: float = 0.5
+    context: int = 3
+    pool_context: bool = True
+    weighting: str = "msc"
+    coherence_power: float = 1.0
     gate_dbfs: float | None = -60.0
     gate_floor_db: float | None = None
     gate_floor_window: float = 3.0
+    gate_score: float | None = None
     d: float = 0.31
     c: float = 343.0
     workers: int = 1
@@ -119,6 +150,11 @@ class TdoaConfig:
         if self.band is not None:
             object.__setattr__(self, "band", (float(self.band[0]), float(self.band[1])))
         _check_config(self)
+
+    @property
+    def window_length(self) -> float:
+        """Length (s) of a window, frames x frame_length: the period of the peaks (hop None)."""
+        return self.frames * self.frame_length
 
     @property
     def a(self) -> float:
@@ -133,7 +169,12 @@ class TdoaConfig:
 
     def plan(self) -> GccPlan:
         """Integer sizes of the kernel at the processing rate."""
-        frame = round(self.frame_length * self.rate)
+        window = self.frames * round(self.frame_length * self.rate)
+        frame = round((self.analysis_frame or self.frame_length) * self.rate)
+        step = max(1, round(frame * (1.0 - self.frame_overlap)))
+        # Frames that end inside the current window and the context - 1 before it (the paper: 10).
+        pooled = max(1, self.context * window // step)
+        current = max(1, window // step)
         lag_samples = (self.a + self.lag_margin) * self.rate
         nfft = self.nfft or 1 << math.ceil(math.log2(frame + math.ceil(lag_samples)))
         if nfft < frame + lag_samples:
@@ -141,8 +182,14 @@ class TdoaConfig:
         return GccPlan(
             rate=self.rate,
             frame=frame,
-            frames=self.frames,
-            hop=self.frames * frame if self.hop is None else max(1, round(self.hop * self.rate)),
+            frames=pooled,
+            step=step,
+            window=window,
+            pool_frames=pooled if self.pool_context else min(current, pooled),
+            weighting=self.weighting,  # type: ignore[arg-type]
+            coherence_power=self.coherence_power,
+            diffuse=np.sinc(2.0 * np.arange(nfft // 2 + 1) * self.rate / nfft * self.d / self.c),
+            hop=window if self.hop is None else max(1, round(self.hop * self.rate)),
             nfft=nfft,
             padding=self.padding,
             max_lag=math.ceil(lag_samples * self.padding),
@@ -177,7 +224,16 @@ def _check_config(cfg: TdoaConfig) -> None:
         (0 <= cfg.phat_beta <= 1, "phat_beta must be in [0, 1]"),
         (cfg.band is None or 0 <= cfg.band[0] < cfg.band[1], "band must be (low, high) with 0 <= low < high"),
         (cfg.onset_frames >= 0, "onset_frames must be >= 0"),
+        (
+            cfg.analysis_frame is None or round(cfg.analysis_frame * cfg.rate) >= 8,
+            "analysis_frame must be >= 8 samples at the processing rate",
+        ),
+        (0 <= cfg.frame_overlap < 1, "frame_overlap must be in [0, 1)"),
+        (cfg.context >= 1, "context must be >= 1"),
+        (cfg.weighting in ("phat", "msc", "cdr"), "weighting must be 'phat', 'msc' or 'cdr'"),
+        (cfg.coherence_power > 0, "coherence_power must be > 0"),
         (cfg.gate_floor_window > 0, "gate_floor_window must be > 0"),
+        (cfg.gate_score is None or cfg.gate_score >= 0, "gate_score must be >= 0"),
         (cfg.d > 0 and cfg.c > 0, "d and c must be > 0"),
         (cfg.workers >= 1, "workers must be >= 1"),
     ]
@@ -307,37 +363,39 @@ class _WindowStream:
         self.rate_in = rate_in
         self.resampler = StreamingResampler(rate_in, cfg.rate)
         self._gate = _EnergyGate(cfg, self.plan)
+        self._gate_score = cfg.gate_score
         self._stamp0 = stamp
-        lead = self.plan.lead  # samples kept before each window for its onset weights (silence at first)
+        lead = self.plan.lead  # samples the first window's frames reach back (silence before the stream)
         self._buf = np.zeros((lead, 2))
         self._buf_start = -lead  # processing-rate index of _buf[0]
-        self._next = 0  # processing-rate index of the next window's start
+        self._next = 0  # index of the next window (it starts at _next * hop)
 
     def push(self, y: np.ndarray) -> list[TdoaPeaks]:
         """Append resampled samples (n, 2); return the peaks of every window now complete."""
+        plan = self.plan
         self._buf = np.concatenate([self._buf, y]) if self._buf.size else y
-        skip = self._next - self.plan.lead - self._buf_start  # > 0 only when hop > window
         out: list[TdoaPeaks] = []
         while True:
-            avail = self._buf.shape[0] - skip
-            n_win = min(count_windows(avail, self.plan), _CHUNK_WINDOWS)
+            skip = self._next * plan.hop - plan.lead - self._buf_start  # > 0 only when hop > window
+            n_win = min(count_windows(self._buf.shape[0] - skip, plan), _CHUNK_WINDOWS)
             if n_win == 0:
                 break
-            seg = self._buf[skip : skip + (n_win - 1) * self.plan.hop + self.plan.lead + self.plan.window]
+            seg = self._buf[skip : skip + (n_win - 1) * plan.hop + plan.lead + plan.window]
             out += self._peaks(seg, self._next)
-            self._next += n_win * self.plan.hop
-            skip += n_win * self.plan.hop
-        drop = min(skip, self._buf.shape[0])
+            self._next += n_win
+        drop = min(max(0, self._next * plan.hop - plan.lead - self._buf_start), self._buf.shape[0])
         self._buf = self._buf[drop:]
         self._buf_start += drop
         return out
 
-    def _peaks(self, seg: np.ndarray, start: int) -> list[TdoaPeaks]:
+    def _peaks(self, seg: np.ndarray, first: int) -> list[TdoaPeaks]:
         plan = self.plan
-        energy, corr = gcc_windows(seg, plan)
+        energy, corr = gcc_windows(seg, plan, first)
         tdoa, score = pick_peaks(corr, plan)
         passed = self._gate.open(energy)
-        ends = start + plan.window + plan.hop * np.arange(energy.size, dtype=np.int64)
+        if self._gate_score is not None:
+            passed &= np.nan_to_num(score[:, 0], nan=-np.inf) >= self._gate_score
+        ends = plan.window + plan.hop * (first + np.arange(energy.size, dtype=np.int64))
         stamps = self._stamp0 + (ends * 2_000_000_000 + plan.rate) // (2 * plan.rate)
         # Peaks are best first with NaN padding at the end, so each window keeps a prefix.
         counts = np.where(passed, np.isfinite(tdoa).sum(axis=1), 0).tolist()

@@ -18,6 +18,13 @@ from soundservo.stages.base import run_stage
 from soundservo.stages.tdoa import PEAKS_TOPIC, StreamingResampler, TdoaConfig, TdoaStage, tdoa_of_signal
 
 FS = 16000
+# The paper's frames (85 contiguous samples, one window, PHAT) with this module's pooling and taper.
+PAPER_FRAMES = {"analysis_frame": None, "frame_overlap": 0.0, "context": 1, "weighting": "phat", "pooling": "max"}
+
+
+def paper_frames(**values: object) -> TdoaConfig:
+    """TdoaConfig with the paper's frames (the kernel tests below check the paper's equations)."""
+    return TdoaConfig(**{**PAPER_FRAMES, **values})  # type: ignore[arg-type]
 
 
 def tdoa_delayed_pair(n: int, rate: int, tau: float, snr_db: float, seed: int) -> np.ndarray:
@@ -49,13 +56,18 @@ def tdoa_audio_messages(x: np.ndarray, rate: int, blocks: list[int]) -> list[Mes
 # ---------------------------------------------------------------- configuration
 
 
-def test_config_defaults_are_the_papers() -> None:
-    cfg = TdoaConfig()
+def test_config_paper_frames_and_defaults() -> None:
+    cfg = paper_frames()
     plan = cfg.plan()
     assert (cfg.rate, cfg.frames, cfg.pooling, cfg.d, cfg.c) == (16000, 10, "max", 0.31, 343.0)
     assert plan.frame == 85 and plan.window == 850 and plan.hop == 850  # 256 samples at 48 kHz
+    assert plan.frames == 10 and plan.step == 85  # ten contiguous frames per window
     assert cfg.a == pytest.approx(0.00090379, abs=1e-8)
     assert plan.nfft >= plan.frame + cfg.a * FS  # no circular wrap-around inside the searched lags
+    # the defaults (issue 11): the same window, 340-sample frames every 170 samples over 3 windows
+    plan = TdoaConfig().plan()
+    assert (plan.window, plan.hop, plan.frame, plan.step, plan.frames) == (850, 850, 340, 170, 15)
+    assert plan.nfft >= plan.frame + TdoaConfig().a * FS and plan.weighting == "msc"
 
 
 @settings(max_examples=30, deadline=None)
@@ -91,7 +103,7 @@ def test_config_from_toml_style_keys() -> None:
         ({"rate": 4000}, "rate must be >= 8000"),
         ({"padding": 2.5}, "padding: expected an integer, got 2.5"),
         ({"d": "far"}, "d: expected a number, got 'far'"),
-        ({"nfft": 64}, "nfft 64 < frame 85"),
+        ({"nfft": 64, "analysis_frame": None}, "nfft 64 < frame 85"),
         ({"band": [9000, 10000]}, "holds no FFT bin"),
         ({"onset_frames": -1}, "onset_frames must be >= 0"),
     ],
@@ -159,7 +171,7 @@ def _brute_force_gcc(window: np.ndarray, cfg: TdoaConfig, lags: np.ndarray) -> n
 
 @pytest.mark.parametrize("pooling", ["max", "sum"])
 def test_correlation_matches_brute_force(pooling: str) -> None:
-    cfg = TdoaConfig(pooling=pooling)
+    cfg = paper_frames(pooling=pooling)
     plan = cfg.plan()
     x = tdoa_delayed_pair(plan.window, FS, 3.3 / FS, 10, seed=5)
     _, corr = gcc_windows(x, plan)
@@ -169,7 +181,7 @@ def test_correlation_matches_brute_force(pooling: str) -> None:
 
 def test_refined_best_peak_is_the_dense_maximum() -> None:
     # The parabola through three grid points (step 1/4 sample) against a dense brute-force search.
-    cfg = TdoaConfig()
+    cfg = paper_frames()
     plan = cfg.plan()
     for seed, delay in enumerate([-11.37, -2.5, 0.21, 6.83, 13.9]):
         x = tdoa_delayed_pair(plan.window, FS, delay / FS, 20, seed=seed)
@@ -221,7 +233,7 @@ def test_exact_delays_at_20_db_rms_below_005_sample(pooling: str, rate: int) -> 
 
 
 def test_kernel_gives_the_same_numbers_for_one_window_or_many() -> None:
-    plan = TdoaConfig().plan()
+    plan = paper_frames().plan()
     x = tdoa_delayed_pair(40 * plan.window, FS, 0.0002, 10, seed=12)
     energy, corr = gcc_windows(x, plan)
     for i in [0, 1, 17, 39]:
@@ -230,7 +242,7 @@ def test_kernel_gives_the_same_numbers_for_one_window_or_many() -> None:
 
 
 def test_kernel_with_onset_weights_gives_the_same_numbers_for_one_window_or_many() -> None:
-    plan = TdoaConfig(onset_frames=3).plan()
+    plan = paper_frames(onset_frames=3).plan()
     assert plan.lead == 3 * plan.frame and plan.onset_band == 8  # 1 kHz bands of the 128-point frames
     x = tdoa_delayed_pair(plan.lead + 40 * plan.window, FS, 0.0002, 10, seed=12)
     x[: 10 * plan.window] *= (np.arange(10 * plan.window) % 800 < 400)[:, None]  # onsets
@@ -240,7 +252,7 @@ def test_kernel_with_onset_weights_gives_the_same_numbers_for_one_window_or_many
         e1, c1 = gcc_windows(x[i * plan.window : (i + 1) * plan.window + plan.lead], plan)
         assert np.array_equal(e1, energy[i : i + 1]) and np.array_equal(c1, corr[i : i + 1])
     # the weights matter: the same windows without them differ
-    assert not np.allclose(corr, gcc_windows(x[plan.lead :], TdoaConfig().plan())[1])
+    assert not np.allclose(corr, gcc_windows(x[plan.lead :], paper_frames().plan())[1])
 
 
 @settings(max_examples=15, deadline=None)
@@ -302,7 +314,7 @@ def test_onset_weights_find_the_direct_sound_before_a_stronger_reflection(poolin
     x = burst_pair_with_late_reflection(2 * FS, seed=0)
 
     def best_on(tau: float, onset: int) -> float:
-        peaks = tdoa_of_signal(x, FS, TdoaConfig(pooling=pooling, onset_frames=onset))
+        peaks = tdoa_of_signal(x, FS, paper_frames(pooling=pooling, onset_frames=onset))
         return float(np.mean([abs(p.tdoa[0] * FS - tau) < 0.5 for p in peaks]))
 
     assert best_on(-5, 0) > 0.95 and best_on(6, 0) < 0.05  # the paper's front end: the reflection

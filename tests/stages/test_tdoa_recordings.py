@@ -28,9 +28,7 @@ MICS = np.array(
 PAIRS = [(1, 0), (2, 3), (1, 2), (0, 3), (2, 0), (3, 1)]
 
 
-def _multi_ssl_truth(
-    distance: float, left: int, right: int, az_deg: float = 180.0, el_deg: float = 20.0
-) -> float:
+def _multi_ssl_truth(distance: float, left: int, right: int, az_deg: float = 180.0, el_deg: float = 20.0) -> float:
     """t_right - t_left (s) from the exact source-to-microphone distances (near field included)."""
     az, el = np.radians(az_deg), np.radians(el_deg)
     source = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
@@ -47,9 +45,7 @@ def _multi_ssl_errors(name: str, distance: float, pooling: str, gate_floor_db: f
             d=float(np.linalg.norm(MICS[left] - MICS[right])), pooling=pooling, gate_floor_db=gate_floor_db
         )
         truth = _multi_ssl_truth(distance, left, right)
-        errors += [
-            abs(p.tdoa[0] - truth) for p in tdoa_of_signal(x[:, [left, right]], rate, cfg) if p.tdoa.size
-        ]
+        errors += [abs(p.tdoa[0] - truth) for p in tdoa_of_signal(x[:, [left, right]], rate, cfg) if p.tdoa.size]
     return np.array(errors)
 
 
