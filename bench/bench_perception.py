@@ -34,8 +34,6 @@ import numpy as np
 import soundfile as sf
 from scipy.signal import fftconvolve
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -275,33 +273,46 @@ def score_gate(t: Tally, floor: float) -> tuple[float, float]:
     return kept_active, float(s[keep, 1].mean()) if keep.any() else 0.0
 
 
-PAPER = dict(taper="rect", pooling="max")
-PLAIN = dict(frames=1, frame_length=850 / 16000, taper="rect", pooling="sum")
+# Every field that differs from the defaults, spelled out (the defaults are this bench's winner).
+PAPER = dict(taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat")
+PLAIN = {**PAPER, "frames": 1, "frame_length": 850 / 16000, "pooling": "sum"}  # one 850-sample frame
 VARIANTS: dict[str, dict] = {
     "paper (85-sample rect frames, max)": PAPER,
     "plain 53 ms GCC-PHAT window": PLAIN,
-    "robust (hann, sum)": dict(taper="hann", pooling="sum"),
+    "robust (paper frames, hann, sum)": {**PAPER, "taper": "hann", "pooling": "sum"},
+    "defaults": {},
 }
 
 
 def candidate(name: str) -> dict:
-    """Variants by name: 'F<samples>o<overlap%>c<context>[w<weighting>][p<power>][cur][max]'."""
+    """Variants by name: 'D' (the defaults) or 'F<samples>o<overlap%>c<context>[w<weighting>][p<power>]
+    [cur][max][rect]', then optionally 'g<score floor>' (gate_score) and 'f<dB>' (gate_floor_db)."""
     import re
 
-    m = re.fullmatch(r"F(\d+)o(\d+)c(\d+)(?:w(msc|cdr|phat))?(?:p([\d.]+))?(cur)?(max)?(rect)?", name)
+    m = re.fullmatch(
+        r"(?:D|F(\d+)o(\d+)c(\d+)(?:w(msc|cdr|phat))?(?:p([\d.]+))?(cur)?(max)?(rect)?)(?:g([\d.]+))?(?:f([\d.]+))?",
+        name,
+    )
     if not m:
         raise SystemExit(f"Error: variant {name!r} not understood")
-    frame, overlap, context, weighting, power, cur, mx, rect = m.groups()
-    return dict(
-        analysis_frame=int(frame) / FS,
-        frame_overlap=int(overlap) / 100,
-        context=int(context),
-        weighting=weighting or "phat",
-        coherence_power=float(power or 1.0),
-        pool_context=cur is None,
-        pooling="max" if mx else "sum",
-        taper="rect" if rect else "hann",
-    )
+    frame, overlap, context, weighting, power, cur, mx, rect, gate_score, floor_db = m.groups()
+    out: dict = {}
+    if frame:
+        out = dict(
+            analysis_frame=int(frame) / FS,
+            frame_overlap=int(overlap) / 100,
+            context=int(context),
+            weighting=weighting or "phat",
+            coherence_power=float(power or 1.0),
+            pool_context=cur is None,
+            pooling="max" if mx else "sum",
+            taper="rect" if rect else "hann",
+        )
+    if gate_score:
+        out["gate_score"] = float(gate_score)
+    if floor_db:
+        out["gate_floor_db"] = float(floor_db)
+    return out
 
 
 def main() -> None:

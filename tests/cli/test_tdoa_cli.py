@@ -116,3 +116,30 @@ def test_closed_downstream_pipe(stereo_wav):
     err = cap.stderr.read().decode()
     assert cap.wait(timeout=60) == 1
     assert "output pipe was closed" in err and "Traceback" not in err and "Exception ignored" not in err
+
+
+def test_front_end_options_reach_the_stage_and_the_log(stereo_wav, tmp_path, run_cli):
+    """The issue-11 options: the paper's form from the command line equals the paper's config, and
+    the defaults (coherence-weighted context) are what the log says they are."""
+    from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
+
+    audio = tmp_path / "a.mcap"
+    assert run_cli("capture", "--wav", stereo_wav, "-o", audio).exit_code == 0
+    paper = ["--taper", "rect", "--pooling", "max", "--analysis-frame", str(256 / 48000)]
+    paper += ["--frame-overlap", "0", "--context", "1", "--weighting", "phat", "--gate-score", "0.2"]
+    out = tmp_path / "p.mcap"
+    res = run_cli("tdoa", audio, *paper, "-o", out)
+    assert res.exit_code == 0, res.output
+    samples = np.concatenate([m.record.samples for m in LogReader(audio) if m.topic == "/audio"]) / 32768.0
+    cfg = TdoaConfig(
+        taper="rect", pooling="max", analysis_frame=256 / 48000, frame_overlap=0.0, context=1, weighting="phat",
+        gate_score=0.2,
+    )  # fmt: skip
+    assert _peaks(out) == tdoa_of_signal(samples, 48000, cfg)
+    default = tmp_path / "d.mcap"
+    assert run_cli("tdoa", audio, "-o", default).exit_code == 0
+    reader = LogReader(default)
+    list(reader)
+    params = __import__("json").loads(dict(reader.metadata[0][1])["parameters"])
+    assert (params["weighting"], params["context"], params["frame_overlap"]) == ("msc", 3, 0.5)
+    assert _peaks(default) == tdoa_of_signal(samples, 48000, TdoaConfig())

@@ -111,7 +111,7 @@ def test_diffuse_and_incoherent_fields_weigh_nothing() -> None:
 
 
 STREAM_CASES = [
-    {"analysis_frame": 256 / FS, "frame_overlap": 0.5, "context": 3, "weighting": "msc"},
+    {"analysis_frame": 256 / FS, "frame_overlap": 0.5, "context": 3, "weighting": "msc", "gate_score": 0.3},
     {"analysis_frame": 170 / FS, "frame_overlap": 0.5, "context": 2, "weighting": "cdr", "onset_frames": 2},
     {"analysis_frame": 256 / FS, "frame_overlap": 0.5, "context": 3, "hop": 400 / FS, "pooling": "max"},
     {"analysis_frame": 128 / FS, "frame_overlap": 0.0, "context": 2, "hop": 1300 / FS, "weighting": "msc"},
@@ -182,8 +182,25 @@ def test_coherence_score_is_near_one_for_a_pure_delay_and_low_for_noise() -> Non
         ({"weighting": "ml"}, "weighting must be"),
         ({"analysis_frame": 0.0001}, "analysis_frame must be >= 8 samples"),
         ({"coherence_power": 0}, "coherence_power must be > 0"),
+        ({"gate_score": -0.1}, "gate_score must be >= 0"),
     ],
 )
 def test_config_rejects_bad_values(values: dict, match: str) -> None:
     with pytest.raises(BadInput, match=match):
         TdoaConfig(**values)
+
+
+def test_score_gate_empties_incoherent_windows_only() -> None:
+    rng = np.random.default_rng(11)
+    n = 40 * 850
+    x = tdoa_delayed_pair(n, FS, 5 / FS, 30, seed=2)
+    x[n // 2 :] = 0.1 * rng.standard_normal((n - n // 2, 2))  # the second half: incoherent noise
+    cfg = TdoaConfig(gate_score=0.5)
+    gated, ungated = tdoa_of_signal(x, FS, cfg), tdoa_of_signal(x, FS, dataclasses.replace(cfg, gate_score=None))
+    for g, u in zip(gated, ungated, strict=True):
+        assert (g.tdoa.size > 0) == (u.score[0] >= 0.5)  # the gate is exactly a floor on the best score
+        if g.tdoa.size:
+            assert g == u
+    half = len(gated) // 2
+    assert all(g.tdoa.size for g in gated[3 : half - 1])  # the source (context full, before the noise)
+    assert sum(g.tdoa.size > 0 for g in gated[half + 3 :]) <= 1  # noise: next to nothing kept
