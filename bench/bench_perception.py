@@ -245,7 +245,7 @@ def evaluate(cases: list[dict], cfg: TdoaConfig) -> Tally:
             active = e > 1e-3 * e.max()
         else:
             active = np.ones(len(peaks), bool)
-        ungated = tdoa_of_signal(case["x"], FS, dataclasses.replace(c, gate_dbfs=None, gate_floor_db=None))
+        ungated = tdoa_of_signal(case["x"], FS, dataclasses.replace(c, gate_dbfs=None, gate_floor_db=None, gate_score=None))
         for p, q, on in zip(peaks, ungated, active, strict=True):
             hit = bool(abs(q.tdoa[0] - case["tau"]) <= ONE_SAMPLE) if q.tdoa.size else False
             t.scores.append((float(q.score[0]) if q.score.size else 0.0, hit, bool(on), bool(p.tdoa.size)))

@@ -55,7 +55,9 @@ __all__ = ["command"]
     help="Per-bin weight on PHAT: phat (the paper), msc (coherence), cdr (direct share) [msc].",
 )
 @click.option("--coherence-power", type=float, help="Exponent of the coherence weight [1].")
-@click.option("--gate-score", type=float, help="Confidence gate: windows whose best peak scores below this [off].")
+@click.option(
+    "--gate-score", type=float, help="Confidence gate: windows whose best peak scores below this give no peaks [0.42]."
+)
 @click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
 @click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")
 @click.option("--c", "c", type=float, help="Speed of sound (m/s) [343].")

@@ -112,7 +112,8 @@ class TdoaConfig:
         gate_floor_window: length of the noise-floor memory (s).
         gate_score: confidence gate: a window whose best peak scores below this gives no peaks; None =
             off (the paper). With coherence weighting the score is the coherence-weighted agreement
-            of the bins' phases at the peak's lag (README: how often a window above a score is right).
+            of the bins' phases at the peak's lag, 1 for a pure delay; 0.42 keeps about 2/3 of the
+            speech windows of reverberant rooms and 3/4 of those kept are right (README, "TDOA stage").
         d: microphone distance (m); c: speed of sound (m/s). A = d / c.
         workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
     """
@@ -141,7 +142,7 @@ class TdoaConfig:
     gate_dbfs: float | None = -60.0
     gate_floor_db: float | None = None
     gate_floor_window: float = 3.0
-    gate_score: float | None = None
+    gate_score: float | None = 0.42
     d: float = 0.31
     c: float = 343.0
     workers: int = 1

@@ -36,13 +36,18 @@ def _multi_ssl_truth(distance: float, left: int, right: int, az_deg: float = 180
     return float(t[right] - t[left])
 
 
-def _multi_ssl_errors(name: str, distance: float, pooling: str, gate_floor_db: float | None) -> np.ndarray:
+def _multi_ssl_errors(
+    name: str, distance: float, pooling: str, gate_floor_db: float | None, gate_score: float | None = 0.42
+) -> np.ndarray:
     """|best peak - truth| (s) of every non-gated window of every pair of one recording."""
     x, rate = sf.read(DATA / "multi_ssl" / name)
     errors = []
     for left, right in PAIRS:
         cfg = TdoaConfig(
-            d=float(np.linalg.norm(MICS[left] - MICS[right])), pooling=pooling, gate_floor_db=gate_floor_db
+            d=float(np.linalg.norm(MICS[left] - MICS[right])),
+            pooling=pooling,
+            gate_floor_db=gate_floor_db,
+            gate_score=gate_score,
         )
         truth = _multi_ssl_truth(distance, left, right)
         errors += [abs(p.tdoa[0] - truth) for p in tdoa_of_signal(x[:, [left, right]], rate, cfg) if p.tdoa.size]
@@ -79,9 +84,12 @@ def test_multi_ssl_windows_agree_with_the_geometry(name: str, distance: float, p
 
 def test_multi_ssl_gate_removes_outliers() -> None:
     # Without gating, noise-only windows give peaks anywhere in the aperture (p90 near 200 us).
-    ungated = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None)
-    gated = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=10.0)
-    assert np.percentile(gated, 90) < 0.5 * np.percentile(ungated, 90)
+    ungated = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None, gate_score=None)
+    floor = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=10.0, gate_score=None)
+    confidence = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None)  # the default score gate
+    assert np.percentile(floor, 90) < 0.5 * np.percentile(ungated, 90)
+    assert np.percentile(confidence, 90) < 0.5 * np.percentile(ungated, 90)
+    assert confidence.size > 0.3 * ungated.size
 
 
 def _brir(name: str) -> tuple[np.ndarray, np.ndarray]:
