@@ -245,7 +245,9 @@ def evaluate(cases: list[dict], cfg: TdoaConfig) -> Tally:
             active = e > 1e-3 * e.max()
         else:
             active = np.ones(len(peaks), bool)
-        ungated = tdoa_of_signal(case["x"], FS, dataclasses.replace(c, gate_dbfs=None, gate_floor_db=None, gate_score=None))
+        ungated = tdoa_of_signal(
+            case["x"], FS, dataclasses.replace(c, gate_dbfs=None, gate_floor_db=None, gate_score=None)
+        )
         for p, q, on in zip(peaks, ungated, active, strict=True):
             hit = bool(abs(q.tdoa[0] - case["tau"]) <= ONE_SAMPLE) if q.tdoa.size else False
             t.scores.append((float(q.score[0]) if q.score.size else 0.0, hit, bool(on), bool(p.tdoa.size)))
@@ -274,7 +276,9 @@ def score_gate(t: Tally, floor: float) -> tuple[float, float]:
 
 
 # Every field that differs from the defaults, spelled out (the defaults are this bench's winner).
-PAPER = dict(taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat")
+PAPER = dict(
+    taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", gate_score=None
+)
 PLAIN = {**PAPER, "frames": 1, "frame_length": 850 / 16000, "pooling": "sum"}  # one 850-sample frame
 VARIANTS: dict[str, dict] = {
     "paper (85-sample rect frames, max)": PAPER,
@@ -290,12 +294,12 @@ def candidate(name: str) -> dict:
     import re
 
     m = re.fullmatch(
-        r"(?:D|F(\d+)o(\d+)c(\d+)(?:w(msc|cdr|phat))?(?:p([\d.]+))?(cur)?(max)?(rect)?)(?:g([\d.]+))?(?:f([\d.]+))?",
+        r"(?:D|F(\d+)o(\d+)c(\d+)(?:w(msc|cdr|phat))?(?:p([\d.]+))?(cur)?(max)?(rect)?)(?:d([\d.]+))?(?:g([\d.]+))?(?:f([\d.]+))?",
         name,
     )
     if not m:
         raise SystemExit(f"Error: variant {name!r} not understood")
-    frame, overlap, context, weighting, power, cur, mx, rect, gate_score, floor_db = m.groups()
+    frame, overlap, context, weighting, power, cur, mx, rect, decay, gate_score, floor_db = m.groups()
     out: dict = {}
     if frame:
         out = dict(
@@ -308,6 +312,8 @@ def candidate(name: str) -> dict:
             pooling="max" if mx else "sum",
             taper="rect" if rect else "hann",
         )
+    if decay:
+        out["context_decay"] = float(decay)
     if gate_score:
         out["gate_score"] = float(gate_score)
     if floor_db:

@@ -29,7 +29,9 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 FS = 16000
 ONE_SAMPLE = 1.0 / FS
 # The paper's front end (85-sample contiguous frames, one window, max pooling, PHAT; the `paper` preset).
-PAPER = dict(taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat")
+PAPER = dict(
+    taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", gate_score=None
+)
 
 
 def gcc_phat(sig: np.ndarray, refsig: np.ndarray, fs: int = 1, max_tau: float | None = None, interp: int = 16):

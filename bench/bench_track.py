@@ -114,9 +114,7 @@ def front_end_quality(peaks: list, truth_blocks: np.ndarray) -> str:
 
 def table(rt60s: list[float], seconds: float, seeds: int, sources: int, init_from: str) -> None:
     print(f"\n{sources} source(s): within 1 = fraction of windows within one sample of the truth, per source")
-    head = (
-        f"{'RT60':>5} {'seed':>4} {'tracker':>10} {'within 1':>15} {'swaps':>5} {'reacq s':>7} {'us/win':>6}"
-    )
+    head = f"{'RT60':>5} {'seed':>4} {'tracker':>10} {'within 1':>15} {'swaps':>5} {'reacq s':>7} {'us/win':>6}"
     print(head + "  front end (best/in 5 best)")
     rows: dict[str, list] = {m: [] for m in MODES}
     for rt60 in rt60s:
@@ -153,9 +151,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=12.0)
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--rt60", type=float, nargs="*", default=[0.3, 0.58, 0.9])
-    ap.add_argument(
-        "--init", choices=["cluster", "truth"], default="cluster", help="where the init comes from"
-    )
+    ap.add_argument("--init", choices=["cluster", "truth"], default="cluster", help="where the init comes from")
     args = ap.parse_args()
     print(f"init from {args.init}; {args.seconds:g} s per run, {args.seeds} runs per RT60")
     for sources in (1, 2):

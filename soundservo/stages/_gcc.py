@@ -65,6 +65,9 @@ class GccPlan:
         pool_frames: frames whose cross-spectra are pooled into phi, the latest ones (<= frames); the
             coherence statistics always use all `frames`.
         diffuse: coherence of a diffuse field at each bin, sinc(2 pi f d / c) ("cdr" only).
+        context_decay: weight of a frame in the sums (sum pooling, coherence statistics) per window
+            of age: 1 = all frames alike; < 1 favours the latest window (less lag behind a moving
+            source). Max pooling ignores it.
         a: A = d / c (s); reported TDOAs are clipped into [-A, A].
         workers: threads for scipy.fft.
     """
@@ -93,6 +96,7 @@ class GccPlan:
     coherence_power: float = 1.0
     pool_frames: int = 0  # 0: = frames
     diffuse: np.ndarray | None = None
+    context_decay: float = 1.0
 
     def __post_init__(self) -> None:
         if self.step <= 0:
@@ -118,6 +122,13 @@ class GccPlan:
     def grid_step(self) -> float:
         """Spacing of the correlation grid (s)."""
         return 1.0 / (self.rate * self.padding)
+
+    def frame_decay(self, n: int) -> np.ndarray:
+        """Weight of each of n frames (oldest first) in the sums: context_decay ** (age in windows),
+        the age of a frame counted in whole windows before the latest one."""
+        per_window = max(1, self.window // self.step)
+        age = (n - 1 - np.arange(n)) // per_window
+        return self.context_decay ** age.astype(np.float64)
 
     def last_frame(self, k: np.ndarray) -> np.ndarray:
         """Index j of the latest frame that window k pools (frame j ends at window + j step)."""
@@ -207,16 +218,21 @@ def _scaled(z: np.ndarray, w: np.ndarray) -> np.ndarray:
     return out
 
 
-def _frame_sum(per_frame: np.ndarray, rows: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+def _frame_sum(
+    per_frame: np.ndarray, rows: np.ndarray, weight: np.ndarray | None = None, decay: np.ndarray | None = None
+) -> np.ndarray:
     """Sum over each window's frames (W, B) of a per-frame quantity (J, B), frame by frame in order
-    (so the rounding does not depend on how many windows share the call); weight (W, n, B) or None."""
+    (so the rounding does not depend on how many windows share the call); weight (W, n, B) or None;
+    decay (n,) a weight per frame position (older windows of the context), or None."""
     scale = _scaled if np.iscomplexobj(per_frame) else np.multiply
-    total = per_frame[rows[:, 0]]
-    if weight is not None:
-        total = scale(total, weight[:, 0])
-    for n in range(1, rows.shape[1]):
+    total = None
+    for n in range(rows.shape[1]):
         term = per_frame[rows[:, n]]
-        total += term if weight is None else scale(term, weight[:, n])
+        if weight is not None:
+            term = scale(term, weight[:, n])
+        if decay is not None and decay[n] != 1.0:
+            term = term * decay[n]
+        total = term.copy() if total is None else total.__iadd__(term)
     return total
 
 
@@ -231,16 +247,17 @@ def _window_sums(per_frame: np.ndarray, rows: np.ndarray, plan: GccPlan) -> np.n
     b = plan.hop // plan.step if plan.hop % plan.step == 0 else 0
     n = rows.shape[1]
     if b == 0 or n % b or n == b:
-        return _frame_sum(per_frame, rows)
+        return _frame_sum(per_frame, rows, decay=plan.frame_decay(n))
     blocks = n // b
     w = rows.shape[0]
     ends = rows[0, -1] - (blocks - 1) * b + b * np.arange(w + blocks - 1)  # last frame of each block
     part = per_frame[ends - b + 1]
     for t in range(1, b):
         part += per_frame[ends - b + 1 + t]
-    total = part[:w].copy()
+    decay = plan.frame_decay(n)[::b]  # (blocks,): the weight of each block, oldest first
+    total = part[:w].copy() if decay[0] == 1.0 else part[:w] * decay[0]
     for i in range(1, blocks):
-        total += part[i : i + w]
+        total += part[i : i + w] if decay[i] == 1.0 else part[i : i + w] * decay[i]
     return total
 
 

@@ -96,6 +96,9 @@ class TdoaConfig:
             contiguous frames); the frame step is analysis_frame x (1 - frame_overlap).
         context: windows whose frames a window's statistics span, the current one and context - 1
             before it (1: the paper); past samples only, so the latency stays one window.
+        context_decay: in the sums over the context (sum pooling, coherence), a frame weighs
+            context_decay ** (its age in whole windows); 1 (the default): all alike; < 1 follows a
+            moving source with less lag.
         pool_context: True: phi pools every frame of the context; False: only the frames of the
             current window (the coherence weight still uses the whole context).
         weighting: "phat" (the paper); "msc": PHAT times the magnitude-squared coherence of the
@@ -136,6 +139,7 @@ class TdoaConfig:
     analysis_frame: float | None = 340 / 16000
     frame_overlap: float = 0.5
     context: int = 3
+    context_decay: float = 1.0
     pool_context: bool = True
     weighting: str = "msc"
     coherence_power: float = 1.0
@@ -189,6 +193,7 @@ class TdoaConfig:
             pool_frames=pooled if self.pool_context else min(current, pooled),
             weighting=self.weighting,  # type: ignore[arg-type]
             coherence_power=self.coherence_power,
+            context_decay=self.context_decay,
             diffuse=np.sinc(2.0 * np.arange(nfft // 2 + 1) * self.rate / nfft * self.d / self.c),
             hop=window if self.hop is None else max(1, round(self.hop * self.rate)),
             nfft=nfft,
@@ -231,6 +236,7 @@ def _check_config(cfg: TdoaConfig) -> None:
         ),
         (0 <= cfg.frame_overlap < 1, "frame_overlap must be in [0, 1)"),
         (cfg.context >= 1, "context must be >= 1"),
+        (0 < cfg.context_decay <= 1, "context_decay must be in (0, 1]"),
         (cfg.weighting in ("phat", "msc", "cdr"), "weighting must be 'phat', 'msc' or 'cdr'"),
         (cfg.coherence_power > 0, "coherence_power must be > 0"),
         (cfg.gate_floor_window > 0, "gate_floor_window must be > 0"),

@@ -19,7 +19,14 @@ from soundservo.stages.tdoa import PEAKS_TOPIC, StreamingResampler, TdoaConfig, 
 
 FS = 16000
 # The paper's frames (85 contiguous samples, one window, PHAT) with this module's pooling and taper.
-PAPER_FRAMES = {"analysis_frame": None, "frame_overlap": 0.0, "context": 1, "weighting": "phat", "pooling": "max"}
+PAPER_FRAMES = {
+    "analysis_frame": None,
+    "frame_overlap": 0.0,
+    "context": 1,
+    "weighting": "phat",
+    "pooling": "max",
+    "gate_score": None,
+}
 
 
 def paper_frames(**values: object) -> TdoaConfig:

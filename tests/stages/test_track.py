@@ -490,6 +490,15 @@ def window_truth(tracks: list[TdoaTrack], truth_blocks: np.ndarray, block: float
     return truth_blocks[np.clip((centre / block).astype(int), 0, truth_blocks.size - 1)]
 
 
+# The front end these numbers were measured with (paper frames, Hann, max pooling, no score gate). With
+# issue 11's defaults (coherence over 3 windows) the best peak is within one sample in 76 % and 74 % of
+# these windows (47 % and 35 % here), but the Kalman tracker follows 91 % and 66 %: its tuning for the
+# new front end is issue 11's tracker part.
+FRONT_END = TdoaConfig(
+    analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", pooling="max", gate_score=None
+)
+
+
 @pytest.fixture(scope="module")
 def moving_source_runs():
     """Two runs of 5 s of real read speech (LibriSpeech, data/speech; two different 5 s segments) at
@@ -503,7 +512,7 @@ def moving_source_runs():
     runs = []
     for start in (0, 5):
         x = render([path], [voice[start * rate : (start + 5) * rate]], rt60=0.58, snr_db=20.0, rate=rate, block=block)
-        runs.append((tdoa_of_signal(x, rate, TdoaConfig()), truth_of(path)))
+        runs.append((tdoa_of_signal(x, rate, FRONT_END), truth_of(path)))
     return runs, block
 
 
