@@ -452,9 +452,7 @@ def _perception(d: LogData, m: MetricResult) -> None:
     m.missing("no /track", "predicted_fraction")
 
 
-def _error_cells(
-    m: MetricResult, prefix: str, err_s: np.ndarray, err_deg: np.ndarray, th: Thresholds
-) -> None:
+def _error_cells(m: MetricResult, prefix: str, err_s: np.ndarray, err_deg: np.ndarray, th: Thresholds) -> None:
     med, rms, p95 = _stats(err_s)
     dmed, drms, dp95 = _stats(err_deg)
     rate = float(np.mean(np.abs(err_s) > th.outlier_s)) if err_s.size else math.nan

@@ -56,7 +56,9 @@ __all__ = ["command"]
 )
 @click.option("--coherence-power", type=float, help="Exponent of the coherence weight [1].")
 @click.option(
-    "--gate-score", type=float, help="Confidence gate: windows whose best peak scores below this give no peaks [0.42]."
+    "--gate-score",
+    type=float,
+    help="Confidence gate: windows whose best peak scores below this give no peaks (0.42: 3/4 right) [off].",
 )
 @click.option("--min-separation", type=float, help="Smallest distance between two peaks (s) [1/16000].")
 @click.option("--d", "d", type=float, help="Microphone distance (m) [0.31].")

@@ -35,7 +35,14 @@ if TYPE_CHECKING:
     from soundservo.log.records import CmdVel, Odometry
 
 __all__ = [
-    "DEFAULT_LIMITS", "P3DX_LIMITS", "Limits", "Robot", "RobotContext", "check_limits", "clamp", "open_robot",
+    "DEFAULT_LIMITS",
+    "P3DX_LIMITS",
+    "Limits",
+    "Robot",
+    "RobotContext",
+    "check_limits",
+    "clamp",
+    "open_robot",
 ]
 
 

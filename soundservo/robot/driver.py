@@ -126,8 +126,11 @@ class _Odometer:
         self._last = sip
         u = 0.5 * (sip.left_vel + sip.right_vel) * p.vel_conv / 1000.0
         rot = sip.rot_vel_x10
-        omega = (math.radians(rot / 10.0) if rot is not None
-                 else 0.5 * (sip.right_vel - sip.left_vel) * p.vel_conv * p.diff_conv)
+        omega = (
+            math.radians(rot / 10.0)
+            if rot is not None
+            else 0.5 * (sip.right_vel - sip.left_vel) * p.vel_conv * p.diff_conv
+        )
         return self.x_mm / 1000.0, self.y_mm / 1000.0, self.theta, u, omega
 
 
@@ -191,8 +194,13 @@ def _sync_once(port: serial.SerialBase, rx: arcos.PacketReceiver, timeout: float
 
 
 def _handshake(
-    port: serial.SerialBase, rx: arcos.PacketReceiver, spec: str, *, bauds: Sequence[int],
-    sync_timeout: float, retries: int,
+    port: serial.SerialBase,
+    rx: arcos.PacketReceiver,
+    spec: str,
+    *,
+    bauds: Sequence[int],
+    sync_timeout: float,
+    retries: int,
 ) -> Sync2Reply:
     """SYNC0/1/2 with ARIA's recovery: restart on a wrong echo, CLOSE an open server, scan bauds."""
     outcomes: list[str] = []
@@ -233,8 +241,16 @@ class ArcosRobot(RobotContext):
     """
 
     def __init__(
-        self, port: serial.SerialBase, identity: Sync2Reply, spec: str, *, limits: Limits,
-        command_timeout: float, link_timeout: float, pulse_interval: float, receiver: arcos.PacketReceiver,
+        self,
+        port: serial.SerialBase,
+        identity: Sync2Reply,
+        spec: str,
+        *,
+        limits: Limits,
+        command_timeout: float,
+        link_timeout: float,
+        pulse_interval: float,
+        receiver: arcos.PacketReceiver,
     ) -> None:
         self.spec = spec
         self.limits = limits
@@ -263,8 +279,7 @@ class ArcosRobot(RobotContext):
         self._closing = False
         self._closed = False
         self._lost: str | None = None
-        self._counts = {"sips": 0, "malformed": 0, "other_packets": 0, "commands": 0,
-                        "timeout_stops": 0, "pulses": 0}
+        self._counts = {"sips": 0, "malformed": 0, "other_packets": 0, "commands": 0, "timeout_stops": 0, "pulses": 0}
         self._reader = threading.Thread(target=self._read_loop, name="arcos-reader", daemon=True)
         self._watchdog = threading.Thread(target=self._watch_loop, name="arcos-watchdog", daemon=True)
 
@@ -313,13 +328,22 @@ class ArcosRobot(RobotContext):
         port = _open_port(spec, baud, write_timeout)
         rx = arcos.PacketReceiver()
         try:
-            identity = _handshake(port, rx, spec, bauds=tuple(bauds or (baud,)),
-                                  sync_timeout=sync_timeout, retries=retries)
+            identity = _handshake(
+                port, rx, spec, bauds=tuple(bauds or (baud,)), sync_timeout=sync_timeout, retries=retries
+            )
         except BaseException:
             port.close()
             raise
-        robot = cls(port, identity, spec, limits=limits, command_timeout=command_timeout,
-                    link_timeout=link_timeout, pulse_interval=pulse_interval, receiver=rx)
+        robot = cls(
+            port,
+            identity,
+            spec,
+            limits=limits,
+            command_timeout=command_timeout,
+            link_timeout=link_timeout,
+            pulse_interval=pulse_interval,
+            receiver=rx,
+        )
         try:
             robot._start(config_timeout=config_timeout, enable_timeout=enable_timeout, hostbaud=hostbaud)
         except BaseException:
@@ -373,8 +397,9 @@ class ArcosRobot(RobotContext):
             log.warning("robot %s: HOSTBAUD needs a serial device and a CONFIGpac; skipped", self.spec)
             return
         if self.config.get("reset_baud") != 2:
-            log.warning("robot %s: the controller does not allow HOSTBAUD; staying at %d",
-                        self.spec, self._port.baudrate)
+            log.warning(
+                "robot %s: the controller does not allow HOSTBAUD; staying at %d", self.spec, self._port.baudrate
+            )
             return
         old = self._port.baudrate
         before = self._rx.packets
@@ -441,8 +466,15 @@ class ArcosRobot(RobotContext):
             stamp = t_ns + self._clock_offset
             self._odom = Odometry(stamp, x, y, math.remainder(theta, 2 * math.pi), u, omega)
             self._status = RobotStatus(
-                stamp, sip.battery / 10.0, sip.motors_enabled, sip.estop, sip.left_stall, sip.right_stall,
-                sip.front_bumpers, sip.rear_bumpers, sip,
+                stamp,
+                sip.battery / 10.0,
+                sip.motors_enabled,
+                sip.estop,
+                sip.left_stall,
+                sip.right_stall,
+                sip.front_bumpers,
+                sip.rear_bumpers,
+                sip,
             )
             self._last_sip = t_ns / 1e9
             self._last_sip_ns = t_ns
@@ -462,8 +494,7 @@ class ArcosRobot(RobotContext):
                         self._send(_STOP_PACKETS)
                         self._motion = False
                         self._counts["timeout_stops"] += 1
-                        log.warning("robot %s: no command for %.2f s; stopped", self.spec,
-                                    now - self._last_command)
+                        log.warning("robot %s: no command for %.2f s; stopped", self.spec, now - self._last_command)
                     elif now - self._last_write > self.pulse_interval:
                         self._send(arcos.encode(Command.PULSE))
                         self._counts["pulses"] += 1
@@ -533,9 +564,17 @@ class ArcosRobot(RobotContext):
     def counters(self) -> LinkCounters:
         """Link statistics so far."""
         c = self._counts
-        return LinkCounters(self._rx.packets, c["sips"], self._rx.bad_checksums, self._rx.dropped_bytes,
-                            c["malformed"], c["other_packets"], c["commands"], c["timeout_stops"],
-                            c["pulses"])
+        return LinkCounters(
+            self._rx.packets,
+            c["sips"],
+            self._rx.bad_checksums,
+            self._rx.dropped_bytes,
+            c["malformed"],
+            c["other_packets"],
+            c["commands"],
+            c["timeout_stops"],
+            c["pulses"],
+        )
 
     @property
     def lost(self) -> str | None:

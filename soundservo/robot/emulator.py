@@ -378,8 +378,12 @@ class ArcosEmulator:
             elif cmd in (Command.ESTOP, Command.STOP):
                 self._setpoint = (0.0, 0.0)
                 if cmd == Command.ESTOP:  # maximum deceleration: stop now
-                    self._robot = Unicycle((self._robot.x, self._robot.y, self._robot.theta),
-                                           self._robot.limits, self.accel, start=self._robot.time)
+                    self._robot = Unicycle(
+                        (self._robot.x, self._robot.y, self._robot.theta),
+                        self._robot.limits,
+                        self.accel,
+                        start=self._robot.time,
+                    )
             elif cmd == Command.SETO:
                 self._robot.x = self._robot.y = self._robot.theta = 0.0
             elif cmd == Command.CLOSE:
@@ -407,14 +411,26 @@ class ArcosEmulator:
 
     def _config_fields(self) -> dict[str, int | str]:
         return {
-            "type": "Pioneer", "subtype": self.identity.subclass, "serial_num": "EMU",
-            "rot_vel_top": 9999, "trans_vel_top": 9999, "rot_acc_top": 9999, "trans_acc_top": 9999,
-            "pwm_max": 400, "name": self.identity.name, "sip_cycle": round(self.sip_period * 1000),
-            "host_baud": 0, "watchdog": round(self.watchdog * 1000), "rot_vel_max": self.rot_vel_max,
-            "trans_vel_max": self.trans_vel_max, "rot_accel": round(math.degrees(self.accel.angular)),
+            "type": "Pioneer",
+            "subtype": self.identity.subclass,
+            "serial_num": "EMU",
+            "rot_vel_top": 9999,
+            "trans_vel_top": 9999,
+            "rot_acc_top": 9999,
+            "trans_acc_top": 9999,
+            "pwm_max": 400,
+            "name": self.identity.name,
+            "sip_cycle": round(self.sip_period * 1000),
+            "host_baud": 0,
+            "watchdog": round(self.watchdog * 1000),
+            "rot_vel_max": self.rot_vel_max,
+            "trans_vel_max": self.trans_vel_max,
+            "rot_accel": round(math.degrees(self.accel.angular)),
             "rot_decel": round(math.degrees(self.accel.angular)),
-            "trans_accel": round(self.accel.linear * 1000), "trans_decel": round(self.accel.linear * 1000),
-            "reset_baud": 2, "firmware_version": "E.0",
+            "trans_accel": round(self.accel.linear * 1000),
+            "trans_decel": round(self.accel.linear * 1000),
+            "reset_baud": 2,
+            "firmware_version": "E.0",
         }
 
     def _tick(self, link: _Link) -> None:
@@ -444,10 +460,26 @@ class ArcosEmulator:
         rot_x10 = round(math.degrees(r.omega) * 10)
         flags = (0x01 if self._motors else 0) | (0x20 if self._estop_button else 0)
         return Sip(
-            x=round(r.x * 1000.0 / p.dist_conv) & 0x7FFF, y=round(r.y * 1000.0 / p.dist_conv) & 0x7FFF,
-            theta=arcos.heading_units(r.theta, p), left_vel=left, right_vel=right, battery=self.battery,
-            flags=flags, grip_state=0, anport=0, analog=0, digin=0xFF, digout=0xFF,
-            tail=(("battery_x10", self.battery), ("charge_state", 0), ("rot_vel_x10", rot_x10),
-                  ("fault_flags", 0), ("lat_vel", 0), ("temperature", -127), ("state_of_charge", 0)),
+            x=round(r.x * 1000.0 / p.dist_conv) & 0x7FFF,
+            y=round(r.y * 1000.0 / p.dist_conv) & 0x7FFF,
+            theta=arcos.heading_units(r.theta, p),
+            left_vel=left,
+            right_vel=right,
+            battery=self.battery,
+            flags=flags,
+            grip_state=0,
+            anport=0,
+            analog=0,
+            digin=0xFF,
+            digout=0xFF,
+            tail=(
+                ("battery_x10", self.battery),
+                ("charge_state", 0),
+                ("rot_vel_x10", rot_x10),
+                ("fault_flags", 0),
+                ("lat_vel", 0),
+                ("temperature", -127),
+                ("state_of_charge", 0),
+            ),
             moving=(left, right) != (0, 0),
         )

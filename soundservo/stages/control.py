@@ -264,8 +264,18 @@ def control_law(
     qdot = -J_pinv @ (lam * e + integral_gain * integral_used)
     raw = (0.0, float(qdot[0])) if inputs is Inputs.OMEGA else (float(qdot[0]), float(qdot[1]))
     command, saturated = saturate(raw, limits) if limits is not None else (raw, False)
-    return ServoStep(_frozen(e), _frozen(L), lam, rank, _frozen(J), command, raw, saturated,
-                     inputs=inputs, integral=_frozen(integral_used))
+    return ServoStep(
+        _frozen(e),
+        _frozen(L),
+        lam,
+        rank,
+        _frozen(J),
+        command,
+        raw,
+        saturated,
+        inputs=inputs,
+        integral=_frozen(integral_used),
+    )
 
 
 def _checked_inputs(L: np.ndarray, e: np.ndarray, J_r: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -384,8 +394,17 @@ class Task:
         """
         J_r = np.asarray(sensor_jacobian, dtype=np.float64)
         L, singular = self.interaction(float(J_r[1, 1]))
-        step = control_law(L, self.error(), J_r, self.gain, inputs=self.mode, rcond=self.rcond,
-                           limits=self.limits, integral=integral, integral_gain=self.integral_gain)
+        step = control_law(
+            L,
+            self.error(),
+            J_r,
+            self.gain,
+            inputs=self.mode,
+            rcond=self.rcond,
+            limits=self.limits,
+            integral=integral,
+            integral_gain=self.integral_gain,
+        )
         return replace(step, singular=singular)
 
     def integrate(self, integral: np.ndarray | None, step: ServoStep, dt: float) -> np.ndarray:

@@ -206,9 +206,7 @@ def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> TdoaI
         raise BadInput("no /tdoa/peaks windows to cluster")
     p = max(int(np.isfinite(pk.tdoa).sum()) for pk in peaks)
     if p == 0:
-        raise BadInput(
-            f"all {len(peaks)} windows are empty (gated): no peaks to cluster; is the source playing?"
-        )
+        raise BadInput(f"all {len(peaks)} windows are empty (gated): no peaks to cluster; is the source playing?")
     if config.sources > p:
         raise BadInput(f"--sources {config.sources} is more than the {p} peaks per window in the input")
     clusters = cluster_peaks(peaks, config)

@@ -116,7 +116,9 @@ class TdoaConfig:
         gate_score: confidence gate: a window whose best peak scores below this gives no peaks; None =
             off (the paper). With coherence weighting the score is the coherence-weighted agreement
             of the bins' phases at the peak's lag, 1 for a pure delay; 0.42 keeps about 2/3 of the
-            speech windows of reverberant rooms and 3/4 of those kept are right (README, "TDOA stage").
+            speech windows of reverberant rooms and 3/4 of those kept are right (README, "TDOA stage"),
+            but it starves the first step of a two-source scene (paper-b: no second source), so it is
+            off by default and the tracker's min_score uses the score per peak instead.
         d: microphone distance (m); c: speed of sound (m/s). A = d / c.
         workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
     """
@@ -146,7 +148,7 @@ class TdoaConfig:
     gate_dbfs: float | None = -60.0
     gate_floor_db: float | None = None
     gate_floor_window: float = 3.0
-    gate_score: float | None = 0.42
+    gate_score: float | None = None
     d: float = 0.31
     c: float = 343.0
     workers: int = 1

@@ -37,7 +37,7 @@ def _multi_ssl_truth(distance: float, left: int, right: int, az_deg: float = 180
 
 
 def _multi_ssl_errors(
-    name: str, distance: float, pooling: str, gate_floor_db: float | None, gate_score: float | None = 0.42
+    name: str, distance: float, pooling: str, gate_floor_db: float | None, gate_score: float | None = None
 ) -> np.ndarray:
     """|best peak - truth| (s) of every non-gated window of every pair of one recording."""
     x, rate = sf.read(DATA / "multi_ssl" / name)
@@ -86,7 +86,7 @@ def test_multi_ssl_gate_removes_outliers() -> None:
     # Without gating, noise-only windows give peaks anywhere in the aperture (p90 near 200 us).
     ungated = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None, gate_score=None)
     floor = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=10.0, gate_score=None)
-    confidence = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None)  # the default score gate
+    confidence = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None, gate_score=0.42)
     assert np.percentile(floor, 90) < 0.5 * np.percentile(ungated, 90)
     assert np.percentile(confidence, 90) < 0.5 * np.percentile(ungated, 90)
     assert confidence.size > 0.3 * ungated.size
