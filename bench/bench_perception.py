@@ -357,7 +357,18 @@ def main() -> None:
     tallies = {}
     for vname, kw in variants.items():
         cfg = TdoaConfig(**kw)
-        tallies[vname] = {sname: evaluate(cases, cfg) for sname, cases in sets.items()}
+        cache: dict[int, Tally] = {}  # a case shared by several sets (the RT60 halves) runs once
+
+        def tally(cases: list[dict], cfg: TdoaConfig = cfg, cache: dict[int, Tally] = cache) -> Tally:
+            parts = [cache.setdefault(id(c), evaluate([c], cfg)) for c in cases]
+            return Tally(
+                *(sum(getattr(t, f) for t in parts) for f in ("active", "best", "among", "kept", "kept_best")),
+                sum(t.kept_all for t in parts),
+                sum(t.kept_all_best for t in parts),
+                [x for t in parts for x in t.scores],
+            )
+
+        tallies[vname] = {sname: tally(cases) for sname, cases in sets.items()}
         print(f"| {vname} | " + " | ".join(t.row() for t in tallies[vname].values()) + " |", flush=True)
     print("\n### Score gate (best peak's score >= floor): active windows kept / precision of every kept window\n")
     print("| variant | set | " + " | ".join(f">= {f:g}" for f in floors) + " |")
