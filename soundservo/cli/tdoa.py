@@ -54,6 +54,9 @@ __all__ = ["command"]
     type=click.Choice(["phat", "msc", "cdr"]),
     help="Per-bin weight on PHAT: phat (the paper), msc (coherence), cdr (direct share) [msc].",
 )
+@click.option(
+    "--context-decay", type=float, help="Weight of each older window of the context relative to the next [0.5]."
+)
 @click.option("--coherence-power", type=float, help="Exponent of the coherence weight [1].")
 @click.option(
     "--gate-score",
@@ -78,8 +81,9 @@ def command(
     Each window (10 x 256 samples at 48 kHz, about 53 ms) gives its p best GCC-PHAT peaks, best first;
     a silent window (energy gate) gives an empty list so that the tracker predicts instead of jumping.
     By default the cross-spectra of 21 ms frames at 50 % overlap are pooled over the window and the two
-    before it (160 ms, past only) and weighted by their coherence. The paper's form: --taper rect
-    --pooling max --analysis-frame 0.005333 --frame-overlap 0 --context 1 --weighting phat.
+    before it (160 ms, past only, older windows weighing less) and weighted by their coherence. The
+    paper's form: --taper rect --pooling max --analysis-frame 0.005333 --frame-overlap 0 --context 1
+    --weighting phat (or --preset paper).
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs
     from soundservo.config import build_config

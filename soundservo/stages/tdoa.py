@@ -60,9 +60,10 @@ class TdoaConfig:
     The paper's front end (SPEC section 4, Fig. 4) is: taper "rect", pooling "max", analysis_frame
     None, frame_overlap 0, context 1, weighting "phat" (the `paper` preset). The defaults keep its
     53 ms window and its output rate, but pool 21 ms frames at 50 % overlap over the current window
-    and the two before it (160 ms, past samples only) and weight each bin by its magnitude-squared
-    coherence: in reverberant rooms nobody tuned on this puts the best peak within one sample far more
-    often than the paper's form or one plain 53 ms GCC-PHAT window (README, "TDOA stage").
+    and the two before it (160 ms, past samples only, each older window at half the weight of the
+    next) and weight each bin by its magnitude-squared coherence: in reverberant rooms nobody tuned
+    on this puts the best peak within one sample far more often than the paper's form or one plain
+    53 ms GCC-PHAT window (README, "TDOA stage").
 
     Attributes:
         rate: processing rate (Hz) the audio is resampled to (16 kHz in the paper).
@@ -97,8 +98,9 @@ class TdoaConfig:
         context: windows whose frames a window's statistics span, the current one and context - 1
             before it (1: the paper); past samples only, so the latency stays one window.
         context_decay: in the sums over the context (sum pooling, coherence), a frame weighs
-            context_decay ** (its age in whole windows); 1 (the default): all alike; < 1 follows a
-            moving source with less lag.
+            context_decay ** (its age in whole windows); 1: all alike; 0.5 (the default) follows a
+            moving source or a turning robot with less lag (paper-b's closed loop needed it) for
+            slightly fewer hits on a still one.
         pool_context: True: phi pools every frame of the context; False: only the frames of the
             current window (the coherence weight still uses the whole context).
         weighting: "phat" (the paper); "msc": PHAT times the magnitude-squared coherence of the
@@ -141,7 +143,7 @@ class TdoaConfig:
     analysis_frame: float | None = 340 / 16000
     frame_overlap: float = 0.5
     context: int = 3
-    context_decay: float = 1.0
+    context_decay: float = 0.5
     pool_context: bool = True
     weighting: str = "msc"
     coherence_power: float = 1.0

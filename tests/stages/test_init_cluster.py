@@ -184,10 +184,7 @@ def peaks_of_recording(path: Path, left: int, right: int, front_end: str, window
     pair = np.ascontiguousarray(x[:, [left, right]])
     d = float(np.linalg.norm(MIC[right] - MIC[left]))
     if front_end == "tdoa":
-        # The paper's frames (context 1, PHAT, max pooling), as when this was measured: issue 11's
-        # defaults (coherence over 3 windows) find both sources in 2 of the 3 files only.
-        paper_frames = dict(analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", pooling="max")
-        cfg = TdoaConfig(d=d, padding=16, lag_margin=0.25 / RATE, gate_floor_db=5.0, **paper_frames)
+        cfg = TdoaConfig(d=d, padding=16, lag_margin=0.25 / RATE, gate_floor_db=5.0)
         return tdoa_of_signal(pair, int(rate), cfg)
     energy = [np.mean(pair[s : s + window] ** 2) for s in range(0, len(pair) - window + 1, window)]
     gate = 10 ** (-0.5) * float(np.median(energy))

@@ -491,9 +491,9 @@ def window_truth(tracks: list[TdoaTrack], truth_blocks: np.ndarray, block: float
 
 
 # The front end these numbers were measured with (paper frames, Hann, max pooling, no score gate). With
-# issue 11's defaults (coherence over 3 windows) the best peak is within one sample in 76 % and 74 % of
-# these windows (47 % and 35 % here), but the Kalman tracker follows 91 % and 66 %: its tuning for the
-# new front end is issue 11's tracker part.
+# issue 11's defaults (coherence over 3 windows) the best peak is within one sample in 72 % and 76 % of
+# these windows (47 % and 35 % here), but the Kalman tracker follows 99 % and 69 %: its tuning for the
+# new front end (smoother peaks that lag a fast source by up to a window) is issue 11's tracker part.
 FRONT_END = TdoaConfig(
     analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", pooling="max", gate_score=None
 )
