@@ -41,16 +41,23 @@ def _brute_force_window(x: np.ndarray, k: int, cfg: TdoaConfig, lags: np.ndarray
         seg = xl[off + end_last - (m - 1 - i) * s - f : off + end_last - (m - 1 - i) * s]
         spectra.append([np.fft.fft(seg[:, 0] * taper, plan.nfft), np.fft.fft(seg[:, 1] * taper, plan.nfft)])
     spectra = np.array(spectra)  # (M, 2, nfft)
+    # each older window of the context weighs context_decay times the next (frames counted per window)
+    age = [(m - 1 - i) // max(1, plan.window // s) for i in range(m)]
+    decay = np.array([cfg.context_decay**a for a in age])
     half = plan.nfft // 2
     pooled = spectra[m - plan.pool_frames :]
+    pooled_decay = decay[m - plan.pool_frames :]
     phi = np.empty(half + 1, complex)
     weight = np.ones(half + 1)
     for b in range(half + 1):
         cross = pooled[:, 1, b] * pooled[:, 0, b].conj()
-        phi[b] = cross.sum() / len(cross) if cfg.pooling == "sum" else cross[np.argmax(np.abs(cross))]
-        s_ll = sum(abs(spectra[i, 0, b]) ** 2 for i in range(m))
-        s_rr = sum(abs(spectra[i, 1, b]) ** 2 for i in range(m))
-        s_rl = sum(spectra[i, 1, b] * spectra[i, 0, b].conj() for i in range(m))
+        if cfg.pooling == "sum":
+            phi[b] = (cross * pooled_decay).sum() / len(cross)
+        else:
+            phi[b] = cross[np.argmax(np.abs(cross))]  # max pooling ignores the decay
+        s_ll = sum(decay[i] * abs(spectra[i, 0, b]) ** 2 for i in range(m))
+        s_rr = sum(decay[i] * abs(spectra[i, 1, b]) ** 2 for i in range(m))
+        s_rl = sum(decay[i] * spectra[i, 1, b] * spectra[i, 0, b].conj() for i in range(m))
         gamma = s_rl / np.sqrt(s_ll * s_rr)
         if cfg.weighting == "msc":
             weight[b] = abs(gamma) ** 2
@@ -75,6 +82,7 @@ def _brute_force_window(x: np.ndarray, k: int, cfg: TdoaConfig, lags: np.ndarray
         {"analysis_frame": 256 / FS, "frame_overlap": 0.5, "context": 3, "weighting": "msc", "pool_context": False},
         {"analysis_frame": 340 / FS, "frame_overlap": 0.75, "context": 1, "weighting": "phat", "hop": 300 / FS},
         {"analysis_frame": 200 / FS, "frame_overlap": 0.3, "context": 3, "weighting": "msc", "coherence_power": 2.0},
+        {"analysis_frame": 340 / FS, "frame_overlap": 0.5, "context": 4, "weighting": "msc", "context_decay": 1.0},
     ],
 )
 def test_correlation_matches_brute_force(values: dict) -> None:
