@@ -18,7 +18,7 @@ Minimal use:
 
 from __future__ import annotations
 
-import dataclasses
+import enum
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -26,11 +26,12 @@ from typing import Any
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
-from scipy.signal import firwin, get_window
 
+from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import Audio, Message, TdoaPeaks
+from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
 from soundservo.stages.capture import MIN_RATE
 
@@ -38,9 +39,12 @@ __all__ = [
     "AUDIO_TOPIC",
     "MIN_RATE",
     "PEAKS_TOPIC",
+    "Pooling",
     "StreamingResampler",
+    "Taper",
     "TdoaConfig",
     "TdoaStage",
+    "Weighting",
     "tdoa_of_signal",
 ]
 
@@ -53,9 +57,32 @@ _RESAMPLE_CHUNK = 8192
 _ONSET_BAND_HZ = 1000.0
 
 
+class Pooling(enum.StrEnum):
+    """How the frames' cross-spectra of a window are pooled."""
+
+    MAX = "max"  # eq. 19 (the paper's choice)
+    SUM = "sum"  # eq. 18
+
+
+class Weighting(enum.StrEnum):
+    """The per-bin weight on the PHAT cross-spectrum (issue 11)."""
+
+    PHAT = "phat"  # the paper: none
+    MSC = "msc"  # magnitude-squared coherence over the context
+    CDR = "cdr"  # direct share of the coherent-to-diffuse ratio (Schwarz and Kellermann 2015)
+
+
+class Taper(enum.StrEnum):
+    """The analysis window of each frame."""
+
+    HANN = "hann"
+    RECT = "rect"  # the paper's plain frames
+
+
 @dataclass(frozen=True)
 class TdoaConfig:
-    """Parameters of the TDOA stage; defaults are the best measured (bench/bench_perception.py, issue 11).
+    """Parameters of the TDOA stage; defaults are the `default` preset, the best measured
+    (bench/bench_perception.py, issue 11); `paper` (soundservo.presets) is SPEC section 4.
 
     The paper's front end (SPEC section 4, Fig. 4) is: taper "rect", pooling "max", analysis_frame
     None, frame_overlap 0, context 1, weighting "phat" (the `paper` preset). The defaults keep its
@@ -121,7 +148,8 @@ class TdoaConfig:
             speech windows of reverberant rooms and 3/4 of those kept are right (README, "TDOA stage"),
             but it starves the first step of a two-source scene (paper-b: no second source), so it is
             off by default and the tracker's min_score uses the score per peak instead.
-        d: microphone distance (m); c: speed of sound (m/s). A = d / c.
+        d: microphone distance (m); c: speed of sound (m/s). A = d / c. Set from the robot model
+            ([model] d, c) by `soundservo.pipeline`.
         workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
     """
 
@@ -129,8 +157,8 @@ class TdoaConfig:
     frames: int = 10
     frame_length: float = 256 / 48000
     hop: float | None = None
-    taper: str = "hann"
-    pooling: str = "sum"
+    taper: Taper = Taper.HANN
+    pooling: Pooling = Pooling.SUM
     peaks: int = 5
     min_separation: float = 1 / 16000
     lag_margin: float = 1 / 16000
@@ -145,17 +173,22 @@ class TdoaConfig:
     context: int = 3
     context_decay: float = 0.5
     pool_context: bool = True
-    weighting: str = "msc"
+    weighting: Weighting = Weighting.MSC
     coherence_power: float = 1.0
     gate_dbfs: float | None = -60.0
     gate_floor_db: float | None = None
     gate_floor_window: float = 3.0
     gate_score: float | None = None
-    d: float = 0.31
-    c: float = 343.0
+    d: float = DEFAULT_MODEL.d
+    c: float = DEFAULT_MODEL.c
     workers: int = 1
 
     def __post_init__(self) -> None:
+        for name, kind in (("pooling", Pooling), ("taper", Taper), ("weighting", Weighting)):
+            try:
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError:
+                raise BadInput(f"tdoa: {name} must be {' or '.join(repr(m.value) for m in kind)}") from None
         if self.band is not None:
             object.__setattr__(self, "band", (float(self.band[0]), float(self.band[1])))
         _check_config(self)
@@ -169,12 +202,6 @@ class TdoaConfig:
     def a(self) -> float:
         """A = d / c (s), the largest physical |tau|."""
         return self.d / self.c
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable parameters (for the log metadata); build_config(TdoaConfig, to_dict()) == self."""
-        out = dataclasses.asdict(self)
-        out["band"] = None if self.band is None else list(self.band)
-        return out
 
     def plan(self) -> GccPlan:
         """Integer sizes of the kernel at the processing rate."""
@@ -209,12 +236,21 @@ class TdoaConfig:
             phat_eps=self.phat_eps,
             phat_beta=self.phat_beta,
             bin_weight=_band_weight(nfft, self.rate, self.band),
-            taper=None if self.taper == "rect" else get_window("hann", frame),
+            taper=None if self.taper == "rect" else _hann(frame),
             a=self.a,
             workers=self.workers,
             onset_frames=self.onset_frames,
             onset_band=max(1, round(_ONSET_BAND_HZ * nfft / self.rate)),
         )
+
+
+def _hann(n: int) -> np.ndarray:
+    """The periodic Hann window of n samples, computed as scipy.signal.get_window("hann", n) does
+    (a general cosine window over n + 1 points, the last dropped), so that it is the same bits."""
+    if n <= 1:
+        return np.ones(n)
+    fac = np.linspace(-np.pi, np.pi, n + 1)
+    return (0.5 * np.cos(0.0 * fac) + 0.5 * np.cos(fac))[:-1]
 
 
 def _check_config(cfg: TdoaConfig) -> None:
@@ -224,8 +260,6 @@ def _check_config(cfg: TdoaConfig) -> None:
         (cfg.frames >= 1, "frames must be >= 1"),
         (round(cfg.frame_length * cfg.rate) >= 8, "frame_length must be >= 8 samples at the processing rate"),
         (cfg.hop is None or cfg.hop > 0, "hop must be > 0"),
-        (cfg.pooling in ("max", "sum"), "pooling must be 'max' or 'sum'"),
-        (cfg.taper in ("hann", "rect"), "taper must be 'hann' or 'rect'"),
         (cfg.peaks >= 1, "peaks must be >= 1"),
         (cfg.min_separation >= 0, "min_separation must be >= 0"),
         (cfg.lag_margin >= 0, "lag_margin must be >= 0"),
@@ -241,7 +275,6 @@ def _check_config(cfg: TdoaConfig) -> None:
         (0 <= cfg.frame_overlap < 1, "frame_overlap must be in [0, 1)"),
         (cfg.context >= 1, "context must be >= 1"),
         (0 < cfg.context_decay <= 1, "context_decay must be in (0, 1]"),
-        (cfg.weighting in ("phat", "msc", "cdr"), "weighting must be 'phat', 'msc' or 'cdr'"),
         (cfg.coherence_power > 0, "coherence_power must be > 0"),
         (cfg.gate_floor_window > 0, "gate_floor_window must be > 0"),
         (cfg.gate_score is None or cfg.gate_score >= 0, "gate_score must be >= 0"),
@@ -286,6 +319,8 @@ class StreamingResampler:
             return
         max_rate = max(self.up, self.down)
         half_len = 10 * max_rate
+        from scipy.signal import firwin  # here: scipy.signal costs ~0.5 s to import, a stage must start fast
+
         h = firwin(2 * half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
         pre_pad = self.down - half_len % self.down
         self._offset = (half_len + pre_pad) // self.down  # output j sits at input time j * down / up
@@ -509,7 +544,7 @@ class TdoaStage:
         return out + self._messages(self._stream.push(self._stream.resampler.flush()))
 
     def parameters(self) -> dict[str, Any]:
-        return self.config.to_dict()
+        return config_dict(self.config)
 
     @staticmethod
     def _messages(peaks: list[TdoaPeaks]) -> list[Message]:

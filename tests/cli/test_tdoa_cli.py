@@ -63,11 +63,13 @@ def test_options_and_config_reach_the_log(stereo_wav, tmp_path, run_cli):
     reader = LogReader(out)
     list(reader)
     params = __import__("json").loads(dict(reader.metadata[0][1])["parameters"])
-    assert (params["pooling"], params["peaks"], params["gate_dbfs"]) == ("sum", 4, None)  # option over file
+    tdoa = params["tdoa"]
+    assert params["preset"] == "default"
+    assert (tdoa["pooling"], tdoa["peaks"], tdoa["gate_dbfs"]) == ("sum", 4, None)  # option over file
     bad = tmp_path / "bad.toml"
     bad.write_text("[tdoa]\npoolng = 'sum'\n")
     res = run_cli("tdoa", audio, "--config", bad, "-o", tmp_path / "q.mcap")
-    assert res.exit_code == 2 and "bad.toml [tdoa]: unknown setting 'poolng'" in res.stderr
+    assert res.exit_code == 2 and "bad.toml: [tdoa]: unknown setting 'poolng'" in res.stderr
 
 
 def _audio_log(path, samples, rate):
@@ -121,6 +123,8 @@ def test_closed_downstream_pipe(stereo_wav):
 def test_front_end_options_reach_the_stage_and_the_log(stereo_wav, tmp_path, run_cli):
     """The issue-11 options: the paper's form from the command line equals the paper's config, and
     the defaults (coherence-weighted context) are what the log says they are."""
+    import dataclasses
+
     from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
 
     audio = tmp_path / "a.mcap"
@@ -140,6 +144,9 @@ def test_front_end_options_reach_the_stage_and_the_log(stereo_wav, tmp_path, run
     assert run_cli("tdoa", audio, "-o", default).exit_code == 0
     reader = LogReader(default)
     list(reader)
-    params = __import__("json").loads(dict(reader.metadata[0][1])["parameters"])
+    params = __import__("json").loads(dict(reader.metadata[0][1])["parameters"])["tdoa"]
     assert (params["weighting"], params["context"], params["frame_overlap"]) == ("msc", 3, 0.5)
+    paper = tmp_path / "paper.mcap"
+    assert run_cli("tdoa", audio, "--preset", "paper", "-o", paper).exit_code == 0
+    assert _peaks(paper) == tdoa_of_signal(samples, 48000, dataclasses.replace(cfg, gate_score=None))
     assert _peaks(default) == tdoa_of_signal(samples, 48000, TdoaConfig())

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from soundservo.log.records import TdoaTrack
-from soundservo.robot.kinematics import robot_jacobian
+from soundservo.robot.kinematics import RobotModel
 from soundservo.stages.control import (
     AdaptiveGain,
     Inputs,
@@ -32,7 +32,7 @@ from soundservo.stages.features import FeatureError, TdoaFeature, nu_of
 
 D, C, D_X = 0.31, 343.0, 0.1
 A = D / C
-J_R = robot_jacobian(D_X)
+J_R = RobotModel(d_x=D_X)  # the robot carrying the pair: its J_r and D_x
 LIMITS = Limits()
 
 
@@ -78,7 +78,8 @@ def unicycle(pose: np.ndarray, u: float, omega: float, dt: float) -> np.ndarray:
 
 def features(pose: np.ndarray, sources: list[np.ndarray], goals: list[float], l_hat: float = 1.0):
     taus = [exact_tau(pose, s) for s in sources]
-    return tuple((TdoaFeature.clipped(t, A, l_hat), TdoaFeature(g, A, l_hat)) for t, g in zip(taus, goals, strict=True))
+    return tuple((TdoaFeature.clipped(t, A, l_hat), TdoaFeature(g, A, l_hat))
+                 for t, g in zip(taus, goals, strict=True))
 
 
 def simulate(pose, sources, goals, *, seconds, dt=0.02, motion=None, **task_options):
@@ -126,14 +127,9 @@ def test_paper_gain_parameters_and_slope() -> None:
 
 @pytest.mark.parametrize(
     "make",
-    [
-        lambda: AdaptiveGain(0.0, 0.0),
-        lambda: AdaptiveGain(1.0, -1.0, 1.0),
-        lambda: AdaptiveGain(1.0, 2.0, 3.0),
-        lambda: AdaptiveGain(1.0, 1.0, 2.0),
-        lambda: PaperGain(scale=0.0),
-        lambda: PaperGain(rate=math.nan),
-    ],
+    [lambda: AdaptiveGain(0.0, 0.0), lambda: AdaptiveGain(1.0, -1.0, 1.0),
+     lambda: AdaptiveGain(1.0, 2.0, 3.0), lambda: AdaptiveGain(1.0, 1.0, 2.0),
+     lambda: PaperGain(scale=0.0), lambda: PaperGain(rate=math.nan)],
 )
 def test_bad_gains_are_refused(make) -> None:
     with pytest.raises(ValueError):
@@ -189,7 +185,8 @@ speeds = st.floats(-1e6, 1e6, allow_subnormal=False)
 
 
 @given(u=speeds, omega=speeds, max_u=st.floats(0.01, 2.0), max_omega=st.floats(0.01, 5.0))
-def test_saturation_keeps_direction_and_bounds(u: float, omega: float, max_u: float, max_omega: float) -> None:
+def test_saturation_keeps_direction_and_bounds(u: float, omega: float,
+                                               max_u: float, max_omega: float) -> None:
     limits = Limits(max_u, max_omega)
     (su, somega), saturated = saturate((u, omega), limits)
     assert abs(su) <= max_u and abs(somega) <= max_omega
@@ -243,7 +240,7 @@ def test_on_the_axis_the_robot_turns_toward_the_source_at_the_bounded_rate() -> 
         step = Task(one(tau)).step(J_R)
         assert step.singular and step.saturated
         assert step.command == (0.0, sign * LIMITS.max_omega)
-    raw = control_law(np.zeros((1, 3)), [A], J_R, PaperGain())  # the bare law: bounded, no motion
+    raw = control_law(np.zeros((1, 3)), [A], J_R.jacobian, PaperGain())  # the bare law: bounded, no motion
     assert raw.rank == 0 and raw.command == (0.0, 0.0)
 
 
@@ -251,7 +248,8 @@ def stacked(k: int) -> tuple[tuple[TdoaFeature, TdoaFeature], ...]:
     taus = [0.55 * A, -0.2 * A, 0.1 * A][:k]
     goals = [0.64 * A, -0.64 * A, 0.0][:k]
     ranges = [1.0, 2.0, 1.5][:k]
-    return tuple((TdoaFeature(t, A, r), TdoaFeature(g, A, r)) for t, g, r in zip(taus, goals, ranges, strict=True))
+    return tuple((TdoaFeature(t, A, r), TdoaFeature(g, A, r))
+                 for t, g, r in zip(taus, goals, ranges, strict=True))
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
@@ -265,11 +263,11 @@ def test_task_step_equals_control_law_on_stacked_inputs(k: int, use_l: WhichL, i
     L = {WhichL.CURRENT: cur, WhichL.GOAL: goal, WhichL.MEAN: (cur + goal) / 2}[use_l]
     e = np.array([c.tau - g.tau for c, g in pairs])
     got = task.step(J_R)
-    want = control_law(L, e, J_R, task.gain, inputs=inputs, limits=LIMITS)
+    want = control_law(L, e, J_R.jacobian, task.gain, inputs=inputs, limits=LIMITS)
     assert np.allclose(got.L, L, rtol=1e-14) and np.array_equal(got.error, want.error)
     assert got.command == pytest.approx(want.command, rel=1e-12)
     # ... and control_law is -lambda pinv(J) e, computed here with numpy alone.
-    J = (L @ J_R)[:, inputs.columns]
+    J = (L @ J_R.jacobian)[:, inputs.columns]
     qdot = -task.gain(np.max(np.abs(e))) * np.linalg.pinv(J) @ e
     raw = (0.0, qdot[0]) if inputs is Inputs.OMEGA else tuple(qdot)
     assert got.raw_command == pytest.approx(raw, rel=1e-9)
@@ -288,18 +286,16 @@ def test_default_l_is_the_current_one_and_inputs_follow_the_paper() -> None:
     assert Task(stacked(2)).mode is Inputs.U_OMEGA
 
 
-@pytest.mark.parametrize(
-    ("k", "inputs"), [(1, Inputs.OMEGA), (1, Inputs.U_OMEGA), (2, Inputs.U_OMEGA), (3, Inputs.U_OMEGA)]
-)
+@pytest.mark.parametrize(("k", "inputs"), [(1, Inputs.OMEGA), (1, Inputs.U_OMEGA), (2, Inputs.U_OMEGA),
+                                           (3, Inputs.U_OMEGA)])
 def test_jacobian_of_each_mode_matches_the_exact_geometry(k: int, inputs: Inputs) -> None:
     """The law's J (k x 1 or k x 2) against finite differences, l_hat = the true ranges."""
     pose = np.array([0.2, -0.1, 0.3])
     sources = [np.array([2.5, 1.8]), np.array([3.0, -0.9]), np.array([1.9, 0.4])][:k]
     mid = (pose[0] + D_X * math.cos(pose[2]), pose[1] + D_X * math.sin(pose[2]))
     ranges = [math.dist(s, mid) for s in sources]
-    pairs = tuple(
-        (TdoaFeature(exact_tau(pose, s), A, r), TdoaFeature(0.0, A, r)) for s, r in zip(sources, ranges, strict=True)
-    )
+    pairs = tuple((TdoaFeature(exact_tau(pose, s), A, r), TdoaFeature(0.0, A, r))
+                  for s, r in zip(sources, ranges, strict=True))
     step = Task(pairs, inputs=inputs).step(J_R)
     truth = np.vstack([fd_jacobian(pose, s) for s in sources])[:, inputs.columns]
     tolerance = (D / min(ranges)) ** 2 / 4 * np.array([A / min(ranges), A])[inputs.columns]
@@ -313,10 +309,8 @@ def test_three_sources_command_decreases_the_error_norm() -> None:
     sources = [np.array([2.0, 1.5]), np.array([2.5, -1.0]), np.array([-0.5, 2.0])]
     goals = [0.5 * A, -0.5 * A, 0.8 * A]
     ranges = [math.dist(s, (D_X * math.cos(0.2), D_X * math.sin(0.2))) for s in sources]
-    pairs = tuple(
-        (TdoaFeature(exact_tau(pose, s), A, r), TdoaFeature(g, A, r))
-        for s, g, r in zip(sources, goals, ranges, strict=True)
-    )
+    pairs = tuple((TdoaFeature(exact_tau(pose, s), A, r), TdoaFeature(g, A, r))
+                  for s, g, r in zip(sources, goals, ranges, strict=True))
     step = Task(pairs, limits=None).step(J_R)
     assert step.rank == 2
     e_dot = np.vstack([fd_jacobian(pose, s) for s in sources]) @ np.array(step.command)
@@ -338,7 +332,7 @@ def test_three_sources_command_decreases_the_error_norm() -> None:
 )
 def test_singular_inputs_never_give_nan_or_inf(tau, goal, l_hat, d_x, inputs, use_l, limited) -> None:
     task = Task(one(tau * A, goal * A, l_hat), inputs=inputs, use_l=use_l, limits=LIMITS if limited else None)
-    step = task.step(robot_jacobian(d_x))
+    step = task.step(RobotModel(d_x=d_x))
     assert all(math.isfinite(c) for c in step.command + step.raw_command)
     assert np.all(np.isfinite(step.J)) and math.isfinite(step.lam)
     if limited:
@@ -350,7 +344,7 @@ def test_singular_inputs_never_give_nan_or_inf(tau, goal, l_hat, d_x, inputs, us
 
 def test_small_l_hat_with_pair_behind_the_axle_is_guarded() -> None:
     """D_x < 0: 1 + D_x nu / (A l_hat) vanishes at l_hat = -D_x nu / A (paper: l_hat <= D_x nu / A)."""
-    J_back = robot_jacobian(-0.2)
+    J_back = RobotModel(d_x=-0.2)
     tau = 0.1 * A
     l_singular = 0.2 * nu_of(tau, A)[()] / A
     step = Task(one(tau, 0.0, l_singular), limits=None).step(J_back)
@@ -440,7 +434,8 @@ def test_integral_is_off_by_default_and_antiwindup_freezes_it() -> None:
 
 
 def test_pairs_from_track_clips_and_checks() -> None:
-    track = TdoaTrack(stamp=1, tdoa=[1.0001 * A, -0.2 * A], measured=[True, False], desired=[0.5 * A, -0.5 * A])
+    track = TdoaTrack(stamp=1, tdoa=[1.0001 * A, -0.2 * A], measured=[True, False],
+                      desired=[0.5 * A, -0.5 * A])
     pairs = pairs_from_track(track, A, [1.0, 2.0])
     assert pairs[0][0].tau == A and pairs[1][0].l_hat == 2.0
     assert Task(pairs).error().tolist() == pytest.approx([0.5 * A, 0.3 * A])
