@@ -295,31 +295,60 @@ def _pooled_cross_spectrum(
     return phi if weight is None else _scaled(phi, np.take_along_axis(weight, choice, 1)[:, 0])
 
 
-def _coherence_weight(spec: np.ndarray, rows: np.ndarray, plan: GccPlan, s_rl: np.ndarray) -> np.ndarray:
-    """Per window and bin (W, B), in [0, 1]: how much of the pair's power is one plane wave.
+def _frame_stats(spec: np.ndarray) -> np.ndarray:
+    """(J, 4, B) per frame: Re and Im of X_R X_L^*, |X_L|^2, |X_R|^2, from real products of contiguous
+    real and imaginary parts (fast, and the same rounding wherever a frame sits; see `_cross`)."""
+    lr, li = np.ascontiguousarray(spec[0].real), np.ascontiguousarray(spec[0].imag)
+    rr, ri = np.ascontiguousarray(spec[1].real), np.ascontiguousarray(spec[1].imag)
+    out = np.empty((lr.shape[0], 4, lr.shape[1]))
+    tmp = np.empty_like(lr)
+    np.multiply(rr, lr, out=out[:, 0])
+    out[:, 0] += np.multiply(ri, li, out=tmp)
+    np.multiply(ri, lr, out=out[:, 1])
+    out[:, 1] -= np.multiply(rr, li, out=tmp)
+    np.multiply(lr, lr, out=out[:, 2])
+    out[:, 2] += np.multiply(li, li, out=tmp)
+    np.multiply(rr, rr, out=out[:, 3])
+    out[:, 3] += np.multiply(ri, ri, out=tmp)
+    return out
 
-    From the frames' auto- and cross-power sums S_LL, S_RR, S_RL over all the window's frames (the
-    complex coherence Gamma = S_RL / sqrt(S_LL S_RR); s_rl (W, B) is given, the caller has it):
+
+def _coherent_weighting(sums: np.ndarray, plan: GccPlan, phi: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """PHAT times the coherence weight, and that weight (both (W, B)), from the context sums (W, 4, B)
+    of `_frame_stats`; phi: the pooled cross-spectrum, or None when it is the sums' own S_RL (sum
+    pooling over the whole context), then worked out part by part.
+
+    The weight, per window and bin in [0, 1], says how much of the pair's power is one plane wave,
+    from the complex coherence Gamma = S_RL / sqrt(S_LL S_RR) over the context's frames:
     "msc": |Gamma|^2, the magnitude-squared coherence (1 for one source without reverberation or
     noise, near 0 for uncorrelated noise, sinc^2(2 pi f d / c) for a diffuse field);
     "cdr": CDR / (1 + CDR), CDR the coherent-to-diffuse ratio of Schwarz and Kellermann's estimator
     that needs no direction (IEEE/ACM TASLP 2015, arXiv:1502.03784) with the diffuse coherence
     Gamma_n = sinc(2 pi f d / c): the share of the power that is direct sound.
     """
-    parts = spec.view(np.float64)  # (2, J, 2B): real and imaginary parts interleaved
-    sq = parts * parts
-    power = np.moveaxis(sq[..., 0::2] + sq[..., 1::2], 0, 1)  # (J, 2, B): |X_L|^2, |X_R|^2 per frame
-    sums = _window_sums(power, rows, plan)  # (W, 2, B)
-    norm = sums[:, 0] * sums[:, 1]
+    s_re, s_im, s_ll, s_rr = sums[:, 0], sums[:, 1], sums[:, 2], sums[:, 3]
+    norm = s_ll * s_rr
     tiny = np.finfo(np.float64).tiny
+    mag2 = s_re * s_re + s_im * s_im
     if plan.weighting == "msc":
-        msc = np.divide(s_rl.real**2 + s_rl.imag**2, norm, out=np.zeros_like(norm), where=norm > tiny)
-        weight = np.minimum(msc, 1.0)
+        coherence = np.minimum(np.divide(mag2, norm, out=np.zeros_like(norm), where=norm > tiny), 1.0)
     else:
         inv = np.divide(1.0, np.sqrt(norm), out=np.zeros_like(norm), where=norm > tiny)
-        gamma = _scaled(s_rl, inv)
-        weight = _direct_share(gamma, plan.diffuse)
-    return weight if plan.coherence_power == 1.0 else weight**plan.coherence_power
+        gamma = np.empty(s_re.shape, dtype=np.complex128)
+        gamma.real, gamma.imag = s_re * inv, s_im * inv
+        coherence = _direct_share(gamma, plan.diffuse)
+    if plan.coherence_power != 1.0:
+        coherence = coherence**plan.coherence_power
+    if phi is not None:
+        return _scaled(_phat(phi, plan), coherence), coherence
+    # PHAT of S_RL / N, part by part: |S_RL / N| floored at phat_eps of the window's largest.
+    mag = np.sqrt(mag2) / plan.frames
+    floor = plan.phat_eps * mag.max(axis=-1, keepdims=True) + tiny
+    denom = np.maximum(mag, floor) if plan.phat_beta == 1.0 else np.maximum(mag, floor) ** plan.phat_beta
+    scale = coherence / (denom * plan.frames)
+    weighted = np.empty(s_re.shape, dtype=np.complex128)
+    weighted.real, weighted.imag = s_re * scale, s_im * scale
+    return weighted, coherence
 
 
 def _direct_share(gamma: np.ndarray, diffuse: np.ndarray | None) -> np.ndarray:
@@ -401,22 +430,33 @@ def gcc_windows(x: np.ndarray, plan: GccPlan, first: int = 0) -> tuple[np.ndarra
     energy = (sq[0] + sq[1]) / (2 * plan.window)
     spec, frame_rows = _frame_spectra(x, first, count, plan)
     pooled = frame_rows[:, -plan.pool_frames :]
-    coherent = plan.weighting != "phat"
-    cross = _cross(spec[1], spec[0]) if coherent or plan.pooling == "sum" else None
-    s_rl = _window_sums(cross, frame_rows[:, plan.onset_frames :], plan) if coherent else None
+    if plan.weighting != "phat":
+        stats = _frame_stats(spec)
+        sums = _window_sums(stats, frame_rows[:, plan.onset_frames :], plan)  # (W, 4, B) over the context
+        own_sum = plan.pooling == "sum" and plan.pool_frames == plan.frames and not plan.onset_frames
+        phi = None if own_sum else _pooled(spec, frame_rows, pooled, plan, stats)
+        weighted, coherence = _coherent_weighting(sums, plan, phi)
+        return energy, _correlation(weighted, plan, coherence)
+    phi = _pooled(spec, frame_rows, pooled, plan, None)
+    return energy, _correlation(_phat(phi, plan), plan)
+
+
+def _pooled(
+    spec: np.ndarray, frame_rows: np.ndarray, pooled: np.ndarray, plan: GccPlan, stats: np.ndarray | None
+) -> np.ndarray:
+    """phi of each window over its pooled frames, with onset weights when they are on."""
+    cross = None
+    if plan.pooling == "sum":
+        if stats is not None:
+            cross = np.empty((stats.shape[0], stats.shape[2]), dtype=np.complex128)
+            cross.real, cross.imag = stats[:, 0], stats[:, 1]
+        else:
+            cross = _cross(spec[1], spec[0])
     if plan.onset_frames:
         power = spec[0].real ** 2 + spec[0].imag ** 2 + spec[1].real ** 2 + spec[1].imag ** 2
         weight = _onset_weights(power, frame_rows, plan)[:, -plan.pool_frames :]
-        phi = _pooled_cross_spectrum(spec, pooled, plan.pooling, weight, cross)
-    elif s_rl is not None and plan.pooling == "sum" and plan.pool_frames == plan.frames:
-        phi = s_rl / plan.frames  # the pooled cross-spectrum is the coherence's own sum
-    else:
-        phi = _pooled_cross_spectrum(spec, pooled, plan.pooling, None, cross, plan)
-    weighted = _phat(phi, plan)
-    if s_rl is None:
-        return energy, _correlation(weighted, plan)
-    coherence = _coherence_weight(spec, frame_rows[:, plan.onset_frames :], plan, s_rl)
-    return energy, _correlation(_scaled(weighted, coherence), plan, coherence)
+        return _pooled_cross_spectrum(spec, pooled, plan.pooling, weight, cross)
+    return _pooled_cross_spectrum(spec, pooled, plan.pooling, None, cross, plan)
 
 
 def pick_peaks(corr: np.ndarray, plan: GccPlan) -> tuple[np.ndarray, np.ndarray]:
