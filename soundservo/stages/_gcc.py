@@ -300,17 +300,17 @@ def _frame_stats(spec: np.ndarray) -> np.ndarray:
     real and imaginary parts (fast, and the same rounding wherever a frame sits; see `_cross`)."""
     lr, li = np.ascontiguousarray(spec[0].real), np.ascontiguousarray(spec[0].imag)
     rr, ri = np.ascontiguousarray(spec[1].real), np.ascontiguousarray(spec[1].imag)
-    out = np.empty((lr.shape[0], 4, lr.shape[1]))
+    out = np.empty((4, *lr.shape))  # each statistic contiguous: strided outputs are many times slower
     tmp = np.empty_like(lr)
-    np.multiply(rr, lr, out=out[:, 0])
-    out[:, 0] += np.multiply(ri, li, out=tmp)
-    np.multiply(ri, lr, out=out[:, 1])
-    out[:, 1] -= np.multiply(rr, li, out=tmp)
-    np.multiply(lr, lr, out=out[:, 2])
-    out[:, 2] += np.multiply(li, li, out=tmp)
-    np.multiply(rr, rr, out=out[:, 3])
-    out[:, 3] += np.multiply(ri, ri, out=tmp)
-    return out
+    np.multiply(rr, lr, out=out[0])
+    out[0] += np.multiply(ri, li, out=tmp)
+    np.multiply(ri, lr, out=out[1])
+    out[1] -= np.multiply(rr, li, out=tmp)
+    np.multiply(lr, lr, out=out[2])
+    out[2] += np.multiply(li, li, out=tmp)
+    np.multiply(rr, rr, out=out[3])
+    out[3] += np.multiply(ri, ri, out=tmp)
+    return np.moveaxis(out, 0, 1)
 
 
 def _coherent_weighting(sums: np.ndarray, plan: GccPlan, phi: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
