@@ -1,11 +1,14 @@
 """The TDOA stage: GCC-PHAT peaks of each analysis window (paper section III-A, equations 17-19).
 
 `/audio` (records.Audio, int16, channel 0 left, 1 right) -> resampled to the processing rate by a
-streaming polyphase filter -> windows of N consecutive frames -> per frame the cross-spectrum
-X_right X_left^* (optionally weighted by how much the frame's power rose over the frames before it,
-`onset_frames`), pooled over the window ("max", eq. 19, or "sum", eq. 18) -> PHAT -> correlation on a
-zero-padded grid over |tau| <= A plus a margin -> the p best local maxima, parabola-refined ->
-`/tdoa/peaks` (records.TdoaPeaks, log_time = stamp = end of the window on the sample clock).
+streaming polyphase filter -> windows of N x frame_length (the paper's 53 ms) -> per analysis frame
+(the paper: the window's N frames; by default 340-sample frames at 50 % overlap reaching back over the
+`context` windows before, past samples only) the cross-spectrum X_right X_left^* (optionally weighted
+by how much the frame's power rose over the frames before it, `onset_frames`), pooled ("max", eq. 19,
+or "sum", eq. 18) -> PHAT, times the per-bin coherence of those frames (`weighting`, issue 11) ->
+correlation on a zero-padded grid over |tau| <= A plus a margin -> the p best local maxima,
+parabola-refined -> `/tdoa/peaks` (records.TdoaPeaks, log_time = stamp = end of the window on the
+sample clock).
 
 tau = t_right - t_left (s): a source on the left reaches the left microphone first, so tau > 0
 (SPEC section 1). A window whose energy fails the gate yields a TdoaPeaks with empty arrays, so the
