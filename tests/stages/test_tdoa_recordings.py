@@ -143,3 +143,30 @@ def test_brir_speech_bearing_sign_and_whole_utterance_error(room: str, woodworth
         errors.append(np.degrees(np.interp(tau, tau_of_theta, theta)) - azimuth)
     errors = np.abs(errors)
     assert errors.mean() < 3.0 and errors.max() < 6.0, np.round(errors, 1)
+
+
+def test_brir_room_a_windows_the_defaults_beat_one_plain_window() -> None:
+    """Issue 11 on measured responses (room A, RT60 0.32 s, real speech): the share of 53 ms windows
+    whose best peak is within one sample of the direct sound's TDOA (brute-force correlation of the
+    anechoic responses at the same azimuth). bench_perception measured 1.00 for the defaults and 0.81
+    for one plain 850-sample GCC-PHAT window over 13 azimuths x 2 speakers; here 4 of those azimuths,
+    3 s of one speaker, the windows within 10 dB of the median energy."""
+    speech, rate = sf.read(DATA / "speech" / "librispeech_198-209-0000.ogg")
+    speech = speech[: 3 * rate]
+    room, az = _brir("UniS_Room_A_BRIR_16k.sofa")
+    anechoic, _ = _brir("UniS_Anechoic_BRIR_16k.sofa")
+    plain = TdoaConfig(
+        frames=1, frame_length=850 / 16000, taper="rect", pooling="sum", analysis_frame=None, context=1,
+        frame_overlap=0.0, weighting="phat",
+    )  # fmt: skip
+    hits: dict[str, list[bool]] = {"default": [], "plain": []}
+    for i in (3, 12, 24, 33):  # -75, -30, +30, +75 deg
+        truth = _ir_tdoa(anechoic[i])
+        x = np.stack([fftconvolve(speech, room[i][1]), fftconvolve(speech, room[i][0])], axis=1)[: len(speech)]
+        for name, cfg in (("default", TdoaConfig()), ("plain", plain)):
+            peaks = tdoa_of_signal(x, rate, cfg)[3:]  # once the default's 3-window context is full
+            loud = np.median([p.energy for p in peaks]) / 10  # the speech, not its pauses
+            hits[name] += [abs(p.tdoa[0] - truth) <= 1 / 16000 for p in peaks if p.energy > loud]
+    default, one_window = np.mean(hits["default"]), np.mean(hits["plain"])
+    # the issue's target is "better than the plain window"; measured here 1.00 against 0.90
+    assert default > 0.95 and default > one_window + 0.05, (default, one_window, az[[3, 12, 24, 33]])
