@@ -34,8 +34,10 @@ _PAPER: dict[str, dict[str, Any]] = {
     "tdoa": {
         "rate": 16000, "frames": 10, "frame_length": 256 / 48000, "hop": None, "taper": "rect", "pooling": "max",
         "peaks": 5, "min_separation": 1 / 16000, "lag_margin": 1 / 16000, "padding": 4, "nfft": None,
-        "phat_eps": 1e-8, "phat_beta": 1.0, "band": None, "onset_frames": 0, "gate_dbfs": -60.0,
-        "gate_floor_db": None, "gate_floor_window": 3.0, "workers": 1,
+        "phat_eps": 1e-8, "phat_beta": 1.0, "band": None, "onset_frames": 0, "analysis_frame": None,
+        "frame_overlap": 0.0, "context": 1, "context_decay": 1.0, "pool_context": True, "weighting": "phat",
+        "coherence_power": 1.0, "gate_dbfs": -60.0, "gate_floor_db": None, "gate_floor_window": 3.0,
+        "gate_score": None, "workers": 1,
     },
     "init_cluster": {
         "windows": 40, "threshold": 1.0, "min_frequency": 0.4, "rank_weight": 0.5, "zero": "exclude",
@@ -68,6 +70,8 @@ UNITS: dict[str, str] = {
     "tdoa.pooling": "", "tdoa.peaks": "", "tdoa.min_separation": "s", "tdoa.lag_margin": "s", "tdoa.padding": "",
     "tdoa.nfft": "samples", "tdoa.phat_eps": "", "tdoa.phat_beta": "", "tdoa.band": "Hz", "tdoa.onset_frames": "",
     "tdoa.gate_dbfs": "dBFS", "tdoa.gate_floor_db": "dB", "tdoa.gate_floor_window": "s", "tdoa.workers": "",
+    "tdoa.analysis_frame": "s", "tdoa.frame_overlap": "", "tdoa.context": "windows", "tdoa.context_decay": "",
+    "tdoa.pool_context": "", "tdoa.weighting": "", "tdoa.coherence_power": "", "tdoa.gate_score": "",
     "init_cluster.windows": "", "init_cluster.threshold": "samples", "init_cluster.min_frequency": "",
     "init_cluster.rank_weight": "", "init_cluster.zero": "", "init_cluster.zero_width": "samples",
     "init_cluster.weighting": "",

@@ -28,6 +28,15 @@ __all__ = ["command"]
 @field_option("tdoa", "phat_beta", help="PHAT-beta exponent (1 = PHAT, the paper).")
 @field_option("tdoa", "band", callback=float_list, metavar="LO,HI", help="Only these frequencies (Hz); off = all.")
 @field_option("tdoa", "onset_frames", help="Weight frames by their energy rise over this many frames before; 0 = off.")
+@field_option("tdoa", "analysis_frame", help="Length (s) of the frames whose cross-spectra are pooled.")
+@field_option("tdoa", "frame_overlap", help="Share of an analysis frame overlapped by the next one.")
+@field_option("tdoa", "context", help="Windows a window's frame statistics span, itself included (past only).")
+@field_option("tdoa", "context_decay", help="Weight of each older window of the context relative to the next.")
+@field_option(
+    "tdoa", "weighting", help="Per-bin weight on PHAT: phat (the paper), msc (coherence), cdr (direct share)."
+)
+@field_option("tdoa", "coherence_power", help="Exponent of the coherence weight.")
+@field_option("tdoa", "gate_score", help="Confidence gate: windows whose best peak scores below this give no peaks.")
 @field_option("tdoa", "min_separation", help="Smallest distance between two peaks (s).")
 @field_option("model", "d", "--d", help="Microphone distance (m).")
 @field_option("model", "c", "--c", help="Speed of sound (m/s).")
@@ -47,8 +56,11 @@ def command(
 ) -> None:
     """Write `/tdoa/peaks` (soundservo_msgs/msg/TdoaPeaks) from the `/audio` of LOG ('-' = stdin).
 
-    Each window (about 53 ms) gives its p best GCC-PHAT peaks, best first; a silent window
-    (energy gate) gives an empty list so that the tracker predicts instead of jumping.
+    Each window (10 x 256 samples at 48 kHz, about 53 ms) gives its p best GCC-PHAT peaks, best first;
+    a silent window (energy gate) gives an empty list so that the tracker predicts instead of jumping.
+    By default the cross-spectra of 21 ms frames at 50 % overlap are pooled over the window and the two
+    before it (160 ms, past only, older windows weighing less) and weighted by their coherence;
+    `--preset paper` gives the paper's front end (85-sample frames, max pooling, PHAT).
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
     from soundservo.stages.tdoa import TdoaStage
