@@ -1,10 +1,14 @@
 """The closed loop in a simulated room: render audio for the current poses, run the live stages on
 it (capture, tdoa, servo with its tracker and control law), move the robot, log everything.
 
-One step is one TDOA window (10 frames of 256 samples at 48 kHz, 53 ms): the renderer produces the
-step's audio for the robot pose and source positions at the middle of the step (the geometry is held
-over a block), the same stage objects as `soundservo capture | tdoa | servo` turn it into a command,
-and the kinematic unicycle (acceleration limits, command latency) executes it. Ground truth goes to
+One step is one TDOA window (850 samples at 16 kHz, about 10 frames of 256 samples at 48 kHz, 53 ms):
+the renderer produces the step's audio for the robot pose and source positions at the middle of the
+step (the geometry is held over a block), the same stage objects as `soundservo capture | tdoa | servo`
+turn it into a command, and the kinematic unicycle (acceleration limits, command latency) executes it.
+A step ends with the first 256-sample frame that completes its window, the resampler's look-ahead
+included (`window_blocks`), so each window's command is given at the window's end plus under one frame
+(5.3 ms), as live; fixed 2560-sample steps drifted against the 2550-sample windows and made a window
+wait for the next step up to 53 ms. Ground truth goes to
 `/sim/truth/*` once per step: the drive-axle pose, the source positions, and the true TDOAs from the
 exact 3D geometry in the tracker's label order (ascending TDOA at the start).
 """
@@ -30,7 +34,7 @@ from soundservo.sim.truth import truth_messages
 from soundservo.stages.capture import CaptureConfig, CaptureStage
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.servo import ServoConfig, ServoStage
-from soundservo.stages.tdoa import TdoaConfig, TdoaStage
+from soundservo.stages.tdoa import StreamingResampler, TdoaConfig, TdoaStage
 from soundservo.stages.track import TrackerConfig
 
 __all__ = [
@@ -40,6 +44,7 @@ __all__ = [
     "servo_config_for",
     "tdoa_config_for",
     "tracker_config_for",
+    "window_blocks",
 ]
 
 _NS = 1_000_000_000
@@ -124,6 +129,24 @@ def desired_from_goal_pose(
     return tuple(float(v) for v in result.tdoa)
 
 
+def window_blocks(tdoa: TdoaConfig, rate: int, frame: int, total: int) -> Iterator[tuple[int, int]]:
+    """(start, length) of capture-rate blocks, each ending with the first `frame`-sample frame after
+    which the TDOA stage can complete one more window (its resampler's look-ahead included), until
+    `total` samples are covered. So every block yields exactly one window, and no window waits for
+    the next block."""
+    plan = tdoa.plan()
+    probe = StreamingResampler(rate, plan.rate)
+    n = 4 * rate
+    offset = -(-n * probe.up // probe.down) - probe.process(np.zeros((n, 2))).shape[0]  # look-ahead (output)
+    start, j = 0, 0
+    while start < total:
+        outputs = j * plan.hop + plan.window  # output samples that complete window j
+        needed = ((outputs + offset - 1) * probe.down) // probe.up + 1  # input samples that give them
+        end = max(-(-needed // frame) * frame, start + frame)
+        yield start, end - start
+        start, j = end, j + 1
+
+
 @dataclass
 class SimRun:
     """One closed-loop run of a scenario; iterate `messages()` to run it.
@@ -199,13 +222,15 @@ class SimRun:
         # the TDOA stage takes the step's frames as one block: its streaming resampler costs per
         # call, and the peaks are the same (the window boundaries do not depend on the blocking)
         tdoa = TdoaStage(self.tdoa, batch=n)  # type: ignore[arg-type]
-        for k in range(math.ceil(self.seconds * rate / n)):
-            t_mid_ns = ((2 * k + 1) * n * _NS) // (2 * rate)
+        total = math.ceil(self.seconds * rate / n) * n
+        for start, length in window_blocks(self.tdoa, rate, capture.config.frame, total):  # type: ignore[arg-type]
+            tdoa.batch = length  # drain at the step's last frame, which completes its window
+            t_mid_ns = ((2 * start + length) * _NS) // (2 * rate)
             odom = self.robot.advance_to(t_mid_ns)
             pose = (odom.x, odom.y, odom.theta)
             sources = s.source_positions(t_mid_ns / _NS)
             yield from truth_messages(s, t_mid_ns, pose, self.labels, self.desired)
-            for frame in capture.push(renderer.render(k * n, n, pose, sources)):
+            for frame in capture.push(renderer.render(start, length, pose, sources)):
                 yield frame  # the ten /audio frames, as a live capture logs them
                 for peaks in tdoa.process(frame):
                     yield peaks

@@ -10,6 +10,16 @@ L_i the interaction matrix (paper eq. 9, `features.interaction_matrix`), J_r the
 
     (u, omega) = -lambda(||e||_inf) J^+ e,   J = stack of the J_i (k x 2; eq. 16 for k = 2).
 
+For a moving source the error also changes on its own, de/dt = J qdot + de/dt_source, and a
+regulator lags by construction. The moving-target term of visual servoing (Chaumette and
+Hutchinson, "Visual servo control, Part I", IEEE RAM 2006) feeds an estimate of that part forward
+through the same pseudo-inverse:
+
+    (u, omega) = -lambda J^+ e - J^+ de/dt_hat,
+
+de/dt_hat being the tracker's estimate of each TDOA's own rate (what equation 21 with the commanded
+velocity does not explain), bounded and faded out when it is uncertain (`target_motion`).
+
 Modes (`Inputs`): OMEGA keeps only the omega column, u = 0 (eq. 11 for k = 1:
 omega = lambda e / (nu (1 + D_x nu / (A l_hat)))); U_OMEGA uses both columns: for k = 1 the
 pseudo-inverse J^+ = J^T (J J^T)^-1 of the 1 x 2 row (SPEC section 5: the printed eqs. 13-14 are not
@@ -53,6 +63,7 @@ __all__ = [
     "pairs_from_track",
     "pseudo_inverse",
     "saturate",
+    "target_motion",
 ]
 
 
@@ -215,6 +226,7 @@ class ServoStep:
         singular: True when a feature was regularised (source on the axis, l_hat too small; see Task).
         inputs: the mode.
         integral: the integral of the error (s s) used in this step, shape (k,); zeros when off.
+        feedforward: de/dt_hat (s/s) used in this step, shape (k,); zeros when off.
     """
 
     error: np.ndarray
@@ -228,6 +240,32 @@ class ServoStep:
     singular: bool = False
     inputs: Inputs = Inputs.U_OMEGA
     integral: np.ndarray = field(default_factory=lambda: _frozen(np.zeros(0)))
+    feedforward: np.ndarray = field(default_factory=lambda: _frozen(np.zeros(0)))
+
+
+def target_motion(
+    rate: np.ndarray, sigma: np.ndarray, predicted: np.ndarray, *, limit: float, sigma_ref: float, hold: float
+) -> np.ndarray:
+    """de/dt_hat (s/s) for the moving-target term: the tracker's own-rate estimate, faded and bounded.
+
+    Each source's rate r_i is weighted by w_i = w_sigma * w_pred, then clipped to |.| <= limit:
+    w_sigma = clip(2 - sigma_i / sigma_ref, 0, 1) (whole up to sigma_ref, none from 2 sigma_ref; NaN =
+    not known, whole), w_pred = clip(1 - predicted_i / hold, 0, 1): a track only predicted for
+    `hold` seconds or more gets no feedforward at all (its rate is then the model's, not the source's).
+
+    Args:
+        rate: r_i (s/s), shape (k,).
+        sigma: standard deviation of each r_i (s/s); inf = not estimated (weight 0), NaN = unknown.
+        predicted: how long each track has been predicted only (s); 0 = measured in this window.
+        limit: bound on |de/dt_hat_i| (s/s).
+        sigma_ref: the rate uncertainty at which the fade starts (s/s), > 0.
+        hold: the prediction time at which the feedforward is gone (s), > 0.
+    """
+    r = np.asarray(rate, dtype=np.float64)
+    s = np.asarray(sigma, dtype=np.float64)
+    w_sigma = np.where(np.isnan(s), 1.0, np.clip(2.0 - np.nan_to_num(s, nan=0.0) / sigma_ref, 0.0, 1.0))
+    w_pred = np.clip(1.0 - np.asarray(predicted, dtype=np.float64) / hold, 0.0, 1.0)
+    return np.clip(np.nan_to_num(w_sigma * w_pred * r), -limit, limit)
 
 
 def control_law(
@@ -241,8 +279,9 @@ def control_law(
     limits: Limits | None = None,
     integral: np.ndarray | None = None,
     integral_gain: float = 0.0,
+    feedforward: np.ndarray | None = None,
 ) -> ServoStep:
-    """The law qdot = -J^+ (lambda(||e||_inf) e + k_i integral) with J = L @ sensor_jacobian (eq. 8).
+    """The law qdot = -J^+ (lambda(||e||_inf) e + k_i integral + de/dt_hat), J = L @ sensor_jacobian (eq. 8).
 
     Args:
         L: stacked interaction matrices (k x 3), s per (m/s, m/s, rad/s) of the microphone frame.
@@ -254,18 +293,21 @@ def control_law(
         limits: when given, the command is scaled into them (direction kept).
         integral: the integral of e over time (s s), (k,); only read when integral_gain > 0.
         integral_gain: k_i (1/s^2); 0 (off) by default.
+        feedforward: de/dt_hat (s/s), (k,): the source's own motion to cancel (moving-target term);
+            None = off (the paper's regulator).
     """
     L, e, J_r = _checked_inputs(L, e, sensor_jacobian)
     J = (L @ J_r)[:, inputs.columns]
     lam = float(gain(float(np.max(np.abs(e)))))
     off = integral is None or integral_gain == 0.0
     integral_used = np.zeros_like(e) if off else _vector(integral, e.size)
+    ff = np.zeros_like(e) if feedforward is None else _vector(feedforward, e.size)
     J_pinv, rank = pseudo_inverse(J, rcond=rcond)
-    qdot = -J_pinv @ (lam * e + integral_gain * integral_used)
+    qdot = -J_pinv @ (lam * e + integral_gain * integral_used + ff)
     raw = (0.0, float(qdot[0])) if inputs is Inputs.OMEGA else (float(qdot[0]), float(qdot[1]))
     command, saturated = saturate(raw, limits) if limits is not None else (raw, False)
     return ServoStep(_frozen(e), _frozen(L), lam, rank, _frozen(J), command, raw, saturated,
-                     inputs=inputs, integral=_frozen(integral_used))
+                     inputs=inputs, integral=_frozen(integral_used), feedforward=_frozen(ff))
 
 
 def _checked_inputs(L: np.ndarray, e: np.ndarray, J_r: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -376,16 +418,20 @@ class Task:
             rows.append(np.mean([f.interaction(nu_min=nu_min, l_min=l_min) for f in at], axis=0))
         return np.vstack(rows), bool(singular)
 
-    def step(self, sensor_jacobian: np.ndarray, *, integral: np.ndarray | None = None) -> ServoStep:
+    def step(
+        self, sensor_jacobian: np.ndarray, *, integral: np.ndarray | None = None, feedforward: np.ndarray | None = None
+    ) -> ServoStep:
         """Evaluate the law once for the robot Jacobian J_r (3 x 2, `robot_jacobian(d_x)`).
 
         D_x is read from J_r[1, 1] (v_y of M per unit omega), for the factor_min guard.
-        `integral` is the running integral of the error (see `integrate`), used when integral_gain > 0.
+        `integral` is the running integral of the error (see `integrate`), used when integral_gain > 0;
+        `feedforward` is de/dt_hat (s/s, one per pair; see `target_motion`), None = off.
         """
         J_r = np.asarray(sensor_jacobian, dtype=np.float64)
         L, singular = self.interaction(float(J_r[1, 1]))
         step = control_law(L, self.error(), J_r, self.gain, inputs=self.mode, rcond=self.rcond,
-                           limits=self.limits, integral=integral, integral_gain=self.integral_gain)
+                           limits=self.limits, integral=integral, integral_gain=self.integral_gain,
+                           feedforward=feedforward)
         return replace(step, singular=singular)
 
     def integrate(self, integral: np.ndarray | None, step: ServoStep, dt: float) -> np.ndarray:

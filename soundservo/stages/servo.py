@@ -22,7 +22,17 @@ from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.robot.kinematics import robot_jacobian
-from soundservo.stages.control import AdaptiveGain, Gain, Inputs, Limits, PaperGain, Task, WhichL, pairs_from_track
+from soundservo.stages.control import (
+    AdaptiveGain,
+    Gain,
+    Inputs,
+    Limits,
+    PaperGain,
+    Task,
+    WhichL,
+    pairs_from_track,
+    target_motion,
+)
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt
@@ -52,6 +62,14 @@ class ServoConfig:
         stop_error: stop when ||e||_inf stays below this (s) for stop_hold (s); None = never.
         stop_hold: how long the error must stay small (s).
         hold_when_lost: command zero while any source is lost (the tracker predicts blind).
+        compensation: the moving-target term -J^+ de/dt_hat (control.target_motion): the tracker's
+            estimate of each TDOA's own rate fed forward (paper: off). Needs a tracker filter that
+            estimates it ("kalman"; "alpha-beta" without its uncertainty); with "paper" it is 0.
+        compensation_max: bound on |de/dt_hat| per source (s/s); 4e-4 is a bearing rate of about
+            0.45 rad/s in front of the pair (A = 0.9 ms), about the robot's max_omega.
+        compensation_sigma: rate uncertainty (s/s, the Kalman filter's) from which the term fades
+            out, gone at twice it.
+        compensation_hold: a track predicted only for this long (s) gets no feedforward (linear fade).
     """
 
     desired: tuple[float, ...] = (0.0,)
@@ -73,6 +91,10 @@ class ServoConfig:
     stop_error: float | None = None
     stop_hold: float = 1.0
     hold_when_lost: bool = True
+    compensation: bool = False
+    compensation_max: float = 4e-4
+    compensation_sigma: float = 1.5e-4
+    compensation_hold: float = 0.5
 
     def __post_init__(self) -> None:
         if self.inputs not in ("auto", "omega", "u-omega"):
@@ -85,6 +107,8 @@ class ServoConfig:
             raise ValueError("desired needs one TDOA per source")
         if self.l_hat <= 0:
             raise ValueError(f"l_hat must be > 0 m, got {self.l_hat}")
+        if not (self.compensation_max >= 0 and self.compensation_sigma > 0 and self.compensation_hold > 0):
+            raise ValueError("compensation_max must be >= 0, compensation_sigma and compensation_hold > 0")
 
     def make_gain(self) -> Gain:
         """The gain lambda(||e||_inf) this config names."""
@@ -178,7 +202,7 @@ class ServoStage:
             inputs=None if c.inputs == "auto" else Inputs(c.inputs), limits=c.limits,
             axis_margin=c.axis_margin, integral_gain=c.integral_gain, integral_limit=c.integral_limit,
         )  # fmt: skip
-        step = task.step(self._jr, integral=self._integral)
+        step = task.step(self._jr, integral=self._integral, feedforward=self._feedforward(dt))
         if c.integral_gain > 0:
             self._integral = task.integrate(self._integral, step, dt)
         self.last_error = step.error
@@ -186,6 +210,16 @@ class ServoStage:
             self.done = True
             return CmdVel(0.0, 0.0)
         return CmdVel(*step.command)
+
+    def _feedforward(self, dt: float) -> np.ndarray | None:
+        """de/dt_hat (s/s) of the moving-target term, None when off. tau* is constant, so the error's
+        own rate is the TDOA's: the tracker's source-rate state, bounded and faded (target_motion)."""
+        c = self.config
+        if not c.compensation:
+            return None
+        rate, sigma, windows = self.tracker.source_motion()  # type: ignore[union-attr]
+        return target_motion(rate, sigma, windows * dt, limit=c.compensation_max, sigma_ref=c.compensation_sigma,
+                             hold=c.compensation_hold)  # fmt: skip
 
     def applied(self, cmd: CmdVel) -> None:
         """The command the robot was actually sent for this window (after its own rounding): the

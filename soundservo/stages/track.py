@@ -247,6 +247,14 @@ class Tracker:
         """Per source: predicted for more than `max_lost` consecutive windows."""
         return self.lost_windows > self.config.max_lost
 
+    def source_motion(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per source, read-only: the own TDOA rate r that eq. 21 does not explain (s/s; 0 without a
+        filter), its standard deviation (s/s; the Kalman filter's, NaN for alpha-beta, inf for the
+        paper's tracker), and the consecutive windows it was only predicted (0 = measured now)."""
+        known = {"kalman": np.sqrt(self._cov[:, 1, 1]), "alpha-beta": np.full(self.k, np.nan)}
+        sigma = known.get(self.config.filter, np.full(self.k, np.inf))
+        return self.rate.copy(), np.array(sigma, dtype=np.float64), self.lost_windows.copy()
+
     def _validate(self, a: float) -> None:
         check_tdoa_range(self.desired[np.isfinite(self.desired)], a)
 
