@@ -51,17 +51,51 @@ SCENARIOS = ROOT / "data" / "scenarios"
 ONE_SAMPLE_US = 1e6 / 16000
 
 
-def paper_config(folder: Path, scenario: str) -> str:
-    """A --config file that puts back the paper's value of every key the scenario's tables set, and
-    the robot's own speed limits (the Pioneer's, SPEC section 4) in place of a slower [task.control]."""
+# The control law's variants (issue 12), as config overrides (table -> values) on top of a preset.
+# The paper's law: the regulator with the paper's gain, no moving-target term, no integral.
+LAW_OFF = {"compensation": False, "gain": "paper", "gain_scale": 5.0, "gain_rate": 4000.0, "integral_gain": 0.0}
+LAW_ON = {**LAW_OFF, "compensation": True}
+VARIANTS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
+    "paper": ("paper", {"servo": LAW_OFF}),
+    "robust": ("robust", {"servo": LAW_OFF}),
+    "robust+ff": ("robust", {"servo": LAW_ON}),
+    "robust+i": ("robust", {"servo": {**LAW_OFF, "integral_gain": 4.0}}),
+    "robust+ff+i": ("robust", {"servo": {**LAW_ON, "integral_gain": 4.0}}),
+    "robust+floor": ("robust", {"servo": {**LAW_OFF, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0}}),
+    "robust+ff+floor": ("robust", {"servo": {**LAW_ON, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0}}),
+    "robust+ff+floor2": ("robust", {"servo": {**LAW_ON, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 2.0}}),
+    "robust+ff+const3": ("robust", {"servo": {**LAW_ON, "gain": "constant", "gain_zero": 3.0}}),
+    "default": ("robust", {}),  # the code defaults on top of the scenario files
+}
+# Seed sets: tune on one, report on the other (never the same).
+SEED_SETS = {"tune": 0, "report": 1000}
+
+
+def paper_tables(scenario: str) -> dict[str, dict[str, Any]]:
+    """The tables that put back the paper's value of every key the scenario's tables set, and the
+    robot's own speed limits (the Pioneer's, SPEC section 4) in place of a slower [task.control]."""
     s = load_scenario(SCENARIOS / f"{scenario}.toml")
-    lines = []
+    tables: dict[str, dict[str, Any]] = {}
     for table, cls, keys in (("tdoa", TdoaConfig, s.task.tdoa), ("track", TrackerConfig, s.task.track)):
         defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+        tables[table] = {k: defaults[k] for k in keys}
+    tables["servo"] = {"max_u": s.robot.max_u, "max_omega": s.robot.max_omega}
+    return tables
+
+
+def variant_config(folder: Path, scenario: str, variant: str) -> str | None:
+    """A --config file for one variant: its preset's tables, then its overrides (None: nothing to set)."""
+    preset, overrides = VARIANTS[variant]
+    tables = paper_tables(scenario) if preset == "paper" else {}
+    for table, values in overrides.items():
+        tables[table] = {**tables.get(table, {}), **values}
+    if not tables:
+        return None
+    lines = []
+    for table, values in tables.items():
         lines.append(f"[{table}]")
-        lines += [f"{k} = {json.dumps(defaults[k])}" for k in keys]
-    lines += ["[servo]", f"max_u = {s.robot.max_u!r}", f"max_omega = {s.robot.max_omega!r}"]
-    path = folder / f"paper-{scenario}.toml"
+        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path = folder / f"{variant}-{scenario}.toml"
     path.write_text("\n".join(lines) + "\n")
     return str(path)
 
@@ -126,15 +160,20 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=None, help="simulated seconds [each scenario's]")
     ap.add_argument("--scenarios", default="paper-a,paper-b,hard-behind")
     ap.add_argument("--details", action="store_true", help="also print one row per run")
+    ap.add_argument("--variants", default="paper,robust", help=f"comma-separated, of {', '.join(VARIANTS)}")
+    ap.add_argument("--seed-set", choices=sorted(SEED_SETS), default="tune",
+                    help="tune: seeds 0..N-1 (used to choose settings); report: 1000..1000+N-1 (never tuned on)")
     args = ap.parse_args()
     names = args.scenarios.split(",")
+    variants = args.variants.split(",")
+    first = SEED_SETS[args.seed_set]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         jobs, keys = [], []
         for name in names:
-            configs = {"paper": paper_config(folder, name), "robust": None}
+            configs = {v: variant_config(folder, name, v) for v in variants}
             for preset, config in configs.items():
-                for seed in range(args.seeds):
+                for seed in range(first, first + args.seeds):
                     out = str(folder / f"{name}-{preset}-{seed:03d}.mcap")
                     jobs.append(SimJob(str(SCENARIOS / f"{name}.toml"), out, seed, args.duration, config=config))
                     keys.append((name, preset))
@@ -149,20 +188,23 @@ def main() -> None:
         results.setdefault(key, []).append(o.value)
         if args.details:
             print(key, o.value)
-    print(f"{args.seeds} seeds per scenario and preset, {len(jobs)} runs in {elapsed:.0f} s\n")
-    print("| scenario | preset | success | converge s | lag mean deg | lag p95 deg | tdoa err us | wall/sim |")
+    print(f"seeds {first}-{first + args.seeds - 1} ({args.seed_set} set) per scenario and variant, "
+          f"{len(jobs)} runs in {elapsed:.0f} s\n")  # fmt: skip
+    print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | tdoa err us | wall/sim |")
     print("|---|---|---|---|---|---|---|---|")
+    base = variants[0]
     for name in names:
-        s = {p: summarise(results.get((name, p), []), name) for p in ("paper", "robust")}
-        for p in ("paper", "robust"):
+        s = {p: summarise(results.get((name, p), []), name) for p in variants}
+        for p in variants:
             r = s[p]
             print(f"| {name} | {p} | {r['success']:.0%} | {r['converge']:.2f} | {r['lag_mean']:.1f} | "
                   f"{r['lag_p95']:.1f} | {r['tdoa_err']:.0f} | {r['speed']:.3f} |")  # fmt: skip
-        ratio = {k: s["robust"][k] / s["paper"][k] if s["paper"][k] else math.nan for k in s["paper"]}
-        cells = " | ".join(
-            f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
-        )
-        print(f"| {name} | robust/paper | {cells} |")
+        for p in variants[1:]:
+            ratio = {k: s[p][k] / s[base][k] if s[base][k] else math.nan for k in s[base]}
+            cells = " | ".join(
+                f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
+            )
+            print(f"| {name} | {p}/{base} | {cells} |")
 
 
 if __name__ == "__main__":

@@ -244,7 +244,15 @@ class ServoStep:
 
 
 def target_motion(
-    rate: np.ndarray, sigma: np.ndarray, predicted: np.ndarray, *, limit: float, sigma_ref: float, hold: float
+    rate: np.ndarray,
+    sigma: np.ndarray,
+    predicted: np.ndarray,
+    *,
+    limit: float,
+    sigma_ref: float,
+    hold: float,
+    error: np.ndarray | None = None,
+    ahead: float = math.inf,
 ) -> np.ndarray:
     """de/dt_hat (s/s) for the moving-target term: the tracker's own-rate estimate, faded and bounded.
 
@@ -252,6 +260,9 @@ def target_motion(
     w_sigma = clip(2 - sigma_i / sigma_ref, 0, 1) (whole up to sigma_ref, none from 2 sigma_ref; NaN =
     not known, whole), w_pred = clip(1 - predicted_i / hold, 0, 1): a track only predicted for
     `hold` seconds or more gets no feedforward at all (its rate is then the model's, not the source's).
+    With `error` given, w_ahead = clip(1 - |e_i| / ahead, 0, 1) where e_i and r_i have opposite signs
+    (the robot is ahead of the source in its direction of motion: the source slowed down or stopped
+    and the rate estimate, a filter's, still says it moves): the term lets go before it overshoots.
 
     Args:
         rate: r_i (s/s), shape (k,).
@@ -260,12 +271,19 @@ def target_motion(
         limit: bound on |de/dt_hat_i| (s/s).
         sigma_ref: the rate uncertainty at which the fade starts (s/s), > 0.
         hold: the prediction time at which the feedforward is gone (s), > 0.
+        error: e = tau - tau* (s), (k,); None = no w_ahead.
+        ahead: the error ahead of the source at which the term is gone (s); inf = never.
     """
     r = np.asarray(rate, dtype=np.float64)
     s = np.asarray(sigma, dtype=np.float64)
-    w_sigma = np.where(np.isnan(s), 1.0, np.clip(2.0 - np.nan_to_num(s, nan=0.0) / sigma_ref, 0.0, 1.0))
+    known = np.where(np.isfinite(s), s, 0.0)
+    w_sigma = np.where(np.isnan(s), 1.0, np.where(np.isinf(s), 0.0, np.clip(2.0 - known / sigma_ref, 0.0, 1.0)))
     w_pred = np.clip(1.0 - np.asarray(predicted, dtype=np.float64) / hold, 0.0, 1.0)
-    return np.clip(np.nan_to_num(w_sigma * w_pred * r), -limit, limit)
+    w = w_sigma * w_pred
+    if error is not None:
+        e = np.asarray(error, dtype=np.float64)
+        w = w * np.where(e * r < 0.0, np.clip(1.0 - np.abs(e) / ahead, 0.0, 1.0), 1.0)
+    return np.clip(np.nan_to_num(w * r), -limit, limit)
 
 
 def control_law(

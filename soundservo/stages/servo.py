@@ -70,6 +70,8 @@ class ServoConfig:
         compensation_sigma: rate uncertainty (s/s, the Kalman filter's) from which the term fades
             out, gone at twice it.
         compensation_hold: a track predicted only for this long (s) gets no feedforward (linear fade).
+        compensation_ahead: error (s) ahead of the source's estimated motion at which the term is gone
+            (a source that stops: the filter's rate lags; see control.target_motion); inf = never.
     """
 
     desired: tuple[float, ...] = (0.0,)
@@ -95,6 +97,7 @@ class ServoConfig:
     compensation_max: float = 4e-4
     compensation_sigma: float = 1.5e-4
     compensation_hold: float = 0.5
+    compensation_ahead: float = math.inf
 
     def __post_init__(self) -> None:
         if self.inputs not in ("auto", "omega", "u-omega"):
@@ -107,8 +110,10 @@ class ServoConfig:
             raise ValueError("desired needs one TDOA per source")
         if self.l_hat <= 0:
             raise ValueError(f"l_hat must be > 0 m, got {self.l_hat}")
-        if not (self.compensation_max >= 0 and self.compensation_sigma > 0 and self.compensation_hold > 0):
+        if not (self.compensation_max >= 0 and min(self.compensation_sigma, self.compensation_hold) > 0):
             raise ValueError("compensation_max must be >= 0, compensation_sigma and compensation_hold > 0")
+        if not self.compensation_ahead > 0:
+            raise ValueError(f"compensation_ahead must be > 0 s, got {self.compensation_ahead}")
 
     def make_gain(self) -> Gain:
         """The gain lambda(||e||_inf) this config names."""
@@ -158,6 +163,7 @@ class ServoStage:
         self.done = False
         self.windows = 0
         self.last_error: np.ndarray | None = None
+        self.last_feedforward: np.ndarray | None = None  # de/dt_hat (s/s) the law used, None = off
         self._jr = robot_jacobian(self.config.d_x)
         self._gain = self.config.make_gain()
 
@@ -202,16 +208,17 @@ class ServoStage:
             inputs=None if c.inputs == "auto" else Inputs(c.inputs), limits=c.limits,
             axis_margin=c.axis_margin, integral_gain=c.integral_gain, integral_limit=c.integral_limit,
         )  # fmt: skip
-        step = task.step(self._jr, integral=self._integral, feedforward=self._feedforward(dt))
+        step = task.step(self._jr, integral=self._integral, feedforward=self._feedforward(task.error(), dt))
         if c.integral_gain > 0:
             self._integral = task.integrate(self._integral, step, dt)
         self.last_error = step.error
+        self.last_feedforward = None if not c.compensation else step.feedforward
         if self._stop_reached(float(np.max(np.abs(step.error))), peaks.stamp):
             self.done = True
             return CmdVel(0.0, 0.0)
         return CmdVel(*step.command)
 
-    def _feedforward(self, dt: float) -> np.ndarray | None:
+    def _feedforward(self, error: np.ndarray, dt: float) -> np.ndarray | None:
         """de/dt_hat (s/s) of the moving-target term, None when off. tau* is constant, so the error's
         own rate is the TDOA's: the tracker's source-rate state, bounded and faded (target_motion)."""
         c = self.config
@@ -219,7 +226,7 @@ class ServoStage:
             return None
         rate, sigma, windows = self.tracker.source_motion()  # type: ignore[union-attr]
         return target_motion(rate, sigma, windows * dt, limit=c.compensation_max, sigma_ref=c.compensation_sigma,
-                             hold=c.compensation_hold)  # fmt: skip
+                             hold=c.compensation_hold, error=error, ahead=c.compensation_ahead)  # fmt: skip
 
     def applied(self, cmd: CmdVel) -> None:
         """The command the robot was actually sent for this window (after its own rounding): the

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from soundservo.log import topics
 from soundservo.log.reader import LogReader
 from soundservo.sim.loop import SimRun
 from soundservo.sim.scenario import load_scenario
@@ -187,6 +188,42 @@ def test_a_step_batched_tdoa_gives_the_peaks_of_ten_frames_at_the_step_end():
         assert all(not o for o in out[:-1])  # nothing before the step's last frame
         b += out[-1]
     assert len(a) == len(b) >= 11 and all(x == y for x, y in zip(a, b, strict=True))
+
+
+def test_each_window_is_acted_on_within_a_frame_of_its_end(paper_a_log):
+    """The loop's steps end with the frame that completes a window (resampler look-ahead included):
+    every window's peaks and command come out before the next step's audio, at most one 256-sample
+    frame (5.3 ms) plus the look-ahead after the window's last sample. Fixed 2560-sample steps drifted
+    against the 2550-sample windows, and a window waited up to 53 ms for the next step."""
+    last_audio_end, waits, windows_per_step, in_step = None, [], [], 0
+    for m in LogReader(paper_a_log):
+        if m.topic == topics.TRUTH_ROBOT:  # one per step, before its audio
+            windows_per_step.append(in_step)
+            in_step = 0
+        elif m.topic == "/audio":
+            last_audio_end = m.record.end
+        elif m.topic == "/tdoa/peaks":
+            in_step += 1
+            waits.append((last_audio_end - m.record.stamp) * 1e-9)
+    assert len(waits) > 100
+    assert max(waits) < 256 / 48000 + 1e-3 and min(waits) >= 0.0
+    assert set(windows_per_step[1:]) == {1}  # exactly one window per step
+
+
+def test_window_blocks_end_where_the_tdoa_stage_completes_a_window():
+    """window_blocks against the TDOA stage itself: feeding each block frame by frame, the window
+    comes out with the block's last frame and not before."""
+    from soundservo.sim.loop import window_blocks
+    from soundservo.stages.capture import CaptureConfig, CaptureStage
+    from soundservo.stages.tdoa import TdoaConfig, TdoaStage
+
+    rng = np.random.default_rng(0)
+    cap, stage = CaptureStage(48000, 2, CaptureConfig()), TdoaStage(TdoaConfig())
+    blocks = list(window_blocks(TdoaConfig(), 48000, 256, 48000 * 3))
+    assert sum(n for _, n in blocks) >= 48000 * 3 and all(n % 256 == 0 for _, n in blocks)
+    for start, n in blocks[:-1]:
+        out = [stage.process(f) for f in cap.push(rng.normal(0, 0.1, (n, 2)))]
+        assert [len(o) for o in out] == [0] * (len(out) - 1) + [1], start
 
 
 def test_realtime_streams_audio_at_the_pace_of_a_sound_card():

@@ -27,6 +27,7 @@ from soundservo.stages.control import (
     pairs_from_track,
     pseudo_inverse,
     saturate,
+    target_motion,
 )
 from soundservo.stages.features import FeatureError, TdoaFeature, nu_of
 
@@ -82,15 +83,21 @@ def features(pose: np.ndarray, sources: list[np.ndarray], goals: list[float], l_
                  for t, g in zip(taus, goals, strict=True))
 
 
-def simulate(pose, sources, goals, *, seconds, dt=0.02, motion=None, **task_options):
-    """Closed loop; `motion(t)` optionally moves the sources. Returns final pose, error history."""
+def simulate(pose, sources, goals, *, seconds, dt=0.02, motion=None, feedforward=False, l_hat=1.0, **task_options):
+    """Closed loop; `motion(t)` optionally moves the sources. Returns final pose, error history.
+    feedforward: feed the sources' own TDOA rate forward, here exact (finite differences of the
+    geometry with the robot held still), standing for a perfect tracker."""
     pose = np.asarray(pose, dtype=float)
     integral, errors = None, []
     for n in range(round(seconds / dt)):
         if motion is not None:
             sources = motion(n * dt)
-        task = Task(features(pose, sources, goals), **task_options)
-        step = task.step(J_R, integral=integral)
+        task = Task(features(pose, sources, goals, l_hat), **task_options)
+        ff = None
+        if feedforward and motion is not None:
+            ahead = motion(n * dt + 1e-4)
+            ff = [(exact_tau(pose, s1) - exact_tau(pose, s0)) / 1e-4 for s0, s1 in zip(sources, ahead, strict=True)]
+        step = task.step(J_R, integral=integral, feedforward=ff)
         integral = task.integrate(integral, step, dt)
         errors.append(step.error)
         pose = unicycle(pose, *step.command, dt)
@@ -413,6 +420,65 @@ def test_integral_term_cuts_the_lag_behind_a_moving_source() -> None:
     lag_p, lag_pi = np.max(np.abs(p_only[-100:])), np.max(np.abs(with_i[-100:]))
     assert lag_p > 0.02 * A
     assert lag_pi < lag_p / 10
+
+
+def _circling_at(rate: float, stop: float = math.inf):
+    def motion(t: float) -> list[np.ndarray]:
+        ang = 0.3 + rate * min(t, stop)
+        return [np.array([D_X + 1.5 * math.cos(ang), 1.5 * math.sin(ang)])]
+
+    return motion
+
+
+def test_the_moving_target_term_cancels_the_lag_of_the_regulator() -> None:
+    """A source circling at 0.35 rad/s (20 deg/s): the regulator lags > 5 deg, with -J^+ de/dt it is gone."""
+    motion = _circling_at(0.35)
+    start = motion(0.0)
+    pose_p, _ = simulate([0.0, 0.0, 0.0], start, [0.0], seconds=15.0, motion=motion)
+    pose_f, _ = simulate([0.0, 0.0, 0.0], start, [0.0], seconds=15.0, motion=motion, feedforward=True)
+    end = motion(15.0)[0]  # where the source is when the robot reaches its final pose
+    assert math.degrees(bearing(pose_p, end)) > 5.0
+    assert abs(math.degrees(bearing(pose_f, end))) < 0.2
+
+
+@pytest.mark.parametrize("l_hat", [0.5, 4.5])  # 1/3 and 3 times the true 1.5 m
+def test_the_moving_target_term_with_a_wrong_l_hat_still_converges(l_hat: float) -> None:
+    motion = _circling_at(0.3, stop=8.0)
+    pose, errors = simulate([0.0, 0.0, 0.0], motion(0.0), [0.0], seconds=14.0, motion=motion, feedforward=True,
+                            l_hat=l_hat)  # fmt: skip
+    assert abs(errors[-1, 0]) < 1e-3 * A
+    assert abs(bearing(pose, motion(14.0)[0])) < math.radians(0.1)
+
+
+def test_control_law_feedforward_is_minus_pinv_of_the_rate() -> None:
+    """qdot = -J^+ (lambda e + de/dt_hat), computed here with numpy alone; zero feedforward = off."""
+    pairs = stacked(2)
+    task = Task(pairs, limits=None)
+    ff = np.array([1e-4, -2e-4])
+    got = task.step(J_R, feedforward=ff)
+    J = (got.L @ J_R)[:, Inputs.U_OMEGA.columns]
+    want = -np.linalg.pinv(J) @ (got.lam * got.error + ff)
+    assert got.raw_command == pytest.approx(tuple(want), rel=1e-9)
+    assert got.feedforward.tolist() == ff.tolist()
+    assert task.step(J_R, feedforward=[0.0, 0.0]).command == task.step(J_R).command
+
+
+@given(
+    rate=st.floats(-1e-3, 1e-3),
+    sigma=st.one_of(st.floats(0.0, 1e-3), st.just(math.nan), st.just(math.inf)),
+    predicted=st.floats(0.0, 2.0),
+    error=st.floats(-A, A),
+)
+def test_target_motion_is_bounded_and_faded(rate: float, sigma: float, predicted: float, error: float) -> None:
+    kw = {"limit": 4e-4, "sigma_ref": 1.5e-4, "hold": 0.5}
+    ff = target_motion([rate], [sigma], [predicted], **kw, error=[error], ahead=3e-5)[0]
+    assert abs(ff) <= 4e-4 and abs(ff) <= abs(rate) and ff * rate >= 0.0  # bounded, never reversed
+    if predicted >= 0.5 or sigma >= 3e-4 or (error * rate < 0 and abs(error) >= 3e-5):
+        assert ff == 0.0  # long predicted, too uncertain, or ahead of the source: nothing
+    if predicted == 0.0 and (math.isnan(sigma) or sigma <= 1.5e-4) and error * rate >= 0:
+        assert ff == pytest.approx(float(np.clip(rate, -4e-4, 4e-4)))  # measured and certain: all of it
+    assert target_motion([rate], [sigma], [predicted], **kw)[0] == pytest.approx(  # fades are independent
+        target_motion([rate], [sigma], [predicted], **kw, error=[0.0], ahead=3e-5)[0])
 
 
 def test_integral_is_off_by_default_and_antiwindup_freezes_it() -> None:

@@ -3,6 +3,7 @@ synthetic peaks from the exact geometry with a kinematic robot (no acoustics).""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,8 +11,10 @@ import pytest
 
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks
-from soundservo.robot.unicycle import Unicycle
+from soundservo.robot.base import Limits
+from soundservo.robot.unicycle import Accel, Unicycle
 from soundservo.stages.servo import ServoConfig, ServoStage
+from soundservo.stages.track import TrackerConfig
 
 A = 0.31 / 343
 WINDOW_NS = 53_333_333
@@ -131,3 +134,101 @@ def test_the_integral_term_accumulates_in_the_stage():
     cmd = next(m.record for m in out if m.topic == "/cmd_vel")
     plain_cmd = plain._cmd
     assert cmd.omega > plain_cmd.omega > 0  # the integral adds to the turn toward the source
+
+
+# --- following a moving source (issue 12): the moving-target term, on the exact geometry ------------
+#
+# A Pioneer-like robot (the scenario files' acceleration limits and 50 ms command latency), exact
+# TDOAs every 53 ms with 5 us noise (no acoustics), the Kalman tracker. The source moves on a circle of
+# radius 1.5 m around the microphones' start at a constant angular rate, then (optionally) stops.
+
+KALMAN = TrackerConfig(filter="kalman", gate=2.5, min_score=0.35)
+LAW_OFF = {"compensation": False, "gain": "paper"}
+
+
+def _bearing(pose, source, d_x=0.1):
+    """Bearing of the source from the microphones' midpoint (rad, CCW from forward, in (-pi, pi])."""
+    x, y, th = pose
+    ang = math.atan2(source[1] - y - d_x * math.sin(th), source[0] - x - d_x * math.cos(th)) - th
+    return math.atan2(math.sin(ang), math.cos(ang))
+
+
+def _circling(rate, *, start=0.3, radius=1.5, stop=None, centre=(0.1, 0.0)):
+    def position(t):
+        ang = start + rate * (min(t, stop) if stop is not None else t)
+        return (centre[0] + radius * math.cos(ang), centre[1] + radius * math.sin(ang))
+
+    return position
+
+
+def _follow(position, seconds, *, l_hat=1.0, silent=(), seed=1, **servo):
+    """Closed loop on a moving source; returns times (s), bearing errors (rad) and the stage.
+    `silent`: (t0, t1) spans without the source's peak (a lost track)."""
+    rng = np.random.default_rng(seed)
+    robot = Unicycle((0.0, 0.0, 0.0), Limits(0.3, math.radians(45)), Accel(0.3, math.radians(100)), latency=0.05)
+    tau0 = _exact_tdoa((0.0, 0.0, 0.0), position(0.0))
+    config = ServoConfig(desired=(0.0,), l_hat=l_hat, **servo)
+    tracker = dataclasses.replace(KALMAN, l_hat=l_hat)
+    stage = ServoStage(config, tracker, init=TdoaInit(0, [tau0], [1.0], [0.0], 40))
+    times, errors, feedforward = [], [], []
+    for i in range(1, int(seconds / 0.0533)):
+        t = i * WINDOW_NS
+        odom = robot.advance_to(t)
+        pose, source = (odom.x, odom.y, odom.theta), position(t * 1e-9)
+        quiet = any(a <= t * 1e-9 < b for a, b in silent)
+        peaks = [] if quiet else [_exact_tdoa(pose, source) + rng.normal(0, 5e-6)]
+        for m in stage.process(_peaks(t, [*peaks, *rng.uniform(-A, A, 2)], [1.0] * len(peaks) + [0.1, 0.1])):
+            if m.topic == "/cmd_vel":
+                robot.command(m.record.u, m.record.omega, t)
+        times.append(t * 1e-9)
+        errors.append(_bearing(pose, source))
+        feedforward.append(stage.last_feedforward)
+    return np.array(times), np.array(errors), stage, feedforward
+
+
+def test_the_moving_target_term_removes_the_steady_lag():
+    circling = _circling(0.3)  # 17 deg/s, 0.45 m/s at 1.5 m: a brisk walk
+    t, plain, _, _ = _follow(circling, 20.0, **LAW_OFF)
+    _, fed, _, _ = _follow(circling, 20.0, compensation=True, gain="paper")
+    steady = t > 10.0
+    lag_plain, lag_fed = np.degrees(np.mean(plain[steady])), np.degrees(np.mean(fed[steady]))
+    assert lag_plain > 5.0  # the regulator lags behind, on the side the source moves to (left)
+    assert abs(lag_fed) < 1.0
+    assert np.degrees(np.max(np.abs(fed[steady]))) < 3.0  # and it holds, not only on average
+
+
+def test_a_source_that_stops_is_not_overshot():
+    # paper-a's walk: 0.25 m/s at 1.5 m (9.5 deg/s). At 17 deg/s the robot alone (50 ms latency, one
+    # 53 ms window, 100 deg/s^2 to stop) carries it 3 deg past a source that stops: see the notes.
+    stops = _circling(0.17, stop=10.0)
+    t, err, _, _ = _follow(stops, 20.0, compensation=True, gain="paper")
+    after = t > 10.0
+    # the source moved left (bearing error > 0 while lagging); an overshoot is an error < 0
+    assert np.degrees(-np.min(err[after])) < 5.0
+    assert np.degrees(np.max(np.abs(err[t > 14.0]))) < 1.0  # settled within 4 s, no oscillation
+    rebound = err[(t > t[after][np.argmin(err[after])]) & (t < 14.0)]
+    assert np.degrees(np.max(rebound)) < 1.5  # back from the overshoot without swinging past again
+
+
+@pytest.mark.parametrize("l_hat", [0.5, 4.5])  # 1/3 and 3 times the true 1.5 m
+def test_a_wrong_l_hat_still_converges_and_follows(l_hat):
+    t, err, stage, _ = _follow(_circling(0.3, stop=12.0), 20.0, l_hat=l_hat, compensation=True, gain="paper")
+    assert abs(np.degrees(np.mean(err[(t > 6.0) & (t < 12.0)]))) < 1.0  # following
+    assert np.degrees(np.max(np.abs(err[t > 16.0]))) < 1.0  # and still after the stop
+    assert not stage.tracker.lost.any()
+
+
+def test_a_source_that_passes_behind_is_caught_and_followed():
+    # starts behind the robot (bearing 160 deg) and circles at 14 deg/s (hard-behind's speaker)
+    t, err, _, _ = _follow(_circling(0.25, start=math.radians(160)), 25.0, compensation=True, gain="paper")
+    assert np.degrees(np.max(np.abs(err[t > 12.0]))) < 3.0
+
+
+def test_the_term_is_faded_out_on_a_track_only_predicted():
+    circling = _circling(0.3)
+    t, err, stage, ff = _follow(circling, 16.0, silent=[(8.0, 10.0)], compensation=True, gain="paper")
+    quiet = [f[0] for f, ti in zip(ff, t, strict=True) if 8.0 + 0.5 <= ti < 10.0 and f is not None]
+    moving = [f[0] for f, ti in zip(ff, t, strict=True) if 6.0 <= ti < 8.0]
+    assert min(moving) > 0  # acting while measured ...
+    assert quiet and all(v == 0.0 for v in quiet)  # ... never on a track predicted for 0.5 s or more
+    assert np.degrees(np.max(np.abs(err[t > 13.0]))) < 3.0  # and it catches up once heard again
