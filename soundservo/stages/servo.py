@@ -79,11 +79,11 @@ class ServoConfig:
     d_x: float = 0.1
     inputs: str = "auto"
     use_l: str = "current"
-    gain: str = "paper"
+    gain: str = "adaptive"
     gain_scale: float = 5.0
     gain_rate: float = 4000.0
     gain_zero: float = 5.0
-    gain_infinity: float = 0.5
+    gain_infinity: float = 1.0
     gain_slope: float = 20000.0
     max_u: float = 0.3
     max_omega: float = math.radians(45)
@@ -93,7 +93,7 @@ class ServoConfig:
     stop_error: float | None = None
     stop_hold: float = 1.0
     hold_when_lost: bool = True
-    compensation: bool = False
+    compensation: bool = True
     compensation_max: float = 4e-4
     compensation_sigma: float = 1.5e-4
     compensation_hold: float = 0.5
