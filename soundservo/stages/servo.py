@@ -44,7 +44,12 @@ PEAKS_TOPIC, TRACK_TOPIC, CMD_TOPIC, INIT_TOPIC = "/tdoa/peaks", "/track", "/cmd
 
 @dataclass(frozen=True)
 class ServoConfig:
-    """Parameters of the control law (paper Fig. 4 defaults) and of the run.
+    """Parameters of the control law and of the run.
+
+    The defaults are the best measured (bench/bench_sim.py, issue 12): the paper's law plus the
+    moving-target term, and ViSP's adaptive gain from 5 at e = 0 down to a floor of 1/s instead of
+    the paper's 5 exp(-4000 x), which falls to 0.13 at |e| = A. The paper's values: gain "paper"
+    (gain_scale 5, gain_rate 4000), compensation False, integral_gain 0.
 
     Attributes:
         desired: tau* of each source (s), in label order (ascending init order).

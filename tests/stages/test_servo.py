@@ -143,7 +143,7 @@ def test_the_integral_term_accumulates_in_the_stage():
 # radius 1.5 m around the microphones' start at a constant angular rate, then (optionally) stops.
 
 KALMAN = TrackerConfig(filter="kalman", gate=2.5, min_score=0.35)
-LAW_OFF = {"compensation": False, "gain": "paper"}
+LAW_OFF = {"compensation": False, "gain": "paper"}  # the paper's regulator; the defaults have the term on
 
 
 def _bearing(pose, source, d_x=0.1):
@@ -186,10 +186,11 @@ def _follow(position, seconds, *, l_hat=1.0, silent=(), seed=1, **servo):
     return np.array(times), np.array(errors), stage, feedforward
 
 
-def test_the_moving_target_term_removes_the_steady_lag():
+@pytest.mark.parametrize("gain", ["paper", "adaptive"])  # the paper's 5 exp(-4000 x); the default's floor
+def test_the_moving_target_term_removes_the_steady_lag(gain):
     circling = _circling(0.3)  # 17 deg/s, 0.45 m/s at 1.5 m: a brisk walk
     t, plain, _, _ = _follow(circling, 20.0, **LAW_OFF)
-    _, fed, _, _ = _follow(circling, 20.0, compensation=True, gain="paper")
+    _, fed, _, _ = _follow(circling, 20.0, compensation=True, gain=gain)
     steady = t > 10.0
     lag_plain, lag_fed = np.degrees(np.mean(plain[steady])), np.degrees(np.mean(fed[steady]))
     assert lag_plain > 5.0  # the regulator lags behind, on the side the source moves to (left)
@@ -201,7 +202,7 @@ def test_a_source_that_stops_is_not_overshot():
     # paper-a's walk: 0.25 m/s at 1.5 m (9.5 deg/s). At 17 deg/s the robot alone (50 ms latency, one
     # 53 ms window, 100 deg/s^2 to stop) carries it 3 deg past a source that stops: see the notes.
     stops = _circling(0.17, stop=10.0)
-    t, err, _, _ = _follow(stops, 20.0, compensation=True, gain="paper")
+    t, err, _, _ = _follow(stops, 20.0)
     after = t > 10.0
     # the source moved left (bearing error > 0 while lagging); an overshoot is an error < 0
     assert np.degrees(-np.min(err[after])) < 5.0
@@ -212,7 +213,7 @@ def test_a_source_that_stops_is_not_overshot():
 
 @pytest.mark.parametrize("l_hat", [0.5, 4.5])  # 1/3 and 3 times the true 1.5 m
 def test_a_wrong_l_hat_still_converges_and_follows(l_hat):
-    t, err, stage, _ = _follow(_circling(0.3, stop=12.0), 20.0, l_hat=l_hat, compensation=True, gain="paper")
+    t, err, stage, _ = _follow(_circling(0.3, stop=12.0), 20.0, l_hat=l_hat)
     assert abs(np.degrees(np.mean(err[(t > 6.0) & (t < 12.0)]))) < 1.0  # following
     assert np.degrees(np.max(np.abs(err[t > 16.0]))) < 1.0  # and still after the stop
     assert not stage.tracker.lost.any()
@@ -220,13 +221,13 @@ def test_a_wrong_l_hat_still_converges_and_follows(l_hat):
 
 def test_a_source_that_passes_behind_is_caught_and_followed():
     # starts behind the robot (bearing 160 deg) and circles at 14 deg/s (hard-behind's speaker)
-    t, err, _, _ = _follow(_circling(0.25, start=math.radians(160)), 25.0, compensation=True, gain="paper")
+    t, err, _, _ = _follow(_circling(0.25, start=math.radians(160)), 25.0)
     assert np.degrees(np.max(np.abs(err[t > 12.0]))) < 3.0
 
 
 def test_the_term_is_faded_out_on_a_track_only_predicted():
     circling = _circling(0.3)
-    t, err, stage, ff = _follow(circling, 16.0, silent=[(8.0, 10.0)], compensation=True, gain="paper")
+    t, err, stage, ff = _follow(circling, 16.0, silent=[(8.0, 10.0)])
     quiet = [f[0] for f, ti in zip(ff, t, strict=True) if 8.0 + 0.5 <= ti < 10.0 and f is not None]
     moving = [f[0] for f, ti in zip(ff, t, strict=True) if 6.0 <= ti < 8.0]
     assert min(moving) > 0  # acting while measured ...
