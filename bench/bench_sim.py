@@ -161,8 +161,12 @@ def main() -> None:
     ap.add_argument("--scenarios", default="paper-a,paper-b,hard-behind")
     ap.add_argument("--details", action="store_true", help="also print one row per run")
     ap.add_argument("--variants", default="paper,robust", help=f"comma-separated, of {', '.join(VARIANTS)}")
-    ap.add_argument("--seed-set", choices=sorted(SEED_SETS), default="tune",
-                    help="tune: seeds 0..N-1 (used to choose settings); report: 1000..1000+N-1 (never tuned on)")
+    ap.add_argument(
+        "--seed-set",
+        choices=sorted(SEED_SETS),
+        default="tune",
+        help="tune: seeds 0..N-1 (used to choose settings); report: 1000..1000+N-1 (never tuned on)",
+    )
     args = ap.parse_args()
     names = args.scenarios.split(",")
     variants = args.variants.split(",")

@@ -206,6 +206,7 @@ class ServoStage:
     def _command(self, track: TdoaTrack, peaks: TdoaPeaks, dt: float) -> CmdVel:
         """The law's command for this window; dt (s) since the previous one (for the integral)."""
         if self.done or (self.config.hold_when_lost and bool(np.any(self.tracker.lost))):  # type: ignore[union-attr]
+            self.last_feedforward = None
             return CmdVel(0.0, 0.0)
         c = self.config
         task = Task(

@@ -53,7 +53,8 @@ def test_log_holds_every_live_topic_and_the_truth(paper_a_log):
         assert name in topics, name
     steps = len(topics["/tdoa/peaks"])
     assert len(topics["/sim/truth/tdoa"]) >= steps - 1  # truth at least once per control step
-    assert len(topics["/audio"]) == 10 * steps
+    # one window per step (850 samples at 16 kHz = 2550 at 48 kHz), in whole 256-sample frames
+    assert abs(len(topics["/audio"]) * 256 - steps * 2550) <= 2 * 2560
     # odometry and the simulator's pose agree: the robot in the loop is the one that moved
     odom, truth = topics["/odom"][-1].record, topics["/sim/truth/robot"][-1].record
     assert math.hypot(odom.x - truth.x, odom.y - truth.y) < 0.05

@@ -227,7 +227,8 @@ def test_a_source_that_passes_behind_is_caught_and_followed():
 
 def test_the_term_is_faded_out_on_a_track_only_predicted():
     circling = _circling(0.3)
-    t, err, stage, ff = _follow(circling, 16.0, silent=[(8.0, 10.0)])
+    # hold_when_lost off: the law keeps acting on the predicted track, so only the fade protects it
+    t, err, _, ff = _follow(circling, 16.0, silent=[(8.0, 10.0)], hold_when_lost=False)
     quiet = [f[0] for f, ti in zip(ff, t, strict=True) if 8.0 + 0.5 <= ti < 10.0 and f is not None]
     moving = [f[0] for f, ti in zip(ff, t, strict=True) if 6.0 <= ti < 8.0]
     assert min(moving) > 0  # acting while measured ...
