@@ -65,6 +65,8 @@ VARIANTS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
     "robust+ff+floor": ("robust", {"servo": {**LAW_ON, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0}}),
     "robust+ff+floor2": ("robust", {"servo": {**LAW_ON, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 2.0}}),
     "robust+ff+const3": ("robust", {"servo": {**LAW_ON, "gain": "constant", "gain_zero": 3.0}}),
+    "default+shrink": ("robust", {"servo": {"compensation_shrink": True}}),
+    "default+ahead": ("robust", {"servo": {"compensation_ahead": 3e-5}}),
     "default": ("robust", {}),  # the code defaults on top of the scenario files
 }
 # Seed sets: tune on one, report on the other (never the same).

@@ -253,6 +253,7 @@ def target_motion(
     hold: float,
     error: np.ndarray | None = None,
     ahead: float = math.inf,
+    shrink: bool = False,
 ) -> np.ndarray:
     """de/dt_hat (s/s) for the moving-target term: the tracker's own-rate estimate, faded and bounded.
 
@@ -263,6 +264,8 @@ def target_motion(
     With `error` given, w_ahead = clip(1 - |e_i| / ahead, 0, 1) where e_i and r_i have opposite signs
     (the robot is ahead of the source in its direction of motion: the source slowed down or stopped
     and the rate estimate, a filter's, still says it moves): the term lets go before it overshoots.
+    With `shrink`, also w_snr = r_i^2 / (r_i^2 + sigma_i^2) (the least-squares scaling of a noisy
+    estimate): a rate within its noise (a still source) is not fed forward as jitter of the command.
 
     Args:
         rate: r_i (s/s), shape (k,).
@@ -273,6 +276,7 @@ def target_motion(
         hold: the prediction time at which the feedforward is gone (s), > 0.
         error: e = tau - tau* (s), (k,); None = no w_ahead.
         ahead: the error ahead of the source at which the term is gone (s); inf = never.
+        shrink: apply w_snr (where sigma_i is finite).
     """
     r = np.asarray(rate, dtype=np.float64)
     s = np.asarray(sigma, dtype=np.float64)
@@ -280,6 +284,9 @@ def target_motion(
     w_sigma = np.where(np.isnan(s), 1.0, np.where(np.isinf(s), 0.0, np.clip(2.0 - known / sigma_ref, 0.0, 1.0)))
     w_pred = np.clip(1.0 - np.asarray(predicted, dtype=np.float64) / hold, 0.0, 1.0)
     w = w_sigma * w_pred
+    if shrink:
+        power = r * r + known * known
+        w = w * np.where(power > 0.0, r * r / np.where(power > 0.0, power, 1.0), 1.0)
     if error is not None:
         e = np.asarray(error, dtype=np.float64)
         w = w * np.where(e * r < 0.0, np.clip(1.0 - np.abs(e) / ahead, 0.0, 1.0), 1.0)

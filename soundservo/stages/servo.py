@@ -77,6 +77,8 @@ class ServoConfig:
         compensation_hold: a track predicted only for this long (s) gets no feedforward (linear fade).
         compensation_ahead: error (s) ahead of the source's estimated motion at which the term is gone
             (a source that stops: the filter's rate lags; see control.target_motion); inf = never.
+        compensation_shrink: scale each rate by r^2 / (r^2 + sigma^2), so that a rate within its own
+            noise (a still source) does not jitter the command (control.target_motion).
     """
 
     desired: tuple[float, ...] = (0.0,)
@@ -103,6 +105,7 @@ class ServoConfig:
     compensation_sigma: float = 1.5e-4
     compensation_hold: float = 0.5
     compensation_ahead: float = math.inf
+    compensation_shrink: bool = False
 
     def __post_init__(self) -> None:
         if self.inputs not in ("auto", "omega", "u-omega"):
@@ -232,7 +235,8 @@ class ServoStage:
             return None
         rate, sigma, windows = self.tracker.source_motion()  # type: ignore[union-attr]
         return target_motion(rate, sigma, windows * dt, limit=c.compensation_max, sigma_ref=c.compensation_sigma,
-                             hold=c.compensation_hold, error=error, ahead=c.compensation_ahead)  # fmt: skip
+                             hold=c.compensation_hold, error=error, ahead=c.compensation_ahead,
+                             shrink=c.compensation_shrink)  # fmt: skip
 
     def applied(self, cmd: CmdVel) -> None:
         """The command the robot was actually sent for this window (after its own rounding): the

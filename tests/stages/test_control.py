@@ -481,6 +481,15 @@ def test_target_motion_is_bounded_and_faded(rate: float, sigma: float, predicted
         target_motion([rate], [sigma], [predicted], **kw, error=[0.0], ahead=3e-5)[0])
 
 
+def test_target_motion_shrinks_a_rate_within_its_noise() -> None:
+    kw = {"limit": 1.0, "sigma_ref": 1.0, "hold": 0.5, "shrink": True}
+    rates, sigma = np.array([0.0, 1e-5, 1e-4, 3e-4, -3e-4]), np.full(5, 1e-4)
+    got = target_motion(rates, sigma, np.zeros(5), **kw)
+    assert got.tolist() == pytest.approx((rates**3 / (rates**2 + sigma**2)).tolist(), rel=1e-12)
+    assert got[1] == pytest.approx(1e-5 / 101) and got[2] == pytest.approx(5e-5) and got[4] == -got[3]
+    assert target_motion([2e-4], [math.nan], [0.0], **kw).tolist() == [2e-4]  # sigma unknown: kept
+
+
 def test_integral_is_off_by_default_and_antiwindup_freezes_it() -> None:
     task = Task(one(0.5 * A))
     plain = task.step(J_R)
