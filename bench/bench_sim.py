@@ -169,10 +169,11 @@ def main() -> None:
         default="tune",
         help="tune: seeds 0..N-1 (used to choose settings); report: 1000..1000+N-1 (never tuned on)",
     )
+    ap.add_argument("--skip", type=int, default=0, help="start this many seeds into the set (to run it in parts)")
     args = ap.parse_args()
     names = args.scenarios.split(",")
     variants = args.variants.split(",")
-    first = SEED_SETS[args.seed_set]
+    first = SEED_SETS[args.seed_set] + args.skip
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         jobs, keys = [], []
