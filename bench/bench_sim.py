@@ -12,22 +12,26 @@ analysis.batch.map_logs) and measured from the simulator's truth with analysis.m
     tdoa err: final |true TDOA - tau*| (us), median over seeds and sources (paper-b's goal);
     wall/sim: wall time over simulated time of one run (speed; must be <= 1/3).
 
-Presets:
-    paper:  every stage at the paper's values (the code defaults; the scenario's [task.tdoa] and
-            [task.track] tables, and any slower speed limit of [task.control], are reset by a
-            --config file);
-    robust: the scenario files as shipped (their [task.tdoa] and [task.track] tables, see the files).
-The last column block gives robust / paper ratios from the same run.
+Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario, nothing copied):
+    default: the scenario files as shipped (they name the `default` preset, and may change single
+             settings of it, each with its reason in the file);
+    paper:   `--preset paper`, with the robot's own speed limits (the Pioneer's, SPEC section 4) in
+             place of a scenario's slower [task.servo] limits: every stage at the paper's values.
+    law-off: the default preset with the paper's law (the regulator, the paper's gain; issue 12);
+             ff-paper-gain, floor-only, default+i, default+shrink, default+ahead: one part at a time.
+The ratio lines give default / paper and default / law-off from the same run.
 
-Run: python bench/bench_sim.py [--seeds 20] [--jobs 2] [--duration S] [--scenarios paper-a,paper-b]
-[--details] (20 seeds x 3 scenarios x 2 presets: about 5 min on 2 cores).
+Seeds: `--first-seed N --seeds K` runs seeds N .. N+K-1. Settings were tuned on seeds 0-39; report on
+a disjoint set (the README's table: --first-seed 1000 --seeds 40).
+
+Run: python bench/bench_sim.py [--first-seed 1000] [--seeds 40] [--jobs 2] [--duration S]
+[--scenarios paper-a,paper-b] [--variants default,paper] [--details] (40 seeds x 3 scenarios x 2
+variants: about 15 min on 2 cores).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import math
 import sys
 import tempfile
@@ -44,62 +48,41 @@ from soundservo.analysis.batch import map_logs  # noqa: E402
 from soundservo.analysis.metrics import Thresholds, _source_moving, compute_metrics, load_log  # noqa: E402
 from soundservo.sim.run import SimJob, run_job  # noqa: E402
 from soundservo.sim.scenario import load_scenario  # noqa: E402
-from soundservo.stages.tdoa import TdoaConfig  # noqa: E402
-from soundservo.stages.track import TrackerConfig  # noqa: E402
 
 SCENARIOS = ROOT / "data" / "scenarios"
 ONE_SAMPLE_US = 1e6 / 16000
 
 
-# The control law's variants (issue 12), as config overrides (table -> values) on top of a preset.
-# The paper's law: the regulator with the paper's gain, no moving-target term, no integral.
-LAW_OFF = {"compensation": False, "gain": "paper", "gain_scale": 5.0, "gain_rate": 4000.0, "integral_gain": 0.0}
-LAW_ON = {**LAW_OFF, "compensation": True}
-VARIANTS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
-    "paper": ("paper", {"servo": LAW_OFF}),
-    "robust": ("robust", {"servo": LAW_OFF}),
-    "robust+ff": ("robust", {"servo": LAW_ON}),
-    "robust+i": ("robust", {"servo": {**LAW_OFF, "integral_gain": 4.0}}),
-    "robust+ff+i": ("robust", {"servo": {**LAW_ON, "integral_gain": 4.0}}),
-    "robust+floor": ("robust", {"servo": {**LAW_OFF, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0}}),
-    "robust+ff+floor": ("robust", {"servo": {**LAW_ON, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0}}),
-    "robust+ff+floor2": ("robust", {"servo": {**LAW_ON, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 2.0}}),
-    "robust+ff+const3": ("robust", {"servo": {**LAW_ON, "gain": "constant", "gain_zero": 3.0}}),
-    "default+shrink": ("robust", {"servo": {"compensation_shrink": True}}),
-    "default+ahead": ("robust", {"servo": {"compensation_ahead": 3e-5}}),
-    "default": ("robust", {}),  # the code defaults on top of the scenario files
+def _pioneer_limits(scenario: str) -> dict[str, dict[str, float]]:
+    r = load_scenario(SCENARIOS / f"{scenario}.toml").robot
+    return {"servo": {"max_u": r.max_u, "max_omega": r.max_omega}}
+
+
+# The control law's variants (issue 12) on top of the default preset: the paper's law (the regulator
+# with the paper's gain, no moving-target term) and the parts of the default law one at a time.
+LAW_OFF = {"compensation": False, "gain": "paper", "integral_gain": 0.0}
+_LAW = {
+    "law-off": LAW_OFF,
+    "ff-paper-gain": {**LAW_OFF, "compensation": True},
+    "floor-only": {**LAW_OFF, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0},
+    "default+i": {"integral_gain": 4.0},
+    "default+shrink": {"compensation_shrink": True},
+    "default+ahead": {"compensation_ahead": 3e-5},
 }
-# Seed sets: tune on one, report on the other (never the same).
-SEED_SETS = {"tune": 0, "report": 1000}
+
+# name -> (preset, function of the scenario name giving option tables on top of the scenario)
+VARIANTS: dict[str, tuple[str | None, Any]] = {
+    "default": (None, lambda scenario: {}),
+    "paper": ("paper", _pioneer_limits),
+    **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
+}
 
 
-def paper_tables(scenario: str) -> dict[str, dict[str, Any]]:
-    """The tables that put back the paper's value of every key the scenario's tables set, and the
-    robot's own speed limits (the Pioneer's, SPEC section 4) in place of a slower [task.control]."""
-    s = load_scenario(SCENARIOS / f"{scenario}.toml")
-    tables: dict[str, dict[str, Any]] = {}
-    for table, cls, keys in (("tdoa", TdoaConfig, s.task.tdoa), ("track", TrackerConfig, s.task.track)):
-        defaults = {f.name: f.default for f in dataclasses.fields(cls)}
-        tables[table] = {k: defaults[k] for k in keys}
-    tables["servo"] = {"max_u": s.robot.max_u, "max_omega": s.robot.max_omega}
-    return tables
-
-
-def variant_config(folder: Path, scenario: str, variant: str) -> str | None:
-    """A --config file for one variant: its preset's tables, then its overrides (None: nothing to set)."""
-    preset, overrides = VARIANTS[variant]
-    tables = paper_tables(scenario) if preset == "paper" else {}
-    for table, values in overrides.items():
-        tables[table] = {**tables.get(table, {}), **values}
-    if not tables:
-        return None
-    lines = []
-    for table, values in tables.items():
-        lines.append(f"[{table}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
-    path = folder / f"{variant}-{scenario}.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return str(path)
+def _job(name: str, variant: str, seed: int, folder: Path, duration: float | None) -> SimJob:
+    preset, options = VARIANTS[variant]
+    tables = tuple((t, tuple(v.items())) for t, v in options(name).items())
+    out = str(folder / f"{name}-{variant}-{seed:04d}.mcap")
+    return SimJob(str(SCENARIOS / f"{name}.toml"), out, seed, duration, options=tables, preset=preset)
 
 
 def measure(job: SimJob) -> dict[str, Any]:
@@ -158,32 +141,23 @@ def summarise(rows: list[dict[str, Any]], scenario: str) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=1000, help="first seed (tuning used 0-39)")
+    ap.add_argument("--variants", default="default,paper")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--duration", type=float, default=None, help="simulated seconds [each scenario's]")
     ap.add_argument("--scenarios", default="paper-a,paper-b,hard-behind")
     ap.add_argument("--details", action="store_true", help="also print one row per run")
-    ap.add_argument("--variants", default="paper,robust", help=f"comma-separated, of {', '.join(VARIANTS)}")
-    ap.add_argument(
-        "--seed-set",
-        choices=sorted(SEED_SETS),
-        default="tune",
-        help="tune: seeds 0..N-1 (used to choose settings); report: 1000..1000+N-1 (never tuned on)",
-    )
-    ap.add_argument("--skip", type=int, default=0, help="start this many seeds into the set (to run it in parts)")
     args = ap.parse_args()
     names = args.scenarios.split(",")
-    variants = args.variants.split(",")
-    first = SEED_SETS[args.seed_set] + args.skip
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         jobs, keys = [], []
+        variants = args.variants.split(",")
         for name in names:
-            configs = {v: variant_config(folder, name, v) for v in variants}
-            for preset, config in configs.items():
-                for seed in range(first, first + args.seeds):
-                    out = str(folder / f"{name}-{preset}-{seed:03d}.mcap")
-                    jobs.append(SimJob(str(SCENARIOS / f"{name}.toml"), out, seed, args.duration, config=config))
-                    keys.append((name, preset))
+            for variant in variants:
+                for seed in range(args.first_seed, args.first_seed + args.seeds):
+                    jobs.append(_job(name, variant, seed, folder, args.duration))
+                    keys.append((name, variant))
         t0 = time.monotonic()
         outcomes = map_logs(measure, jobs, jobs=args.jobs, label="bench_sim")
         elapsed = time.monotonic() - t0
@@ -195,23 +169,23 @@ def main() -> None:
         results.setdefault(key, []).append(o.value)
         if args.details:
             print(key, o.value)
-    print(f"seeds {first}-{first + args.seeds - 1} ({args.seed_set} set) per scenario and variant, "
-          f"{len(jobs)} runs in {elapsed:.0f} s\n")  # fmt: skip
+    seeds = f"seeds {args.first_seed}-{args.first_seed + args.seeds - 1}"
+    print(f"{args.seeds} seeds per scenario and variant ({seeds}), {len(jobs)} runs in {elapsed:.0f} s\n")
     print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | tdoa err us | wall/sim |")
     print("|---|---|---|---|---|---|---|---|")
-    base = variants[0]
     for name in names:
         s = {p: summarise(results.get((name, p), []), name) for p in variants}
         for p in variants:
             r = s[p]
             print(f"| {name} | {p} | {r['success']:.0%} | {r['converge']:.2f} | {r['lag_mean']:.1f} | "
                   f"{r['lag_p95']:.1f} | {r['tdoa_err']:.0f} | {r['speed']:.3f} |")  # fmt: skip
-        for p in variants[1:]:
-            ratio = {k: s[p][k] / s[base][k] if s[base][k] else math.nan for k in s[base]}
-            cells = " | ".join(
-                f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
-            )
-            print(f"| {name} | {p}/{base} | {cells} |")
+        for base in ("paper", "law-off"):
+            if "default" in s and base in s:
+                ratio = {k: s["default"][k] / s[base][k] if s[base][k] else math.nan for k in s[base]}
+                cells = " | ".join(
+                    f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
+                )
+                print(f"| {name} | default/{base} | {cells} |")
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ robot and logging odometry is the caller's job (`soundservo servo`, the simulato
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,8 +21,9 @@ import numpy as np
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
+from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
-from soundservo.robot.kinematics import robot_jacobian
+from soundservo.robot.kinematics import DEFAULT_MODEL, RobotModel
 from soundservo.stages.control import (
     AdaptiveGain,
     Gain,
@@ -39,12 +41,28 @@ from soundservo.stages.track import Tracker, TrackerConfig, window_dt
 
 __all__ = ["CMD_TOPIC", "INIT_TOPIC", "TRACK_TOPIC", "ServoConfig", "ServoStage"]
 
-PEAKS_TOPIC, TRACK_TOPIC, CMD_TOPIC, INIT_TOPIC = "/tdoa/peaks", "/track", "/cmd_vel", "/tdoa/init"
+PEAKS_TOPIC, TRACK_TOPIC, CMD_TOPIC, INIT_TOPIC = topics.PEAKS, topics.TRACK, topics.CMD_VEL, topics.INIT
+
+
+class InputsChoice(enum.StrEnum):
+    """The inputs the law drives: AUTO is omega for one source, (u, omega) for more (the paper)."""
+
+    AUTO = "auto"
+    OMEGA = "omega"
+    U_OMEGA = "u-omega"
+
+
+class GainKind(enum.StrEnum):
+    """The gain lambda(||e||_inf): the paper's, ViSP's adaptive form, or a constant."""
+
+    PAPER = "paper"  # gain_scale exp(-gain_rate x)
+    ADAPTIVE = "adaptive"  # gain_zero, gain_infinity, gain_slope
+    CONSTANT = "constant"  # gain_zero
 
 
 @dataclass(frozen=True)
 class ServoConfig:
-    """Parameters of the control law and of the run.
+    """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
 
     The defaults are the best measured (bench/bench_sim.py, issue 12): the paper's law plus the
     moving-target term, and ViSP's adaptive gain from 5 at e = 0 down to a floor of 1/s instead of
@@ -53,8 +71,8 @@ class ServoConfig:
 
     Attributes:
         desired: tau* of each source (s), in label order (ascending init order).
-        l_hat: approximated range of the sources (m), paper: 1 m.
-        d_x: microphone midpoint ahead of the drive axle (m).
+        l_hat: approximated range of the sources (m); from [model].
+        d_x: microphone midpoint ahead of the drive axle (m); from [model].
         inputs: "auto" (omega only for one source, (u, omega) for more, as in the paper), "omega" or
             "u-omega".
         use_l: where the interaction matrix is evaluated: "current" (paper), "goal" or "mean".
@@ -76,17 +94,17 @@ class ServoConfig:
             out, gone at twice it.
         compensation_hold: a track predicted only for this long (s) gets no feedforward (linear fade).
         compensation_ahead: error (s) ahead of the source's estimated motion at which the term is gone
-            (a source that stops: the filter's rate lags; see control.target_motion); inf = never.
+            (a source that stops: the filter's rate lags; see control.target_motion); None = never.
         compensation_shrink: scale each rate by r^2 / (r^2 + sigma^2), so that a rate within its own
             noise (a still source) does not jitter the command (control.target_motion).
     """
 
     desired: tuple[float, ...] = (0.0,)
-    l_hat: float = 1.0
-    d_x: float = 0.1
-    inputs: str = "auto"
-    use_l: str = "current"
-    gain: str = "adaptive"
+    l_hat: float = DEFAULT_MODEL.l_hat
+    d_x: float = DEFAULT_MODEL.d_x
+    inputs: InputsChoice = InputsChoice.AUTO
+    use_l: WhichL = WhichL.CURRENT
+    gain: GainKind = GainKind.ADAPTIVE
     gain_scale: float = 5.0
     gain_rate: float = 4000.0
     gain_zero: float = 5.0
@@ -104,24 +122,24 @@ class ServoConfig:
     compensation_max: float = 4e-4
     compensation_sigma: float = 1.5e-4
     compensation_hold: float = 0.5
-    compensation_ahead: float = math.inf
+    compensation_ahead: float | None = None
     compensation_shrink: bool = False
 
     def __post_init__(self) -> None:
-        if self.inputs not in ("auto", "omega", "u-omega"):
-            raise ValueError(f"inputs must be auto, omega or u-omega, got {self.inputs!r}")
-        if self.use_l not in ("current", "goal", "mean"):
-            raise ValueError(f"use_l must be current, goal or mean, got {self.use_l!r}")
-        if self.gain not in ("paper", "adaptive", "constant"):
-            raise ValueError(f"gain must be paper, adaptive or constant, got {self.gain!r}")
+        for name, kind in (("inputs", InputsChoice), ("use_l", WhichL), ("gain", GainKind)):
+            try:
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError:
+                choices = ", ".join(m.value for m in kind)
+                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}") from None
         if not self.desired:
             raise ValueError("desired needs one TDOA per source")
         if self.l_hat <= 0:
             raise ValueError(f"l_hat must be > 0 m, got {self.l_hat}")
         if not (self.compensation_max >= 0 and min(self.compensation_sigma, self.compensation_hold) > 0):
             raise ValueError("compensation_max must be >= 0, compensation_sigma and compensation_hold > 0")
-        if not self.compensation_ahead > 0:
-            raise ValueError(f"compensation_ahead must be > 0 s, got {self.compensation_ahead}")
+        if self.compensation_ahead is not None and not self.compensation_ahead > 0:
+            raise ValueError(f"compensation_ahead must be > 0 s or None, got {self.compensation_ahead}")
 
     def make_gain(self) -> Gain:
         """The gain lambda(||e||_inf) this config names."""
@@ -172,7 +190,7 @@ class ServoStage:
         self.windows = 0
         self.last_error: np.ndarray | None = None
         self.last_feedforward: np.ndarray | None = None  # de/dt_hat (s/s) the law used, None = off
-        self._jr = robot_jacobian(self.config.d_x)
+        self._robot = RobotModel(d_x=self.config.d_x, l_hat=self.config.l_hat)
         self._gain = self.config.make_gain()
 
     def process(self, msg: Message) -> list[Message]:
@@ -217,7 +235,7 @@ class ServoStage:
             inputs=None if c.inputs == "auto" else Inputs(c.inputs), limits=c.limits,
             axis_margin=c.axis_margin, integral_gain=c.integral_gain, integral_limit=c.integral_limit,
         )  # fmt: skip
-        step = task.step(self._jr, integral=self._integral, feedforward=self._feedforward(task.error(), dt))
+        step = task.step(self._robot, integral=self._integral, feedforward=self._feedforward(task.error(), dt))
         if c.integral_gain > 0:
             self._integral = task.integrate(self._integral, step, dt)
         self.last_error = step.error
@@ -235,7 +253,8 @@ class ServoStage:
             return None
         rate, sigma, windows = self.tracker.source_motion()  # type: ignore[union-attr]
         return target_motion(rate, sigma, windows * dt, limit=c.compensation_max, sigma_ref=c.compensation_sigma,
-                             hold=c.compensation_hold, error=error, ahead=c.compensation_ahead,
+                             hold=c.compensation_hold, error=error,
+                             ahead=math.inf if c.compensation_ahead is None else c.compensation_ahead,
                              shrink=c.compensation_shrink)  # fmt: skip
 
     def applied(self, cmd: CmdVel) -> None:
