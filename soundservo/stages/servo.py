@@ -64,10 +64,9 @@ class GainKind(enum.StrEnum):
 class ServoConfig:
     """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
 
-    The defaults are the best measured (bench/bench_sim.py, issue 12): the paper's law plus the
-    moving-target term, and ViSP's adaptive gain from 5 at e = 0 down to a floor of 1/s instead of
-    the paper's 5 exp(-4000 x), which falls to 0.13 at |e| = A. The paper's values: gain "paper"
-    (gain_scale 5, gain_rate 4000), compensation False, integral_gain 0.
+    The law's defaults are the paper's (issue 12 measured the moving-target term, `compensation`,
+    and an adaptive gain with a floor; on the 40 report seeds of paper-a they did not cut the lag
+    behind the walking speaker, see the README), so they are options, off.
 
     Attributes:
         desired: tau* of each source (s), in label order (ascending init order).
@@ -104,11 +103,11 @@ class ServoConfig:
     d_x: float = DEFAULT_MODEL.d_x
     inputs: InputsChoice = InputsChoice.AUTO
     use_l: WhichL = WhichL.CURRENT
-    gain: GainKind = GainKind.ADAPTIVE
+    gain: GainKind = GainKind.PAPER
     gain_scale: float = 5.0
     gain_rate: float = 4000.0
     gain_zero: float = 5.0
-    gain_infinity: float = 1.0
+    gain_infinity: float = 0.5
     gain_slope: float = 20000.0
     max_u: float = 0.3
     max_omega: float = math.radians(45)
@@ -118,7 +117,7 @@ class ServoConfig:
     stop_error: float | None = None
     stop_hold: float = 1.0
     hold_when_lost: bool = True
-    compensation: bool = True
+    compensation: bool = False
     compensation_max: float = 4e-4
     compensation_sigma: float = 1.5e-4
     compensation_hold: float = 0.5

@@ -155,7 +155,8 @@ def test_the_integral_term_accumulates_in_the_stage():
 # radius 1.5 m around the microphones' start at a constant angular rate, then (optionally) stops.
 
 KALMAN = TrackerConfig(filter="kalman", gate=2.5, min_score=0.35)
-LAW_OFF = {"compensation": False, "gain": "paper"}  # the paper's regulator; the defaults have the term on
+LAW_OFF = {"compensation": False, "gain": "paper"}  # the paper's regulator (the defaults)
+LAW_ON = {"compensation": True, "gain": "adaptive", "gain_infinity": 1.0}  # the term, and the gain with a floor
 
 
 def _bearing(pose, source, d_x=0.1):
@@ -173,13 +174,14 @@ def _circling(rate, *, start=0.3, radius=1.5, stop=None, centre=(0.1, 0.0)):
     return position
 
 
-def _follow(position, seconds, *, l_hat=1.0, silent=(), seed=1, **servo):
-    """Closed loop on a moving source; returns times (s), bearing errors (rad) and the stage.
+def _follow(position, seconds, *, l_hat=1.0, silent=(), seed=1, **options):
+    """Closed loop on a moving source with the term on (LAW_ON, unless `options` say otherwise); returns
+    times (s), bearing errors (rad), the stage and the feedforward of each window.
     `silent`: (t0, t1) spans without the source's peak (a lost track)."""
     rng = np.random.default_rng(seed)
     robot = Unicycle((0.0, 0.0, 0.0), Limits(0.3, math.radians(45)), Accel(0.3, math.radians(100)), latency=0.05)
     tau0 = _exact_tdoa((0.0, 0.0, 0.0), position(0.0))
-    config = ServoConfig(desired=(0.0,), l_hat=l_hat, **servo)
+    config = ServoConfig(desired=(0.0,), l_hat=l_hat, **{**LAW_ON, **options})
     tracker = dataclasses.replace(KALMAN, l_hat=l_hat)
     stage = ServoStage(config, tracker, init=TdoaInit(0, [tau0], [1.0], [0.0], 40))
     times, errors, feedforward = [], [], []
