@@ -17,7 +17,9 @@ Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario
              settings of it, each with its reason in the file);
     paper:   `--preset paper`, with the robot's own speed limits (the Pioneer's, SPEC section 4) in
              place of a scenario's slower [task.servo] limits: every stage at the paper's values.
-The ratios line gives default / paper from the same run.
+    law-off: the default preset with the paper's law (the regulator, the paper's gain; issue 12);
+             ff-paper-gain, floor-only, default+i, default+shrink, default+ahead: one part at a time.
+The ratio lines give default / paper and default / law-off from the same run.
 
 Seeds: `--first-seed N --seeds K` runs seeds N .. N+K-1. Settings were tuned on seeds 0-39; report on
 a disjoint set (the README's table: --first-seed 1000 --seeds 40).
@@ -56,10 +58,23 @@ def _pioneer_limits(scenario: str) -> dict[str, dict[str, float]]:
     return {"servo": {"max_u": r.max_u, "max_omega": r.max_omega}}
 
 
+# The control law's variants (issue 12) on top of the default preset: the paper's law (the regulator
+# with the paper's gain, no moving-target term) and the parts of the default law one at a time.
+LAW_OFF = {"compensation": False, "gain": "paper", "integral_gain": 0.0}
+_LAW = {
+    "law-off": LAW_OFF,
+    "ff-paper-gain": {**LAW_OFF, "compensation": True},
+    "floor-only": {**LAW_OFF, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0},
+    "default+i": {"integral_gain": 4.0},
+    "default+shrink": {"compensation_shrink": True},
+    "default+ahead": {"compensation_ahead": 3e-5},
+}
+
 # name -> (preset, function of the scenario name giving option tables on top of the scenario)
 VARIANTS: dict[str, tuple[str | None, Any]] = {
     "default": (None, lambda scenario: {}),
     "paper": ("paper", _pioneer_limits),
+    **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
 }
 
 
@@ -164,12 +179,13 @@ def main() -> None:
             r = s[p]
             print(f"| {name} | {p} | {r['success']:.0%} | {r['converge']:.2f} | {r['lag_mean']:.1f} | "
                   f"{r['lag_p95']:.1f} | {r['tdoa_err']:.0f} | {r['speed']:.3f} |")  # fmt: skip
-        if "default" in s and "paper" in s:
-            ratio = {k: s["default"][k] / s["paper"][k] if s["paper"][k] else math.nan for k in s["paper"]}
-            cells = " | ".join(
-                f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
-            )
-            print(f"| {name} | default/paper | {cells} |")
+        for base in ("paper", "law-off"):
+            if "default" in s and base in s:
+                ratio = {k: s["default"][k] / s[base][k] if s[base][k] else math.nan for k in s[base]}
+                cells = " | ".join(
+                    f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
+                )
+                print(f"| {name} | default/{base} | {cells} |")
 
 
 if __name__ == "__main__":

@@ -56,7 +56,8 @@ _PAPER: dict[str, dict[str, Any]] = {
         "inputs": "auto", "use_l": "current", "gain": "paper", "gain_scale": 5.0, "gain_rate": 4000.0,
         "gain_zero": 5.0, "gain_infinity": 0.5, "gain_slope": 20000.0, "max_u": 0.3, "max_omega": math.radians(45),
         "integral_gain": 0.0, "integral_limit": 1e-3, "axis_margin": 0.05, "stop_error": None, "stop_hold": 1.0,
-        "hold_when_lost": True,
+        "hold_when_lost": True, "compensation": False, "compensation_max": 4e-4, "compensation_sigma": 1.5e-4,
+        "compensation_hold": 0.5, "compensation_ahead": None, "compensation_shrink": False,
     },
 }  # fmt: skip
 
@@ -88,4 +89,6 @@ UNITS: dict[str, str] = {
     "servo.gain_zero": "1/s", "servo.gain_infinity": "1/s", "servo.gain_slope": "1/s^2", "servo.max_u": "m/s",
     "servo.max_omega": "rad/s", "servo.integral_gain": "1/s^2", "servo.integral_limit": "s s",
     "servo.axis_margin": "", "servo.stop_error": "s", "servo.stop_hold": "s", "servo.hold_when_lost": "",
+    "servo.compensation": "", "servo.compensation_max": "s/s", "servo.compensation_sigma": "s/s",
+    "servo.compensation_hold": "s", "servo.compensation_ahead": "s", "servo.compensation_shrink": "",
 }  # fmt: skip

@@ -24,7 +24,17 @@ from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.robot.kinematics import DEFAULT_MODEL, RobotModel
-from soundservo.stages.control import AdaptiveGain, Gain, Inputs, Limits, PaperGain, Task, WhichL, pairs_from_track
+from soundservo.stages.control import (
+    AdaptiveGain,
+    Gain,
+    Inputs,
+    Limits,
+    PaperGain,
+    Task,
+    WhichL,
+    pairs_from_track,
+    target_motion,
+)
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt
@@ -54,6 +64,10 @@ class GainKind(enum.StrEnum):
 class ServoConfig:
     """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
 
+    The law's defaults are the paper's (issue 12 measured the moving-target term, `compensation`,
+    and an adaptive gain with a floor; on the 40 report seeds of paper-a they did not cut the lag
+    behind the walking speaker, see the README), so they are options, off.
+
     Attributes:
         desired: tau* of each source (s), in label order (ascending init order).
         l_hat: approximated range of the sources (m); from [model].
@@ -70,6 +84,18 @@ class ServoConfig:
         stop_error: stop when ||e||_inf stays below this (s) for stop_hold (s); None = never.
         stop_hold: how long the error must stay small (s).
         hold_when_lost: command zero while any source is lost (the tracker predicts blind).
+        compensation: the moving-target term -J^+ de/dt_hat (control.target_motion): the tracker's
+            estimate of each TDOA's own rate fed forward (paper: off). Needs a tracker filter that
+            estimates it ("kalman"; "alpha-beta" without its uncertainty); with "paper" it is 0.
+        compensation_max: bound on |de/dt_hat| per source (s/s); 4e-4 is a bearing rate of about
+            0.45 rad/s in front of the pair (A = 0.9 ms), about the robot's max_omega.
+        compensation_sigma: rate uncertainty (s/s, the Kalman filter's) from which the term fades
+            out, gone at twice it.
+        compensation_hold: a track predicted only for this long (s) gets no feedforward (linear fade).
+        compensation_ahead: error (s) ahead of the source's estimated motion at which the term is gone
+            (a source that stops: the filter's rate lags; see control.target_motion); None = never.
+        compensation_shrink: scale each rate by r^2 / (r^2 + sigma^2), so that a rate within its own
+            noise (a still source) does not jitter the command (control.target_motion).
     """
 
     desired: tuple[float, ...] = (0.0,)
@@ -91,6 +117,12 @@ class ServoConfig:
     stop_error: float | None = None
     stop_hold: float = 1.0
     hold_when_lost: bool = True
+    compensation: bool = False
+    compensation_max: float = 4e-4
+    compensation_sigma: float = 1.5e-4
+    compensation_hold: float = 0.5
+    compensation_ahead: float | None = None
+    compensation_shrink: bool = False
 
     def __post_init__(self) -> None:
         for name, kind in (("inputs", InputsChoice), ("use_l", WhichL), ("gain", GainKind)):
@@ -103,6 +135,10 @@ class ServoConfig:
             raise ValueError("desired needs one TDOA per source")
         if self.l_hat <= 0:
             raise ValueError(f"l_hat must be > 0 m, got {self.l_hat}")
+        if not (self.compensation_max >= 0 and min(self.compensation_sigma, self.compensation_hold) > 0):
+            raise ValueError("compensation_max must be >= 0, compensation_sigma and compensation_hold > 0")
+        if self.compensation_ahead is not None and not self.compensation_ahead > 0:
+            raise ValueError(f"compensation_ahead must be > 0 s or None, got {self.compensation_ahead}")
 
     def make_gain(self) -> Gain:
         """The gain lambda(||e||_inf) this config names."""
@@ -153,6 +189,7 @@ class ServoStage:
         self.done = False
         self.windows = 0
         self.last_error: np.ndarray | None = None
+        self.last_feedforward: np.ndarray | None = None  # de/dt_hat (s/s) the law used, None = off
         self._robot = RobotModel(d_x=self.config.d_x, l_hat=self.config.l_hat)
         self._gain = self.config.make_gain()
 
@@ -196,6 +233,7 @@ class ServoStage:
     def _command(self, track: TdoaTrack, peaks: TdoaPeaks, dt: float) -> CmdVel:
         """The law's command for this window; dt (s) since the previous one (for the integral)."""
         if self.done or (self.config.hold_when_lost and bool(np.any(self.tracker.lost))):  # type: ignore[union-attr]
+            self.last_feedforward = None
             return CmdVel(0.0, 0.0)
         c = self.config
         task = Task(
@@ -203,14 +241,27 @@ class ServoStage:
             inputs=None if c.inputs == "auto" else Inputs(c.inputs), limits=c.limits,
             axis_margin=c.axis_margin, integral_gain=c.integral_gain, integral_limit=c.integral_limit,
         )  # fmt: skip
-        step = task.step(self._robot, integral=self._integral)
+        step = task.step(self._robot, integral=self._integral, feedforward=self._feedforward(task.error(), dt))
         if c.integral_gain > 0:
             self._integral = task.integrate(self._integral, step, dt)
         self.last_error = step.error
+        self.last_feedforward = None if not c.compensation else step.feedforward
         if self._stop_reached(float(np.max(np.abs(step.error))), peaks.stamp):
             self.done = True
             return CmdVel(0.0, 0.0)
         return CmdVel(*step.command)
+
+    def _feedforward(self, error: np.ndarray, dt: float) -> np.ndarray | None:
+        """de/dt_hat (s/s) of the moving-target term, None when off. tau* is constant, so the error's
+        own rate is the TDOA's: the tracker's source-rate state, bounded and faded (target_motion)."""
+        c = self.config
+        if not c.compensation:
+            return None
+        rate, sigma, windows = self.tracker.source_motion()  # type: ignore[union-attr]
+        return target_motion(rate, sigma, windows * dt, limit=c.compensation_max, sigma_ref=c.compensation_sigma,
+                             hold=c.compensation_hold, error=error,
+                             ahead=math.inf if c.compensation_ahead is None else c.compensation_ahead,
+                             shrink=c.compensation_shrink)  # fmt: skip
 
     def applied(self, cmd: CmdVel) -> None:
         """The command the robot was actually sent for this window (after its own rounding): the

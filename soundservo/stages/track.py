@@ -347,6 +347,15 @@ class _Grid:
         rate = float(np.sum(self.v * part.sum(axis=1)) / mass)
         return tau, rate
 
+    def rate_std(self) -> float:
+        """Standard deviation (s/s) of the own rate around the mode (the same +-1 sample as `mode`)."""
+        m = self.p.sum(axis=0)
+        j = int(np.argmax(m))
+        part = self.p[:, max(0, j - self.half) : min(m.size, j + self.half + 1)].sum(axis=1)
+        w = part / part.sum()
+        mean = float(np.sum(self.v * w))
+        return float(np.sqrt(np.sum(w * (self.v - mean) ** 2)))
+
     def update(self, peaks: np.ndarray, scores: np.ndarray) -> None:
         """Multiply by the likelihood of the peaks (s) with their scores."""
         c = self.c
@@ -404,6 +413,17 @@ class Tracker:
     def lost(self) -> np.ndarray:
         """Per source: predicted for more than `max_lost` consecutive windows."""
         return self.lost_windows > self.config.max_lost
+
+    def source_motion(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per source, read-only: the own TDOA rate r that eq. 21 does not explain (s/s; 0 without a
+        filter), its standard deviation (s/s; the Kalman filter's, NaN for alpha-beta, inf for the
+        paper's tracker; the grid's posterior spread), and the consecutive windows it was only predicted
+        (0 = measured now)."""
+        known = {"kalman": np.sqrt(self._cov[:, 1, 1]), "alpha-beta": np.full(self.k, np.nan)}
+        if self._grids is not None:
+            known["grid"] = np.array([g.rate_std() for g in self._grids])
+        sigma = known.get(self.config.filter, np.full(self.k, np.inf))
+        return self.rate.copy(), np.array(sigma, dtype=np.float64), self.lost_windows.copy()
 
     def _validate(self, a: float) -> None:
         check_tdoa_range(self.desired[np.isfinite(self.desired)], a)

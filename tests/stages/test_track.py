@@ -718,6 +718,10 @@ def test_grid_filter_estimates_the_sources_own_rate() -> None:
         run(tracker, peaks)
         assert abs(tracker.source_rate()[0] / SAMPLE - r) < 1.0, (mode, tracker.source_rate() / SAMPLE)
         assert not tracker.predicted()[0]
+        rate, sigma, predicted = tracker.source_motion()  # what the moving-target term reads
+        assert rate[0] == tracker.rate[0] and predicted[0] == 0
+        # the spread of the estimate is known and narrower than the prior's one second of acceleration
+        assert 0 < sigma[0] < tracker.config.source_accel * SAMPLE, (mode, sigma / SAMPLE)
     paper = Tracker([truth[0, 0]])
     run(paper, peaks)
     assert paper.source_rate()[0] == 0.0
