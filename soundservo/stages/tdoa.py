@@ -478,7 +478,12 @@ def tdoa_of_signal(x: np.ndarray, rate: int, config: TdoaConfig | None = None, *
     check_finite(x)
     stream = _WindowStream(cfg, int(rate), stamp)
     x = x.astype(np.float64, copy=False)
-    return stream.push(stream.resampler.process(x)) + stream.push(stream.resampler.flush())
+    y = stream.resampler.process(x)
+    # In blocks of one kernel call's windows: the stream appends each block to its short tail, where
+    # one append of the whole signal (when the frames need a lead) would copy all of it at once.
+    block = _CHUNK_WINDOWS * stream.plan.hop
+    out = [p for i in range(0, y.shape[0], block) for p in stream.push(y[i : i + block])]
+    return out + stream.push(stream.resampler.flush())
 
 
 class TdoaStage:
