@@ -296,10 +296,9 @@ def _pooled_cross_spectrum(
 
 
 def _frame_stats(spec: np.ndarray) -> np.ndarray:
-    """(J, 4, B) per frame: Re and Im of X_R X_L^*, |X_L|^2, |X_R|^2, from real products of contiguous
-    real and imaginary parts (fast, and the same rounding wherever a frame sits; see `_cross`)."""
-    lr, li = np.ascontiguousarray(spec[0].real), np.ascontiguousarray(spec[0].imag)
-    rr, ri = np.ascontiguousarray(spec[1].real), np.ascontiguousarray(spec[1].imag)
+    """(J, 4, B) per frame: Re and Im of X_R X_L^*, |X_L|^2, |X_R|^2, from real products of the real
+    and imaginary parts (fast, and the same rounding wherever a frame sits; see `_cross`)."""
+    lr, li, rr, ri = spec[0].real, spec[0].imag, spec[1].real, spec[1].imag  # strided views: copying is slower
     out = np.empty((4, *lr.shape))  # each statistic contiguous: strided outputs are many times slower
     tmp = np.empty_like(lr)
     np.multiply(rr, lr, out=out[0])
