@@ -65,8 +65,8 @@ class ServoConfig:
     """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
 
     The law's defaults are the paper's (issue 12 measured the moving-target term, `compensation`,
-    and an adaptive gain with a floor; on the 40 report seeds of paper-a they did not cut the lag
-    behind the walking speaker, see the README), so they are options, off.
+    and an adaptive gain with a floor; on the report seeds they did not cut the lag behind paper-a's
+    walking speaker, and on hard-behind only its mean, see the README), so they are options, off.
 
     Attributes:
         desired: tau* of each source (s), in label order (ascending init order).
