@@ -18,7 +18,8 @@ Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario
     paper:   `--preset paper`, with the robot's own speed limits (the Pioneer's, SPEC section 4) in
              place of a scenario's slower [task.servo] limits: every stage at the paper's values.
     law-off: the default preset with the paper's law (the regulator, the paper's gain; issue 12);
-             ff-paper-gain, floor-only, default+i, default+shrink, default+ahead: one part at a time.
+             ff-paper-gain, floor-only, term+floor (the README's issue-12 rows), default+i,
+             default+shrink, default+ahead: the parts of the law one at a time.
 The ratio lines give default / paper and default / law-off from the same run.
 
 Seeds: `--first-seed N --seeds K` runs seeds N .. N+K-1. Settings were tuned on seeds 0-39; report on
@@ -65,6 +66,7 @@ _LAW = {
     "law-off": LAW_OFF,
     "ff-paper-gain": {**LAW_OFF, "compensation": True},
     "floor-only": {**LAW_OFF, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0},
+    "term+floor": {**LAW_OFF, "compensation": True, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0},
     "default+i": {"integral_gain": 4.0},
     "default+shrink": {"compensation_shrink": True},
     "default+ahead": {"compensation_ahead": 3e-5},
