@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -47,8 +48,13 @@ def test_bad_address(text):
 
 
 def _peaks_log(path):
-    from conftest import sample_messages
+    # tests/conftest.py by path: "conftest" alone may name another folder's conftest module
+    import importlib.util
 
+    spec = importlib.util.spec_from_file_location("_tests_conftest", Path(__file__).parents[1] / "conftest.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    sample_messages = module.sample_messages
     with LogWriter(path) as w:
         for m in sample_messages():
             w.write(m)
