@@ -98,7 +98,7 @@ def test_the_paper_preset_lists_every_field_and_every_field_has_a_unit():
 def test_the_default_preset_is_the_best_measured_not_the_papers():
     default, paper = resolve_config(), resolve_config(preset="paper")
     assert default.preset == "default" and paper.preset == "paper"
-    assert (default.tdoa.pooling, default.track.filter) == ("sum", "kalman")
+    assert (default.tdoa.pooling, default.track.filter) == ("sum", "grid")
     assert (paper.tdoa.pooling, paper.track.filter) == ("max", "paper")
 
 

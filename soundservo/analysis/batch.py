@@ -6,13 +6,16 @@ its outcome and the others still run. The same function runs the analysis (`anal
 simulator's seed sweeps. Backends:
 
 - jobs = 1, no scheduler: in this process, one item after another (no start-up cost);
-- jobs > 1: a process pool (forkserver: safe beside the progress bar's thread, cheap per worker);
+- jobs > 1: a process pool (forkserver: safe beside the progress bar's thread, cheap per worker: the
+  server imports the work's module once, so workers start without importing it);
 - scheduler = 'tcp://HOST:8786': the workers of a Dask cluster, through dask.distributed's
   concurrent.futures interface (`Client.get_executor`). dask is imported only then; it is the
   optional extra `soundservo[dask]`, and the workers need soundservo installed too. `fn` and the
   items must be picklable (module-level functions, `functools.partial`).
 
-A rich progress bar (items done of total) shows on standard error when it is a terminal.
+Items travel to the workers in batches (about 8 per worker, at most 64 items), so that thousands of
+short logs do not each pay a round trip. A rich progress bar (items done of total) shows on standard
+error when it is a terminal.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ __all__ = [
     "render_csv",
     "render_json",
     "render_table",
+    "resolve_group_by",
 ]
 
 T = TypeVar("T")
@@ -71,6 +75,17 @@ class Outcome(Generic[R]):
         return self.error is None
 
 
+def _call_many(fn: Callable[[Any], R], items: list[Any]) -> list[Outcome[R]]:
+    """Several items in one task: one round trip to a worker for many short logs."""
+    return [_call(fn, item) for item in items]
+
+
+def _batches(n: int, workers: int) -> list[range]:
+    """Consecutive index ranges, ~8 per worker (load balance) and at most 64 items (progress)."""
+    size = max(1, min(64, math.ceil(n / (8 * max(1, workers)))))
+    return [range(i, min(n, i + size)) for i in range(0, n, size)]
+
+
 def _call(fn: Callable[[Any], R], item: Any) -> Outcome[R]:
     """Run one item where the work runs (a worker), so that its errors travel back as text."""
     try:
@@ -82,7 +97,10 @@ def _call(fn: Callable[[Any], R], item: Any) -> Outcome[R]:
 
 
 @contextmanager
-def _executor(jobs: int, scheduler: str | None, timeout: float) -> Iterator[cf.Executor]:
+def _executor(
+    jobs: int, scheduler: str | None, timeout: float, preload: str | None = None
+) -> Iterator[tuple[cf.Executor, int]]:
+    """An executor and its number of workers (a Dask cluster's at connection time)."""
     if scheduler is not None:
         try:
             from distributed import Client
@@ -93,14 +111,18 @@ def _executor(jobs: int, scheduler: str | None, timeout: float) -> Iterator[cf.E
         except (OSError, TimeoutError, ValueError) as err:
             raise BadInput(f"{scheduler}: cannot reach the Dask scheduler ({err})") from err
         try:
-            yield client.get_executor(pure=False)  # pure=False: the same log twice is analysed twice
+            workers = len(client.scheduler_info().get("workers", {})) or 8  # none yet: assume a few
+            yield client.get_executor(pure=False), workers  # pure=False: the same log twice is analysed twice
         finally:
             client.close()
         return
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if preload and preload != "__main__" and "forkserver" in methods:
+        # the fork server imports the work's module once; each worker then starts without importing
+        ctx.set_forkserver_preload([preload])  # type: ignore[attr-defined]
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        yield pool
+        yield pool, jobs
 
 
 @contextmanager
@@ -155,12 +177,15 @@ def map_logs(
                 results[i] = _call(fn, item)
                 advance()
         else:
-            with _executor(jobs, scheduler, connect_timeout) as ex:
-                futures = {ex.submit(_call, fn, item): i for i, item in enumerate(items)}
+            module = getattr(getattr(fn, "func", fn), "__module__", None)
+            with _executor(jobs, scheduler, connect_timeout, module) as (ex, workers):
+                batches = _batches(len(items), workers)
+                futures = {ex.submit(_call_many, fn, [items[i] for i in b]): b for b in batches}
                 try:
                     for fut in cf.as_completed(futures):
-                        results[futures[fut]] = fut.result()
-                        advance()
+                        for i, outcome in zip(futures[fut], fut.result(), strict=True):
+                            results[i] = outcome
+                            advance()
                 except BaseException:
                     for fut in futures:
                         fut.cancel()
@@ -347,48 +372,131 @@ def render_json(report: AnalysisReport, by: Sequence[str] = ()) -> str:
     return json.dumps(doc, indent=2, default=str)
 
 
-# the columns a terminal can hold; CSV and JSON have every metric
+# the metrics a terminal table shows, in this order; CSV and JSON have every metric
 TABLE_COLUMNS = (
-    "windows", "peaks_per_window", "measured_fraction", "predicted_fraction", "best_peak_median_us",
-    "best_peak_outlier_rate", "track_median_us", "track_outlier_rate", "label_swaps", "converge_time_s",
-    "steady_error_deg", "lag_max_deg", "final_error_deg", "effort_omega_deg", "path_length_m",
+    "success", "converge_time_s", "final_error_deg", "steady_error_deg", "lag_max_deg", "track_median_us",
+    "track_outlier_rate", "best_peak_median_us", "best_peak_outlier_rate", "label_swaps", "windows",
+    "peaks_per_window", "measured_fraction", "predicted_fraction", "effort_omega_deg", "path_length_m",
 )  # fmt: skip
+# the few a one-line-per-log summary of many logs shows: short header, metric
+SUMMARY_COLUMNS = (
+    ("ok", "success"), ("conv s", "converge_time_s"), ("final deg", "final_error_deg"),
+    ("track us", "track_median_us"), ("outliers", "track_outlier_rate"),
+)  # fmt: skip
+_LOG_COLUMN = 14  # widest a log's column may be in the metrics-by-logs table (its name folds)
 
 
-def _fmt(v: Any) -> str:
+def _fmt(v: Any, metric: str = "") -> str:
     if v is None:
         return "-"
+    if metric == "success":
+        return "yes" if v else "no"
     if isinstance(v, float):
         return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.0f}"
     return str(v)
 
 
+def _label(metric: str) -> tuple[str, str]:
+    """('converge time', 's'): the metric's name without its unit suffix, and the unit."""
+    unit = METRICS[metric][0]
+    bare = metric.removesuffix(f"_{unit}") if unit else metric
+    return bare.replace("_", " "), unit
+
+
+def _log_names(rows: Sequence[LogRow]) -> tuple[str, list[str]]:
+    """The logs' names without the prefix they share (cut at a '-', '_' or '.'), and that prefix:
+    ('sim-paper-a-', ['seed000', 'seed001']); a truncated log says '(cut)'."""
+    stems = [Path(r.log).stem for r in rows]
+    common = min(stems, key=len) if len(stems) > 1 else ""  # then cut to the characters all names start with
+    for i, chars in enumerate(zip(*stems, strict=False)):
+        if len(set(chars)) > 1:
+            common = common[:i]
+            break
+    cut = max(common.rfind(c) for c in "-_.") + 1
+    prefix = common[:cut] if all(len(s) > cut for s in stems) else ""
+    return prefix, [s[len(prefix) :] + (" (cut)" if r.truncated else "") for s, r in zip(stems, rows, strict=True)]
+
+
+def _by_logs_width(rows: Sequence[LogRow], names: Sequence[str], metrics: Sequence[str]) -> int:
+    """Characters the metrics-by-logs table needs: label and unit, then a column per log (padding 1+1)."""
+    label = max(len(_label(m)[0]) for m in metrics)
+    unit = max(4, *(len(_label(m)[1]) for m in metrics))
+    cells = [max(min(len(n), _LOG_COLUMN), *(len(_fmt(r.values[m], m)) for m in metrics))
+             for n, r in zip(names, rows, strict=True)]  # fmt: skip
+    return label + unit + sum(cells) + 2 * (2 + len(cells)) + 2
+
+
 def render_table(report: AnalysisReport, console: Any, by: Sequence[str] = ()) -> None:
-    """Print the rows (main metrics) and, for several logs, each metric's mean and spread (rich)."""
+    """Print the logs' metrics laid out for the console's width, then, for several logs, the mean
+    and spread of each metric (per group of `by` values).
+
+    Few logs: a metric per row and a log per column. Too many for the width: one line per log with
+    the main control and tracking metrics (the full rows are in --format csv or json).
+    """
+    from rich import box
     from rich.table import Table
 
-    cols = [c for c in TABLE_COLUMNS if any(r.values[c] is not None for r in report.rows)]
-    table = Table(title=f"{len(report.rows)} logs ('-': not in this log; the json format says why)")
-    table.add_column("log", overflow="fold")
-    for c in cols:
-        unit = METRICS[c][0]
-        bare = c.removesuffix(f"_{unit}") if unit else c  # the unit goes in brackets, not twice
-        table.add_column(bare.replace("_", " ") + (f" ({unit})" if unit else ""), justify="right")
-    for r in report.rows:
-        name = Path(r.log).name + (" (truncated)" if r.truncated else "")
-        table.add_row(name, *(_fmt(r.values[c]) for c in cols))
+    rows = report.rows
+    metrics = [c for c in TABLE_COLUMNS if any(r.values[c] is not None for r in rows)] or ["windows"]
+    prefix, names = _log_names(rows)
+    logs = f"{len(rows)} log{'s' * (len(rows) != 1)}" + (f" {prefix}*" if prefix else "")
+    title = f"{logs}, '-': not in the log (the json format says why)"
+    if _by_logs_width(rows, names, metrics) <= console.width:
+        table = Table(title=title, box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left")
+        table.add_column("metric", no_wrap=True)
+        table.add_column("unit", no_wrap=True)
+        for name in names:
+            table.add_column(name, justify="right", overflow="fold", max_width=_LOG_COLUMN)
+        for m in metrics:
+            table.add_row(*_label(m), *(_fmt(r.values[m], m) for r in rows))
+    else:
+        table = Table(title=title, box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left")
+        table.add_column("log", overflow="fold", ratio=1)
+        shown = [(h, m) for h, m in SUMMARY_COLUMNS if any(r.values[m] is not None for r in rows)]
+        for header, _ in shown:
+            table.add_column(header, justify="right", no_wrap=True)
+        for name, r in zip(names, rows, strict=True):
+            table.add_row(name, *(_fmt(r.values[m], m) for _, m in shown))
     console.print(table)
-    if len(report.rows) < 2:
+    if len(rows) < 2:
         return
-    for key, sums in aggregate(report.rows, by).items():
-        title = ", ".join(f"{k} = {v}" for k, v in zip(by, key, strict=True)) or "all logs"
-        st = Table(title=f"Mean and spread over {title}")
+    for key, sums in aggregate(rows, by).items():
+        where = ", ".join(f"{k} = {v}" for k, v in zip(by, key, strict=True)) or "all logs"
+        st = Table(title=f"Mean and spread over {where}", box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left")
         for c in ("metric", "unit", "logs", "mean", "std", "min", "max"):
-            st.add_column(c, justify="left" if c in ("metric", "unit") else "right")
-        for s in sums:
-            spread = (_fmt(x) for x in (s.mean, s.std, s.min, s.max))
-            st.add_row(s.metric, METRICS[s.metric][0], str(s.n), *spread)
+            st.add_column(c, justify="left" if c in ("metric", "unit") else "right", no_wrap=True)
+        for sm in sorted(sums, key=lambda x: TABLE_COLUMNS.index(x.metric) if x.metric in TABLE_COLUMNS else 0):
+            if sm.metric in TABLE_COLUMNS:
+                spread = (_fmt(x) for x in (sm.mean, sm.std, sm.min, sm.max))
+                st.add_row(*_label(sm.metric), str(sm.n), *spread)
         console.print(st)
+
+
+def resolve_group_by(rows: Sequence[LogRow], names: Sequence[str]) -> list[str]:
+    """Each group-by name as the logs spell it: 'tdoa.pooling' is also 'sim.tdoa.pooling' in a sim log.
+
+    Raises:
+        BadInput: a name that no log has (the message lists the names that exist), or that is ambiguous.
+    """
+    import difflib
+
+    have = sorted({k for r in rows for k in r.parameters})
+    out = []
+    for name in names:
+        if name in have:
+            out.append(name)
+            continue
+        hits = [k for k in have if k.endswith(f".{name}")]
+        if len(hits) == 1:
+            out.append(hits[0])
+            continue
+        if hits:
+            raise BadInput(f"{name}: ambiguous in these logs, say which: {', '.join(hits)}")
+        near = difflib.get_close_matches(name, have, n=6, cutoff=0.5) or have[:6]
+        more = f" (and {len(have) - len(near)} more: the json format lists them)" if len(have) > len(near) else ""
+        listed = ", ".join(near) if near else "none"
+        raise BadInput(f"{name}: no such parameter in these logs; they have {listed}{more}")
+    return out
 
 
 def default_jobs() -> int:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
 import click
 
 from soundservo.cli.options import (
+    SECONDS,
     config_option,
     field_option,
     output_log,
@@ -17,6 +19,7 @@ from soundservo.cli.options import (
     preset_option,
 )
 from soundservo.cli.runner import open_output, stage_metadata
+from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
 from soundservo.log.writer import LogWriter
 from soundservo.stages.capture import CaptureConfig, CaptureStage
@@ -41,13 +44,15 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @click.option("--wav", "wav", metavar="FILE", help="Read a sound file (WAV, FLAC, OGG; any rate, >= 2 channels).")
 @click.option("--device", metavar="NAME|INDEX", help="Capture live from a sound card (see `soundservo devices`).")
 @click.option("--rate", type=int, default=48000, show_default=True, help="Live sample rate (Hz).")
-@click.option("--duration", type=float, help="Live: stop after this many seconds (default: until Ctrl-C).")
+@click.option("--duration", type=SECONDS, help="Stop after this many seconds [live: until Ctrl-C; a file: its end].")
 @field_option("capture", "channels", callback=_channels, metavar="L,R", help="Channels of the left and right mics.")
-@field_option("capture", "frame", help="Samples per /audio message.")
+@field_option("capture", "frame", help="Samples per /audio message, live; from a file too when given alone.")
+@field_option("capture", "file_frame", type=int, help="Samples per /audio message from a sound file.")
 @config_option
 @preset_option
 @output_log
 @overwrite_option
+@view_options()
 def command(
     wav: str | None,
     device: str | None,
@@ -57,6 +62,8 @@ def command(
     preset: str | None,
     output: str,
     overwrite: bool,
+    view: object,
+    view_wait: bool,
     **options: object,
 ) -> None:
     """Write `/audio` (foxglove_msgs/msg/RawAudio, pcm-s16, 2 channels) from --wav FILE or --device.
@@ -67,15 +74,29 @@ def command(
         raise click.UsageError("give exactly one of --wav FILE or --device NAME|INDEX")
     pipeline = pipeline_config(preset, config_file, pipeline_options(options))
     config = pipeline.capture
+    if options.get("capture__frame") is not None and options.get("capture__file_frame") is None:
+        config = dataclasses.replace(config, file_frame=None)  # --frame alone: a file's messages too
     if wav is not None:
-        _from_file(wav, config, output, overwrite, preset=pipeline.preset)
+        _from_file(
+            wav, config, output, overwrite, preset=pipeline.preset, duration=duration, view=view, view_wait=view_wait
+        )
     else:
         from soundservo.cli._live import capture_live
 
-        capture_live(device or "", rate, duration, config, output, overwrite)
+        capture_live(device or "", rate, duration, config, output, overwrite, view, view_wait)
 
 
-def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool, *, preset: str) -> None:
+def _from_file(
+    path: str,
+    config: CaptureConfig,
+    output: str,
+    overwrite: bool,
+    *,
+    preset: str,
+    view: object,
+    view_wait: bool,
+    duration: float | None = None,
+) -> None:
     import soundfile as sf
 
     if not Path(path).is_file():
@@ -87,15 +108,17 @@ def _from_file(path: str, config: CaptureConfig, output: str, overwrite: bool, *
     with f:
         if f.frames == 0:
             raise BadInput(f"{path}: no samples")
-        stage = CaptureStage(f.samplerate, f.channels, config, where=path)
+        stage = CaptureStage(f.samplerate, f.channels, config, where=path, from_file=True)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
-        with open_output(output, overwrite=overwrite) as writer:
+        frames = f.frames if duration is None else min(f.frames, max(1, round(duration * f.samplerate)))
+        with open_view(open_output(output, overwrite=overwrite), view, command="capture", wait=view_wait) as writer:
             writer.write_metadata(stage_metadata("capture", {"preset": preset, **stage.parameters()}, source=path))
-            _write_file(f, stage, writer, dtype)
+            _write_file(f, stage, writer, dtype, frames)
 
 
-def _write_file(f: object, stage: CaptureStage, writer: LogWriter, dtype: str) -> None:
-    for block in f.blocks(blocksize=_BLOCK, dtype=dtype, always_2d=True):  # type: ignore[attr-defined]
+def _write_file(f: object, stage: CaptureStage, writer: LogWriter, dtype: str, frames: int) -> None:
+    """Write the file's first `frames` samples."""
+    for block in f.blocks(blocksize=_BLOCK, dtype=dtype, always_2d=True, frames=frames):  # type: ignore[attr-defined]
         for msg in stage.push(block):
             writer.write(msg)
     for msg in stage.finish():

@@ -6,13 +6,14 @@ import logging
 import signal
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from typing import Any
 
 import click
 
 from soundservo.cli.goals import desired_options, load_init, resolve_desired
-from soundservo.cli.options import field_option, input_log, pipeline_config, pipeline_options, stage_options
+from soundservo.cli.options import SECONDS, field_option, input_log, pipeline_config, pipeline_options, stage_options
+from soundservo.cli.view import open_view, view_options
 from soundservo.errors import RunFailure
 
 __all__ = ["command"]
@@ -47,11 +48,13 @@ log = logging.getLogger("soundservo")
 @field_option("servo", "max_u", help="Largest |u| (m/s).")
 @field_option("servo", "max_omega", help="Largest |omega| (rad/s, as in [servo] max_omega; 45 deg/s = 0.785).")
 @field_option("servo", "stop_error", help="Stop when ||e||_inf stays below this (s) for stop_hold; off = never.")
-@click.option("--duration", type=float, help="Stop after this many seconds of input [never].")
+@click.option("--duration", type=SECONDS, help="Stop after this many seconds of input [never].")
 @click.option("--realtime/--no-realtime", default=None, help="Pace a file at its log times [on for serial robots].")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
 @click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
+@click.option("--connect-timeout", type=float, help="Seconds to keep retrying a robot URL that refuses [10].")
+@view_options(stop=True)
 @stage_options
 def command(
     input: str,
@@ -66,11 +69,15 @@ def command(
     baud: int | None,
     retries: int | None,
     sync_timeout: float | None,
+    connect_timeout: float | None,
     preset: str | None,
     config_file: str | None,
     output: str,
     overwrite: bool,
     passthrough: bool,
+    view: Any,
+    view_wait: bool,
+    view_stop: bool,
     **options: Any,
 ) -> None:
     """Drive the robot until the tracked TDOAs of LOG's /tdoa/peaks reach their desired values.
@@ -93,18 +100,27 @@ def command(
     config = config.replace("init_cluster", sources=len(config.servo.desired))
     init = load_init(init_log) if init_log else None
     stage = ServoStage(config.servo, config.track, init=init, init_config=config.init_cluster)
-    given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout}
+    given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout, "connect_timeout": connect_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
-    with open_output(output, overwrite=overwrite) as writer, _terminate_on_sigterm():
+    with _terminate_on_sigterm():
+        # the robot first: no log file is left when it never connects; it closes (stops) before the log
         robot = open_robot(robot_spec, limits=Limits(config.servo.max_u, config.servo.max_omega), **robot_options)
-        with robot:
+        with (
+            closing(robot),
+            open_view(open_output(output, overwrite=overwrite), view, command="servo", wait=view_wait, stop=view_stop)
+            as writer,
+            robot,
+        ):
             hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)
             params = {**stage.parameters(), **config.parameters()}
             meta = stage_metadata(stage.name, params, robot=type(robot).__name__)
             report = run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta, hook=hook)
             if report.truncated:
                 raise RunFailure(f"{input}: input {report.problem} (upstream stage gone?); robot stopped")
+            lost = getattr(robot, "lost", None)  # lost after the last command: the run did not end well
+            if lost:
+                raise RunFailure(f"robot {robot_spec}: the link was lost during the run ({lost}); log kept")
         _report(stage)
 
 
@@ -151,11 +167,9 @@ class Terminated(RunFailure):
 
 @contextmanager
 def _terminate_on_sigterm() -> Iterator[None]:
-    def handler(signum: int, frame: object) -> None:
-        raise Terminated("terminated by SIGTERM; robot stopped, log closed")
+    """SIGTERM raises Terminated, and Ctrl-C KeyboardInterrupt, between two writes of the log."""
+    from soundservo.signals import deferred
 
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
+    with deferred(signal.SIGTERM, lambda: Terminated("terminated by SIGTERM; robot stopped, log closed")), \
+            deferred(signal.SIGINT, KeyboardInterrupt):  # fmt: skip
         yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)

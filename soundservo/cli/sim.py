@@ -7,7 +7,8 @@ import logging
 
 import click
 
-from soundservo.cli.options import config_option, output_log, overwrite_option, preset_option
+from soundservo.cli.options import SECONDS, config_option, output_log, overwrite_option, preset_option
+from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
 
 __all__ = ["command"]
@@ -22,6 +23,8 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
         seeds: list[int] = []
         for part in value.split(","):
             lo, _, hi = part.partition("-")
+            if hi and int(hi) < int(lo):
+                raise click.BadParameter(f"{part!r} is an empty range (A-B needs A <= B)")
             seeds += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
     except ValueError:
         raise click.BadParameter(f"expected seeds like 0-99 or 1,5,7; got {value!r}") from None
@@ -32,9 +35,10 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @click.argument("scenario", metavar="SCENARIO.toml", type=click.Path(dir_okay=False))
 @click.option("--seed", type=int, help="Replace the scenario's seed (start heading, noises, sensor noise).")
 @click.option("--seeds", callback=_seeds, metavar="A-B", help="Sweep seeds: one log per seed in the -o folder.")
-@click.option("--duration", type=float, help="Simulated seconds [the scenario's].")
+@click.option("--duration", type=SECONDS, help="Simulated seconds [the scenario's].")
 @click.option("--realtime", is_flag=True, help="Pace the output like a sound card (for live pipe chains).")
-@click.option("--jobs", type=int, default=1, show_default=True, help="Worker processes for --seeds.")
+@click.option("--jobs", type=click.IntRange(min=0), default=1, show_default=True,
+              help="Worker processes for --seeds (0: one per core).")  # fmt: skip
 @click.option("--scheduler", metavar="tcp://HOST:8786", help="Run --seeds on a Dask cluster.")
 @click.option("--serve-robot", "serve_robot", type=int, metavar="PORT",
               help="Be the world for an external controller: an ARCOS robot on 127.0.0.1:PORT and the "
@@ -43,9 +47,10 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @preset_option
 @output_log
 @overwrite_option
+@view_options()
 def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: float | None, realtime: bool,
             jobs: int, scheduler: str | None, serve_robot: int | None, config_file: str | None,
-            preset: str | None, output: str, overwrite: bool) -> None:  # fmt: skip
+            preset: str | None, output: str, overwrite: bool, view: object, view_wait: bool) -> None:  # fmt: skip
     """Run SCENARIO.toml in closed loop and log what the live path logs plus /sim/truth/*.
 
     The robot (a kinematic unicycle with the scenario's limits, accelerations and latency) is driven by
@@ -62,13 +67,15 @@ def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: 
 
     loaded = load_scenario(scenario)  # a bad scenario or config is reported before any output is made
     sim_config(loaded, *job_layers(SimJob(scenario, output, config=config_file)), preset=preset)
+    if view is not None and seeds is not None:
+        raise BadInput("--view serves one run: it does not take --seeds")
     if serve_robot is not None:
-        _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite)
+        _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite, view, view_wait)
         return
     if seeds is None:
         job = SimJob(scenario, output, seed, duration, overwrite=overwrite, realtime=realtime, config=config_file,
                      preset=preset)  # fmt: skip
-        with LogWriter(output, overwrite=overwrite) as writer:
+        with open_view(LogWriter(output, overwrite=overwrite), view, command="sim", wait=view_wait) as writer:
             summary = _with_progress(job, writer, run_to_writer)
         log.info("simulated %.1f s in %.1f s", summary["simulated_s"], summary["wall_s"])
         return
@@ -84,8 +91,8 @@ def _with_progress(job: object, writer: object, run: object) -> dict[str, object
 
     show = sys.stderr.isatty() and not writer.streaming  # type: ignore[attr-defined]
     total = job.duration or load_duration(job.scenario)  # type: ignore[attr-defined]
-    with Progress(round(total * 1000), enabled=show, label="sim: ms simulated", in_bytes=False) as bar:
-        return run(job, writer, progress=lambda t, _total: bar.update(round(t * 1000)))  # type: ignore[operator]
+    with Progress(total, enabled=show, label="sim: simulated", unit="s") as bar:
+        return run(job, writer, progress=lambda t, _total: bar.update(t))  # type: ignore[operator]
 
 
 def load_duration(path: str) -> float:
@@ -95,7 +102,7 @@ def load_duration(path: str) -> float:
 
 
 def _serve(scenario: object, seed: int | None, duration: float | None, port: int, seeds: list[int] | None,
-           output: str, overwrite: bool) -> None:  # fmt: skip
+           output: str, overwrite: bool, view: object = None, view_wait: bool = False) -> None:  # fmt: skip
     import dataclasses
 
     from soundservo.log.writer import LogWriter
@@ -106,7 +113,7 @@ def _serve(scenario: object, seed: int | None, duration: float | None, port: int
     if seed is not None:
         scenario = dataclasses.replace(scenario, seed=seed)  # type: ignore[type-var]
     seconds = duration if duration is not None else scenario.task.duration  # type: ignore[attr-defined]
-    with LogWriter(output, overwrite=overwrite) as writer:
+    with open_view(LogWriter(output, overwrite=overwrite), view, command="sim-world", wait=view_wait) as writer:
         serve_world(scenario, writer, port=port, duration=seconds)  # type: ignore[arg-type]
 
 
@@ -121,7 +128,9 @@ def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str,
     stem = Path(scenario).stem
     jobs_list = [make_job(scenario, str(Path(folder) / f"{stem}-seed{s:03d}.mcap"), s, duration)  # type: ignore[operator]
                  for s in seeds]  # fmt: skip
-    outcomes = map_logs(run_job, jobs_list, jobs=jobs, scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
+    from soundservo.analysis.batch import default_jobs
+
+    outcomes = map_logs(run_job, jobs_list, jobs=jobs or default_jobs(), scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
         click.echo(f"Error: {o.error}", err=True)

@@ -71,7 +71,16 @@ def _metadata(path: str) -> list[tuple[str, dict[str, str]]]:
 @field_option("model", "l_hat", help="Assumed source range l_hat (m) of the prediction.")
 @field_option("model", "d_x", help="Microphone midpoint ahead of the drive axle D_x (m).")
 @field_option("track", "max_lost", help="Windows predicted before a source is reported lost.")
-@field_option("track", "filter", help="Tracker: paper = the nearest peak to the eq. 21 prediction.")
+@field_option(
+    "track",
+    "filter",
+    help="Tracker: paper = the nearest peak to the eq. 21 prediction; grid = a histogram Bayes filter over "
+    "TDOA and source rate that weighs every peak by its score instead of taking one.",
+)
+@field_option("track", "max_rate", help="Bound on a source's own TDOA rate (samples/s), alpha-beta and kalman.")
+@field_option(
+    "track", "rate_decay", help="Decay time (s) of a predicted source's own rate (0: held), alpha-beta and kalman."
+)
 @stage_options
 def command(
     input: str,

@@ -1,11 +1,14 @@
 """The TDOA stage: GCC-PHAT peaks of each analysis window (paper section III-A, equations 17-19).
 
 `/audio` (records.Audio, int16, channel 0 left, 1 right) -> resampled to the processing rate by a
-streaming polyphase filter -> windows of N consecutive frames -> per frame the cross-spectrum
-X_right X_left^* (optionally weighted by how much the frame's power rose over the frames before it,
-`onset_frames`), pooled over the window ("max", eq. 19, or "sum", eq. 18) -> PHAT -> correlation on a
-zero-padded grid over |tau| <= A plus a margin -> the p best local maxima, parabola-refined ->
-`/tdoa/peaks` (records.TdoaPeaks, log_time = stamp = end of the window on the sample clock).
+streaming polyphase filter -> windows of N x frame_length (the paper's 53 ms) -> per analysis frame
+(the paper: the window's N frames; by default 340-sample frames at 50 % overlap reaching back over the
+`context` windows before, past samples only) the cross-spectrum X_right X_left^* (optionally weighted
+by how much the frame's power rose over the frames before it, `onset_frames`), pooled ("max", eq. 19,
+or "sum", eq. 18) -> PHAT, times the per-bin coherence of those frames (`weighting`, issue 11) ->
+correlation on a zero-padded grid over |tau| <= A plus a margin -> the p best local maxima,
+parabola-refined -> `/tdoa/peaks` (records.TdoaPeaks, log_time = stamp = end of the window on the
+sample clock).
 
 tau = t_right - t_left (s): a source on the left reaches the left microphone first, so tau > 0
 (SPEC section 1). A window whose energy fails the gate yields a TdoaPeaks with empty arrays, so the
@@ -33,6 +36,7 @@ from soundservo.log import topics
 from soundservo.log.records import Audio, Message, TdoaPeaks
 from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
+from soundservo.stages._windows import firwin  # numpy, bit-identical to scipy.signal's (~0.8 s to import)
 from soundservo.stages.capture import MIN_RATE
 
 __all__ = [
@@ -44,6 +48,7 @@ __all__ = [
     "Taper",
     "TdoaConfig",
     "TdoaStage",
+    "Weighting",
     "tdoa_of_signal",
 ]
 
@@ -63,6 +68,14 @@ class Pooling(enum.StrEnum):
     SUM = "sum"  # eq. 18
 
 
+class Weighting(enum.StrEnum):
+    """The per-bin weight on the PHAT cross-spectrum (issue 11)."""
+
+    PHAT = "phat"  # the paper: none
+    MSC = "msc"  # magnitude-squared coherence over the context
+    CDR = "cdr"  # direct share of the coherent-to-diffuse ratio (Schwarz and Kellermann 2015)
+
+
 class Taper(enum.StrEnum):
     """The analysis window of each frame."""
 
@@ -72,7 +85,16 @@ class Taper(enum.StrEnum):
 
 @dataclass(frozen=True)
 class TdoaConfig:
-    """Parameters of the TDOA stage; defaults are the `default` preset, `paper` is SPEC section 4.
+    """Parameters of the TDOA stage; defaults are the `default` preset, the best measured
+    (bench/bench_perception.py, issue 11); `paper` (soundservo.presets) is SPEC section 4.
+
+    The paper's front end (SPEC section 4, Fig. 4) is: taper "rect", pooling "max", analysis_frame
+    None, frame_overlap 0, context 1, weighting "phat" (the `paper` preset). The defaults keep its
+    53 ms window and its output rate, but pool 21 ms frames at 50 % overlap over the current window
+    and the two before it (160 ms, past samples only, each older window at half the weight of the
+    next) and weight each bin by its magnitude-squared coherence: in reverberant rooms nobody tuned
+    on this puts the best peak within one sample far more often than the paper's form or one plain
+    53 ms GCC-PHAT window (README, "TDOA stage").
 
     Attributes:
         rate: processing rate (Hz) the audio is resampled to (16 kHz in the paper).
@@ -82,7 +104,7 @@ class TdoaConfig:
         taper: analysis window of each frame, "hann" or "rect". The paper does not say; "rect" leaks
             the strong low frequencies of speech into every bin of a short (5 ms) frame, where PHAT
             turns the leakage (nearly in phase at both microphones) into a false peak at tau = 0.
-        pooling: "max" (eq. 19) or "sum" (eq. 18) of the frames' cross-spectra.
+        pooling: "max" (eq. 19, the paper's choice) or "sum" (eq. 18) of the frames' cross-spectra.
         peaks: p, the number of peaks kept per window (p > k sources).
         min_separation: smallest distance between two reported peaks (s).
         lag_margin: searched beyond |tau| = A (s), so that a source on the axis still makes a local
@@ -100,12 +122,36 @@ class TdoaConfig:
             over the mean of the L frames before it, max(0, 1 - P_ref / P_n), before pooling; in a
             reverberant room the direct sound dominates the onsets. The L frames before a window are
             the previous window's last ones (silence before the first), so the stream carries them.
+        analysis_frame: length (s) of the frames whose cross-spectra are pooled; None = frame_length
+            (the paper). The window (frames x frame_length, the output's period) stays what it is.
+        frame_overlap: fraction of an analysis frame shared with the next one (0: the paper's
+            contiguous frames); the frame step is analysis_frame x (1 - frame_overlap).
+        context: windows whose frames a window's statistics span, the current one and context - 1
+            before it (1: the paper); past samples only, so the latency stays one window.
+        context_decay: in the sums over the context (sum pooling, coherence), a frame weighs
+            context_decay ** (its age in whole windows); 1: all alike; 0.5 (the default) follows a
+            moving source or a turning robot with less lag (paper-b's closed loop needed it) for
+            slightly fewer hits on a still one.
+        pool_context: True: phi pools every frame of the context; False: only the frames of the
+            current window (the coherence weight still uses the whole context).
+        weighting: "phat" (the paper); "msc": PHAT times the magnitude-squared coherence of the
+            context's frames per bin; "cdr": PHAT times the direct share CDR / (1 + CDR) of the
+            coherent-to-diffuse ratio (Schwarz and Kellermann 2015, DOA-independent estimator,
+            diffuse coherence sinc(2 pi f d / c)). Bins that reverberation or noise make incoherent
+            then count little, and a peak's score is the share of coherent power at its lag.
+        coherence_power: exponent of the coherence weight (1 = the weight as it is).
         gate_dbfs: energy gate: a window whose mean square (both channels, full scale 1, so a full-scale
             sine is -3 dBFS) is below this many dB is gated; None = no absolute gate.
         gate_floor_db: relative gate: a window less than this many dB above the running noise floor (the
             smallest window energy of the last gate_floor_window seconds, this window included) is
             gated; None = off. Note it gates a source that never pauses.
         gate_floor_window: length of the noise-floor memory (s).
+        gate_score: confidence gate: a window whose best peak scores below this gives no peaks; None =
+            off (the paper). With coherence weighting the score is the coherence-weighted agreement
+            of the bins' phases at the peak's lag, 1 for a pure delay; 0.42 keeps about 2/3 of the
+            speech windows of reverberant rooms and 3/4 of those kept are right (README, "TDOA stage"),
+            but it starves the first step of a two-source scene (paper-b: no second source), so it is
+            off by default and the tracker's min_score uses the score per peak instead.
         d: microphone distance (m); c: speed of sound (m/s). A = d / c. Set from the robot model
             ([model] d, c) by `soundservo.pipeline`.
         workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
@@ -126,15 +172,23 @@ class TdoaConfig:
     phat_beta: float = 1.0
     band: tuple[float, float] | None = None
     onset_frames: int = 0
+    analysis_frame: float | None = 340 / 16000
+    frame_overlap: float = 0.5
+    context: int = 3
+    context_decay: float = 0.5
+    pool_context: bool = True
+    weighting: Weighting = Weighting.MSC
+    coherence_power: float = 1.0
     gate_dbfs: float | None = -60.0
     gate_floor_db: float | None = None
     gate_floor_window: float = 3.0
+    gate_score: float | None = None
     d: float = DEFAULT_MODEL.d
     c: float = DEFAULT_MODEL.c
     workers: int = 1
 
     def __post_init__(self) -> None:
-        for name, kind in (("pooling", Pooling), ("taper", Taper)):
+        for name, kind in (("pooling", Pooling), ("taper", Taper), ("weighting", Weighting)):
             try:
                 object.__setattr__(self, name, kind(getattr(self, name)))
             except ValueError:
@@ -144,13 +198,23 @@ class TdoaConfig:
         _check_config(self)
 
     @property
+    def window_length(self) -> float:
+        """Length (s) of a window, frames x frame_length: the period of the peaks (hop None)."""
+        return self.frames * self.frame_length
+
+    @property
     def a(self) -> float:
         """A = d / c (s), the largest physical |tau|."""
         return self.d / self.c
 
     def plan(self) -> GccPlan:
         """Integer sizes of the kernel at the processing rate."""
-        frame = round(self.frame_length * self.rate)
+        window = self.frames * round(self.frame_length * self.rate)
+        frame = round((self.analysis_frame or self.frame_length) * self.rate)
+        step = max(1, round(frame * (1.0 - self.frame_overlap)))
+        # Frames that end inside the current window and the context - 1 before it (the paper: 10).
+        pooled = max(1, self.context * window // step)
+        current = max(1, window // step)
         lag_samples = (self.a + self.lag_margin) * self.rate
         nfft = self.nfft or 1 << math.ceil(math.log2(frame + math.ceil(lag_samples)))
         if nfft < frame + lag_samples:
@@ -158,8 +222,15 @@ class TdoaConfig:
         return GccPlan(
             rate=self.rate,
             frame=frame,
-            frames=self.frames,
-            hop=self.frames * frame if self.hop is None else max(1, round(self.hop * self.rate)),
+            frames=pooled,
+            step=step,
+            window=window,
+            pool_frames=pooled if self.pool_context else min(current, pooled),
+            weighting=self.weighting,  # type: ignore[arg-type]
+            coherence_power=self.coherence_power,
+            context_decay=self.context_decay,
+            diffuse=np.sinc(2.0 * np.arange(nfft // 2 + 1) * self.rate / nfft * self.d / self.c),
+            hop=window if self.hop is None else max(1, round(self.hop * self.rate)),
             nfft=nfft,
             padding=self.padding,
             max_lag=math.ceil(lag_samples * self.padding),
@@ -201,7 +272,16 @@ def _check_config(cfg: TdoaConfig) -> None:
         (0 <= cfg.phat_beta <= 1, "phat_beta must be in [0, 1]"),
         (cfg.band is None or 0 <= cfg.band[0] < cfg.band[1], "band must be (low, high) with 0 <= low < high"),
         (cfg.onset_frames >= 0, "onset_frames must be >= 0"),
+        (
+            cfg.analysis_frame is None or round(cfg.analysis_frame * cfg.rate) >= 8,
+            "analysis_frame must be >= 8 samples at the processing rate",
+        ),
+        (0 <= cfg.frame_overlap < 1, "frame_overlap must be in [0, 1)"),
+        (cfg.context >= 1, "context must be >= 1"),
+        (0 < cfg.context_decay <= 1, "context_decay must be in (0, 1]"),
+        (cfg.coherence_power > 0, "coherence_power must be > 0"),
         (cfg.gate_floor_window > 0, "gate_floor_window must be > 0"),
+        (cfg.gate_score is None or cfg.gate_score >= 0, "gate_score must be >= 0"),
         (cfg.d > 0 and cfg.c > 0, "d and c must be > 0"),
         (cfg.workers >= 1, "workers must be >= 1"),
     ]
@@ -243,8 +323,6 @@ class StreamingResampler:
             return
         max_rate = max(self.up, self.down)
         half_len = 10 * max_rate
-        from scipy.signal import firwin  # here: scipy.signal costs ~0.5 s to import, a stage must start fast
-
         h = firwin(2 * half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
         pre_pad = self.down - half_len % self.down
         self._offset = (half_len + pre_pad) // self.down  # output j sits at input time j * down / up
@@ -333,37 +411,39 @@ class _WindowStream:
         self.rate_in = rate_in
         self.resampler = StreamingResampler(rate_in, cfg.rate)
         self._gate = _EnergyGate(cfg, self.plan)
+        self._gate_score = cfg.gate_score
         self._stamp0 = stamp
-        lead = self.plan.lead  # samples kept before each window for its onset weights (silence at first)
+        lead = self.plan.lead  # samples the first window's frames reach back (silence before the stream)
         self._buf = np.zeros((lead, 2))
         self._buf_start = -lead  # processing-rate index of _buf[0]
-        self._next = 0  # processing-rate index of the next window's start
+        self._next = 0  # index of the next window (it starts at _next * hop)
 
     def push(self, y: np.ndarray) -> list[TdoaPeaks]:
         """Append resampled samples (n, 2); return the peaks of every window now complete."""
+        plan = self.plan
         self._buf = np.concatenate([self._buf, y]) if self._buf.size else y
-        skip = self._next - self.plan.lead - self._buf_start  # > 0 only when hop > window
         out: list[TdoaPeaks] = []
         while True:
-            avail = self._buf.shape[0] - skip
-            n_win = min(count_windows(avail, self.plan), _CHUNK_WINDOWS)
+            skip = self._next * plan.hop - plan.lead - self._buf_start  # > 0 only when hop > window
+            n_win = min(count_windows(self._buf.shape[0] - skip, plan), _CHUNK_WINDOWS)
             if n_win == 0:
                 break
-            seg = self._buf[skip : skip + (n_win - 1) * self.plan.hop + self.plan.lead + self.plan.window]
+            seg = self._buf[skip : skip + (n_win - 1) * plan.hop + plan.lead + plan.window]
             out += self._peaks(seg, self._next)
-            self._next += n_win * self.plan.hop
-            skip += n_win * self.plan.hop
-        drop = min(skip, self._buf.shape[0])
+            self._next += n_win
+        drop = min(max(0, self._next * plan.hop - plan.lead - self._buf_start), self._buf.shape[0])
         self._buf = self._buf[drop:]
         self._buf_start += drop
         return out
 
-    def _peaks(self, seg: np.ndarray, start: int) -> list[TdoaPeaks]:
+    def _peaks(self, seg: np.ndarray, first: int) -> list[TdoaPeaks]:
         plan = self.plan
-        energy, corr = gcc_windows(seg, plan)
+        energy, corr = gcc_windows(seg, plan, first)
         tdoa, score = pick_peaks(corr, plan)
         passed = self._gate.open(energy)
-        ends = start + plan.window + plan.hop * np.arange(energy.size, dtype=np.int64)
+        if self._gate_score is not None:
+            passed &= np.nan_to_num(score[:, 0], nan=-np.inf) >= self._gate_score
+        ends = plan.window + plan.hop * (first + np.arange(energy.size, dtype=np.int64))
         stamps = self._stamp0 + (ends * 2_000_000_000 + plan.rate) // (2 * plan.rate)
         # Peaks are best first with NaN padding at the end, so each window keeps a prefix.
         counts = np.where(passed, np.isfinite(tdoa).sum(axis=1), 0).tolist()
@@ -397,7 +477,12 @@ def tdoa_of_signal(x: np.ndarray, rate: int, config: TdoaConfig | None = None, *
     check_finite(x)
     stream = _WindowStream(cfg, int(rate), stamp)
     x = x.astype(np.float64, copy=False)
-    return stream.push(stream.resampler.process(x)) + stream.push(stream.resampler.flush())
+    y = stream.resampler.process(x)
+    # In blocks of one kernel call's windows: the stream appends each block to its short tail, where
+    # one append of the whole signal (when the frames need a lead) would copy all of it at once.
+    block = _CHUNK_WINDOWS * stream.plan.hop
+    out = [p for i in range(0, y.shape[0], block) for p in stream.push(y[i : i + block])]
+    return out + stream.push(stream.resampler.flush())
 
 
 class TdoaStage:
@@ -416,6 +501,7 @@ class TdoaStage:
 
     name = "tdoa"
     topics = frozenset({AUDIO_TOPIC})
+    writes = frozenset({PEAKS_TOPIC})
 
     def __init__(self, config: TdoaConfig | None = None, *, batch: int = 0) -> None:
         self.config = config or TdoaConfig()

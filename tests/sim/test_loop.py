@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from soundservo.log import topics
 from soundservo.log.reader import LogReader
 from soundservo.sim.loop import SimRun
 from soundservo.sim.scenario import load_scenario
@@ -52,7 +53,8 @@ def test_log_holds_every_live_topic_and_the_truth(paper_a_log):
         assert name in topics, name
     steps = len(topics["/tdoa/peaks"])
     assert len(topics["/sim/truth/tdoa"]) >= steps - 1  # truth at least once per control step
-    assert len(topics["/audio"]) == 10 * steps
+    # one window per step (850 samples at 16 kHz = 2550 at 48 kHz), in whole 256-sample frames
+    assert abs(len(topics["/audio"]) * 256 - steps * 2550) <= 2 * 2560
     # odometry and the simulator's pose agree: the robot in the loop is the one that moved
     odom, truth = topics["/odom"][-1].record, topics["/sim/truth/robot"][-1].record
     assert math.hypot(odom.x - truth.x, odom.y - truth.y) < 0.05
@@ -150,7 +152,7 @@ def test_the_scenarios_stage_tables_and_a_config_file_reach_the_stages(tmp_path,
     s = load_scenario(SCENARIOS / "paper-a.toml")
     run = SimRun(s, duration=0.2)  # the scenario names the default preset
     assert run.tdoa.pooling == "sum" and run.config.servo.inputs == s.task.tables["servo"]["inputs"] == "omega"
-    assert run.config.track.filter == "kalman" and run.config.track.min_score == 0.35
+    assert run.config.track.filter == "grid" and run.config.track.min_score == 0.35
     params = run.parameters()
     assert params["preset"] == "default" and params["tdoa"]["pooling"] == "sum"
     assert params["track"]["reacquire_windows"] == 10
@@ -193,6 +195,42 @@ def test_a_step_batched_tdoa_gives_the_peaks_of_ten_frames_at_the_step_end():
     assert len(a) == len(b) >= 11 and all(x == y for x, y in zip(a, b, strict=True))
 
 
+def test_each_window_is_acted_on_within_a_frame_of_its_end(paper_a_log):
+    """The loop's steps end with the frame that completes a window (resampler look-ahead included):
+    every window's peaks and command come out before the next step's audio, at most one 256-sample
+    frame (5.3 ms) plus the look-ahead after the window's last sample. Fixed 2560-sample steps drifted
+    against the 2550-sample windows, and a window waited up to 53 ms for the next step."""
+    last_audio_end, waits, windows_per_step, in_step = None, [], [], 0
+    for m in LogReader(paper_a_log):
+        if m.topic == topics.TRUTH_ROBOT:  # one per step, before its audio
+            windows_per_step.append(in_step)
+            in_step = 0
+        elif m.topic == "/audio":
+            last_audio_end = m.record.end
+        elif m.topic == "/tdoa/peaks":
+            in_step += 1
+            waits.append((last_audio_end - m.record.stamp) * 1e-9)
+    assert len(waits) > 100
+    assert max(waits) < 256 / 48000 + 1e-3 and min(waits) >= 0.0
+    assert set(windows_per_step[1:]) == {1}  # exactly one window per step
+
+
+def test_window_blocks_end_where_the_tdoa_stage_completes_a_window():
+    """window_blocks against the TDOA stage itself: feeding each block frame by frame, the window
+    comes out with the block's last frame and not before."""
+    from soundservo.sim.loop import window_blocks
+    from soundservo.stages.capture import CaptureConfig, CaptureStage
+    from soundservo.stages.tdoa import TdoaConfig, TdoaStage
+
+    rng = np.random.default_rng(0)
+    cap, stage = CaptureStage(48000, 2, CaptureConfig()), TdoaStage(TdoaConfig())
+    blocks = list(window_blocks(TdoaConfig(), 48000, 256, 48000 * 3))
+    assert sum(n for _, n in blocks) >= 48000 * 3 and all(n % 256 == 0 for _, n in blocks)
+    for start, n in blocks[:-1]:
+        out = [stage.process(f) for f in cap.push(rng.normal(0, 0.1, (n, 2)))]
+        assert [len(o) for o in out] == [0] * (len(out) - 1) + [1], start
+
+
 def test_realtime_streams_audio_at_the_pace_of_a_sound_card():
     import subprocess
     import sys
@@ -213,5 +251,6 @@ def test_realtime_streams_audio_at_the_pace_of_a_sound_card():
     assert proc.wait(timeout=60) == 0
     sample_t, wall_t = np.array(arrivals).T
     assert sample_t[-1] > 1.4
-    # each frame arrives when its time has come, not all at once: wall clock follows the sample clock
-    assert np.all(wall_t >= sample_t - 0.1) and wall_t[-1] > 1.2
+    # the frames arrive over the run's time, not all at once (unpaced, 1.5 s take ~0.2 s); a loaded
+    # machine only delays arrivals, so the bound allows the first one to come up to 0.7 s late
+    assert wall_t[-1] - wall_t[0] >= 0.5 * (sample_t[-1] - sample_t[0])

@@ -28,9 +28,7 @@ MICS = np.array(
 PAIRS = [(1, 0), (2, 3), (1, 2), (0, 3), (2, 0), (3, 1)]
 
 
-def _multi_ssl_truth(
-    distance: float, left: int, right: int, az_deg: float = 180.0, el_deg: float = 20.0
-) -> float:
+def _multi_ssl_truth(distance: float, left: int, right: int, az_deg: float = 180.0, el_deg: float = 20.0) -> float:
     """t_right - t_left (s) from the exact source-to-microphone distances (near field included)."""
     az, el = np.radians(az_deg), np.radians(el_deg)
     source = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
@@ -38,18 +36,21 @@ def _multi_ssl_truth(
     return float(t[right] - t[left])
 
 
-def _multi_ssl_errors(name: str, distance: float, pooling: str, gate_floor_db: float | None) -> np.ndarray:
+def _multi_ssl_errors(
+    name: str, distance: float, pooling: str, gate_floor_db: float | None, gate_score: float | None = None
+) -> np.ndarray:
     """|best peak - truth| (s) of every non-gated window of every pair of one recording."""
     x, rate = sf.read(DATA / "multi_ssl" / name)
     errors = []
     for left, right in PAIRS:
         cfg = TdoaConfig(
-            d=float(np.linalg.norm(MICS[left] - MICS[right])), pooling=pooling, gate_floor_db=gate_floor_db
+            d=float(np.linalg.norm(MICS[left] - MICS[right])),
+            pooling=pooling,
+            gate_floor_db=gate_floor_db,
+            gate_score=gate_score,
         )
         truth = _multi_ssl_truth(distance, left, right)
-        errors += [
-            abs(p.tdoa[0] - truth) for p in tdoa_of_signal(x[:, [left, right]], rate, cfg) if p.tdoa.size
-        ]
+        errors += [abs(p.tdoa[0] - truth) for p in tdoa_of_signal(x[:, [left, right]], rate, cfg) if p.tdoa.size]
     return np.array(errors)
 
 
@@ -83,9 +84,12 @@ def test_multi_ssl_windows_agree_with_the_geometry(name: str, distance: float, p
 
 def test_multi_ssl_gate_removes_outliers() -> None:
     # Without gating, noise-only windows give peaks anywhere in the aperture (p90 near 200 us).
-    ungated = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None)
-    gated = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=10.0)
-    assert np.percentile(gated, 90) < 0.5 * np.percentile(ungated, 90)
+    ungated = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None, gate_score=None)
+    floor = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=10.0, gate_score=None)
+    confidence = _multi_ssl_errors("a180e20_50cm.wav", 0.5, "max", gate_floor_db=None, gate_score=0.42)
+    assert np.percentile(floor, 90) < 0.5 * np.percentile(ungated, 90)
+    assert np.percentile(confidence, 90) < 0.5 * np.percentile(ungated, 90)
+    assert confidence.size > 0.3 * ungated.size
 
 
 def _brir(name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -139,3 +143,30 @@ def test_brir_speech_bearing_sign_and_whole_utterance_error(room: str, woodworth
         errors.append(np.degrees(np.interp(tau, tau_of_theta, theta)) - azimuth)
     errors = np.abs(errors)
     assert errors.mean() < 3.0 and errors.max() < 6.0, np.round(errors, 1)
+
+
+def test_brir_room_a_windows_the_defaults_beat_one_plain_window() -> None:
+    """Issue 11 on measured responses (room A, RT60 0.32 s, real speech): the share of 53 ms windows
+    whose best peak is within one sample of the direct sound's TDOA (brute-force correlation of the
+    anechoic responses at the same azimuth). bench_perception measured 1.00 for the defaults and 0.81
+    for one plain 850-sample GCC-PHAT window over 13 azimuths x 2 speakers; here 4 of those azimuths,
+    3 s of one speaker, the windows within 10 dB of the median energy."""
+    speech, rate = sf.read(DATA / "speech" / "librispeech_198-209-0000.ogg")
+    speech = speech[: 3 * rate]
+    room, az = _brir("UniS_Room_A_BRIR_16k.sofa")
+    anechoic, _ = _brir("UniS_Anechoic_BRIR_16k.sofa")
+    plain = TdoaConfig(
+        frames=1, frame_length=850 / 16000, taper="rect", pooling="sum", analysis_frame=None, context=1,
+        frame_overlap=0.0, weighting="phat",
+    )  # fmt: skip
+    hits: dict[str, list[bool]] = {"default": [], "plain": []}
+    for i in (3, 12, 24, 33):  # -75, -30, +30, +75 deg
+        truth = _ir_tdoa(anechoic[i])
+        x = np.stack([fftconvolve(speech, room[i][1]), fftconvolve(speech, room[i][0])], axis=1)[: len(speech)]
+        for name, cfg in (("default", TdoaConfig()), ("plain", plain)):
+            peaks = tdoa_of_signal(x, rate, cfg)[3:]  # once the default's 3-window context is full
+            loud = np.median([p.energy for p in peaks]) / 10  # the speech, not its pauses
+            hits[name] += [abs(p.tdoa[0] - truth) <= 1 / 16000 for p in peaks if p.energy > loud]
+    default, one_window = np.mean(hits["default"]), np.mean(hits["plain"])
+    # the issue's target is "better than the plain window"; measured here 1.00 against 0.90
+    assert default > 0.95 and default > one_window + 0.05, (default, one_window, az[[3, 12, 24, 33]])
