@@ -215,8 +215,8 @@ def test_any_mutation_gives_a_scenario_or_bad_input(mutations) -> None:
     for dotted, value in mutations:
         try:
             data = _set(data, dotted, value)
-        except (KeyError, IndexError, TypeError, ValueError):
-            continue  # the path no longer exists after an earlier mutation
+        except (KeyError, IndexError, TypeError, ValueError, AttributeError):
+            continue  # the path no longer exists after an earlier mutation (e.g. its parent became None)
     try:
         parse_scenario(data, SCENARIOS / "paper-a.toml")
     except BadInput as err:
