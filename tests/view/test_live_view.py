@@ -165,14 +165,18 @@ def test_tdoa_view_serves_its_peaks(tmp_path):
 
 
 def test_sim_serve_robot_view_serves_the_world(tmp_path):
-    out = tmp_path / "world.mcap"
+    """The world serves its view while the real chain drives its robot (the world starts when a
+    controller enables the robot and ends when the controller has closed it)."""
+    out = tmp_path / "run.mcap"
     with socket.socket() as s:  # a free port for the world's ARCOS robot
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = _soundservo("sim", SCENARIOS / "paper-a.toml", "--serve-robot", port, "--duration", 1, "--view", "0",
-                       "--view-wait", "-o", out)  # fmt: skip
+    py = f"'{sys.executable}' -m soundservo"
+    chain = (f"{py} sim '{SCENARIOS / 'paper-a.toml'}' --serve-robot {port} --duration 1 --view 0 -o - | "
+             f"{py} tdoa - -o - | {py} servo - --robot socket://127.0.0.1:{port} --desired 0 -o '{out}'")  # fmt: skip
+    proc = subprocess.Popen(["bash", "-c", f"set -o pipefail; {chain}"], stderr=subprocess.PIPE, text=True)
     session = _watch(proc, {"/audio", "/sim/truth/robot"})
-    for topic in ("/audio", "/sim/truth/robot"):
+    for topic in ("/audio", "/sim/truth/robot"):  # passed through tdoa and servo as stored
         got = [(m.log_time, m.data) for m in session.on(topic)]
         assert got == _logged(out, topic) and got, topic
     assert "/track" not in session.channels  # the world writes no controller's topics
