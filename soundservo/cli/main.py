@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "analyze": "analyze",
     "capture": "capture",
     "devices": "devices",
+    "distance": "distance",
     "info": "info",
     "init-cluster": "init_cluster",
     "presets": "presets",

@@ -54,6 +54,18 @@ log = logging.getLogger("soundservo")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
 @click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
 @click.option("--connect-timeout", type=float, help="Seconds to keep retrying a robot URL that refuses [10].")
+@click.option(
+    "--distance-desired",
+    type=float,
+    metavar="DB",
+    help="Also stop at a distance (issue 17): the goal's /distance feature (dB); needs `soundservo distance` "
+    "in the chain.",
+)
+@click.option(
+    "--distance-from",
+    metavar="LOG",
+    help="The goal's /distance feature: the median of the /distance of a log recorded at the goal.",
+)
 @view_options(stop=True)
 @stage_options
 def command(
@@ -70,6 +82,8 @@ def command(
     retries: int | None,
     sync_timeout: float | None,
     connect_timeout: float | None,
+    distance_desired: float | None,
+    distance_from: str | None,
     preset: str | None,
     config_file: str | None,
     output: str,
@@ -98,8 +112,10 @@ def command(
     if tau_star is not None:
         config = config.replace("servo", desired=tau_star)
     config = config.replace("init_cluster", sources=len(config.servo.desired))
+    config = _distance_goal(config, distance_desired, distance_from)
     init = load_init(init_log) if init_log else None
-    stage = ServoStage(config.servo, config.track, init=init, init_config=config.init_cluster)
+    distance = config.distance if config.distance.servo else None
+    stage = ServoStage(config.servo, config.track, init=init, init_config=config.init_cluster, distance=distance)
     given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout, "connect_timeout": connect_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
@@ -113,7 +129,7 @@ def command(
             robot,
         ):
             hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)
-            params = {**stage.parameters(), **config.parameters()}
+            params = {**stage.parameters(), **config.parameters("distance")}
             meta = stage_metadata(stage.name, params, robot=type(robot).__name__)
             report = run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta, hook=hook)
             if report.truncated:
@@ -122,6 +138,29 @@ def command(
             if lost:
                 raise RunFailure(f"robot {robot_spec}: the link was lost during the run ({lost}); log kept")
         _report(stage)
+
+
+def _distance_goal(config: Any, desired: float | None, from_log: str | None) -> Any:
+    """The distance task's goal s* (dB) from --distance-desired or --distance-from LOG (turns it on)."""
+    import numpy as np
+
+    from soundservo.errors import BadInput
+    from soundservo.log import topics
+    from soundservo.log.reader import LogReader
+
+    if desired is not None and from_log is not None:
+        raise click.UsageError("give only one of --distance-desired, --distance-from")
+    if from_log is not None:
+        with LogReader(from_log, topics={topics.DISTANCE}) as reader:
+            values = [m.record.value for m in reader if np.isfinite(m.record.value)]
+        if not values:
+            raise BadInput(f"{from_log}: no /distance values; make them with `soundservo distance`")
+        desired = float(np.median(values))
+    if desired is None:
+        return config
+    if not np.isfinite(desired):
+        raise BadInput(f"--distance-desired: must be a finite number (dB), got {desired}")
+    return config.replace("distance", servo=True, desired=desired)
 
 
 class _RobotHook:

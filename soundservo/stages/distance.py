@@ -168,6 +168,7 @@ class DistanceStage:
 
     name = "distance"
     topics = frozenset({topics.AUDIO})
+    writes = frozenset({DISTANCE_TOPIC})
 
     def __init__(self, config: DistanceConfig | None = None) -> None:
         self.config = config or DistanceConfig()
