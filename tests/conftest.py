@@ -20,6 +20,9 @@ from soundservo.log.records import (
     TdoaTrack,
     Transform2D,
 )
+from soundservo.log.writer import LogWriter
+
+PAIR_A = 0.31 / 343  # s, the paper's pair
 
 
 def sample_messages() -> list[Message]:
@@ -53,6 +56,19 @@ def assert_same(a: Message, b: Message) -> None:
         assert np.allclose(ra.poses, rb.poses, atol=1e-12)
     else:
         assert ra == rb
+
+
+@pytest.fixture
+def peaks_log(tmp_path):
+    """60 windows of a still source at +3e-4 s among random peaks."""
+    rng = np.random.default_rng(3)
+    path = tmp_path / "peaks.mcap"
+    with LogWriter(path) as w:
+        for i in range(1, 61):
+            t = i * 53_333_333
+            taus = [3e-4 + rng.normal(0, 4e-6), *rng.uniform(-PAIR_A, PAIR_A, 4)]
+            w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, taus, [0.9, 0.3, 0.2, 0.1, 0.05], PAIR_A)))
+    return path
 
 
 @pytest.fixture

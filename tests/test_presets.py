@@ -12,8 +12,6 @@ import pytest
 
 from soundservo.errors import BadInput
 from soundservo.log.reader import LogReader
-from soundservo.log.records import Message, TdoaPeaks
-from soundservo.log.writer import LogWriter
 from soundservo.pipeline import DERIVED, RUN_FIELDS, SECTIONS, resolve_config
 from soundservo.presets import PRESETS, UNITS
 
@@ -47,19 +45,6 @@ def _params(path: Path) -> list[dict]:
     reader = LogReader(path)
     list(reader)
     return [json.loads(dict(v)["parameters"]) for name, v in reader.metadata if name == "soundservo"]
-
-
-@pytest.fixture
-def peaks_log(tmp_path):
-    """60 windows of a still source at +3e-4 s among random peaks."""
-    rng = np.random.default_rng(3)
-    path = tmp_path / "peaks.mcap"
-    with LogWriter(path) as w:
-        for i in range(1, 61):
-            t = i * 53_333_333
-            taus = [3e-4 + rng.normal(0, 4e-6), *rng.uniform(-A, A, 4)]
-            w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, taus, [0.9, 0.3, 0.2, 0.1, 0.05], A)))
-    return path
 
 
 @pytest.fixture

@@ -10,8 +10,6 @@ import pytest
 import soundfile as sf
 
 from soundservo.log.reader import LogReader
-from soundservo.log.records import Message, TdoaPeaks
-from soundservo.log.writer import LogWriter
 
 A = 0.31 / 343
 
@@ -22,19 +20,6 @@ def _counts(path) -> Counter:
 
 def _records(path, topic):
     return [m.record for m in LogReader(path, topics={topic})]
-
-
-@pytest.fixture
-def peaks_log(tmp_path):
-    """60 windows of a still source at +3e-4 s among random peaks."""
-    rng = np.random.default_rng(3)
-    path = tmp_path / "peaks.mcap"
-    with LogWriter(path) as w:
-        for i in range(1, 61):
-            t = i * 53_333_333
-            taus = [3e-4 + rng.normal(0, 4e-6), *rng.uniform(-A, A, 4)]
-            w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, taus, [0.9, 0.3, 0.2, 0.1, 0.05], A)))
-    return path
 
 
 def test_tdoa_again_replaces_the_peaks(run_cli, tmp_path):

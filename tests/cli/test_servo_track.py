@@ -2,27 +2,13 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from soundservo.log.reader import LogReader
-from soundservo.log.records import CmdVel, Message, TdoaPeaks
+from soundservo.log.records import CmdVel, Message
 from soundservo.log.writer import LogWriter
 
 A = 0.31 / 343
-
-
-@pytest.fixture
-def peaks_log(tmp_path):
-    """60 windows of a still source at +3e-4 s among random peaks (a robot that does not move)."""
-    rng = np.random.default_rng(3)
-    path = tmp_path / "peaks.mcap"
-    with LogWriter(path) as w:
-        for i in range(1, 61):
-            t = i * 53_333_333
-            taus = [3e-4 + rng.normal(0, 4e-6), *rng.uniform(-A, A, 4)]
-            w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, taus, [0.9, 0.3, 0.2, 0.1, 0.05], A)))
-    return path
 
 
 def _topic(path, topic):
