@@ -80,10 +80,36 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
 }
 
 
+def _parsed(value: str) -> Any:
+    """A [servo] value written on the command line: true/false, none, a number, else the string."""
+    low = value.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low == "none":
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+def _variant(variant: str) -> tuple[str | None, Any]:
+    """A named variant, or options on the default: "compensation=true;track.ego_latency=0.05" (a key
+    without a table is [servo]'s)."""
+    if variant in VARIANTS:
+        return VARIANTS[variant]
+    tables: dict[str, dict[str, Any]] = {}
+    for part in variant.split(";"):
+        key, value = part.split("=", 1)
+        table, _, name = key.rpartition(".")
+        tables.setdefault(table or "servo", {})[name] = _parsed(value)
+    return None, lambda scenario: tables
+
+
 def _job(name: str, variant: str, seed: int, folder: Path, duration: float | None) -> SimJob:
-    preset, options = VARIANTS[variant]
+    preset, options = _variant(variant)
     tables = tuple((t, tuple(v.items())) for t, v in options(name).items())
-    out = str(folder / f"{name}-{variant}-{seed:04d}.mcap")
+    out = str(folder / f"{name}-{abs(hash(variant))}-{seed:04d}.mcap")
     return SimJob(str(SCENARIOS / f"{name}.toml"), out, seed, duration, options=tables, preset=preset)
 
 

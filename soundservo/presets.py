@@ -51,6 +51,8 @@ _PAPER: dict[str, dict[str, Any]] = {
         # the grid filter's own fields (not used by filter = "paper"): its measured values
         "grid_step": 0.25, "grid_rate": 8.0, "grid_rate_step": 1.0, "grid_diffusion": 0.65,
         "grid_rate_diffusion": 2.2, "grid_sigma": 0.7, "grid_contrast": 5.0, "grid_zero_weight": 0.3,
+        # equation 21 driven by the command itself
+        "ego_latency": 0.0, "ego_accel_u": None, "ego_accel_omega": None,
     },
     "servo": {
         "inputs": "auto", "use_l": "current", "gain": "paper", "gain_scale": 5.0, "gain_rate": 4000.0,
@@ -58,6 +60,7 @@ _PAPER: dict[str, dict[str, Any]] = {
         "integral_gain": 0.0, "integral_limit": 1e-3, "axis_margin": 0.05, "stop_error": None, "stop_hold": 1.0,
         "hold_when_lost": True, "compensation": False, "compensation_max": 4e-4, "compensation_sigma": 1.5e-4,
         "compensation_hold": 0.5, "compensation_ahead": None, "compensation_shrink": False,
+        "compensation_gain": 1.0, "compensation_significance": 0.0,
     },
     # issue 17, beyond the paper: the feature is measured but the servo does not use it (servo = false)
     "distance": {
@@ -90,12 +93,14 @@ UNITS: dict[str, str] = {
     "track.grid_step": "samples", "track.grid_rate": "samples/s", "track.grid_rate_step": "samples/s",
     "track.grid_diffusion": "samples/s^0.5", "track.grid_rate_diffusion": "samples/s^1.5",
     "track.grid_sigma": "samples", "track.grid_contrast": "", "track.grid_zero_weight": "",
+    "track.ego_latency": "s", "track.ego_accel_u": "m/s^2", "track.ego_accel_omega": "rad/s^2",
     "servo.inputs": "", "servo.use_l": "", "servo.gain": "", "servo.gain_scale": "1/s", "servo.gain_rate": "1/s",
     "servo.gain_zero": "1/s", "servo.gain_infinity": "1/s", "servo.gain_slope": "1/s^2", "servo.max_u": "m/s",
     "servo.max_omega": "rad/s", "servo.integral_gain": "1/s^2", "servo.integral_limit": "s s",
     "servo.axis_margin": "", "servo.stop_error": "s", "servo.stop_hold": "s", "servo.hold_when_lost": "",
     "servo.compensation": "", "servo.compensation_max": "s/s", "servo.compensation_sigma": "s/s",
     "servo.compensation_hold": "s", "servo.compensation_ahead": "s", "servo.compensation_shrink": "",
+    "servo.compensation_gain": "", "servo.compensation_significance": "sigma",
     "distance.feature": "", "distance.frame": "s", "distance.window": "s", "distance.smoothing": "s",
     "distance.band": "Hz", "distance.servo": "", "distance.gain": "1/s", "distance.slope": "",
     "distance.gate": "s", "distance.deadband": "dB",

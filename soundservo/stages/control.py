@@ -254,6 +254,8 @@ def target_motion(
     error: np.ndarray | None = None,
     ahead: float = math.inf,
     shrink: bool = False,
+    gain: float = 1.0,
+    significance: float = 0.0,
 ) -> np.ndarray:
     """de/dt_hat (s/s) for the moving-target term: the tracker's own-rate estimate, faded and bounded.
 
@@ -266,6 +268,11 @@ def target_motion(
     and the rate estimate, a filter's, still says it moves): the term lets go before it overshoots.
     With `shrink`, also w_snr = r_i^2 / (r_i^2 + sigma_i^2) (the least-squares scaling of a noisy
     estimate): a rate within its noise (a still source) is not fed forward as jitter of the command.
+    With `significance` z > 0, also w_z = clip(|r_i| / sigma_i / z - 1, 0, 1): none below z sigma,
+    whole from 2 z sigma (a dead zone in units of the estimate's own spread).
+    Last, the weighted rate is multiplied by `gain` k <= 1: when the track holds a peak that turns with
+    the robot (the fan at tau = 0, or the rate that absorbs the robot's lag behind its command), the
+    filter reads r = -J qdot and the term would command qdot again, a loop of gain 1; k < 1 makes it decay.
 
     Args:
         rate: r_i (s/s), shape (k,).
@@ -277,6 +284,8 @@ def target_motion(
         error: e = tau - tau* (s), (k,); None = no w_ahead.
         ahead: the error ahead of the source at which the term is gone (s); inf = never.
         shrink: apply w_snr (where sigma_i is finite).
+        gain: k, the share of the (weighted) rate fed forward, in [0, 1].
+        significance: z of w_z (in sigmas); 0 = off. A sigma that is NaN or 0 leaves w_z at 1.
     """
     r = np.asarray(rate, dtype=np.float64)
     s = np.asarray(sigma, dtype=np.float64)
@@ -287,10 +296,13 @@ def target_motion(
     if shrink:
         power = r * r + known * known
         w = w * np.where(power > 0.0, r * r / np.where(power > 0.0, power, 1.0), 1.0)
+    if significance > 0:
+        z = np.abs(r) / np.where(known > 0, known * significance, np.inf)
+        w = w * np.where(known > 0, np.clip(z - 1.0, 0.0, 1.0), 1.0)
     if error is not None:
         e = np.asarray(error, dtype=np.float64)
         w = w * np.where(e * r < 0.0, np.clip(1.0 - np.abs(e) / ahead, 0.0, 1.0), 1.0)
-    return np.clip(np.nan_to_num(w * r), -limit, limit)
+    return np.clip(np.nan_to_num(gain * w * r), -limit, limit)
 
 
 def control_law(
@@ -331,8 +343,19 @@ def control_law(
     qdot = -J_pinv @ (lam * e + integral_gain * integral_used + ff)
     raw = (0.0, float(qdot[0])) if inputs is Inputs.OMEGA else (float(qdot[0]), float(qdot[1]))
     command, saturated = saturate(raw, limits) if limits is not None else (raw, False)
-    return ServoStep(_frozen(e), _frozen(L), lam, rank, _frozen(J), command, raw, saturated,
-                     inputs=inputs, integral=_frozen(integral_used), feedforward=_frozen(ff))
+    return ServoStep(
+        _frozen(e),
+        _frozen(L),
+        lam,
+        rank,
+        _frozen(J),
+        command,
+        raw,
+        saturated,
+        inputs=inputs,
+        integral=_frozen(integral_used),
+        feedforward=_frozen(ff),
+    )
 
 
 def _checked_inputs(L: np.ndarray, e: np.ndarray, J_r: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -452,9 +475,18 @@ class Task:
         `feedforward` is de/dt_hat (s/s, one per pair; see `target_motion`), None = off.
         """
         L, singular = self.interaction(robot.d_x)
-        step = control_law(L, self.error(), robot.jacobian, self.gain, inputs=self.mode, rcond=self.rcond,
-                           limits=self.limits, integral=integral, integral_gain=self.integral_gain,
-                           feedforward=feedforward)
+        step = control_law(
+            L,
+            self.error(),
+            robot.jacobian,
+            self.gain,
+            inputs=self.mode,
+            rcond=self.rcond,
+            limits=self.limits,
+            integral=integral,
+            integral_gain=self.integral_gain,
+            feedforward=feedforward,
+        )
         return replace(step, singular=singular)
 
     def integrate(self, integral: np.ndarray | None, step: ServoStep, dt: float) -> np.ndarray:

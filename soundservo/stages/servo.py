@@ -125,6 +125,8 @@ class ServoConfig:
     compensation_hold: float = 0.5
     compensation_ahead: float | None = None
     compensation_shrink: bool = False
+    compensation_gain: float = 1.0
+    compensation_significance: float = 0.0
 
     def __post_init__(self) -> None:
         for name, kind in (("inputs", InputsChoice), ("use_l", WhichL), ("gain", GainKind)):
@@ -139,6 +141,8 @@ class ServoConfig:
             raise ValueError(f"l_hat must be > 0 m, got {self.l_hat}")
         if not (self.compensation_max >= 0 and min(self.compensation_sigma, self.compensation_hold) > 0):
             raise ValueError("compensation_max must be >= 0, compensation_sigma and compensation_hold > 0")
+        if not (0 <= self.compensation_gain <= 1 and self.compensation_significance >= 0):
+            raise ValueError("compensation_gain must be in [0, 1] and compensation_significance >= 0")
         if self.compensation_ahead is not None and not self.compensation_ahead > 0:
             raise ValueError(f"compensation_ahead must be > 0 s or None, got {self.compensation_ahead}")
 
@@ -274,7 +278,8 @@ class ServoStage:
         return target_motion(rate, sigma, windows * dt, limit=c.compensation_max, sigma_ref=c.compensation_sigma,
                              hold=c.compensation_hold, error=error,
                              ahead=math.inf if c.compensation_ahead is None else c.compensation_ahead,
-                             shrink=c.compensation_shrink)  # fmt: skip
+                             shrink=c.compensation_shrink, gain=c.compensation_gain,
+                             significance=c.compensation_significance)  # fmt: skip
 
     def applied(self, cmd: CmdVel) -> None:
         """The command the robot was actually sent for this window (after its own rounding): the

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import enum
 import itertools
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -62,7 +63,9 @@ import numpy as np
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.robot.base import Limits
 from soundservo.robot.kinematics import DEFAULT_MODEL
+from soundservo.robot.unicycle import Accel, Unicycle
 from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 
 __all__ = ["TrackStage", "Tracker", "TrackerConfig", "window_dt"]
@@ -130,6 +133,10 @@ class TrackerConfig:
         grid_zero_weight: factor on the likelihood of a peak in the tau = 0 artefact zone (zero_width),
             grid filter: 1 counts it like any peak; below 1 the artefact (a fan on the robot, in every
             window) pulls less on a source that passes beside it, and a source on it is followed less.
+        ego_latency: delay (s) between a command and the robot acting on it, in the model of the
+            robot that turns each command into the velocity equation 21 is driven with (0 with both
+            accelerations inf, the paper: the command is the velocity). See `Tracker.ego_velocity`.
+        ego_accel_u, ego_accel_omega: the model's acceleration limits (m/s^2, rad/s^2; None = none).
     """
 
     gate: float = 2.5
@@ -163,6 +170,9 @@ class TrackerConfig:
     grid_sigma: float = 0.7
     grid_contrast: float = 5.0
     grid_zero_weight: float = 0.3
+    ego_latency: float = 0.0
+    ego_accel_u: float | None = None
+    ego_accel_omega: float | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -183,6 +193,9 @@ class TrackerConfig:
             raise BadInput("max_lost, widen_after and widen_rate must not be negative")
         if self.reacquire_windows < 0 or not (self.reacquire_count >= 1) or self.reacquire_width <= 0:
             raise BadInput("reacquire_windows must be >= 0, reacquire_count >= 1, reacquire_width > 0")
+        accels = [v for v in (self.ego_accel_u, self.ego_accel_omega) if v is not None]
+        if not (self.ego_latency >= 0 and math.isfinite(self.ego_latency)) or not all(v > 0 for v in accels):
+            raise BadInput("ego_latency must be finite and >= 0 s, ego_accel_u and ego_accel_omega > 0 or none")
         if not (self.max_rate >= 0) or not (self.rate_decay >= 0):
             raise BadInput(f"max_rate and rate_decay must be >= 0, got {self.max_rate}, {self.rate_decay}")
 
@@ -408,6 +421,11 @@ class Tracker:
         self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(self.config.reacquire_windows, 1))
         self.reacquired = 0
         self._grids: list[_Grid] | None = None  # the grid filter's posteriors, made at the first window
+        self._ego: Unicycle | None = None  # the robot's response to the commands (ego_*), None = the command
+        if c.ego_latency > 0 or c.ego_accel_u is not None or c.ego_accel_omega is not None:
+            accel = Accel(c.ego_accel_u or math.inf, c.ego_accel_omega or math.inf)
+            # no velocity limits: the commands it gets were clamped by the law and the robot already
+            self._ego = Unicycle((0.0, 0.0, 0.0), Limits(1e6, 1e6), accel, c.ego_latency)
 
     @property
     def lost(self) -> np.ndarray:
@@ -452,8 +470,27 @@ class Tracker:
         j = tdoa_jacobian(self.tau, a, self.config.l_hat, self.config.d_x)
         return np.clip(self.tau + dt * (j @ qdot + self.rate), -a, a)
 
+    def ego_velocity(self, cmd: CmdVel | None, dt: float) -> CmdVel | None:
+        """The robot's mean (u m/s, omega rad/s) over the dt (s) after `cmd` was given: equation 21's input.
+
+        Without a model (ego_* at the paper's values) it is the command itself. With one, a unicycle
+        with the robot's latency and acceleration limits receives every command, and the velocity over
+        the window is its displacement over dt: a robot that is still turning up to (or down from) its
+        command moves less (more) than the command says, and that difference would otherwise be read
+        as the source's own motion (issue 12: fed forward, it commands the same turn again).
+        """
+        if self._ego is None or dt <= 0:
+            return cmd
+        ego = self._ego
+        x0, y0, th0 = ego.x, ego.y, ego.theta
+        ego.command(0.0 if cmd is None else cmd.u, 0.0 if cmd is None else cmd.omega, ego.time)
+        ego.step(dt)
+        forward = (ego.x - x0) * math.cos(th0) + (ego.y - y0) * math.sin(th0)
+        return CmdVel(forward / dt, (ego.theta - th0) / dt)
+
     def step(self, peaks: TdoaPeaks, cmd: CmdVel | None, dt: float) -> TdoaTrack:
         """One window: predict with `cmd` applied for `dt` (s), take the peaks, update, return the track."""
+        cmd = self.ego_velocity(cmd, dt)
         a = float(peaks.a)
         if self._a is None:
             self._a = a

@@ -789,3 +789,53 @@ def test_new_fields_refuse_bad_values() -> None:
         TrackerConfig(grid_step=0.0)
     with pytest.raises(BadInput, match="grid_contrast"):
         TrackerConfig(grid_contrast=-1.0)
+
+
+# --- equation 21 driven by the robot's response, not the command (issue 12) -------------------------
+
+
+def _rates_while_turning(config: _track.TrackerConfig) -> np.ndarray:
+    """A still source 1.5 m ahead-left; a Pioneer-like unicycle (50 ms latency, 100 deg/s^2) is
+    commanded a turn of 0.5 rad/s then back to 0 (a step each way, as the law does after a jump of
+    the track); exact TDOAs. Returns the tracker's own-rate estimate (s/s) at every window."""
+    import math
+
+    from soundservo.robot.base import Limits
+    from soundservo.robot.unicycle import Accel, Unicycle
+
+    source = np.array([1.2, 0.9])
+    robot = Unicycle((0.0, 0.0, 0.0), Limits(0.3, 1.0), Accel(0.3, math.radians(100)), latency=0.05)
+    tracker = _track.Tracker([exact_tdoa(source, 0, 0, 0, 0.1)], config)
+    cmd, rates = None, []
+    for i in range(60):
+        odom = robot.advance_to((i + 1) * HOP_NS)
+        tau = exact_tdoa(source, odom.x, odom.y, odom.theta, 0.1)
+        tracker.step(TdoaPeaks((i + 1) * HOP_NS, [tau], [1.0], A, 1e-3), cmd, DT)
+        rates.append(tracker.source_motion()[0][0])
+        cmd = robot.command(0.0, 0.5 if 10 <= i < 25 else 0.0, (i + 1) * HOP_NS)
+    return np.array(rates)
+
+
+def test_the_robots_lag_behind_its_command_is_not_read_as_source_motion():
+    # the grid filter of the default preset, with the model of the robot (the defaults) and without
+    # (the paper's equation 21: the command is the velocity). The source is still: its true own rate is 0.
+    modelled = _rates_while_turning(_track.TrackerConfig(ego_latency=0.05, ego_accel_u=0.3, ego_accel_omega=1.745))
+    command = _rates_while_turning(_track.TrackerConfig(ego_latency=0.0, ego_accel_u=None, ego_accel_omega=None))
+    one = 1.0 / RATE  # s/s: one sample per second
+    # measured: 1.61 vs 0.19 samples/s (what is left: l_hat = 1 m in eq. 21 for a source at 1.5 m)
+    assert np.max(np.abs(command)) > 1.2 * one  # the ramps read as a source moving, both ways
+    assert np.min(command) < -0.8 * one
+    assert np.max(np.abs(modelled)) < 0.3 * one  # the modelled response explains them
+
+
+def test_the_model_of_the_robot_is_its_unicycle():
+    # ego_velocity is the mean velocity of a unicycle with that latency and those accelerations: a
+    # step to 0.5 rad/s given at t = 0 acts from 50 ms and ramps at 100 deg/s^2 (1.745 rad/s^2)
+    tracker = _track.Tracker([0.0], _track.TrackerConfig(ego_latency=0.05, ego_accel_omega=1.745))
+    v = [tracker.ego_velocity(CmdVel(0.0, 0.5), 0.1).omega for _ in range(4)]
+    # independent: omega(t) = min(1.745 (t - 0.05), 0.5) for t > 0.05, averaged over each 0.1 s
+    t = np.linspace(0, 0.4, 400001)
+    w = np.clip(1.745 * (t - 0.05), 0.0, 0.5)
+    expected = [np.mean(w[(t >= k * 0.1) & (t < (k + 1) * 0.1)]) for k in range(4)]
+    assert v == pytest.approx(expected, abs=2e-4)
+    assert _track.Tracker([0.0], _track.TrackerConfig()).ego_velocity(CmdVel(0.1, 0.2), 0.1) == CmdVel(0.1, 0.2)
