@@ -25,6 +25,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
 
+import mcap.writer
+import zstandard
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -40,6 +42,21 @@ __all__ = ["METADATA_NAME", "LogWriter", "stage_metadata"]
 
 METADATA_NAME = "soundservo"
 _FLUSH_PERIOD_S = 1.0
+ZSTD_LEVEL = 1
+
+
+class _ChunkCompressor:
+    """What mcap's Writer calls to compress a chunk (`zstandard.compress(data)`, zstd's level 3, with
+    no setting for the level), at ZSTD_LEVEL instead: on int16 audio level 1 takes 0.17 s per 10 min of
+    48 kHz stereo where level 3 takes 0.48 s (the writer's largest cost), for 86 % of the raw size
+    instead of 83 %. Every zstd reader decodes either."""
+
+    @staticmethod
+    def compress(data: bytes) -> bytes:
+        return zstandard.compress(data, level=ZSTD_LEVEL)
+
+
+mcap.writer.zstandard = _ChunkCompressor  # type: ignore[attr-defined]
 
 
 def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:

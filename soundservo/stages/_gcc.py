@@ -20,6 +20,11 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from soundservo.errors import BadInput
 
+# Precision of the spectra, cross-spectra and correlations: single precision keeps 7 significant digits,
+# far finer than anything a peak is read to (a TDOA to 1e-6 sample, a score to 1e-6), and halves both the
+# transforms' time and the memory every per-bin statistic streams through (the kernel ran 1.45x faster).
+SPECTRAL = np.float32
+
 __all__ = ["GccPlan", "count_windows", "gcc_windows", "pick_peaks"]
 
 Pooling = Literal["max", "sum"]
@@ -159,7 +164,7 @@ def _frame_spectra(x: np.ndarray, first: int, count: int, plan: GccPlan) -> tupl
     n_frames = int(last[-1]) - j0 + 1
     offset = plan.window + j0 * plan.step - plan.frame - (first * plan.hop - plan.lead)
     frames = sliding_window_view(x.T, plan.frame, axis=-1)[:, offset :: plan.step][:, :n_frames]
-    padded = np.zeros((2, n_frames, plan.nfft))
+    padded = np.zeros((2, n_frames, plan.nfft), dtype=SPECTRAL)
     if plan.taper is None:
         padded[..., : plan.frame] = frames
     else:
@@ -181,7 +186,7 @@ def _onset_weights(power: np.ndarray, rows: np.ndarray, plan: GccPlan) -> np.nda
     lead, width = plan.onset_frames, plan.onset_band
     bins = power.shape[-1]
     bands = -(-bins // width)
-    padded = np.zeros((power.shape[0], bands * width))
+    padded = np.zeros((power.shape[0], bands * width), dtype=power.dtype)
     padded[:, :bins] = power
     # Row sums over contiguous rows of fixed length: the same rounding for one window or many.
     band_power = padded.reshape(power.shape[0], bands, width).sum(axis=-1)[rows]  # (W, L + N, bands)
@@ -201,8 +206,8 @@ def _cross(right: np.ndarray, left: np.ndarray) -> np.ndarray:
     """right * conj(left), from real products and sums: numpy's complex multiply may fuse them
     (FMA) in its vector loop but not in the loop's tail, which would make a window's numbers depend on
     where its frames sit in the array, i.e. on how many windows share the call."""
-    out = np.empty(np.broadcast_shapes(right.shape, left.shape), dtype=np.complex128)
-    tmp = np.empty(out.shape)
+    out = np.empty(np.broadcast_shapes(right.shape, left.shape), dtype=np.result_type(right, left))
+    tmp = np.empty(out.shape, dtype=out.real.dtype)
     np.multiply(right.real, left.real, out=out.real)
     out.real += np.multiply(right.imag, left.imag, out=tmp)
     np.multiply(right.imag, left.real, out=out.imag)
@@ -212,7 +217,7 @@ def _cross(right: np.ndarray, left: np.ndarray) -> np.ndarray:
 
 def _scaled(z: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Complex z times real w, part by part (see `_cross`)."""
-    out = np.empty(np.broadcast_shapes(z.shape, w.shape), dtype=np.complex128)
+    out = np.empty(np.broadcast_shapes(z.shape, w.shape), dtype=z.dtype)
     out.real = z.real * w
     out.imag = z.imag * w
     return out
@@ -225,6 +230,7 @@ def _frame_sum(
     (so the rounding does not depend on how many windows share the call); weight (W, n, B) or None;
     decay (n,) a weight per frame position (older windows of the context), or None."""
     scale = _scaled if np.iscomplexobj(per_frame) else np.multiply
+    decay = None if decay is None else decay.astype(np.finfo(per_frame.dtype).dtype)  # keep the precision
     total = None
     for n in range(rows.shape[1]):
         term = per_frame[rows[:, n]]
@@ -254,7 +260,8 @@ def _window_sums(per_frame: np.ndarray, rows: np.ndarray, plan: GccPlan) -> np.n
     part = per_frame[ends - b + 1]
     for t in range(1, b):
         part += per_frame[ends - b + 1 + t]
-    decay = plan.frame_decay(n)[::b]  # (blocks,): the weight of each block, oldest first
+    # (blocks,): the weight of each block, oldest first, in the sums' precision
+    decay = plan.frame_decay(n)[::b].astype(np.finfo(per_frame.dtype).dtype)
     total = part[:w].copy() if decay[0] == 1.0 else part[:w] * decay[0]
     for i in range(1, blocks):
         total += part[i : i + w] if decay[i] == 1.0 else part[i : i + w] * decay[i]
@@ -299,7 +306,7 @@ def _frame_stats(spec: np.ndarray) -> np.ndarray:
     """(J, 4, B) per frame: Re and Im of X_R X_L^*, |X_L|^2, |X_R|^2, from real products of the real
     and imaginary parts (fast, and the same rounding wherever a frame sits; see `_cross`)."""
     lr, li, rr, ri = spec[0].real, spec[0].imag, spec[1].real, spec[1].imag  # strided views: copying is slower
-    out = np.empty((4, *lr.shape))  # each statistic contiguous: strided outputs are many times slower
+    out = np.empty((4, *lr.shape), dtype=lr.dtype)  # each statistic contiguous: strided outputs are many times slower
     tmp = np.empty_like(lr)
     np.multiply(rr, lr, out=out[0])
     out[0] += np.multiply(ri, li, out=tmp)
@@ -333,7 +340,7 @@ def _coherent_weighting(sums: np.ndarray, plan: GccPlan, phi: np.ndarray | None)
         coherence = np.minimum(np.divide(mag2, norm, out=np.zeros_like(norm), where=norm > tiny), 1.0)
     else:
         inv = np.divide(1.0, np.sqrt(norm), out=np.zeros_like(norm), where=norm > tiny)
-        gamma = np.empty(s_re.shape, dtype=np.complex128)
+        gamma = np.empty(s_re.shape, dtype=np.result_type(s_re, 1j))
         gamma.real, gamma.imag = s_re * inv, s_im * inv
         coherence = _direct_share(gamma, plan.diffuse)
     if plan.coherence_power != 1.0:
@@ -345,7 +352,7 @@ def _coherent_weighting(sums: np.ndarray, plan: GccPlan, phi: np.ndarray | None)
     floor = plan.phat_eps * mag.max(axis=-1, keepdims=True) + tiny
     denom = np.maximum(mag, floor) if plan.phat_beta == 1.0 else np.maximum(mag, floor) ** plan.phat_beta
     scale = coherence / (denom * plan.frames)
-    weighted = np.empty(s_re.shape, dtype=np.complex128)
+    weighted = np.empty(s_re.shape, dtype=np.result_type(s_re, 1j))
     weighted.real, weighted.imag = s_re * scale, s_im * scale
     return weighted, coherence
 
@@ -371,7 +378,7 @@ def _phat(phi: np.ndarray, plan: GccPlan) -> np.ndarray:
     blown up to unit weight; an all-zero window stays all zero and yields no peak.
     """
     mag = np.abs(phi)
-    floor = plan.phat_eps * mag.max(axis=-1, keepdims=True) + np.finfo(np.float64).tiny
+    floor = plan.phat_eps * mag.max(axis=-1, keepdims=True) + np.finfo(mag.dtype).tiny
     denom = np.maximum(mag, floor)
     return phi / (denom if plan.phat_beta == 1.0 else denom**plan.phat_beta)
 
@@ -386,7 +393,7 @@ def _correlation(weighted: np.ndarray, plan: GccPlan, coherence: np.ndarray | No
     cos(phase error) over the bins, 1 for a pure delay whatever the coherence, and a window whose bins
     are all incoherent still scores by how well its phases agree.
     """
-    g = weighted * plan.bin_weight
+    g = weighted * plan.bin_weight.astype(weighted.real.dtype)
     g[..., -1] *= 0.5
     n = plan.nfft * plan.padding
     r = scipy.fft.irfft(g, n=n, axis=-1, workers=plan.workers)
@@ -447,7 +454,7 @@ def _pooled(
     cross = None
     if plan.pooling == "sum":
         if stats is not None:
-            cross = np.empty((stats.shape[0], stats.shape[2]), dtype=np.complex128)
+            cross = np.empty((stats.shape[0], stats.shape[2]), dtype=np.result_type(stats, 1j))
             cross.real, cross.imag = stats[:, 0], stats[:, 1]
         else:
             cross = _cross(spec[1], spec[0])

@@ -132,7 +132,9 @@ def test_resampler_equals_scipy_resample_poly_on_the_whole_signal(rate_in: int) 
     y = np.concatenate([r.process(x), r.flush()])
     ref = resample_poly(x, r.up, r.down, axis=0)
     assert y.shape == ref.shape
-    np.testing.assert_allclose(y, ref, rtol=0, atol=1e-12)
+    # float32 arithmetic over ~60-600 taps: a few 1e-7 of the signal's scale (~4 here); a wrong tap,
+    # phase or alignment is off by more than 1e-2.
+    np.testing.assert_allclose(y, ref, rtol=0, atol=2e-6 * np.abs(ref).max())
 
 
 @settings(max_examples=25, deadline=None)
@@ -185,7 +187,9 @@ def test_correlation_matches_brute_force(pooling: str) -> None:
     x = tdoa_delayed_pair(plan.window, FS, 3.3 / FS, 10, seed=5)
     _, corr = gcc_windows(x, plan)
     grid = np.arange(-plan.max_lag, plan.max_lag + 1) / plan.padding
-    np.testing.assert_allclose(corr[0], _brute_force_gcc(x, cfg, grid), atol=1e-12)
+    # The kernel works in single precision (stages/_gcc.py SPECTRAL): ~1e-7 of the correlation's scale of 1;
+    # a wrong formula is off by far more.
+    np.testing.assert_allclose(corr[0], _brute_force_gcc(x, cfg, grid), rtol=0, atol=1e-6)
 
 
 def test_refined_best_peak_is_the_dense_maximum() -> None:

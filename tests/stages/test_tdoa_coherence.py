@@ -94,7 +94,8 @@ def test_correlation_matches_brute_force(values: dict) -> None:
     _, corr = gcc_windows(stream_x, plan)
     grid = np.arange(-plan.max_lag, plan.max_lag + 1) / plan.padding
     for k in [0, 1, 3, 5]:
-        np.testing.assert_allclose(corr[k], _brute_force_window(x, k, cfg, grid), atol=1e-10)
+        # single-precision kernel (stages/_gcc.py SPECTRAL): ~1e-7 of the score's scale of 1
+        np.testing.assert_allclose(corr[k], _brute_force_window(x, k, cfg, grid), rtol=0, atol=1e-6)
 
 
 @settings(max_examples=40, deadline=None)
