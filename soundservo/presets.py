@@ -37,7 +37,7 @@ _PAPER: dict[str, dict[str, Any]] = {
         "phat_eps": 1e-8, "phat_beta": 1.0, "band": None, "onset_frames": 0, "analysis_frame": None,
         "frame_overlap": 0.0, "context": 1, "context_decay": 1.0, "pool_context": True, "weighting": "phat",
         "coherence_power": 1.0, "gate_dbfs": -60.0, "gate_floor_db": None, "gate_floor_window": 3.0,
-        "gate_score": None, "workers": 1,
+        "gate_score": None, "gate_confidence": None, "workers": 1,
     },
     "init_cluster": {
         "windows": 40, "threshold": 1.0, "min_frequency": 0.4, "rank_weight": 0.5, "zero": "exclude",
@@ -78,6 +78,7 @@ UNITS: dict[str, str] = {
     "tdoa.gate_dbfs": "dBFS", "tdoa.gate_floor_db": "dB", "tdoa.gate_floor_window": "s", "tdoa.workers": "",
     "tdoa.analysis_frame": "s", "tdoa.frame_overlap": "", "tdoa.context": "windows", "tdoa.context_decay": "",
     "tdoa.pool_context": "", "tdoa.weighting": "", "tdoa.coherence_power": "", "tdoa.gate_score": "",
+    "tdoa.gate_confidence": "probability",
     "init_cluster.windows": "", "init_cluster.threshold": "samples", "init_cluster.min_frequency": "",
     "init_cluster.rank_weight": "", "init_cluster.zero": "", "init_cluster.zero_width": "samples",
     "init_cluster.weighting": "",

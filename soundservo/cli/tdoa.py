@@ -37,6 +37,12 @@ __all__ = ["command"]
 )
 @field_option("tdoa", "coherence_power", help="Exponent of the coherence weight.")
 @field_option("tdoa", "gate_score", help="Confidence gate: windows whose best peak scores below this give no peaks.")
+@field_option(
+    "tdoa",
+    "gate_confidence",
+    help="Calibrated gate: windows whose confidence (the probability that the best peak is a direct path)"
+    " is below this give no peaks.",
+)
 @field_option("tdoa", "min_separation", help="Smallest distance between two peaks (s).")
 @field_option("model", "d", "--d", help="Microphone distance (m).")
 @field_option("model", "c", "--c", help="Speed of sound (m/s).")

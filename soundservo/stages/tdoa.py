@@ -38,6 +38,7 @@ from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
 from soundservo.stages._windows import firwin  # numpy, bit-identical to scipy.signal's (~0.8 s to import)
 from soundservo.stages.capture import MIN_RATE
+from soundservo.stages.confidence import SNR_CLIP_DB, window_confidence
 
 __all__ = [
     "AUDIO_TOPIC",
@@ -50,6 +51,7 @@ __all__ = [
     "TdoaStage",
     "Weighting",
     "tdoa_of_signal",
+    "window_snr_db",
 ]
 
 AUDIO_TOPIC, PEAKS_TOPIC = topics.AUDIO, topics.PEAKS
@@ -152,6 +154,10 @@ class TdoaConfig:
             speech windows of reverberant rooms and 3/4 of those kept are right (README, "TDOA stage"),
             but it starves the first step of a two-source scene (paper-b: no second source), so it is
             off by default and the tracker's min_score uses the score per peak instead.
+        gate_confidence: calibrated confidence gate: a window whose confidence (the probability that
+            its best peak is a direct path, `stages.confidence`: best score, its margin over the
+            second peak, dB over the running noise floor; fitted for the default front end) is below
+            this gives no peaks; None = off (the paper).
         d: microphone distance (m); c: speed of sound (m/s). A = d / c. Set from the robot model
             ([model] d, c) by `soundservo.pipeline`.
         workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
@@ -183,6 +189,7 @@ class TdoaConfig:
     gate_floor_db: float | None = None
     gate_floor_window: float = 3.0
     gate_score: float | None = None
+    gate_confidence: float | None = None
     d: float = DEFAULT_MODEL.d
     c: float = DEFAULT_MODEL.c
     workers: int = 1
@@ -282,6 +289,7 @@ def _check_config(cfg: TdoaConfig) -> None:
         (cfg.coherence_power > 0, "coherence_power must be > 0"),
         (cfg.gate_floor_window > 0, "gate_floor_window must be > 0"),
         (cfg.gate_score is None or cfg.gate_score >= 0, "gate_score must be >= 0"),
+        (cfg.gate_confidence is None or 0 <= cfg.gate_confidence < 1, "gate_confidence must be in [0, 1)"),
         (cfg.d > 0 and cfg.c > 0, "d and c must be > 0"),
         (cfg.workers >= 1, "workers must be >= 1"),
     ]
@@ -306,9 +314,10 @@ class StreamingResampler:
 
     Over a whole stream (every block through `process`, then `flush`) the output equals
     scipy.signal.resample_poly(x, up, down) with its default Kaiser (beta 5) filter: same filter, same
-    zero-phase alignment (output sample j is at time j / rate_out), same length ceil(n up / down).
-    Each output sample is a fixed-order sum over the filter taps, so the numbers do not depend on how
-    the input was cut into blocks.
+    zero-phase alignment (output sample j is at time j / rate_out), same length ceil(n up / down),
+    to single precision: it works in float32 (7 significant digits where int16 audio has under 5; three
+    times faster than float64). Each output sample is a fixed-order sum over the filter taps, so the
+    numbers do not depend on how the input was cut into blocks.
     """
 
     def __init__(self, rate_in: int, rate_out: int, channels: int = 2) -> None:
@@ -329,9 +338,11 @@ class StreamingResampler:
         taps = math.ceil((len(h) + pre_pad) / self.up)
         ext = np.zeros(taps * self.up)
         ext[pre_pad : pre_pad + len(h)] = h
-        self._taps = ext.reshape(taps, self.up).T.copy()  # [phase, k] = h'[phase + k up]
+        self._taps = ext.reshape(taps, self.up).T.astype(np.float32)  # [phase, k] = h'[phase + k up]
         self._reversed_taps = self._taps[0, ::-1].copy()  # oldest input first, for up == 1
-        self._buf = np.zeros((taps - 1, channels))  # history; buf[0] is input index _buf_start
+        # History, one contiguous row per channel (the taps then slide over contiguous memory);
+        # column 0 is input index _buf_start.
+        self._buf = np.zeros((channels, taps - 1), dtype=np.float32)
         self._buf_start = -(taps - 1)
 
     def process(self, x: np.ndarray) -> np.ndarray:
@@ -341,7 +352,7 @@ class StreamingResampler:
         if self.up == self.down:
             self._n_out += x.shape[0]
             return x
-        self._buf = np.concatenate([self._buf, x])
+        self._buf = np.concatenate([self._buf, x.T], axis=1, dtype=np.float32)
         ready = max(0, -(-self._n_in * self.up // self.down) - self._offset)
         return self._emit(ready)
 
@@ -351,9 +362,9 @@ class StreamingResampler:
             return np.zeros((0, self._channels))
         total = -(-self._n_in * self.up // self.down)
         last_input = ((total - 1 + self._offset) * self.down) // self.up if total > self._n_out else -1
-        need = last_input + 1 - (self._buf_start + self._buf.shape[0])
+        need = last_input + 1 - (self._buf_start + self._buf.shape[1])
         if need > 0:
-            self._buf = np.concatenate([self._buf, np.zeros((need, self._channels))])
+            self._buf = np.concatenate([self._buf, np.zeros((self._channels, need), np.float32)], axis=1)
         return self._emit(total)
 
     def _emit(self, end: int) -> np.ndarray:
@@ -362,11 +373,11 @@ class StreamingResampler:
         m = (j + self._offset) * self.down
         pos, phase = m // self.up - self._buf_start, m % self.up
         taps = self._taps.shape[1]
-        y = np.empty((j.size, self._channels))
+        y = np.empty((j.size, self._channels), dtype=np.float32)
         if self.up == 1 and j.size:
             # Integer decimation: the inputs of successive outputs are a strided view, no gather.
             for c in range(self._channels):
-                first = self._buf[pos[0] - (taps - 1) :, c]
+                first = self._buf[c, pos[0] - (taps - 1) :]
                 step = first.strides[0]
                 rows = as_strided(first, (j.size, taps), (step * self.down, step), writeable=False)
                 y[:, c] = np.einsum("nk,k->n", rows, self._reversed_taps)
@@ -376,11 +387,11 @@ class StreamingResampler:
             h = self._taps[phase[rows]]
             for c in range(self._channels):
                 # Row-wise dot products over contiguous rows: the same rounding whatever the block.
-                y[rows, c] = np.einsum("nk,nk->n", self._buf[idx, c], h)
+                y[rows, c] = np.einsum("nk,nk->n", self._buf[c, idx], h)
         self._n_out = max(end, self._n_out)
         keep_from = ((self._n_out + self._offset) * self.down) // self.up - (taps - 1)
         drop = max(0, keep_from - self._buf_start)
-        self._buf = self._buf[drop:]
+        self._buf = self._buf[:, drop:]
         self._buf_start += drop
         return y
 
@@ -392,15 +403,34 @@ class _EnergyGate:
         self._absolute = -np.inf if cfg.gate_dbfs is None else 10.0 ** (cfg.gate_dbfs / 10.0)
         self._relative = None if cfg.gate_floor_db is None else 10.0 ** (cfg.gate_floor_db / 10.0)
         self._history: deque[float] = deque(maxlen=max(1, round(cfg.gate_floor_window * plan.rate / plan.hop)))
+        self.snr_db = np.zeros(0)  # of the last windows passed to `open`: dB over the running floor
 
     def open(self, energy: np.ndarray) -> np.ndarray:
         passed = energy >= self._absolute
+        floor = self.floors(energy)
         if self._relative is not None:
-            # Sequential on purpose: the running floor must be the same window by window and in batch.
-            for i, e in enumerate(energy.tolist()):
-                self._history.append(e)
-                passed[i] &= e >= min(self._history) * self._relative
+            passed &= energy >= floor * self._relative
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.snr_db = np.nan_to_num(10.0 * np.log10(energy / floor), nan=0.0, posinf=SNR_CLIP_DB)
         return passed
+
+    def floors(self, energy: np.ndarray) -> np.ndarray:
+        """The running noise floor of each window: the smallest energy of the memory, it included."""
+        out = np.empty(energy.size)
+        # Sequential on purpose: the running floor must be the same window by window and in batch.
+        for i, e in enumerate(energy.tolist()):
+            self._history.append(e)
+            out[i] = min(self._history)
+        return out
+
+
+def window_snr_db(energy: np.ndarray, config: TdoaConfig | None = None) -> np.ndarray:
+    """dB over the running noise floor of each window of a stream, from its energies (W,) in order,
+    as the stage's gates see them (the floor: the smallest energy of the last gate_floor_window s)."""
+    cfg = config or TdoaConfig()
+    gate = _EnergyGate(cfg, cfg.plan())
+    gate.open(np.asarray(energy, dtype=np.float64))
+    return gate.snr_db
 
 
 class _WindowStream:
@@ -412,6 +442,7 @@ class _WindowStream:
         self.resampler = StreamingResampler(rate_in, cfg.rate)
         self._gate = _EnergyGate(cfg, self.plan)
         self._gate_score = cfg.gate_score
+        self._gate_confidence = cfg.gate_confidence
         self._stamp0 = stamp
         lead = self.plan.lead  # samples the first window's frames reach back (silence before the stream)
         self._buf = np.zeros((lead, 2))
@@ -421,6 +452,8 @@ class _WindowStream:
     def push(self, y: np.ndarray) -> list[TdoaPeaks]:
         """Append resampled samples (n, 2); return the peaks of every window now complete."""
         plan = self.plan
+        # float64 whatever the resampler gives (float32) or the caller (16 kHz input passes through)
+        y = y.astype(np.float64, copy=False)
         self._buf = np.concatenate([self._buf, y]) if self._buf.size else y
         out: list[TdoaPeaks] = []
         while True:
@@ -443,6 +476,8 @@ class _WindowStream:
         passed = self._gate.open(energy)
         if self._gate_score is not None:
             passed &= np.nan_to_num(score[:, 0], nan=-np.inf) >= self._gate_score
+        if self._gate_confidence is not None:
+            passed &= window_confidence(score, self._gate.snr_db) >= self._gate_confidence
         ends = plan.window + plan.hop * (first + np.arange(energy.size, dtype=np.int64))
         stamps = self._stamp0 + (ends * 2_000_000_000 + plan.rate) // (2 * plan.rate)
         # Peaks are best first with NaN padding at the end, so each window keeps a prefix.
@@ -476,13 +511,14 @@ def tdoa_of_signal(x: np.ndarray, rate: int, config: TdoaConfig | None = None, *
         raise BadInput(f"tdoa: expected float samples (full scale 1), got {x.dtype}")
     check_finite(x)
     stream = _WindowStream(cfg, int(rate), stamp)
-    x = x.astype(np.float64, copy=False)
-    y = stream.resampler.process(x)
-    # In blocks of one kernel call's windows: the stream appends each block to its short tail, where
-    # one append of the whole signal (when the frames need a lead) would copy all of it at once.
-    block = _CHUNK_WINDOWS * stream.plan.hop
-    out = [p for i in range(0, y.shape[0], block) for p in stream.push(y[i : i + block])]
-    return out + stream.push(stream.resampler.flush())
+    # In blocks of about one kernel call's windows, resampled block by block: every array then stays
+    # small enough for the caches (the resampler's output is the same however its input is cut).
+    resampler = stream.resampler
+    block = max(1, _CHUNK_WINDOWS * stream.plan.hop * resampler.down // resampler.up)
+    out = []
+    for i in range(0, x.shape[0], block):
+        out += stream.push(resampler.process(x[i : i + block].astype(np.float64, copy=False)))
+    return out + stream.push(resampler.flush())
 
 
 class TdoaStage:
