@@ -66,9 +66,9 @@ class GainKind(enum.StrEnum):
 class ServoConfig:
     """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
 
-    The law's defaults are the paper's (issue 12 measured the moving-target term, `compensation`,
-    and an adaptive gain with a floor; on the report seeds they did not cut the lag behind paper-a's
-    walking speaker, and on hard-behind only its mean, see the README), so they are options, off.
+    The default law is the paper's regulator plus the moving-target term of issue 12 (`compensation`,
+    with `compensation_shrink`, fed by the tracker that models the robot's response, TrackerConfig
+    ego_*): measured on the report seeds in the README's closed-loop table. The paper preset: off.
 
     Attributes:
         desired: tau* of each source (s), in label order (ascending init order).
@@ -119,12 +119,12 @@ class ServoConfig:
     stop_error: float | None = None
     stop_hold: float = 1.0
     hold_when_lost: bool = True
-    compensation: bool = False
+    compensation: bool = True
     compensation_max: float = 4e-4
     compensation_sigma: float = 1.5e-4
     compensation_hold: float = 0.5
     compensation_ahead: float | None = None
-    compensation_shrink: bool = False
+    compensation_shrink: bool = True
     compensation_gain: float = 1.0
     compensation_significance: float = 0.0
 

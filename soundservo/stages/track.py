@@ -170,9 +170,10 @@ class TrackerConfig:
     grid_sigma: float = 0.7
     grid_contrast: float = 5.0
     grid_zero_weight: float = 0.3
-    ego_latency: float = 0.0
-    ego_accel_u: float | None = None
-    ego_accel_omega: float | None = None
+    # the P3-DX firmware's TransAccel / RotAccel and the scenarios' 50 ms (issue 12, measured)
+    ego_latency: float = 0.05
+    ego_accel_u: float | None = 0.3
+    ego_accel_omega: float | None = math.radians(100)
 
     def __post_init__(self) -> None:
         try:

@@ -155,7 +155,7 @@ def test_the_integral_term_accumulates_in_the_stage():
 # radius 1.5 m around the microphones' start at a constant angular rate, then (optionally) stops.
 
 KALMAN = TrackerConfig(filter="kalman", gate=2.5, min_score=0.35)
-LAW_OFF = {"compensation": False, "gain": "paper"}  # the paper's regulator (the defaults)
+LAW_OFF = {"compensation": False, "gain": "paper"}  # the paper's regulator
 LAW_ON = {"compensation": True, "gain": "adaptive", "gain_infinity": 1.0}  # the term, and the gain with a floor
 
 
@@ -174,15 +174,16 @@ def _circling(rate, *, start=0.3, radius=1.5, stop=None, centre=(0.1, 0.0)):
     return position
 
 
-def _follow(position, seconds, *, l_hat=1.0, silent=(), seed=1, **options):
+def _follow(position, seconds, *, l_hat=1.0, silent=(), seed=1, tracker=KALMAN, noise=5e-6, fan=None, **options):
     """Closed loop on a moving source with the term on (LAW_ON, unless `options` say otherwise); returns
     times (s), bearing errors (rad), the stage and the feedforward of each window.
-    `silent`: (t0, t1) spans without the source's peak (a lost track)."""
+    `silent`: (t0, t1) spans without the source's peak (a lost track). `noise`: std of the source's
+    peak (s). `fan`: score of a peak at tau = 0 in every window (a fan on the robot), None = none."""
     rng = np.random.default_rng(seed)
     robot = Unicycle((0.0, 0.0, 0.0), Limits(0.3, math.radians(45)), Accel(0.3, math.radians(100)), latency=0.05)
     tau0 = _exact_tdoa((0.0, 0.0, 0.0), position(0.0))
     config = ServoConfig(desired=(0.0,), l_hat=l_hat, **{**LAW_ON, **options})
-    tracker = dataclasses.replace(KALMAN, l_hat=l_hat)
+    tracker = dataclasses.replace(tracker, l_hat=l_hat)
     stage = ServoStage(config, tracker, init=TdoaInit(0, [tau0], [1.0], [0.0], 40))
     times, errors, feedforward = [], [], []
     for i in range(1, int(seconds / 0.0533)):
@@ -190,8 +191,12 @@ def _follow(position, seconds, *, l_hat=1.0, silent=(), seed=1, **options):
         odom = robot.advance_to(t)
         pose, source = (odom.x, odom.y, odom.theta), position(t * 1e-9)
         quiet = any(a <= t * 1e-9 < b for a, b in silent)
-        peaks = [] if quiet else [_exact_tdoa(pose, source) + rng.normal(0, 5e-6)]
-        for m in stage.process(_peaks(t, [*peaks, *rng.uniform(-A, A, 2)], [1.0] * len(peaks) + [0.1, 0.1])):
+        peaks = [] if quiet else [_exact_tdoa(pose, source) + rng.normal(0, noise)]
+        scores = [1.0] * len(peaks) + [0.1, 0.1]
+        peaks = [*peaks, *rng.uniform(-A, A, 2)]
+        if fan is not None:
+            peaks, scores = [*peaks, 0.0], [*scores, fan]
+        for m in stage.process(_peaks(t, peaks, scores)):
             if m.topic == "/cmd_vel":
                 robot.command(m.record.u, m.record.omega, t)
         times.append(t * 1e-9)
@@ -248,3 +253,22 @@ def test_the_term_is_faded_out_on_a_track_only_predicted():
     assert min(moving) > 0  # acting while measured ...
     assert quiet and all(v == 0.0 for v in quiet)  # ... never on a track predicted for 0.5 s or more
     assert np.degrees(np.max(np.abs(err[t > 13.0]))) < 3.0  # and it catches up once heard again
+
+
+def test_a_still_source_with_a_noisy_rate_gets_no_feedforward_worth_the_name():
+    # a still speaker 1.5 m away, 25 deg to the left; its peak with 25 us noise (0.4 sample: a
+    # reverberant room), the robot's fan at tau = 0 in every window, the default (grid) tracker: its
+    # rate estimate is noise, and the term must not turn that noise into motion (the final error is
+    # what hard-behind judges, with the speaker still).
+    still = _circling(0.0, start=math.radians(25))
+    grid = TrackerConfig()
+    runs = {on: _follow(still, 25.0, tracker=grid, noise=25e-6, fan=0.6, seed=3, compensation=on) for on in (False, True)}
+    t = runs[True][0]
+    settled = t > 8.0
+    ff = np.array([f[0] for f, ti in zip(runs[True][3], t, strict=True) if ti > 8.0])
+    # the term's bearing rate, ff / (dtau/dtheta = A at the front), stays under 1 deg/s on average
+    assert np.degrees(np.mean(np.abs(ff)) / A) < 1.0
+    err = {on: np.degrees(np.abs(runs[on][1][settled])) for on in runs}
+    assert np.max(err[True]) < np.max(err[False]) + 1.0  # no excursion the regulator alone does not make
+    assert np.mean(err[True]) < np.mean(err[False]) + 0.3
+    assert err[True][-1] < 2.0

@@ -838,4 +838,6 @@ def test_the_model_of_the_robot_is_its_unicycle():
     w = np.clip(1.745 * (t - 0.05), 0.0, 0.5)
     expected = [np.mean(w[(t >= k * 0.1) & (t < (k + 1) * 0.1)]) for k in range(4)]
     assert v == pytest.approx(expected, abs=2e-4)
-    assert _track.Tracker([0.0], _track.TrackerConfig()).ego_velocity(CmdVel(0.1, 0.2), 0.1) == CmdVel(0.1, 0.2)
+    # the paper's equation 21 (its preset): the command is the velocity
+    assert Tracker([0.0]).ego_velocity(CmdVel(0.1, 0.2), 0.1) == CmdVel(0.1, 0.2)
+    assert _track.TrackerConfig().ego_latency == 0.05  # the default models the robot
