@@ -17,9 +17,14 @@ Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario
              settings of it, each with its reason in the file);
     paper:   `--preset paper`, with the robot's own speed limits (the Pioneer's, SPEC section 4) in
              place of a scenario's slower [task.servo] limits: every stage at the paper's values.
-    law-off: the default preset with the paper's law (the regulator, the paper's gain; issue 12);
-             ff-paper-gain, floor-only, term+floor (the README's issue-12 rows), default+i,
-             default+shrink, default+ahead: the parts of the law one at a time.
+    law-off: the default preset with the paper's law (the regulator, the paper's gain, no
+             moving-target term; issue 12), the tracker as in the default (it models the robot);
+    before-12: the default of before issue 12 (law-off, and equation 21 driven by the command);
+    term-no-ego: the default law with equation 21 driven by the command (the tracker without ego_*);
+             ff-paper-gain, floor-only, term+floor, default+i, no-shrink, default+ahead: the parts
+             of the law one at a time;
+    anything else is read as options on the default, `key=value;table.key=value` (a key without a
+             table is [servo]'s), e.g. "compensation_gain=0.7;track.ego_latency=0.1" (for tuning).
 The ratio lines give default / paper and default / law-off from the same run.
 
 Seeds: `--first-seed N --seeds K` runs seeds N .. N+K-1. Settings were tuned on seeds 0-39; report on
@@ -68,20 +73,24 @@ _LAW = {
     "floor-only": {**LAW_OFF, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0},
     "term+floor": {**LAW_OFF, "compensation": True, "gain": "adaptive", "gain_zero": 5.0, "gain_infinity": 1.0},
     "default+i": {"integral_gain": 4.0},
-    "default+shrink": {"compensation_shrink": True},
+    "no-shrink": {"compensation_shrink": False},
     "default+ahead": {"compensation_ahead": 3e-5},
 }
+# equation 21 driven by the command (the paper's, and the tracker before issue 12)
+EGO_OFF = {"ego_latency": 0.0, "ego_accel_u": None, "ego_accel_omega": None}
 
 # name -> (preset, function of the scenario name giving option tables on top of the scenario)
 VARIANTS: dict[str, tuple[str | None, Any]] = {
     "default": (None, lambda scenario: {}),
     "paper": ("paper", _pioneer_limits),
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
+    "before-12": (None, lambda scenario: {"servo": LAW_OFF, "track": EGO_OFF}),
+    "term-no-ego": (None, lambda scenario: {"track": EGO_OFF}),
 }
 
 
 def _parsed(value: str) -> Any:
-    """A [servo] value written on the command line: true/false, none, a number, else the string."""
+    """An option's value written on the command line: true/false, none, a number, else the string."""
     low = value.lower()
     if low in ("true", "false"):
         return low == "true"

@@ -262,7 +262,9 @@ def test_a_still_source_with_a_noisy_rate_gets_no_feedforward_worth_the_name():
     # what hard-behind judges, with the speaker still).
     still = _circling(0.0, start=math.radians(25))
     grid = TrackerConfig()
-    runs = {on: _follow(still, 25.0, tracker=grid, noise=25e-6, fan=0.6, seed=3, compensation=on) for on in (False, True)}
+    runs = {
+        on: _follow(still, 25.0, tracker=grid, noise=25e-6, fan=0.6, seed=3, compensation=on) for on in (False, True)
+    }
     t = runs[True][0]
     settled = t > 8.0
     ff = np.array([f[0] for f, ti in zip(runs[True][3], t, strict=True) if ti > 8.0])
