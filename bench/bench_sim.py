@@ -77,6 +77,9 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "default": (None, lambda scenario: {}),
     "paper": ("paper", _pioneer_limits),
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
+    # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
+    "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),
+    "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),
 }
 
 

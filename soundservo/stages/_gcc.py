@@ -174,31 +174,35 @@ def _frame_spectra(x: np.ndarray, first: int, count: int, plan: GccPlan) -> tupl
     return spec, rows
 
 
-def _onset_weights(power: np.ndarray, rows: np.ndarray, plan: GccPlan) -> np.ndarray:
-    """Onset weight of each pooled frame and bin (W, N, B) from the frame powers (J, B).
+def _onset_weights(power: np.ndarray, plan: GccPlan) -> np.ndarray:
+    """Onset weight (J, B) of each frame and bin from the frame powers (J, B); the first
+    plan.onset_frames frames (references only, never pooled) weigh 0.
 
     P_n = |X_L|^2 + |X_R|^2 of frame n summed over a band of plan.onset_band bins (one bin's power in a
     5 ms frame is too noisy to tell an onset from a fluctuation), P_ref its mean over the L frames
     before n on the grid, and the weight max(0, 1 - P_ref / P_n) in [0, 1]: the fraction of the band's
     power that was not there before. The reverberation of earlier sound is what P_ref measures, so the
     frames where a source starts, led by its direct sound, take the window. A band with P_n = 0 weighs 0.
+    A frame's weight depends on that frame and the L before it only, so it is computed once per frame
+    however many windows pool it.
     """
     lead, width = plan.onset_frames, plan.onset_band
-    bins = power.shape[-1]
+    frames, bins = power.shape
     bands = -(-bins // width)
-    padded = np.zeros((power.shape[0], bands * width), dtype=power.dtype)
+    padded = np.zeros((frames, bands * width), dtype=power.dtype)
     padded[:, :bins] = power
     # Row sums over contiguous rows of fixed length: the same rounding for one window or many.
-    band_power = padded.reshape(power.shape[0], bands, width).sum(axis=-1)[rows]  # (W, L + N, bands)
-    n = band_power.shape[1] - lead
-    # An explicit running sum over the lead: the same order for one window or many.
-    ref = band_power[:, :n].copy()
+    band_power = padded.reshape(frames, bands, width).sum(axis=-1)  # (J, bands)
+    n = frames - lead
+    # An explicit running sum over the lead: the same order for one frame or many.
+    ref = band_power[:n].copy()
     for k in range(1, lead):
-        ref += band_power[:, k : k + n]
+        ref += band_power[k : k + n]
     ref /= lead
-    now = band_power[:, lead:]
+    now = band_power[lead:]
     rise = np.maximum(now - ref, 0.0)
-    weight = np.divide(rise, now, out=np.zeros_like(now), where=now > 0)
+    weight = np.zeros_like(band_power)
+    np.divide(rise, now, out=weight[lead:], where=now > 0)
     return np.repeat(weight, width, axis=-1)[..., :bins]
 
 
@@ -450,7 +454,16 @@ def gcc_windows(x: np.ndarray, plan: GccPlan, first: int = 0) -> tuple[np.ndarra
 def _pooled(
     spec: np.ndarray, frame_rows: np.ndarray, pooled: np.ndarray, plan: GccPlan, stats: np.ndarray | None
 ) -> np.ndarray:
-    """phi of each window over its pooled frames, with onset weights when they are on."""
+    """phi of each window over its pooled frames, with onset weights when they are on; stats: the
+    frames' `_frame_stats` when computed (coherence weighting), or None."""
+    if plan.pooling == "sum" and plan.onset_frames and stats is not None:
+        # Re and Im of each frame's X_R X_L^* times its weight, once per frame, then the windows'
+        # (decayed) block sums of those real parts: no complex arithmetic per window.
+        onset = _onset_weights(stats[:, 2] + stats[:, 3], plan)
+        sums = _window_sums(stats[:, :2] * onset[:, None], pooled, plan) / pooled.shape[1]
+        phi = np.empty((sums.shape[0], sums.shape[2]), dtype=np.result_type(sums, 1j))
+        phi.real, phi.imag = sums[:, 0], sums[:, 1]
+        return phi
     cross = None
     if plan.pooling == "sum":
         if stats is not None:
@@ -460,8 +473,11 @@ def _pooled(
             cross = _cross(spec[1], spec[0])
     if plan.onset_frames:
         power = spec[0].real ** 2 + spec[0].imag ** 2 + spec[1].real ** 2 + spec[1].imag ** 2
-        weight = _onset_weights(power, frame_rows, plan)[:, -plan.pool_frames :]
-        return _pooled_cross_spectrum(spec, pooled, plan.pooling, weight, cross)
+        onset = _onset_weights(power, plan)
+        if plan.pooling == "sum":
+            # Weight each frame once, then the windows' (decayed) block sums, as without onsets.
+            return _window_sums(_scaled(cross, onset), pooled, plan) / pooled.shape[1]
+        return _pooled_cross_spectrum(spec, pooled, plan.pooling, onset[pooled], cross)
     return _pooled_cross_spectrum(spec, pooled, plan.pooling, None, cross, plan)
 
 
