@@ -290,16 +290,18 @@ VARIANTS: dict[str, dict] = {
 
 def candidate(name: str) -> dict:
     """Variants by name: 'D' (the defaults) or 'F<samples>o<overlap%>c<context>[w<weighting>][p<power>]
-    [cur][max][rect]', then optionally 'g<score floor>' (gate_score) and 'f<dB>' (gate_floor_db)."""
+    [cur][max][rect]', then optionally 'd<decay>' (context_decay), 'n<frames>' (onset_frames), 'g<score floor>'
+    (gate_score), 'q<confidence>' (gate_confidence) and 'f<dB>' (gate_floor_db)."""
     import re
 
     m = re.fullmatch(
-        r"(?:D|F(\d+)o(\d+)c(\d+)(?:w(msc|cdr|phat))?(?:p([\d.]+))?(cur)?(max)?(rect)?)(?:d([\d.]+))?(?:g([\d.]+))?(?:f([\d.]+))?",
+        r"(?:D|F(\d+)o(\d+)c(\d+)(?:w(msc|cdr|phat))?(?:p([\d.]+))?(cur)?(max)?(rect)?)(?:d([\d.]+))?(?:n(\d+))?(?:g([\d.]+))?(?:q([\d.]+))?(?:f([\d.]+))?",
         name,
     )
     if not m:
         raise SystemExit(f"Error: variant {name!r} not understood")
-    frame, overlap, context, weighting, power, cur, mx, rect, decay, gate_score, floor_db = m.groups()
+    frame, overlap, context, weighting, power, cur, mx, rect = m.groups()[:8]
+    decay, onset, gate_score, confidence, floor_db = m.groups()[8:]
     out: dict = {}
     if frame:
         out = dict(
@@ -314,8 +316,12 @@ def candidate(name: str) -> dict:
         )
     if decay:
         out["context_decay"] = float(decay)
+    if onset:
+        out["onset_frames"] = int(onset)
     if gate_score:
         out["gate_score"] = float(gate_score)
+    if confidence:
+        out["gate_confidence"] = float(confidence)
     if floor_db:
         out["gate_floor_db"] = float(floor_db)
     return out
