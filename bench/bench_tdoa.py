@@ -30,7 +30,8 @@ FS = 16000
 ONE_SAMPLE = 1.0 / FS
 # The paper's front end (85-sample contiguous frames, one window, max pooling, PHAT; the `paper` preset).
 PAPER = dict(
-    taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", gate_score=None
+    taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", gate_score=None,
+    onset_frames=0, context_decay=1.0
 )
 
 

@@ -69,7 +69,7 @@ def main() -> None:
     }
     x, y = map(np.concatenate, zip(*(windows(sets["tune", k], cfg) for k in ("speech", "burst")), strict=True))
     w = fit(x, y)
-    print(f"fitted on {len(y)} tune windows: weights (bias, s1, s1 - s2, snr/10) = {tuple(np.round(w, 3))}")
+    print(f"fitted on {len(y)} tune windows: weights (bias, s1, s1 - s2, snr/10) = {tuple(np.round(w, 3).tolist())}")
     print(f"in the code (stages/confidence.py): {CONFIDENCE_WEIGHTS}\n")
     print("| threshold | " + " | ".join(f"{k}, {s} rooms" for s, k in sets) + " |")
     print("|---:|" + "---:|" * len(sets))

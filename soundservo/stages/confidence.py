@@ -24,7 +24,7 @@ import numpy as np
 __all__ = ["CONFIDENCE_WEIGHTS", "confidence_features", "window_confidence"]
 
 # (bias, best score, margin over the second peak, dB over the noise floor / 10): bench/fit_confidence.py
-CONFIDENCE_WEIGHTS = (-3.399, 3.421, 15.566, 0.619)
+CONFIDENCE_WEIGHTS = (-3.849, 5.109, 16.029, 0.583)
 SNR_CLIP_DB = 30.0
 
 

@@ -119,11 +119,13 @@ class TdoaConfig:
             spectral shape, SPEC section 7). Off (1.0) by default.
         band: (low, high) Hz: only these frequencies take part (speech band weighting, SPEC section 7);
             None = all (the paper).
-        onset_frames: onset weighting of frames (SPEC section 7), off (0) by default: with L >= 1 each
+        onset_frames: onset weighting of frames (SPEC section 7; 0 = off, the paper): with L >= 1 each
             frame's cross-spectrum is weighted, per 1 kHz band, by the fraction of its power that is new
             over the mean of the L frames before it, max(0, 1 - P_ref / P_n), before pooling; in a
             reverberant room the direct sound dominates the onsets. The L frames before a window are
             the previous window's last ones (silence before the first), so the stream carries them.
+            4 (the default: 4 x 10.6 ms before each frame) gave +0.025 hits on speech and bursts of the
+            tune rooms for 1.17x the kernel's time (README, "Perception in reverberant rooms").
         analysis_frame: length (s) of the frames whose cross-spectra are pooled; None = frame_length
             (the paper). The window (frames x frame_length, the output's period) stays what it is.
         frame_overlap: fraction of an analysis frame shared with the next one (0: the paper's
@@ -131,9 +133,9 @@ class TdoaConfig:
         context: windows whose frames a window's statistics span, the current one and context - 1
             before it (1: the paper); past samples only, so the latency stays one window.
         context_decay: in the sums over the context (sum pooling, coherence), a frame weighs
-            context_decay ** (its age in whole windows); 1: all alike; 0.5 (the default) follows a
-            moving source or a turning robot with less lag (paper-b's closed loop needed it) for
-            slightly fewer hits on a still one.
+            context_decay ** (its age in whole windows); 1: all alike; < 1 follows a moving source or
+            a turning robot with less lag (paper-b's closed loop needed it) for slightly fewer hits on
+            a still one; 0.7 (the default) with onset weighting.
         pool_context: True: phi pools every frame of the context; False: only the frames of the
             current window (the coherence weight still uses the whole context).
         weighting: "phat" (the paper); "msc": PHAT times the magnitude-squared coherence of the
@@ -177,11 +179,11 @@ class TdoaConfig:
     phat_eps: float = 1e-8
     phat_beta: float = 1.0
     band: tuple[float, float] | None = None
-    onset_frames: int = 0
+    onset_frames: int = 4
     analysis_frame: float | None = 340 / 16000
     frame_overlap: float = 0.5
     context: int = 3
-    context_decay: float = 0.5
+    context_decay: float = 0.7
     pool_context: bool = True
     weighting: Weighting = Weighting.MSC
     coherence_power: float = 1.0

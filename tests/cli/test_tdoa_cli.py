@@ -162,5 +162,6 @@ def test_front_end_options_reach_the_stage_and_the_log(stereo_wav, tmp_path, run
     assert (params["weighting"], params["context"], params["frame_overlap"]) == ("msc", 3, 0.5)
     paper = tmp_path / "paper.mcap"
     assert run_cli("tdoa", audio, "--preset", "paper", "-o", paper).exit_code == 0
-    assert _peaks(paper) == tdoa_of_signal(samples, 48000, dataclasses.replace(cfg, gate_score=None))
+    paper_cfg = dataclasses.replace(cfg, gate_score=None, onset_frames=0, context_decay=1.0)
+    assert _peaks(paper) == tdoa_of_signal(samples, 48000, paper_cfg)
     assert _peaks(default) == tdoa_of_signal(samples, 48000, TdoaConfig())

@@ -26,6 +26,8 @@ PAPER_FRAMES = {
     "context": 1,
     "weighting": "phat",
     "pooling": "max",
+    "onset_frames": 0,
+    "context_decay": 1.0,
     "gate_score": None,
 }
 

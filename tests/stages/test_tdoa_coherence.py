@@ -19,7 +19,7 @@ from tests.stages.test_tdoa import tdoa_audio_messages, tdoa_delayed_pair
 
 FS = 16000
 PAPER = {"taper": "rect", "pooling": "max", "analysis_frame": None, "frame_overlap": 0.0, "context": 1,
-         "weighting": "phat"}  # fmt: skip
+         "weighting": "phat", "onset_frames": 0, "context_decay": 1.0}  # fmt: skip
 
 
 def _brute_force_window(x: np.ndarray, k: int, cfg: TdoaConfig, lags: np.ndarray) -> np.ndarray:
@@ -31,16 +31,27 @@ def _brute_force_window(x: np.ndarray, k: int, cfg: TdoaConfig, lags: np.ndarray
     cosines at any lag (samples), normalised by the weights' sum.
     """
     plan = cfg.plan()
-    f, s, m = plan.frame, plan.step, plan.frames
+    f, s, m, lead = plan.frame, plan.step, plan.frames, cfg.onset_frames
     xl = np.concatenate([np.zeros((10 * plan.window, 2)), x])
     off = 10 * plan.window
     end_last = plan.window + ((k * plan.hop) // s) * s  # end of the latest frame
     taper = np.ones(f) if cfg.taper == "rect" else get_window("hann", f)
     spectra = []
-    for i in range(m):
+    for i in range(-lead, m):  # the onset weights' L reference frames first
         seg = xl[off + end_last - (m - 1 - i) * s - f : off + end_last - (m - 1 - i) * s]
         spectra.append([np.fft.fft(seg[:, 0] * taper, plan.nfft), np.fft.fft(seg[:, 1] * taper, plan.nfft)])
-    spectra = np.array(spectra)  # (M, 2, nfft)
+    spectra = np.array(spectra)  # (L + M, 2, nfft)
+    onset = np.ones((m, plan.nfft // 2 + 1))  # the onset weight of each of the M frames and bin
+    if lead:
+        width = round(1000.0 * plan.nfft / FS)  # 1 kHz bands of bins from bin 0
+        power = (np.abs(spectra[:, :, : plan.nfft // 2 + 1]) ** 2).sum(axis=1)  # (L + M, bins)
+        for i in range(m):
+            for b in range(plan.nfft // 2 + 1):
+                band = slice(b // width * width, b // width * width + width)
+                now = power[lead + i, band].sum()
+                ref = np.mean([power[lead + i - j, band].sum() for j in range(1, lead + 1)])
+                onset[i, b] = max(0.0, 1.0 - ref / now) if now > 0 else 0.0
+        spectra = spectra[lead:]
     # each older window of the context weighs context_decay times the next (frames counted per window)
     age = [(m - 1 - i) // max(1, plan.window // s) for i in range(m)]
     decay = np.array([cfg.context_decay**a for a in age])
@@ -49,8 +60,9 @@ def _brute_force_window(x: np.ndarray, k: int, cfg: TdoaConfig, lags: np.ndarray
     pooled_decay = decay[m - plan.pool_frames :]
     phi = np.empty(half + 1, complex)
     weight = np.ones(half + 1)
+    pooled_onset = onset[m - plan.pool_frames :]
     for b in range(half + 1):
-        cross = pooled[:, 1, b] * pooled[:, 0, b].conj()
+        cross = pooled[:, 1, b] * pooled[:, 0, b].conj() * pooled_onset[:, b]
         if cfg.pooling == "sum":
             phi[b] = (cross * pooled_decay).sum() / len(cross)
         else:
@@ -83,6 +95,9 @@ def _brute_force_window(x: np.ndarray, k: int, cfg: TdoaConfig, lags: np.ndarray
         {"analysis_frame": 340 / FS, "frame_overlap": 0.75, "context": 1, "weighting": "phat", "hop": 300 / FS},
         {"analysis_frame": 200 / FS, "frame_overlap": 0.3, "context": 3, "weighting": "msc", "coherence_power": 2.0},
         {"analysis_frame": 340 / FS, "frame_overlap": 0.5, "context": 4, "weighting": "msc", "context_decay": 1.0},
+        {},  # the defaults (onset weights over 4 frames, decay 0.7)
+        {"onset_frames": 2, "pooling": "max", "context": 2},
+        {"onset_frames": 3, "weighting": "phat"},
     ],
 )
 def test_correlation_matches_brute_force(values: dict) -> None:
@@ -148,7 +163,7 @@ def test_stage_block_by_block_equals_the_batch_path(blocks: list[int], case: int
     paper = tdoa_of_signal(
         np.concatenate([m.record.samples for m in msgs]) / 32768.0,
         rate,
-        dataclasses.replace(cfg, **PAPER, onset_frames=0),
+        dataclasses.replace(cfg, **PAPER),
     )
     assert [p.stamp for p in out] == [p.stamp for p in paper]
     assert [p.energy for p in out] == [p.energy for p in paper]

@@ -157,7 +157,7 @@ def test_brir_room_a_windows_the_defaults_beat_one_plain_window() -> None:
     anechoic, _ = _brir("UniS_Anechoic_BRIR_16k.sofa")
     plain = TdoaConfig(
         frames=1, frame_length=850 / 16000, taper="rect", pooling="sum", analysis_frame=None, context=1,
-        frame_overlap=0.0, weighting="phat",
+        frame_overlap=0.0, weighting="phat", onset_frames=0, context_decay=1.0,
     )  # fmt: skip
     hits: dict[str, list[bool]] = {"default": [], "plain": []}
     for i in (3, 12, 24, 33):  # -75, -30, +30, +75 deg

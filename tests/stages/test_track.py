@@ -514,7 +514,8 @@ def window_truth(tracks: list[TdoaTrack], truth_blocks: np.ndarray, block: float
 # these windows (47 % and 35 % here), but the Kalman tracker follows 99 % and 69 %: its tuning for the
 # new front end (smoother peaks that lag a fast source by up to a window) is issue 11's tracker part.
 FRONT_END = TdoaConfig(
-    analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", pooling="max", gate_score=None
+    analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", pooling="max", gate_score=None,
+    onset_frames=0, context_decay=1.0
 )
 
 
