@@ -80,6 +80,8 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
     "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),
     "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),
+    "no-onset": (None, lambda scenario: {"tdoa": {"onset_frames": 0, "context_decay": 0.5}}),  # before
+    "confidence-gate": (None, lambda scenario: {"tdoa": {"gate_confidence": 0.38}}),
 }
 
 
