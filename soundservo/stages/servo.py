@@ -98,6 +98,10 @@ class ServoConfig:
             (a source that stops: the filter's rate lags; see control.target_motion); None = never.
         compensation_shrink: scale each rate by r^2 / (r^2 + sigma^2), so that a rate within its own
             noise (a still source) does not jitter the command (control.target_motion).
+        compensation_gain: k in [0, 1], the share of the rate fed forward (k < 1: a peak that turns with
+            the robot, read as r = -J qdot, is not commanded back in full; measured, 1 kept).
+        compensation_significance: z (in the rate's sigmas): no term below |r| = z sigma, whole from
+            2 z sigma; 0 = off (measured: the grid's sigma is 1.5-2 samples/s whatever the source does).
     """
 
     desired: tuple[float, ...] = (0.0,)
