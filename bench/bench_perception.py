@@ -291,7 +291,8 @@ VARIANTS: dict[str, dict] = {
 
 def candidate(name: str) -> dict:
     """Variants by name: 'D' (the defaults) or 'F<samples>o<overlap%>c<context>[w<weighting>][p<power>]
-    [cur][max][rect]', then optionally 'd<decay>' (context_decay), 'n<frames>' (onset_frames), 'g<score floor>'
+    [cur][max][rect]' (decay 1 and no onsets unless given), then optionally 'd<decay>' (context_decay),
+    'n<frames>' (onset_frames), 'g<score floor>'
     (gate_score), 'q<confidence>' (gate_confidence) and 'f<dB>' (gate_floor_db)."""
     import re
 
@@ -314,6 +315,8 @@ def candidate(name: str) -> dict:
             pool_context=cur is None,
             pooling="max" if mx else "sum",
             taper="rect" if rect else "hann",
+            context_decay=1.0,  # an F-name spells out its front end: no decay, no onsets unless d / n say so
+            onset_frames=0,
         )
     if decay:
         out["context_decay"] = float(decay)
