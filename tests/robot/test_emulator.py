@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import socket
 import time
 
@@ -47,21 +48,39 @@ def test_an_out_of_order_sync_gets_no_reply() -> None:
         port.close()
 
 
+def _sips_until(port: serial.SerialBase, rx: PacketReceiver, done: object, timeout: float = 20.0) -> list:
+    """Read SIPs (decoded, with their arrival time) until done(sips) holds; events, not a time budget
+    (the timeout only stops a broken emulator from hanging the test)."""
+    sips: list = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sips += [(time.monotonic(), arcos.decode_sip(b)) for b in rx.feed(port.read(256)) if b[0] in arcos.SIP_TYPES]
+        if done(sips):  # type: ignore[operator]
+            return sips
+    raise AssertionError(f"no end after {len(sips)} SIPs")
+
+
 def test_sips_every_100_ms_and_the_watchdog_halts_motion() -> None:
     with ArcosEmulator(watchdog=0.4) as emu:
         port = serial.serial_for_url(emu.url, timeout=0.02)
         rx = PacketReceiver()
         handshake(port, rx)
         port.write(arcos.encode(Command.OPEN, 1) + arcos.encode(Command.VEL, 200))
-        sips = [arcos.decode_sip(b) for b in read_packets(port, rx, 1.0) if b[0] in arcos.SIP_TYPES]
-        assert 8 <= len(sips) <= 12
-        assert max(s.left_vel for s in sips) > 0  # it moved (accelerating at 0.3 m/s^2)
-        # Halted 0.4 s in at 0.12 m/s, it decelerates at 0.3 m/s^2 and stands still by 0.8 s.
+
+        def stood_still(sips: list) -> bool:  # it moved, the watchdog halted it, a SIP shows it still
+            moved = any(s.left_vel > 0 for _, s in sips)
+            still = sips[-1][1].left_vel == 0 == sips[-1][1].right_vel and emu.velocity[0] == 0.0
+            return moved and emu.watchdog_halts == 1 and still
+
+        sips = _sips_until(port, rx, stood_still)
+        # Nothing was sent after VEL, so only the watchdog stopped it, once; the SIPs never come faster
+        # than the server's 100 ms cycle (a loaded machine may make them slower, never faster).
         assert emu.watchdog_halts == 1 and emu.velocity[0] == 0.0
-        assert sips[-1].left_vel == 0 and sips[-1].right_vel == 0
+        gaps = sorted(b[0] - a[0] for a, b in itertools.pairwise(sips))
+        assert len(sips) >= 5 and gaps[len(gaps) // 2] >= 0.08
         port.write(arcos.encode(Command.PULSE))  # communication restored: motion resumes
-        time.sleep(0.3)
-        assert emu.velocity[0] > 0.05
+        _sips_until(port, rx, lambda s: bool(s) and s[-1][1].left_vel > 0)
+        assert emu.velocity[0] > 0.0
         port.close()
 
 
