@@ -5,7 +5,8 @@ Conditions (the robot still; see bench/rooms.py):
              sources 1-3 m away, RT60 0.3-0.9 s, SNR 10-25 dB (seed s = room s);
     paper-b: data/scenarios/paper-b.toml at its start pose (3 m from the sources), scenario seed s
              (signals, tail and sensor noise change with the seed, the geometry does not).
-Each room's audio is rendered once at 16 kHz and cached in /tmp/i11b-cache; the TDOA stage runs with
+Each room's audio is rendered once at 16 kHz and cached (--cache, default /tmp/i11b-cache; N = 150 and
+200 need --seconds 12, cached in /tmp/s2-fs-cache by the first-step work); the TDOA stage runs with
 the settings given by --tdoa (so a new front end is measured by passing its settings).
 
 Per init-cluster variant: both found = each true TDOA has a chosen TDOA within 2 samples (125 us at
@@ -14,7 +15,8 @@ refused (fewer than K consistent clusters), and per source how often its truth i
 some peak (what any clustering can work with).
 
 Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
-[--condition rooms paper-b]
+[--condition rooms paper-b] [--seconds 12 --cache /tmp/s2-fs-cache]
+"coact" = selection "coactivity" (init_cluster module docstring), "paper"/"score" = selection "best".
 Tuning seeds: 0-39; report seeds: 1000-1039 (say which in the README).
 """
 
@@ -39,13 +41,17 @@ from soundservo.stages.init_cluster import InitClusterConfig, init_cluster  # no
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
 
 SAMPLE = rooms.SAMPLE
-VARIANTS = {  # name: InitClusterConfig fields on top of sources=2
-    "paper N=40": {},
-    "paper N=100": {"windows": 100},
-    "paper N=100 thr 2": {"windows": 100, "threshold": 2.0},
-    "score N=40": {"weighting": "score"},
-    "score N=100": {"weighting": "score", "windows": 100},
-    "score N=100 thr 2": {"weighting": "score", "windows": 100, "threshold": 2.0},
+BEST = {"selection": "best"}  # the K best-scored clusters (the paper; the default before this bench's last change)
+VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given: the defaults may change)
+    "paper N=40": {**BEST},
+    "paper N=100": {**BEST, "windows": 100},
+    "score N=40": {**BEST, "weighting": "score"},
+    "score N=100": {**BEST, "weighting": "score", "windows": 100},
+    "coact N=40": {"selection": "coactivity"},
+    "coact N=100": {"selection": "coactivity", "windows": 100},
+    "coact N=150": {"selection": "coactivity", "windows": 150},
+    "coact N=200": {"selection": "coactivity", "windows": 200},
+    "coact score N=100": {"selection": "coactivity", "weighting": "score", "windows": 100},
 }
 
 
@@ -117,8 +123,10 @@ def main() -> None:
     ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
     ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
     ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b"])
-    ap.add_argument("--seconds", type=float, default=6.0, help="audio per room (s); N=100 needs 5.4 s")
+    ap.add_argument("--seconds", type=float, default=6.0, help="audio per room (s); N=100 needs 5.4 s, 200 11 s")
+    ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
     args = ap.parse_args()
+    rooms.CACHE = args.cache
     lo, hi = (int(v) for v in args.seeds.split(":"))
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
     print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}; seeds {lo}-{hi - 1}")
@@ -129,12 +137,17 @@ def main() -> None:
             peaks, truth = scene(condition, seed, tdoa, args.seconds)
             present.append([np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p in peaks[:100]]) for t in truth])
             for name, over in VARIANTS.items():
-                results[name].append(both_found(peaks, truth, InitClusterConfig(sources=2, **over)))  # type: ignore[arg-type]
+                config = InitClusterConfig(sources=2, **over)  # type: ignore[arg-type]
+                if len(peaks) >= config.windows:  # else the audio is too short for this N: not measured
+                    results[name].append(both_found(peaks, truth, config))
         pres = np.mean(present, axis=0)
         print(f"\n{condition}: {hi - lo} rooms; truth within 1 sample of a peak: speech {pres[0]:.0%} of windows, "
               f"bursts {pres[1]:.0%}")  # fmt: skip
         print(f"{'init-cluster':>20} {'both found':>10} {'refused':>8}")
         for name, r in results.items():
+            if len(r) < hi - lo:
+                print(f"{name:>20} {'-':>10} {'-':>8}  (needs longer --seconds)")
+                continue
             arr = np.array(r)
             print(f"{name:>20} {arr[:, 0].mean():10.0%} {arr[:, 1].mean():8.0%}")
 

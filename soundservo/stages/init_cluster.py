@@ -21,6 +21,22 @@ peak and `mean_rank` the mean rank of its member peaks (0 = a window's best peak
 many weak ones whatever their ranks. A cluster is *consistent* when `frequency >= min_frequency`; the K
 consistent clusters with the best scores are kept.
 
+Choosing K >= 2 clusters (`selection`): "best" (the paper) takes the K best-scored consistent clusters.
+In a reverberant room a source's strong reflections are consistent clusters too, often better scored
+than a weaker second source (paper-b: a speech reflection taken for the burst source). "coactivity"
+(beyond the paper, the default) uses what tells them apart on a still scene: the direct path and the
+reflections of ONE source rise and fall together with that source's activity, two different sources
+do not. Each of the `candidates` best-scored consistent clusters gets an evidence series over the N
+windows (the GCC-PHAT score of its member peak, 0 where it has none) and a directness, the mean score
+of its member peaks (1 = a pure delay: a direct path is sharper than its reflections). The K clusters
+chosen, at least 2 x threshold apart, maximise
+
+    prod_i directness_i x prod_{i<j} (1 - rho_ij)
+
+where rho_ij is the rank (Spearman) correlation of the evidence series of i and j: co-active clusters
+(one source's family, rho > 0) are not chosen together, and of a family the most direct-looking one is
+taken. With K = 1 both selections are the same (the best-scored cluster).
+
 The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both microphones gives a
 peak at exactly tau = 0 in almost every window (the paper sees it "at alpha = 90 deg during all the
 frames", section IV). By default (`zero="exclude"`) a cluster whose centre is within `zero_width` samples
@@ -31,6 +47,7 @@ e.g. a recording of tau* = 0 at the goal pose of an orientation task).
 from __future__ import annotations
 
 import enum
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -42,7 +59,16 @@ from soundservo.errors import BadInput
 from soundservo.log.records import Message, TdoaInit, TdoaPeaks
 from soundservo.log.topics import INIT, PEAKS
 
-__all__ = ["Cluster", "InitClusterConfig", "InitClusterStage", "cluster_peaks", "init_cluster"]
+__all__ = [
+    "Cluster",
+    "InitClusterConfig",
+    "InitClusterStage",
+    "Selection",
+    "cluster_peaks",
+    "coactivity",
+    "evidence",
+    "init_cluster",
+]
 
 
 class ZeroPolicy(enum.StrEnum):
@@ -57,6 +83,13 @@ class Weighting(enum.StrEnum):
 
     RANK = "rank"  # the paper: frequency / (1 + rank_weight * mean rank)
     SCORE = "score"  # the members' summed GCC-PHAT scores / N, the peaks' confidences
+
+
+class Selection(enum.StrEnum):
+    """How the K clusters are chosen among the consistent ones (see the module docstring)."""
+
+    BEST = "best"  # the paper: the K best-scored
+    COACTIVITY = "coactivity"  # the most direct-looking cluster of each group of co-active clusters
 
 
 _REFINE = 10  # mean-shift iterations per cluster (it settles in 2-3 on real data)
@@ -83,6 +116,11 @@ class InitClusterConfig:
         desired: mark the result as desired TDOAs tau* (a recording made at the goal pose).
         weighting: "rank" (the paper: frequency / (1 + rank_weight * mean rank)) or "score" (the sum of
             the members' GCC-PHAT scores over N, the peaks' confidences); see the module docstring.
+        selection: "best" (the paper: the K best-scored consistent clusters) or "coactivity" (K >= 2: the
+            most direct-looking cluster of each group of clusters whose evidence rises and falls
+            together; see the module docstring).
+        candidates: with selection "coactivity", how many of the best-scored consistent clusters are
+            candidates (the K chosen are among them; at least K are).
     """
 
     sources: int = 1
@@ -95,6 +133,8 @@ class InitClusterConfig:
     zero_width: float = 0.25
     desired: bool = False
     weighting: Weighting = Weighting.RANK
+    selection: Selection = Selection.COACTIVITY
+    candidates: int = 8
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -111,6 +151,12 @@ class InitClusterConfig:
             object.__setattr__(self, "weighting", Weighting(self.weighting))
         except ValueError:
             raise BadInput(f"weighting must be 'rank' or 'score', got {self.weighting!r}") from None
+        try:
+            object.__setattr__(self, "selection", Selection(self.selection))
+        except ValueError:
+            raise BadInput(f"selection must be 'best' or 'coactivity', got {self.selection!r}") from None
+        if self.candidates < 1:
+            raise BadInput(f"init-cluster: candidates must be at least 1, got {self.candidates}")
 
     @property
     def threshold_s(self) -> float:
@@ -217,6 +263,62 @@ def cluster_peaks(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> list
     return sorted(clusters, key=lambda c: -c.score)
 
 
+def evidence(peaks: Sequence[TdoaPeaks], centres: np.ndarray, threshold_s: float) -> np.ndarray:
+    """Evidence series (centres, windows): the GCC-PHAT score of the peak nearest each centre (s) within
+    `threshold_s` in each window, 0 where there is none (a gated window has none)."""
+    tau, _, win, gcc = _flatten(peaks)
+    out = np.zeros((centres.size, len(peaks)))
+    if tau.size:
+        idx = _members(centres, tau, win, threshold_s)
+        out[:, : idx.shape[1]] = np.where(idx >= 0, gcc[np.maximum(idx, 0)], 0.0)
+    return out
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks of each row (0-based), ties given their average rank (as scipy.stats.rankdata)."""
+    order = np.argsort(x, axis=1, kind="stable")
+    out = np.empty_like(x, dtype=np.float64)
+    for r, (row, o) in enumerate(zip(x, order, strict=True)):
+        sorted_row = row[o]
+        starts = np.flatnonzero(np.r_[True, sorted_row[1:] != sorted_row[:-1]])
+        ends = np.r_[starts[1:], row.size]
+        avg = np.repeat((starts + ends - 1) / 2.0, ends - starts)
+        out[r, o] = avg
+    return out
+
+
+def coactivity(series: np.ndarray) -> np.ndarray:
+    """Spearman correlation matrix of the evidence series (rows); a constant series correlates 0."""
+    ranks = _ranks(series)
+    ranks -= ranks.mean(axis=1, keepdims=True)
+    norm = np.sqrt((ranks**2).sum(axis=1))
+    ok = norm > 0
+    rho = np.zeros((series.shape[0], series.shape[0]))
+    rho[np.ix_(ok, ok)] = (ranks[ok] @ ranks[ok].T) / np.outer(norm[ok], norm[ok])
+    np.fill_diagonal(rho, 1.0)
+    return rho
+
+
+def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], config: InitClusterConfig) -> list[Cluster]:
+    """The K candidates maximising prod directness x prod (1 - rho) (module docstring), at least
+    2 x threshold apart; the K best-scored if no K candidates are that far apart."""
+    k = config.sources
+    centres = np.array([c.tdoa for c in candidates])
+    series = evidence(peaks, centres, config.threshold_s)
+    present = series > 0
+    directness = np.where(present, series, 0.0).sum(axis=1) / np.maximum(present.sum(axis=1), 1)
+    rho = coactivity(series)
+    best, chosen = -np.inf, candidates[:k]
+    for combo in itertools.combinations(range(len(candidates)), k):
+        pairs = list(itertools.combinations(combo, 2))
+        if any(abs(centres[i] - centres[j]) <= 2 * config.threshold_s for i, j in pairs):
+            continue
+        value = float(np.prod(directness[list(combo)]) * np.prod([1.0 - rho[i, j] for i, j in pairs]))
+        if value > best:  # strict: on a tie the earlier (better-scored) combination stays
+            best, chosen = value, [candidates[i] for i in combo]
+    return chosen
+
+
 class TooFewSources(BadInput):
     """Fewer consistent clusters than sources; `zero_excluded` when one at tau = 0 was set aside."""
 
@@ -252,9 +354,12 @@ def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> TdoaI
     if config.sources > p:
         raise BadInput(f"{config.sources} sources is more than the {p} peaks per window in the input")
     clusters = cluster_peaks(peaks, config)
-    chosen = [c for c in clusters if c.eligible][: config.sources]
-    if len(chosen) < config.sources:
+    eligible = [c for c in clusters if c.eligible]
+    if len(eligible) < config.sources:
         raise _not_enough(clusters, len(peaks), config)
+    chosen = eligible[: config.sources]
+    if config.selection == "coactivity" and config.sources > 1:
+        chosen = _coactive_choice(peaks, eligible[: max(config.candidates, config.sources)], config)
     chosen.sort(key=lambda c: c.tdoa)
     return TdoaInit(
         stamp=peaks[-1].stamp,
