@@ -77,6 +77,11 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "default": (None, lambda scenario: {}),
     "paper": ("paper", _pioneer_limits),
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
+    # the first step (issue 11): the paper's selection of the K best-scored clusters, and longer listening
+    "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
+    "first-n40": (None, lambda scenario: {"init_cluster": {"windows": 40}}),
+    "first-n100": (None, lambda scenario: {"init_cluster": {"windows": 100}}),
+    "first-n150": (None, lambda scenario: {"init_cluster": {"windows": 150}}),
 }
 
 

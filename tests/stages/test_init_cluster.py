@@ -14,7 +14,14 @@ from hypothesis import strategies as st
 from soundservo.errors import BadInput
 from soundservo.log.records import Message, TdoaInit, TdoaPeaks
 from soundservo.stages.base import run_stage
-from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage, cluster_peaks, init_cluster
+from soundservo.stages.init_cluster import (
+    InitClusterConfig,
+    InitClusterStage,
+    cluster_peaks,
+    coactivity,
+    evidence,
+    init_cluster,
+)
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
 
 RATE = 16000.0
@@ -124,9 +131,84 @@ def test_score_weighting_prefers_strong_peaks_and_sums_the_scores() -> None:
         InitClusterConfig(weighting="votes")  # type: ignore[arg-type]
 
 
+def reverberant_pair(n: int, seed: int) -> tuple[list[TdoaPeaks], dict[str, float]]:
+    """Two still sources with their own activity and a strong reflection of the first (the first step's
+    trap in a reverberant room): S1 at -6 samples active in ~90 % of the windows (score ~0.6), its
+    reflection at +8 present exactly when S1 is (score ~0.45), S2 at +2 active in ~50 % of the windows
+    independently of S1 (score ~0.5), and two random weak peaks per window; best score first."""
+    rng = np.random.default_rng(seed)
+    where = {"s1": -6 * SAMPLE, "reflection": 8 * SAMPLE, "s2": 2 * SAMPLE}
+    out = []
+    for i in range(n):
+        peaks = list(zip(rng.uniform(-A, A, 2), rng.uniform(0.1, 0.25, 2), strict=True))
+        if rng.random() < 0.9:
+            peaks += [(where["s1"], 0.6 + rng.normal(0, 0.05)), (where["reflection"], 0.45 + rng.normal(0, 0.05))]
+        if rng.random() < 0.5:
+            peaks.append((where["s2"], 0.5 + rng.normal(0, 0.05)))
+        peaks.sort(key=lambda p: -p[1])
+        out.append(TdoaPeaks((i + 1) * 53_125_000, [p[0] for p in peaks], [p[1] for p in peaks], A, 1e-3))
+    return out, where
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_coactivity_does_not_take_a_sources_reflection_for_the_second_source(seed: int) -> None:
+    """The reflection is more frequent and better ranked than S2, so the paper's choice (either
+    weighting) takes S1 + its reflection; the reflection rises and falls with S1 (rank correlation
+    ~1), S2 does not (~0), so the co-activity choice takes S1 + S2."""
+    peaks, where = reverberant_pair(60, seed)
+    wrong, right = sorted([where["s1"], where["reflection"]]), sorted([where["s1"], where["s2"]])
+    for weighting in ("rank", "score"):
+        best = InitClusterConfig(sources=2, windows=60, selection="best", weighting=weighting)  # type: ignore[arg-type]
+        np.testing.assert_allclose(init_cluster(peaks, best).tdoa, wrong, atol=0.3 * SAMPLE)
+        coact = InitClusterConfig(sources=2, windows=60, selection="coactivity", weighting=weighting)  # type: ignore[arg-type]
+        np.testing.assert_allclose(init_cluster(peaks, coact).tdoa, right, atol=0.3 * SAMPLE)
+    # One source: both selections take the best-scored cluster.
+    one = [init_cluster(peaks, InitClusterConfig(sources=1, selection=s)).tdoa for s in ("best", "coactivity")]  # type: ignore[arg-type]
+    assert one[0] == one[1] and abs(one[0][0] - where["s1"]) < 0.3 * SAMPLE
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    rows=st.integers(2, 5),
+    n=st.integers(3, 40),
+    levels=st.integers(1, 4),
+    seed=st.integers(0, 2**31),
+)
+def test_coactivity_is_spearmans_rank_correlation(rows: int, n: int, levels: int, seed: int) -> None:
+    """Against scipy's Spearman correlation (average ranks for ties, which the zeros of absent peaks
+    make common); a constant series correlates 0 with everything (and 1 with itself)."""
+    from scipy.stats import spearmanr
+
+    x = np.random.default_rng(seed).integers(0, levels + 1, (rows, n)) / levels
+    rho = coactivity(x)
+    for i in range(rows):
+        for j in range(rows):
+            if i == j:
+                assert rho[i, j] == 1.0
+            elif np.ptp(x[i]) == 0 or np.ptp(x[j]) == 0:
+                assert rho[i, j] == 0.0
+            else:
+                assert rho[i, j] == pytest.approx(spearmanr(x[i], x[j]).statistic, abs=1e-12)
+
+
+def test_evidence_is_the_nearest_member_score_per_window() -> None:
+    """Brute force: in each window, the score of the peak nearest the centre within the threshold."""
+    peaks, _ = reverberant_pair(30, 7)
+    peaks[4] = TdoaPeaks(peaks[4].stamp, [], [], A)  # a gated window has no evidence
+    centres = np.array([-6, 2, 8, 0.4]) * SAMPLE
+    got = evidence(peaks, centres, SAMPLE)
+    for w, p in enumerate(peaks):
+        for c, centre in enumerate(centres):
+            d = np.abs(p.tdoa - centre)
+            want = p.score[np.argmin(d)] if d.size and d.min() <= SAMPLE else 0.0
+            assert got[c, w] == want
+
+
 @pytest.mark.parametrize(
     ("config", "message"),
     [
+        (dict(selection="loudest"), "selection must be"),
+        (dict(candidates=0), "candidates must be at least 1"),
         (dict(sources=0), "at least 1"),
         (dict(sources=4), "more than the 3 peaks per window"),
     ],
