@@ -47,11 +47,11 @@ VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given: t
     "paper N=100": {**BEST, "windows": 100},
     "score N=40": {**BEST, "weighting": "score"},
     "score N=100": {**BEST, "weighting": "score", "windows": 100},
-    "coact N=40": {"selection": "coactivity"},
-    "coact N=100": {"selection": "coactivity", "windows": 100},
-    "coact N=150": {"selection": "coactivity", "windows": 150},
-    "coact N=200": {"selection": "coactivity", "windows": 200},
-    "coact score N=100": {"selection": "coactivity", "weighting": "score", "windows": 100},
+    "coact N=40": {"selection": "coactivity", "multi_windows": 40},
+    "coact N=100": {"selection": "coactivity", "multi_windows": 100},
+    "coact N=150": {"selection": "coactivity", "multi_windows": 150},
+    "coact N=200": {"selection": "coactivity", "multi_windows": 200},
+    "coact score N=100": {"selection": "coactivity", "weighting": "score", "multi_windows": 100},
 }
 
 
@@ -111,7 +111,7 @@ def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[
 def both_found(peaks: list[TdoaPeaks], truth: np.ndarray, config: InitClusterConfig) -> tuple[bool, bool]:
     """(both within 2 samples, refused)."""
     try:
-        init = init_cluster(peaks[: config.windows], config)
+        init = init_cluster(peaks[: config.window_count], config)
     except BadInput:
         return False, True
     return bool(np.all(np.abs(np.sort(init.tdoa) - np.sort(truth)) <= 2 * SAMPLE)), False
@@ -138,7 +138,7 @@ def main() -> None:
             present.append([np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p in peaks[:100]]) for t in truth])
             for name, over in VARIANTS.items():
                 config = InitClusterConfig(sources=2, **over)  # type: ignore[arg-type]
-                if len(peaks) >= config.windows:  # else the audio is too short for this N: not measured
+                if len(peaks) >= config.window_count:  # else the audio is too short for this N: not measured
                     results[name].append(both_found(peaks, truth, config))
         pres = np.mean(present, axis=0)
         print(f"\n{condition}: {hi - lo} rooms; truth within 1 sample of a peak: speech {pres[0]:.0%} of windows, "

@@ -79,9 +79,8 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
     # the first step (issue 11): the paper's selection of the K best-scored clusters, and longer listening
     "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
-    "first-n40": (None, lambda scenario: {"init_cluster": {"windows": 40}}),
-    "first-n100": (None, lambda scenario: {"init_cluster": {"windows": 100}}),
-    "first-n150": (None, lambda scenario: {"init_cluster": {"windows": 150}}),
+    "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
+    "first-n100": (None, lambda scenario: {"init_cluster": {"multi_windows": 100}}),
 }
 
 

@@ -12,7 +12,17 @@ __all__ = ["command"]
 @click.command("init-cluster")
 @input_log()
 @field_option("init_cluster", "sources", help="K, the number of sources.")
-@field_option("init_cluster", "windows", help="N, windows to cluster (40 is about 2 s).")
+@field_option(
+    "init_cluster",
+    "windows",
+    help="N, windows to cluster for one source (or --selection best): the first step listens N x 53 ms (40: 2.1 s).",
+)
+@field_option(
+    "init_cluster",
+    "multi_windows",
+    help="N for two or more sources with --selection coactivity (150: the first step listens 8.0 s; the "
+    "co-activity needs the longer record).",
+)
 @field_option("init_cluster", "threshold", help="Clustering distance (samples at the processing rate).")
 @field_option(
     "init_cluster",
@@ -20,6 +30,14 @@ __all__ = ["command"]
     help="Cluster score: rank = frequency / (1 + 0.5 mean rank) (the paper); score = the members' summed "
     "GCC-PHAT scores / N (their confidences).",
 )
+@field_option(
+    "init_cluster",
+    "selection",
+    help="How K >= 2 clusters are chosen: best = the K best-scored (the paper); coactivity = the most "
+    "direct-looking cluster (highest mean peak score) of each group of clusters that rise and fall together "
+    "(one source's direct path and reflections), so a reflection is not taken for the second source.",
+)
+@field_option("init_cluster", "candidates", help="With --selection coactivity: the best-scored clusters considered.")
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -45,9 +63,10 @@ def command(
 
     Clusters are scored by frequency / (1 + 0.5 mean rank): how often a TDOA appears, and how high
     among a window's peaks (or, with --weighting score, by the summed GCC-PHAT scores of their peaks).
-    The robot must stay still during the N windows. The K best consistent clusters, ascending, are the
-    sources' labels. A cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless
-    --keep-zero.
+    The robot must stay still during the N windows (it does not move: the first step listens only). The
+    K chosen consistent clusters, ascending, are the sources' labels: by default (--selection coactivity)
+    no two of them rise and fall together, so a source's reflection is not taken for a second source.
+    A cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
     from soundservo.stages.init_cluster import InitClusterStage

@@ -124,8 +124,9 @@ def command(
         robot = open_robot(robot_spec, limits=Limits(config.servo.max_u, config.servo.max_omega), **robot_options)
         with (
             closing(robot),
-            open_view(open_output(output, overwrite=overwrite), view, command="servo", wait=view_wait, stop=view_stop)
-            as writer,
+            open_view(
+                open_output(output, overwrite=overwrite), view, command="servo", wait=view_wait, stop=view_stop
+            ) as writer,
             robot,
         ):
             hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)

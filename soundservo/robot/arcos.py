@@ -276,9 +276,11 @@ class PacketReceiver:
             if i + 3 <= len(buf):
                 count = buf[i + 2]
                 end = i + 3 + count
-                if count >= _MIN_COUNT and end <= len(buf) and checksum(
-                    bytes(buf[i + 3 : end - 2])
-                ) == int.from_bytes(buf[end - 2 : end], "big"):
+                if (
+                    count >= _MIN_COUNT
+                    and end <= len(buf)
+                    and checksum(bytes(buf[i + 3 : end - 2])) == int.from_bytes(buf[end - 2 : end], "big")
+                ):
                     return i
             i = buf.find(HEADER, i + 1)
         return None
@@ -422,8 +424,9 @@ def decode_sip(body: bytes) -> Sip:
     pos = 1 + _SIP_HEAD.size
     if len(body) < pos + 3 * n:
         raise MalformedPacketError(f"SIP announces {n} sonar readings but has {len(body)} bytes")
-    sonar = tuple((body[pos + 3 * k], int.from_bytes(body[pos + 3 * k + 1 : pos + 3 * k + 3], "little"))
-                  for k in range(n))
+    sonar = tuple(
+        (body[pos + 3 * k], int.from_bytes(body[pos + 3 * k + 1 : pos + 3 * k + 3], "little")) for k in range(n)
+    )
     pos += 3 * n
     io = {name: (body[pos + i] if pos + i < len(body) else None) for i, name in enumerate(_SIP_IO)}
     pos += len(_SIP_IO)
@@ -434,16 +437,40 @@ def decode_sip(body: bytes) -> Sip:
             break
         tail.append((name, struct.unpack_from("<" + code, body, pos)[0]))
         pos += size
-    return Sip(x & 0x7FFF, y & 0x7FFF, th, lv, rv, batt, stall, control, flags, compass, sonar,
-               **io, tail=tuple(tail), moving=body[0] == PacketType.SIP_MOVING)
+    return Sip(
+        x & 0x7FFF,
+        y & 0x7FFF,
+        th,
+        lv,
+        rv,
+        batt,
+        stall,
+        control,
+        flags,
+        compass,
+        sonar,
+        **io,
+        tail=tuple(tail),
+        moving=body[0] == PacketType.SIP_MOVING,
+    )
 
 
 def encode_sip(sip: Sip) -> bytes:
     """Encode a SIP as a full packet (server side; the emulator's). I/O bytes stop at the first None."""
     body = bytearray([PacketType.SIP_MOVING if sip.moving else PacketType.SIP_STOPPED])
-    body += _SIP_HEAD.pack(sip.x & 0x7FFF, sip.y & 0x7FFF, sip.theta, sip.left_vel, sip.right_vel,
-                           sip.battery, sip.stall_bumpers, sip.control, sip.flags, sip.compass,
-                           len(sip.sonar))
+    body += _SIP_HEAD.pack(
+        sip.x & 0x7FFF,
+        sip.y & 0x7FFF,
+        sip.theta,
+        sip.left_vel,
+        sip.right_vel,
+        sip.battery,
+        sip.stall_bumpers,
+        sip.control,
+        sip.flags,
+        sip.compass,
+        len(sip.sonar),
+    )
     for index, rng in sip.sonar:
         body += bytes([index]) + rng.to_bytes(2, "little")
     io = [getattr(sip, name) for name in _SIP_IO]
@@ -507,22 +534,72 @@ def encode_sync2_reply(reply: Sync2Reply) -> bytes:
 # CONFIGpac fields in wire order (AriaCoda ArRobotConfigPacketReader; reference section 6.3):
 # "s" NUL-terminated string, "B" byte, "H" uint, "h" int, "I" uint4.
 CONFIG_LAYOUT: tuple[tuple[str, str], ...] = (
-    ("type", "s"), ("subtype", "s"), ("serial_num", "s"), ("four_mots", "B"),
-    ("rot_vel_top", "H"), ("trans_vel_top", "H"), ("rot_acc_top", "H"), ("trans_acc_top", "H"),
-    ("pwm_max", "H"), ("name", "s"), ("sip_cycle", "B"), ("host_baud", "B"), ("aux1_baud", "B"),
-    ("has_gripper", "H"), ("front_sonar", "H"), ("rear_sonar", "B"), ("low_battery", "H"),
-    ("rev_count", "H"), ("watchdog", "H"), ("normal_mpacs", "B"), ("stall_val", "H"),
-    ("stall_count", "H"), ("joy_vel", "H"), ("joy_rot_vel", "H"), ("rot_vel_max", "H"),
-    ("trans_vel_max", "H"), ("rot_accel", "H"), ("rot_decel", "H"), ("rot_kp", "H"), ("rot_kv", "H"),
-    ("rot_ki", "H"), ("trans_accel", "H"), ("trans_decel", "H"), ("trans_kp", "H"), ("trans_kv", "H"),
-    ("trans_ki", "H"), ("front_bumps", "B"), ("rear_bumps", "B"), ("charger", "B"),
-    ("sonar_cycle", "B"), ("reset_baud", "B"), ("gyro_type", "B"), ("drift_factor", "h"),
-    ("aux2_baud", "B"), ("aux3_baud", "B"), ("ticks_mm", "H"), ("shutdown_volts", "H"),
-    ("firmware_version", "s"), ("gyro_cw", "H"), ("gyro_ccw", "H"), ("kinematics_delay", "B"),
-    ("lat_vel_top", "H"), ("lat_acc_top", "H"), ("lat_vel_max", "H"), ("lat_accel", "H"),
-    ("lat_decel", "H"), ("powerbot_charge_threshold", "H"), ("pdb_port", "B"),
-    ("gyro_rate_limit", "H"), ("high_temp_shutdown", "B"), ("power_bits", "H"), ("battery_type", "B"),
-    ("soc_low", "H"), ("soc_shutdown", "H"), ("bootloader_version", "s"), ("config_flags", "I"),
+    ("type", "s"),
+    ("subtype", "s"),
+    ("serial_num", "s"),
+    ("four_mots", "B"),
+    ("rot_vel_top", "H"),
+    ("trans_vel_top", "H"),
+    ("rot_acc_top", "H"),
+    ("trans_acc_top", "H"),
+    ("pwm_max", "H"),
+    ("name", "s"),
+    ("sip_cycle", "B"),
+    ("host_baud", "B"),
+    ("aux1_baud", "B"),
+    ("has_gripper", "H"),
+    ("front_sonar", "H"),
+    ("rear_sonar", "B"),
+    ("low_battery", "H"),
+    ("rev_count", "H"),
+    ("watchdog", "H"),
+    ("normal_mpacs", "B"),
+    ("stall_val", "H"),
+    ("stall_count", "H"),
+    ("joy_vel", "H"),
+    ("joy_rot_vel", "H"),
+    ("rot_vel_max", "H"),
+    ("trans_vel_max", "H"),
+    ("rot_accel", "H"),
+    ("rot_decel", "H"),
+    ("rot_kp", "H"),
+    ("rot_kv", "H"),
+    ("rot_ki", "H"),
+    ("trans_accel", "H"),
+    ("trans_decel", "H"),
+    ("trans_kp", "H"),
+    ("trans_kv", "H"),
+    ("trans_ki", "H"),
+    ("front_bumps", "B"),
+    ("rear_bumps", "B"),
+    ("charger", "B"),
+    ("sonar_cycle", "B"),
+    ("reset_baud", "B"),
+    ("gyro_type", "B"),
+    ("drift_factor", "h"),
+    ("aux2_baud", "B"),
+    ("aux3_baud", "B"),
+    ("ticks_mm", "H"),
+    ("shutdown_volts", "H"),
+    ("firmware_version", "s"),
+    ("gyro_cw", "H"),
+    ("gyro_ccw", "H"),
+    ("kinematics_delay", "B"),
+    ("lat_vel_top", "H"),
+    ("lat_acc_top", "H"),
+    ("lat_vel_max", "H"),
+    ("lat_accel", "H"),
+    ("lat_decel", "H"),
+    ("powerbot_charge_threshold", "H"),
+    ("pdb_port", "B"),
+    ("gyro_rate_limit", "H"),
+    ("high_temp_shutdown", "B"),
+    ("power_bits", "H"),
+    ("battery_type", "B"),
+    ("soc_low", "H"),
+    ("soc_shutdown", "H"),
+    ("bootloader_version", "s"),
+    ("config_flags", "I"),
     ("gyro_fw_version", "h"),
 )
 

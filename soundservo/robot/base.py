@@ -35,8 +35,16 @@ if TYPE_CHECKING:
     from soundservo.log.records import CmdVel, Odometry
 
 __all__ = [
-    "DEFAULT_LIMITS", "P3DX_LIMITS", "ROBOT_KINDS", "Limits", "Robot", "RobotContext", "check_limits", "clamp",
-    "open_robot", "robot_kind",
+    "DEFAULT_LIMITS",
+    "P3DX_LIMITS",
+    "ROBOT_KINDS",
+    "Limits",
+    "Robot",
+    "RobotContext",
+    "check_limits",
+    "clamp",
+    "open_robot",
+    "robot_kind",
 ]
 
 

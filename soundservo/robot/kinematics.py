@@ -128,7 +128,6 @@ def clamp(u: float, omega: float, limits: Limits) -> tuple[float, float]:
     return u_c, w_c
 
 
-
 def check_limits(limits: Limits) -> None:
     """Raise BadInput when `limits` exceed the Pioneer 3-DX's physical ones (`P3DX_LIMITS`)."""
     if not limits.within(P3DX_LIMITS):
@@ -136,5 +135,3 @@ def check_limits(limits: Limits) -> None:
             f"robot limits {limits.max_u:g} m/s, {math.degrees(limits.max_omega):g} deg/s exceed the "
             f"Pioneer 3-DX's {P3DX_LIMITS.max_u:g} m/s, {math.degrees(P3DX_LIMITS.max_omega):g} deg/s"
         )
-
-

@@ -144,8 +144,9 @@ class Unicycle(RobotContext):
             u1 = _ramp(self.u, u_t, self.accel.linear, h)
             w1 = _ramp(self.omega, w_t, self.accel.angular, h)
             # Midpoint velocities over the sub-step: exact for constant velocities, O(h^2) on ramps.
-            self.x, self.y, self.theta = _arc((self.x, self.y, self.theta),
-                                              0.5 * (self.u + u1), 0.5 * (self.omega + w1), h)
+            self.x, self.y, self.theta = _arc(
+                (self.x, self.y, self.theta), 0.5 * (self.u + u1), 0.5 * (self.omega + w1), h
+            )
             self.u, self.omega = u1, w1
             dt -= h
 

@@ -82,7 +82,7 @@ def desired_from_goal_pose(
     """tau* as in the paper's experiment b: init-cluster on a recording simulated at the goal pose."""
     if scenario.task.goal_pose is None:
         raise BadInput(f"{scenario.path}: [task] desired = 'from_goal_pose' needs goal_pose")
-    seconds = 1.25 * init.windows * tdoa.frames * tdoa.frame_length
+    seconds = 1.25 * init.window_count * tdoa.frames * tdoa.frame_length
     peaks = _audio_peaks(scenario, scenario.task.goal_pose, seconds, tdoa, rate)
     result = init_cluster(peaks, dataclasses.replace(init, sources=len(scenario.sources), desired=True))
     return tuple(float(v) for v in result.tdoa)

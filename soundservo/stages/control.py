@@ -331,8 +331,19 @@ def control_law(
     qdot = -J_pinv @ (lam * e + integral_gain * integral_used + ff)
     raw = (0.0, float(qdot[0])) if inputs is Inputs.OMEGA else (float(qdot[0]), float(qdot[1]))
     command, saturated = saturate(raw, limits) if limits is not None else (raw, False)
-    return ServoStep(_frozen(e), _frozen(L), lam, rank, _frozen(J), command, raw, saturated,
-                     inputs=inputs, integral=_frozen(integral_used), feedforward=_frozen(ff))
+    return ServoStep(
+        _frozen(e),
+        _frozen(L),
+        lam,
+        rank,
+        _frozen(J),
+        command,
+        raw,
+        saturated,
+        inputs=inputs,
+        integral=_frozen(integral_used),
+        feedforward=_frozen(ff),
+    )
 
 
 def _checked_inputs(L: np.ndarray, e: np.ndarray, J_r: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -452,9 +463,18 @@ class Task:
         `feedforward` is de/dt_hat (s/s, one per pair; see `target_motion`), None = off.
         """
         L, singular = self.interaction(robot.d_x)
-        step = control_law(L, self.error(), robot.jacobian, self.gain, inputs=self.mode, rcond=self.rcond,
-                           limits=self.limits, integral=integral, integral_gain=self.integral_gain,
-                           feedforward=feedforward)
+        step = control_law(
+            L,
+            self.error(),
+            robot.jacobian,
+            self.gain,
+            inputs=self.mode,
+            rcond=self.rcond,
+            limits=self.limits,
+            integral=integral,
+            integral_gain=self.integral_gain,
+            feedforward=feedforward,
+        )
         return replace(step, singular=singular)
 
     def integrate(self, integral: np.ndarray | None, step: ServoStep, dt: float) -> np.ndarray:

@@ -101,7 +101,8 @@ class InitClusterConfig:
 
     Attributes:
         sources: K, the number of sources to find.
-        windows: N, the number of windows to cluster (the stage emits after N windows).
+        windows: N, the number of windows to cluster (the stage emits after N windows); see also
+            multi_windows (K >= 2) and `window_count`.
         threshold: clustering distance (samples at `rate`); in seconds `threshold / rate`
             (1 sample at 16 kHz = 62.5 us).
         rate: the processing rate (Hz) that `threshold` and `zero_width` are counted at.
@@ -119,6 +120,9 @@ class InitClusterConfig:
         selection: "best" (the paper: the K best-scored consistent clusters) or "coactivity" (K >= 2: the
             most direct-looking cluster of each group of clusters whose evidence rises and falls
             together; see the module docstring).
+        multi_windows: N when K >= 2 and selection is "coactivity" (None: `windows`): the rank
+            correlations need more windows than a single source's clustering (their standard error is
+            about 1 / sqrt(N): 0.16 at N = 40, 0.08 at 150); 150 windows = 8.0 s of listening.
         candidates: with selection "coactivity", how many of the best-scored consistent clusters are
             candidates (the K chosen are among them; at least K are).
     """
@@ -134,6 +138,7 @@ class InitClusterConfig:
     desired: bool = False
     weighting: Weighting = Weighting.RANK
     selection: Selection = Selection.COACTIVITY
+    multi_windows: int | None = 150
     candidates: int = 8
 
     def __post_init__(self) -> None:
@@ -155,8 +160,18 @@ class InitClusterConfig:
             object.__setattr__(self, "selection", Selection(self.selection))
         except ValueError:
             raise BadInput(f"selection must be 'best' or 'coactivity', got {self.selection!r}") from None
+        if self.multi_windows is not None and self.multi_windows < 1:
+            raise BadInput(f"init-cluster: multi_windows must be at least 1, got {self.multi_windows}")
         if self.candidates < 1:
             raise BadInput(f"init-cluster: candidates must be at least 1, got {self.candidates}")
+
+    @property
+    def window_count(self) -> int:
+        """N, the windows the first step clusters: `multi_windows` for K >= 2 with the co-activity
+        selection (if set), else `windows`."""
+        if self.sources > 1 and self.selection == "coactivity" and self.multi_windows is not None:
+            return self.multi_windows
+        return self.windows
 
     @property
     def threshold_s(self) -> float:
@@ -390,7 +405,7 @@ class InitClusterStage:
             return []
         self._peaks.append(msg.record)
         self._last_time = msg.log_time
-        return self._emit() if len(self._peaks) >= self.config.windows else []
+        return self._emit() if len(self._peaks) >= self.config.window_count else []
 
     def finish(self) -> list[Message]:
         return self._emit() if self.result is None else []

@@ -230,7 +230,7 @@ class ServoStage:
     def _initialise(self, t: int, peaks: TdoaPeaks) -> list[Message]:
         if self.init is None:
             self._first.append(peaks)
-            if len(self._first) < self.init_config.windows:  # type: ignore[union-attr]
+            if len(self._first) < self.init_config.window_count:  # type: ignore[union-attr]
                 self._previous = peaks.stamp
                 return []
             self.init = init_cluster(self._first, self.init_config)  # type: ignore[arg-type]

@@ -66,9 +66,7 @@ def closed_loop_run(seed: int, *, seconds: float = 30.0, truth: bool = True) -> 
     return out
 
 
-def write_run(
-    path: Path, seed: int, *, seconds: float = 30.0, truth: bool = True, chunk_size: int = 1 << 20
-) -> Path:
+def write_run(path: Path, seed: int, *, seconds: float = 30.0, truth: bool = True, chunk_size: int = 1 << 20) -> Path:
     """Write `closed_loop_run` to `path` with a `sim` metadata record carrying the seed."""
     with LogWriter(path, chunk_size=chunk_size) as w:
         w.write_metadata({"stage": "sim", "version": "test",

@@ -266,5 +266,3 @@ def test_render_rejects_gaps_and_wrong_source_counts() -> None:
 def test_impossible_rt60_is_bad_input() -> None:
     with pytest.raises(BadInput, match="rt60"):
         RoomModel((20.0, 20.0, 10.0), 0.05, 20.0)
-
-

@@ -73,9 +73,7 @@ def test_far_field_error_is_second_order_in_d_over_l(pose, beta, dist) -> None:
 def test_far_field_approaches_exact_monotonically() -> None:
     pose, beta = (0.0, 0.0, 0.3), 0.7
     dists = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
-    errors = [
-        abs(exact_tdoa(pose, _source_at(pose, beta, r), D_X, D) - far_field_tdoa(beta, D)) for r in dists
-    ]
+    errors = [abs(exact_tdoa(pose, _source_at(pose, beta, r), D_X, D) - far_field_tdoa(beta, D)) for r in dists]
     assert all(b < a / 3.5 for a, b in itertools.pairwise(errors))  # about /4 per doubling
 
 

@@ -79,8 +79,7 @@ def unicycle(pose: np.ndarray, u: float, omega: float, dt: float) -> np.ndarray:
 
 def features(pose: np.ndarray, sources: list[np.ndarray], goals: list[float], l_hat: float = 1.0):
     taus = [exact_tau(pose, s) for s in sources]
-    return tuple((TdoaFeature.clipped(t, A, l_hat), TdoaFeature(g, A, l_hat))
-                 for t, g in zip(taus, goals, strict=True))
+    return tuple((TdoaFeature.clipped(t, A, l_hat), TdoaFeature(g, A, l_hat)) for t, g in zip(taus, goals, strict=True))
 
 
 def simulate(pose, sources, goals, *, seconds, dt=0.02, motion=None, feedforward=False, l_hat=1.0, **task_options):
@@ -134,9 +133,14 @@ def test_paper_gain_parameters_and_slope() -> None:
 
 @pytest.mark.parametrize(
     "make",
-    [lambda: AdaptiveGain(0.0, 0.0), lambda: AdaptiveGain(1.0, -1.0, 1.0),
-     lambda: AdaptiveGain(1.0, 2.0, 3.0), lambda: AdaptiveGain(1.0, 1.0, 2.0),
-     lambda: PaperGain(scale=0.0), lambda: PaperGain(rate=math.nan)],
+    [
+        lambda: AdaptiveGain(0.0, 0.0),
+        lambda: AdaptiveGain(1.0, -1.0, 1.0),
+        lambda: AdaptiveGain(1.0, 2.0, 3.0),
+        lambda: AdaptiveGain(1.0, 1.0, 2.0),
+        lambda: PaperGain(scale=0.0),
+        lambda: PaperGain(rate=math.nan),
+    ],
 )
 def test_bad_gains_are_refused(make) -> None:
     with pytest.raises(ValueError):
@@ -192,8 +196,7 @@ speeds = st.floats(-1e6, 1e6, allow_subnormal=False)
 
 
 @given(u=speeds, omega=speeds, max_u=st.floats(0.01, 2.0), max_omega=st.floats(0.01, 5.0))
-def test_saturation_keeps_direction_and_bounds(u: float, omega: float,
-                                               max_u: float, max_omega: float) -> None:
+def test_saturation_keeps_direction_and_bounds(u: float, omega: float, max_u: float, max_omega: float) -> None:
     limits = Limits(max_u, max_omega)
     (su, somega), saturated = saturate((u, omega), limits)
     assert abs(su) <= max_u and abs(somega) <= max_omega
@@ -255,8 +258,7 @@ def stacked(k: int) -> tuple[tuple[TdoaFeature, TdoaFeature], ...]:
     taus = [0.55 * A, -0.2 * A, 0.1 * A][:k]
     goals = [0.64 * A, -0.64 * A, 0.0][:k]
     ranges = [1.0, 2.0, 1.5][:k]
-    return tuple((TdoaFeature(t, A, r), TdoaFeature(g, A, r))
-                 for t, g, r in zip(taus, goals, ranges, strict=True))
+    return tuple((TdoaFeature(t, A, r), TdoaFeature(g, A, r)) for t, g, r in zip(taus, goals, ranges, strict=True))
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
@@ -293,16 +295,18 @@ def test_default_l_is_the_current_one_and_inputs_follow_the_paper() -> None:
     assert Task(stacked(2)).mode is Inputs.U_OMEGA
 
 
-@pytest.mark.parametrize(("k", "inputs"), [(1, Inputs.OMEGA), (1, Inputs.U_OMEGA), (2, Inputs.U_OMEGA),
-                                           (3, Inputs.U_OMEGA)])
+@pytest.mark.parametrize(
+    ("k", "inputs"), [(1, Inputs.OMEGA), (1, Inputs.U_OMEGA), (2, Inputs.U_OMEGA), (3, Inputs.U_OMEGA)]
+)
 def test_jacobian_of_each_mode_matches_the_exact_geometry(k: int, inputs: Inputs) -> None:
     """The law's J (k x 1 or k x 2) against finite differences, l_hat = the true ranges."""
     pose = np.array([0.2, -0.1, 0.3])
     sources = [np.array([2.5, 1.8]), np.array([3.0, -0.9]), np.array([1.9, 0.4])][:k]
     mid = (pose[0] + D_X * math.cos(pose[2]), pose[1] + D_X * math.sin(pose[2]))
     ranges = [math.dist(s, mid) for s in sources]
-    pairs = tuple((TdoaFeature(exact_tau(pose, s), A, r), TdoaFeature(0.0, A, r))
-                  for s, r in zip(sources, ranges, strict=True))
+    pairs = tuple(
+        (TdoaFeature(exact_tau(pose, s), A, r), TdoaFeature(0.0, A, r)) for s, r in zip(sources, ranges, strict=True)
+    )
     step = Task(pairs, inputs=inputs).step(J_R)
     truth = np.vstack([fd_jacobian(pose, s) for s in sources])[:, inputs.columns]
     tolerance = (D / min(ranges)) ** 2 / 4 * np.array([A / min(ranges), A])[inputs.columns]
@@ -316,8 +320,10 @@ def test_three_sources_command_decreases_the_error_norm() -> None:
     sources = [np.array([2.0, 1.5]), np.array([2.5, -1.0]), np.array([-0.5, 2.0])]
     goals = [0.5 * A, -0.5 * A, 0.8 * A]
     ranges = [math.dist(s, (D_X * math.cos(0.2), D_X * math.sin(0.2))) for s in sources]
-    pairs = tuple((TdoaFeature(exact_tau(pose, s), A, r), TdoaFeature(g, A, r))
-                  for s, g, r in zip(sources, goals, ranges, strict=True))
+    pairs = tuple(
+        (TdoaFeature(exact_tau(pose, s), A, r), TdoaFeature(g, A, r))
+        for s, g, r in zip(sources, goals, ranges, strict=True)
+    )
     step = Task(pairs, limits=None).step(J_R)
     assert step.rank == 2
     e_dot = np.vstack([fd_jacobian(pose, s) for s in sources]) @ np.array(step.command)
@@ -478,7 +484,8 @@ def test_target_motion_is_bounded_and_faded(rate: float, sigma: float, predicted
     if predicted == 0.0 and (math.isnan(sigma) or sigma <= 1.5e-4) and error * rate >= 0:
         assert ff == pytest.approx(float(np.clip(rate, -4e-4, 4e-4)))  # measured and certain: all of it
     assert target_motion([rate], [sigma], [predicted], **kw)[0] == pytest.approx(  # fades are independent
-        target_motion([rate], [sigma], [predicted], **kw, error=[0.0], ahead=3e-5)[0])
+        target_motion([rate], [sigma], [predicted], **kw, error=[0.0], ahead=3e-5)[0]
+    )
 
 
 def test_target_motion_shrinks_a_rate_within_its_noise() -> None:
@@ -509,8 +516,7 @@ def test_integral_is_off_by_default_and_antiwindup_freezes_it() -> None:
 
 
 def test_pairs_from_track_clips_and_checks() -> None:
-    track = TdoaTrack(stamp=1, tdoa=[1.0001 * A, -0.2 * A], measured=[True, False],
-                      desired=[0.5 * A, -0.5 * A])
+    track = TdoaTrack(stamp=1, tdoa=[1.0001 * A, -0.2 * A], measured=[True, False], desired=[0.5 * A, -0.5 * A])
     pairs = pairs_from_track(track, A, [1.0, 2.0])
     assert pairs[0][0].tau == A and pairs[1][0].l_hat == 2.0
     assert Task(pairs).error().tolist() == pytest.approx([0.5 * A, 0.3 * A])

@@ -107,8 +107,16 @@ def test_error_is_value_minus_goal() -> None:
 
 @pytest.mark.parametrize(
     ("tau", "a", "l_hat"),
-    [(1.01 * A, A, 1.0), (-1.01 * A, A, 1.0), (0.0, A, 0.0), (0.0, A, -1.0), (math.nan, A, 1.0),
-     (0.0, 0.0, 1.0), (0.0, A, math.inf), (True, A, 1.0)],
+    [
+        (1.01 * A, A, 1.0),
+        (-1.01 * A, A, 1.0),
+        (0.0, A, 0.0),
+        (0.0, A, -1.0),
+        (math.nan, A, 1.0),
+        (0.0, 0.0, 1.0),
+        (0.0, A, math.inf),
+        (True, A, 1.0),
+    ],
 )
 def test_bad_features_are_refused(tau: float, a: float, l_hat: float) -> None:
     with pytest.raises(FeatureError) as info:

@@ -209,6 +209,7 @@ def test_evidence_is_the_nearest_member_score_per_window() -> None:
     [
         (dict(selection="loudest"), "selection must be"),
         (dict(candidates=0), "candidates must be at least 1"),
+        (dict(multi_windows=0), "multi_windows must be at least 1"),
         (dict(sources=0), "at least 1"),
         (dict(sources=4), "more than the 3 peaks per window"),
     ],
@@ -229,6 +230,21 @@ def test_stage_emits_once_after_n_windows_or_at_finish() -> None:
     assert short[0].record.windows == 50 and short[0].record.desired
     with pytest.raises(BadInput, match="no /tdoa/peaks"):
         list(run_stage(InitClusterStage(InitClusterConfig()), []))
+
+
+def test_two_sources_listen_multi_windows_with_the_coactivity_selection() -> None:
+    peaks, _ = reverberant_pair(60, 4)
+    msgs = [Message("/tdoa/peaks", p.stamp, p) for p in peaks]
+    cases = [  # (config, windows clustered)
+        (InitClusterConfig(sources=2, windows=20, multi_windows=50), 50),
+        (InitClusterConfig(sources=2, windows=20, multi_windows=None), 20),
+        (InitClusterConfig(sources=2, windows=20, multi_windows=50, selection="best"), 20),  # type: ignore[arg-type]
+        (InitClusterConfig(sources=1, windows=20, multi_windows=50), 20),
+    ]
+    for config, n in cases:
+        assert config.window_count == n
+        (out,) = run_stage(InitClusterStage(config), msgs)
+        assert out.record.windows == n and out.log_time == peaks[n - 1].stamp
 
 
 @settings(max_examples=40, deadline=None)
