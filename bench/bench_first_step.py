@@ -5,8 +5,9 @@ Conditions (the robot still; see bench/rooms.py):
              sources 1-3 m away, RT60 0.3-0.9 s, SNR 10-25 dB (seed s = room s);
     paper-b: data/scenarios/paper-b.toml at its start pose (3 m from the sources), scenario seed s
              (signals, tail and sensor noise change with the seed, the geometry does not).
-Each room's audio is rendered once at 16 kHz and cached (--cache, default /tmp/i11b-cache; N = 150 and
-200 need --seconds 12, cached in /tmp/s2-fs-cache by the first-step work); the TDOA stage runs with
+Each room's audio (12 s by default: N = 150 and 200 need 8.1 and 10.7 s) is rendered once at 16 kHz
+(about 0.5 s per room) and cached in --cache (default /tmp/i11b-cache, which holds 6 s renders;
+/tmp/s2-fs-cache holds the 12 s ones); the TDOA stage runs with
 the settings given by --tdoa (so a new front end is measured by passing its settings).
 
 Per init-cluster variant: both found = each true TDOA has a chosen TDOA within 2 samples (125 us at
@@ -15,8 +16,10 @@ refused (fewer than K consistent clusters), and per source how often its truth i
 some peak (what any clustering can work with).
 
 Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
-[--condition rooms paper-b] [--seconds 12 --cache /tmp/s2-fs-cache]
-"coact" = selection "coactivity" (init_cluster module docstring), "paper"/"score" = selection "best".
+[--condition rooms paper-b] [--seconds 12] [--cache /tmp/s2-fs-cache]
+"default" = the dataclass defaults (selection "coactivity", N = multi_windows = 150 for two sources);
+"coact" = selection "coactivity" with that N (init_cluster module docstring); "paper"/"score" =
+selection "best" (the K best-scored clusters: "paper N=40" is the default before the co-activity).
 Tuning seeds: 0-39; report seeds: 1000-1039 (say which in the README).
 """
 
@@ -42,7 +45,8 @@ from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
 
 SAMPLE = rooms.SAMPLE
 BEST = {"selection": "best"}  # the K best-scored clusters (the paper; the default before this bench's last change)
-VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given: the defaults may change)
+VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given but "default")
+    "default": {},
     "paper N=40": {**BEST},
     "paper N=100": {**BEST, "windows": 100},
     "score N=40": {**BEST, "weighting": "score"},
@@ -123,7 +127,7 @@ def main() -> None:
     ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
     ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
     ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b"])
-    ap.add_argument("--seconds", type=float, default=6.0, help="audio per room (s); N=100 needs 5.4 s, 200 11 s")
+    ap.add_argument("--seconds", type=float, default=12.0, help="audio per room (s); N=150 needs 8.1 s, 200 11 s")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
     args = ap.parse_args()
     rooms.CACHE = args.cache
