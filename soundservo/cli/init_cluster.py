@@ -93,12 +93,21 @@ def _print_table(stage: object) -> None:
         return
     chosen = set() if stage.result is None else {round(t, 12) for t in stage.result.tdoa}  # type: ignore[attr-defined]
     table = Table(title="init-cluster: clusters of TDOA peaks (best first)")
-    for col in ("TDOA (us)", "bearing (deg)", "frequency", "mean rank", "score", "chosen"):
+    for col in ("TDOA (us)", "bearing (deg)", "frequency", "mean rank", "score", "directness", "chosen"):
         table.add_column(col, justify="right")
     import math
 
-    a = stage._peaks[0].a  # type: ignore[attr-defined]  (A of the input's microphone pair)
-    for c in clusters[:8]:
+    import numpy as np
+
+    from soundservo.stages.init_cluster import evidence
+
+    peaks, config = stage._peaks, stage.config  # type: ignore[attr-defined]
+    a = peaks[0].a  # (A of the input's microphone pair)
+    shown = clusters[:8]
+    # directness: the mean score of a cluster's member peaks, what --selection coactivity weighs
+    series = evidence(peaks, np.array([c.tdoa for c in shown]), config.threshold_s)
+    directness = series.sum(axis=1) / np.maximum((series > 0).sum(axis=1), 1)
+    for c, direct in zip(shown, directness, strict=True):
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
         note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")
         table.add_row(
@@ -107,6 +116,7 @@ def _print_table(stage: object) -> None:
             f"{c.frequency:.2f}",
             f"{c.mean_rank:.2f}",
             f"{c.score:.3f}",
+            f"{direct:.3f}",
             note,
         )
     Console(stderr=True).print(table)
