@@ -77,6 +77,10 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "default": (None, lambda scenario: {}),
     "paper": ("paper", _pioneer_limits),
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
+    # the first step (issue 11): the paper's selection of the K best-scored clusters, and longer listening
+    "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
+    "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
+    "first-n100": (None, lambda scenario: {"init_cluster": {"multi_windows": 100}}),
     # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
     "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),
     "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),
