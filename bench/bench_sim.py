@@ -86,6 +86,10 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
     "before-12": (None, lambda scenario: {"servo": LAW_OFF, "track": EGO_OFF}),
     "term-no-ego": (None, lambda scenario: {"track": EGO_OFF}),
+    # the first step (issue 11): the paper's selection of the K best-scored clusters, and longer listening
+    "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
+    "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
+    "first-n100": (None, lambda scenario: {"init_cluster": {"multi_windows": 100}}),
     # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
     "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),
     "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),

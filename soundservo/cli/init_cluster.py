@@ -12,7 +12,17 @@ __all__ = ["command"]
 @click.command("init-cluster")
 @input_log()
 @field_option("init_cluster", "sources", help="K, the number of sources.")
-@field_option("init_cluster", "windows", help="N, windows to cluster (40 is about 2 s).")
+@field_option(
+    "init_cluster",
+    "windows",
+    help="N, windows to cluster for one source (or --selection best): the first step listens N x 53 ms (40: 2.1 s).",
+)
+@field_option(
+    "init_cluster",
+    "multi_windows",
+    help="N for two or more sources with --selection coactivity (150: the first step listens 8.0 s; the "
+    "co-activity needs the longer record).",
+)
 @field_option("init_cluster", "threshold", help="Clustering distance (samples at the processing rate).")
 @field_option(
     "init_cluster",
@@ -20,6 +30,14 @@ __all__ = ["command"]
     help="Cluster score: rank = frequency / (1 + 0.5 mean rank) (the paper); score = the members' summed "
     "GCC-PHAT scores / N (their confidences).",
 )
+@field_option(
+    "init_cluster",
+    "selection",
+    help="How K >= 2 clusters are chosen: best = the K best-scored (the paper); coactivity = the most "
+    "direct-looking cluster (highest mean peak score) of each group of clusters that rise and fall together "
+    "(one source's direct path and reflections), so a reflection is not taken for the second source.",
+)
+@field_option("init_cluster", "candidates", help="With --selection coactivity: the best-scored clusters considered.")
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -45,9 +63,10 @@ def command(
 
     Clusters are scored by frequency / (1 + 0.5 mean rank): how often a TDOA appears, and how high
     among a window's peaks (or, with --weighting score, by the summed GCC-PHAT scores of their peaks).
-    The robot must stay still during the N windows. The K best consistent clusters, ascending, are the
-    sources' labels. A cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless
-    --keep-zero.
+    The robot must stay still during the N windows (it does not move: the first step listens only). The
+    K chosen consistent clusters, ascending, are the sources' labels: by default (--selection coactivity)
+    no two of them rise and fall together, so a source's reflection is not taken for a second source.
+    A cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
     from soundservo.stages.init_cluster import InitClusterStage
@@ -74,12 +93,21 @@ def _print_table(stage: object) -> None:
         return
     chosen = set() if stage.result is None else {round(t, 12) for t in stage.result.tdoa}  # type: ignore[attr-defined]
     table = Table(title="init-cluster: clusters of TDOA peaks (best first)")
-    for col in ("TDOA (us)", "bearing (deg)", "frequency", "mean rank", "score", "chosen"):
+    for col in ("TDOA (us)", "bearing (deg)", "frequency", "mean rank", "score", "directness", "chosen"):
         table.add_column(col, justify="right")
     import math
 
-    a = stage._peaks[0].a  # type: ignore[attr-defined]  (A of the input's microphone pair)
-    for c in clusters[:8]:
+    import numpy as np
+
+    from soundservo.stages.init_cluster import evidence
+
+    peaks, config = stage._peaks, stage.config  # type: ignore[attr-defined]
+    a = peaks[0].a  # (A of the input's microphone pair)
+    shown = clusters[:8]
+    # directness: the mean score of a cluster's member peaks, what --selection coactivity weighs
+    series = evidence(peaks, np.array([c.tdoa for c in shown]), config.threshold_s)
+    directness = series.sum(axis=1) / np.maximum((series > 0).sum(axis=1), 1)
+    for c, direct in zip(shown, directness, strict=True):
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
         note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")
         table.add_row(
@@ -88,6 +116,7 @@ def _print_table(stage: object) -> None:
             f"{c.frequency:.2f}",
             f"{c.mean_rank:.2f}",
             f"{c.score:.3f}",
+            f"{direct:.3f}",
             note,
         )
     Console(stderr=True).print(table)
