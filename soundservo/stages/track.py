@@ -67,6 +67,7 @@ from soundservo.robot.base import Limits
 from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.robot.unicycle import Accel, Unicycle
 from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
+from soundservo.stages.confidence import window_confidence
 
 __all__ = ["TrackStage", "Tracker", "TrackerConfig", "window_dt"]
 
@@ -155,6 +156,8 @@ class TrackerConfig:
     score_weight: float = 0.0
     zero_width: float = 0.25
     min_score: float = 0.35
+    gate_confidence: float | None = None
+    confidence_memory: int = 56
     zero_penalty: float = 0.0
     reacquire_windows: int = 10
     reacquire_count: int = 4
@@ -422,6 +425,7 @@ class Tracker:
         self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(self.config.reacquire_windows, 1))
         self.reacquired = 0
         self._grids: list[_Grid] | None = None  # the grid filter's posteriors, made at the first window
+        self._energies: deque[float] = deque(maxlen=max(1, c.confidence_memory))  # the noise floor's memory
         self._ego: Unicycle | None = None  # the robot's response to the commands (ego_*), None = the command
         if c.ego_latency > 0 or c.ego_accel_u is not None or c.ego_accel_omega is not None:
             accel = Accel(c.ego_accel_u or math.inf, c.ego_accel_omega or math.inf)
@@ -526,6 +530,16 @@ class Tracker:
             measured = measured | jumped
         return TdoaTrack(stamp=peaks.stamp, tdoa=self.tau.copy(), measured=measured, desired=self.desired)
 
+    def _confident(self, peaks: TdoaPeaks) -> bool:
+        """Whether the window's confidence (stages.confidence) reaches gate_confidence; the noise floor
+        is the smallest window energy of the last confidence_memory windows, this one included."""
+        self._energies.append(float(peaks.energy))
+        floor = min(self._energies)
+        snr = 10.0 * math.log10(peaks.energy / floor) if floor > 0 and peaks.energy > 0 else 0.0
+        score = np.full((1, max(2, peaks.score.size)), np.nan)
+        score[0, : peaks.score.size] = peaks.score
+        return bool(window_confidence(score, np.array([snr]))[0] >= self.config.gate_confidence)
+
     def _grid_step(self, peaks: TdoaPeaks, cmd: CmdVel | None, dt: float, a: float) -> TdoaTrack:
         """One window of the grid filter (see `_Grid`); the motion-consistency test is not used.
 
@@ -542,6 +556,8 @@ class Tracker:
         pred = np.array([g.mode()[0] for g in self._grids])
         scores = np.nan_to_num(peaks.score, nan=0.0)
         evidence = scores >= c.min_score
+        if c.gate_confidence is not None and not self._confident(peaks):
+            evidence = np.zeros_like(evidence)  # an unreliable window: predict only
         gate = c.gate / c.rate
         measured = np.zeros(self.k, dtype=bool)
         for i, g in enumerate(self._grids):

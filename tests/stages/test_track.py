@@ -842,3 +842,29 @@ def test_the_model_of_the_robot_is_its_unicycle():
     # the paper's equation 21 (its preset): the command is the velocity
     assert Tracker([0.0]).ego_velocity(CmdVel(0.1, 0.2), 0.1) == CmdVel(0.1, 0.2)
     assert _track.TrackerConfig().ego_latency == 0.05  # the default models the robot
+
+
+def test_grid_confidence_gate_ignores_unreliable_windows_only() -> None:
+    """With gate_confidence, a window whose confidence (stages.confidence: best score, its margin over
+    the second peak, dB over the noise floor) is below it is no evidence: the track is predicted as if
+    the window were empty; confident windows are taken as without the gate."""
+    from soundservo.stages.confidence import window_confidence
+
+    cfg = TrackerConfig(filter="grid", gate_confidence=0.5)
+    off = TrackerConfig(filter="grid")
+    gated, plain, empty = Tracker([0.0], cfg), Tracker([0.0], off), Tracker([0.0], off)
+    quiet = TdoaPeaks(stamp=HOP_NS, tdoa=[1e-5], score=[0.9], a=A, energy=1e-3)  # sets the noise floor
+    for t in (gated, plain, empty):
+        t.step(quiet, None, 0.053)
+    # an ambiguous window: two peaks above min_score of nearly the same score, 10 dB over the floor
+    ambiguous = TdoaPeaks(stamp=2 * HOP_NS, tdoa=[2e-4, -1e-4], score=[0.4, 0.39], a=A, energy=1e-2)
+    assert window_confidence(np.array([[0.4, 0.39]]), np.array([10.0]))[0] < 0.5
+    none = TdoaPeaks(stamp=2 * HOP_NS, tdoa=[], score=[], a=A, energy=1e-2)
+    g, p, e = gated.step(ambiguous, None, 0.053), plain.step(ambiguous, None, 0.053), empty.step(none, None, 0.053)
+    assert g.tdoa[0] == e.tdoa[0] and not g.measured[0]  # ignored: exactly the empty window's prediction
+    assert p.tdoa[0] != e.tdoa[0]  # without the gate the same window moves the track
+    # a clear window: one strong peak far over the floor passes the gate and is taken
+    clear = TdoaPeaks(stamp=3 * HOP_NS, tdoa=[2e-5], score=[0.95], a=A, energy=1e-2)
+    assert window_confidence(np.array([[0.95, np.nan]]), np.array([10.0]))[0] >= 0.5
+    g, p = gated.step(clear, None, 0.053), plain.step(clear, None, 0.053)
+    assert g.measured[0] and p.measured[0]
