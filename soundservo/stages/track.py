@@ -66,8 +66,8 @@ from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTra
 from soundservo.robot.base import Limits
 from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.robot.unicycle import Accel, Unicycle
-from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 from soundservo.stages.confidence import window_confidence
+from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 
 __all__ = ["TrackStage", "Tracker", "TrackerConfig", "window_dt"]
 
