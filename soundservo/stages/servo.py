@@ -66,10 +66,10 @@ class GainKind(enum.StrEnum):
 class ServoConfig:
     """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
 
-    The default law is the paper's regulator. The moving-target term of issue 12 (`compensation`, with
-    `compensation_shrink`, fed by the tracker that models the robot's response, TrackerConfig ego_*)
-    halves the lag, but on the report seeds of the final code it lost one run of 40 on hard-behind and
-    on paper-a (final error with the speaker still), so it stays an option (README, closed-loop table).
+    The default law is the paper's regulator plus the moving-target term of issue 12 (`compensation`,
+    with `compensation_shrink`, fed by the tracker that models the robot's response, TrackerConfig
+    ego_*, and gates unreliable windows, TrackerConfig gate_confidence): it halves the lag; without the
+    tracker's gate it lost one run of 40 on hard-behind and on paper-a (README, closed-loop table).
 
     Attributes:
         desired: tau* of each source (s), in label order (ascending init order).
@@ -124,7 +124,7 @@ class ServoConfig:
     stop_error: float | None = None
     stop_hold: float = 1.0
     hold_when_lost: bool = True
-    compensation: bool = False
+    compensation: bool = True
     compensation_max: float = 4e-4
     compensation_sigma: float = 1.5e-4
     compensation_hold: float = 0.5

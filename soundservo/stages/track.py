@@ -106,6 +106,13 @@ class TrackerConfig:
             gate, or the motion-consistency test) never takes a peak there (see init_cluster).
         min_score: peaks scoring below this are never taken (0, the paper: every peak is a candidate).
             GCC-PHAT scores of peaks on a source are mostly above 0.3, of spurious ones mostly below.
+        gate_confidence: the grid filter takes no peak of a window whose confidence
+            (stages.confidence: its best score, that score's margin over the second peak's, its energy
+            over the noise floor) is below this: the window is predicted over, as if empty (None = off,
+            the paper). Unlike the TDOA stage's gate the peaks stay in /tdoa/peaks for the first step.
+            0.3 (the default, chosen on tune seeds 0-19 of bench_sim) cut paper-a's lag tail and
+            hard-behind's failures (README, closed loop).
+        confidence_memory: windows of the noise floor's memory (the smallest window energy; 56 ~ 3 s).
         zero_penalty: added to the cost of taking a peak in the tau = 0 zone (0, the paper). Below 1
             (the cost of taking nothing) a zone peak is still taken when alone, but loses to any other
             peak within gate * sqrt(zero_penalty) of a prediction at 0: a source just beside the
@@ -156,7 +163,7 @@ class TrackerConfig:
     score_weight: float = 0.0
     zero_width: float = 0.25
     min_score: float = 0.35
-    gate_confidence: float | None = None
+    gate_confidence: float | None = 0.3
     confidence_memory: int = 56
     zero_penalty: float = 0.0
     reacquire_windows: int = 10
