@@ -110,6 +110,8 @@ class TrackerConfig:
             (stages.confidence: its best score, that score's margin over the second peak's, its energy
             over the noise floor) is below this: the window is predicted over, as if empty (None = off,
             the paper). Unlike the TDOA stage's gate the peaks stay in /tdoa/peaks for the first step.
+            One source only (K = 1): with two, a window's second peak is often the other source, and
+            the margin it weighs means nothing.
             0.3 (the default, chosen on tune seeds 0-19 of bench_sim) cut paper-a's lag tail and
             hard-behind's failures (README, closed loop).
         confidence_memory: windows of the noise floor's memory (the smallest window energy; 56 ~ 3 s).
@@ -563,7 +565,9 @@ class Tracker:
         pred = np.array([g.mode()[0] for g in self._grids])
         scores = np.nan_to_num(peaks.score, nan=0.0)
         evidence = scores >= c.min_score
-        if c.gate_confidence is not None and not self._confident(peaks):
+        # One source only: the confidence weighs the best peak's margin over the second, which with two
+        # sources is the other source (paper-b: 98 % -> 92 % with the gate on both).
+        if c.gate_confidence is not None and self.k == 1 and not self._confident(peaks):
             evidence = np.zeros_like(evidence)  # an unreliable window: predict only
         gate = c.gate / c.rate
         measured = np.zeros(self.k, dtype=bool)
