@@ -18,6 +18,7 @@ Every row is a fresh process, timed from outside (start-up and imports included)
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import resource
 import subprocess
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import soundfile as sf
+from bench_tdoa import gcc_phat  # bench/ is on the path when this script runs
 
 RATE = 48000
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -45,21 +47,13 @@ best = min(
 print(best)
 """
 
-BASELINE = """
+# The plain script: the per-window gcc_phat is bench_tdoa's (the widely copied one), pasted in as source
+# so that the script stays standalone (no soundservo import in the baseline's process).
+BASELINE = f"""
 import sys, numpy as np, soundfile as sf
 from scipy.signal import resample_poly
 
-def gcc_phat(sig, refsig, fs=1, max_tau=None, interp=16):
-    n = sig.shape[0] + refsig.shape[0]
-    r = np.fft.rfft(sig, n=n) * np.conj(np.fft.rfft(refsig, n=n))
-    cc = np.fft.irfft(r / np.abs(r), n=interp * n)
-    max_shift = int(interp * n / 2)
-    if max_tau:
-        max_shift = min(int(interp * fs * max_tau), max_shift)
-    cc = np.concatenate((cc[-max_shift:], cc[: max_shift + 1]))
-    shift = np.argmax(np.abs(cc)) - max_shift
-    return shift / float(interp * fs), cc
-
+{inspect.getsource(gcc_phat)}
 x, rate = sf.read(sys.argv[1])
 y = resample_poly(x, 1, rate // 16000, axis=0)
 w = 850

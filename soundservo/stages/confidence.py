@@ -19,9 +19,11 @@ the scores mean something else: refit before gating on them.
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
-__all__ = ["CONFIDENCE_WEIGHTS", "confidence_features", "window_confidence"]
+__all__ = ["CONFIDENCE_WEIGHTS", "NoiseFloor", "confidence_features", "window_confidence"]
 
 # (bias, best score, margin over the second peak, dB over the noise floor / 10): bench/fit_confidence.py
 CONFIDENCE_WEIGHTS = (-3.849, 5.109, 16.029, 0.583)
@@ -50,3 +52,26 @@ def window_confidence(
     p = 0.5 * (1.0 + np.tanh(0.5 * z))  # the logistic function, without overflow for large |z|
     has_peak = np.isfinite(np.asarray(score, dtype=np.float64)[:, :1]).any(axis=1)
     return np.where(has_peak, p, 0.0)
+
+
+class NoiseFloor:
+    """The running noise floor of a stream of window energies: the smallest of the last `memory`
+    windows, the current one included (the TDOA stage's relative gate and the confidence use it)."""
+
+    def __init__(self, memory: int) -> None:
+        self._history: deque[float] = deque(maxlen=max(1, memory))
+
+    def floors(self, energy: np.ndarray) -> np.ndarray:
+        """The floor (W,) of each of the next windows' energies (W,), in stream order."""
+        out = np.empty(np.size(energy))
+        # Sequential on purpose: the running floor must be the same window by window and in batch.
+        for i, e in enumerate(np.ravel(energy).tolist()):
+            self._history.append(e)
+            out[i] = min(self._history)
+        return out
+
+    @staticmethod
+    def snr_db(energy: np.ndarray, floor: np.ndarray) -> np.ndarray:
+        """dB of each energy over its floor: 0 for silence at a silent floor, SNR_CLIP_DB over a zero one."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.nan_to_num(10.0 * np.log10(np.asarray(energy) / floor), nan=0.0, posinf=SNR_CLIP_DB)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import enum
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,7 +37,7 @@ from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
 from soundservo.stages._windows import firwin  # numpy, bit-identical to scipy.signal's (~0.8 s to import)
 from soundservo.stages.capture import MIN_RATE
-from soundservo.stages.confidence import SNR_CLIP_DB, window_confidence
+from soundservo.stages.confidence import NoiseFloor, window_confidence
 
 __all__ = [
     "AUDIO_TOPIC",
@@ -404,26 +403,19 @@ class _EnergyGate:
     def __init__(self, cfg: TdoaConfig, plan: GccPlan) -> None:
         self._absolute = -np.inf if cfg.gate_dbfs is None else 10.0 ** (cfg.gate_dbfs / 10.0)
         self._relative = None if cfg.gate_floor_db is None else 10.0 ** (cfg.gate_floor_db / 10.0)
-        self._history: deque[float] = deque(maxlen=max(1, round(cfg.gate_floor_window * plan.rate / plan.hop)))
+        self._floor = NoiseFloor(round(cfg.gate_floor_window * plan.rate / plan.hop))
+        # the floor costs a Python loop per window: kept only when a gate or the confidence needs it
+        self._track = self._relative is not None or cfg.gate_confidence is not None
         self.snr_db = np.zeros(0)  # of the last windows passed to `open`: dB over the running floor
 
-    def open(self, energy: np.ndarray) -> np.ndarray:
+    def open(self, energy: np.ndarray, *, track: bool = False) -> np.ndarray:
         passed = energy >= self._absolute
-        floor = self.floors(energy)
-        if self._relative is not None:
-            passed &= energy >= floor * self._relative
-        with np.errstate(divide="ignore", invalid="ignore"):
-            self.snr_db = np.nan_to_num(10.0 * np.log10(energy / floor), nan=0.0, posinf=SNR_CLIP_DB)
+        if self._track or track:
+            floor = self._floor.floors(energy)
+            if self._relative is not None:
+                passed &= energy >= floor * self._relative
+            self.snr_db = NoiseFloor.snr_db(energy, floor)
         return passed
-
-    def floors(self, energy: np.ndarray) -> np.ndarray:
-        """The running noise floor of each window: the smallest energy of the memory, it included."""
-        out = np.empty(energy.size)
-        # Sequential on purpose: the running floor must be the same window by window and in batch.
-        for i, e in enumerate(energy.tolist()):
-            self._history.append(e)
-            out[i] = min(self._history)
-        return out
 
 
 def window_snr_db(energy: np.ndarray, config: TdoaConfig | None = None) -> np.ndarray:
@@ -431,7 +423,7 @@ def window_snr_db(energy: np.ndarray, config: TdoaConfig | None = None) -> np.nd
     as the stage's gates see them (the floor: the smallest energy of the last gate_floor_window s)."""
     cfg = config or TdoaConfig()
     gate = _EnergyGate(cfg, cfg.plan())
-    gate.open(np.asarray(energy, dtype=np.float64))
+    gate.open(np.asarray(energy, dtype=np.float64), track=True)
     return gate.snr_db
 
 

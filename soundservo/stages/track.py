@@ -66,7 +66,7 @@ from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTra
 from soundservo.robot.base import Limits
 from soundservo.robot.kinematics import DEFAULT_MODEL
 from soundservo.robot.unicycle import Accel, Unicycle
-from soundservo.stages.confidence import window_confidence
+from soundservo.stages.confidence import NoiseFloor, window_confidence
 from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 
 __all__ = ["TrackStage", "Tracker", "TrackerConfig", "window_dt"]
@@ -434,7 +434,7 @@ class Tracker:
         self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(self.config.reacquire_windows, 1))
         self.reacquired = 0
         self._grids: list[_Grid] | None = None  # the grid filter's posteriors, made at the first window
-        self._energies: deque[float] = deque(maxlen=max(1, c.confidence_memory))  # the noise floor's memory
+        self._floor = NoiseFloor(c.confidence_memory)  # for the confidence gate
         self._ego: Unicycle | None = None  # the robot's response to the commands (ego_*), None = the command
         if c.ego_latency > 0 or c.ego_accel_u is not None or c.ego_accel_omega is not None:
             accel = Accel(c.ego_accel_u or math.inf, c.ego_accel_omega or math.inf)
@@ -542,12 +542,9 @@ class Tracker:
     def _confident(self, peaks: TdoaPeaks) -> bool:
         """Whether the window's confidence (stages.confidence) reaches gate_confidence; the noise floor
         is the smallest window energy of the last confidence_memory windows, this one included."""
-        self._energies.append(float(peaks.energy))
-        floor = min(self._energies)
-        snr = 10.0 * math.log10(peaks.energy / floor) if floor > 0 and peaks.energy > 0 else 0.0
-        score = np.full((1, max(2, peaks.score.size)), np.nan)
-        score[0, : peaks.score.size] = peaks.score
-        return bool(window_confidence(score, np.array([snr]))[0] >= self.config.gate_confidence)
+        energy = np.array([float(peaks.energy)])
+        snr = NoiseFloor.snr_db(energy, self._floor.floors(energy))
+        return bool(window_confidence(np.asarray(peaks.score)[None, :], snr)[0] >= self.config.gate_confidence)
 
     def _grid_step(self, peaks: TdoaPeaks, cmd: CmdVel | None, dt: float, a: float) -> TdoaTrack:
         """One window of the grid filter (see `_Grid`); the motion-consistency test is not used.
