@@ -81,6 +81,9 @@ def _metadata(path: str) -> list[tuple[str, dict[str, str]]]:
 @field_option(
     "track", "rate_decay", help="Decay time (s) of a predicted source's own rate (0: held), alpha-beta and kalman."
 )
+@field_option(
+    "track", "gate_confidence", help="Grid, one source: windows whose confidence is below this are predicted over."
+)
 @stage_options
 def command(
     input: str,

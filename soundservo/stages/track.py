@@ -211,6 +211,11 @@ class TrackerConfig:
             raise BadInput("ego_latency must be finite and >= 0 s, ego_accel_u and ego_accel_omega > 0 or none")
         if not (self.max_rate >= 0) or not (self.rate_decay >= 0):
             raise BadInput(f"max_rate and rate_decay must be >= 0, got {self.max_rate}, {self.rate_decay}")
+        if not (self.gate_confidence is None or 0 <= self.gate_confidence < 1) or self.confidence_memory < 1:
+            raise BadInput(
+                f"gate_confidence must be in [0, 1) or none and confidence_memory >= 1 window, got "
+                f"{self.gate_confidence}, {self.confidence_memory}"
+            )
 
 
 def window_dt(previous_stamp: int | None, stamp: int) -> float:

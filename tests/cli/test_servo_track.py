@@ -99,3 +99,14 @@ def test_track_bad_inputs(run_cli, peaks_log, tmp_path):
     assert res.exit_code == 2 and "no /tdoa/init" in res.stderr
     res = run_cli("track", peaks_log, "--init", init, "--desired", "1", "-o", tmp_path / "t3.mcap")
     assert res.exit_code == 2 and "outside" in res.stderr
+
+
+@pytest.mark.parametrize("value", ["2", "-0.5", "nan"])
+def test_track_bad_gate_confidence_is_one_line_exit_2_and_no_output(run_cli, peaks_log, tmp_path, value):
+    init = tmp_path / "init.mcap"
+    assert run_cli("init-cluster", peaks_log, "-o", init).exit_code == 0
+    out = tmp_path / "t.mcap"
+    res = run_cli("track", peaks_log, "--init", init, "--gate-confidence", value, "-o", out)
+    assert res.exit_code == 2, res.output
+    assert "gate_confidence" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert not out.exists()

@@ -790,6 +790,10 @@ def test_new_fields_refuse_bad_values() -> None:
         TrackerConfig(grid_step=0.0)
     with pytest.raises(BadInput, match="grid_contrast"):
         TrackerConfig(grid_contrast=-1.0)
+    bad_values = [{"gate_confidence": 1.0}, {"gate_confidence": -0.1}, {"gate_confidence": np.nan}]
+    for bad in [*bad_values, {"confidence_memory": 0}]:
+        with pytest.raises(BadInput, match="gate_confidence"):
+            TrackerConfig(**bad)
 
 
 # --- equation 21 driven by the robot's response, not the command (issue 12) -------------------------
