@@ -58,6 +58,10 @@ AUDIO_TOPIC, PEAKS_TOPIC = topics.AUDIO, topics.PEAKS
 _CHUNK_WINDOWS = 128
 # Output samples per resampler gather: bounds the (chunk, taps) index arrays to a few MB.
 _RESAMPLE_CHUNK = 8192
+# Rows per GEMM of the decimating resampler (see StreamingResampler._emit_decimate): every call has
+# this shape, so BLAS computes each output the same way whatever the block; 64 rows (1408 outputs at
+# 48 -> 16 kHz) is within 20 % of the fastest shape and costs about 10 us per live call.
+_GEMM_ROWS = 64
 # Width of the bands the onset weights are measured in (Hz): 8 bins of the paper's 128-point frames.
 _ONSET_BAND_HZ = 1000.0
 
@@ -340,28 +344,67 @@ class StreamingResampler:
         ext = np.zeros(taps * self.up)
         ext[pre_pad : pre_pad + len(h)] = h
         self._taps = ext.reshape(taps, self.up).T.astype(np.float32)  # [phase, k] = h'[phase + k up]
-        self._reversed_taps = self._taps[0, ::-1].copy()  # oldest input first, for up == 1
+        if self.up == 1:
+            self._init_bands(self._taps[0, ::-1])
         # History, one contiguous row per channel (the taps then slide over contiguous memory);
         # column 0 is input index _buf_start.
         self._buf = np.zeros((channels, taps - 1), dtype=np.float32)
         self._buf_start = -(taps - 1)
+        self._valid = taps - 1  # columns of _buf holding input (the rest: zeros, integer decimation)
 
-    def process(self, x: np.ndarray) -> np.ndarray:
-        """Feed (n, channels) float samples; return the output samples now complete."""
-        x = np.asarray(x, dtype=np.float64)
+    def _init_bands(self, taps: np.ndarray) -> None:
+        """The two banded tap matrices of integer decimation (up == 1), `taps` oldest input first.
+
+        The input is cut into rows of `row` = down * ceil(taps / down) samples, row i starting at input
+        _first + i row, where _first is the oldest input of output 0; row i's `row / down` outputs
+        reach into row i + 1 at most, so outputs = rows @ band0 + next rows @ band1."""
+        n_taps = taps.size
+        self._row = self.down * math.ceil(n_taps / self.down)
+        self._row_out = self._row // self.down
+        self._first = self._offset * self.down - (n_taps - 1)
+        bands = np.zeros((2, self._row, self._row_out), dtype=np.float32)
+        for t in range(self._row_out):
+            p = self.down * t + np.arange(n_taps)  # where output t's taps fall in rows i and i + 1
+            bands[p // self._row, p % self._row, t] = taps
+        self._bands = bands
+
+    def process(self, x: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """Feed (n, channels) samples times `scale` (e.g. int16 and 1 / 32768: full scale 1; a power of
+        two, so exact in float32); return the output samples now complete (float32; float64 when the
+        rates are equal)."""
+        x = np.asarray(x)
         self._n_in += x.shape[0]
         if self.up == self.down:
             self._n_out += x.shape[0]
-            return x
-        self._buf = np.concatenate([self._buf, x.T], axis=1, dtype=np.float32)
+            return x * scale if scale != 1.0 else x.astype(np.float64, copy=False)
         ready = max(0, -(-self._n_in * self.up // self.down) - self._offset)
+        if self.up == 1:
+            self._append(x, scale, ready)
+            return self._emit_decimate(ready)
+        x = np.asarray(x, dtype=np.float64) * scale if scale != 1.0 else np.asarray(x, dtype=np.float64)
+        self._buf = np.concatenate([self._buf, x.T], axis=1, dtype=np.float32)
         return self._emit(ready)
+
+    def _append(self, x: np.ndarray, scale: float, ready: int) -> None:
+        """Integer decimation: the buffer becomes its valid inputs, then x * scale (float32), then
+        zeros up to the end of the block of the last output `ready` (what _emit_decimate reads)."""
+        valid, n = self._valid, x.shape[0]
+        per_block, rows = _GEMM_ROWS * self._row_out, _GEMM_ROWS * self._row
+        need = self._first + -(-ready // per_block) * rows + self._row - self._buf_start if ready > self._n_out else 0
+        buf = np.empty((self._channels, max(valid + n, need)), dtype=np.float32)
+        buf[:, :valid] = self._buf[:, :valid]
+        # float64 product, rounded once to float32: the same numbers as float32(x * scale)
+        np.multiply(x.T, scale, out=buf[:, valid : valid + n], casting="same_kind")
+        buf[:, valid + n :] = 0.0
+        self._buf, self._valid = buf, valid + n
 
     def flush(self) -> np.ndarray:
         """End of input (call once): the remaining output samples, the input being zero beyond its end."""
         if self.up == self.down:
             return np.zeros((0, self._channels))
         total = -(-self._n_in * self.up // self.down)
+        if self.up == 1:
+            return self._emit_decimate(total)
         last_input = ((total - 1 + self._offset) * self.down) // self.up if total > self._n_out else -1
         need = last_input + 1 - (self._buf_start + self._buf.shape[1])
         if need > 0:
@@ -370,19 +413,14 @@ class StreamingResampler:
 
     def _emit(self, end: int) -> np.ndarray:
         """Compute outputs [_n_out, end) from the buffer, then drop history no longer needed."""
+        if self.up == 1:
+            return self._emit_decimate(end)
         j = np.arange(self._n_out, max(end, self._n_out))
         m = (j + self._offset) * self.down
         pos, phase = m // self.up - self._buf_start, m % self.up
         taps = self._taps.shape[1]
         y = np.empty((j.size, self._channels), dtype=np.float32)
-        if self.up == 1 and j.size:
-            # Integer decimation: the inputs of successive outputs are a strided view, no gather.
-            for c in range(self._channels):
-                first = self._buf[c, pos[0] - (taps - 1) :]
-                step = first.strides[0]
-                rows = as_strided(first, (j.size, taps), (step * self.down, step), writeable=False)
-                y[:, c] = np.einsum("nk,k->n", rows, self._reversed_taps)
-        for a in range(0, j.size if self.up > 1 else 0, _RESAMPLE_CHUNK):
+        for a in range(0, j.size, _RESAMPLE_CHUNK):
             rows = slice(a, a + _RESAMPLE_CHUNK)
             idx = pos[rows, None] - np.arange(taps)  # input index of tap k for each output
             h = self._taps[phase[rows]]
@@ -394,6 +432,46 @@ class StreamingResampler:
         drop = max(0, keep_from - self._buf_start)
         self._buf = self._buf[:, drop:]
         self._buf_start += drop
+        return y
+
+    def _emit_decimate(self, end: int) -> np.ndarray:
+        """Integer decimation: outputs [_n_out, end) as GEMMs over blocks of _GEMM_ROWS rows.
+
+        Blocks sit at fixed places on the input (block b: rows b * _GEMM_ROWS on), and every GEMM has
+        the same shape (_GEMM_ROWS, row) @ (row, row_out): BLAS's kernels and summation order depend
+        on the shape, so an output gets the same bits whichever call computes it. A block whose inputs
+        have not all arrived is computed with zeros there (those inputs meet zero taps in the outputs
+        emitted now) and computed again by a later call; the history kept starts at the block of
+        _n_out.
+        """
+        per_block, rows = _GEMM_ROWS * self._row_out, _GEMM_ROWS * self._row
+        first, last = self._n_out // per_block, -(-end // per_block)
+        if end <= self._n_out:
+            return np.zeros((0, self._channels), dtype=np.float32)
+        start = self._first + first * rows - self._buf_start
+        span = (last - first) * rows + self._row  # the rows of the blocks, and one row after them
+        seg = self._buf[:, start : start + span]
+        if seg.shape[1] < span:  # inputs not yet arrived (or past the end, at flush): zeros
+            seg = np.concatenate([seg, np.zeros((self._channels, span - seg.shape[1]), np.float32)], axis=1)
+        y = np.empty((last - first, _GEMM_ROWS, self._row_out, self._channels), dtype=np.float32)
+        step = seg.strides[1]
+        for c in range(self._channels):
+            # Block b of channel c as a (_GEMM_ROWS + 1, row) matrix of contiguous rows (views).
+            blocks = as_strided(
+                seg[c],
+                (last - first, _GEMM_ROWS + 1, self._row),
+                (rows * step, self._row * step, step),
+                writeable=False,
+            )
+            yc = np.matmul(blocks[:, :-1], self._bands[0])
+            yc += np.matmul(blocks[:, 1:], self._bands[1])
+            y[..., c] = yc
+        y = y.reshape(-1, self._channels)[self._n_out - first * per_block : end - first * per_block]
+        self._n_out = end
+        drop = self._first + (end // per_block) * rows - self._buf_start
+        self._buf = self._buf[:, drop:]
+        self._buf_start += drop
+        self._valid = max(0, self._valid - drop)
         return y
 
 
@@ -571,7 +649,7 @@ class TdoaStage:
             return []
         samples = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
         self._pending, self._pending_n = [], 0
-        y = self._stream.resampler.process(samples / 32768.0)
+        y = self._stream.resampler.process(samples, 1.0 / 32768.0)
         return self._messages(self._stream.push(y))
 
     def finish(self) -> list[Message]:

@@ -127,9 +127,10 @@ def test_config_rejects_bad_values(values: dict, match: str) -> None:
 # ---------------------------------------------------------------- resampler
 
 
-@pytest.mark.parametrize("rate_in", [8000, 22050, 44100, 48000, 96000])
+@pytest.mark.parametrize("rate_in", [8000, 22050, 32000, 44100, 48000, 96000])
 def test_resampler_equals_scipy_resample_poly_on_the_whole_signal(rate_in: int) -> None:
-    x = np.random.default_rng(3).standard_normal((4003, 2))
+    # 20003 samples: several of the decimating resampler's GEMM blocks (1408 outputs each at 48 kHz)
+    x = np.random.default_rng(3).standard_normal((20003, 2))
     r = StreamingResampler(rate_in, FS)
     y = np.concatenate([r.process(x), r.flush()])
     ref = resample_poly(x, r.up, r.down, axis=0)
@@ -152,6 +153,39 @@ def test_resampler_streaming_is_block_size_independent(rate_in: int, cuts: list[
     edges = [0, *sorted(cuts), len(x)]
     y = np.concatenate([part.process(x[a:b]) for a, b in itertools.pairwise(edges)] + [part.flush()])
     assert np.array_equal(y, ref)  # exactly: each output is the same fixed-order sum
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    rate_in=st.sampled_from([32000, 48000, 96000]),
+    cuts=st.lists(st.integers(0, 20000), min_size=1, max_size=12),
+)
+@example(rate_in=48000, cuts=list(range(0, 20000, 256)))  # a live capture's 256-sample messages
+def test_resampler_decimation_over_many_blocks_is_cut_independent_and_immediate(rate_in: int, cuts: list[int]) -> None:
+    """Integer decimation (GEMMs over fixed blocks of rows): the same bits however the input is cut,
+    across block boundaries, and every output comes out in the call that brings its last input."""
+    x = np.random.default_rng(5).standard_normal((20000, 2)).astype(np.float32)
+    whole = StreamingResampler(rate_in, FS)
+    ref = np.concatenate([whole.process(x), whole.flush()])
+    part = StreamingResampler(rate_in, FS)
+    edges, out = [0, *sorted(cuts), len(x)], []
+    for a, b in itertools.pairwise(edges):
+        out.append(part.process(x[a:b]))
+        # output j needs inputs up to (j + offset) * down: all of them have arrived, the next has not
+        complete = max(0, (b - 1) // part.down - part._offset + 1)
+        assert sum(len(y) for y in out) == complete
+    y = np.concatenate([*out, part.flush()])
+    assert np.array_equal(y, ref)
+
+
+def test_resampler_scale_is_exact_for_int16() -> None:
+    """int16 samples with scale 1 / 32768 give the same bits as the float samples x / 32768."""
+    x = np.random.default_rng(6).integers(-32768, 32768, (9000, 2), dtype=np.int16)
+    for rate_in in (16000, 44100, 48000):
+        a, b = StreamingResampler(rate_in, FS), StreamingResampler(rate_in, FS)
+        ya = np.concatenate([a.process(x, 1.0 / 32768.0), a.flush()])
+        yb = np.concatenate([b.process(x / 32768.0), b.flush()])
+        assert np.array_equal(ya, yb)
 
 
 def test_resampler_rejects_low_rates() -> None:
