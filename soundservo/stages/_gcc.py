@@ -15,10 +15,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import scipy.fft
 from numpy.lib.stride_tricks import sliding_window_view
 
 from soundservo.errors import BadInput
+from soundservo.stages import _fft  # scipy.fft's pocketfft without importing scipy.fft (~0.25 s)
 
 # Precision of the spectra, cross-spectra and correlations: single precision keeps 7 significant digits,
 # far finer than anything a peak is read to (a TDOA to 1e-6 sample, a score to 1e-6), and halves both the
@@ -74,7 +74,7 @@ class GccPlan:
             of age: 1 = all frames alike; < 1 favours the latest window (less lag behind a moving
             source). Max pooling ignores it.
         a: A = d / c (s); reported TDOAs are clipped into [-A, A].
-        workers: threads for scipy.fft.
+        workers: threads for the FFTs (scipy.fft's pocketfft).
     """
 
     rate: int
@@ -169,7 +169,7 @@ def _frame_spectra(x: np.ndarray, first: int, count: int, plan: GccPlan) -> tupl
         padded[..., : plan.frame] = frames
     else:
         np.multiply(frames, plan.taper, out=padded[..., : plan.frame])
-    spec = scipy.fft.rfft(padded, axis=-1, workers=plan.workers)
+    spec = _fft.rfft(padded, plan.workers)
     rows = (last - j0)[:, None] + np.arange(-(plan.span - 1), 1)
     return spec, rows
 
@@ -400,7 +400,7 @@ def _correlation(weighted: np.ndarray, plan: GccPlan, coherence: np.ndarray | No
     g = weighted * plan.bin_weight.astype(weighted.real.dtype)
     g[..., -1] *= 0.5
     n = plan.nfft * plan.padding
-    r = scipy.fft.irfft(g, n=n, axis=-1, workers=plan.workers)
+    r = _fft.irfft(g, n, plan.workers)
     mass = plan.bin_weight * 2.0
     mass[0], mass[-1] = plan.bin_weight[0], plan.bin_weight[-1]
     if coherence is None:
