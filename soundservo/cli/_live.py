@@ -60,7 +60,9 @@ def capture_live(
         blocks.put(indata.copy())
 
     wanted = None if duration is None else round(duration * rate)
-    with open_view(open_output(output, overwrite=overwrite), view, command="capture", wait=view_wait) as writer:
+    with open_view(
+        open_output(output, overwrite=overwrite, audio=True), view, command="capture", wait=view_wait
+    ) as writer:
         stage = CaptureStage(rate, n_ch, config, start_ns=time.time_ns(), where=f"device {spec}")
         writer.write_metadata(stage_metadata("capture", stage.parameters(), source=f"device {spec}"))
         got = 0

@@ -111,7 +111,9 @@ def _from_file(
         stage = CaptureStage(f.samplerate, f.channels, config, where=path, from_file=True)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
         frames = f.frames if duration is None else min(f.frames, max(1, round(duration * f.samplerate)))
-        with open_view(open_output(output, overwrite=overwrite), view, command="capture", wait=view_wait) as writer:
+        with open_view(
+            open_output(output, overwrite=overwrite, audio=True), view, command="capture", wait=view_wait
+        ) as writer:
             writer.write_metadata(stage_metadata("capture", {"preset": preset, **stage.parameters()}, source=path))
             _write_file(f, stage, writer, dtype, frames)
 

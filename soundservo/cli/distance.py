@@ -38,6 +38,6 @@ def command(
 
     config = pipeline_config(preset, config_file, pipeline_options(options))
     stage = DistanceStage(config.distance)
-    with open_output(output, overwrite=overwrite) as writer:
+    with open_output(output, overwrite=overwrite, audio=passthrough) as writer:
         meta = stage_metadata(stage.name, config.parameters("distance"))
         run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)

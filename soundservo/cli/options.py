@@ -86,7 +86,8 @@ def output_log(f: F) -> F:
         "--output",
         required=True,
         metavar="LOG",
-        help="Output MCAP log: a path (chunked, zstd, indexed) or '-' for a stream on standard output.",
+        help="Output MCAP log: a path (chunked, indexed; zstd unless it carries /audio) or '-' for a stream on "
+        "standard output.",
     )(f)
 
 

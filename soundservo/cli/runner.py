@@ -58,9 +58,11 @@ class Hook(Protocol):
         ...
 
 
-def open_output(target: str, *, overwrite: bool) -> LogWriter:
-    """Open the output log ('-' is standard output)."""
-    return LogWriter(target, overwrite=overwrite)
+def open_output(target: str, *, overwrite: bool, audio: bool = False) -> LogWriter:
+    """Open the output log ('-' is standard output). `audio`: it will carry `/audio` (a capture, or a
+    stage passing its input through): chunks uncompressed, since zstd saves only 8-14 % of int16
+    audio for about as much CPU as the TDOA stage's resampler, paid on writing and again on reading."""
+    return LogWriter(target, overwrite=overwrite, compress=not audio)
 
 
 def _size(source: str) -> int | None:

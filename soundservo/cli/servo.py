@@ -125,7 +125,11 @@ def command(
         with (
             closing(robot),
             open_view(
-                open_output(output, overwrite=overwrite), view, command="servo", wait=view_wait, stop=view_stop
+                open_output(output, overwrite=overwrite, audio=passthrough),
+                view,
+                command="servo",
+                wait=view_wait,
+                stop=view_stop,
             ) as writer,
             robot,
         ):

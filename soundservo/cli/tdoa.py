@@ -75,7 +75,9 @@ def command(
     if no_gate:
         tables.setdefault("tdoa", {})["gate_dbfs"] = None
     config = pipeline_config(preset, config_file, tables)
-    with open_view(open_output(output, overwrite=overwrite), view, command="tdoa", wait=view_wait) as writer:
+    with open_view(
+        open_output(output, overwrite=overwrite, audio=passthrough), view, command="tdoa", wait=view_wait
+    ) as writer:
         # a file is read in ~1 s batches (same peaks, faster); a stream sample block by block
         stage = TdoaStage(config.tdoa, batch=0 if input == "-" else 48000)
         meta = stage_metadata(stage.name, config.parameters("tdoa"))

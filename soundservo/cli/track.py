@@ -119,7 +119,7 @@ def command(
         )  # type: ignore[attr-defined]
     # tracking starts at the window that completed the init (as servo does when it clusters itself)
     stage = TrackStage(init, tau_star, config.track, start=init.stamp)  # type: ignore[arg-type,attr-defined]
-    with open_output(output, overwrite=overwrite) as writer:
+    with open_output(output, overwrite=overwrite, audio=passthrough) as writer:
         meta = stage_metadata(stage.name, {**stage.parameters(), **config.parameters()})
         run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)
     if stage.lost_events:

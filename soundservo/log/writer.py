@@ -1,7 +1,9 @@
 """The MCAP writer: profile `ros2`, CDR messages with `ros2msg` schemas, soundservo metadata.
 
 Two modes, chosen from the target:
-- a file path: chunked, zstd-compressed, indexed; chunks are closed and the file flushed at least once
+- a file path: chunked, indexed, zstd-compressed (or not: `compress=False`, for logs of audio, which
+  zstd shrinks by only 8-14 % for about 0.3 ms of CPU per second of 48 kHz stereo, paid again
+  to read it); chunks are closed and the file flushed at least once
   a second (wall time; a timer thread does it when no message comes), so a crash loses at most about a
   second. The log is written beside its target (`TARGET.<random>.part`) and renamed onto the target
   when it is closed, so a target is never half-replaced: a run that ends normally, or fails after
@@ -71,9 +73,17 @@ class LogWriter:
         target: a path, `-` for standard output, or a writable binary stream.
         overwrite: replace an existing file (otherwise LogExistsError).
         chunk_size: bytes of uncompressed messages per chunk (file mode).
+        compress: zstd chunks (file mode); False: chunks stored as they are (MCAP compression "").
     """
 
-    def __init__(self, target: str | Path | BinaryIO, *, overwrite: bool = False, chunk_size: int = 1 << 20) -> None:
+    def __init__(
+        self,
+        target: str | Path | BinaryIO,
+        *,
+        overwrite: bool = False,
+        chunk_size: int = 1 << 20,
+        compress: bool = True,
+    ) -> None:
         self.name = str(target) if isinstance(target, (str, Path)) else getattr(target, "name", "<stream>")
         self._file: BinaryIO | None = None
         self.target: Path | None = None  # the file the log goes to when it is closed (file mode)
@@ -90,7 +100,8 @@ class LogWriter:
             self.target = Path(target)
             self._file = self._open_partial(self.target, overwrite)
             self._out = self._file
-            self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+            compression = CompressionType.ZSTD if compress else CompressionType.NONE
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
         self._writer.start(profile=Profile.ROS2, library=f"soundservo {soundservo.__version__}")
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}

@@ -65,6 +65,31 @@ def test_peaks_do_not_depend_on_the_audio_message_size(stereo_wav, tmp_path, run
         assert len(other) == len(peaks[0]) and all(x == y for x, y in zip(peaks[0], other, strict=True))
 
 
+def _chunk_compressions(path):
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return {c.compression for c in summary.chunk_indexes}
+
+
+def test_logs_of_audio_have_uncompressed_chunks_others_zstd(stereo_wav, tmp_path, run_cli):
+    """capture, and tdoa passing the audio through: chunks stored as they are (zstd saves 8-14 % of
+    int16 audio for its CPU on both sides); tdoa without the audio: zstd. mcap's own reader reads all."""
+    from mcap.reader import make_reader
+
+    audio, through, alone = tmp_path / "a.mcap", tmp_path / "p.mcap", tmp_path / "q.mcap"
+    assert run_cli("capture", "--wav", stereo_wav, "-o", audio).exit_code == 0
+    assert run_cli("tdoa", audio, "-o", through).exit_code == 0
+    assert run_cli("tdoa", audio, "--no-passthrough", "-o", alone).exit_code == 0
+    assert _chunk_compressions(audio) == {""} and _chunk_compressions(through) == {""}
+    assert _chunk_compressions(alone) == {"zstd"}
+    for path, count in ((audio, 3), (through, 3 + 56), (alone, 56)):
+        with open(path, "rb") as f:
+            assert sum(1 for _ in make_reader(f).iter_messages()) == count
+    assert _peaks(through) == _peaks(alone)
+
+
 def test_options_and_config_reach_the_log(stereo_wav, tmp_path, run_cli):
     audio = tmp_path / "a.mcap"
     assert run_cli("capture", "--wav", stereo_wav, "-o", audio).exit_code == 0
