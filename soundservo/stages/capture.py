@@ -109,8 +109,11 @@ class CaptureStage:
         b = np.asarray(block)
         if b.ndim != 2 or b.shape[1] != self.input_channels:
             raise BadInput(f"{self.where}: block of shape {b.shape}, expected (n, {self.input_channels})")
-        pair = to_int16(b[:, list(self.config.channels)], where=self.where)
-        data = np.concatenate([self._pending, pair]) if len(self._pending) else pair
+        cols = list(self.config.channels)
+        # The pair as one C-ordered array (fancy indexing gives a Fortran-ordered one, whose every
+        # message would then be copied again): no copy at all for a stereo input read as (0, 1).
+        pair = to_int16(b if cols == [0, 1] and b.shape[1] == 2 else b[:, cols], where=self.where)
+        data = np.concatenate([self._pending, pair]) if len(self._pending) else np.ascontiguousarray(pair)
         n = self._frame
         whole = len(data) // n
         out = [self._message(data[i * n : (i + 1) * n]) for i in range(whole)]
