@@ -510,11 +510,12 @@ class _Out:
 
 
 def _enc_audio(r: Audio) -> bytes:
-    data = np.ascontiguousarray(r.samples, dtype="<i2").tobytes()
+    # the samples go into the join as a buffer: one copy of the audio instead of two (tobytes, then join)
+    data = np.ascontiguousarray(r.samples, dtype="<i2").reshape(-1)
     sec, nsec = divmod(int(r.stamp), 1_000_000_000)
-    pad = bytes(-len(data) % 4)
+    pad = bytes(-data.nbytes % 4)
     return b"".join(
-        (_LE, _HEAD.pack(sec, nsec, len(data)), data, pad, b"\x08\x00\x00\x00", _PCM,
+        (_LE, _HEAD.pack(sec, nsec, data.nbytes), data, pad, b"\x08\x00\x00\x00", _PCM,
          struct.pack("<II", r.rate, r.channels))
     )  # fmt: skip
 
