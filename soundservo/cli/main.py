@@ -156,6 +156,33 @@ def cli(verbose: int, quiet: bool, debug: bool) -> None:
     logging.basicConfig(level=level, handlers=[handler])
 
 
+# glibc malloc: mallopt parameters, and the values the commands run with (bytes)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD = 32 << 20  # glibc's largest: blocks below it come from the heap, whose pages are reused
+_TRIM_THRESHOLD = 128 << 20  # free memory the heap keeps for the next blocks instead of returning it
+
+
+def _tune_malloc() -> None:
+    """Let the heap keep and reuse the memory of the large, short-lived arrays and buffers a command
+    makes per message (up to ~1 MB each: audio blocks, chunks), instead of mapping fresh zeroed pages
+    for each and unmapping them after: on 10 min of 48 kHz stereo that was ~75,000 page faults and
+    0.1-0.2 s of system time per command. At most _TRIM_THRESHOLD of free memory stays with the
+    process. glibc only; elsewhere nothing happens."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
+    mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+
+
 def main() -> None:
     """Console entry point."""
+    _tune_malloc()
     cli(prog_name="soundservo")

@@ -112,3 +112,17 @@ def test_devices_says_when_there_is_no_sound_card(run_cli, monkeypatch):
     res = run_cli("devices")
     assert res.exit_code == 0 and res.stdout == ""
     assert res.stderr.startswith("Warning: PortAudio sees no sound input device") and "apt install" in res.stderr
+
+
+def test_malloc_tuning_is_harmless_and_repeatable() -> None:
+    """The heap settings the commands start with (glibc mallopt; a no-op elsewhere) can be applied
+    twice, and memory then still comes and goes correctly (large arrays written, read and freed)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np; from soundservo.cli.main import _tune_malloc; _tune_malloc(); _tune_malloc(); "
+        "t = sum(float(np.full(n, 1.0).sum()) for n in [1 << 17, 1 << 20, 1 << 22, 1 << 18] * 20); print(t)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert float(out.stdout) == 20.0 * ((1 << 17) + (1 << 20) + (1 << 22) + (1 << 18))
