@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.lib.stride_tricks import as_strided
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
@@ -456,20 +455,15 @@ class StreamingResampler:
         seg = self._buf[:, start : start + span]
         if seg.shape[1] < span:  # inputs not yet arrived (or past the end, at flush): zeros
             seg = np.concatenate([seg, np.zeros((self._channels, span - seg.shape[1]), np.float32)], axis=1)
-        y = np.empty((last - first, _GEMM_ROWS, self._row_out, self._channels), dtype=np.float32)
-        step = seg.strides[1]
-        for c in range(self._channels):
-            # Block b of channel c as a (_GEMM_ROWS + 1, row) matrix of contiguous rows (views).
-            blocks = as_strided(
-                seg[c],
-                (last - first, _GEMM_ROWS + 1, self._row),
-                (rows * step, self._row * step, step),
-                writeable=False,
-            )
-            yc = np.matmul(blocks[:, :-1], self._bands[0])
-            yc += np.matmul(blocks[:, 1:], self._bands[1])
-            y[..., c] = yc
-        y = y.reshape(-1, self._channels)[self._n_out - first * per_block : end - first * per_block]
+        # Block b's rows, and the rows one row later, of every channel: (channels, blocks, _GEMM_ROWS, row)
+        # views of contiguous memory (each (_GEMM_ROWS, row) matrix is one BLAS operand).
+        shape = (self._channels, last - first, _GEMM_ROWS, self._row)
+        now = seg[:, : span - self._row].reshape(shape)
+        later = seg[:, self._row : span].reshape(shape)
+        y = np.matmul(now, self._bands[0])
+        y += np.matmul(later, self._bands[1])
+        y = y.reshape(self._channels, -1)[:, self._n_out - first * per_block : end - first * per_block].T
+        y = np.ascontiguousarray(y)
         self._n_out = end
         drop = self._first + (end // per_block) * rows - self._buf_start
         self._buf = self._buf[:, drop:]
