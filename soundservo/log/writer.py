@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import sys
 import tempfile
 import threading
@@ -27,8 +28,11 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
 
+import mcap.records
 import mcap.writer
 import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -59,6 +63,31 @@ class _ChunkCompressor:
 
 
 mcap.writer.zstandard = _ChunkCompressor  # type: ignore[attr-defined]
+
+# mcap writes a Message record in 7 small writes and 2 seeks, and a MessageIndex in 2 writes per
+# message: most of the writer's cost per message (a 10-min log of 256-sample /audio has 112,500).
+# The same bytes in one pack each (tests/log/test_writer_records.py compares them with mcap's own).
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
+_MCAP_MESSAGE_WRITE = mcap.records.Message.write
+_MCAP_INDEX_WRITE = mcap.records.MessageIndex.write
+
+
+def _write_message(self: mcap.records.Message, stream: RecordBuilder) -> None:
+    head = _MESSAGE_HEAD.pack(
+        Opcode.MESSAGE, 22 + len(self.data), self.channel_id, self.sequence, self.log_time, self.publish_time
+    )
+    stream.write(head)
+    stream.write(self.data)
+
+
+def _write_message_index(self: mcap.records.MessageIndex, stream: RecordBuilder) -> None:
+    n = len(self.records)
+    flat = [v for pair in self.records for v in pair]  # (log time, offset) of each message
+    stream.write(struct.pack(f"<BQHI{2 * n}Q", Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n, *flat))
+
+
+mcap.records.Message.write = _write_message  # type: ignore[method-assign]
+mcap.records.MessageIndex.write = _write_message_index  # type: ignore[method-assign]
 
 
 def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:
