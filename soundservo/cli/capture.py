@@ -120,7 +120,10 @@ def _from_file(
 
 def _write_file(f: object, stage: CaptureStage, writer: LogWriter, dtype: str, frames: int) -> None:
     """Write the file's first `frames` samples."""
-    for block in f.blocks(blocksize=_BLOCK, dtype=dtype, always_2d=True, frames=frames):  # type: ignore[attr-defined]
+    # whole messages per block when a message fits in one (1 s from a file): nothing left over to join
+    frame = stage.message_frames
+    size = frame * (_BLOCK // frame) if frame <= _BLOCK else _BLOCK
+    for block in f.blocks(blocksize=size, dtype=dtype, always_2d=True, frames=frames):  # type: ignore[attr-defined]
         for msg in stage.push(block):
             writer.write(msg)
     for msg in stage.finish():

@@ -101,6 +101,11 @@ class CaptureStage:
         file_frame = self.config.file_frame
         self._frame = file_frame if self.from_file and file_frame is not None else self.config.frame
 
+    @property
+    def message_frames(self) -> int:
+        """Samples per `/audio` message (the last one may be shorter)."""
+        return self._frame
+
     def _stamp(self, sample: int) -> int:
         return self.start_ns + (sample * 1_000_000_000) // self.rate
 

@@ -83,14 +83,15 @@ def test_capture_bad_files(run_cli, tmp_path, data, rate, args, expected):
 
 def test_capture_nan_keeps_what_was_written(run_cli, tmp_path):
     x = _tone(48000 * 3, 2)
-    x[48000 * 2, 1] = np.nan  # 2 s in: after at least one 64k-sample block was written
+    x[48000 * 2 + 5, 1] = np.nan  # 2 s in: after the first two blocks (whole 1 s messages) were written
     src = tmp_path / "nan.wav"
     sf.write(src, x, 48000, subtype="FLOAT")
     out = tmp_path / "a.mcap"
     res = run_cli("capture", "--wav", src, "-o", out)
     assert res.exit_code == 2 and "NaN" in res.stderr and str(src) in res.stderr
     msgs = list(LogReader(out))  # the log is closed and valid, with the audio before the bad block
-    assert len(msgs) == 65536 // 48000  # the first block (65536 samples) precedes the NaN at 96000
+    # the file is read in whole messages (48000 samples): the two before the bad block's are there
+    assert len(msgs) == 2 and all(len(m.record.samples) == 48000 for m in msgs)
 
 
 def test_capture_unreadable_and_usage(run_cli, tmp_path):
