@@ -60,12 +60,14 @@ VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given bu
 
 
 def parse_settings(items: list[str]) -> dict[str, object]:
-    """KEY=VALUE pairs (numbers, true/false, none, or strings) as TdoaConfig fields."""
+    """KEY=VALUE pairs (numbers, true/false, none, LOW:HIGH pairs, or strings) as TdoaConfig fields."""
     out: dict[str, object] = {}
     for item in items:
         key, _, raw = item.partition("=")
         value: object = raw
-        if raw.lower() in ("none", "null"):
+        if ":" in raw:  # a pair such as band=300:8000
+            value = tuple(float(v) for v in raw.split(":"))
+        elif raw.lower() in ("none", "null"):
             value = None
         elif raw.lower() in ("true", "false"):
             value = raw.lower() == "true"

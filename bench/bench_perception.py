@@ -293,17 +293,18 @@ def candidate(name: str) -> dict:
     """Variants by name: 'D' (the defaults) or 'F<samples>o<overlap%>c<context>[w<weighting>][p<power>]
     [cur][max][rect]' (decay 1 and no onsets unless given), then optionally 'd<decay>' (context_decay),
     'n<frames>' (onset_frames), 'g<score floor>'
-    (gate_score), 'q<confidence>' (gate_confidence) and 'f<dB>' (gate_floor_db)."""
+    (gate_score), 'q<confidence>' (gate_confidence), 'f<dB>' (gate_floor_db) and 'b<Hz>' (band: only
+    frequencies from that one up to Nyquist)."""
     import re
 
     m = re.fullmatch(
-        r"(?:D|F(\d+)o(\d+)c(\d+)(?:w(msc|cdr|phat))?(?:p([\d.]+))?(cur)?(max)?(rect)?)(?:d([\d.]+))?(?:n(\d+))?(?:g([\d.]+))?(?:q([\d.]+))?(?:f([\d.]+))?",
+        r"(?:D|F(\d+)o(\d+)c(\d+)(?:w(msc|cdr|phat))?(?:p([\d.]+))?(cur)?(max)?(rect)?)(?:d([\d.]+))?(?:n(\d+))?(?:g([\d.]+))?(?:q([\d.]+))?(?:f([\d.]+))?(?:b(\d+))?",
         name,
     )
     if not m:
         raise SystemExit(f"Error: variant {name!r} not understood")
     frame, overlap, context, weighting, power, cur, mx, rect = m.groups()[:8]
-    decay, onset, gate_score, confidence, floor_db = m.groups()[8:]
+    decay, onset, gate_score, confidence, floor_db, low = m.groups()[8:]
     out: dict = {}
     if frame:
         out = dict(
@@ -328,6 +329,8 @@ def candidate(name: str) -> dict:
         out["gate_confidence"] = float(confidence)
     if floor_db:
         out["gate_floor_db"] = float(floor_db)
+    if low:
+        out["band"] = (float(low), FS / 2)
     return out
 
 

@@ -95,6 +95,9 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),
     "no-onset": (None, lambda scenario: {"tdoa": {"onset_frames": 0, "context_decay": 0.5}}),  # before
     "confidence-gate": (None, lambda scenario: {"tdoa": {"gate_confidence": 0.38}}),
+    "band200": (None, lambda scenario: {"tdoa": {"band": (200.0, 8000.0)}}),  # only 200 Hz-Nyquist
+    "band300": (None, lambda scenario: {"tdoa": {"band": (300.0, 8000.0)}}),
+    "full-band": (None, lambda scenario: {"tdoa": {"band": None}}),
 }
 
 
