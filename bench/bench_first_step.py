@@ -4,19 +4,21 @@ Conditions (the robot still; see bench/rooms.py):
     rooms:   generated rooms, speech and the paper's 25 ms noise bursts (3 to 9 dB below the speech),
              sources 1-3 m away, RT60 0.3-0.9 s, SNR 10-25 dB (seed s = room s);
     paper-b: data/scenarios/paper-b.toml at its start pose (3 m from the sources), scenario seed s
-             (signals, tail and sensor noise change with the seed, the geometry does not).
+             (signals, tail and sensor noise change with the seed, the geometry does not);
+    speech:  the same generated rooms without the burst source: ONE source (K = 1; the robot's fan and
+             the ventilation are still there), the first step of paper-a and hard-behind.
 Each room's audio (12 s by default: N = 150 and 200 need 8.1 and 10.7 s) is rendered once at 16 kHz
 (about 0.5 s per room) and cached in --cache (default /tmp/i11b-cache, which holds 6 s renders;
 /tmp/s2-fs-cache holds the 12 s ones); the TDOA stage runs with
 the settings given by --tdoa (so a new front end is measured by passing its settings).
 
-Per init-cluster variant: both found = each true TDOA has a chosen TDOA within 2 samples (125 us at
-16 kHz; the K chosen ascending against the truth ascending); also the share of rooms where init-cluster
-refused (fewer than K consistent clusters), and per source how often its truth is within one sample of
-some peak (what any clustering can work with).
+Per init-cluster variant: all found = each true TDOA (the one of "speech") has a chosen TDOA within 2
+samples (125 us at 16 kHz; the K chosen ascending against the truth ascending); also the share of rooms
+where init-cluster refused (fewer than K consistent clusters), and per source how often its truth is
+within one sample of some peak (what any clustering can work with).
 
 Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
-[--condition rooms paper-b] [--seconds 12] [--cache /tmp/s2-fs-cache]
+[--condition rooms paper-b speech] [--seconds 12] [--cache /tmp/s2-fs-cache]
 "default" = the dataclass defaults (selection "coactivity", N = multi_windows = 150 for two sources);
 "coact" = selection "coactivity" with that N (init_cluster module docstring); "paper"/"score" =
 selection "best" (the K best-scored clusters: "paper N=40" is the default before the co-activity).
@@ -57,6 +59,7 @@ VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given bu
     "coact N=200": {"selection": "coactivity", "multi_windows": 200},
     "coact score N=100": {"selection": "coactivity", "weighting": "score", "multi_windows": 100},
 }
+ONE_SOURCE = {"default": {}, "N=100": {"windows": 100}, "N=150": {"windows": 150}}  # K = 1: no selection
 
 
 def parse_settings(items: list[str]) -> dict[str, object]:
@@ -106,8 +109,11 @@ def paper_b(seed: int, seconds: float) -> tuple[np.ndarray, np.ndarray]:
 
 def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[list[TdoaPeaks], np.ndarray]:
     """Peaks of one still room and its true TDOAs (2,) in scenario order (speech, bursts)."""
-    if condition == "rooms":
+    if condition in ("rooms", "speech"):
         room = rooms.still(seed, seconds)
+        if condition == "speech":
+            room = dataclasses.replace(room, bursts_xy=None)
+            return rooms.peaks_of(room, tdoa), rooms.truth(room)[0][:1]
         return rooms.peaks_of(room, tdoa), rooms.truth(room)[0]
     audio, truth = paper_b(seed, seconds)
     audio = np.round(np.clip(audio.astype(np.float64), -1, 1) * 32767) / 32768
@@ -128,7 +134,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
     ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
     ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
-    ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b"])
+    ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "speech"])
     ap.add_argument("--seconds", type=float, default=12.0, help="audio per room (s); N=150 needs 8.1 s, 200 11 s")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
     args = ap.parse_args()
@@ -137,19 +143,22 @@ def main() -> None:
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
     print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}; seeds {lo}-{hi - 1}")
     for condition in args.condition:
-        results = {name: [] for name in VARIANTS}
+        k = 1 if condition == "speech" else 2
+        variants = ONE_SOURCE if k == 1 else VARIANTS
+        results: dict[str, list] = {name: [] for name in variants}
         present = []
         for seed in range(lo, hi):
             peaks, truth = scene(condition, seed, tdoa, args.seconds)
             present.append([np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p in peaks[:100]]) for t in truth])
-            for name, over in VARIANTS.items():
-                config = InitClusterConfig(sources=2, **over)  # type: ignore[arg-type]
+            for name, over in variants.items():
+                config = InitClusterConfig(sources=k, **over)  # type: ignore[arg-type]
                 if len(peaks) >= config.window_count:  # else the audio is too short for this N: not measured
                     results[name].append(both_found(peaks, truth, config))
         pres = np.mean(present, axis=0)
-        print(f"\n{condition}: {hi - lo} rooms; truth within 1 sample of a peak: speech {pres[0]:.0%} of windows, "
-              f"bursts {pres[1]:.0%}")  # fmt: skip
-        print(f"{'init-cluster':>20} {'both found':>10} {'refused':>8}")
+        bursts = f", bursts {pres[1]:.0%}" if k == 2 else ""
+        heard = f"truth within 1 sample of a peak: speech {pres[0]:.0%} of windows{bursts}"
+        print(f"\n{condition}: {hi - lo} rooms; {heard}")
+        print(f"{'init-cluster':>20} {'all found':>10} {'refused':>8}")
         for name, r in results.items():
             if len(r) < hi - lo:
                 print(f"{name:>20} {'-':>10} {'-':>8}  (needs longer --seconds)")

@@ -277,8 +277,15 @@ def score_gate(t: Tally, floor: float) -> tuple[float, float]:
 
 # Every field that differs from the defaults, spelled out (the defaults are this bench's winner).
 PAPER = dict(
-    taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", gate_score=None,
-    onset_frames=0, context_decay=1.0
+    taper="rect",
+    pooling="max",
+    analysis_frame=None,
+    frame_overlap=0.0,
+    context=1,
+    weighting="phat",
+    gate_score=None,
+    onset_frames=0,
+    context_decay=1.0,
 )
 PLAIN = {**PAPER, "frames": 1, "frame_length": 850 / 16000, "pooling": "sum"}  # one 850-sample frame
 VARIANTS: dict[str, dict] = {
