@@ -58,12 +58,13 @@ def _parse(opcode: int, body: bytes) -> object:
     return _PARSED[opcode].read(ReadDataStream(io.BytesIO(body)))  # type: ignore[attr-defined]
 
 
-def _chunk_records(body: bytes) -> bytes:
-    """The uncompressed records of a Chunk record's body."""
+def _chunk_records(body: bytes) -> bytes | memoryview:
+    """The uncompressed records of a Chunk record's body (a view of it when stored uncompressed: the
+    messages are copied out one by one anyway)."""
     _, _, size, _, n = _CHUNK.unpack_from(body, 0)
     compression = body[32 : 32 + n].decode()
     (length,) = _U64.unpack_from(body, 32 + n)
-    data = body[40 + n : 40 + n + length]
+    data = memoryview(body)[40 + n : 40 + n + length]
     if len(data) != length:
         raise _Cut
     if compression == "zstd":
@@ -226,7 +227,7 @@ class LogReader:
                 return
             yield opcode, body
 
-    def _chunk(self, data: bytes) -> Iterator[LogEntry]:
+    def _chunk(self, data: bytes | memoryview) -> Iterator[LogEntry]:
         """The wanted messages of a chunk's records (schemas and channels inside it are registered).
 
         The message case of `_message` is written out here: this loop runs once per message.
@@ -245,9 +246,9 @@ class LogReader:
                 topic = route[0]
                 counts[topic] = counts.get(topic, 0) + 1
                 if route[3] and (first is None or log_time >= first) and (stop is None or log_time < stop):
-                    yield LogEntry(topic, log_time, route[1], data[start + 22 : o], route[2], self.name)
+                    yield LogEntry(topic, log_time, route[1], bytes(data[start + 22 : o]), route[2], self.name)
             elif opcode in _PARSED:
-                self._handle(_parse(opcode, data[start:o]))
+                self._handle(_parse(opcode, bytes(data[start:o])))
 
     def _message(self, data: bytes, start: int, end: int) -> LogEntry | None:
         """The entry of the Message record data[start:end] (its body), or None if filtered out."""
