@@ -58,8 +58,9 @@ _CHUNK_WINDOWS = 128
 # Output samples per resampler gather: bounds the (chunk, taps) index arrays to a few MB.
 _RESAMPLE_CHUNK = 8192
 # Rows per GEMM of the decimating resampler (see StreamingResampler._emit_decimate): every call has
-# this shape, so BLAS computes each output the same way whatever the block; 64 rows (1408 outputs at
-# 48 -> 16 kHz) is within 20 % of the fastest shape and costs about 10 us per live call.
+# this shape, so BLAS computes each output the same way whatever the block. 64 rows (1408 outputs at
+# 48 -> 16 kHz): 0.07 s of GEMM per 10 min of stereo against 0.05 s at 512 rows (measured), while a
+# live call, which computes its whole block, stays cheap (a 256-sample call: 32 us in all).
 _GEMM_ROWS = 64
 # Width of the bands the onset weights are measured in (Hz): 8 bins of the paper's 128-point frames.
 _ONSET_BAND_HZ = 1000.0
@@ -321,7 +322,9 @@ class StreamingResampler:
     zero-phase alignment (output sample j is at time j / rate_out), same length ceil(n up / down),
     to single precision: it works in float32 (7 significant digits where int16 audio has under 5; three
     times faster than float64). Each output sample is a fixed-order sum over the filter taps, so the
-    numbers do not depend on how the input was cut into blocks.
+    numbers do not depend on how the input was cut into blocks: integer decimation (48, 32, 96 kHz ->
+    16 kHz) as BLAS GEMMs of one fixed shape over blocks at fixed places (`_emit_decimate`), other
+    ratios (44.1 kHz) as row-wise dot products of the gathered inputs.
     """
 
     def __init__(self, rate_in: int, rate_out: int, channels: int = 2) -> None:
