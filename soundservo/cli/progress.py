@@ -5,9 +5,6 @@ from __future__ import annotations
 from types import TracebackType
 from typing import Any
 
-from rich.progress import BarColumn, DownloadColumn, ProgressColumn, TextColumn, TimeRemainingColumn
-from rich.progress import Progress as RichProgress
-
 __all__ = ["Progress"]
 
 
@@ -18,9 +15,11 @@ class Progress:
     def __init__(
         self, total: float | None, *, enabled: bool, label: str, unit: str | None = None, console: Any = None
     ) -> None:
-        self._bar: RichProgress | None = None
+        self._bar: Any = None  # a rich Progress; rich is imported only when a bar is shown (~50 ms)
         if enabled and total:
             from rich.console import Console
+            from rich.progress import BarColumn, DownloadColumn, ProgressColumn, TextColumn, TimeRemainingColumn
+            from rich.progress import Progress as RichProgress
 
             amount: ProgressColumn = (
                 DownloadColumn() if unit is None else TextColumn(f"{{task.completed:.1f}}/{{task.total:.1f}} {unit}")
