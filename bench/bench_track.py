@@ -12,7 +12,9 @@ one sample (62.5 us) of the exact TDOA (mean over rooms), rooms where it is unde
 percentile over rooms, and the CPU time of one Tracker.step (us; ratios between rows are what count).
 
 Run: python bench/bench_track.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
-[--condition arc arc+bursts] [--init truth cluster]
+[--condition arc arc+bursts] [--init truth cluster] [--gate-confidence T ...]
+`--gate-confidence none 0.3 0.44` adds rows "default, gate T": the default tracker with its window-confidence
+gate (`TrackerConfig.gate_confidence`, K = 1 only) at T, or off with none.
 Tuning seeds: 0-39; report seeds: 1000-1039.
 """
 
@@ -125,7 +127,15 @@ def main() -> None:
     ap.add_argument("--rt60", type=float, default=0.58)
     ap.add_argument("--init", nargs="*", default=["truth", "cluster"], choices=["truth", "cluster"])
     ap.add_argument("--trackers", nargs="*", default=list(TRACKERS), choices=list(TRACKERS))
+    ap.add_argument(
+        "--gate-confidence", nargs="*", default=[], metavar="T", help="rows: the default tracker gated at T (none: off)"
+    )
     args = ap.parse_args()
+    for value in args.gate_confidence:
+        gate = None if value.lower() == "none" else float(value)
+        name = f"default, gate {value.lower()}"
+        TRACKERS[name] = {"gate_confidence": gate}
+        args.trackers.append(name)
     lo, hi = (int(v) for v in args.seeds.split(":"))
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
     print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}")

@@ -3,6 +3,7 @@ loss and re-acquisition, determinism, bad inputs, and a simulated reverberant ro
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from pathlib import Path
@@ -514,8 +515,14 @@ def window_truth(tracks: list[TdoaTrack], truth_blocks: np.ndarray, block: float
 # these windows (47 % and 35 % here), but the Kalman tracker follows 99 % and 69 %: its tuning for the
 # new front end (smoother peaks that lag a fast source by up to a window) is issue 11's tracker part.
 FRONT_END = TdoaConfig(
-    analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", pooling="max", gate_score=None,
-    onset_frames=0, context_decay=1.0
+    analysis_frame=None,
+    frame_overlap=0.0,
+    context=1,
+    weighting="phat",
+    pooling="max",
+    gate_score=None,
+    onset_frames=0,
+    context_decay=1.0,
 )
 
 
@@ -872,3 +879,41 @@ def test_grid_confidence_gate_ignores_unreliable_windows_only() -> None:
     assert window_confidence(np.array([[0.95, np.nan]]), np.array([10.0]))[0] >= 0.5
     g, p = gated.step(clear, None, 0.053), plain.step(clear, None, 0.053)
     assert g.measured[0] and p.measured[0]
+
+
+@pytest.mark.parametrize("threshold", [0.3, 0.5])
+def test_tracker_confidence_gate_keeps_the_windows_the_tdoa_stage_gate_keeps(threshold: float) -> None:
+    """The tracker's gate at T takes exactly the windows that the TDOA stage's own `gate_confidence` T
+    keeps (same features, same 3 s noise floor: 56 windows), so the stage's keep share and precision
+    (bench/fit_confidence.py's table) are the tracker's gate's: the tracker gated at T on the ungated
+    stream gives the very track of the ungated tracker on the stream the stage gated at T."""
+    from tests.stages.test_tdoa import tdoa_delayed_pair
+
+    rng = np.random.default_rng(11)
+    n = 120 * 850
+    x = 0.1 * rng.standard_normal((n, 2))  # diffuse noise alone between the two spurts
+    tau = 3 / 16000
+    x[20 * 850 : 50 * 850] += tdoa_delayed_pair(30 * 850, 16000, tau, 15, seed=20)  # a clean spurt
+    # then the source and an equal one at -5 samples, both in their own noise: ambiguous windows
+    x[70 * 850 : 100 * 850] += tdoa_delayed_pair(30 * 850, 16000, tau, -5, seed=70)
+    x[70 * 850 : 100 * 850] += tdoa_delayed_pair(30 * 850, 16000, -5 / 16000, -5, seed=71)
+    cfg = TdoaConfig()
+    assert round(cfg.gate_floor_window * cfg.rate / cfg.plan().hop) == _track.TrackerConfig().confidence_memory
+    ungated = tdoa_of_signal(x, 16000, cfg)
+    gated = tdoa_of_signal(x, 16000, dataclasses.replace(cfg, gate_confidence=threshold))
+    dropped = sum(u.tdoa.size > 0 and g.tdoa.size == 0 for u, g in zip(ungated, gated, strict=True))
+    assert 10 < dropped < len(ungated) - 25  # the gate acted, and kept the clean spurt
+
+    def track(peaks: list[TdoaPeaks], gate: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """TDOA (s) and measured flag of each window, the default tracker (the grid filter), one source."""
+        tracker, previous, out = _track.Tracker([tau], _track.TrackerConfig(gate_confidence=gate)), None, []
+        for p in peaks:
+            t = tracker.step(p, None, window_dt(previous, p.stamp))
+            out.append((t.tdoa[0], t.measured[0]))
+            previous = p.stamp
+        return np.array([o[0] for o in out]), np.array([o[1] for o in out])
+
+    for a, b in zip(track(ungated, threshold), track(gated, None), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # and the gate matters: windows of the source the ungated tracker takes are predicted over
+    assert np.sum(track(ungated, None)[1] & ~track(ungated, threshold)[1]) >= 3
