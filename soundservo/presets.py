@@ -48,7 +48,7 @@ _PAPER: dict[str, dict[str, Any]] = {
         "gate": 1.5, "max_lost": 10, "widen_after": 3, "widen_rate": 2.0, "filter": "paper", "alpha": 0.3,
         "beta": 0.01, "meas_sigma": 1.0, "source_accel": 2.0, "model_sigma": 0.5, "score_weight": 0.0,
         "zero_width": 0.25, "min_score": 0.0, "gate_confidence": None, "confidence_memory": 56,
-        "zero_penalty": 0.0, "reacquire_windows": 0, "reacquire_count": 4,
+        "gate_per_source": False, "zero_penalty": 0.0, "reacquire_windows": 0, "reacquire_count": 4,
         "reacquire_score": 0.4, "reacquire_width": 1.0, "max_rate": 0.0, "rate_decay": 0.0,
         # the grid filter's own fields (not used by filter = "paper"): its measured values
         "grid_step": 0.25, "grid_rate": 8.0, "grid_rate_step": 1.0, "grid_diffusion": 0.65,
@@ -93,7 +93,7 @@ UNITS: dict[str, str] = {
     "track.meas_sigma": "samples", "track.source_accel": "samples/s^1.5", "track.model_sigma": "samples/s^0.5",
     "track.score_weight": "", "track.zero_width": "samples", "track.min_score": "",
     "track.gate_confidence": "probability",
-    "track.confidence_memory": "windows", "track.zero_penalty": "",
+    "track.confidence_memory": "windows", "track.gate_per_source": "", "track.zero_penalty": "",
     "track.reacquire_windows": "windows", "track.reacquire_count": "windows", "track.reacquire_score": "",
     "track.reacquire_width": "samples", "track.max_rate": "samples/s", "track.rate_decay": "s",
     "track.grid_step": "samples", "track.grid_rate": "samples/s", "track.grid_rate_step": "samples/s",

@@ -110,11 +110,15 @@ class TrackerConfig:
             (stages.confidence: its best score, that score's margin over the second peak's, its energy
             over the noise floor) is below this: the window is predicted over, as if empty (None = off,
             the paper). Unlike the TDOA stage's gate the peaks stay in /tdoa/peaks for the first step.
-            One source only (K = 1): with two, a window's second peak is often the other source, and
-            the margin it weighs means nothing.
+            One source only (K = 1) unless gate_per_source: with two, a window's second peak is often
+            the other source, and the margin it weighs means nothing.
             0.3 (the default, chosen on tune seeds 0-19 of bench_sim) cut paper-a's lag tail and
             hard-behind's failures (README, closed loop).
         confidence_memory: windows of the noise floor's memory (the smallest window energy; 56 ~ 3 s).
+        gate_per_source: with K >= 2 sources, gate each source on its own confidence: that of the peaks
+            outside the other sources' gates (its best one's margin over the other peaks there, not over
+            the other source); a source below gate_confidence is predicted over, the others still take
+            their peaks (False: no confidence gate with K >= 2). With K = 1 the same as without.
         zero_penalty: added to the cost of taking a peak in the tau = 0 zone (0, the paper). Below 1
             (the cost of taking nothing) a zone peak is still taken when alone, but loses to any other
             peak within gate * sqrt(zero_penalty) of a prediction at 0: a source just beside the
@@ -167,6 +171,7 @@ class TrackerConfig:
     min_score: float = 0.35
     gate_confidence: float | None = 0.3
     confidence_memory: int = 56
+    gate_per_source: bool = False
     zero_penalty: float = 0.0
     reacquire_windows: int = 10
     reacquire_count: int = 4
@@ -544,12 +549,22 @@ class Tracker:
             measured = measured | jumped
         return TdoaTrack(stamp=peaks.stamp, tdoa=self.tau.copy(), measured=measured, desired=self.desired)
 
-    def _confident(self, peaks: TdoaPeaks) -> bool:
-        """Whether the window's confidence (stages.confidence) reaches gate_confidence; the noise floor
-        is the smallest window energy of the last confidence_memory windows, this one included."""
+    def _confident(self, peaks: TdoaPeaks, pred: np.ndarray) -> np.ndarray:
+        """Per source (K,): whether its confidence (stages.confidence) reaches gate_confidence. A source's
+        confidence is that of the window's peaks outside the other sources' gates around their
+        predictions `pred` (s; with K = 1: every peak, the window's own confidence); the noise floor is
+        the smallest window energy of the last confidence_memory windows, this one included."""
         energy = np.array([float(peaks.energy)])
         snr = NoiseFloor.snr_db(energy, self._floor.floors(energy))
-        return bool(window_confidence(np.asarray(peaks.score)[None, :], snr)[0] >= self.config.gate_confidence)
+        tdoa, score = np.asarray(peaks.tdoa, dtype=np.float64), np.asarray(peaks.score, dtype=np.float64)
+        gate = self.config.gate / self.config.rate
+        out = np.ones(self.k, dtype=bool)
+        for i in range(self.k):
+            others = np.delete(pred, i)
+            mine = np.all(np.abs(tdoa[:, None] - others[None, :]) > gate, axis=1)
+            best_first = -np.sort(-score[mine])[None, :]
+            out[i] = bool(window_confidence(best_first, snr)[0] >= self.config.gate_confidence)
+        return out
 
     def _grid_step(self, peaks: TdoaPeaks, cmd: CmdVel | None, dt: float, a: float) -> TdoaTrack:
         """One window of the grid filter (see `_Grid`); the motion-consistency test is not used.
@@ -567,15 +582,17 @@ class Tracker:
         pred = np.array([g.mode()[0] for g in self._grids])
         scores = np.nan_to_num(peaks.score, nan=0.0)
         evidence = scores >= c.min_score
-        # One source only: the confidence weighs the best peak's margin over the second, which with two
-        # sources is the other source (paper-b: 98 % -> 92 % with the gate on both).
-        if c.gate_confidence is not None and self.k == 1 and not self._confident(peaks):
-            evidence = np.zeros_like(evidence)  # an unreliable window: predict only
+        # One source, or each source on its own peaks (gate_per_source): the confidence weighs the best
+        # peak's margin over the second, which with two sources is often the other source (paper-b: 98 %
+        # -> 92 % with the window's confidence gating both).
+        confident = np.ones(self.k, dtype=bool)
+        if c.gate_confidence is not None and (self.k == 1 or c.gate_per_source):
+            confident = self._confident(peaks, pred)  # an unreliable source: predict only
         gate = c.gate / c.rate
         measured = np.zeros(self.k, dtype=bool)
         for i, g in enumerate(self._grids):
             others = np.delete(pred, i)
-            own = evidence & np.all(np.abs(peaks.tdoa[:, None] - others[None, :]) > gate, axis=1)
+            own = evidence & confident[i] & np.all(np.abs(peaks.tdoa[:, None] - others[None, :]) > gate, axis=1)
             g.update(peaks.tdoa[own], scores[own])
             self.tau[i], self.rate[i] = g.mode()
             measured[i] = bool(np.any(np.abs(peaks.tdoa[own] - self.tau[i]) <= gate))

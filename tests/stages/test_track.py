@@ -917,3 +917,57 @@ def test_tracker_confidence_gate_keeps_the_windows_the_tdoa_stage_gate_keeps(thr
         np.testing.assert_array_equal(a, b)
     # and the gate matters: windows of the source the ungated tracker takes are predicted over
     assert np.sum(track(ungated, None)[1] & ~track(ungated, threshold)[1]) >= 3
+
+
+def test_per_source_confidence_gate_weighs_each_source_on_its_own_peaks() -> None:
+    """gate_per_source (K >= 2): a source's confidence is that of the peaks outside the other sources'
+    gates, so the other source is no rival peak (a window the window's own confidence would gate keeps
+    both), while a source whose own neighbourhood holds two near-equal peaks is predicted over and the
+    other source still takes its peak."""
+    from soundservo.stages.confidence import window_confidence
+
+    each = _track.TrackerConfig(gate_confidence=0.5, gate_per_source=True)
+    off = _track.TrackerConfig(gate_confidence=0.5)  # K = 2: no confidence gate
+    init = [-3e-4, 3e-4]
+    gated, plain, alone = (_track.Tracker(init, c) for c in (each, off, off))
+    quiet = TdoaPeaks(stamp=HOP_NS, tdoa=init, score=[0.9, 0.9], a=A, energy=1e-3)  # the noise floor
+    for t in (gated, plain, alone):
+        t.step(quiet, None, DT)
+    # both sources clean, of about the same score, 10 dB over the floor
+    two = TdoaPeaks(stamp=2 * HOP_NS, tdoa=init, score=[0.5, 0.49], a=A, energy=1e-2)
+    assert window_confidence(np.array([[0.5, 0.49]]), np.array([10.0]))[0] < 0.5  # the window's own: low
+    assert window_confidence(np.array([[0.49, np.nan]]), np.array([10.0]))[0] >= 0.5  # each source's
+    for t in (gated, plain, alone):
+        assert t.step(two, None, DT).measured.tolist() == [True, True]
+    # source 1's neighbourhood: two near-equal peaks 1 sample apart (a reflection as strong as it)
+    tdoa, score = [-3e-4, 3e-4, 3e-4 + SAMPLE], [0.9, 0.45, 0.44]
+    assert window_confidence(np.array([[0.45, 0.44]]), np.array([10.0]))[0] < 0.5
+    ambiguous = TdoaPeaks(stamp=3 * HOP_NS, tdoa=tdoa, score=score, a=A, energy=1e-2)
+    g, p = gated.step(ambiguous, None, DT), plain.step(ambiguous, None, DT)
+    only0 = alone.step(TdoaPeaks(stamp=3 * HOP_NS, tdoa=tdoa[:1], score=score[:1], a=A, energy=1e-2), None, DT)
+    assert g.measured.tolist() == [True, False] and p.measured.tolist() == [True, True]
+    np.testing.assert_array_equal(g.tdoa, only0.tdoa)  # source 1 ignored its peaks: as if they were not there
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_per_source_gate_with_one_source_is_the_window_gate(seed: int) -> None:
+    """With K = 1 every peak is the source's own: gate_per_source changes nothing, bit for bit."""
+    rng = np.random.default_rng(seed)
+    peaks = []
+    for i in range(40):
+        n = int(rng.integers(0, 6))
+        peaks.append(
+            TdoaPeaks(
+                stamp=(i + 1) * HOP_NS,
+                tdoa=rng.uniform(-A, A, n),
+                score=np.sort(rng.uniform(0, 1, n))[::-1],
+                a=A,
+                energy=float(10 ** rng.uniform(-5, -2)),
+            )
+        )
+    tracks = []
+    for per_source in (False, True):
+        t = _track.Tracker([0.0], _track.TrackerConfig(gate_confidence=0.4, gate_per_source=per_source))
+        tracks.append([(s.tdoa[0], s.measured[0]) for s in (t.step(p, None, DT) for p in peaks)])
+    assert tracks[0] == tracks[1]
