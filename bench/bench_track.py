@@ -14,7 +14,8 @@ percentile over rooms, and the CPU time of one Tracker.step (us; ratios between 
 Run: python bench/bench_track.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
 [--condition arc arc+bursts] [--init truth cluster] [--gate-confidence T ...]
 `--gate-confidence none 0.3 0.44` adds rows "default, gate T": the default tracker with its window-confidence
-gate (`TrackerConfig.gate_confidence`, K = 1 only) at T, or off with none.
+gate (`TrackerConfig.gate_confidence`, K = 1 only) at T, or off with none; `--gate-per-source` adds the
+same rows with `gate_per_source` (K >= 2: each source gated on the confidence of its own peaks).
 Tuning seeds: 0-39; report seeds: 1000-1039.
 """
 
@@ -130,12 +131,14 @@ def main() -> None:
     ap.add_argument(
         "--gate-confidence", nargs="*", default=[], metavar="T", help="rows: the default tracker gated at T (none: off)"
     )
+    ap.add_argument("--gate-per-source", action="store_true", help="also the gate rows per source (K >= 2)")
     args = ap.parse_args()
-    for value in args.gate_confidence:
-        gate = None if value.lower() == "none" else float(value)
-        name = f"default, gate {value.lower()}"
-        TRACKERS[name] = {"gate_confidence": gate}
-        args.trackers.append(name)
+    for per_source in (False, True) if args.gate_per_source else (False,):
+        for value in args.gate_confidence:
+            gate = None if value.lower() == "none" else float(value)
+            name = f"default, gate {value.lower()}" + (" per source" if per_source else "")
+            TRACKERS[name] = {"gate_confidence": gate, "gate_per_source": per_source}
+            args.trackers.append(name)
     lo, hi = (int(v) for v in args.seeds.split(":"))
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
     print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}")

@@ -112,8 +112,10 @@ class TrackerConfig:
             the paper). Unlike the TDOA stage's gate the peaks stay in /tdoa/peaks for the first step.
             One source only (K = 1) unless gate_per_source: with two, a window's second peak is often
             the other source, and the margin it weighs means nothing.
-            0.3 (the default, chosen on tune seeds 0-19 of bench_sim) cut paper-a's lag tail and
-            hard-behind's failures (README, closed loop).
+            0.44 (the default): on the tune rooms of bench_perception it keeps 66 % of the speech windows
+            at a precision of 0.80 (0.3: 80 % at 0.72, under issue 11's 0.75), and it holds the closed
+            loop (bench_sim tune seeds 0-19: paper-a and hard-behind 100 %, as with 0.3) and the
+            tracking of a moving source (README, "Following a walking speaker").
         confidence_memory: windows of the noise floor's memory (the smallest window energy; 56 ~ 3 s).
         gate_per_source: with K >= 2 sources, gate each source on its own confidence: that of the peaks
             outside the other sources' gates (its best one's margin over the other peaks there, not over
@@ -169,7 +171,7 @@ class TrackerConfig:
     score_weight: float = 0.0
     zero_width: float = 0.25
     min_score: float = 0.35
-    gate_confidence: float | None = 0.3
+    gate_confidence: float | None = 0.44
     confidence_memory: int = 56
     gate_per_source: bool = False
     zero_penalty: float = 0.0
