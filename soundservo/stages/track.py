@@ -121,6 +121,9 @@ class TrackerConfig:
             outside the other sources' gates (its best one's margin over the other peaks there, not over
             the other source); a source below gate_confidence is predicted over, the others still take
             their peaks (False: no confidence gate with K >= 2). With K = 1 the same as without.
+            Off by default: no gain measured (bench_track arc+bursts, tune seeds: 57.6 % of windows
+            within one sample without it, 56.9-57.6 % with it; paper-b tune seeds 0-19: 100 % without,
+            95 % with it at 0.44).
         zero_penalty: added to the cost of taking a peak in the tau = 0 zone (0, the paper). Below 1
             (the cost of taking nothing) a zone peak is still taken when alone, but loses to any other
             peak within gate * sqrt(zero_penalty) of a prediction at 0: a source just beside the
