@@ -58,6 +58,7 @@ VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given bu
     "coact N=150": {"selection": "coactivity", "multi_windows": 150},
     "coact N=200": {"selection": "coactivity", "multi_windows": 200},
     "coact score N=100": {"selection": "coactivity", "weighting": "score", "multi_windows": 100},
+    "coact N=150 E=1": {"selection": "coactivity", "multi_windows": 150, "energy_contrast": 1.0},  # the energy cue
 }
 ONE_SOURCE = {"default": {}, "N=100": {"windows": 100}, "N=150": {"windows": 150}}  # K = 1: no selection
 

@@ -38,6 +38,12 @@ __all__ = ["command"]
     "(one source's direct path and reflections), so a reflection is not taken for the second source.",
 )
 @field_option("init_cluster", "candidates", help="With --selection coactivity: the best-scored clusters considered.")
+@field_option(
+    "init_cluster",
+    "energy_contrast",
+    help="With --selection coactivity: weight of the energy cue (two sources follow the windows' energy "
+    "differently, a source and its reflections alike); 0 = off.",
+)
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )

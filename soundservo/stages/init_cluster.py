@@ -33,9 +33,18 @@ chosen, at least 2 x threshold apart, maximise
 
     prod_i directness_i x prod_{i<j} (1 - rho_ij)
 
+    x prod_{i<j} (1 + energy_contrast |eta_i - eta_j|)
+
 where rho_ij is the rank (Spearman) correlation of the evidence series of i and j: co-active clusters
 (one source's family, rho > 0) are not chosen together, and of a family the most direct-looking one is
-taken. With K = 1 both selections are the same (the best-scored cluster).
+taken. eta_i is the rank correlation of cluster i's evidence with the windows' energy: the louder source
+drives the energy, and its direct path and its reflections follow it alike, while a second source's
+peaks give way when the first is loud (eta < 0). A reflection family whose peaks come and go with the
+other source and the room more than with its own source's activity (rho near 0; paper-b's start pose has
+one at +8.6 samples: the speech's second-order images) is then told from the second source by eta (the
+speech's reflection near 0, the bursts near -0.4). The cue is off by default (energy_contrast = 0: it
+wins on paper-b's geometry and loses a few rooms of the generated ones; see InitClusterConfig). With
+K = 1 both selections are the same (the best-scored cluster).
 
 The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both microphones gives a
 peak at exactly tau = 0 in almost every window (the paper sees it "at alpha = 90 deg during all the
@@ -125,6 +134,10 @@ class InitClusterConfig:
             about 1 / sqrt(N): 0.16 at N = 40, 0.08 at 150); 150 windows = 8.0 s of listening.
         candidates: with selection "coactivity", how many of the best-scored consistent clusters are
             candidates (the K chosen are among them; at least K are).
+        energy_contrast: with selection "coactivity", the weight w of the energy cue: each pair of chosen
+            clusters multiplies the value by 1 + w |eta_i - eta_j| (module docstring); 0 = off (the
+            default: with w = 1 bench_first_step measured paper-b's start pose 62 -> 78 % on the tune
+            seeds and 60 -> 70 % on the report seeds, but the generated rooms 55 -> 50 % and 78 -> 72 %).
     """
 
     sources: int = 1
@@ -140,6 +153,7 @@ class InitClusterConfig:
     selection: Selection = Selection.COACTIVITY
     multi_windows: int | None = 150
     candidates: int = 8
+    energy_contrast: float = 0.0
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -164,6 +178,8 @@ class InitClusterConfig:
             raise BadInput(f"init-cluster: multi_windows must be at least 1, got {self.multi_windows}")
         if self.candidates < 1:
             raise BadInput(f"init-cluster: candidates must be at least 1, got {self.candidates}")
+        if not self.energy_contrast >= 0:  # also refuses NaN
+            raise BadInput(f"init-cluster: energy_contrast must be >= 0, got {self.energy_contrast}")
 
     @property
     def window_count(self) -> int:
@@ -315,20 +331,24 @@ def coactivity(series: np.ndarray) -> np.ndarray:
 
 
 def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], config: InitClusterConfig) -> list[Cluster]:
-    """The K candidates maximising prod directness x prod (1 - rho) (module docstring), at least
-    2 x threshold apart; the K best-scored if no K candidates are that far apart."""
+    """The K candidates maximising prod directness x prod (1 - rho) x prod (1 + w |d eta|) (module
+    docstring), at least 2 x threshold apart; the K best-scored if no K candidates are that far apart."""
     k = config.sources
     centres = np.array([c.tdoa for c in candidates])
     series = evidence(peaks, centres, config.threshold_s)
     present = series > 0
     directness = np.where(present, series, 0.0).sum(axis=1) / np.maximum(present.sum(axis=1), 1)
     rho = coactivity(series)
+    energy = np.array([p.energy for p in peaks], dtype=np.float64)
+    eta = coactivity(np.vstack([series, energy]))[-1, :-1]  # each cluster's rank correlation with the energy
+    contrast = 1.0 + config.energy_contrast * np.abs(eta[:, None] - eta[None, :])
     best, chosen = -np.inf, candidates[:k]
     for combo in itertools.combinations(range(len(candidates)), k):
         pairs = list(itertools.combinations(combo, 2))
         if any(abs(centres[i] - centres[j]) <= 2 * config.threshold_s for i, j in pairs):
             continue
-        value = float(np.prod(directness[list(combo)]) * np.prod([1.0 - rho[i, j] for i, j in pairs]))
+        apart = np.prod([(1.0 - rho[i, j]) * contrast[i, j] for i, j in pairs])
+        value = float(np.prod(directness[list(combo)]) * apart)
         if value > best:  # strict: on a tie the earlier (better-scored) combination stays
             best, chosen = value, [candidates[i] for i in combo]
     return chosen

@@ -167,6 +167,45 @@ def test_coactivity_does_not_take_a_sources_reflection_for_the_second_source(see
     assert one[0] == one[1] and abs(one[0][0] - where["s1"]) < 0.3 * SAMPLE
 
 
+def loud_and_steady(n: int, seed: int) -> tuple[list[TdoaPeaks], dict[str, float]]:
+    """A loud intermittent source S1 (-6 samples, in the loud half of the windows: the energy follows
+    it), a steady one S2 (+2) whose peak gives way when S1 is loud (in 95 % of the quiet windows,
+    score ~0.3), and a reflection family R (+8, score ~0.6) in a random 75 % of all windows, its
+    evidence uncorrelated with S1's and with the energy (paper-b's trap at its start pose)."""
+    rng = np.random.default_rng(seed)
+    where = {"s1": -6 * SAMPLE, "reflection": 8 * SAMPLE, "s2": 2 * SAMPLE}
+    out = []
+    for i in range(n):
+        loud = rng.random() < 0.5
+        peaks = list(zip(rng.uniform(-A, A, 2), rng.uniform(0.05, 0.15, 2), strict=True))
+        if loud:
+            peaks.append((where["s1"], 0.6 + rng.normal(0, 0.03)))
+        elif rng.random() < 0.95:
+            peaks.append((where["s2"], 0.3 + rng.normal(0, 0.03)))
+        if rng.random() < 0.75:
+            peaks.append((where["reflection"], 0.6 + rng.normal(0, 0.03)))
+        peaks.sort(key=lambda p: -p[1])
+        energy = (10.0 if loud else 1.0) * 1e-3 * rng.uniform(0.8, 1.25)
+        out.append(TdoaPeaks((i + 1) * 53_125_000, [p[0] for p in peaks], [p[1] for p in peaks], A, energy))
+    return out, where
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_energy_cue_tells_a_reflection_family_from_the_second_source(seed: int) -> None:
+    """Without the energy cue the co-activity choice takes S1 + R (R is far more direct-looking than S2
+    and not co-active with S1); S1's evidence follows the energy (eta ~ +1), S2's gives way (eta < 0),
+    R's does neither (eta ~ 0), so with it the choice is S1 + S2. With a constant energy the cue is inert."""
+    peaks, where = loud_and_steady(150, seed)
+    wrong, right = sorted([where["s1"], where["reflection"]]), sorted([where["s1"], where["s2"]])
+    off, on = InitClusterConfig(sources=2), InitClusterConfig(sources=2, energy_contrast=1.0)  # off by default
+    np.testing.assert_allclose(init_cluster(peaks, off).tdoa, wrong, atol=0.3 * SAMPLE)
+    np.testing.assert_allclose(init_cluster(peaks, on).tdoa, right, atol=0.3 * SAMPLE)
+    flat = [TdoaPeaks(p.stamp, p.tdoa, p.score, p.a, 1e-3) for p in peaks]
+    np.testing.assert_array_equal(init_cluster(flat, on).tdoa, init_cluster(flat, off).tdoa)
+    with pytest.raises(BadInput, match="energy_contrast"):
+        InitClusterConfig(energy_contrast=float("nan"))
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     rows=st.integers(2, 5),
