@@ -12,7 +12,10 @@ one sample (62.5 us) of the exact TDOA (mean over rooms), rooms where it is unde
 percentile over rooms, and the CPU time of one Tracker.step (us; ratios between rows are what count).
 
 Run: python bench/bench_track.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
-[--condition arc arc+bursts] [--init truth cluster]
+[--condition arc arc+bursts] [--init truth cluster] [--gate-confidence T ...]
+`--gate-confidence none 0.3 0.44` adds rows "default, gate T": the default tracker with its window-confidence
+gate (`TrackerConfig.gate_confidence`, K = 1 only) at T, or off with none; `--gate-per-source` adds the
+same rows with `gate_per_source` (K >= 2: each source gated on the confidence of its own peaks).
 Tuning seeds: 0-39; report seeds: 1000-1039.
 """
 
@@ -125,7 +128,17 @@ def main() -> None:
     ap.add_argument("--rt60", type=float, default=0.58)
     ap.add_argument("--init", nargs="*", default=["truth", "cluster"], choices=["truth", "cluster"])
     ap.add_argument("--trackers", nargs="*", default=list(TRACKERS), choices=list(TRACKERS))
+    ap.add_argument(
+        "--gate-confidence", nargs="*", default=[], metavar="T", help="rows: the default tracker gated at T (none: off)"
+    )
+    ap.add_argument("--gate-per-source", action="store_true", help="also the gate rows per source (K >= 2)")
     args = ap.parse_args()
+    for per_source in (False, True) if args.gate_per_source else (False,):
+        for value in args.gate_confidence:
+            gate = None if value.lower() == "none" else float(value)
+            name = f"default, gate {value.lower()}" + (" per source" if per_source else "")
+            TRACKERS[name] = {"gate_confidence": gate, "gate_per_source": per_source}
+            args.trackers.append(name)
     lo, hi = (int(v) for v in args.seeds.split(":"))
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
     print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}")
