@@ -9,6 +9,7 @@ Every row is a fresh process, timed from outside (start-up and imports included)
 - the kernel: `tdoa_of_signal` on the same samples, in a process that has already read them (its
   CPU time around the call only): what `tdoa` could cost without reading and writing logs;
 - the import of the TDOA stage alone;
+(soundservo's modules are compiled to bytecode first, as in an installed package: see `_bytecode`);
 - the baseline: a plain script that reads the file, resamples it to 16 kHz (scipy.signal.resample_poly)
   and runs the widely copied per-window gcc_phat (bench/bench_tdoa.py) on every 53 ms window.
 
@@ -86,6 +87,15 @@ def _run(args: list[str], env: dict[str, str] | None = None) -> tuple[float, flo
     return wall, cpu, out.stdout
 
 
+def _bytecode(tree: Path) -> None:
+    """Compile a tree's soundservo modules to bytecode first, as an installed package has them (pip
+    compiles them at install, and Python caches them at a first run). Machines that set
+    PYTHONDONTWRITEBYTECODE (this one and CI do) would otherwise compile all of soundservo at every
+    start, ~0.07 s per command that no user pays."""
+    command = [sys.executable, "-m", "compileall", "-q", str(tree / "soundservo")]
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+
+
 def _peak_count(path: Path) -> int:
     from soundservo.log.reader import LogReader
 
@@ -122,9 +132,14 @@ def main() -> None:
         if args.before:
             runs["before: capture --wav"] = [*SS, "capture", "--wav", str(wav), "-o", str(old), "--overwrite"]
             runs["before: tdoa"] = [*SS, "tdoa", str(old), "-o", str(p) + ".old", "--overwrite"]
+        _bytecode(Path(__file__).resolve().parents[1])
+        if args.before:
+            _bytecode(Path(args.before).resolve())
         best: dict[str, tuple[float, float]] = {}
         for _ in range(args.repeat):
             for name, cmd in runs.items():
+                if "-o" in cmd:  # a fresh output: deleting the last run's 115 MB is not the command's work
+                    Path(cmd[cmd.index("-o") + 1]).unlink(missing_ok=True)
                 wall, cpu, _ = _run(cmd, old_env if name.startswith("before") else None)
                 old = best.get(name, (np.inf, np.inf))
                 best[name] = (min(old[0], wall), min(old[1], cpu))
