@@ -148,13 +148,6 @@ def count_windows(n: int, plan: GccPlan) -> int:
 
 def check_finite(x: np.ndarray, what: str = "audio") -> None:
     """Raise BadInput when x holds NaN or infinity (int16 cannot; float input from a file can)."""
-    # A finite sum proves every sample finite (a NaN or an infinity makes any sum NaN or infinite) and
-    # costs one pass without a boolean array; only when it is not (NaN/inf, or an overflow of huge
-    # finite values) does the exact test decide.
-    if x.dtype.kind == "f":
-        with np.errstate(all="ignore"):  # NaN and overflow are what the sum is asked about
-            if np.isfinite(np.add.reduce(x, axis=None)):
-                return
     if not np.isfinite(x).all():
         raise BadInput(f"{what} contains NaN or infinite samples")
 

@@ -14,7 +14,7 @@ from soundservo.config import build_config, config_dict
 from soundservo.errors import BadInput
 from soundservo.log.records import Audio, Message, TdoaPeaks
 from soundservo.pipeline import preset_config
-from soundservo.stages._gcc import check_finite, gcc_windows, pick_peaks
+from soundservo.stages._gcc import gcc_windows, pick_peaks
 from soundservo.stages.base import run_stage
 from soundservo.stages.tdoa import PEAKS_TOPIC, StreamingResampler, TdoaConfig, TdoaStage, tdoa_of_signal
 
@@ -436,27 +436,6 @@ def test_float_input_with_nan_is_rejected(bad: float) -> None:
     x[100, 1] = bad
     with pytest.raises(BadInput, match="NaN or infinite"):
         tdoa_of_signal(x, FS)
-
-
-@settings(max_examples=60, deadline=None)
-@given(
-    values=st.lists(
-        st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([1.7e308, -1.7e308, np.nan])),
-        min_size=2,
-        max_size=40,
-    ),
-    dtype=st.sampled_from([np.float64, np.float32]),
-)
-def test_check_finite_rejects_exactly_the_arrays_with_nan_or_infinity(values: list[float], dtype: type) -> None:
-    """The fast path (a finite sum) and the exact test agree with np.isfinite on every array, huge finite
-    values whose sum overflows included."""
-    with np.errstate(over="ignore"):  # 1.7e308 becomes inf in float32: one more non-finite case
-        x = np.array(values[: len(values) // 2 * 2], dtype=np.float64).astype(dtype).reshape(-1, 2)
-    if np.isfinite(x).all():
-        check_finite(x)
-    else:
-        with pytest.raises(BadInput, match="NaN or infinite"):
-            check_finite(x)
 
 
 @pytest.mark.parametrize("shape", [(2000,), (2000, 1), (2000, 3)])
