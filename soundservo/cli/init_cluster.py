@@ -105,15 +105,14 @@ def _print_table(stage: object) -> None:
 
     import numpy as np
 
-    from soundservo.stages.init_cluster import evidence
+    from soundservo.stages.init_cluster import directness, evidence
 
     peaks, config = stage._peaks, stage.config  # type: ignore[attr-defined]
     a = peaks[0].a  # (A of the input's microphone pair)
     shown = clusters[:8]
-    # directness: the mean score of a cluster's member peaks, what --selection coactivity weighs
+    # what --selection coactivity weighs
     series = evidence(peaks, np.array([c.tdoa for c in shown]), config.threshold_s)
-    directness = series.sum(axis=1) / np.maximum((series > 0).sum(axis=1), 1)
-    for c, direct in zip(shown, directness, strict=True):
+    for c, direct in zip(shown, directness(series), strict=True):
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
         note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")
         table.add_row(

@@ -75,6 +75,7 @@ __all__ = [
     "Selection",
     "cluster_peaks",
     "coactivity",
+    "directness",
     "evidence",
     "init_cluster",
 ]
@@ -305,6 +306,12 @@ def evidence(peaks: Sequence[TdoaPeaks], centres: np.ndarray, threshold_s: float
     return out
 
 
+def directness(series: np.ndarray) -> np.ndarray:
+    """Directness of each cluster (rows of `evidence`): the mean score of its member peaks, the windows
+    without one left out (1 = a pure delay)."""
+    return series.sum(axis=1) / np.maximum((series > 0).sum(axis=1), 1)
+
+
 def _ranks(x: np.ndarray) -> np.ndarray:
     """Ranks of each row (0-based), ties given their average rank (as scipy.stats.rankdata)."""
     order = np.argsort(x, axis=1, kind="stable")
@@ -336,19 +343,20 @@ def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], conf
     k = config.sources
     centres = np.array([c.tdoa for c in candidates])
     series = evidence(peaks, centres, config.threshold_s)
-    present = series > 0
-    directness = np.where(present, series, 0.0).sum(axis=1) / np.maximum(present.sum(axis=1), 1)
+    direct = directness(series)
     rho = coactivity(series)
-    energy = np.array([p.energy for p in peaks], dtype=np.float64)
-    eta = coactivity(np.vstack([series, energy]))[-1, :-1]  # each cluster's rank correlation with the energy
-    contrast = 1.0 + config.energy_contrast * np.abs(eta[:, None] - eta[None, :])
+    contrast = np.ones_like(rho)
+    if config.energy_contrast > 0:
+        energy = np.array([p.energy for p in peaks], dtype=np.float64)
+        eta = coactivity(np.vstack([series, energy]))[-1, :-1]  # each cluster's rank correlation with the energy
+        contrast += config.energy_contrast * np.abs(eta[:, None] - eta[None, :])
     best, chosen = -np.inf, candidates[:k]
     for combo in itertools.combinations(range(len(candidates)), k):
         pairs = list(itertools.combinations(combo, 2))
         if any(abs(centres[i] - centres[j]) <= 2 * config.threshold_s for i, j in pairs):
             continue
         apart = np.prod([(1.0 - rho[i, j]) * contrast[i, j] for i, j in pairs])
-        value = float(np.prod(directness[list(combo)]) * apart)
+        value = float(np.prod(direct[list(combo)]) * apart)
         if value > best:  # strict: on a tie the earlier (better-scored) combination stays
             best, chosen = value, [candidates[i] for i in combo]
     return chosen

@@ -417,9 +417,7 @@ class StreamingResampler:
         return self._emit(total)
 
     def _emit(self, end: int) -> np.ndarray:
-        """Compute outputs [_n_out, end) from the buffer, then drop history no longer needed."""
-        if self.up == 1:
-            return self._emit_decimate(end)
+        """Compute outputs [_n_out, end) from the buffer (up > 1), then drop history no longer needed."""
         j = np.arange(self._n_out, max(end, self._n_out))
         m = (j + self._offset) * self.down
         pos, phase = m // self.up - self._buf_start, m % self.up
