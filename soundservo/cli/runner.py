@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 from soundservo.cli.progress import Progress
 from soundservo.errors import BadInput
-from soundservo.log.reader import LogReader
+from soundservo.log.reader import ChunkCopy, LogReader
 from soundservo.log.records import Message, Raw
 from soundservo.log.writer import LogWriter, stage_metadata
 from soundservo.stages.base import Stage
@@ -28,6 +28,11 @@ from soundservo.stages.base import Stage
 __all__ = ["Hook", "RunReport", "open_output", "run_stage_on_logs", "stage_metadata"]
 
 log = logging.getLogger("soundservo")
+# Chunks of a log that carries /audio: 128 KiB, less than one 1 s message read from a file (192 kB),
+# so that a stage passing such a log through copies its chunks whole (LogWriter.copy_chunk) and still
+# writes each message's outputs right after it, as it would message by message; live capture closes
+# its chunks every second anyway.
+AUDIO_CHUNK_SIZE = 1 << 17
 
 
 @dataclass(frozen=True)
@@ -62,7 +67,7 @@ def open_output(target: str, *, overwrite: bool, audio: bool = False) -> LogWrit
     """Open the output log ('-' is standard output). `audio`: it will carry `/audio` (a capture, or a
     stage passing its input through): chunks uncompressed, since zstd saves only 8-14 % of int16
     audio for about as much CPU as the TDOA stage's resampler, paid on writing and again on reading."""
-    return LogWriter(target, overwrite=overwrite, compress=not audio)
+    return LogWriter(target, overwrite=overwrite, compress=not audio, chunk_size=AUDIO_CHUNK_SIZE if audio else 1 << 20)
 
 
 def _size(source: str) -> int | None:
@@ -84,18 +89,30 @@ def run_stage_on_logs(
         BadInput: the input holds none of the stage's topics, or the stage refused a message.
     """
     writer.write_metadata(metadata or stage_metadata(stage.name, stage.parameters()))
-    reader = LogReader(source, on_metadata=lambda name, values: writer.write_metadata(values, name=name))
+    writes = frozenset(getattr(stage, "writes", ()))
+
+    def copy(chunk: ChunkCopy) -> bool:  # a chunk of none of the stage's topics is passed through whole
+        return not (chunk.topics & writes) and writer.copy_chunk(chunk)
+
+    # Whole chunks only when nothing stops the run early (a hook) and the writer can (a file, no view):
+    # the chunk is written before the stage sees its messages.
+    whole = passthrough and hook is None and getattr(writer, "copy_chunk", None) is not None
+    reader = LogReader(
+        source,
+        on_metadata=lambda name, values: writer.write_metadata(values, name=name),
+        on_chunk=copy if whole else None,
+    )
     read = consumed = 0
     replaced: dict[str, int] = {}  # the input's copies of the stage's own topics, dropped
-    writes = frozenset(getattr(stage, "writes", ()))
     show = not writer.streaming and sys.stderr.isatty()
     with reader, Progress(_size(source), enabled=show, label=f"{stage.name} {Path(source).name}") as bar:
         for entry in reader.entries():
             read += 1
-            msg = entry.message if entry.topic in stage.topics else None  # a bad message is not copied
+            # a bad message is not copied (but a chunk copied whole is written before it is decoded)
+            msg = entry.message if entry.topic in stage.topics else None
             if passthrough and entry.topic in writes:
                 replaced[entry.topic] = replaced.get(entry.topic, 0) + 1
-            elif passthrough:
+            elif passthrough and not reader.chunk_copied:
                 raw = Raw(entry.schema_name, entry.data)  # copied as stored, never re-encoded
                 writer.write(Message(entry.topic, entry.log_time, raw), schema_data=entry.schema_data, copied=True)
             if msg is not None:

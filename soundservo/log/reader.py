@@ -36,7 +36,7 @@ from soundservo.log.errors import LogError
 from soundservo.log.records import Message
 from soundservo.log.schemas import schema_text
 
-__all__ = ["LogEntry", "LogReader", "parse_metadata"]
+__all__ = ["ChunkCopy", "LogEntry", "LogReader", "parse_metadata"]
 
 log = logging.getLogger("soundservo")
 _KNOWN = set(ROS_TYPE.values())
@@ -76,6 +76,32 @@ def _chunk_records(body: bytes) -> bytes | memoryview:
     if compression:
         raise McapError(f"unsupported chunk compression {compression!r}")
     return data
+
+
+@dataclass(frozen=True, slots=True)
+class ChunkCopy:
+    """A Chunk record of the input as stored, offered whole to a pass-through before its messages.
+
+    Attributes:
+        body: the Chunk record's body (its header fields and its records, compressed as stored).
+        channels: input channel id -> (topic, schema id, schema name, schema text) of every channel
+            the chunk's records name (its messages' channels and any Channel record inside it).
+        schemas: schema id -> (name, schema text) of the Schema records inside the chunk.
+        index: channel id -> [(log time ns, offset of the Message record in the uncompressed records)]
+            in record order: the chunk's message indexes, rebuilt from its records.
+        topics: the topics of its messages.
+        count: its messages.
+        start, end: the chunk's message start and end times (ns), as its header says.
+    """
+
+    body: bytes
+    channels: dict[int, tuple[str, int, str, bytes]]
+    schemas: dict[int, tuple[str, bytes]]
+    index: dict[int, list[tuple[int, int]]]
+    topics: frozenset[str]
+    count: int
+    start: int
+    end: int
 
 
 def _normalise(schema: bytes) -> list[str]:
@@ -125,6 +151,9 @@ class LogReader:
         topics: keep only these topics (None: all).
         start, end: keep log times in [start, end) (ns; None: unbounded).
         on_metadata: called with (name, values) for each metadata record as it is read.
+        on_chunk: called with each Chunk record (a `ChunkCopy`) whose records are whole, before its
+            messages are yielded; it returns True if it copied the chunk (`chunk_copied` is then True
+            while that chunk's messages are yielded). Only without topic or time filters.
 
     After iteration: `truncated` (the log ended inside a record, or had no summary), `problem` (why),
     `bytes_read`, `metadata` (list of (name, values)), `counts` per topic.
@@ -138,7 +167,10 @@ class LogReader:
         start: int | None = None,
         end: int | None = None,
         on_metadata: Callable[[str, dict[str, str]], None] | None = None,
+        on_chunk: Callable[[ChunkCopy], bool] | None = None,
     ) -> None:
+        if on_chunk is not None and (topics is not None or start is not None or end is not None):
+            raise ValueError("on_chunk copies whole chunks: not with a topic or time filter")
         self.name = (
             "<stdin>"
             if str(source) == "-"
@@ -158,6 +190,8 @@ class LogReader:
         self.topics = topics
         self.start, self.end = start, end
         self.on_metadata = on_metadata
+        self.on_chunk = on_chunk
+        self.chunk_copied = False  # the messages being yielded are of a chunk on_chunk copied
         self.truncated = False
         self.problem: str | None = None
         self.metadata: list[tuple[str, dict[str, str]]] = []
@@ -197,7 +231,10 @@ class LogReader:
                     if entry is not None:
                         yield entry
                 elif opcode == Opcode.CHUNK:
-                    yield from self._chunk(_chunk_records(body))
+                    records = _chunk_records(body)
+                    self.chunk_copied = self.on_chunk is not None and self._offer(body, records)
+                    yield from self._chunk(records)
+                    self.chunk_copied = False
                 elif opcode in _PARSED:
                     self._handle(_parse(opcode, body))
         except (_Cut, *_CUT_ERRORS) as err:
@@ -249,6 +286,73 @@ class LogReader:
                     yield LogEntry(topic, log_time, route[1], bytes(data[start + 22 : o]), route[2], self.name)
             elif opcode in _PARSED:
                 self._handle(_parse(opcode, bytes(data[start:o])))
+
+    def _offer(self, body: bytes, data: bytes | memoryview) -> bool:
+        """Offer a chunk to `on_chunk`: its channels and message indexes from one pass over its records.
+
+        Nothing is registered here (the records are read again as its messages are yielded, errors
+        included): a chunk with a cut or unreadable record, or a channel without its schema, or with
+        channel metadata (the writer registers channels without), is not offered (False)."""
+        try:
+            found = self._scan(data)
+        except (*_CUT_ERRORS, LogError):
+            return False
+        if found is None:
+            return False
+        named, schemas, index = found
+        start, stop = _U64.unpack_from(body, 0)[0], _U64.unpack_from(body, 8)[0]
+        topics = frozenset(named[c][0] for c in index)
+        count = sum(len(v) for v in index.values())
+        chunk = ChunkCopy(body, named, schemas, index, topics, count, start, stop)
+        return bool(self.on_chunk(chunk))  # type: ignore[misc]
+
+    def _scan(
+        self, data: bytes | memoryview
+    ) -> (
+        tuple[dict[int, tuple[str, int, str, bytes]], dict[int, tuple[str, bytes]], dict[int, list[tuple[int, int]]]]
+        | None
+    ):
+        """The chunk's channels, Schema records and message indexes (see ChunkCopy); None if not copyable."""
+        o, end = 0, len(data)
+        index: dict[int, list[tuple[int, int]]] = {}
+        schemas, channels = dict(self._schemas), dict(self._channels)
+        inside: set[int] = set()  # Channel records inside the chunk
+        schema_ids: dict[int, tuple[str, bytes]] = {}  # Schema records inside the chunk
+        unpack, unpack_msg = _OP_LEN.unpack_from, _MSG.unpack_from
+        while o < end:
+            opcode, length = unpack(data, o)
+            if o + 9 + length > end:
+                return None
+            if opcode == Opcode.MESSAGE:
+                if length < _MSG.size:
+                    return None
+                channel_id, _, log_time, _ = unpack_msg(data, o + 9)
+                entries = index.get(channel_id)
+                if entries is None:
+                    entries = index[channel_id] = []
+                entries.append((log_time, o))
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                record = _parse(opcode, bytes(data[o + 9 : o + 9 + length]))
+                if isinstance(record, Schema):
+                    self._check_schema(record)  # LogError: not copied; raised again as it is read
+                    schemas[record.id] = record
+                    schema_ids[record.id] = (record.name, record.data)
+                elif isinstance(record, Channel):
+                    if record.message_encoding != MessageEncoding.CDR:
+                        return None
+                    channels[record.id] = record
+                    inside.add(record.id)
+            else:  # nothing else belongs in a chunk
+                return None
+            o += 9 + length
+        named: dict[int, tuple[str, int, str, bytes]] = {}
+        for channel_id in sorted(inside | set(index)):
+            channel = channels.get(channel_id)
+            schema = None if channel is None else schemas.get(channel.schema_id)
+            if channel is None or schema is None or channel.metadata:
+                return None
+            named[channel_id] = (channel.topic, schema.id, schema.name, schema.data)
+        return named, schema_ids, index
 
     def _message(self, data: bytes, start: int, end: int) -> LogEntry | None:
         """The entry of the Message record data[start:end] (its body), or None if filtered out."""

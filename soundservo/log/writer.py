@@ -26,15 +26,16 @@ import threading
 import time
 from pathlib import Path
 from types import TracebackType
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import mcap.records
 import mcap.writer
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
+from mcap.records import ChunkIndex
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 import soundservo
 from soundservo import signals
@@ -43,6 +44,9 @@ from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.errors import LogError, LogExistsError
 from soundservo.log.records import Message, Record
 from soundservo.log.schemas import schema_text
+
+if TYPE_CHECKING:
+    from soundservo.log.reader import ChunkCopy
 
 __all__ = ["METADATA_NAME", "LogWriter", "stage_metadata"]
 
@@ -68,6 +72,8 @@ mcap.writer.zstandard = _ChunkCompressor  # type: ignore[attr-defined]
 # message: most of the writer's cost per message (a 10-min log of 256-sample /audio has 112,500).
 # The same bytes in one pack each (tests/log/test_writer_records.py compares them with mcap's own).
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
+_OP_LEN = struct.Struct("<BQ")  # a record's opcode and body length
+_U32, _U64 = struct.Struct("<I"), struct.Struct("<Q")
 _MCAP_MESSAGE_WRITE = mcap.records.Message.write
 _MCAP_INDEX_WRITE = mcap.records.MessageIndex.write
 
@@ -88,6 +94,12 @@ def _write_message_index(self: mcap.records.MessageIndex, stream: RecordBuilder)
 
 mcap.records.Message.write = _write_message  # type: ignore[method-assign]
 mcap.records.MessageIndex.write = _write_message_index  # type: ignore[method-assign]
+
+# What copy_chunk needs of mcap's Writer besides its public methods: the output stream (its offsets),
+# the chunk indexes and the statistics of the summary, and whether it keeps a CRC of the data section
+# (which a record written past it would break). A Writer without them (another mcap) copies nothing.
+_WRITER_STATE = ("_Writer__stream", "_Writer__chunk_indices", "_Writer__statistics", "_Writer__index_types",
+                 "_Writer__enable_data_crcs", "_Writer__schemas", "_Writer__chunk_builder")  # fmt: skip
 
 
 def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:
@@ -142,6 +154,9 @@ class LogWriter:
         # A file's open chunk is closed by a timer too, so that what was written before a quiet spell
         # is on disk within about a second even if no further message comes to trigger the flush.
         self._lock = threading.Lock()
+        self._copies = not self.streaming and all(hasattr(self._writer, a) for a in _WRITER_STATE)
+        self._copies = self._copies and not self._writer._Writer__enable_data_crcs  # type: ignore[attr-defined]
+        self.chunks_copied = 0
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
         if not self.streaming:
@@ -216,6 +231,90 @@ class LogWriter:
                 self._maybe_flush()
         finally:
             signals.leave()
+
+    def copy_chunk(self, chunk: ChunkCopy) -> bool:
+        """Write an input's Chunk record as stored (its messages not decoded nor re-encoded, its CRC
+        kept), with its message indexes, a chunk index and its messages counted in the summary.
+
+        Only if every channel and schema it names gets the same id in this log as in the input (they
+        are registered here if new), so that its records stay true here; else nothing is written and
+        the caller writes its messages one by one. The chunk in progress is closed first, so the log's
+        messages stay in the order they were given. A stream is never written whole chunks (False).
+        """
+        if not self._copies:
+            return False
+        signals.enter()  # Ctrl-C or SIGTERM: raised after the whole chunk, not inside it
+        try:
+            with self._lock:
+                if not self._same_ids(chunk):
+                    return False
+                self._writer.flush()  # the chunk in progress first
+                self._copy(chunk)
+                self.count += chunk.count
+                self.chunks_copied += 1
+                self._last_flush = time.monotonic()
+                return True
+        finally:
+            signals.leave()
+
+    def _same_ids(self, chunk: ChunkCopy) -> bool:
+        """Register the chunk's schemas and channels; True if each has the input's id here."""
+        for sid, (name, data) in sorted(chunk.schemas.items()):
+            if self._schema_id(name, data) != sid:
+                return False
+        for cid, (topic, sid, name, data) in sorted(chunk.channels.items()):
+            if self._schema_id(name, data) != sid or self._channel_id(topic, name, data) != cid:
+                return False
+        registered = self._writer._Writer__schemas  # type: ignore[attr-defined]
+        return all(registered[sid].data == data for sid, (_, data) in chunk.schemas.items()) and all(
+            registered[sid].data == data for _, sid, _, data in chunk.channels.values()
+        )
+
+    def _copy(self, chunk: ChunkCopy) -> None:
+        w = self._writer
+        stream = w._Writer__stream  # type: ignore[attr-defined]
+        # Schema and Channel records registered since the last chunk wait in mcap's chunk builder for
+        # a chunk with messages: they go first, outside any chunk, so that a reader in file order
+        # knows every channel before the copied chunk's messages.
+        pending = w._Writer__chunk_builder  # type: ignore[attr-defined]
+        if pending.num_messages == 0 and pending.count:
+            stream.write(pending.record_writer.end())
+        start = stream.tell()
+        stream.write(_OP_LEN.pack(Opcode.CHUNK, len(chunk.body)))
+        stream.write(chunk.body)
+        offsets: dict[int, int] = {}
+        if w._Writer__index_types & IndexType.MESSAGE:  # type: ignore[attr-defined]
+            builder = RecordBuilder()
+            at = stream.tell()
+            for cid, records in chunk.index.items():
+                offsets[cid] = at + builder.count
+                mcap.records.MessageIndex(channel_id=cid, records=records).write(builder)
+            stream.write(builder.end())
+        n = _U32.unpack_from(chunk.body, 28)[0]  # the compression name's length
+        compression = chunk.body[32 : 32 + n].decode()
+        (size,) = _U64.unpack_from(chunk.body, 32 + n)
+        index = ChunkIndex(
+            message_start_time=chunk.start,
+            message_end_time=chunk.end,
+            chunk_start_offset=start,
+            chunk_length=9 + len(chunk.body),
+            message_index_offsets=offsets,
+            message_index_length=stream.tell() - start - 9 - len(chunk.body),
+            compression=compression,
+            compressed_size=size,
+            uncompressed_size=_U64.unpack_from(chunk.body, 16)[0],
+        )
+        w._Writer__chunk_indices.append(index)  # type: ignore[attr-defined]
+        stats = w._Writer__statistics  # type: ignore[attr-defined]
+        if chunk.count:
+            stats.message_start_time = (
+                chunk.start if stats.message_count == 0 else min(stats.message_start_time, chunk.start)
+            )
+            stats.message_end_time = max(stats.message_end_time, chunk.end)
+        stats.message_count += chunk.count
+        stats.chunk_count += 1
+        for cid, records in chunk.index.items():
+            stats.channel_message_counts[cid] += len(records)
 
     def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:
         """Write a metadata record; values that are not strings are stored as JSON."""

@@ -38,6 +38,10 @@ class ViewTee:
         self.writer.write(msg, data=payload, schema_data=schema_data, copied=copied)
         self.view.offer(msg.topic, ros_type_of(msg.record), schema_data, msg.log_time, payload)
 
+    def copy_chunk(self, chunk: object) -> bool:
+        """Never: the view is offered every message one by one (the caller then writes them so)."""
+        return False
+
     def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:
         """Metadata goes to the log only (the WebSocket protocol has no place for it)."""
         self.writer.write_metadata(values, name=name)
