@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-import tomllib
 import types
 import typing
 from pathlib import Path
@@ -25,6 +24,8 @@ C = TypeVar("C")
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file; a missing or malformed file is BadInput naming it."""
+    import tomllib  # here: most runs read no file, and the parser costs ~2 ms to import
+
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)

@@ -34,10 +34,10 @@ WRITES: dict[str, tuple[str, ...]] = {
 
 
 def _address(ctx: click.Context, param: click.Parameter, value: str | None) -> Any:
-    from soundservo.view.server import import_foxglove, parse_address
-
     if value is None:
         return None
+    from soundservo.view.server import import_foxglove, parse_address
+
     try:
         address = parse_address(value)
     except ValueError as err:

@@ -10,9 +10,10 @@ from __future__ import annotations
 import re
 from functools import cache
 from importlib import resources
+from typing import TYPE_CHECKING
 
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-from rosbags.typesys.store import Typestore
+if TYPE_CHECKING:
+    from rosbags.typesys.store import Typestore
 
 __all__ = ["msg_text", "schema_text", "typestore"]
 
@@ -77,7 +78,12 @@ def schema_text(typename: str) -> bytes:
 
 @cache
 def typestore() -> Typestore:
-    """A rosbags type store holding exactly the shipped definitions (CDR serialisation)."""
+    """A rosbags type store holding exactly the shipped definitions (CDR serialisation).
+
+    rosbags is imported here, on first use (~10 ms): the fast CDR paths of the hot topics need no
+    type store, so `capture` and `tdoa` never load it."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
     store = get_typestore(Stores.EMPTY)
     types = {}
     for name, text in _definitions().items():
