@@ -120,8 +120,11 @@ def run_stage_on_logs(
                     break
                 consumed += 1
                 outputs = _named(source, stage.process, msg)
-                for out in outputs if hook is None else hook.after(msg, outputs):
-                    writer.write(out)
+                if hook is None:
+                    writer.write_all(outputs)
+                else:
+                    for out in hook.after(msg, outputs):
+                        writer.write(out)
                 if hook is not None and hook.done():
                     break
             if read % 256 == 0:

@@ -38,6 +38,11 @@ class ViewTee:
         self.writer.write(msg, data=payload, schema_data=schema_data, copied=copied)
         self.view.offer(msg.topic, ros_type_of(msg.record), schema_data, msg.log_time, payload)
 
+    def write_all(self, messages: list[Message]) -> None:
+        """Each message as `write` does it (the view gets every one)."""
+        for msg in messages:
+            self.write(msg)
+
     def copy_chunk(self, chunk: object) -> bool:
         """Never: the view is offered every message one by one (the caller then writes them so)."""
         return False
