@@ -1,5 +1,9 @@
 """`python -m soundservo` is the `soundservo` command."""
 
-from soundservo.cli.main import main
+import gc
+
+gc.disable()  # until the subcommand is loaded: see soundservo.cli.main.main
+
+from soundservo.cli.main import main  # noqa: E402
 
 main()

@@ -8,6 +8,7 @@ log closed); 130 after Ctrl-C (same guarantees).
 from __future__ import annotations
 
 import contextlib
+import gc
 import importlib
 import logging
 import signal
@@ -52,6 +53,7 @@ class SoundservoGroup(click.Group):
         if name not in COMMANDS:
             return None
         command: click.Command = importlib.import_module(f"soundservo.cli.{COMMANDS[name]}").command
+        _started()
         if not any(p.name == "debug" for p in command.params):  # `--debug` after the subcommand too
             command.params.append(
                 click.Option(["--debug"], is_flag=True, expose_value=False, callback=_set_debug, is_eager=True,
@@ -182,7 +184,23 @@ def _tune_malloc() -> None:
     mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
 
 
+_STARTING = threading.Event()  # set by main(): the cyclic garbage collector is off until the subcommand is loaded
+
+
+def _started() -> None:
+    """The subcommand's modules are loaded: the objects made so far (modules, classes, the stage
+    configs, tens of thousands) live as long as the process, so they leave the collector's generations
+    for good (gc.freeze) and the collector runs again. Collections during the start then had nothing to
+    find, and each later one no longer walks them all: ~0.03 s of CPU per command."""
+    if _STARTING.is_set():
+        _STARTING.clear()
+        gc.freeze()
+        gc.enable()
+
+
 def main() -> None:
     """Console entry point."""
+    gc.disable()
+    _STARTING.set()
     _tune_malloc()
     cli(prog_name="soundservo")
