@@ -9,6 +9,8 @@ Every row is a fresh process, timed from outside (start-up and imports included)
 - the kernel: `tdoa_of_signal` on the same samples, in a process that has already read them (its
   CPU time around the call only): what `tdoa` could cost without reading and writing logs;
 - the import of the TDOA stage alone;
+- the floor of the default front end, in-process: the resampler alone, and its FFTs alone (a float32
+  rfft of every analysis frame of both channels, one zero-padded irfft per window);
 (soundservo's modules are compiled to bytecode first, as in an installed package: see `_bytecode`);
 - the baseline: a plain script that reads the file, resamples it to 16 kHz (scipy.signal.resample_poly)
   and runs the widely copied per-window gcc_phat (bench/bench_tdoa.py) on every 53 ms window.
@@ -46,6 +48,41 @@ best = min(
     for _ in range(int(sys.argv[2]))
 )
 print(best)
+"""
+
+# The floor of the default front end (10x the baseline's subject): what any implementation of it must
+# compute per second of audio, here with the stage's own compiled pieces, in-process (CPU around each):
+# the 48 -> 16 kHz resampler on the int16 samples in 1 s blocks, and the transforms: a float32 rfft of
+# every analysis frame of both channels (each frame once: frames overlap, windows share them) and one
+# zero-padded irfft per window.
+FLOOR = """
+import sys, time, numpy as np, soundfile as sf
+from soundservo.stages import _fft
+from soundservo.stages.tdoa import StreamingResampler, TdoaConfig
+x, rate = sf.read(sys.argv[1], dtype="int16")
+plan = TdoaConfig().plan()
+def resample():
+    r = StreamingResampler(rate, plan.rate)
+    return [r.process(x[i : i + rate], 1 / 32768) for i in range(0, len(x), rate)] + [r.flush()]
+def best(fn, n):
+    times = []
+    for _ in range(n):
+        t = time.process_time()
+        fn()
+        times.append(time.process_time() - t)
+    return min(times)
+y = np.concatenate(resample())
+n_frames = (len(y) - plan.frame) // plan.step + 1
+frames = np.lib.stride_tricks.sliding_window_view(y.T, plan.frame, axis=-1)[:, :: plan.step][:, :n_frames]
+padded = np.zeros((2, n_frames, plan.nfft), np.float32)
+padded[..., : plan.frame] = frames
+windows = len(y) // plan.hop
+spec = np.ones((windows, plan.nfft // 2 + 1), np.complex64)
+blocks = [slice(i, i + 640) for i in range(0, n_frames, 640)]  # as the stage calls it: 128 windows a call
+forward = best(lambda: [_fft.rfft(padded[:, b], 1) for b in blocks], int(sys.argv[2]))
+inverse = best(lambda: [_fft.irfft(spec[i : i + 128], plan.nfft * plan.padding, 1) for i in range(0, windows, 128)],
+               int(sys.argv[2]))  # fmt: skip
+print(best(resample, int(sys.argv[2])), forward + inverse)
 """
 
 # The plain script: the per-window gcc_phat is bench_tdoa's (the widely copied one), pasted in as source
@@ -145,6 +182,7 @@ def main() -> None:
                 best[name] = (min(old[0], wall), min(old[1], cpu))
         windows = _peak_count(p)
         kernel_cpu = float(_run([sys.executable, "-c", KERNEL, str(wav), str(args.repeat)])[2])
+        resample_cpu, fft_cpu = map(float, _run([sys.executable, "-c", FLOOR, str(wav), str(args.repeat)])[2].split())
         base = None
         if not args.skip_baseline:
             wall, cpu, _ = _run([sys.executable, "-c", BASELINE, str(wav), str(Path(tmp) / "tau.npy")])
@@ -164,6 +202,11 @@ def main() -> None:
         print(f"| {name} | {wall:.2f} | {cpu:.2f} | {audio_s / cpu:,.0f} | {ratio} |")
     print(f"| kernel: tdoa_of_signal (in-process, CPU around the call) | - | {kernel_cpu:.2f} "
           f"| {audio_s / kernel_cpu:,.0f} | {base[1] / kernel_cpu:.1f} |" if base else "")  # fmt: skip
+    for name, cpu in [("floor: the 48 -> 16 kHz resampler alone (in-process)", resample_cpu),
+                      ("floor: the default front end's FFTs alone (rfft per frame, padded irfft per window)", fft_cpu),
+                      ("floor: resampler + FFTs", resample_cpu + fft_cpu)]:  # fmt: skip
+        ratio = f"{base[1] / cpu:.1f}" if base else "-"
+        print(f"| {name} | - | {cpu:.2f} | {audio_s / cpu:,.0f} | {ratio} |")
     if base:
         print(f"| baseline script: resample_poly + per-window gcc_phat | {base[0]:.2f} | {base[1]:.2f} "
               f"| {audio_s / base[1]:,.0f} | 1.0 |")  # fmt: skip

@@ -170,6 +170,10 @@ def test_whole_chunks_give_the_same_log(tmp_path):
     with LogWriter(src, compress=False, chunk_size=AUDIO_CHUNK_SIZE) as w:
         for m in messages:
             w.write(m)
+    _check_indexes(src)
+    assert (
+        _streamed(src) == _stored(src) == _by_mcap(src) == [("/audio", m.log_time, encode(m.record)) for m in messages]
+    )
     writer = _run(src, whole)
     assert writer.chunks_copied == 7 and writer.count == 14
     assert _run(src, each, whole=False).chunks_copied == 0
