@@ -552,10 +552,21 @@ class _WindowStream:
         stamps = self._stamp0 + (ends * 2_000_000_000 + plan.rate) // (2 * plan.rate)
         # Peaks are best first with NaN padding at the end, so each window keeps a prefix.
         counts = np.where(passed, np.isfinite(tdoa).sum(axis=1), 0).tolist()
+        # The rows as TdoaPeaks holds them (1-D float64 read-only views), so each record is made without
+        # its checks: the same record as TdoaPeaks(stamp, tdoa[i, :n], ...) gives (tested).
+        tdoa, score = _read_only(tdoa), _read_only(score)
+        make = TdoaPeaks._checked_by_caller
         return [
-            TdoaPeaks(stamp, tdoa[i, :n], score[i, :n], plan.a, e)
+            make(stamp, tdoa[i, :n], score[i, :n], plan.a, e)
             for i, (stamp, n, e) in enumerate(zip(stamps.tolist(), counts, energy.tolist(), strict=True))
         ]
+
+
+def _read_only(x: np.ndarray) -> np.ndarray:
+    """A read-only float64 view of x (a copy if x is not float64)."""
+    view = np.asarray(x, dtype=np.float64).view()
+    view.flags.writeable = False
+    return view
 
 
 def tdoa_of_signal(x: np.ndarray, rate: int, config: TdoaConfig | None = None, *, stamp: int = 0) -> list[TdoaPeaks]:
