@@ -19,7 +19,9 @@ within one sample of some peak (what any clustering can work with).
 
 Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
 [--condition rooms paper-b speech] [--seconds 12] [--cache /tmp/s2-fs-cache]
-"default" = the dataclass defaults (selection "coactivity", N = multi_windows = 150 for two sources);
+"default" = the dataclass defaults (for two sources: the voiced anchor from the audio, then selection
+"coactivity" for the other, N = multi_windows = 150); "coact N=150" = the same without the anchor (the
+default before it);
 "coact" = selection "coactivity" with that N (init_cluster module docstring); "paper"/"score" =
 selection "best" (the K best-scored clusters: "paper N=40" is the default before the co-activity).
 Tuning seeds: 0-39; report seeds: 1000-1039 (say which in the README).
@@ -39,26 +41,29 @@ sys.path.insert(0, str(ROOT))
 
 from bench import rooms  # noqa: E402
 from soundservo.errors import BadInput  # noqa: E402
-from soundservo.log.records import TdoaPeaks  # noqa: E402
+from soundservo.log.records import Audio, TdoaInit, TdoaPeaks  # noqa: E402
 from soundservo.presets import PRESETS  # noqa: E402
 from soundservo.sim.scenario import load_scenario  # noqa: E402
-from soundservo.stages.init_cluster import InitClusterConfig, init_cluster  # noqa: E402
+from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener  # noqa: E402
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
 
 SAMPLE = rooms.SAMPLE
-BEST = {"selection": "best"}  # the K best-scored clusters (the paper; the default before this bench's last change)
+NONE = {"anchor": "none"}  # the peaks alone (every rule before the voiced anchor)
+BEST = {"selection": "best", **NONE}  # the K best-scored clusters (the paper; the default before the co-activity)
 VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given but "default")
     "default": {},
     "paper N=40": {**BEST},
     "paper N=100": {**BEST, "windows": 100},
     "score N=40": {**BEST, "weighting": "score"},
     "score N=100": {**BEST, "weighting": "score", "windows": 100},
-    "coact N=40": {"selection": "coactivity", "multi_windows": 40},
-    "coact N=100": {"selection": "coactivity", "multi_windows": 100},
-    "coact N=150": {"selection": "coactivity", "multi_windows": 150},
-    "coact N=200": {"selection": "coactivity", "multi_windows": 200},
-    "coact score N=100": {"selection": "coactivity", "weighting": "score", "multi_windows": 100},
-    "coact N=150 E=1": {"selection": "coactivity", "multi_windows": 150, "energy_contrast": 1.0},  # the energy cue
+    "coact N=40": {"selection": "coactivity", "multi_windows": 40, **NONE},
+    "coact N=100": {"selection": "coactivity", "multi_windows": 100, **NONE},
+    "coact N=150": {"selection": "coactivity", "multi_windows": 150, **NONE},  # the default before the anchor
+    "coact N=200": {"selection": "coactivity", "multi_windows": 200, **NONE},
+    "coact score N=100": {"selection": "coactivity", "weighting": "score", "multi_windows": 100, **NONE},
+    "coact N=150 E=1": {"selection": "coactivity", "multi_windows": 150, "energy_contrast": 1.0, **NONE},
+    "anchor N=100": {"multi_windows": 100},  # the voiced anchor with fewer / more windows
+    "anchor N=200": {"multi_windows": 200},
 }
 ONE_SOURCE = {"default": {}, "N=100": {"windows": 100}, "N=150": {"windows": 150}}  # K = 1: no selection
 
@@ -108,23 +113,39 @@ def paper_b(seed: int, seconds: float) -> tuple[np.ndarray, np.ndarray]:
     return audio, s.true_tdoa(pose, 0.0)
 
 
-def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[list[TdoaPeaks], np.ndarray]:
-    """Peaks of one still room and its true TDOAs (2,) in scenario order (speech, bursts)."""
+def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[list[TdoaPeaks], np.ndarray, Audio]:
+    """Peaks of one still room, its true TDOAs in scenario order (speech, bursts), and its audio as
+    captured (16 kHz int16: what `init-cluster` reads from /audio for the voiced anchor)."""
     if condition in ("rooms", "speech"):
         room = rooms.still(seed, seconds)
+        truth = rooms.truth(room)[0]
         if condition == "speech":
             room = dataclasses.replace(room, bursts_xy=None)
-            return rooms.peaks_of(room, tdoa), rooms.truth(room)[0][:1]
-        return rooms.peaks_of(room, tdoa), rooms.truth(room)[0]
-    audio, truth = paper_b(seed, seconds)
-    audio = np.round(np.clip(audio.astype(np.float64), -1, 1) * 32767) / 32768
-    return tdoa_of_signal(audio, rooms.RATE, tdoa), truth
+            truth = rooms.truth(room)[0][:1]
+        audio = rooms.render(room).astype(np.float64)
+    else:
+        audio, truth = paper_b(seed, seconds)
+    pcm = np.round(np.clip(audio.astype(np.float64), -1, 1) * 32767)
+    return tdoa_of_signal(pcm / 32768, rooms.RATE, tdoa), truth, Audio(0, rooms.RATE, pcm.astype(np.int16))
 
 
-def both_found(peaks: list[TdoaPeaks], truth: np.ndarray, config: InitClusterConfig) -> tuple[bool, bool]:
+def first_step(peaks: list[TdoaPeaks], config: InitClusterConfig, audio: Audio | None = None) -> TdoaInit:
+    """The first step as the init-cluster stage takes it: its N windows, and the audio heard until the
+    last of them ends (for the voiced anchor)."""
+    peaks = peaks[: config.window_count]
+    listener = VoiceListener(config)
+    if audio is not None and peaks:
+        end = round(peaks[-1].stamp * audio.rate / 1e9)
+        listener.listen(Audio(audio.stamp, audio.rate, audio.samples[:end]))
+    return listener.result(peaks)
+
+
+def both_found(
+    peaks: list[TdoaPeaks], truth: np.ndarray, config: InitClusterConfig, audio: Audio | None = None
+) -> tuple[bool, bool]:
     """(both within 2 samples, refused)."""
     try:
-        init = init_cluster(peaks[: config.window_count], config)
+        init = first_step(peaks, config, audio)
     except BadInput:
         return False, True
     return bool(np.all(np.abs(np.sort(init.tdoa) - np.sort(truth)) <= 2 * SAMPLE)), False
@@ -149,12 +170,12 @@ def main() -> None:
         results: dict[str, list] = {name: [] for name in variants}
         present = []
         for seed in range(lo, hi):
-            peaks, truth = scene(condition, seed, tdoa, args.seconds)
+            peaks, truth, audio = scene(condition, seed, tdoa, args.seconds)
             present.append([np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p in peaks[:100]]) for t in truth])
             for name, over in variants.items():
                 config = InitClusterConfig(sources=k, **over)  # type: ignore[arg-type]
                 if len(peaks) >= config.window_count:  # else the audio is too short for this N: not measured
-                    results[name].append(both_found(peaks, truth, config))
+                    results[name].append(both_found(peaks, truth, config, audio))
         pres = np.mean(present, axis=0)
         bursts = f", bursts {pres[1]:.0%}" if k == 2 else ""
         heard = f"truth within 1 sample of a peak: speech {pres[0]:.0%} of windows{bursts}"

@@ -90,6 +90,8 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
     "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
     "first-n100": (None, lambda scenario: {"init_cluster": {"multi_windows": 100}}),
+    "first-no-anchor": (None, lambda scenario: {"init_cluster": {"anchor": "none"}}),  # before the voiced anchor
+    "first-n200": (None, lambda scenario: {"init_cluster": {"multi_windows": 200}}),
     # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
     "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),
     "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),

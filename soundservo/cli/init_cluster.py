@@ -44,6 +44,19 @@ __all__ = ["command"]
     help="With --selection coactivity: weight of the energy cue (two sources follow the windows' energy "
     "differently, a source and its reflections alike); 0 = off.",
 )
+@field_option(
+    "init_cluster",
+    "anchor",
+    help="Two or more sources: harmonic = also read the log's /audio (tdoa passes it through) and take a "
+    "voice's TDOA, found from the bins at its pitch harmonics, as one of the sources (a talker next to "
+    "broadband noise is often in no window's peaks); none = the peaks alone (the paper).",
+)
+@field_option(
+    "init_cluster",
+    "min_voicing",
+    help="With --anchor harmonic: the voicing (share of the most harmonic frames whose pitch continues the "
+    "frame before's) under which no voice is heard and the peaks alone decide (noise 0.07-0.23, speech 0.55+).",
+)
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -72,6 +85,9 @@ def command(
     The robot must stay still during the N windows (it does not move: the first step listens only). The
     K chosen consistent clusters, ascending, are the sources' labels: by default (--selection coactivity)
     no two of them rise and fall together, so a source's reflection is not taken for a second source.
+    With two or more sources and /audio in LOG (`tdoa` copies it by default), a voice heard in the
+    same seconds is one of the K (--anchor harmonic): its TDOA from the bins at its pitch harmonics,
+    the others chosen among the clusters as above. Without a voice, or without /audio, the peaks alone.
     A cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
@@ -86,6 +102,12 @@ def command(
         with open_output(output, overwrite=overwrite) as writer:
             meta = stage_metadata(stage.name, config.parameters("init_cluster"))
             run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)
+        if config.init_cluster.anchored and stage.listener.evidence is None:
+            import logging
+
+            logging.getLogger("soundservo").warning(
+                "%s: no /audio to listen for a voice in (tdoa --no-passthrough?): the peaks alone", input
+            )
     finally:
         _print_table(stage)
 
@@ -124,4 +146,12 @@ def _print_table(stage: object) -> None:
             f"{direct:.3f}",
             note,
         )
-    Console(stderr=True).print(table)
+    console = Console(stderr=True)
+    console.print(table)
+    anchor = stage.listener.anchor  # type: ignore[attr-defined]
+    if anchor is not None:
+        if anchor.found:
+            tau, voicing = anchor.tdoa * 1e6, anchor.voicing
+            console.print(f"voiced anchor: {tau:+.1f} us (voicing {voicing:.2f}), one of the sources")
+        else:
+            console.print(f"no voice heard (voicing {anchor.voicing:.2f}): the clusters alone")

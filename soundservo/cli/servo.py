@@ -185,9 +185,11 @@ class _RobotHook:
         return True
 
     def after(self, msg: Any, outputs: list[Any]) -> list[Any]:
-        from soundservo.log.records import CmdVel
+        from soundservo.log.records import Audio, CmdVel
         from soundservo.robot.drive import odometry_messages, send_commands
 
+        if isinstance(msg.record, Audio):  # the first step's listening: nothing to send, no odometry
+            return outputs
         sent = send_commands(outputs, self.robot)
         for out in sent:  # the prediction uses what the robot got, and the log says so
             if isinstance(out.record, CmdVel):

@@ -25,6 +25,7 @@ import numpy as np
 
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks
+from soundservo.log.topics import AUDIO
 from soundservo.pipeline import Layer, PipelineConfig, resolve_config
 from soundservo.robot.base import Limits
 from soundservo.robot.drive import odometry_messages, send_commands
@@ -34,7 +35,7 @@ from soundservo.sim.scenario import Scenario
 from soundservo.sim.truth import truth_messages
 from soundservo.stages.capture import CaptureConfig, CaptureStage
 from soundservo.stages.distance import DistanceStage
-from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
+from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener
 from soundservo.stages.servo import ServoStage
 from soundservo.stages.tdoa import StreamingResampler, TdoaConfig, TdoaStage
 
@@ -61,19 +62,22 @@ def sim_config(
     return config if desired is None else config.replace("servo", desired=desired)
 
 
-def _audio_peaks(scenario: Scenario, pose: tuple[float, float, float], seconds: float,
-                 tdoa: TdoaConfig, rate: int) -> list[TdoaPeaks]:  # fmt: skip
-    """The peaks of `seconds` of audio rendered with the robot still at `pose` (a fresh room)."""
+def _first_step_at(scenario: Scenario, pose: tuple[float, float, float], seconds: float,
+                   tdoa: TdoaConfig, init: InitClusterConfig, rate: int) -> TdoaInit:  # fmt: skip
+    """init-cluster on `seconds` of audio rendered with the robot still at `pose` (a fresh room): the
+    peaks of its windows, and the audio itself for a voiced anchor, as `soundservo init-cluster` has them."""
     renderer = scenario.renderer(rate=rate)
     capture = CaptureStage(rate, 2, CaptureConfig())
     stage = TdoaStage(tdoa)
+    listener = VoiceListener(init)
     block = round(tdoa.frames * tdoa.frame_length * rate)
     peaks: list[TdoaPeaks] = []
     for k in range(math.ceil(seconds * rate / block)):
         y = renderer.render(k * block, block, pose, scenario.source_positions(0.0))
         for audio in capture.push(y):
+            listener.listen(audio.record)  # type: ignore[arg-type]
             peaks += [m.record for m in stage.process(audio)]  # type: ignore[misc]
-    return peaks
+    return listener.result(peaks)
 
 
 def desired_from_goal_pose(
@@ -83,8 +87,8 @@ def desired_from_goal_pose(
     if scenario.task.goal_pose is None:
         raise BadInput(f"{scenario.path}: [task] desired = 'from_goal_pose' needs goal_pose")
     seconds = 1.25 * init.window_count * tdoa.frames * tdoa.frame_length
-    peaks = _audio_peaks(scenario, scenario.task.goal_pose, seconds, tdoa, rate)
-    result = init_cluster(peaks, dataclasses.replace(init, sources=len(scenario.sources), desired=True))
+    init = dataclasses.replace(init, sources=len(scenario.sources), desired=True)
+    result = _first_step_at(scenario, scenario.task.goal_pose, seconds, tdoa, init, rate)
     return tuple(float(v) for v in result.tdoa)
 
 
@@ -193,6 +197,8 @@ class SimRun:
             yield from truth_messages(s, t_mid_ns, pose, self.labels, self.desired)
             for frame in capture.push(renderer.render(start, length, pose, sources)):
                 yield frame  # the ten /audio frames, as a live capture logs them
+                if AUDIO in self.servo.topics:
+                    self.servo.process(frame)  # the first step listens for a voice
                 for d in distance.process(frame) if distance is not None else ():
                     yield d  # /distance before the window's peaks: the servo uses it for this window
                     self.servo.process(d)

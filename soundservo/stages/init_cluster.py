@@ -46,6 +46,14 @@ speech's reflection near 0, the bursts near -0.4). The cue is off by default (en
 wins on paper-b's geometry and loses a few rooms of the generated ones; see InitClusterConfig). With
 K = 1 both selections are the same (the best-scored cluster).
 
+Anchoring on a voice (`anchor="harmonic"`, beyond the paper, the default for K >= 2): next to a
+broadband source a talker's direct path is often not among the clusters at all (the broadband source
+owns most bins of every window). The stage then also reads the first step's `/audio` and finds the
+voiced source's TDOA from the bins at its pitch harmonics (`soundservo.stages.harmonic`); that TDOA is
+one of the K, and the K - 1 others are chosen among the clusters more than 2 x threshold from it by the
+co-activity rule above, the anchor's evidence series taken at its TDOA. Without a voice (the voiced
+frames' harmonicity under `min_voicing`) or without `/audio` in the input, the rules above apply alone.
+
 The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both microphones gives a
 peak at exactly tau = 0 in almost every window (the paper sees it "at alpha = 90 deg during all the
 frames", section IV). By default (`zero="exclude"`) a cluster whose centre is within `zero_width` samples
@@ -65,14 +73,17 @@ import numpy as np
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
-from soundservo.log.records import Message, TdoaInit, TdoaPeaks
-from soundservo.log.topics import INIT, PEAKS
+from soundservo.log.records import Audio, Message, TdoaInit, TdoaPeaks
+from soundservo.log.topics import AUDIO, INIT, PEAKS
+from soundservo.stages.harmonic import HarmonicAnchor, HarmonicEvidence
 
 __all__ = [
+    "Anchor",
     "Cluster",
     "InitClusterConfig",
     "InitClusterStage",
     "Selection",
+    "VoiceListener",
     "cluster_peaks",
     "coactivity",
     "directness",
@@ -100,6 +111,13 @@ class Selection(enum.StrEnum):
 
     BEST = "best"  # the paper: the K best-scored
     COACTIVITY = "coactivity"  # the most direct-looking cluster of each group of co-active clusters
+
+
+class Anchor(enum.StrEnum):
+    """What may anchor the first step (see the module docstring)."""
+
+    HARMONIC = "harmonic"  # a voiced source's TDOA from its pitch harmonics in /audio (K >= 2)
+    NONE = "none"  # the peaks alone (the paper)
 
 
 _REFINE = 10  # mean-shift iterations per cluster (it settles in 2-3 on real data)
@@ -139,6 +157,12 @@ class InitClusterConfig:
             clusters multiplies the value by 1 + w |eta_i - eta_j| (module docstring); 0 = off (the
             default: with w = 1 bench_first_step measured paper-b's start pose 62 -> 78 % on the tune
             seeds and 60 -> 70 % on the report seeds, but the generated rooms 55 -> 50 % and 78 -> 72 %).
+        anchor: "harmonic" (K >= 2: a voiced source's TDOA found in the first step's /audio is one of the
+            K, module docstring) or "none" (the peaks alone, the paper). One source keeps the peaks
+            (measured: the anchor over 2.1 s was no better than the clusters on the report rooms).
+        min_voicing: the voicing under which there is no voice to anchor on: the share of the most
+            harmonic frames whose pitch continues the frame before's (noise of any colour 0.07-0.23, a
+            talker next to noise bursts 0.55 or more; harmonic.HarmonicAnchor).
     """
 
     sources: int = 1
@@ -155,6 +179,8 @@ class InitClusterConfig:
     multi_windows: int | None = 150
     candidates: int = 8
     energy_contrast: float = 0.0
+    anchor: Anchor = Anchor.HARMONIC
+    min_voicing: float = 0.4
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -181,6 +207,17 @@ class InitClusterConfig:
             raise BadInput(f"init-cluster: candidates must be at least 1, got {self.candidates}")
         if not self.energy_contrast >= 0:  # also refuses NaN
             raise BadInput(f"init-cluster: energy_contrast must be >= 0, got {self.energy_contrast}")
+        try:
+            object.__setattr__(self, "anchor", Anchor(self.anchor))
+        except ValueError:
+            raise BadInput(f"anchor must be 'harmonic' or 'none', got {self.anchor!r}") from None
+        if not np.isfinite(self.min_voicing):
+            raise BadInput(f"init-cluster: min_voicing must be a number, got {self.min_voicing}")
+
+    @property
+    def anchored(self) -> bool:
+        """Whether the first step looks for a voiced anchor in /audio (K >= 2 and anchor "harmonic")."""
+        return self.sources > 1 and self.anchor == "harmonic"
 
     @property
     def window_count(self) -> int:
@@ -362,6 +399,38 @@ def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], conf
     return chosen
 
 
+def _anchored_choice(
+    peaks: Sequence[TdoaPeaks], anchor: float, candidates: list[Cluster], config: InitClusterConfig
+) -> list[float]:
+    """The anchor and the K - 1 candidates more than 2 x threshold from it (and from each other) that
+    maximise prod directness x prod (1 - rho) over the pairs, the anchor's included (its evidence series
+    taken at its TDOA; its own directness is a common factor). [] if too few candidates."""
+    k, thr = config.sources, config.threshold_s
+    others = [c for c in candidates if abs(c.tdoa - anchor) > 2 * thr]
+    centres = np.array([anchor] + [c.tdoa for c in others])
+    series = evidence(peaks, centres, thr)
+    direct, rho = directness(series), coactivity(series)
+    best, chosen = -np.inf, []
+    for combo in itertools.combinations(range(1, centres.size), k - 1):
+        pairs = list(itertools.combinations((0, *combo), 2))
+        if any(abs(centres[i] - centres[j]) <= 2 * thr for i, j in pairs):
+            continue
+        value = float(np.prod(direct[list(combo)]) * np.prod([1.0 - rho[i, j] for i, j in pairs]))
+        if value > best:  # strict: on a tie the better-scored candidates stay
+            best, chosen = value, [float(centres[i]) for i in combo]
+    return [anchor, *chosen] if chosen or k == 1 else []
+
+
+def _stats_at(peaks: Sequence[TdoaPeaks], tau: float, config: InitClusterConfig) -> tuple[float, float]:
+    """Frequency and mean rank of the peaks within the threshold of `tau` (s), one per window."""
+    t, rank, win, _ = _flatten(peaks)
+    if not t.size:
+        return 0.0, 0.0
+    idx = _members(np.array([tau]), t, win, config.threshold_s)[0]
+    hit = idx[idx >= 0]
+    return hit.size / len(peaks), float(rank[hit].mean()) if hit.size else 0.0
+
+
 class TooFewSources(BadInput):
     """Fewer consistent clusters than sources; `zero_excluded` when one at tau = 0 was set aside."""
 
@@ -382,8 +451,11 @@ def _not_enough(clusters: list[Cluster], n: int, config: InitClusterConfig) -> B
     return TooFewSources(msg, zero_excluded=excluded)
 
 
-def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> TdoaInit:
+def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig, anchor: float | None = None) -> TdoaInit:
     """The K most probable TDOAs (s, ascending) of a still scene, from the peaks of its windows.
+
+    `anchor`: a voiced source's TDOA (s, from `harmonic.HarmonicEvidence`), one of the K when K >= 2 and
+    at least K - 1 eligible clusters lie more than 2 x threshold from it; None (or NaN): the peaks alone.
 
     Raises:
         BadInput: no windows; K greater than the number of peaks per window p; fewer than K
@@ -398,6 +470,10 @@ def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> TdoaI
         raise BadInput(f"{config.sources} sources is more than the {p} peaks per window in the input")
     clusters = cluster_peaks(peaks, config)
     eligible = [c for c in clusters if c.eligible]
+    if anchor is not None and np.isfinite(anchor) and config.sources > 1:
+        taus = _anchored_choice(peaks, float(anchor), eligible[: max(config.candidates, config.sources)], config)
+        if taus:
+            return _result(peaks, sorted(taus), config)
     if len(eligible) < config.sources:
         raise _not_enough(clusters, len(peaks), config)
     chosen = eligible[: config.sources]
@@ -414,22 +490,70 @@ def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> TdoaI
     )
 
 
+def _result(peaks: Sequence[TdoaPeaks], taus: list[float], config: InitClusterConfig) -> TdoaInit:
+    stats = [_stats_at(peaks, t, config) for t in taus]
+    return TdoaInit(
+        stamp=peaks[-1].stamp,
+        tdoa=taus,
+        frequency=[f for f, _ in stats],
+        mean_rank=[r for _, r in stats],
+        windows=len(peaks),
+        desired=config.desired,
+    )
+
+
+class VoiceListener:
+    """The first step's ear for a voiced anchor: the `/audio` heard until the first step ends, and the
+    anchor found in it (harmonic.HarmonicEvidence). Used by the init-cluster stage and by servo."""
+
+    def __init__(self, config: InitClusterConfig) -> None:
+        self.config = config
+        self.evidence: HarmonicEvidence | None = None
+        self.anchor: HarmonicAnchor | None = None
+
+    def listen(self, audio: Audio) -> None:
+        """Add one `/audio` block (any rate; the first block's rate is kept)."""
+        if not self.config.anchored:
+            return
+        if self.evidence is None:
+            self.rate = audio.rate
+            self.evidence = HarmonicEvidence(audio.rate)
+        elif audio.rate != self.rate:
+            raise BadInput(f"/audio changes its sample rate from {self.rate} to {audio.rate} Hz")
+        self.evidence.push(audio.samples)
+
+    def result(self, peaks: Sequence[TdoaPeaks]) -> TdoaInit:
+        """init_cluster of `peaks`, anchored on the voice heard if there is one."""
+        if self.evidence is not None and peaks:
+            c = self.config
+            self.anchor = self.evidence.anchor(peaks[0].a, c.min_voicing, c.zero_width_s if c.zero == "exclude" else 0)
+        tau = self.anchor.tdoa if self.anchor is not None else None
+        return init_cluster(peaks, self.config, anchor=tau)
+
+
 class InitClusterStage:
-    """Stage: consume `/tdoa/peaks`, emit one `/tdoa/init` after N windows (or at the end of input)."""
+    """Stage: consume `/tdoa/peaks` (and `/audio` for a voiced anchor), emit one `/tdoa/init` after N
+    windows (or at the end of input)."""
 
     name = "init_cluster"
-    topics = frozenset({PEAKS})
     writes = frozenset({INIT})
 
     def __init__(self, config: InitClusterConfig) -> None:
         self.config = config
+        self.topics = frozenset({PEAKS, AUDIO}) if config.anchored else frozenset({PEAKS})
         self._peaks: list[TdoaPeaks] = []
         self._last_time = 0
         self.result: TdoaInit | None = None
         self.clusters: list[Cluster] = []
+        self.listener = VoiceListener(config)
 
     def process(self, msg: Message) -> list[Message]:
-        if self.result is not None or not isinstance(msg.record, TdoaPeaks):
+        if self.result is not None:
+            return []
+        if isinstance(msg.record, Audio):
+            self.listener.listen(msg.record)
+            return []
+        if not isinstance(msg.record, TdoaPeaks):
             return []
         self._peaks.append(msg.record)
         self._last_time = msg.log_time
@@ -441,7 +565,8 @@ class InitClusterStage:
     def _emit(self) -> list[Message]:
         # Clusters are kept for the table the command prints, also when init_cluster refuses.
         self.clusters = cluster_peaks(self._peaks, self.config) if self._peaks else []
-        self.result = init_cluster(self._peaks, self.config)
+        self.topics = frozenset({PEAKS})  # done listening: the rest of a long log's /audio is not decoded
+        self.result = self.listener.result(self._peaks)
         return [Message(INIT, self._last_time, self.result)]
 
     def parameters(self) -> dict[str, Any]:

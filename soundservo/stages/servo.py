@@ -22,7 +22,7 @@ import numpy as np
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
-from soundservo.log.records import CmdVel, Distance, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.log.records import Audio, CmdVel, Distance, Message, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.robot.kinematics import DEFAULT_MODEL, RobotModel
 from soundservo.stages.approach import Approach
 from soundservo.stages.control import (
@@ -38,7 +38,7 @@ from soundservo.stages.control import (
 )
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import check_tdoa_range
-from soundservo.stages.init_cluster import InitClusterConfig, init_cluster
+from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt
 
 __all__ = ["CMD_TOPIC", "INIT_TOPIC", "TRACK_TOPIC", "ServoConfig", "ServoStage"]
@@ -197,6 +197,9 @@ class ServoStage:
         elif self.init_config.sources != k:
             raise BadInput(f"init-cluster is set for {self.init_config.sources} sources, desired values for {k}")
         self._init_given = self.init is not None
+        self._listener = VoiceListener(self.init_config)
+        if not self._init_given and self.init_config.anchored:  # the first step also listens for a voice
+            self.topics = self.topics | {topics.AUDIO}
         self.tracker: Tracker | None = None
         self._first: list[TdoaPeaks] = []
         self._previous: int | None = None
@@ -218,6 +221,10 @@ class ServoStage:
 
     def process(self, msg: Message) -> list[Message]:
         peaks = msg.record
+        if isinstance(peaks, Audio):
+            if self.init is None:
+                self._listener.listen(peaks)
+            return []
         if isinstance(peaks, Distance) and self.approach is not None:
             self.approach.observe(peaks)
             return []
@@ -242,7 +249,8 @@ class ServoStage:
             if len(self._first) < self.init_config.window_count:  # type: ignore[union-attr]
                 self._previous = peaks.stamp
                 return []
-            self.init = init_cluster(self._first, self.init_config)  # type: ignore[arg-type]
+            self.init = self._listener.result(self._first)
+            self.topics = self.topics - {topics.AUDIO}  # heard enough: the run no longer decodes /audio
             out = [Message(INIT_TOPIC, t, self.init)]
         else:
             out = []

@@ -409,3 +409,71 @@ def test_multi_ssl_two_sources_found_for_a_channel_pair(path: Path, front_end: s
 
 def test_multi_ssl_files_are_present() -> None:
     assert len(TWO_SOURCE) >= 2 and (DATA / "LICENSE").exists()
+
+
+def drowned_voice(n: int, seed: int) -> tuple[list[TdoaPeaks], dict[str, float]]:
+    """reverberant_pair's S1 and its reflection, and a voice at -11 samples that is in no window's peaks
+    (drowned by the broadband S1, as a talker next to the noise bursts)."""
+    peaks, where = reverberant_pair(n, seed)
+    keep = [TdoaPeaks(p.stamp, p.tdoa[np.abs(p.tdoa - where["s2"]) > 0.5 * SAMPLE],
+                      p.score[np.abs(p.tdoa - where["s2"]) > 0.5 * SAMPLE], p.a, p.energy) for p in peaks]  # fmt: skip
+    return keep, {**where, "voice": -11 * SAMPLE}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_voiced_anchor_is_one_source_and_the_coactivity_rule_gives_the_other(seed: int) -> None:
+    """Without the anchor the voice cannot be found (it is in no peak: S1 + its reflection are taken);
+    with it, the anchor and S1, not S1's reflection (co-active with S1, less direct), nor the anchor's
+    own clusters (none within 2 x threshold)."""
+    peaks, where = drowned_voice(150, seed)
+    config = InitClusterConfig(sources=2)
+    alone = init_cluster(peaks, config).tdoa
+    assert not np.any(np.abs(alone - where["voice"]) <= 2 * SAMPLE)
+    init = init_cluster(peaks, config, anchor=where["voice"])
+    np.testing.assert_allclose(init.tdoa, sorted([where["voice"], where["s1"]]), atol=0.3 * SAMPLE)
+    assert init.tdoa[0] == where["voice"]  # the anchor's own value, not a cluster's
+    # its frequency is that of the peaks within the threshold of it (only random ones here), counted
+    near = [np.any(np.abs(p.tdoa - where["voice"]) <= SAMPLE) for p in peaks]
+    assert init.frequency[0] == pytest.approx(np.mean(near)) and init.frequency[0] < 0.3 and init.frequency[1] > 0.8
+    # no anchor, a NaN anchor (no voice heard) and anchor "none" are the peaks-alone rule
+    np.testing.assert_array_equal(init_cluster(peaks, config, anchor=float("nan")).tdoa, alone)
+
+
+def test_an_anchor_without_other_candidates_falls_back_to_the_clusters() -> None:
+    """Every eligible cluster within 2 x threshold of the anchor: the rules without it apply (and here
+    refuse: one consistent cluster for two sources)."""
+    config = InitClusterConfig(sources=2)
+    one = still_scene(150, [3.0 * SAMPLE], seed=5, zero_artefact=False)
+    with pytest.raises(BadInput, match="consistent"):
+        init_cluster(one, config, anchor=3.5 * SAMPLE)
+
+
+def test_the_stage_anchors_on_the_voice_it_hears_in_the_audio() -> None:
+    """End to end on a synthetic scene (tests/stages/test_harmonic.py): a voice at +6 samples and a
+    white noise 3 dB louder at -9, both pure delays; the stage reads /audio and /tdoa/peaks in log
+    order, anchors on the voice and finds the noise among the clusters. One source, anchor "none" or
+    no /audio: the peaks alone (the stage does not subscribe to /audio then)."""
+    from test_harmonic import scene
+
+    from soundservo.log.records import Audio
+
+    x = scene(seconds=8.5)
+    peaks = tdoa_of_signal(x / 32768.0, int(RATE), TdoaConfig())
+    audio = [Audio(round(i * 1e9 / RATE), int(RATE), x[i : i + 256]) for i in range(0, x.shape[0], 256)]
+    msgs = sorted([Message("/audio", a.stamp, a) for a in audio] + [Message("/tdoa/peaks", p.stamp, p) for p in peaks],
+                  key=lambda m: m.log_time)  # fmt: skip
+    stage = InitClusterStage(InitClusterConfig(sources=2))
+    assert stage.topics == {"/audio", "/tdoa/peaks"}
+    (out,) = run_stage(stage, msgs)
+    assert stage.listener.anchor is not None and stage.listener.anchor.found
+    np.testing.assert_allclose(out.record.tdoa, [-9.0 * SAMPLE, 6.0 * SAMPLE], atol=0.5 * SAMPLE)
+    assert 6.0 * SAMPLE - 0.5 * SAMPLE < stage.listener.anchor.tdoa < 6.0 * SAMPLE + 0.5 * SAMPLE
+    # the audio heard is the first step's: it stops at the N-th window
+    assert stage.listener.evidence.frames <= (peaks[149].stamp * RATE / 1e9) / 256
+    for config in (InitClusterConfig(sources=1), InitClusterConfig(sources=2, anchor="none")):  # type: ignore[arg-type]
+        plain = InitClusterStage(config)
+        assert plain.topics == {"/tdoa/peaks"}
+        run_stage(plain, msgs)
+        assert plain.listener.anchor is None
+    with pytest.raises(BadInput, match="anchor"):
+        InitClusterConfig(anchor="pitch")  # type: ignore[arg-type]

@@ -274,3 +274,33 @@ def test_a_still_source_with_a_noisy_rate_gets_no_feedforward_worth_the_name():
     assert np.max(err[True]) < np.max(err[False]) + 1.0  # no excursion the regulator alone does not make
     assert np.mean(err[True]) < np.mean(err[False]) + 0.3
     assert err[True][-1] < 2.0
+
+
+def test_two_sources_self_initialise_on_the_voice_heard_in_the_audio():
+    """servo's own first step is init-cluster's: with /audio among its inputs it anchors on the voice
+    (the synthetic scene of tests/stages/test_harmonic.py), and stops reading /audio once initialised."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_harmonic import scene
+
+    from soundservo.log.records import Audio
+    from soundservo.stages.base import run_stage
+    from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage
+    from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
+
+    x = scene(seconds=9.0)
+    peaks = tdoa_of_signal(x / 32768.0, 16000, TdoaConfig())
+    audio = [Message("/audio", round(i * 1e9 / 16000), Audio(round(i * 1e9 / 16000), 16000, x[i : i + 256]))
+             for i in range(0, x.shape[0], 256)]  # fmt: skip
+    msgs = sorted(audio + [Message("/tdoa/peaks", p.stamp, p) for p in peaks], key=lambda m: m.log_time)
+    (reference,) = run_stage(InitClusterStage(InitClusterConfig(sources=2)), msgs)
+    stage = ServoStage(ServoConfig(desired=(-5e-4, 4e-4)))
+    assert "/audio" in stage.topics
+    out = [m for msg in msgs if msg.topic in stage.topics for m in stage.process(msg)]
+    inits = [m.record for m in out if m.topic == "/tdoa/init"]
+    assert len(inits) == 1 and np.array_equal(inits[0].tdoa, reference.record.tdoa)
+    assert "/audio" not in stage.topics
+    given = ServoStage(ServoConfig(desired=(-5e-4, 4e-4)), init=reference.record)
+    assert "/audio" not in given.topics  # an init given: nothing to listen for

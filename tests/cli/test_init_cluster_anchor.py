@@ -1,0 +1,43 @@
+"""`init-cluster` with /audio in its input: the voiced anchor from the command line."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import soundfile as sf
+
+from soundservo.log.reader import LogReader
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "stages"))
+from test_harmonic import SAMPLE, scene
+
+
+def _init(path: Path) -> np.ndarray:
+    with LogReader(path, topics={"/tdoa/init"}) as r:
+        (entry,) = list(r.entries())
+    return np.asarray(entry.message.record.tdoa)
+
+
+def test_init_cluster_anchors_on_the_voice_of_the_logs_audio(run_cli, tmp_path, caplog):
+    """capture --wav -> tdoa (which keeps /audio) -> init-cluster --sources 2: the voice (+6 samples,
+    next to a white noise 3 dB louder at -9) and the noise; the table says the anchor. Without /audio
+    (tdoa --no-passthrough) a warning says the peaks alone decide, and --anchor none is the same."""
+    wav = tmp_path / "scene.wav"
+    sf.write(wav, scene(seconds=9.0, rate=48000), 48000, subtype="PCM_16")
+    audio, peaks, bare = tmp_path / "a.mcap", tmp_path / "p.mcap", tmp_path / "bare.mcap"
+    assert run_cli("capture", "--wav", wav, "-o", audio).exit_code == 0
+    assert run_cli("tdoa", audio, "-o", peaks).exit_code == 0
+    assert run_cli("tdoa", audio, "--no-passthrough", "-o", bare).exit_code == 0
+    res = run_cli("init-cluster", peaks, "--sources", "2", "-o", tmp_path / "i.mcap")
+    assert res.exit_code == 0 and "voiced anchor: +3" in res.stderr  # +375 us
+    np.testing.assert_allclose(_init(tmp_path / "i.mcap"), [-9 * SAMPLE, 6 * SAMPLE], atol=0.5 * SAMPLE)
+    assert "no /audio" not in caplog.text
+    res = run_cli("init-cluster", bare, "--sources", "2", "-o", tmp_path / "j.mcap")
+    assert res.exit_code == 0 and "no /audio" in caplog.text and "bare.mcap" in caplog.text
+    caplog.clear()
+    res = run_cli("init-cluster", peaks, "--sources", "2", "--anchor", "none", "-o", tmp_path / "k.mcap")
+    assert res.exit_code == 0 and "no /audio" not in caplog.text and "anchor" not in res.stderr
+    np.testing.assert_array_equal(_init(tmp_path / "j.mcap"), _init(tmp_path / "k.mcap"))
+    assert "--anchor [harmonic|none]" in run_cli("init-cluster", "--help").output

@@ -1,0 +1,178 @@
+"""The voiced anchor of the first step: a synthetic voice next to louder noise, no voice, streaming."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from soundservo.stages import harmonic
+from soundservo.stages.harmonic import HarmonicEvidence
+from soundservo.stages.tdoa import StreamingResampler
+
+RATE = 16000
+SAMPLE = 1.0 / RATE
+A = 0.31 / 343.0
+
+
+def delayed(x: np.ndarray, tau: float, rate: int = RATE) -> np.ndarray:
+    """Two channels (n, 2): x on the left, x delayed by tau (s) on the right (exact, circular)."""
+    f = np.fft.rfftfreq(x.size, 1.0 / rate)
+    right = np.fft.irfft(np.fft.rfft(x) * np.exp(-2j * np.pi * f * tau), x.size)
+    return np.stack([x, right], axis=1)
+
+
+def voice(seconds: float, rate: int = RATE, seed: int = 0) -> np.ndarray:
+    """A voice-like signal: harmonics of a gliding f0 (110-190 Hz) up to 4 kHz, amplitude 1/k, in
+    syllables of 150-300 ms separated by 50-150 ms pauses (so it has onsets)."""
+    rng = np.random.default_rng(seed)
+    n = round(seconds * rate)
+    t = np.arange(n) / rate
+    f0 = 150 + 40 * np.sin(2 * np.pi * 0.7 * t)
+    phase = 2 * np.pi * np.cumsum(f0) / rate
+    x = sum(np.sin(k * phase + rng.uniform(0, 2 * np.pi)) / k for k in range(1, 26))
+    env = np.zeros(n)
+    i = 0
+    while i < n:
+        on = int(rng.uniform(0.15, 0.3) * rate)
+        env[i : i + on] = np.hanning(on)[: n - i] if i + on > n else np.hanning(on)
+        i += on + int(rng.uniform(0.05, 0.15) * rate)
+    return x * env * (f0 * 26 < rate / 2)
+
+
+def scene(seconds: float = 6.0, tau_voice: float = 6.0 * SAMPLE, tau_noise: float = -9.0 * SAMPLE,
+          noise_db: float = 3.0, rate: int = RATE, seed: int = 0) -> np.ndarray:  # fmt: skip
+    """A voice and a white-noise source `noise_db` louder (mean powers), each its own pure delay."""
+    rng = np.random.default_rng(seed + 100)
+    v = voice(seconds, rate, seed)
+    w = rng.standard_normal(v.size)
+    w *= np.sqrt(np.mean(v**2) / np.mean(w**2) * 10 ** (noise_db / 10))
+    x = delayed(v, tau_voice, rate) + delayed(w, tau_noise, rate)
+    return np.round(x / np.abs(x).max() * 0.5 * 32767).astype(np.int16)
+
+
+def plain_gcc_best(x: np.ndarray) -> float:
+    """The best lag (s) of one GCC-PHAT over the whole signal (an independent computation)."""
+    n = 2 * x.shape[0]
+    cs = np.fft.rfft(x[:, 1].astype(float), n) * np.conj(np.fft.rfft(x[:, 0].astype(float), n))
+    r = np.fft.irfft(cs / np.maximum(np.abs(cs), 1e-12), 16 * n)
+    lags = np.arange(-16 * 16, 16 * 16 + 1)
+    return float(lags[np.argmax(r[lags % r.size])] / (16 * RATE))
+
+
+@pytest.mark.parametrize(("noise_db", "bound"), [(0.0, 0.25), (3.0, 0.5)])
+def test_the_voice_is_found_next_to_louder_broadband_noise(noise_db: float, bound: float) -> None:
+    """The plain GCC-PHAT hears only the noise; the anchor finds the voice. The contrast term (half the
+    all-bin curve subtracted) pulls the anchor away from the noise's TDOA by a fraction of a sample
+    (measured: 0.07 / 0.17 / 0.34 samples at -6 / 0 / +3 dB), hence the bounds."""
+    x = scene(noise_db=noise_db)
+    assert plain_gcc_best(x) == pytest.approx(-9.0 * SAMPLE, abs=0.1 * SAMPLE)  # PHAT hears the noise
+    ev = HarmonicEvidence(RATE)
+    ev.push(x)
+    anchor = ev.anchor(A, min_voicing=0.4)
+    assert anchor.found and anchor.voicing > 0.5
+    assert anchor.tdoa == pytest.approx(6.0 * SAMPLE, abs=bound * SAMPLE)
+    assert anchor.frames == (x.shape[0] - harmonic.FRAME) // harmonic.HOP + 1
+
+
+@pytest.mark.parametrize("colour", [0.0, 1.0, 2.0])
+def test_noise_of_any_colour_is_no_voice(colour: float) -> None:
+    """White, pink and brown noise from one direction: the voicing stays under the threshold."""
+    rng = np.random.default_rng(int(colour))
+    n = 6 * RATE
+    f = np.fft.rfftfreq(n, 1.0 / RATE)
+    f[0] = f[1]
+    w = np.fft.irfft(np.fft.rfft(rng.standard_normal(n)) / f ** (colour / 2), n)
+    x = delayed(w / np.abs(w).max() * 0.3, 4.0 * SAMPLE)
+    ev = HarmonicEvidence(RATE)
+    ev.push(np.round(x * 32767).astype(np.int16))
+    anchor = ev.anchor(A, min_voicing=0.4)
+    assert not anchor.found and anchor.voicing < 0.3
+
+
+def test_no_audio_no_anchor() -> None:
+    anchor = HarmonicEvidence(RATE).anchor(A, min_voicing=0.4)
+    assert not anchor.found and anchor.frames == 0
+
+
+def test_48_khz_audio_gives_the_same_anchor() -> None:
+    x = scene(rate=48000)
+    ev = HarmonicEvidence(48000)
+    ev.push(x)
+    assert ev.anchor(A, min_voicing=0.4).tdoa == pytest.approx(6.0 * SAMPLE, abs=0.25 * SAMPLE)
+
+
+def test_the_zero_zone_and_the_aperture_bound_the_anchor() -> None:
+    """A voice at tau = 0 (straight ahead) is found, and not taken when the tau = 0 zone is excluded;
+    the anchor stays within the aperture plus one sample."""
+    x = scene(tau_voice=0.0, tau_noise=9.0 * SAMPLE)
+    ev = HarmonicEvidence(RATE)
+    ev.push(x)
+    assert abs(ev.anchor(A, 0.4).tdoa) <= 0.25 * SAMPLE  # (pulled off 0 by the contrast, see above)
+    kept = ev.anchor(A, 0.4, exclude=0.25 * SAMPLE).tdoa
+    assert abs(kept) > 0.25 * SAMPLE and abs(kept) <= A + SAMPLE
+
+
+@settings(max_examples=15, deadline=None)
+@given(cuts=st.lists(st.integers(1, 9000), min_size=1, max_size=12))
+def test_streaming_equals_batch(cuts: list[int]) -> None:
+    x = scene(seconds=2.0)
+    whole = HarmonicEvidence(RATE)
+    whole.push(x)
+    parts = HarmonicEvidence(RATE)
+    edges = np.unique(np.clip(np.cumsum(cuts), 0, x.shape[0]))
+    for a, b in zip(np.r_[0, edges], np.r_[edges, x.shape[0]], strict=True):
+        parts.push(x[a:b])
+    assert parts.frames == whole.frames
+    np.testing.assert_allclose(parts.curve()[1], whole.curve()[1], rtol=1e-9, atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    power=st.lists(st.floats(1e-6, 1e3), min_size=8 * 3, max_size=8 * 12).map(
+        lambda v: np.array(v[: len(v) // 3 * 3]).reshape(-1, 3)
+    ),
+    split=st.integers(0, 12),
+)
+def test_onset_weight_is_the_new_share_of_each_bins_power(power: np.ndarray, split: int) -> None:
+    """Brute force: 1 - mean(power of the ONSET frames before) / power, clipped to [0, 1], frame 0 = 1,
+    the same when the frames arrive in two batches."""
+    ev = HarmonicEvidence(RATE)
+    ev._recent = np.zeros((0, power.shape[1]))  # three bins instead of a frame's 257
+    split = min(split, power.shape[0])
+    got = np.vstack([ev._onset(power[:split]), ev._onset(power[split:])])
+    want = np.empty_like(power)
+    for t in range(power.shape[0]):
+        before = power[max(t - harmonic.ONSET, 0) : t]
+        mean = before.mean(axis=0) if t else np.zeros(power.shape[1])
+        want[t] = np.clip(1 - mean / power[t], 0, 1)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)  # (running sums: rounding ~1e-10)
+
+
+@settings(max_examples=30, deadline=None)
+@given(values=st.lists(st.floats(-50, 50), min_size=1, max_size=40), width=st.sampled_from([1, 3, 9]))
+def test_moving_average_against_a_convolution(values: list[float], width: int) -> None:
+    p = np.array(values)[None, :]
+    half = width // 2
+    want = np.convolve(np.pad(p[0], half, mode="edge"), np.ones(width) / width, mode="valid")
+    np.testing.assert_allclose(harmonic._moving_average(p, width)[0], want, rtol=1e-9, atol=1e-9)
+
+
+def test_a_pure_harmonic_comb_gives_its_pitch() -> None:
+    """One frame of harmonics of 150 Hz: the harmonicity is highest at f0 = 150 Hz (+-2 Hz grid)."""
+    t = np.arange(harmonic.FRAME * 8) / RATE
+    x = sum(np.sin(2 * np.pi * 150 * k * t) / k for k in range(1, 26))
+    ev = HarmonicEvidence(RATE)
+    frames = np.stack([x[: harmonic.FRAME]] * 2, axis=1)[None] * ev._window[None, :, None]
+    spec = np.fft.rfft(frames, axis=1)
+    logp = np.log(np.abs(spec[..., 0]) ** 2 * 2 + 1e-20)
+    white = logp - harmonic._moving_average(logp, harmonic.SMOOTH)
+    hs = (white[:, ev._table] * ev._valid).sum(axis=-1) / ev._valid.sum(axis=-1)
+    assert abs(harmonic.F0[int(np.argmax(hs[0]))] - 150) <= 2
+
+
+def test_the_resampler_is_the_tdoa_stages() -> None:
+    """48 kHz input goes through the same polyphase filter as the TDOA stage's (no new resampler)."""
+    ev = HarmonicEvidence(48000)
+    assert isinstance(ev._resampler, StreamingResampler) and HarmonicEvidence(RATE)._resampler is None
