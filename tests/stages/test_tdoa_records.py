@@ -19,7 +19,7 @@ A = 0.31 / 343
     rows=st.integers(1, 8),
     peaks=st.integers(1, 6),
     seed=st.integers(0, 2**32 - 1),
-    stamp=st.integers(0, 2**62),
+    stamp=st.integers(0, (2**31 - 10) * 10**9),  # ns; a CDR time holds int32 seconds
     energy=st.floats(0, 1),
 )
 def test_the_same_record_as_the_checked_constructor(rows, peaks, seed, stamp, energy):
