@@ -64,6 +64,9 @@ VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given bu
     "coact N=150 E=1": {"selection": "coactivity", "multi_windows": 150, "energy_contrast": 1.0, **NONE},
     "anchor N=100": {"multi_windows": 100},  # the voiced anchor with fewer / more windows
     "anchor N=200": {"multi_windows": 200},
+    "anchor E=0": {"anchored_energy_contrast": 0.0},  # the energy cue's weight with the anchor
+    "anchor E=0.5": {"anchored_energy_contrast": 0.5},
+    "anchor E=2": {"anchored_energy_contrast": 2.0},
 }
 ONE_SOURCE = {"default": {}, "N=100": {"windows": 100}, "N=150": {"windows": 150}}  # K = 1: no selection
 

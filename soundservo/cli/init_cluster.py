@@ -57,6 +57,12 @@ __all__ = ["command"]
     help="With --anchor harmonic: the voicing (share of the most harmonic frames whose pitch continues the "
     "frame before's) under which no voice is heard and the peaks alone decide (noise 0.07-0.23, speech 0.55+).",
 )
+@field_option(
+    "init_cluster",
+    "anchored_energy_contrast",
+    help="With a voiced anchor: weight of the energy cue in choosing the other sources (the voice drives "
+    "the windows' energy; a second source's peaks give way to it, its reflections do not); 0 = off.",
+)
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )

@@ -51,7 +51,8 @@ broadband source a talker's direct path is often not among the clusters at all (
 owns most bins of every window). The stage then also reads the first step's `/audio` and finds the
 voiced source's TDOA from the bins at its pitch harmonics (`soundservo.stages.harmonic`); that TDOA is
 one of the K, and the K - 1 others are chosen among the clusters more than 2 x threshold from it by the
-co-activity rule above, the anchor's evidence series taken at its TDOA. Without a voice (the voiced
+co-activity rule above, the anchor's evidence series taken at its TDOA, with the energy cue on
+(`anchored_energy_contrast`: the anchor is the voice that drives the energy). Without a voice (the voiced
 frames' harmonicity under `min_voicing`) or without `/audio` in the input, the rules above apply alone.
 
 The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both microphones gives a
@@ -163,6 +164,10 @@ class InitClusterConfig:
         min_voicing: the voicing under which there is no voice to anchor on: the share of the most
             harmonic frames whose pitch continues the frame before's (noise of any colour 0.07-0.23, a
             talker next to noise bursts 0.55 or more; harmonic.HarmonicAnchor).
+        anchored_energy_contrast: the energy cue's weight w when a voiced anchor is one of the K (the
+            anchor, the louder source, follows the windows' energy; a second source's peaks give way to
+            it, its reflections do not): bench_first_step on the tune seeds, rooms / paper-b, w = 0 / 0.5
+            / 1 / 2: 72/80, 75/85, 72/88, 72/88 %. Without an anchor `energy_contrast` applies.
     """
 
     sources: int = 1
@@ -181,6 +186,7 @@ class InitClusterConfig:
     energy_contrast: float = 0.0
     anchor: Anchor = Anchor.HARMONIC
     min_voicing: float = 0.4
+    anchored_energy_contrast: float = 1.0
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -205,8 +211,9 @@ class InitClusterConfig:
             raise BadInput(f"init-cluster: multi_windows must be at least 1, got {self.multi_windows}")
         if self.candidates < 1:
             raise BadInput(f"init-cluster: candidates must be at least 1, got {self.candidates}")
-        if not self.energy_contrast >= 0:  # also refuses NaN
-            raise BadInput(f"init-cluster: energy_contrast must be >= 0, got {self.energy_contrast}")
+        for name in ("energy_contrast", "anchored_energy_contrast"):
+            if not getattr(self, name) >= 0:  # also refuses NaN
+                raise BadInput(f"init-cluster: {name} must be >= 0, got {getattr(self, name)}")
         try:
             object.__setattr__(self, "anchor", Anchor(self.anchor))
         except ValueError:
@@ -374,6 +381,16 @@ def coactivity(series: np.ndarray) -> np.ndarray:
     return rho
 
 
+def _energy_contrast(peaks: Sequence[TdoaPeaks], series: np.ndarray, weight: float) -> np.ndarray:
+    """1 + w |eta_i - eta_j| for every pair of rows of `series` (module docstring); ones when w = 0."""
+    contrast = np.ones((series.shape[0], series.shape[0]))
+    if weight > 0:
+        energy = np.array([p.energy for p in peaks], dtype=np.float64)
+        eta = coactivity(np.vstack([series, energy]))[-1, :-1]  # each cluster's rank correlation with the energy
+        contrast += weight * np.abs(eta[:, None] - eta[None, :])
+    return contrast
+
+
 def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], config: InitClusterConfig) -> list[Cluster]:
     """The K candidates maximising prod directness x prod (1 - rho) x prod (1 + w |d eta|) (module
     docstring), at least 2 x threshold apart; the K best-scored if no K candidates are that far apart."""
@@ -382,11 +399,7 @@ def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], conf
     series = evidence(peaks, centres, config.threshold_s)
     direct = directness(series)
     rho = coactivity(series)
-    contrast = np.ones_like(rho)
-    if config.energy_contrast > 0:
-        energy = np.array([p.energy for p in peaks], dtype=np.float64)
-        eta = coactivity(np.vstack([series, energy]))[-1, :-1]  # each cluster's rank correlation with the energy
-        contrast += config.energy_contrast * np.abs(eta[:, None] - eta[None, :])
+    contrast = _energy_contrast(peaks, series, config.energy_contrast)
     best, chosen = -np.inf, candidates[:k]
     for combo in itertools.combinations(range(len(candidates)), k):
         pairs = list(itertools.combinations(combo, 2))
@@ -403,19 +416,22 @@ def _anchored_choice(
     peaks: Sequence[TdoaPeaks], anchor: float, candidates: list[Cluster], config: InitClusterConfig
 ) -> list[float]:
     """The anchor and the K - 1 candidates more than 2 x threshold from it (and from each other) that
-    maximise prod directness x prod (1 - rho) over the pairs, the anchor's included (its evidence series
-    taken at its TDOA; its own directness is a common factor). [] if too few candidates."""
+    maximise prod directness x prod (1 - rho) x prod (1 + w |eta_i - eta_j|) over the pairs, the anchor's
+    included (its evidence series taken at its TDOA; its own directness is a common factor), w =
+    `anchored_energy_contrast`. [] if too few candidates."""
     k, thr = config.sources, config.threshold_s
     others = [c for c in candidates if abs(c.tdoa - anchor) > 2 * thr]
     centres = np.array([anchor] + [c.tdoa for c in others])
     series = evidence(peaks, centres, thr)
-    direct, rho = directness(series), coactivity(series)
+    weight = config.anchored_energy_contrast
+    direct, rho, contrast = directness(series), coactivity(series), _energy_contrast(peaks, series, weight)
     best, chosen = -np.inf, []
     for combo in itertools.combinations(range(1, centres.size), k - 1):
         pairs = list(itertools.combinations((0, *combo), 2))
         if any(abs(centres[i] - centres[j]) <= 2 * thr for i, j in pairs):
             continue
-        value = float(np.prod(direct[list(combo)]) * np.prod([1.0 - rho[i, j] for i, j in pairs]))
+        apart = np.prod([(1.0 - rho[i, j]) * contrast[i, j] for i, j in pairs])
+        value = float(np.prod(direct[list(combo)]) * apart)
         if value > best:  # strict: on a tie the better-scored candidates stay
             best, chosen = value, [float(centres[i]) for i in combo]
     return [anchor, *chosen] if chosen or k == 1 else []

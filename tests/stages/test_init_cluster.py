@@ -477,3 +477,19 @@ def test_the_stage_anchors_on_the_voice_it_hears_in_the_audio() -> None:
         assert plain.listener.anchor is None
     with pytest.raises(BadInput, match="anchor"):
         InitClusterConfig(anchor="pitch")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_anchored_choice_weighs_the_energy_cue(seed: int) -> None:
+    """loud_and_steady with its loud S1 as the anchor (the voice drives the energy): without the cue
+    the other is R (more direct-looking, not co-active with S1); with it (the default with an anchor,
+    whatever `energy_contrast`) S2, whose peaks give way when S1 is loud."""
+    peaks, where = loud_and_steady(150, seed)
+    wrong, right = sorted([where["s1"], where["reflection"]]), sorted([where["s1"], where["s2"]])
+    off = InitClusterConfig(sources=2, anchored_energy_contrast=0.0)
+    np.testing.assert_allclose(init_cluster(peaks, off, anchor=where["s1"]).tdoa, wrong, atol=0.3 * SAMPLE)
+    on = InitClusterConfig(sources=2)
+    assert on.anchored_energy_contrast == 1.0 and on.energy_contrast == 0.0
+    np.testing.assert_allclose(init_cluster(peaks, on, anchor=where["s1"]).tdoa, right, atol=0.3 * SAMPLE)
+    with pytest.raises(BadInput, match="anchored_energy_contrast"):
+        InitClusterConfig(anchored_energy_contrast=-1.0)
