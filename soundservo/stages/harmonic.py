@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from soundservo.errors import BadInput
 from soundservo.stages.tdoa import StreamingResampler
 
 __all__ = ["RATE", "HarmonicAnchor", "HarmonicEvidence"]
@@ -54,6 +55,7 @@ ONSET = 4  # frames of the onset weight
 VOICED = 0.3  # share of the frames taken as voiced (the most harmonic ones)
 CONTRAST = 0.5  # weight of the all-bin curve subtracted from the harmonic one
 GLIDE = 6.0  # Hz, the largest f0 change between two frames 16 ms apart that counts as the same voice
+MIN_HARMONICITY = 0.3  # the voiced frames' mean harmonicity under which nothing is voiced (silence: 0)
 MAX_LAG = 1e-3  # s, the lag grid's half width (any pair up to 0.34 m apart)
 _LAGS = np.arange(-round(MAX_LAG * RATE * 4), round(MAX_LAG * RATE * 4) + 1) / (4.0 * RATE)  # s
 
@@ -120,8 +122,16 @@ class HarmonicEvidence:
         return int(sum(h.size for h in self._h))
 
     def push(self, samples: np.ndarray) -> None:
-        """Add a block of audio (n, 2): int16, or float at full scale 1; channel 0 left, 1 right."""
+        """Add a block of audio (n, 2): int16, or float at full scale 1; channel 0 left, 1 right.
+
+        Raises:
+            BadInput: not two channels, or a float block with NaN or infinity.
+        """
         x = np.asarray(samples)
+        if x.ndim != 2 or x.shape[1] != 2:
+            raise BadInput(f"/audio for the voiced anchor must have 2 channels, got shape {x.shape}")
+        if x.dtype != np.int16 and not np.all(np.isfinite(x)):
+            raise BadInput("/audio for the voiced anchor holds NaN or infinite samples")
         x = x / 32768.0 if x.dtype == np.int16 else x.astype(np.float64)
         if self._resampler is not None:
             x = self._resampler.process(x)
@@ -181,7 +191,9 @@ class HarmonicEvidence:
         harmonic = (wh[:, None] * np.concatenate(self._harmonic)[voiced]).sum(axis=0)
         harmonic /= max(float((wh * np.concatenate(self._harmonic_w)[voiced]).sum()), 1e-20)
         broadband = np.concatenate(self._all).sum(axis=0) / max(float(np.concatenate(self._all_w).sum()), 1e-20)
-        return _LAGS, harmonic - CONTRAST * broadband, float(np.mean(continues[voiced]))
+        # digital silence has a flat spectrum: every frame's best f0 the same, "continuous", harmonicity 0
+        voicing = float(np.mean(continues[voiced])) if np.mean(wh) >= MIN_HARMONICITY else 0.0
+        return _LAGS, harmonic - CONTRAST * broadband, voicing
 
     def anchor(self, a: float, min_voicing: float, exclude: float = 0.0) -> HarmonicAnchor:
         """The voiced source's TDOA within |tau| <= a + 1 sample (s), |tau| > `exclude` (s; the tau = 0

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from soundservo.errors import BadInput
 from soundservo.stages import harmonic
 from soundservo.stages.harmonic import HarmonicEvidence
 from soundservo.stages.tdoa import StreamingResampler
@@ -91,9 +92,23 @@ def test_noise_of_any_colour_is_no_voice(colour: float) -> None:
     assert not anchor.found and anchor.voicing < 0.3
 
 
-def test_no_audio_no_anchor() -> None:
+def test_no_audio_or_silence_is_no_voice() -> None:
     anchor = HarmonicEvidence(RATE).anchor(A, min_voicing=0.4)
     assert not anchor.found and anchor.frames == 0
+    ev = HarmonicEvidence(RATE)
+    ev.push(np.zeros((3 * RATE, 2), dtype=np.int16))  # a muted card: flat, every frame "continues"
+    anchor = ev.anchor(A, min_voicing=0.4)
+    assert not anchor.found and anchor.voicing == 0.0 and anchor.frames > 0
+
+
+def test_bad_audio_is_refused_with_a_message() -> None:
+    ev = HarmonicEvidence(RATE)
+    with pytest.raises(BadInput, match="2 channels, got shape"):
+        ev.push(np.zeros((100, 4), dtype=np.int16))
+    bad = np.zeros((100, 2))
+    bad[5, 1] = np.nan
+    with pytest.raises(BadInput, match="NaN"):
+        ev.push(bad)
 
 
 def test_48_khz_audio_gives_the_same_anchor() -> None:
