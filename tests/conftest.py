@@ -5,8 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
+from mcap.writer import CompressionType, Writer
 
 from soundservo.cli.main import cli
+from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.records import (
     Audio,
     CmdVel,
@@ -20,6 +23,7 @@ from soundservo.log.records import (
     TdoaTrack,
     Transform2D,
 )
+from soundservo.log.schemas import schema_text
 from soundservo.log.writer import LogWriter
 
 PAIR_A = 0.31 / 343  # s, the paper's pair
@@ -43,6 +47,21 @@ def sample_messages() -> list[Message]:
         Message("/sim/truth/robot", 2_100_000_000, Pose2D(2_100_000_000, 1.0, 2.0, 0.5)),
         Message("/sim/truth/sources", 2_100_000_000, PoseArray2D(2_100_000_000, ((3.0, 1.0, 0.0), (2.0, -1.0, 0.0)))),
     ]
+
+
+def write_with_mcap(stream, messages: list[Message], *, chunk_size: int, compression=None) -> Writer:
+    """Write `messages` with mcap's own Writer (ros2 profile, cdr, channels registered on first use, ids
+    in that order) to a binary stream; returns the writer, started, for more records before finish()."""
+    w = Writer(stream, chunk_size=chunk_size, compression=CompressionType.NONE if compression is None else compression)
+    w.start(profile=Profile.ROS2, library="test")
+    ids: dict[str, int] = {}
+    for m in messages:
+        if m.topic not in ids:
+            ros = ros_type_of(m.record)
+            sid = w.register_schema(ros, SchemaEncoding.ROS2, schema_text(ros))
+            ids[m.topic] = w.register_channel(m.topic, MessageEncoding.CDR, sid)
+        w.add_message(ids[m.topic], log_time=m.log_time, data=encode(m.record), publish_time=m.log_time)
+    return w
 
 
 def assert_same(a: Message, b: Message) -> None:

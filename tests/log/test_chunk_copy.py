@@ -16,17 +16,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.opcode import Opcode
 from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 from rosbags.highlevel import AnyReader
 
 from soundservo.cli.runner import AUDIO_CHUNK_SIZE, run_stage_on_logs
-from soundservo.log.codec import encode, ros_type_of
+from soundservo.log.codec import encode
 from soundservo.log.reader import LogReader
 from soundservo.log.records import Audio, CmdVel, Message, TdoaPeaks
-from soundservo.log.schemas import schema_text
 from soundservo.log.writer import LogWriter
 from soundservo.view.tee import ViewTee
+from tests.conftest import write_with_mcap
 
 _OP = struct.Struct("<BQ")
 A = 0.31 / 343
@@ -58,16 +57,7 @@ def _audio(k: int, frames: int, t: int) -> Message:
 def _input(path: Path, messages: list[Message], chunk_size: int, compression=CompressionType.NONE) -> None:
     """A log written by mcap's own Writer, channels registered on first use (ids in that order)."""
     with open(path, "wb") as f:
-        w = Writer(f, chunk_size=chunk_size, compression=compression)
-        w.start(profile=Profile.ROS2, library="test")
-        ids: dict[str, int] = {}
-        for m in messages:
-            if m.topic not in ids:
-                ros = ros_type_of(m.record)
-                sid = w.register_schema(ros, SchemaEncoding.ROS2, schema_text(ros))
-                ids[m.topic] = w.register_channel(m.topic, MessageEncoding.CDR, sid)
-            w.add_message(ids[m.topic], log_time=m.log_time, data=encode(m.record), publish_time=m.log_time)
-        w.finish()
+        write_with_mcap(f, messages, chunk_size=chunk_size, compression=compression).finish()
 
 
 def _run(src: Path, dst: Path, *, whole: bool = True) -> LogWriter:

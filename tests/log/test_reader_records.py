@@ -5,14 +5,11 @@ from __future__ import annotations
 import io
 
 import pytest
-from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 
-from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.reader import LogReader
-from soundservo.log.schemas import schema_text
 from soundservo.log.writer import LogWriter
-from tests.conftest import assert_same, sample_messages
+from tests.conftest import assert_same, sample_messages, write_with_mcap
 
 
 def test_topics_not_asked_for_are_counted_not_returned(tmp_path):
@@ -36,15 +33,7 @@ def test_files_of_other_writers_settings(compression, chunk_size):
     """mcap's own Writer, any compression and chunk size (indexes, statistics, summary offsets)."""
     messages = sample_messages()
     buf = io.BytesIO()
-    w = Writer(buf, chunk_size=chunk_size, compression=compression)
-    w.start(profile=Profile.ROS2, library="test")
-    ids: dict[str, int] = {}
-    for m in messages:
-        if m.topic not in ids:
-            ros = ros_type_of(m.record)
-            sid = w.register_schema(ros, SchemaEncoding.ROS2, schema_text(ros))
-            ids[m.topic] = w.register_channel(m.topic, MessageEncoding.CDR, sid)
-        w.add_message(ids[m.topic], log_time=m.log_time, data=encode(m.record), publish_time=m.log_time)
+    w = write_with_mcap(buf, messages, chunk_size=chunk_size, compression=compression)
     w.add_metadata("soundservo", {"stage": "x"})
     w.finish()
     r = LogReader(io.BytesIO(buf.getvalue()))
