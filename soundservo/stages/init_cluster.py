@@ -52,8 +52,9 @@ owns most bins of every window). The stage then also reads the first step's `/au
 voiced source's TDOA from the bins at its pitch harmonics (`soundservo.stages.harmonic`); that TDOA is
 one of the K, and the K - 1 others are chosen among the clusters more than 2 x threshold from it by the
 co-activity rule above, the anchor's evidence series taken at its TDOA, with the energy cue on
-(`anchored_energy_contrast`: the anchor is the voice that drives the energy). Without a voice (the voiced
-frames' harmonicity under `min_voicing`) or without `/audio` in the input, the rules above apply alone.
+(`anchored_energy_contrast`: the anchor is the voice that drives the energy). Without a voice (fewer
+than `min_voicing` of the most harmonic frames continue the pitch of the frame before) or without
+`/audio` in the input, the rules above apply alone.
 
 The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both microphones gives a
 peak at exactly tau = 0 in almost every window (the paper sees it "at alpha = 90 deg during all the
@@ -524,6 +525,7 @@ class VoiceListener:
 
     def __init__(self, config: InitClusterConfig) -> None:
         self.config = config
+        self.rate: int | None = None  # of the /audio heard
         self.evidence: HarmonicEvidence | None = None
         self.anchor: HarmonicAnchor | None = None
 
