@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import click
 
 from soundservo.cli.options import field_option, input_log, pipeline_config, pipeline_options, stage_options
@@ -109,8 +111,6 @@ def command(
             meta = stage_metadata(stage.name, config.parameters("init_cluster"))
             run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)
         if config.init_cluster.anchored and stage.listener.evidence is None:
-            import logging
-
             logging.getLogger("soundservo").warning(
                 "%s: no /audio to listen for a voice in (tdoa --no-passthrough?): the peaks alone", input
             )

@@ -392,50 +392,45 @@ def _energy_contrast(peaks: Sequence[TdoaPeaks], series: np.ndarray, weight: flo
     return contrast
 
 
-def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], config: InitClusterConfig) -> list[Cluster]:
-    """The K candidates maximising prod directness x prod (1 - rho) x prod (1 + w |d eta|) (module
-    docstring), at least 2 x threshold apart; the K best-scored if no K candidates are that far apart."""
-    k = config.sources
-    centres = np.array([c.tdoa for c in candidates])
-    series = evidence(peaks, centres, config.threshold_s)
-    direct = directness(series)
-    rho = coactivity(series)
-    contrast = _energy_contrast(peaks, series, config.energy_contrast)
-    best, chosen = -np.inf, candidates[:k]
-    for combo in itertools.combinations(range(len(candidates)), k):
+def _best_set(
+    peaks: Sequence[TdoaPeaks], centres: np.ndarray, k: int, fixed: int, weight: float, thr: float
+) -> list[int] | None:
+    """Indices of the K centres (s) that maximise prod directness x prod (1 - rho) x prod (1 + w |eta_i -
+    eta_j|) over their pairs (module docstring), at least 2 x thr apart, the first `fixed` centres always
+    among them (their directness a common factor, left out); None if no such set. On a tie the earlier
+    (better-scored) set stays."""
+    series = evidence(peaks, centres, thr)
+    direct, rho, contrast = directness(series), coactivity(series), _energy_contrast(peaks, series, weight)
+    best, chosen = -np.inf, None
+    for free in itertools.combinations(range(fixed, centres.size), k - fixed):
+        combo = (*range(fixed), *free)
         pairs = list(itertools.combinations(combo, 2))
-        if any(abs(centres[i] - centres[j]) <= 2 * config.threshold_s for i, j in pairs):
+        if any(abs(centres[i] - centres[j]) <= 2 * thr for i, j in pairs):
             continue
         apart = np.prod([(1.0 - rho[i, j]) * contrast[i, j] for i, j in pairs])
-        value = float(np.prod(direct[list(combo)]) * apart)
-        if value > best:  # strict: on a tie the earlier (better-scored) combination stays
-            best, chosen = value, [candidates[i] for i in combo]
+        value = float(np.prod(direct[list(free)]) * apart)
+        if value > best:  # strict
+            best, chosen = value, list(combo)
     return chosen
+
+
+def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], config: InitClusterConfig) -> list[Cluster]:
+    """The K candidates of `_best_set` (w = `energy_contrast`); the K best-scored if no K candidates are
+    2 x threshold apart."""
+    centres = np.array([c.tdoa for c in candidates])
+    chosen = _best_set(peaks, centres, config.sources, 0, config.energy_contrast, config.threshold_s)
+    return candidates[: config.sources] if chosen is None else [candidates[i] for i in chosen]
 
 
 def _anchored_choice(
     peaks: Sequence[TdoaPeaks], anchor: float, candidates: list[Cluster], config: InitClusterConfig
 ) -> list[float]:
-    """The anchor and the K - 1 candidates more than 2 x threshold from it (and from each other) that
-    maximise prod directness x prod (1 - rho) x prod (1 + w |eta_i - eta_j|) over the pairs, the anchor's
-    included (its evidence series taken at its TDOA; its own directness is a common factor), w =
-    `anchored_energy_contrast`. [] if too few candidates."""
-    k, thr = config.sources, config.threshold_s
-    others = [c for c in candidates if abs(c.tdoa - anchor) > 2 * thr]
-    centres = np.array([anchor] + [c.tdoa for c in others])
-    series = evidence(peaks, centres, thr)
-    weight = config.anchored_energy_contrast
-    direct, rho, contrast = directness(series), coactivity(series), _energy_contrast(peaks, series, weight)
-    best, chosen = -np.inf, []
-    for combo in itertools.combinations(range(1, centres.size), k - 1):
-        pairs = list(itertools.combinations((0, *combo), 2))
-        if any(abs(centres[i] - centres[j]) <= 2 * thr for i, j in pairs):
-            continue
-        apart = np.prod([(1.0 - rho[i, j]) * contrast[i, j] for i, j in pairs])
-        value = float(np.prod(direct[list(combo)]) * apart)
-        if value > best:  # strict: on a tie the better-scored candidates stay
-            best, chosen = value, [float(centres[i]) for i in combo]
-    return [anchor, *chosen] if chosen or k == 1 else []
+    """The anchor and the K - 1 candidates of `_best_set` with the anchor fixed (its evidence series taken
+    at its TDOA; w = `anchored_energy_contrast`), all more than 2 x threshold apart; [] if too few."""
+    thr = config.threshold_s
+    centres = np.array([anchor] + [c.tdoa for c in candidates if abs(c.tdoa - anchor) > 2 * thr])
+    chosen = _best_set(peaks, centres, config.sources, 1, config.anchored_energy_contrast, thr)
+    return [] if chosen is None else [float(centres[i]) for i in chosen]
 
 
 def _stats_at(peaks: Sequence[TdoaPeaks], tau: float, config: InitClusterConfig) -> tuple[float, float]:
