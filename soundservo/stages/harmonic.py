@@ -114,8 +114,8 @@ class HarmonicEvidence:
         self._f0: list[np.ndarray] = []
         self._harmonic: list[np.ndarray] = []  # onset-weighted harmonic-bin sums (F, lags), their weights (F,)
         self._harmonic_w: list[np.ndarray] = []
-        self._all: list[np.ndarray] = []  # onset-weighted all-bin sums (F, lags), their weights (F,)
-        self._all_w: list[np.ndarray] = []
+        self._all = np.zeros(_LAGS.size)  # onset-weighted all-bin sum over every frame so far, its weight
+        self._all_w = 0.0
 
     @property
     def frames(self) -> int:
@@ -164,8 +164,8 @@ class HarmonicEvidence:
         self._f0.append(F0[best])
         self._harmonic.append(np.real((weighted * mask) @ self._steer.T))
         self._harmonic_w.append((onset * mask).sum(axis=1))
-        self._all.append(np.real(weighted @ self._steer.T))
-        self._all_w.append(onset.sum(axis=1))
+        self._all += np.real(weighted.sum(axis=0) @ self._steer.T)
+        self._all_w += float(onset.sum())
 
     def _onset(self, power: np.ndarray) -> np.ndarray:
         """Share of each bin's power that is new over the ONSET frames before it (F, bins), in [0, 1]."""
@@ -190,7 +190,7 @@ class HarmonicEvidence:
         wh = h[voiced]
         harmonic = (wh[:, None] * np.concatenate(self._harmonic)[voiced]).sum(axis=0)
         harmonic /= max(float((wh * np.concatenate(self._harmonic_w)[voiced]).sum()), 1e-20)
-        broadband = np.concatenate(self._all).sum(axis=0) / max(float(np.concatenate(self._all_w).sum()), 1e-20)
+        broadband = self._all / max(self._all_w, 1e-20)
         # digital silence has a flat spectrum: every frame's best f0 the same, "continuous", harmonicity 0
         voicing = float(np.mean(continues[voiced])) if np.mean(wh) >= MIN_HARMONICITY else 0.0
         return _LAGS, harmonic - CONTRAST * broadband, voicing
