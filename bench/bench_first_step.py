@@ -122,13 +122,14 @@ def paper_b(seed: int, seconds: float) -> tuple[np.ndarray, np.ndarray]:
 def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[list[TdoaPeaks], np.ndarray, Audio]:
     """Peaks of one still room, its true TDOAs in scenario order (speech, bursts), and its audio as
     captured (16 kHz int16: what `init-cluster` reads from /audio for the voiced anchor)."""
-    if condition in ("rooms", "speech"):
+    if condition in ("rooms", "speech", "ism"):
         room = rooms.still(seed, seconds)
         truth = rooms.truth(room)[0]
         if condition == "speech":
             room = dataclasses.replace(room, bursts_xy=None)
             truth = rooms.truth(room)[0][:1]
-        audio = rooms.render(room).astype(np.float64)
+        render = rooms.render_ism if condition == "ism" else rooms.render
+        audio = render(room).astype(np.float64)
     else:
         audio, truth = paper_b(seed, seconds)
     pcm = np.round(np.clip(audio.astype(np.float64), -1, 1) * 32767)
@@ -162,7 +163,9 @@ def main() -> None:
     ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
     ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
     ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
-    ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "speech"])
+    ap.add_argument(
+        "--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "speech", "ism"]
+    )
     ap.add_argument("--seconds", type=float, default=12.0, help="audio per room (s); N=150 needs 8.1 s, 200 11 s")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
     args = ap.parse_args()

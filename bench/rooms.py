@@ -23,10 +23,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.signal import fftconvolve
 
 from soundservo.log.records import TdoaPeaks
 from soundservo.sim.acoustics import Emitter, Renderer, RoomModel
-from soundservo.sim.geometry import exact_tdoa
+from soundservo.sim.geometry import exact_tdoa, mic_positions, robot_to_room
 from soundservo.sim.signals import LoopedSignal, fan_noise, file_signal, noise_bursts, ventilation_noise
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
 
@@ -195,3 +196,44 @@ def window_truth(peaks: list[TdoaPeaks], room: Room, tdoa: TdoaConfig) -> np.nda
     length = tdoa.frames * tdoa.frame_length
     centre = np.array([p.stamp for p in peaks]) * 1e-9 - length / 2
     return tr[np.clip((centre / BLOCK).astype(int), 0, len(tr) - 1)]
+
+
+def render_ism(room: Room, max_order: int = 40) -> np.ndarray:
+    """The same still room heard through pyroomacoustics' image-source model instead of the simulator's
+    renderer: every emitter (speech, bursts, the robot's fan, the ventilation) its own full response (no
+    shared statistical tail), image order capped at `max_order` (so the measured decay is shorter than
+    the drawn RT60 in the largest, most reverberant rooms), the same levels, sensor noise at the room's
+    SNR against the target sources, -30 dBFS. (n, 2) at 16 kHz, cached in CACHE."""
+    import pyroomacoustics as pra
+
+    path = CACHE / f"ism-{max_order}-{room.key()}.npy"
+    if path.exists():
+        return np.load(path)
+    n = round(room.seconds * RATE)
+    emitters = [(_speech(room), 0.0, (*room.speech_path[0], room.heights[0]), True)]
+    if room.bursts_xy is not None:
+        emitters.append((noise_bursts(RATE, room.seed + 7), room.bursts_db, (*room.bursts_xy, room.heights[1]), True))
+    fan = robot_to_room(room.robot, (-0.1, 0.0))
+    emitters.append((fan_noise(RATE, room.seed + 8), -22.0, (fan[0], fan[1], 0.3), False))
+    emitters.append(
+        (ventilation_noise(RATE, room.seed + 9), -10.0, (room.size[0] - 0.4, 0.4, room.size[2] - 0.3), False)
+    )
+    e_abs, order = pra.inverse_sabine(room.rt60, room.size)
+    mics = np.column_stack([mic_positions(room.robot, D_X, D), np.full(2, MIC_HEIGHT)]).T  # (3, 2) left, right
+    parts = []
+    for sig, gain_db, pos, _ in emitters:
+        r = pra.ShoeBox(list(room.size), fs=RATE, materials=pra.Material(e_abs), max_order=min(order, max_order),
+                        air_absorption=True)  # fmt: skip
+        r.add_source(list(pos))
+        r.add_microphone_array(mics)
+        r.compute_rir()
+        s = 10 ** (gain_db / 20) * sig.samples(0, n)
+        parts.append(np.stack([fftconvolve(s, r.rir[m][0])[:n] for m in range(2)], axis=1))
+    target = sum(p for p, e in zip(parts, emitters, strict=True) if e[3])
+    ref = float(np.mean(target**2))
+    rng = np.random.default_rng([room.seed, 13])
+    out = sum(parts) + np.sqrt(ref * 10 ** (-room.snr_db / 10)) * rng.standard_normal((n, 2))
+    out = (out * 0.0316 / np.sqrt(ref)).astype(np.float32)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    np.save(path, out)
+    return out

@@ -41,10 +41,10 @@ taken. eta_i is the rank correlation of cluster i's evidence with the windows' e
 drives the energy, and its direct path and its reflections follow it alike, while a second source's
 peaks give way when the first is loud (eta < 0). A reflection family whose peaks come and go with the
 other source and the room more than with its own source's activity (rho near 0; paper-b's start pose has
-one at +8.6 samples: the speech's second-order images) is then told from the second source by eta (the
-speech's reflection near 0, the bursts near -0.4). The cue is off by default (energy_contrast = 0: it
-wins on paper-b's geometry and loses a few rooms of the generated ones; see InitClusterConfig). With
-K = 1 both selections are the same (the best-scored cluster).
+one at +8.6 samples that the speech alone and the bursts alone each produce, so it follows both) is
+then told from the second source by eta (that cluster near 0, the bursts near -0.4). The cue is off by
+default (energy_contrast = 0: it wins on paper-b's geometry and loses a few rooms of the generated ones;
+see InitClusterConfig). With K = 1 both selections are the same (the best-scored cluster).
 
 Anchoring on a voice (`anchor="harmonic"`, beyond the paper, the default for K >= 2): next to a
 broadband source a talker's direct path is often not among the clusters at all (the broadband source

@@ -1,0 +1,49 @@
+"""bench/rooms.py's pyroomacoustics rendering of a still room (the first-step bench's "ism" condition)."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from bench import rooms
+
+
+@pytest.fixture
+def room(tmp_path, monkeypatch):
+    monkeypatch.setattr(rooms, "CACHE", tmp_path)
+    # a dry room, both sources within reach of their direct sound: the TDOAs must be the geometry's
+    return dataclasses.replace(rooms.still(3, 2.0), rt60=0.3, snr_db=30.0)
+
+
+def _gcc_phat_peaks(x: np.ndarray, max_lag: int) -> np.ndarray:
+    """Lags (samples, right relative to left) of the local maxima of the whole-signal GCC-PHAT, best first."""
+    n = 2 * x.shape[0]
+    cross = np.fft.rfft(x[:, 1], n) * np.conj(np.fft.rfft(x[:, 0], n))
+    cc = np.fft.irfft(cross / np.maximum(np.abs(cross), 1e-20), 16 * n)  # 1/16-sample grid
+    lags = np.arange(-16 * max_lag, 16 * max_lag + 1)
+    v = cc[lags % cc.size]
+    peaks = [i for i in range(1, v.size - 1) if v[i] >= v[i - 1] and v[i] >= v[i + 1]]
+    return lags[sorted(peaks, key=lambda i: -v[i])] / 16.0
+
+
+def test_ism_render_hears_each_source_at_its_true_tdoa(room):
+    """The broadband bursts own the whole-signal GCC-PHAT; heard alone, the speech owns it (its peak
+    is pulled by the bursts' side lobes when both play). Left/right and the mirror sign are checked too."""
+    speech, bursts = rooms.truth(room)[0] * rooms.RATE  # samples
+    both = rooms.render_ism(room)
+    assert both.shape == (round(room.seconds * rooms.RATE), 2)
+    assert np.all(np.isfinite(both)) and np.abs(both).max() < 1.0
+    assert abs(_gcc_phat_peaks(both.astype(np.float64), 16)[0] - bursts) <= 0.5
+    alone = rooms.render_ism(dataclasses.replace(room, bursts_xy=None)).astype(np.float64)
+    assert abs(_gcc_phat_peaks(alone, 16)[0] - speech) <= 0.5
+
+
+def test_ism_render_is_cached_and_repeatable(room):
+    first = rooms.render_ism(room)
+    assert list(rooms.CACHE.glob("ism-*.npy"))
+    np.testing.assert_array_equal(rooms.render_ism(room), first)
