@@ -67,6 +67,8 @@ VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given bu
     "anchor E=0": {"anchored_energy_contrast": 0.0},  # the energy cue's weight with the anchor
     "anchor E=0.5": {"anchored_energy_contrast": 0.5},
     "anchor E=2": {"anchored_energy_contrast": 2.0},
+    "anchor onset=0": {"anchored_onset_weight": 0.0},  # the onset cue's power (0: the rule before it)
+    "anchor onset=0.5": {"anchored_onset_weight": 0.5},
     "anchor minf=0.3": {"min_frequency": 0.3},  # more candidates for the second source
     "anchor minf=0.25": {"min_frequency": 0.25},
     "anchor cand=12": {"candidates": 12},

@@ -65,6 +65,13 @@ __all__ = ["command"]
     help="With a voiced anchor: weight of the energy cue in choosing the other sources (the voice drives "
     "the windows' energy; a second source's peaks give way to it, its reflections do not); 0 = off.",
 )
+@field_option(
+    "init_cluster",
+    "anchored_onset_weight",
+    help="With a voiced anchor: power of each other cluster's onset correlation (how strongly its TDOA is "
+    "heard in the 8 ms frames where the sound's power rises: the direct sound leads its reflections) in "
+    "its directness; 0 = off.",
+)
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -127,7 +134,7 @@ def _print_table(stage: object) -> None:
         return
     chosen = set() if stage.result is None else {round(t, 12) for t in stage.result.tdoa}  # type: ignore[attr-defined]
     table = Table(title="init-cluster: clusters of TDOA peaks (best first)")
-    for col in ("TDOA (us)", "bearing (deg)", "frequency", "mean rank", "score", "directness", "chosen"):
+    for col in ("TDOA (us)", "bearing (deg)", "frequency", "mean rank", "score", "directness", "onset", "chosen"):
         table.add_column(col, justify="right")
     import math
 
@@ -139,8 +146,12 @@ def _print_table(stage: object) -> None:
     a = peaks[0].a  # (A of the input's microphone pair)
     shown = clusters[:8]
     # what --selection coactivity weighs
-    series = evidence(peaks, np.array([c.tdoa for c in shown]), config.threshold_s)
-    for c, direct in zip(shown, directness(series), strict=True):
+    centres = np.array([c.tdoa for c in shown])
+    series = evidence(peaks, centres, config.threshold_s)
+    onsets = stage.listener.onsets  # type: ignore[attr-defined]
+    heard = onsets is not None and onsets.weight > 0  # what the anchored choice also weighs
+    onset = [f"{v:.3f}" for v in onsets.correlation(centres)] if heard else ["-"] * len(shown)
+    for c, direct, on in zip(shown, directness(series), onset, strict=True):
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
         note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")
         table.add_row(
@@ -150,6 +161,7 @@ def _print_table(stage: object) -> None:
             f"{c.mean_rank:.2f}",
             f"{c.score:.3f}",
             f"{direct:.3f}",
+            on,
             note,
         )
     console = Console(stderr=True)

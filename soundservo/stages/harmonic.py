@@ -42,7 +42,7 @@ import numpy as np
 from soundservo.errors import BadInput
 from soundservo.stages.tdoa import StreamingResampler
 
-__all__ = ["RATE", "HarmonicAnchor", "HarmonicEvidence"]
+__all__ = ["RATE", "HarmonicAnchor", "HarmonicEvidence", "as_float"]
 
 RATE = 16000  # Hz, the analysis rate
 FRAME = 512  # samples (32 ms): harmonics 31 Hz apart are resolved for f0 >= 80 Hz
@@ -78,6 +78,20 @@ class HarmonicAnchor:
     @property
     def found(self) -> bool:
         return bool(np.isfinite(self.tdoa))
+
+
+def as_float(samples: np.ndarray) -> np.ndarray:
+    """Two-channel audio (n, 2), int16 or float at full scale 1, as float64 at full scale 1.
+
+    Raises:
+        BadInput: not two channels, or a float block with NaN or infinity.
+    """
+    x = np.asarray(samples)
+    if x.ndim != 2 or x.shape[1] != 2:
+        raise BadInput(f"/audio for the voiced anchor must have 2 channels, got shape {x.shape}")
+    if x.dtype != np.int16 and not np.all(np.isfinite(x)):
+        raise BadInput("/audio for the voiced anchor holds NaN or infinite samples")
+    return x / 32768.0 if x.dtype == np.int16 else x.astype(np.float64)
 
 
 def _harmonic_table(n_bins: int) -> tuple[np.ndarray, np.ndarray]:
@@ -127,12 +141,7 @@ class HarmonicEvidence:
         Raises:
             BadInput: not two channels, or a float block with NaN or infinity.
         """
-        x = np.asarray(samples)
-        if x.ndim != 2 or x.shape[1] != 2:
-            raise BadInput(f"/audio for the voiced anchor must have 2 channels, got shape {x.shape}")
-        if x.dtype != np.int16 and not np.all(np.isfinite(x)):
-            raise BadInput("/audio for the voiced anchor holds NaN or infinite samples")
-        x = x / 32768.0 if x.dtype == np.int16 else x.astype(np.float64)
+        x = as_float(samples)
         if self._resampler is not None:
             x = self._resampler.process(x)
         self._buffer = np.concatenate([self._buffer, x])

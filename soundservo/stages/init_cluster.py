@@ -52,7 +52,11 @@ owns most bins of every window). The stage then also reads the first step's `/au
 voiced source's TDOA from the bins at its pitch harmonics (`soundservo.stages.harmonic`); that TDOA is
 one of the K, and the K - 1 others are chosen among the clusters more than 2 x threshold from it by the
 co-activity rule above, the anchor's evidence series taken at its TDOA, with the energy cue on
-(`anchored_energy_contrast`: the anchor is the voice that drives the energy). Without a voice (fewer
+(`anchored_energy_contrast`: the anchor is the voice that drives the energy) and each candidate's
+directness multiplied by its onset correlation to the power `anchored_onset_weight`
+(`soundservo.stages.onsets`: how strongly its delay is heard in the 8 ms frames where the sound's power
+rises; the direct sound leads its reflections, and a source that never stops, the paper's bursts, has
+no activity that would tell its direct path from its reflections). Without a voice (fewer
 than `min_voicing` of the most harmonic frames continue the pitch of the frame before) or without
 `/audio` in the input, the rules above apply alone.
 
@@ -67,7 +71,7 @@ from __future__ import annotations
 
 import enum
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,7 +81,10 @@ from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log.records import Audio, Message, TdoaInit, TdoaPeaks
 from soundservo.log.topics import AUDIO, INIT, PEAKS
-from soundservo.stages.harmonic import HarmonicAnchor, HarmonicEvidence
+from soundservo.stages.harmonic import RATE as ANCHOR_RATE
+from soundservo.stages.harmonic import HarmonicAnchor, HarmonicEvidence, as_float
+from soundservo.stages.onsets import OnsetEvidence
+from soundservo.stages.tdoa import StreamingResampler
 
 __all__ = [
     "Anchor",
@@ -169,6 +176,10 @@ class InitClusterConfig:
             anchor, the louder source, follows the windows' energy; a second source's peaks give way to
             it, its reflections do not): bench_first_step on the tune seeds, rooms / paper-b, w = 0 / 0.5
             / 1 / 2: 72/80, 75/85, 72/88, 72/88 %. Without an anchor `energy_contrast` applies.
+        anchored_onset_weight: with a voiced anchor, the power g of each other candidate's onset
+            correlation (onsets.OnsetEvidence, floored at 1e-6) that multiplies its directness; 0 = off
+            (the rule before). bench_first_step, tune seeds, generated rooms / paper-b / the same rooms
+            through pyroomacoustics, g = 0 / 0.25 / 0.5 / 1: 72/88/75, 85/85/82, 85/80/85, 88/70/85 %.
     """
 
     sources: int = 1
@@ -188,6 +199,7 @@ class InitClusterConfig:
     anchor: Anchor = Anchor.HARMONIC
     min_voicing: float = 0.4
     anchored_energy_contrast: float = 1.0
+    anchored_onset_weight: float = 0.25
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -212,7 +224,7 @@ class InitClusterConfig:
             raise BadInput(f"init-cluster: multi_windows must be at least 1, got {self.multi_windows}")
         if self.candidates < 1:
             raise BadInput(f"init-cluster: candidates must be at least 1, got {self.candidates}")
-        for name in ("energy_contrast", "anchored_energy_contrast"):
+        for name in ("energy_contrast", "anchored_energy_contrast", "anchored_onset_weight"):
             if not getattr(self, name) >= 0:  # also refuses NaN
                 raise BadInput(f"init-cluster: {name} must be >= 0, got {getattr(self, name)}")
         try:
@@ -393,14 +405,22 @@ def _energy_contrast(peaks: Sequence[TdoaPeaks], series: np.ndarray, weight: flo
 
 
 def _best_set(
-    peaks: Sequence[TdoaPeaks], centres: np.ndarray, k: int, fixed: int, weight: float, thr: float
+    peaks: Sequence[TdoaPeaks],
+    centres: np.ndarray,
+    k: int,
+    fixed: int,
+    weight: float,
+    thr: float,
+    factor: np.ndarray | None = None,
 ) -> list[int] | None:
     """Indices of the K centres (s) that maximise prod directness x prod (1 - rho) x prod (1 + w |eta_i -
     eta_j|) over their pairs (module docstring), at least 2 x thr apart, the first `fixed` centres always
-    among them (their directness a common factor, left out); None if no such set. On a tie the earlier
-    (better-scored) set stays."""
+    among them (their directness a common factor, left out); each directness multiplied by `factor` (one
+    per centre) if given. None if no such set. On a tie the earlier (better-scored) set stays."""
     series = evidence(peaks, centres, thr)
     direct, rho, contrast = directness(series), coactivity(series), _energy_contrast(peaks, series, weight)
+    if factor is not None:
+        direct = direct * factor
     best, chosen = -np.inf, None
     for free in itertools.combinations(range(fixed, centres.size), k - fixed):
         combo = (*range(fixed), *free)
@@ -422,14 +442,25 @@ def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], conf
     return candidates[: config.sources] if chosen is None else [candidates[i] for i in chosen]
 
 
+OnsetCorrelation = Callable[[np.ndarray], np.ndarray]  # delays (s) -> onset correlation (onsets.OnsetEvidence)
+
+
 def _anchored_choice(
-    peaks: Sequence[TdoaPeaks], anchor: float, candidates: list[Cluster], config: InitClusterConfig
+    peaks: Sequence[TdoaPeaks],
+    anchor: float,
+    candidates: list[Cluster],
+    config: InitClusterConfig,
+    onsets: OnsetCorrelation | None = None,
 ) -> list[float]:
     """The anchor and the K - 1 candidates of `_best_set` with the anchor fixed (its evidence series taken
-    at its TDOA; w = `anchored_energy_contrast`), all more than 2 x threshold apart; [] if too few."""
+    at its TDOA; w = `anchored_energy_contrast`; each directness times the onset correlation to the power
+    `anchored_onset_weight` when `onsets` is given), all more than 2 x threshold apart; [] if too few."""
     thr = config.threshold_s
     centres = np.array([anchor] + [c.tdoa for c in candidates if abs(c.tdoa - anchor) > 2 * thr])
-    chosen = _best_set(peaks, centres, config.sources, 1, config.anchored_energy_contrast, thr)
+    factor = None
+    if onsets is not None and config.anchored_onset_weight > 0:
+        factor = np.maximum(onsets(centres), 1e-6) ** config.anchored_onset_weight
+    chosen = _best_set(peaks, centres, config.sources, 1, config.anchored_energy_contrast, thr, factor)
     return [] if chosen is None else [float(centres[i]) for i in chosen]
 
 
@@ -463,11 +494,18 @@ def _not_enough(clusters: list[Cluster], n: int, config: InitClusterConfig) -> B
     return TooFewSources(msg, zero_excluded=excluded)
 
 
-def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig, anchor: float | None = None) -> TdoaInit:
+def init_cluster(
+    peaks: Sequence[TdoaPeaks],
+    config: InitClusterConfig,
+    anchor: float | None = None,
+    onsets: OnsetCorrelation | None = None,
+) -> TdoaInit:
     """The K most probable TDOAs (s, ascending) of a still scene, from the peaks of its windows.
 
     `anchor`: a voiced source's TDOA (s, from `harmonic.HarmonicEvidence`), one of the K when K >= 2 and
     at least K - 1 eligible clusters lie more than 2 x threshold from it; None (or NaN): the peaks alone.
+    `onsets`: the onset correlation at given delays (`onsets.OnsetEvidence.correlation`), a cue of the
+    anchored choice (`anchored_onset_weight`); None: not used.
 
     Raises:
         BadInput: no windows; K greater than the number of peaks per window p; fewer than K
@@ -483,7 +521,8 @@ def init_cluster(peaks: Sequence[TdoaPeaks], config: InitClusterConfig, anchor: 
     clusters = cluster_peaks(peaks, config)
     eligible = [c for c in clusters if c.eligible]
     if anchor is not None and np.isfinite(anchor) and config.sources > 1:
-        taus = _anchored_choice(peaks, float(anchor), eligible[: max(config.candidates, config.sources)], config)
+        candidates = eligible[: max(config.candidates, config.sources)]
+        taus = _anchored_choice(peaks, float(anchor), candidates, config, onsets)
         if taus:
             return _result(peaks, sorted(taus), config)
     if len(eligible) < config.sources:
@@ -522,26 +561,36 @@ class VoiceListener:
         self.config = config
         self.rate: int | None = None  # of the /audio heard
         self.evidence: HarmonicEvidence | None = None
+        self.onsets: OnsetEvidence | None = None
         self.anchor: HarmonicAnchor | None = None
+        self._resampler: StreamingResampler | None = None
 
     def listen(self, audio: Audio) -> None:
-        """Add one `/audio` block (any rate; the first block's rate is kept)."""
+        """Add one `/audio` block (any rate, resampled to 16 kHz once; the first block's rate is kept)."""
         if not self.config.anchored:
             return
         if self.evidence is None:
             self.rate = audio.rate
-            self.evidence = HarmonicEvidence(audio.rate)
+            self.evidence, self.onsets = HarmonicEvidence(ANCHOR_RATE), OnsetEvidence()
+            if audio.rate != ANCHOR_RATE:
+                self._resampler = StreamingResampler(audio.rate, ANCHOR_RATE)
         elif audio.rate != self.rate:
             raise BadInput(f"/audio changes its sample rate from {self.rate} to {audio.rate} Hz")
-        self.evidence.push(audio.samples)
+        x = as_float(audio.samples)
+        if self._resampler is not None:
+            x = self._resampler.process(x)
+        self.evidence.push(x)
+        assert self.onsets is not None
+        self.onsets.push(x)
 
     def result(self, peaks: Sequence[TdoaPeaks]) -> TdoaInit:
-        """init_cluster of `peaks`, anchored on the voice heard if there is one."""
+        """init_cluster of `peaks`, anchored on the voice heard if there is one (with the onset cue)."""
         if self.evidence is not None and peaks:
             c = self.config
             self.anchor = self.evidence.anchor(peaks[0].a, c.min_voicing, c.zero_width_s if c.zero == "exclude" else 0)
         tau = self.anchor.tdoa if self.anchor is not None else None
-        return init_cluster(peaks, self.config, anchor=tau)
+        onsets = self.onsets.correlation if self.onsets is not None and self.onsets.weight > 0 else None
+        return init_cluster(peaks, self.config, anchor=tau, onsets=onsets)
 
 
 class InitClusterStage:

@@ -41,3 +41,29 @@ def test_init_cluster_anchors_on_the_voice_of_the_logs_audio(run_cli, tmp_path, 
     assert res.exit_code == 0 and "no /audio" not in caplog.text and "anchor" not in res.stderr
     np.testing.assert_array_equal(_init(tmp_path / "j.mcap"), _init(tmp_path / "k.mcap"))
     assert "--anchor [harmonic|none]" in run_cli("init-cluster", "--help").output
+
+
+def test_init_cluster_shows_and_takes_the_onset_cue(run_cli, tmp_path):
+    """The table gives each cluster's onset correlation when a voice was heard (a dash without /audio);
+    --anchored-onset-weight sets the cue's power (0 = off) and is in --help and the log's metadata."""
+    wav = tmp_path / "scene.wav"
+    sf.write(wav, scene(seconds=9.0), 16000, subtype="PCM_16")
+    audio, peaks, bare = tmp_path / "a.mcap", tmp_path / "p.mcap", tmp_path / "bare.mcap"
+    assert run_cli("capture", "--wav", wav, "-o", audio).exit_code == 0
+    assert run_cli("tdoa", audio, "-o", peaks).exit_code == 0
+    assert run_cli("tdoa", audio, "--no-passthrough", "-o", bare).exit_code == 0
+    res = run_cli("init-cluster", peaks, "--sources", "2", "--anchored-onset-weight", "0", "-o", tmp_path / "i.mcap")
+    assert res.exit_code == 0 and "onset" in res.stderr
+    rows = [line for line in res.stderr.splitlines() if "yes" in line]
+    assert len(rows) == 1 and "-" not in rows[0].split("│")[7]  # a number in the onset column
+    np.testing.assert_allclose(_init(tmp_path / "i.mcap"), [-9 * SAMPLE, 6 * SAMPLE], atol=0.5 * SAMPLE)
+    with LogReader(tmp_path / "i.mcap") as r:
+        list(r.entries())  # the metadata records are read with the log
+        params = [dict(v)["parameters"] for _, v in r.metadata if dict(v).get("stage") == "init_cluster"]
+    assert len(params) == 1 and '"anchored_onset_weight": 0.0' in params[0]
+    res = run_cli("init-cluster", bare, "--sources", "2", "-o", tmp_path / "j.mcap")
+    rows = [line for line in res.stderr.splitlines() if "yes" in line]
+    assert rows and all(row.split("│")[7].strip() == "-" for row in rows)
+    res = run_cli("init-cluster", peaks, "--sources", "2", "--anchored-onset-weight", "-1", "-o", tmp_path / "k.mcap")
+    assert res.exit_code == 2 and "anchored_onset_weight" in res.stderr
+    assert "--anchored-onset-weight" in run_cli("init-cluster", "--help").output

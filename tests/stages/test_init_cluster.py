@@ -493,3 +493,30 @@ def test_the_anchored_choice_weighs_the_energy_cue(seed: int) -> None:
     np.testing.assert_allclose(init_cluster(peaks, on, anchor=where["s1"]).tdoa, right, atol=0.3 * SAMPLE)
     with pytest.raises(BadInput, match="anchored_energy_contrast"):
         InitClusterConfig(anchored_energy_contrast=-1.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_anchored_choice_weighs_the_onset_cue(seed: int) -> None:
+    """drowned_voice with the voice as the anchor: the co-activity rule takes S1 (more direct than its
+    reflection, which the peaks cannot tell from S1 otherwise). An onset correlation is a factor
+    (onset ** anchored_onset_weight) on each candidate's directness: one that hears the reflection
+    500 times as strongly at the onsets turns the choice at weight 1 (0.6 / 0.45 directness is only
+    1.3 times), not at weight 0; a flat one changes nothing; None is the rule without it."""
+    peaks, where = drowned_voice(150, seed)
+    voice, s1, echo = where["voice"], where["s1"], where["reflection"]
+
+    def onsets(taus: np.ndarray) -> np.ndarray:
+        return np.where(np.abs(taus - echo) < 0.5 * SAMPLE, 0.5, 0.001)
+
+    default = InitClusterConfig(sources=2)
+    assert default.anchored_onset_weight == 0.25
+    for config, used, expected in [
+        (default, None, s1),
+        (default, lambda taus: np.full(taus.shape, 0.3), s1),
+        (InitClusterConfig(sources=2, anchored_onset_weight=0.0), onsets, s1),
+        (InitClusterConfig(sources=2, anchored_onset_weight=1.0), onsets, echo),
+    ]:
+        init = init_cluster(peaks, config, anchor=voice, onsets=used)
+        np.testing.assert_allclose(init.tdoa, sorted([voice, expected]), atol=0.3 * SAMPLE)
+    with pytest.raises(BadInput, match="anchored_onset_weight"):
+        InitClusterConfig(anchored_onset_weight=-0.5)
