@@ -32,7 +32,7 @@ ONE_SAMPLE = 1.0 / FS
 PAPER = dict(
     taper="rect", pooling="max", analysis_frame=None, frame_overlap=0.0, context=1, weighting="phat", gate_score=None,
     onset_frames=0, context_decay=1.0
-)
+)  # fmt: skip
 
 
 def gcc_phat(sig: np.ndarray, refsig: np.ndarray, fs: int = 1, max_tau: float | None = None, interp: int = 16):
