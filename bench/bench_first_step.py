@@ -73,7 +73,14 @@ VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given bu
     "anchor minf=0.25": {"min_frequency": 0.25},
     "anchor cand=12": {"candidates": 12},
 }
-ONE_SOURCE = {"default": {}, "N=100": {"windows": 100}, "N=150": {"windows": 150}}  # K = 1: no selection
+ONE_SOURCE = {  # K = 1: no selection; the onset cue's power (0: the best-scored cluster, the rule before it)
+    "default": {},
+    "onset=0": {"onset_weight": 0.0},
+    "onset=0.25": {"onset_weight": 0.25},
+    "onset=1": {"onset_weight": 1.0},
+    "N=100": {"windows": 100},
+    "N=150": {"windows": 150},
+}
 
 
 def parse_settings(items: list[str]) -> dict[str, object]:

@@ -91,7 +91,7 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
     "first-n100": (None, lambda scenario: {"init_cluster": {"multi_windows": 100}}),
     "first-no-anchor": (None, lambda scenario: {"init_cluster": {"anchor": "none"}}),  # before the voiced anchor
-    "first-no-onset": (None, lambda scenario: {"init_cluster": {"anchored_onset_weight": 0.0}}),  # before the onset cue
+    "first-no-onset": (None, lambda scenario: {"init_cluster": {"anchored_onset_weight": 0.0, "onset_weight": 0.0}}),
     "first-n200": (None, lambda scenario: {"init_cluster": {"multi_windows": 200}}),
     # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
     "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),

@@ -72,6 +72,13 @@ __all__ = ["command"]
     "heard in the 8 ms frames where the sound's power rises: the direct sound leads its reflections) in "
     "its directness; 0 = off.",
 )
+@field_option(
+    "init_cluster",
+    "onset_weight",
+    help="One source: power of each cluster's onset correlation (also read from /audio) in its score, the "
+    "best product chosen (the direct sound leads its reflections at every onset); 0 = the best-scored "
+    "cluster (the paper).",
+)
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -117,9 +124,9 @@ def command(
         with open_output(output, overwrite=overwrite) as writer:
             meta = stage_metadata(stage.name, config.parameters("init_cluster"))
             run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)
-        if config.init_cluster.anchored and stage.listener.evidence is None:
+        if config.init_cluster.listens and stage.listener.onsets is None:
             logging.getLogger("soundservo").warning(
-                "%s: no /audio to listen for a voice in (tdoa --no-passthrough?): the peaks alone", input
+                "%s: no /audio to listen to for a voice or onsets (tdoa --no-passthrough?): the peaks alone", input
             )
     finally:
         _print_table(stage)

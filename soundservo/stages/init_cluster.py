@@ -176,6 +176,11 @@ class InitClusterConfig:
             anchor, the louder source, follows the windows' energy; a second source's peaks give way to
             it, its reflections do not): bench_first_step on the tune seeds, rooms / paper-b, w = 0 / 0.5
             / 1 / 2: 72/80, 75/85, 72/88, 72/88 %. Without an anchor `energy_contrast` applies.
+        onset_weight: one source: the power g of the onset correlation (onsets.OnsetEvidence, floored at
+            1e-6) that multiplies each of the `candidates` best clusters' score, the best product chosen
+            (the stage then also reads /audio); 0 = off, the best-scored cluster (the paper).
+            bench_first_step --condition speech (2.1 s), g = 0 / 0.25 / 0.5 / 1 / 2: tune 68 / 78 / 88 /
+            88 / 88 %, report 98 % each.
         anchored_onset_weight: with a voiced anchor, the power g of each other candidate's onset
             correlation (onsets.OnsetEvidence, floored at 1e-6) that multiplies its directness; 0 = off
             (the rule before). bench_first_step, tune seeds, generated rooms / paper-b / the same rooms
@@ -200,6 +205,7 @@ class InitClusterConfig:
     min_voicing: float = 0.4
     anchored_energy_contrast: float = 1.0
     anchored_onset_weight: float = 0.25
+    onset_weight: float = 0.5
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -224,7 +230,7 @@ class InitClusterConfig:
             raise BadInput(f"init-cluster: multi_windows must be at least 1, got {self.multi_windows}")
         if self.candidates < 1:
             raise BadInput(f"init-cluster: candidates must be at least 1, got {self.candidates}")
-        for name in ("energy_contrast", "anchored_energy_contrast", "anchored_onset_weight"):
+        for name in ("energy_contrast", "anchored_energy_contrast", "anchored_onset_weight", "onset_weight"):
             if not getattr(self, name) >= 0:  # also refuses NaN
                 raise BadInput(f"init-cluster: {name} must be >= 0, got {getattr(self, name)}")
         try:
@@ -238,6 +244,11 @@ class InitClusterConfig:
     def anchored(self) -> bool:
         """Whether the first step looks for a voiced anchor in /audio (K >= 2 and anchor "harmonic")."""
         return self.sources > 1 and self.anchor == "harmonic"
+
+    @property
+    def listens(self) -> bool:
+        """Whether the first step reads /audio: for a voiced anchor, or for the onset cue of one source."""
+        return self.anchored or (self.sources == 1 and self.onset_weight > 0)
 
     @property
     def window_count(self) -> int:
@@ -505,7 +516,7 @@ def init_cluster(
     `anchor`: a voiced source's TDOA (s, from `harmonic.HarmonicEvidence`), one of the K when K >= 2 and
     at least K - 1 eligible clusters lie more than 2 x threshold from it; None (or NaN): the peaks alone.
     `onsets`: the onset correlation at given delays (`onsets.OnsetEvidence.correlation`), a cue of the
-    anchored choice (`anchored_onset_weight`); None: not used.
+    anchored choice (`anchored_onset_weight`) and of one source's (`onset_weight`); None: not used.
 
     Raises:
         BadInput: no windows; K greater than the number of peaks per window p; fewer than K
@@ -528,6 +539,8 @@ def init_cluster(
     if len(eligible) < config.sources:
         raise _not_enough(clusters, len(peaks), config)
     chosen = eligible[: config.sources]
+    if config.sources == 1 and onsets is not None and config.onset_weight > 0:
+        chosen = [_onset_choice(eligible[: config.candidates], config.onset_weight, onsets)]
     if config.selection == "coactivity" and config.sources > 1:
         chosen = _coactive_choice(peaks, eligible[: max(config.candidates, config.sources)], config)
     chosen.sort(key=lambda c: c.tdoa)
@@ -539,6 +552,12 @@ def init_cluster(
         windows=len(peaks),
         desired=config.desired,
     )
+
+
+def _onset_choice(candidates: list[Cluster], power: float, onsets: OnsetCorrelation) -> Cluster:
+    """One source: the candidate with the largest score x onset correlation ** power (the first of a tie)."""
+    strength = np.maximum(onsets(np.array([c.tdoa for c in candidates])), 1e-6) ** power
+    return candidates[int(np.argmax(np.array([c.score for c in candidates]) * strength))]
 
 
 def _result(peaks: Sequence[TdoaPeaks], taus: list[float], config: InitClusterConfig) -> TdoaInit:
@@ -567,11 +586,12 @@ class VoiceListener:
 
     def listen(self, audio: Audio) -> None:
         """Add one `/audio` block (any rate, resampled to 16 kHz once; the first block's rate is kept)."""
-        if not self.config.anchored:
+        if not self.config.listens:
             return
-        if self.evidence is None:
+        if self.onsets is None:
             self.rate = audio.rate
-            self.evidence, self.onsets = HarmonicEvidence(ANCHOR_RATE), OnsetEvidence()
+            self.onsets = OnsetEvidence()
+            self.evidence = HarmonicEvidence(ANCHOR_RATE) if self.config.anchored else None
             if audio.rate != ANCHOR_RATE:
                 self._resampler = StreamingResampler(audio.rate, ANCHOR_RATE)
         elif audio.rate != self.rate:
@@ -579,8 +599,8 @@ class VoiceListener:
         x = as_float(audio.samples)
         if self._resampler is not None:
             x = self._resampler.process(x)
-        self.evidence.push(x)
-        assert self.onsets is not None
+        if self.evidence is not None:
+            self.evidence.push(x)
         self.onsets.push(x)
 
     def result(self, peaks: Sequence[TdoaPeaks]) -> TdoaInit:
@@ -602,7 +622,7 @@ class InitClusterStage:
 
     def __init__(self, config: InitClusterConfig) -> None:
         self.config = config
-        self.topics = frozenset({PEAKS, AUDIO}) if config.anchored else frozenset({PEAKS})
+        self.topics = frozenset({PEAKS, AUDIO}) if config.listens else frozenset({PEAKS})
         self._peaks: list[TdoaPeaks] = []
         self._last_time = 0
         self.result: TdoaInit | None = None

@@ -198,7 +198,7 @@ class ServoStage:
             raise BadInput(f"init-cluster is set for {self.init_config.sources} sources, desired values for {k}")
         self._init_given = self.init is not None
         self._listener = VoiceListener(self.init_config)
-        if not self._init_given and self.init_config.anchored:  # the first step also listens for a voice
+        if not self._init_given and self.init_config.listens:  # the first step also listens (voice, onsets)
             self.topics = self.topics | {topics.AUDIO}
         self.tracker: Tracker | None = None
         self._first: list[TdoaPeaks] = []

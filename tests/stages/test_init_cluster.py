@@ -451,8 +451,9 @@ def test_an_anchor_without_other_candidates_falls_back_to_the_clusters() -> None
 def test_the_stage_anchors_on_the_voice_it_hears_in_the_audio() -> None:
     """End to end on a synthetic scene (tests/stages/test_harmonic.py): a voice at +6 samples and a
     white noise 3 dB louder at -9, both pure delays; the stage reads /audio and /tdoa/peaks in log
-    order, anchors on the voice and finds the noise among the clusters. One source, anchor "none" or
-    no /audio: the peaks alone (the stage does not subscribe to /audio then)."""
+    order, anchors on the voice and finds the noise among the clusters. Anchor "none", or one source
+    without the onset cue: the peaks alone (the stage does not subscribe to /audio then); one source
+    with it: the onsets only."""
     from test_harmonic import scene
 
     from soundservo.log.records import Audio
@@ -470,11 +471,17 @@ def test_the_stage_anchors_on_the_voice_it_hears_in_the_audio() -> None:
     assert 6.0 * SAMPLE - 0.5 * SAMPLE < stage.listener.anchor.tdoa < 6.0 * SAMPLE + 0.5 * SAMPLE
     # the audio heard is the first step's: it stops at the N-th window
     assert stage.listener.evidence.frames <= (peaks[149].stamp * RATE / 1e9) / 256
-    for config in (InitClusterConfig(sources=1), InitClusterConfig(sources=2, anchor="none")):  # type: ignore[arg-type]
+    for config in (InitClusterConfig(sources=1, onset_weight=0.0), InitClusterConfig(sources=2, anchor="none")):  # type: ignore[arg-type]
         plain = InitClusterStage(config)
         assert plain.topics == {"/tdoa/peaks"}
-        run_stage(plain, msgs)
-        assert plain.listener.anchor is None
+        assert len(list(run_stage(plain, msgs))) == 1
+        assert plain.listener.anchor is None and plain.listener.onsets is None
+    # one source with the onset cue (the default) reads /audio for the onsets only, never for a voice
+    one = InitClusterStage(InitClusterConfig(sources=1))
+    assert one.topics == {"/audio", "/tdoa/peaks"}
+    (init,) = run_stage(one, msgs)
+    assert one.listener.onsets is not None and one.listener.onsets.weight > 0
+    assert one.listener.evidence is None and one.listener.anchor is None
     with pytest.raises(BadInput, match="anchor"):
         InitClusterConfig(anchor="pitch")  # type: ignore[arg-type]
 
@@ -520,3 +527,29 @@ def test_the_anchored_choice_weighs_the_onset_cue(seed: int) -> None:
         np.testing.assert_allclose(init.tdoa, sorted([voice, expected]), atol=0.3 * SAMPLE)
     with pytest.raises(BadInput, match="anchored_onset_weight"):
         InitClusterConfig(anchored_onset_weight=-0.5)
+
+
+def test_one_source_weighs_the_onset_cue() -> None:
+    """One source: the best-scored cluster (the paper), unless the onset correlation says otherwise:
+    the score times onset ** onset_weight, over the `candidates` best clusters. Two still sources, S1
+    at -6 and S2 at +2 (reverberant_pair: S1's cluster scores higher); an onset cue 100 times stronger
+    at S2 takes S2 at weight 1, not at weight 0 or without the cue; a flat one keeps S1."""
+    peaks, where = reverberant_pair(60, 0)
+    s1, s2 = where["s1"], where["s2"]
+
+    def onsets(taus: np.ndarray) -> np.ndarray:
+        return np.where(np.abs(taus - s2) < 0.5 * SAMPLE, 0.3, 0.003)
+
+    default = InitClusterConfig(sources=1)
+    assert default.onset_weight == 0.5 and default.listens
+    for config, used, expected in [
+        (default, None, s1),
+        (default, lambda taus: np.full(taus.shape, 0.2), s1),
+        (InitClusterConfig(sources=1, onset_weight=0.0), onsets, s1),
+        (InitClusterConfig(sources=1, onset_weight=1.0), onsets, s2),
+    ]:
+        init = init_cluster(peaks, config, onsets=used)
+        np.testing.assert_allclose(init.tdoa, [expected], atol=0.3 * SAMPLE)
+    assert not InitClusterConfig(sources=1, onset_weight=0.0).listens
+    with pytest.raises(BadInput, match="onset_weight"):
+        InitClusterConfig(onset_weight=float("nan"))
