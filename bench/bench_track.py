@@ -34,9 +34,9 @@ sys.path.insert(0, str(ROOT))
 from bench import rooms  # noqa: E402
 from bench.bench_first_step import parse_settings, tdoa_config  # noqa: E402
 from soundservo.errors import BadInput  # noqa: E402
-from soundservo.log.records import TdoaPeaks  # noqa: E402
+from soundservo.log.records import Audio, TdoaPeaks  # noqa: E402
 from soundservo.presets import PRESETS  # noqa: E402
-from soundservo.stages.init_cluster import InitClusterConfig, init_cluster  # noqa: E402
+from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener  # noqa: E402
 from soundservo.stages.tdoa import TdoaConfig  # noqa: E402
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt  # noqa: E402
 
@@ -57,24 +57,34 @@ TRACKERS = {  # rows: the paper preset with these fields changed ("default" = th
 }
 
 
-def scene(condition: str, seed: int, rt60: float, tdoa: TdoaConfig) -> tuple[list[TdoaPeaks], np.ndarray, int]:
-    """Peaks, truth per window (windows, K) in label order, and the speech's label."""
+def scene(condition: str, seed: int, rt60: float, tdoa: TdoaConfig) -> tuple[list[TdoaPeaks], np.ndarray, int, Audio]:
+    """Peaks, truth per window (windows, K) in label order, the speech's label, and the audio as captured
+    (16 kHz int16: what the first step also reads from /audio)."""
     room = rooms.arc(seed, rt60, bursts=condition == "arc+bursts")
     peaks = rooms.peaks_of(room, tdoa)
     truth = rooms.window_truth(peaks, room, tdoa)
+    pcm = np.round(np.clip(rooms.render(room).astype(np.float64), -1, 1) * 32767).astype(np.int16)
+    audio = Audio(0, rooms.RATE, pcm)
     if condition == "arc":
-        return peaks, truth[:, :1], 0
+        return peaks, truth[:, :1], 0, audio
     order = np.argsort(truth[0])
-    return peaks, truth[:, order], int(np.flatnonzero(order == 0)[0])
+    return peaks, truth[:, order], int(np.flatnonzero(order == 0)[0]), audio
 
 
-def initial(peaks: list[TdoaPeaks], truth: np.ndarray, how: str) -> np.ndarray | None:
-    """The tracker's initial TDOAs (s, ascending); None when init-cluster refuses."""
+FIRST_STEP: dict[str, object] = {}  # InitClusterConfig fields on top of the defaults (--init-cluster)
+
+
+def initial(peaks: list[TdoaPeaks], truth: np.ndarray, how: str, audio: Audio) -> np.ndarray | None:
+    """The tracker's initial TDOAs (s, ascending): the truth, or init-cluster's first step on the first
+    18 windows (1 s, the source still) and the audio heard until the last of them ends, as the stage
+    has them; None when init-cluster refuses."""
     if how == "truth":
         return truth[0]
-    k = truth.shape[1]
+    first = peaks[:18]
+    listener = VoiceListener(InitClusterConfig(sources=truth.shape[1], windows=18, **FIRST_STEP))  # type: ignore[arg-type]
+    listener.listen(Audio(audio.stamp, audio.rate, audio.samples[: round(first[-1].stamp * audio.rate / 1e9)]))
     try:
-        return init_cluster(peaks[:18], InitClusterConfig(sources=k, windows=18)).tdoa
+        return listener.result(first).tdoa
     except BadInput:
         return None
 
@@ -94,13 +104,13 @@ def table(condition: str, seeds: range, rt60: float, tdoa: TdoaConfig, how: str,
     cost: dict[str, list[float]] = {n: [] for n in names}
     front = []
     for seed in seeds:
-        peaks, truth, label = scene(condition, seed, rt60, tdoa)
+        peaks, truth, label, audio = scene(condition, seed, rt60, tdoa)
         best = np.mean(
             [p.tdoa.size > 0 and abs(p.tdoa[0] - t) <= SAMPLE for p, t in zip(peaks, truth[:, label], strict=True)]
         )
         in5 = np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p, t in zip(peaks, truth[:, label], strict=True)])
         front.append((best, in5))
-        init = initial(peaks, truth, how)
+        init = initial(peaks, truth, how, audio)
         for name in names:
             if init is None:
                 within[name].append(0.0)
@@ -132,7 +142,9 @@ def main() -> None:
         "--gate-confidence", nargs="*", default=[], metavar="T", help="rows: the default tracker gated at T (none: off)"
     )
     ap.add_argument("--gate-per-source", action="store_true", help="also the gate rows per source (K >= 2)")
+    ap.add_argument("--init-cluster", nargs="*", default=[], metavar="KEY=VALUE", help="first-step settings on top")
     args = ap.parse_args()
+    FIRST_STEP.update(parse_settings(args.init_cluster))
     for per_source in (False, True) if args.gate_per_source else (False,):
         for value in args.gate_confidence:
             gate = None if value.lower() == "none" else float(value)
