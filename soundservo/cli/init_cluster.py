@@ -109,7 +109,10 @@ def command(
     no two of them rise and fall together, so a source's reflection is not taken for a second source.
     With two or more sources and /audio in LOG (`tdoa` copies it by default), a voice heard in the
     same seconds is one of the K (--anchor harmonic): its TDOA from the bins at its pitch harmonics,
-    the others chosen among the clusters as above. Without a voice, or without /audio, the peaks alone.
+    the others chosen among the clusters as above, each weighed by its onset correlation (how strongly
+    its TDOA is heard where the sound's power rises: the direct sound leads its reflections). One
+    source with /audio: the best-scored clusters reranked by that onset correlation (--onset-weight).
+    Without a voice, or without /audio, the peaks alone.
     A cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata

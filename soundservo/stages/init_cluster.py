@@ -44,7 +44,11 @@ other source and the room more than with its own source's activity (rho near 0; 
 one at +8.6 samples that the speech alone and the bursts alone each produce, so it follows both) is
 then told from the second source by eta (that cluster near 0, the bursts near -0.4). The cue is off by
 default (energy_contrast = 0: it wins on paper-b's geometry and loses a few rooms of the generated ones;
-see InitClusterConfig). With K = 1 both selections are the same (the best-scored cluster).
+see InitClusterConfig). With K = 1 both selections are the same (the best-scored cluster), unless the
+onset cue is on (`onset_weight`, the default, beyond the paper): the stage also reads the first step's
+`/audio` and takes, of the `candidates` best-scored clusters, the one with the largest score x onset
+correlation ** onset_weight (`soundservo.stages.onsets`: a source's direct sound leads its reflections
+at every onset, so a reflection that scores as well as the direct path is heard later).
 
 Anchoring on a voice (`anchor="harmonic"`, beyond the paper, the default for K >= 2): next to a
 broadband source a talker's direct path is often not among the clusters at all (the broadband source

@@ -1,11 +1,14 @@
 """Onset evidence for the first step: how strongly each delay is heard at the sound's onsets.
 
-Beyond the paper (issue 11). The co-activity rule of the first step tells two sources apart, but not the
-direct path of the second source from its own reflections when that source never stops (the paper's
-noise bursts, 25 ms on and 25 ms off, are in every 53 ms window): its family's members then co-vary only
-by who wins a window's peaks, and a weak member that shows when the voice pauses looks more "other" than
-the direct path heard through it. What does tell a direct path from its reflections is precedence: at an
-onset the direct sound arrives first and its reflections milliseconds later.
+Beyond the paper (issue 11); used by init_cluster for one source (the best-scored clusters reranked)
+and for the other sources beside a voiced anchor. The co-activity rule of the first step tells two
+sources apart, but not the direct path of the second source from its own reflections when that source
+never stops (the paper's noise bursts, 25 ms on and 25 ms off, are in every 53 ms window): its
+family's members then co-vary only by who wins a window's peaks, and a weak member that shows when the
+voice pauses looks more "other" than the direct path heard through it. One source's clusters have the
+same trouble: a strong reflection scores as well as the direct path. What does tell a direct path from
+its reflections is precedence: at an onset the direct sound arrives first and its reflections
+milliseconds later.
 
 Over the first step's audio (16 kHz), per 8 ms frame (128 samples, Hann, a hop of 4 ms):
 
