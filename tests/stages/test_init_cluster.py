@@ -480,6 +480,8 @@ def test_the_stage_anchors_on_the_voice_it_hears_in_the_audio() -> None:
     one = InitClusterStage(InitClusterConfig(sources=1))
     assert one.topics == {"/audio", "/tdoa/peaks"}
     (init,) = run_stage(one, msgs)
+    assert init.record.tdoa.size == 1  # one of the two pure delays
+    assert np.min(np.abs(init.record.tdoa[0] - np.array([-9.0, 6.0]) * SAMPLE)) <= 0.5 * SAMPLE
     assert one.listener.onsets is not None and one.listener.onsets.weight > 0
     assert one.listener.evidence is None and one.listener.anchor is None
     with pytest.raises(BadInput, match="anchor"):
