@@ -577,8 +577,9 @@ def _result(peaks: Sequence[TdoaPeaks], taus: list[float], config: InitClusterCo
 
 
 class VoiceListener:
-    """The first step's ear for a voiced anchor: the `/audio` heard until the first step ends, and the
-    anchor found in it (harmonic.HarmonicEvidence). Used by the init-cluster stage and by servo."""
+    """The first step's ear: the `/audio` heard until the first step ends, the voiced anchor found in it
+    (harmonic.HarmonicEvidence, K >= 2) and its onset evidence (onsets.OnsetEvidence). Used by the
+    init-cluster stage, by servo and by the simulator."""
 
     def __init__(self, config: InitClusterConfig) -> None:
         self.config = config
@@ -618,8 +619,8 @@ class VoiceListener:
 
 
 class InitClusterStage:
-    """Stage: consume `/tdoa/peaks` (and `/audio` for a voiced anchor), emit one `/tdoa/init` after N
-    windows (or at the end of input)."""
+    """Stage: consume `/tdoa/peaks` (and `/audio` for a voiced anchor and the onset cue), emit one
+    `/tdoa/init` after N windows (or at the end of input)."""
 
     name = "init_cluster"
     writes = frozenset({INIT})
