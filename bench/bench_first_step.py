@@ -7,6 +7,9 @@ Conditions (the robot still; see bench/rooms.py):
              (signals, tail and sensor noise change with the seed, the geometry does not);
     speech:  the same generated rooms without the burst source: ONE source (K = 1; the robot's fan and
              the ventilation are still there), the first step of paper-a and hard-behind.
+    ism:     the generated rooms through pyroomacoustics' image sources (bench/rooms.render_ism: every
+             emitter its own response, no shared late tail);
+    talkers: the same with a second talker in place of the bursts, 0-6 dB below the first voice.
 Each room's audio (12 s by default: N = 150 and 200 need 8.1 and 10.7 s) is rendered once at 16 kHz
 (about 0.5 s per room) and cached in --cache (default /tmp/i11b-cache, which holds 6 s renders;
 /tmp/s2-fs-cache holds the 12 s ones); the TDOA stage runs with
@@ -131,14 +134,18 @@ def paper_b(seed: int, seconds: float) -> tuple[np.ndarray, np.ndarray]:
 def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[list[TdoaPeaks], np.ndarray, Audio]:
     """Peaks of one still room, its true TDOAs in scenario order (speech, bursts), and its audio as
     captured (16 kHz int16: what `init-cluster` reads from /audio for the voiced anchor)."""
-    if condition in ("rooms", "speech", "ism"):
+    if condition in ("rooms", "speech", "ism", "talkers"):
         room = rooms.still(seed, seconds)
         truth = rooms.truth(room)[0]
         if condition == "speech":
             room = dataclasses.replace(room, bursts_xy=None)
             truth = rooms.truth(room)[0][:1]
-        render = rooms.render_ism if condition == "ism" else rooms.render
-        audio = render(room).astype(np.float64)
+        if condition == "ism":
+            audio = rooms.render_ism(room).astype(np.float64)
+        elif condition == "talkers":
+            audio = rooms.render_ism(room, talker=True).astype(np.float64)
+        else:
+            audio = rooms.render(room).astype(np.float64)
     else:
         audio, truth = paper_b(seed, seconds)
     pcm = np.round(np.clip(audio.astype(np.float64), -1, 1) * 32767)
@@ -173,7 +180,7 @@ def main() -> None:
     ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
     ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
     ap.add_argument(
-        "--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "speech", "ism"]
+        "--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "speech", "ism", "talkers"]
     )
     ap.add_argument("--seconds", type=float, default=12.0, help="audio per room (s); N=150 needs 8.1 s, 200 11 s")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")

@@ -198,21 +198,34 @@ def window_truth(peaks: list[TdoaPeaks], room: Room, tdoa: TdoaConfig) -> np.nda
     return tr[np.clip((centre / BLOCK).astype(int), 0, len(tr) - 1)]
 
 
-def render_ism(room: Room, max_order: int = 40) -> np.ndarray:
+def second_talker(room: Room) -> LoopedSignal:
+    """Another speaker's recording than the room's speech (the next of SPEECH), 2.5 s further in."""
+    sig = file_signal(SPEECH[(room.speech + 1) % len(SPEECH)], RATE)
+    shift = round((room.speech_start + 2.5) * RATE) % sig.period.size
+    return LoopedSignal(np.roll(sig.period, -shift), RATE, sig.name)
+
+
+def render_ism(room: Room, max_order: int = 40, talker: bool = False) -> np.ndarray:
     """The same still room heard through pyroomacoustics' image-source model instead of the simulator's
     renderer: every emitter (speech, bursts, the robot's fan, the ventilation) its own full response (no
     shared statistical tail), image order capped at `max_order` (so the measured decay is shorter than
     the drawn RT60 in the largest, most reverberant rooms), the same levels, sensor noise at the room's
-    SNR against the target sources, -30 dBFS. (n, 2) at 16 kHz, cached in CACHE."""
+    SNR against the target sources, -30 dBFS. With `talker`, the burst source plays a second speaker's
+    speech (`second_talker`) 3 dB louder than the bursts would (0-6 dB below the first voice). (n, 2) at
+    16 kHz, cached in CACHE."""
     import pyroomacoustics as pra
 
-    path = CACHE / f"ism-{max_order}-{room.key()}.npy"
+    path = CACHE / f"ism-{max_order}{'-talker' if talker else ''}-{room.key()}.npy"
     if path.exists():
         return np.load(path)
     n = round(room.seconds * RATE)
     emitters = [(_speech(room), 0.0, (*room.speech_path[0], room.heights[0]), True)]
     if room.bursts_xy is not None:
-        emitters.append((noise_bursts(RATE, room.seed + 7), room.bursts_db, (*room.bursts_xy, room.heights[1]), True))
+        where = (*room.bursts_xy, room.heights[1])
+        if talker:
+            emitters.append((second_talker(room), room.bursts_db + 3.0, where, True))
+        else:
+            emitters.append((noise_bursts(RATE, room.seed + 7), room.bursts_db, where, True))
     fan = robot_to_room(room.robot, (-0.1, 0.0))
     emitters.append((fan_noise(RATE, room.seed + 8), -22.0, (fan[0], fan[1], 0.3), False))
     emitters.append(
