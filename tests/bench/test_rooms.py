@@ -47,3 +47,13 @@ def test_ism_render_is_cached_and_repeatable(room):
     first = rooms.render_ism(room)
     assert list(rooms.CACHE.glob("ism-*.npy"))
     np.testing.assert_array_equal(rooms.render_ism(room), first)
+
+
+def test_ism_render_with_a_second_talker(room):
+    """--condition talkers: the burst source plays another speaker's recording (not the bursts, not the
+    first voice), cached apart from the bursts' render."""
+    bursts, talker = rooms.render_ism(room), rooms.render_ism(room, talker=True)
+    assert talker.shape == bursts.shape and np.all(np.isfinite(talker))
+    assert len(list(rooms.CACHE.glob("ism-*.npy"))) == 2 and not np.allclose(talker, bursts)
+    first, second = rooms._speech(room), rooms.second_talker(room)
+    assert first.name != second.name
