@@ -159,7 +159,7 @@ def _print_table(stage: object) -> None:
     centres = np.array([c.tdoa for c in shown])
     series = evidence(peaks, centres, config.threshold_s)
     onsets = stage.listener.onsets  # type: ignore[attr-defined]
-    heard = onsets is not None and onsets.weight > 0  # what the anchored choice also weighs
+    heard = onsets is not None and onsets.weight > 0  # what the choice weighs (one source, or beside a voice)
     onset = [f"{v:.3f}" for v in onsets.correlation(centres)] if heard else ["-"] * len(shown)
     for c, direct, on in zip(shown, directness(series), onset, strict=True):
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))

@@ -88,9 +88,9 @@ def as_float(samples: np.ndarray) -> np.ndarray:
     """
     x = np.asarray(samples)
     if x.ndim != 2 or x.shape[1] != 2:
-        raise BadInput(f"/audio for the voiced anchor must have 2 channels, got shape {x.shape}")
+        raise BadInput(f"/audio for the first step must have 2 channels, got shape {x.shape}")
     if x.dtype != np.int16 and not np.all(np.isfinite(x)):
-        raise BadInput("/audio for the voiced anchor holds NaN or infinite samples")
+        raise BadInput("/audio for the first step holds NaN or infinite samples")
     return x / 32768.0 if x.dtype == np.int16 else x.astype(np.float64)
 
 

@@ -20,8 +20,9 @@ Over the first step's audio (16 kHz), per 8 ms frame (128 samples, Hann, a hop o
 
 The onset correlation at a delay tau is the real part of that sum steered to tau, over its bins and its
 total weight: 1 = every onset frame a pure delay tau. It is linear in the frames, so it streams (a few
-dozen complex numbers), and blocks of any size give the same result. The constants were set before
-measuring (bench/bench_first_step.py; the choice among eight settings, README).
+dozen complex numbers), and blocks of any size give the same result. The frame, band and reference
+were set before measuring; the hop was then chosen among eight settings on the tuning rooms of
+bench/bench_first_step.py (README, "First step").
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ from __future__ import annotations
 import numpy as np
 
 from soundservo.errors import BadInput
+from soundservo.stages.harmonic import RATE  # the first step's analysis rate (the caller resamples)
 
 __all__ = ["OnsetEvidence"]
 
-RATE = 16000  # Hz, the analysis rate (the caller resamples)
 FRAME = 128  # samples (8 ms)
 HOP = 64  # samples (4 ms)
 BACK = (2, 4)  # the reference frames: hops 2-4 before (their power's mean)

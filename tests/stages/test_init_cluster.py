@@ -17,6 +17,7 @@ from soundservo.stages.base import run_stage
 from soundservo.stages.init_cluster import (
     InitClusterConfig,
     InitClusterStage,
+    VoiceListener,
     cluster_peaks,
     coactivity,
     evidence,
@@ -555,3 +556,18 @@ def test_one_source_weighs_the_onset_cue() -> None:
     assert not InitClusterConfig(sources=1, onset_weight=0.0).listens
     with pytest.raises(BadInput, match="onset_weight"):
         InitClusterConfig(onset_weight=float("nan"))
+
+
+@pytest.mark.parametrize("sources", [1, 2])
+def test_the_listener_refuses_bad_audio(sources: int) -> None:
+    """What the first step hears (one source: the onsets; two: the voice too): a wrong channel count and
+    a rate that changes mid-stream are refused with a message (an /audio record is int16, so it cannot
+    hold NaN; the evidences refuse NaN from their own callers, tests/stages/test_onsets.py)."""
+    from soundservo.log.records import Audio
+
+    with pytest.raises(BadInput, match="2 channels"):
+        VoiceListener(InitClusterConfig(sources=sources)).listen(Audio(0, 48000, np.zeros((480, 3), np.int16)))
+    ok = VoiceListener(InitClusterConfig(sources=sources))
+    ok.listen(Audio(0, 48000, np.zeros((480, 2), np.int16)))
+    with pytest.raises(BadInput, match="sample rate"):
+        ok.listen(Audio(10_000_000, 16000, np.zeros((160, 2), np.int16)))
