@@ -9,7 +9,13 @@ Conditions (the robot still; see bench/rooms.py):
              the ventilation are still there), the first step of paper-a and hard-behind.
     ism:     the generated rooms through pyroomacoustics' image sources (bench/rooms.render_ism: every
              emitter its own response, no shared late tail);
-    talkers: the same with a second talker in place of the bursts, 0-6 dB below the first voice.
+    talkers: the same with a second talker in place of the bursts, 0-6 dB below the first voice;
+    bursts:  the generated rooms with the speech silent: the burst source ALONE (K = 1, the same levels,
+             fan and ventilation); paper-b-speech, paper-b-bursts: paper-b's start pose with one of its
+             sources alone. --alone adds to rooms and paper-b the row "each source alone": the voiced
+             anchor on the voice alone and one source's first step on the bursts alone, both over the
+             two-source first step's N windows, both right: the most the two-source first step can reach
+             with these detectors.
 Each room's audio (12 s by default: N = 150 and 200 need 8.1 and 10.7 s) is rendered once at 16 kHz
 (about 0.5 s per room) and cached in --cache (default /tmp/i11b-cache, which holds 6 s renders;
 /tmp/s2-fs-cache holds the 12 s ones); the TDOA stage runs with
@@ -33,6 +39,7 @@ Tuning seeds: 0-39; report seeds: 1000-1039 (say which in the README).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import sys
 from pathlib import Path
@@ -79,8 +86,9 @@ VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given bu
 ONE_SOURCE = {  # K = 1: no selection; the onset cue's power (0: the best-scored cluster, the rule before it)
     "default": {},
     "onset=0": {"onset_weight": 0.0},
-    "onset=0.25": {"onset_weight": 0.25},
+    "onset=0.5": {"onset_weight": 0.5},
     "onset=1": {"onset_weight": 1.0},
+    "onset=3": {"onset_weight": 3.0},
     "N=100": {"windows": 100},
     "N=150": {"windows": 150},
 }
@@ -117,29 +125,41 @@ def tdoa_config(preset: str, items: list[str]) -> TdoaConfig:
     return TdoaConfig(**{**base, **parse_settings(items)})  # type: ignore[arg-type]
 
 
-def paper_b(seed: int, seconds: float) -> tuple[np.ndarray, np.ndarray]:
-    """Audio (n, 2) at 16 kHz of paper-b at its start pose with scenario seed `seed`, and the truth (2,)."""
+ONE = ("speech", "bursts", "paper-b-speech", "paper-b-bursts")  # the conditions with one source (K = 1)
+ALONE = {"rooms": ("speech", "bursts"), "paper-b": ("paper-b-speech", "paper-b-bursts")}  # voice, bursts alone
+
+
+def paper_b(seed: int, seconds: float, alone: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Audio (n, 2) at 16 kHz of paper-b at its start pose with scenario seed `seed`, and the truth (2,),
+    or with `alone` ("speech" or "bursts") that source alone (the other silent) and its truth (1,)."""
     s = dataclasses.replace(load_scenario(ROOT / "data" / "scenarios" / "paper-b.toml"), seed=seed)
     pose = s.start_pose()
-    path = rooms.CACHE / f"paper-b-{seed}-{seconds:g}.npy"
+    truth = s.true_tdoa(pose, 0.0)
+    if alone is not None:
+        i = [src.name for src in s.sources].index(alone)
+        s, truth = dataclasses.replace(s, sources=s.sources[i : i + 1]), truth[i : i + 1]
+    path = rooms.CACHE / f"paper-b{'-' + alone if alone else ''}-{seed}-{seconds:g}.npy"
     if path.exists():
         audio = np.load(path)
     else:
         audio = s.renderer(rate=rooms.RATE).render(0, round(seconds * rooms.RATE), pose, s.source_positions(0.0))
         rooms.CACHE.mkdir(parents=True, exist_ok=True)
         np.save(path, audio.astype(np.float32))
-    return audio, s.true_tdoa(pose, 0.0)
+    return audio, truth
 
 
 def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[list[TdoaPeaks], np.ndarray, Audio]:
-    """Peaks of one still room, its true TDOAs in scenario order (speech, bursts), and its audio as
-    captured (16 kHz int16: what `init-cluster` reads from /audio for the voiced anchor)."""
-    if condition in ("rooms", "speech", "ism", "talkers"):
+    """Peaks of one still room, its true TDOAs in scenario order (speech, bursts; one of them for the
+    conditions of one source), and its audio as captured (16 kHz int16: what `init-cluster` reads from
+    /audio for the voiced anchor and the onset cue)."""
+    if condition in ("rooms", "speech", "ism", "talkers", "bursts"):
         room = rooms.still(seed, seconds)
         truth = rooms.truth(room)[0]
         if condition == "speech":
             room = dataclasses.replace(room, bursts_xy=None)
             truth = rooms.truth(room)[0][:1]
+        if condition == "bursts":
+            room, truth = dataclasses.replace(room, speaks=False), truth[1:]
         if condition == "ism":
             audio = rooms.render_ism(room).astype(np.float64)
         elif condition == "talkers":
@@ -147,7 +167,7 @@ def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[
         else:
             audio = rooms.render(room).astype(np.float64)
     else:
-        audio, truth = paper_b(seed, seconds)
+        audio, truth = paper_b(seed, seconds, condition.removeprefix("paper-b-") if condition != "paper-b" else None)
     pcm = np.round(np.clip(audio.astype(np.float64), -1, 1) * 32767)
     return tdoa_of_signal(pcm / 32768, rooms.RATE, tdoa), truth, Audio(0, rooms.RATE, pcm.astype(np.int16))
 
@@ -174,13 +194,36 @@ def both_found(
     return bool(np.all(np.abs(np.sort(init.tdoa) - np.sort(truth)) <= 2 * SAMPLE)), False
 
 
+def alone_found(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[bool, bool]:
+    """Each source of a two-source `condition` heard ALONE (the other silent) over the same N windows as
+    the two-source first step: (the voiced anchor finds the voice, the one-source first step finds the
+    bursts), each within 2 samples. Both true is the most the two-source first step can reach with these
+    detectors."""
+    n = InitClusterConfig(sources=2).window_count
+    voice_cond, bursts_cond = ALONE[condition]
+    peaks, truth, audio = scene(voice_cond, seed, tdoa, seconds)
+    listener = VoiceListener(InitClusterConfig(sources=2))
+    listener.listen(Audio(audio.stamp, audio.rate, audio.samples[: round(peaks[n - 1].stamp * audio.rate / 1e9)]))
+    with contextlib.suppress(BadInput):  # the anchor is found before the clusters are asked for a second source
+        listener.result(peaks[:n])
+    anchor = listener.anchor
+    voice = anchor is not None and bool(abs(anchor.tdoa - truth[0]) <= 2 * SAMPLE)
+    peaks, truth, audio = scene(bursts_cond, seed, tdoa, seconds)
+    bursts, _ = both_found(peaks, truth, InitClusterConfig(sources=1, windows=n), audio)
+    return voice, bursts
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
     ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
     ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
+    conditions = ["rooms", "paper-b", "ism", "talkers", *ONE]
+    ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=conditions)
     ap.add_argument(
-        "--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "speech", "ism", "talkers"]
+        "--alone",
+        action="store_true",
+        help="rooms, paper-b: also each source alone (the anchor on the voice, one source's first step on the bursts)",
     )
     ap.add_argument("--seconds", type=float, default=12.0, help="audio per room (s); N=150 needs 8.1 s, 200 11 s")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
@@ -190,11 +233,13 @@ def main() -> None:
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
     print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}; seeds {lo}-{hi - 1}")
     for condition in args.condition:
-        k = 1 if condition == "speech" else 2
+        k = 1 if condition in ONE else 2
         variants = ONE_SOURCE if k == 1 else VARIANTS
         results: dict[str, list] = {name: [] for name in variants}
-        present = []
+        present, alone = [], []
         for seed in range(lo, hi):
+            if args.alone and condition in ALONE:
+                alone.append(alone_found(condition, seed, tdoa, args.seconds))
             peaks, truth, audio = scene(condition, seed, tdoa, args.seconds)
             present.append([np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p in peaks[:100]]) for t in truth])
             for name, over in variants.items():
@@ -202,8 +247,9 @@ def main() -> None:
                 if len(peaks) >= config.window_count:  # else the audio is too short for this N: not measured
                     results[name].append(both_found(peaks, truth, config, audio))
         pres = np.mean(present, axis=0)
-        bursts = f", bursts {pres[1]:.0%}" if k == 2 else ""
-        heard = f"truth within 1 sample of a peak: speech {pres[0]:.0%} of windows{bursts}"
+        names = ["bursts"] if condition in ("bursts", "paper-b-bursts") else ["speech", "bursts"][:k]
+        shares = ", ".join(f"{n} {p:.0%}" for n, p in zip(names, pres, strict=True))
+        heard = f"truth within 1 sample of a peak: {shares} of windows"
         print(f"\n{condition}: {hi - lo} rooms; {heard}")
         print(f"{'init-cluster':>20} {'all found':>10} {'refused':>8}")
         for name, r in results.items():
@@ -212,6 +258,10 @@ def main() -> None:
                 continue
             arr = np.array(r)
             print(f"{name:>20} {arr[:, 0].mean():10.0%} {arr[:, 1].mean():8.0%}")
+        if alone:
+            a = np.array(alone)
+            each = f"voice {a[:, 0].mean():.0%}, bursts {a[:, 1].mean():.0%}"
+            print(f"{'each source alone':>20} {np.all(a, axis=1).mean():10.0%} {'':>8}  ({each}; the ceiling)")
 
 
 if __name__ == "__main__":

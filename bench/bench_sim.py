@@ -93,6 +93,7 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "first-no-anchor": (None, lambda scenario: {"init_cluster": {"anchor": "none"}}),  # before the voiced anchor
     "first-no-onset": (None, lambda scenario: {"init_cluster": {"anchored_onset_weight": 0.0, "onset_weight": 0.0}}),
     "first-n200": (None, lambda scenario: {"init_cluster": {"multi_windows": 200}}),
+    "first-onset-0.5": (None, lambda scenario: {"init_cluster": {"onset_weight": 0.5}}),  # one source, before
     # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
     "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),
     "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),

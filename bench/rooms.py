@@ -60,9 +60,13 @@ class Room:
     bursts_xy: tuple[float, float] | None
     seconds: float
     heights: tuple[float, float]  # speech, bursts (m)
+    speaks: bool = True  # False: the speech is silent (the bursts alone, the same levels and noises)
 
     def key(self) -> str:
-        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+        fields = asdict(self)
+        if self.speaks:  # the key of every room drawn before the field existed (their cached audio)
+            del fields["speaks"]
+        return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _mid(robot: tuple[float, float, float]) -> np.ndarray:
@@ -155,8 +159,8 @@ def render(room: Room) -> np.ndarray:
     path = CACHE / f"audio-{room.key()}.npy"
     if path.exists():
         return np.load(path)
-    sources = [Emitter(_speech(room), 0.0, room.heights[0])]
-    xy = [np.array(room.speech_path)]
+    sources = [Emitter(_speech(room), 0.0, room.heights[0])] if room.speaks else []
+    xy = [np.array(room.speech_path)] if room.speaks else []
     if room.bursts_xy is not None:
         sources.append(Emitter(noise_bursts(RATE, room.seed + 7), room.bursts_db, room.heights[1]))
         xy.append(np.tile(room.bursts_xy, (len(room.speech_path), 1)))

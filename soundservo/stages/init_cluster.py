@@ -183,8 +183,10 @@ class InitClusterConfig:
         onset_weight: one source: the power g of the onset correlation (onsets.OnsetEvidence, floored at
             1e-6) that multiplies each of the `candidates` best clusters' score, the best product chosen
             (the stage then also reads /audio); 0 = off, the best-scored cluster (the paper).
-            bench_first_step --condition speech (2.1 s), g = 0 / 0.25 / 0.5 / 1 / 2: tune 68 / 78 / 88 /
-            88 / 88 %, report 98 % each.
+            bench_first_step, one source over 2.1 s, tune seeds, a voice / the burst source alone in
+            the generated rooms / the bursts alone at paper-b's start pose, g = 0.5 / 1 / 2 / 3: 35/37/26,
+            35/38/34, 35/38/36, 35/38/35 of 40 (g = 0: 27/36/19; the voice alone was the only measure
+            before, and there g = 0.5 to 2 tie).
         anchored_onset_weight: with a voiced anchor, the power g of each other candidate's onset
             correlation (onsets.OnsetEvidence, floored at 1e-6) that multiplies its directness; 0 = off
             (the rule before). bench_first_step, tune seeds, generated rooms / paper-b / the same rooms
@@ -209,7 +211,7 @@ class InitClusterConfig:
     min_voicing: float = 0.4
     anchored_energy_contrast: float = 1.0
     anchored_onset_weight: float = 0.25
-    onset_weight: float = 0.5
+    onset_weight: float = 2.0
 
     def __post_init__(self) -> None:
         if self.sources < 1:

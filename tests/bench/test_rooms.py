@@ -57,3 +57,34 @@ def test_ism_render_with_a_second_talker(room):
     assert len(list(rooms.CACHE.glob("ism-*.npy"))) == 2 and not np.allclose(talker, bursts)
     first, second = rooms._speech(room), rooms.second_talker(room)
     assert first.name != second.name
+
+
+def test_a_room_with_the_speech_silent_is_the_bursts_alone(room):
+    """--condition bursts: `speaks=False` renders the same room without the voice, cached apart. With the
+    voice silent, the whole-signal GCC-PHAT of the simulator's render peaks at the bursts' TDOA, and the
+    voiced anchor hears no voice in it (it does in the room with the voice)."""
+    from soundservo.stages.harmonic import HarmonicEvidence
+
+    _, bursts = rooms.truth(room)[0] * rooms.RATE
+    silent = dataclasses.replace(room, speaks=False)
+    assert silent.key() != room.key()
+    both, alone = rooms.render(room).astype(np.float64), rooms.render(silent).astype(np.float64)
+    assert len(list(rooms.CACHE.glob("audio-*.npy"))) == 2
+    assert alone.shape == both.shape and np.all(np.isfinite(alone))
+    assert abs(_gcc_phat_peaks(alone, 16)[0] - bursts) <= 0.5
+    heard = []
+    for x in (both, alone):
+        evidence = HarmonicEvidence(rooms.RATE)
+        evidence.push(x)
+        heard.append(bool(np.isfinite(evidence.anchor(rooms.D / rooms.C, 0.4, 0.0).tdoa)))
+    assert heard == [True, False]
+
+
+def test_the_key_of_a_speaking_room_is_the_one_before_the_field():
+    """The audio cached before `speaks` existed is still found: a speaking room's key leaves the field out."""
+    import hashlib
+    import json
+
+    room = rooms.still(5, 2.0)
+    fields = {k: v for k, v in dataclasses.asdict(room).items() if k != "speaks"}
+    assert room.key() == hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]

@@ -535,21 +535,28 @@ def test_the_anchored_choice_weighs_the_onset_cue(seed: int) -> None:
 def test_one_source_weighs_the_onset_cue() -> None:
     """One source: the best-scored cluster (the paper), unless the onset correlation says otherwise:
     the score times onset ** onset_weight, over the `candidates` best clusters. Two still sources, S1
-    at -6 and S2 at +2 (reverberant_pair: S1's cluster scores higher); an onset cue 100 times stronger
-    at S2 takes S2 at weight 1, not at weight 0 or without the cue; a flat one keeps S1."""
+    at -6 and S2 at +2 (reverberant_pair: S1's cluster scores 2.2 times S2's); an onset cue 100 times
+    stronger at S2 takes S2 at weight 1, not at weight 0 or without the cue; a flat one keeps S1. A cue
+    only twice as strong takes S2 at the default power 2 (2 ** 2 > 2.2), not at 0.5 or 1."""
     peaks, where = reverberant_pair(60, 0)
     s1, s2 = where["s1"], where["s2"]
 
     def onsets(taus: np.ndarray) -> np.ndarray:
         return np.where(np.abs(taus - s2) < 0.5 * SAMPLE, 0.3, 0.003)
 
+    def twice(taus: np.ndarray) -> np.ndarray:
+        return np.where(np.abs(taus - s2) < 0.5 * SAMPLE, 0.06, 0.03)
+
     default = InitClusterConfig(sources=1)
-    assert default.onset_weight == 0.5 and default.listens
+    assert default.onset_weight == 2.0 and default.listens
     for config, used, expected in [
         (default, None, s1),
         (default, lambda taus: np.full(taus.shape, 0.2), s1),
         (InitClusterConfig(sources=1, onset_weight=0.0), onsets, s1),
         (InitClusterConfig(sources=1, onset_weight=1.0), onsets, s2),
+        (default, twice, s2),
+        (InitClusterConfig(sources=1, onset_weight=1.0), twice, s1),
+        (InitClusterConfig(sources=1, onset_weight=0.5), twice, s1),
     ]:
         init = init_cluster(peaks, config, onsets=used)
         np.testing.assert_allclose(init.tdoa, [expected], atol=0.3 * SAMPLE)
