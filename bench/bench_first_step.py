@@ -27,7 +27,8 @@ where init-cluster refused (fewer than K consistent clusters), and per source ho
 within one sample of some peak (what any clustering can work with).
 
 Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
-[--condition rooms paper-b speech] [--seconds 12] [--cache /tmp/s2-fs-cache]
+[--condition rooms paper-b ism talkers speech bursts paper-b-speech paper-b-bursts] [--alone] [--seconds 12]
+[--cache /tmp/s2-fs-cache]
 "default" = the dataclass defaults (for two sources: the voiced anchor from the audio, then selection
 "coactivity" for the other, N = multi_windows = 150); "coact N=150" = the same without the anchor (the
 default before it);
