@@ -14,8 +14,8 @@ Conditions (the robot still; see bench/rooms.py):
              fan and ventilation); paper-b-speech, paper-b-bursts: paper-b's start pose with one of its
              sources alone. --alone adds to rooms and paper-b the row "each source alone": the voiced
              anchor on the voice alone and one source's first step on the bursts alone, both over the
-             two-source first step's N windows, both right: the most the two-source first step can reach
-             with these detectors.
+             two-source first step's N windows, both right: the level these detectors reach without the
+             other source (not a strict bound: a voice's anchor can be right only with the bursts on).
 Each room's audio (12 s by default: N = 150 and 200 need 8.1 and 10.7 s) is rendered once at 16 kHz
 (about 0.5 s per room) and cached in --cache (default /tmp/i11b-cache, which holds 6 s renders;
 /tmp/s2-fs-cache holds the 12 s ones); the TDOA stage runs with
@@ -198,8 +198,8 @@ def both_found(
 def alone_found(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[bool, bool]:
     """Each source of a two-source `condition` heard ALONE (the other silent) over the same N windows as
     the two-source first step: (the voiced anchor finds the voice, the one-source first step finds the
-    bursts), each within 2 samples. Both true is the most the two-source first step can reach with these
-    detectors."""
+    bursts), each within 2 samples. Both true is the level the detectors reach without interference (the
+    README's "ceiling"; not a strict bound on the two-source step)."""
     n = InitClusterConfig(sources=2).window_count
     voice_cond, bursts_cond = ALONE[condition]
     peaks, truth, audio = scene(voice_cond, seed, tdoa, seconds)
@@ -262,7 +262,7 @@ def main() -> None:
         if alone:
             a = np.array(alone)
             each = f"voice {a[:, 0].mean():.0%}, bursts {a[:, 1].mean():.0%}"
-            print(f"{'each source alone':>20} {np.all(a, axis=1).mean():10.0%} {'':>8}  ({each}; the ceiling)")
+            print(f"{'each source alone':>20} {np.all(a, axis=1).mean():10.0%} {'':>8}  ({each}; the detectors' level)")
 
 
 if __name__ == "__main__":
