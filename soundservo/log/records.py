@@ -190,7 +190,11 @@ class TdoaTrack:
         m = np.asarray(self.measured, dtype=bool).reshape(-1)
         m.setflags(write=False)
         object.__setattr__(self, "measured", m)
-        err = self.tdoa - self.desired if self.error is None else self.error
+        if self.error is None:
+            with np.errstate(invalid="ignore"):  # inf - inf (no track, an unset goal) is NaN: no error to give
+                err = self.tdoa - self.desired
+        else:
+            err = self.error
         object.__setattr__(self, "error", _f64(err))
 
     def __eq__(self, other: object) -> bool:

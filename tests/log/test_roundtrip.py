@@ -156,3 +156,18 @@ def test_the_log_gets_the_usual_file_mode(tmp_path, messages):
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+
+
+def test_a_track_without_a_tdoa_or_a_goal_has_no_error_and_no_warning() -> None:
+    """TdoaTrack's error is tdoa - desired: NaN where either is missing (inf - inf, NaN), a number
+    elsewhere, and no RuntimeWarning for the missing ones (a lost track is normal, not a fault)."""
+    import warnings
+
+    import numpy as np
+
+    from soundservo.log.records import TdoaTrack
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        track = TdoaTrack(0, [np.inf, np.nan, 2e-4], [False, False, True], [np.inf, 1e-4, 1e-4])
+    assert np.isnan(track.error[:2]).all() and track.error[2] == pytest.approx(1e-4)
