@@ -148,10 +148,15 @@ def arc(seed: int, rt60: float | None = 0.58, bursts: bool = False, seconds: flo
         return room
 
 
-def _speech(room: Room) -> LoopedSignal:
-    sig = file_signal(SPEECH[room.speech], RATE)
-    shift = round(room.speech_start * RATE) % sig.period.size
+def _looped(index: int, start_s: float) -> LoopedSignal:
+    """SPEECH[index] looped, rolled to start `start_s` seconds in."""
+    sig = file_signal(SPEECH[index % len(SPEECH)], RATE)
+    shift = round(start_s * RATE) % sig.period.size
     return LoopedSignal(np.roll(sig.period, -shift), RATE, sig.name)
+
+
+def _speech(room: Room) -> LoopedSignal:
+    return _looped(room.speech, room.speech_start)
 
 
 def render(room: Room) -> np.ndarray:
@@ -204,9 +209,7 @@ def window_truth(peaks: list[TdoaPeaks], room: Room, tdoa: TdoaConfig) -> np.nda
 
 def second_talker(room: Room) -> LoopedSignal:
     """Another speaker's recording than the room's speech (the next of SPEECH), 2.5 s further in."""
-    sig = file_signal(SPEECH[(room.speech + 1) % len(SPEECH)], RATE)
-    shift = round((room.speech_start + 2.5) * RATE) % sig.period.size
-    return LoopedSignal(np.roll(sig.period, -shift), RATE, sig.name)
+    return _looped(room.speech + 1, room.speech_start + 2.5)
 
 
 def render_ism(room: Room, max_order: int = 40, talker: bool = False) -> np.ndarray:
@@ -214,16 +217,16 @@ def render_ism(room: Room, max_order: int = 40, talker: bool = False) -> np.ndar
     renderer: every emitter (speech, bursts, the robot's fan, the ventilation) its own full response (no
     shared statistical tail), image order capped at `max_order` (so the measured decay is shorter than
     the drawn RT60 in the largest, most reverberant rooms), the same levels, sensor noise at the room's
-    SNR against the target sources, -30 dBFS. With `talker`, the burst source plays a second speaker's
-    speech (`second_talker`) 3 dB louder than the bursts would (0-6 dB below the first voice). (n, 2) at
-    16 kHz, cached in CACHE."""
+    SNR against the target sources, -30 dBFS; `speaks=False` leaves the speech out. With `talker`, the
+    burst source plays a second speaker's speech (`second_talker`) 3 dB louder than the bursts would
+    (0-6 dB below the first voice). (n, 2) at 16 kHz, cached in CACHE."""
     import pyroomacoustics as pra
 
     path = CACHE / f"ism-{max_order}{'-talker' if talker else ''}-{room.key()}.npy"
     if path.exists():
         return np.load(path)
     n = round(room.seconds * RATE)
-    emitters = [(_speech(room), 0.0, (*room.speech_path[0], room.heights[0]), True)]
+    emitters = [(_speech(room), 0.0, (*room.speech_path[0], room.heights[0]), True)] if room.speaks else []
     if room.bursts_xy is not None:
         where = (*room.bursts_xy, room.heights[1])
         if talker:

@@ -62,7 +62,8 @@ def test_ism_render_with_a_second_talker(room):
 def test_a_room_with_the_speech_silent_is_the_bursts_alone(room):
     """--condition bursts: `speaks=False` renders the same room without the voice, cached apart. With the
     voice silent, the whole-signal GCC-PHAT of the simulator's render peaks at the bursts' TDOA, and the
-    voiced anchor hears no voice in it (it does in the room with the voice)."""
+    voiced anchor hears no voice in it (it does in the room with the voice); the same through
+    pyroomacoustics."""
     from soundservo.stages.harmonic import HarmonicEvidence
 
     _, bursts = rooms.truth(room)[0] * rooms.RATE
@@ -72,12 +73,14 @@ def test_a_room_with_the_speech_silent_is_the_bursts_alone(room):
     assert len(list(rooms.CACHE.glob("audio-*.npy"))) == 2
     assert alone.shape == both.shape and np.all(np.isfinite(alone))
     assert abs(_gcc_phat_peaks(alone, 16)[0] - bursts) <= 0.5
+    ism = rooms.render_ism(silent).astype(np.float64)  # pyroomacoustics leaves the speech out too
+    assert abs(_gcc_phat_peaks(ism, 16)[0] - bursts) <= 0.5
     heard = []
-    for x in (both, alone):
+    for x in (both, alone, ism):
         evidence = HarmonicEvidence(rooms.RATE)
         evidence.push(x)
         heard.append(bool(np.isfinite(evidence.anchor(rooms.D / rooms.C, 0.4, 0.0).tdoa)))
-    assert heard == [True, False]
+    assert heard == [True, False, False]
 
 
 def test_the_key_of_a_speaking_room_is_the_one_before_the_field():
