@@ -71,17 +71,17 @@ def scene(condition: str, seed: int, rt60: float, tdoa: TdoaConfig) -> tuple[lis
     return peaks, truth[:, order], int(np.flatnonzero(order == 0)[0]), audio
 
 
-FIRST_STEP: dict[str, object] = {}  # InitClusterConfig fields on top of the defaults (--init-cluster)
-
-
-def initial(peaks: list[TdoaPeaks], truth: np.ndarray, how: str, audio: Audio) -> np.ndarray | None:
+def initial(
+    peaks: list[TdoaPeaks], truth: np.ndarray, how: str, audio: Audio, first_step: dict[str, object]
+) -> np.ndarray | None:
     """The tracker's initial TDOAs (s, ascending): the truth, or init-cluster's first step on the first
     18 windows (1 s, the source still) and the audio heard until the last of them ends, as the stage
-    has them; None when init-cluster refuses."""
+    has them, with the InitClusterConfig fields `first_step` on top (--init-cluster); None when
+    init-cluster refuses."""
     if how == "truth":
         return truth[0]
     first = peaks[:18]
-    listener = VoiceListener(InitClusterConfig(sources=truth.shape[1], windows=18, **FIRST_STEP))  # type: ignore[arg-type]
+    listener = VoiceListener(InitClusterConfig(sources=truth.shape[1], windows=18, **first_step))  # type: ignore[arg-type]
     listener.listen(Audio(audio.stamp, audio.rate, audio.samples[: round(first[-1].stamp * audio.rate / 1e9)]))
     try:
         return listener.result(first).tdoa
@@ -99,7 +99,15 @@ def run(peaks: list[TdoaPeaks], init: np.ndarray, config: TrackerConfig) -> tupl
     return np.array(out), (time.process_time() - t0) / len(peaks)
 
 
-def table(condition: str, seeds: range, rt60: float, tdoa: TdoaConfig, how: str, names: list[str]) -> None:
+def table(
+    condition: str,
+    seeds: range,
+    rt60: float,
+    tdoa: TdoaConfig,
+    how: str,
+    names: list[str],
+    first_step: dict[str, object],
+) -> None:
     within: dict[str, list[float]] = {n: [] for n in names}
     cost: dict[str, list[float]] = {n: [] for n in names}
     front = []
@@ -110,7 +118,7 @@ def table(condition: str, seeds: range, rt60: float, tdoa: TdoaConfig, how: str,
         )
         in5 = np.mean([np.any(np.abs(p.tdoa - t) <= SAMPLE) for p, t in zip(peaks, truth[:, label], strict=True)])
         front.append((best, in5))
-        init = initial(peaks, truth, how, audio)
+        init = initial(peaks, truth, how, audio, first_step)
         for name in names:
             if init is None:
                 within[name].append(0.0)
@@ -144,7 +152,7 @@ def main() -> None:
     ap.add_argument("--gate-per-source", action="store_true", help="also the gate rows per source (K >= 2)")
     ap.add_argument("--init-cluster", nargs="*", default=[], metavar="KEY=VALUE", help="first-step settings on top")
     args = ap.parse_args()
-    FIRST_STEP.update(parse_settings(args.init_cluster))
+    first_step = parse_settings(args.init_cluster)
     for per_source in (False, True) if args.gate_per_source else (False,):
         for value in args.gate_confidence:
             gate = None if value.lower() == "none" else float(value)
@@ -156,7 +164,7 @@ def main() -> None:
     print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}")
     for condition in args.condition:
         for how in args.init:
-            table(condition, range(lo, hi), args.rt60, tdoa, how, args.trackers)
+            table(condition, range(lo, hi), args.rt60, tdoa, how, args.trackers, first_step)
 
 
 if __name__ == "__main__":

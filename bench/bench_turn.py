@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench import rooms  # noqa: E402
 from bench.bench_first_step import SAMPLE, tdoa_config  # noqa: E402
+from soundservo.log.records import TdoaPeaks  # noqa: E402
 from soundservo.sim.geometry import exact_tdoa  # noqa: E402
 from soundservo.sim.scenario import load_scenario  # noqa: E402
 from soundservo.stages.init_cluster import InitClusterConfig, cluster_peaks  # noqa: E402
@@ -89,12 +90,11 @@ def geometry(condition: str, seed: int, seconds: float) -> Geometry:
     )
 
 
-def ranked_clusters(audio: np.ndarray, windows: int, tdoa: TdoaConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The 8 best clusters' TDOAs (s) of the first `windows` windows and their weights (score x onset ^ g,
-    the best 1)."""
-    pcm = np.round(np.clip(audio, -1, 1) * 32767) / 32768
-    peaks = tdoa_of_signal(pcm, rooms.RATE, tdoa)[:windows]
-    config = InitClusterConfig(sources=1, windows=windows)
+def ranked_clusters(pcm: np.ndarray, peaks: list[TdoaPeaks]) -> tuple[np.ndarray, np.ndarray]:
+    """The 8 best clusters' TDOAs (s) of `peaks` and their weights, score x onset correlation ^ g over the
+    audio `pcm` (n, 2) heard until the last window ends, as init-cluster's one-source choice ranks them
+    (the best weighs 1)."""
+    config = InitClusterConfig(sources=1, windows=len(peaks))
     clusters = [c for c in cluster_peaks(peaks, config) if c.eligible][: config.candidates]
     onsets = OnsetEvidence()
     onsets.push(pcm[: round(peaks[-1].stamp * rooms.RATE / 1e9)])
@@ -118,13 +118,15 @@ def found(condition: str, seed: int, windows: int, tdoa: TdoaConfig, seconds: fl
     for off in OFFSETS:
         heading = g.heading + math.radians(off)
         audio, truth = g.render((*g.position, heading))
-        taus, weight = ranked_clusters(audio, windows, tdoa)
+        pcm = np.round(np.clip(audio, -1, 1) * 32767) / 32768
+        peaks = tdoa_of_signal(pcm, rooms.RATE, tdoa)[: len(OFFSETS) * windows]  # once; the start uses them all
+        taus, weight = ranked_clusters(pcm, peaks[:windows])
         pred = predicted(g, heading)
         for tau, w in zip(taus, weight, strict=True):
             votes += w * (np.abs(pred - tau) <= SAMPLE)
         if off == 0:
             start_truth, start_pred = truth, pred
-            one_taus, one_weight = ranked_clusters(audio, len(OFFSETS) * windows, tdoa)
+            one_taus, one_weight = ranked_clusters(pcm, peaks)
             one = abs(one_taus[int(np.argmax(one_weight))] - truth) <= 2 * SAMPLE
     return bool(one), bool(abs(start_pred[int(np.argmax(votes))] - start_truth) <= 2 * SAMPLE)
 
