@@ -23,6 +23,8 @@ Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario
     term-no-ego: the default law with equation 21 driven by the command (the tracker without ego_*);
              ff-paper-gain, floor-only, term+floor, default+i, no-shrink, default+ahead: the parts
              of the law one at a time;
+    first-still: the default with the two-source first step still (init_cluster.turn = 0, before its
+             turn in place); first-best, first-onset-0.5: earlier first-step rules;
     anything else is read as options on the default, `key=value;table.key=value` (a key without a
              table is [servo]'s), e.g. "compensation_gain=0.7;track.ego_latency=0.1" (for tuning).
 The ratio lines give default / paper and default / law-off from the same run.
@@ -94,6 +96,7 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "first-no-onset": (None, lambda scenario: {"init_cluster": {"anchored_onset_weight": 0.0, "onset_weight": 0.0}}),
     "first-n200": (None, lambda scenario: {"init_cluster": {"multi_windows": 200}}),
     "first-onset-0.5": (None, lambda scenario: {"init_cluster": {"onset_weight": 0.5}}),  # one source, before
+    "first-still": (None, lambda scenario: {"init_cluster": {"turn": 0.0}}),  # two sources: no turn (before)
     # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
     "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),
     "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),

@@ -1,22 +1,18 @@
-"""Bench (a feasibility measure, issue 11): would a slow turn in place help the first step?
+"""Bench: the two-source first step with a turn in place (issue 11; `soundservo.stages.turn`).
 
-One source alone (the burst source of the generated rooms with the speech silent, paper-b's bursts at its
-start pose, or the voice of the generated rooms), the robot still at five headings: the start heading
-and +-10, +-20 deg (what a slow turn in place would visit; each heading rendered still). At each
-heading, one source's first step (the 8 best clusters of its windows, each weighted by score x onset
-correlation ^ onset_weight, as init-cluster ranks them) votes for the room-frame directions whose TDOA
-at that heading is within one sample of the cluster (directions every degree, at the source's true
-range and height: what a turn-compensated first step would have to estimate); the best-voted direction,
-taken back to the start heading, is the pooled answer. Compared with one heading and the same total
-number of windows: "one heading" = the default one-source first step over 5 x N windows at the start
-heading, "pooled" = N windows at each of the five headings. Within 2 samples of the truth = found.
+The robot listens still for N windows, then turns in place (+turn, -turn and back, at a constant rate)
+for M more windows; the init-cluster stage pools every window at the heading it started at, each
+window's heading from /odom (here the rendered heading, as stale as the servo's: the odometry of the
+window before). The same rooms as bench/bench_first_step.py: `rooms` (generated rooms, speech and the
+paper's bursts, still sources 1-3 m away) and `paper-b` (its start pose, 3 m from the sources), both
+rendered block by block with the robot's heading (bench/rooms.render_turning; the scenario's renderer
+for paper-b). Against the still first step over N windows (the default before the turn) and over N + M
+windows (as long a listen, the robot still), in the same run; within 2 samples of both truths at the
+start heading = found. Closed loop with the servo commanding the turn: bench/bench_sim.py.
 
-Not a product path: the stage does not turn the robot. It says how much a turn-compensated first step
-could gain (README, "First step"). Tuning seeds 0-39 only (nothing here is tuned; report seeds with
---seeds 1000:1040).
+Tuning seeds 0-39, report seeds 1000-1039 (say which in the README).
 
-Run: python bench/bench_turn.py [--seeds 0:40] [--condition bursts paper-b-bursts speech] [--windows 30]
-[--cache /tmp/s2-fs-cache]
+Run: python bench/bench_turn.py [--seeds 0:40] [--condition rooms paper-b] [--turn 20] [--cache DIR]
 """
 
 from __future__ import annotations
@@ -25,7 +21,6 @@ import argparse
 import dataclasses
 import math
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,122 +30,102 @@ sys.path.insert(0, str(ROOT))
 
 from bench import rooms  # noqa: E402
 from bench.bench_first_step import SAMPLE, tdoa_config  # noqa: E402
-from soundservo.log.records import TdoaPeaks  # noqa: E402
-from soundservo.sim.geometry import exact_tdoa  # noqa: E402
+from soundservo.errors import BadInput  # noqa: E402
+from soundservo.log.records import Audio, Message, Odometry, TdoaPeaks  # noqa: E402
+from soundservo.log.topics import AUDIO, ODOM, PEAKS  # noqa: E402
 from soundservo.sim.scenario import load_scenario  # noqa: E402
-from soundservo.stages.init_cluster import InitClusterConfig, cluster_peaks  # noqa: E402
-from soundservo.stages.onsets import OnsetEvidence  # noqa: E402
+from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage  # noqa: E402
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
-
-OFFSETS = (-20.0, -10.0, 0.0, 10.0, 20.0)  # deg, the headings of the turn
-DIRECTIONS = np.radians(np.arange(0.0, 360.0, 1.0))  # room-frame directions voted for
+from soundservo.stages.turn import turn_profile  # noqa: E402
 
 
-@dataclasses.dataclass(frozen=True)
-class Geometry:
-    """What the vote needs: the microphones' offsets (m), the source's range from the axle and height
-    above the microphones (m), and how to render the source alone at a robot pose."""
+def headings(config: InitClusterConfig, period: float):
+    """The robot's heading (rad from the start) at t (s) for the first step `config`, windows `period` s."""
+    t0, span = config.still_count * period, config.turn_windows * period
 
-    d_x: float
-    d: float
-    c: float
-    range_m: float
-    dz: float
-    position: tuple[float, float]  # the axle (m, room)
-    heading: float  # rad, the start
-    render: Callable[[tuple[float, float, float]], tuple[np.ndarray, float]]  # pose -> (audio (n, 2), TDOA s)
+    def at(t: float) -> float:
+        return turn_profile((t - t0) / span, math.radians(config.turn), span)[0] if config.turning else 0.0
+
+    return at
 
 
-def geometry(condition: str, seed: int, seconds: float) -> Geometry:
-    if condition in ("bursts", "speech"):
+def turning_audio(condition: str, seed: int, config: InitClusterConfig, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """The first step's audio (n, 2) at 16 kHz, the robot turning as `config` says, and the truth (2,)
+    at the start heading."""
+    seconds = (config.window_count + 3) * period
+    at = headings(config, period)
+    if condition == "rooms":
         room = rooms.still(seed, seconds)
-        if condition == "bursts":
-            room, src, h, col = dataclasses.replace(room, speaks=False), room.bursts_xy, room.heights[1], 1
-        else:
-            room, src, h, col = dataclasses.replace(room, bursts_xy=None), room.speech_path[0], room.heights[0], 0
-
-        def render(pose: tuple[float, float, float]) -> tuple[np.ndarray, float]:
-            turned = dataclasses.replace(room, robot=pose)
-            return rooms.render(turned).astype(np.float64), float(rooms.truth(turned)[0][col])
-
-        x, y, th = room.robot
-        return Geometry(rooms.D_X, rooms.D, rooms.C, math.dist((x, y), src), h - rooms.MIC_HEIGHT, (x, y), th, render)
-    base = dataclasses.replace(load_scenario(ROOT / "data" / "scenarios" / "paper-b.toml"), seed=seed)
-    s = dataclasses.replace(base, sources=base.sources[1:])
+        return rooms.render_turning(room, config.still_count * period, at).astype(np.float64), rooms.truth(room)[0]
+    s = dataclasses.replace(load_scenario(ROOT / "data" / "scenarios" / "paper-b.toml"), seed=seed)
     x, y, th = s.start_pose()
-
-    def render_b(pose: tuple[float, float, float]) -> tuple[np.ndarray, float]:
-        audio = s.renderer(rate=rooms.RATE).render(0, round(seconds * rooms.RATE), pose, s.source_positions(0.0))
-        return audio, float(s.true_tdoa(pose, 0.0)[0])
-
-    src = s.source_positions(0.0)[0]
-    r = s.robot
-    return Geometry(
-        r.d_x, r.d, s.room.c, math.dist((x, y), src), s.sources[0].height - r.mic_height, (x, y), th, render_b
-    )
-
-
-def ranked_clusters(pcm: np.ndarray, peaks: list[TdoaPeaks]) -> tuple[np.ndarray, np.ndarray]:
-    """The 8 best clusters' TDOAs (s) of `peaks` and their weights, score x onset correlation ^ g over the
-    audio `pcm` (n, 2) heard until the last window ends, as init-cluster's one-source choice ranks them
-    (the best weighs 1)."""
-    config = InitClusterConfig(sources=1, windows=len(peaks))
-    clusters = [c for c in cluster_peaks(peaks, config) if c.eligible][: config.candidates]
-    onsets = OnsetEvidence()
-    onsets.push(pcm[: round(peaks[-1].stamp * rooms.RATE / 1e9)])
-    taus = np.array([c.tdoa for c in clusters])
-    weight = np.array([c.score for c in clusters]) * np.maximum(onsets.correlation(taus), 1e-6) ** config.onset_weight
-    return taus, weight / weight.max()
+    tag = f"{config.still_count}-{config.turn_windows}-{config.turn:g}" if config.turning else "still"
+    path = rooms.CACHE / f"paper-b-turning-{seed}-{seconds:.3f}-{tag}.npy"
+    if not path.exists():
+        r, n, step = s.renderer(rate=rooms.RATE), round(seconds * rooms.RATE), round(rooms.BLOCK * rooms.RATE)
+        out = np.zeros((n, 2))
+        for lo in range(0, n, step):
+            m = min(step, n - lo)
+            out[lo : lo + m] = r.render(lo, m, (x, y, th + at((lo + m / 2) / rooms.RATE)), s.source_positions(0.0))
+        rooms.CACHE.mkdir(parents=True, exist_ok=True)
+        np.save(path, out.astype(np.float32))
+    return np.load(path).astype(np.float64), s.true_tdoa((x, y, th), 0.0)
 
 
-def predicted(g: Geometry, heading: float) -> np.ndarray:
-    """TDOA (s) of a source in each of DIRECTIONS at the source's range, the robot at `heading`."""
-    pts = np.column_stack(
-        [g.position[0] + g.range_m * np.cos(DIRECTIONS), g.position[1] + g.range_m * np.sin(DIRECTIONS)]
-    )
-    return exact_tdoa((*g.position, heading), pts, g.d_x, g.d, g.c, dz=np.full(DIRECTIONS.size, g.dz))
+def first_step(audio: np.ndarray, config: InitClusterConfig, tdoa: TdoaConfig, period: float) -> np.ndarray:
+    """The init-cluster stage on the run's messages in time order (each window: the odometry of the
+    window before, the audio up to the window's end, its peaks); the TDOAs it emits (s)."""
+    pcm = np.round(np.clip(audio, -1, 1) * 32767)
+    peaks: list[TdoaPeaks] = tdoa_of_signal(pcm / 32768, rooms.RATE, tdoa)
+    at = headings(config, period)
+    stage = InitClusterStage(config)
+    done = 0
+    for p in peaks:
+        t = p.stamp * 1e-9
+        stage.process(Message(ODOM, p.stamp, Odometry(p.stamp, 0.0, 0.0, at(t - period))))
+        end = round(t * rooms.RATE)
+        stage.process(Message(AUDIO, p.stamp, Audio(p.stamp, rooms.RATE, pcm[done:end].astype(np.int16))))
+        done = end
+        for out in stage.process(Message(PEAKS, p.stamp, p)):
+            return np.sort(out.record.tdoa)
+    return np.sort(stage.finish()[0].record.tdoa)
 
 
-def found(condition: str, seed: int, windows: int, tdoa: TdoaConfig, seconds: float) -> tuple[bool, bool]:
-    """(one heading over 5 x `windows` windows, pooled over the five headings with `windows` each)."""
-    g = geometry(condition, seed, seconds)
-    votes = np.zeros(DIRECTIONS.size)
-    for off in OFFSETS:
-        heading = g.heading + math.radians(off)
-        audio, truth = g.render((*g.position, heading))
-        pcm = np.round(np.clip(audio, -1, 1) * 32767) / 32768
-        peaks = tdoa_of_signal(pcm, rooms.RATE, tdoa)[: len(OFFSETS) * windows]  # once; the start uses them all
-        taus, weight = ranked_clusters(pcm, peaks[:windows])
-        pred = predicted(g, heading)
-        for tau, w in zip(taus, weight, strict=True):
-            votes += w * (np.abs(pred - tau) <= SAMPLE)
-        if off == 0:
-            start_truth, start_pred = truth, pred
-            one_taus, one_weight = ranked_clusters(pcm, peaks)
-            one = abs(one_taus[int(np.argmax(one_weight))] - truth) <= 2 * SAMPLE
-    return bool(one), bool(abs(start_pred[int(np.argmax(votes))] - start_truth) <= 2 * SAMPLE)
+def found(condition: str, seed: int, config: InitClusterConfig, tdoa: TdoaConfig, period: float) -> bool:
+    audio, truth = turning_audio(condition, seed, config, period)
+    try:
+        taus = first_step(audio, config, tdoa, period)
+    except BadInput:
+        return False
+    return bool(np.all(np.abs(taus - np.sort(truth)) <= 2 * SAMPLE))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", default="0:40", help="START:STOP seeds")
-    ap.add_argument(
-        "--condition", nargs="*", default=["bursts", "paper-b-bursts"], choices=["bursts", "paper-b-bursts", "speech"]
-    )
-    ap.add_argument("--windows", type=int, default=30, help="windows per heading (one heading gets 5 x as many)")
+    ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
+    ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b"])
+    ap.add_argument("--turn", type=float, nargs="*", default=[20.0], help="turn amplitudes (deg) to measure")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
     args = ap.parse_args()
     rooms.CACHE = args.cache
     lo, hi = (int(v) for v in args.seeds.split(":"))
     tdoa = tdoa_config("default", [])
-    seconds = (len(OFFSETS) * args.windows + 3) * 0.0534  # the one-heading run's windows and a margin
-    print(f"seeds {lo}-{hi - 1}; {args.windows} windows per heading at {', '.join(f'{o:+g}' for o in OFFSETS)} deg")
-    print(f"{'condition':>16} {'one heading':>12} {'pooled':>8}  misses (seed: one, pooled)")
+    period = tdoa.frames * tdoa.frame_length
+    base = InitClusterConfig(sources=2)
+    n, m = base.still_count, base.turn_windows
+    variants = {
+        f"still N={n}": dataclasses.replace(base, turn=0.0),
+        f"still N={n + m}": dataclasses.replace(base, turn=0.0, multi_windows=n + m),
+        **{f"turn {t:g} deg, {n}+{m}": dataclasses.replace(base, turn=t) for t in args.turn},
+    }
+    print(f"seeds {lo}-{hi - 1}; both sources within 2 samples at the start heading")
+    head = " ".join(f"{name:>20}" for name in variants)
+    print(f"{'condition':>10} {head}  misses (seed: one digit per variant)")
     for condition in args.condition:
-        rows = {seed: found(condition, seed, args.windows, tdoa, seconds) for seed in range(lo, hi)}
-        one, pooled = (np.mean([r[i] for r in rows.values()]) for i in (0, 1))
-        misses = " ".join(f"{s}:{int(a)}{int(b)}" for s, (a, b) in rows.items() if not (a and b))
-        print(f"{condition:>16} {one:12.0%} {pooled:8.0%}  {misses}")
+        rows = {seed: [found(condition, seed, c, tdoa, period) for c in variants.values()] for seed in range(lo, hi)}
+        rates = np.mean(list(rows.values()), axis=0)
+        misses = " ".join(f"{s}:{''.join(str(int(v)) for v in r)}" for s, r in rows.items() if not all(r))
+        print(f"{condition:>10} " + " ".join(f"{r:20.0%}" for r in rates) + f"  {misses}")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -164,18 +165,7 @@ def render(room: Room) -> np.ndarray:
     path = CACHE / f"audio-{room.key()}.npy"
     if path.exists():
         return np.load(path)
-    sources = [Emitter(_speech(room), 0.0, room.heights[0])] if room.speaks else []
-    xy = [np.array(room.speech_path)] if room.speaks else []
-    if room.bursts_xy is not None:
-        sources.append(Emitter(noise_bursts(RATE, room.seed + 7), room.bursts_db, room.heights[1]))
-        xy.append(np.tile(room.bursts_xy, (len(room.speech_path), 1)))
-    corner = (room.size[0] - 0.4, 0.4)
-    noises = [
-        Emitter(fan_noise(RATE, room.seed + 8), -22.0, 0.3, (-0.1, 0.0), True, False),
-        Emitter(ventilation_noise(RATE, room.seed + 9), -10.0, room.size[2] - 0.3, corner, False, False),
-    ]
-    model = RoomModel(room.size, room.rt60, room.snr_db, True)
-    r = Renderer(model, sources, noises, d_x=D_X, d=D, mic_height=MIC_HEIGHT, rate=RATE, seed=room.seed)
+    r, _, xy = _renderer(room)
     n = round(room.seconds * RATE)
     step = round(BLOCK * RATE)
     out = np.zeros((n, 2))
@@ -187,6 +177,48 @@ def render(room: Room) -> np.ndarray:
             m = min(step, n - lo)
             if m > 0:
                 out[lo : lo + m] = r.render(lo, m, room.robot, np.array([x[b] for x in xy]))
+    out = out.astype(np.float32)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    np.save(path, out)
+    return out
+
+
+def _renderer(room: Room) -> tuple[Renderer, list[Emitter], list[np.ndarray]]:
+    """The room's renderer, its target emitters and their positions per block."""
+    sources = [Emitter(_speech(room), 0.0, room.heights[0])] if room.speaks else []
+    xy = [np.array(room.speech_path)] if room.speaks else []
+    if room.bursts_xy is not None:
+        sources.append(Emitter(noise_bursts(RATE, room.seed + 7), room.bursts_db, room.heights[1]))
+        xy.append(np.tile(room.bursts_xy, (len(room.speech_path), 1)))
+    corner = (room.size[0] - 0.4, 0.4)
+    noises = [
+        Emitter(fan_noise(RATE, room.seed + 8), -22.0, 0.3, (-0.1, 0.0), True, False),
+        Emitter(ventilation_noise(RATE, room.seed + 9), -10.0, room.size[2] - 0.3, corner, False, False),
+    ]
+    model = RoomModel(room.size, room.rt60, room.snr_db, True)
+    return Renderer(model, sources, noises, d_x=D_X, d=D, mic_height=MIC_HEIGHT, rate=RATE, seed=room.seed), sources, xy
+
+
+def render_turning(room: Room, still_s: float, heading: Callable[[float], float]) -> np.ndarray:
+    """A still room (`still`) heard while the robot turns in place: still for `still_s` seconds, then
+    each BLOCK rendered with the robot's heading `heading(t)` (rad from its start heading, t in s at the
+    block's centre), for room.seconds in all. (n, 2) at 16 kHz, cached in CACHE (keyed by the room,
+    still_s and the headings)."""
+    n, step = round(room.seconds * RATE), round(BLOCK * RATE)
+    first = round(still_s / BLOCK) * step
+    starts = list(range(first, n, step))
+    turns = [heading((lo + min(step, n - lo) / 2) / RATE) for lo in starts]
+    tag = hashlib.sha1(json.dumps([room.key(), first, np.round(turns, 6).tolist()]).encode()).hexdigest()[:16]
+    path = CACHE / f"turning-{tag}.npy"
+    if path.exists():
+        return np.load(path)
+    r, _, xy = _renderer(room)
+    x, y, th = room.robot
+    out = np.zeros((n, 2))
+    out[:first] = r.render(0, first, room.robot, np.array([p[0] for p in xy]))
+    for lo, turn in zip(starts, turns, strict=True):
+        m = min(step, n - lo)
+        out[lo : lo + m] = r.render(lo, m, (x, y, th + turn), np.array([p[0] for p in xy]))
     out = out.astype(np.float32)
     CACHE.mkdir(parents=True, exist_ok=True)
     np.save(path, out)

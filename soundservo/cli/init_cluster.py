@@ -79,6 +79,15 @@ __all__ = ["command"]
     "best product chosen (the direct sound leads its reflections at every onset); 0 = the best-scored "
     "cluster (the paper).",
 )
+@field_option(
+    "init_cluster",
+    "turn",
+    help="Two or more sources: after the N still windows the robot turns in place to +TURN, -TURN and back "
+    "(deg; servo and sim command it) while the first step listens --turn-windows more, every window taken "
+    "back to the start heading with its heading from /odom (an image moves differently from its source); "
+    "0 = still (the paper).",
+)
+@field_option("init_cluster", "turn_windows", help="Windows heard while turning (150: 8.0 s, 15 deg/s at 30 deg).")
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -100,13 +109,16 @@ def command(
     passthrough: bool,
     **options: object,
 ) -> None:
-    """Cluster the /tdoa/peaks of LOG (robot and sources still) and write /tdoa/init.
+    """Cluster the /tdoa/peaks of LOG (the sources still) and write /tdoa/init.
 
     Clusters are scored by frequency / (1 + 0.5 mean rank): how often a TDOA appears, and how high
     among a window's peaks (or, with --weighting score, by the summed GCC-PHAT scores of their peaks).
-    The robot must stay still during the N windows (it does not move: the first step listens only). The
-    K chosen consistent clusters, ascending, are the sources' labels: by default (--selection coactivity)
-    no two of them rise and fall together, so a source's reflection is not taken for a second source.
+    The robot must stay still during the N windows. With two or more sources the robot then turns in
+    place (--turn, default 30 deg each way and back over --turn-windows, 8 s) and every window is taken
+    back to the heading the first step started at, its heading from LOG's /odom (a log without /odom
+    is taken as heard still: all its windows pooled as they are). The K chosen consistent clusters,
+    ascending, are the sources' labels: by default (--selection coactivity) no two of them rise and
+    fall together, so a source's reflection is not taken for a second source.
     With two or more sources and /audio in LOG (`tdoa` copies it by default), a voice heard in the
     same seconds is one of the K (--anchor harmonic): its TDOA from the bins at its pitch harmonics,
     the others chosen among the clusters as above, each weighed by its onset correlation (how strongly
@@ -127,6 +139,10 @@ def command(
         with open_output(output, overwrite=overwrite) as writer:
             meta = stage_metadata(stage.name, config.parameters("init_cluster"))
             run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta)
+        if config.init_cluster.turning and stage.heading.reference is None:
+            logging.getLogger("soundservo").info(
+                "%s: no /odom: the first step's windows are taken as heard with the robot still", input
+            )
         if config.init_cluster.listens and stage.listener.onsets is None:
             logging.getLogger("soundservo").warning(
                 "%s: no /audio to listen to for a voice or onsets (tdoa --no-passthrough?): the peaks alone", input

@@ -40,6 +40,13 @@ log = logging.getLogger("soundservo")
 @click.option(
     "--keep-zero", is_flag=True, help="Without --init: accept a source at tau = 0 (straight ahead) when initialising."
 )
+@field_option(
+    "init_cluster",
+    "turn",
+    help="Without --init, two or more sources: after its still windows the first step turns the robot in "
+    "place to +TURN, -TURN and back (deg, over init_cluster.turn_windows, 8 s), its heading read from the "
+    "robot's odometry; 0 = the robot stays still (the paper).",
+)
 @field_option("model", "l_hat", help="Assumed source range l_hat (m).")
 @field_option("model", "d_x", help="Microphone midpoint ahead of the drive axle D_x (m).")
 @field_option("servo", "inputs", help="Inputs driven: auto = omega for one source, u-omega for more.")
@@ -97,7 +104,10 @@ def command(
     """Drive the robot until the tracked TDOAs of LOG's /tdoa/peaks reach their desired values.
 
     Writes /track, /cmd_vel, /odom, /tf (and /tdoa/init when it initialises itself), and passes
-    its input through. Every exit path stops the robot (VEL 0, RVEL 0, ENABLE 0, CLOSE); the driver
+    its input through. Without --init it first finds the sources (init-cluster's first step) with the
+    robot still; with two or more sources the robot then TURNS IN PLACE by --turn degrees each way
+    and back before it starts to servo (the default; --turn 0 keeps it still). Every exit path stops
+    the robot (VEL 0, RVEL 0, ENABLE 0, CLOSE); the driver
     also stops it when no command came for 0.5 s.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
@@ -116,6 +126,7 @@ def command(
     init = load_init(init_log) if init_log else None
     distance = config.distance if config.distance.servo else None
     stage = ServoStage(config.servo, config.track, init=init, init_config=config.init_cluster, distance=distance)
+    _announce_first_step(stage, config.tdoa.frames * config.tdoa.frame_length)
     given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout, "connect_timeout": connect_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
@@ -143,6 +154,19 @@ def command(
             if lost:
                 raise RunFailure(f"robot {robot_spec}: the link was lost during the run ({lost}); log kept")
         _report(stage)
+
+
+def _announce_first_step(stage: Any, period: float) -> None:
+    """Say what the first step will do with the robot (it moves when it turns); `period`: one window (s)."""
+    c = stage.init_config
+    if stage.init is not None:
+        return
+    still = c.still_count * period
+    if c.turning:
+        log.info("first step: %.1f s with the robot still, then %.1f s turning in place +-%g deg and back "
+                 "(init_cluster.turn = 0: still)", still, c.turn_windows * period, c.turn)  # fmt: skip
+    else:
+        log.info("first step: %.1f s with the robot still", still)
 
 
 def _distance_goal(config: Any, desired: float | None, from_log: str | None) -> Any:
@@ -194,7 +218,10 @@ class _RobotHook:
         for out in sent:  # the prediction uses what the robot got, and the log says so
             if isinstance(out.record, CmdVel):
                 self.stage.applied(out.record)
-        return [*sent, *odometry_messages(self.robot.odometry(), msg.log_time)]
+        odom = self.robot.odometry()
+        if odom is not None:
+            self.stage.odometry(odom)  # the first step's turn in place reads its heading from it
+        return [*sent, *odometry_messages(odom, msg.log_time)]
 
     def done(self) -> bool:
         return bool(self.stage.done)

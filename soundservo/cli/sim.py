@@ -58,7 +58,9 @@ def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: 
     experiments and a harder one. Stage settings: the preset (--preset, else the scenario's
     `preset`, else default), then the scenario's [task.servo], [task.tdoa], [task.track],
     [task.init_cluster] and [task.model], then the --config file's tables ([model], [tdoa], [track],
-    [init_cluster], [servo]). The model's d, c and D_x are the simulated robot's.
+    [init_cluster], [servo]). The model's d, c and D_x are the simulated robot's. As on the robot, a
+    scenario with two or more sources starts with the first step: the robot listens still, then turns
+    in place (init_cluster.turn, 30 deg each way and back; 0 = still) before it servos.
     """
     from soundservo.log.writer import LogWriter
     from soundservo.sim.loop import sim_config

@@ -75,7 +75,7 @@ def _first_step_at(scenario: Scenario, pose: tuple[float, float, float], seconds
     for k in range(math.ceil(seconds * rate / block)):
         y = renderer.render(k * block, block, pose, scenario.source_positions(0.0))
         for audio in capture.push(y):
-            listener.listen(audio.record)  # type: ignore[arg-type]
+            listener.listen(audio.record, 0.0, len(peaks) < init.still_count)  # type: ignore[arg-type]  # as the stage
             peaks += [m.record for m in stage.process(audio)]  # type: ignore[misc]
     return listener.result(peaks)
 
@@ -214,4 +214,7 @@ class SimRun:
             if isinstance(msg.record, CmdVel):
                 self.servo.applied(msg.record)
         yield from sent
-        yield from odometry_messages(self.robot.odometry(), peaks.log_time)
+        odom = self.robot.odometry()
+        if odom is not None:
+            self.servo.odometry(odom)  # the first step's turn in place reads its heading from it
+        yield from odometry_messages(odom, peaks.log_time)

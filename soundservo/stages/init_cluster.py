@@ -64,6 +64,16 @@ no activity that would tell its direct path from its reflections). Without a voi
 than `min_voicing` of the most harmonic frames continue the pitch of the frame before) or without
 `/audio` in the input, the rules above apply alone.
 
+Turning in place (`turn`, beyond the paper, the default for K >= 2): after its N still windows the
+first step turns the robot in place, +turn, -turn and back, over `turn_windows` more windows (the
+servo stage and the simulator command it; the heading comes back on /odom), and every window's peaks
+are taken to the heading the first step started at under both front/back hypotheses
+(`soundservo.stages.turn`), the onset evidence too; the voice's anchor is heard in the still windows
+only. Clustering then runs as above over all the windows: a peak a cluster takes is taken under both
+hypotheses. The direct path of a source stays one cluster over the turn, and an image near tau = 0
+whose floor and ceiling reflections pile up in one peak at the start heading (paper-b's bursts) splits
+as the robot turns. Offline on a log without /odom the windows are taken as heard still.
+
 The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both microphones gives a
 peak at exactly tau = 0 in almost every window (the paper sees it "at alpha = 90 deg during all the
 frames", section IV). By default (`zero="exclude"`) a cluster whose centre is within `zero_width` samples
@@ -83,16 +93,18 @@ import numpy as np
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
-from soundservo.log.records import Audio, Message, TdoaInit, TdoaPeaks
-from soundservo.log.topics import AUDIO, INIT, PEAKS
+from soundservo.log.records import Audio, Message, Odometry, TdoaInit, TdoaPeaks
+from soundservo.log.topics import AUDIO, INIT, ODOM, PEAKS
 from soundservo.stages.harmonic import RATE as ANCHOR_RATE
 from soundservo.stages.harmonic import HarmonicAnchor, HarmonicEvidence, as_float
 from soundservo.stages.onsets import OnsetEvidence
 from soundservo.stages.tdoa import StreamingResampler
+from soundservo.stages.turn import TurnedPeaks, heading_change, turned
 
 __all__ = [
     "Anchor",
     "Cluster",
+    "FirstStepHeading",
     "InitClusterConfig",
     "InitClusterStage",
     "Selection",
@@ -191,6 +203,11 @@ class InitClusterConfig:
             correlation (onsets.OnsetEvidence, floored at 1e-6) that multiplies its directness; 0 = off
             (the rule before). bench_first_step, tune seeds, generated rooms / paper-b / the same rooms
             through pyroomacoustics, g = 0 / 0.25 / 0.5 / 1: 72/88/75, 85/85/82, 85/80/85, 88/70/85 %.
+        turn: K >= 2: the turn in place after the still windows (deg each way, module docstring);
+            0 = the robot stays still (the paper). bench/bench_turn.py, both found, tune seeds,
+            generated rooms / paper-b's start pose: still over 150 windows 85/85 %, still over 300
+            82/98 %, turning 20 / 30 / 40 deg 88/95, 90/100, 90/100 % (README, "First step").
+        turn_windows: the windows heard while turning (150 = 8.0 s: 15 deg/s at turn = 30).
     """
 
     sources: int = 1
@@ -212,6 +229,8 @@ class InitClusterConfig:
     anchored_energy_contrast: float = 1.0
     anchored_onset_weight: float = 0.25
     onset_weight: float = 2.0
+    turn: float = 30.0
+    turn_windows: int = 150
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -245,6 +264,9 @@ class InitClusterConfig:
             raise BadInput(f"anchor must be 'harmonic' or 'none', got {self.anchor!r}") from None
         if not np.isfinite(self.min_voicing):
             raise BadInput(f"init-cluster: min_voicing must be a number, got {self.min_voicing}")
+        if not (0 <= self.turn <= 45 and self.turn_windows >= 0):
+            got = f"{self.turn}, {self.turn_windows}"
+            raise BadInput(f"init-cluster: turn must be 0-45 deg and turn_windows >= 0, got {got}")
 
     @property
     def anchored(self) -> bool:
@@ -257,12 +279,22 @@ class InitClusterConfig:
         return self.anchored or (self.sources == 1 and self.onset_weight > 0)
 
     @property
-    def window_count(self) -> int:
-        """N, the windows the first step clusters: `multi_windows` for K >= 2 with the co-activity
-        selection (if set), else `windows`."""
+    def turning(self) -> bool:
+        """Whether the first step turns the robot in place after its still windows (K >= 2, turn > 0)."""
+        return self.sources > 1 and self.turn > 0 and self.turn_windows > 0
+
+    @property
+    def still_count(self) -> int:
+        """N, the windows the first step listens to with the robot still: `multi_windows` for K >= 2
+        with the co-activity selection (if set), else `windows`."""
         if self.sources > 1 and self.selection == "coactivity" and self.multi_windows is not None:
             return self.multi_windows
         return self.windows
+
+    @property
+    def window_count(self) -> int:
+        """The windows the first step clusters: the N still ones, and `turn_windows` more when turning."""
+        return self.still_count + (self.turn_windows if self.turning else 0)
 
     @property
     def threshold_s(self) -> float:
@@ -301,10 +333,14 @@ class Cluster:
         return self.consistent and not self.artefact
 
 
-def _flatten(peaks: Sequence[TdoaPeaks]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+Window = TdoaPeaks | TurnedPeaks  # one window's peaks, still or taken to the reference heading
+
+
+def _flatten(peaks: Sequence[Window]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All peaks as (tau s, rank, window index, GCC-PHAT score), grouped by window in input order."""
     tau = [p.tdoa for p in peaks]
-    rank = [np.arange(p.tdoa.size, dtype=np.float64) for p in peaks]
+    # a turned window holds each peak under both front/back hypotheses, side by side (stages.turn)
+    rank = [np.arange(p.tdoa.size, dtype=np.float64) // getattr(p, "hypotheses", 1) for p in peaks]
     win = [np.full(p.tdoa.size, i) for i, p in enumerate(peaks)]
     score = [np.nan_to_num(np.broadcast_to(p.score, p.tdoa.shape), nan=0.0) for p in peaks]
     if not tau:
@@ -312,6 +348,20 @@ def _flatten(peaks: Sequence[TdoaPeaks]) -> tuple[np.ndarray, np.ndarray, np.nda
     t, r, w, s = np.concatenate(tau), np.concatenate(rank), np.concatenate(win), np.concatenate(score)
     ok = np.isfinite(t)  # NaN marks a missing peak; it keeps its place in the ranks
     return t[ok], r[ok], w[ok], s[ok]
+
+
+def _origins(peaks: Sequence[Window]) -> np.ndarray:
+    """For each peak of `_flatten`, the index of the peak it was heard as: a turned window's two
+    front/back copies of one peak share it (stages.turn)."""
+    out, start = [], 0
+    for p in peaks:
+        copies = getattr(p, "hypotheses", 1)
+        out.append(start + np.arange(p.tdoa.size) // copies)
+        start += -(-p.tdoa.size // copies)
+    if not out:
+        return np.empty(0, dtype=int)
+    ok = np.isfinite(np.concatenate([p.tdoa for p in peaks]))
+    return np.concatenate(out)[ok]
 
 
 def _members(centres: np.ndarray, tau: np.ndarray, win: np.ndarray, thr: float) -> np.ndarray:
@@ -344,9 +394,10 @@ def _score(
     return freq, mean_rank, freq / (1.0 + config.rank_weight * mean_rank)
 
 
-def cluster_peaks(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> list[Cluster]:
+def cluster_peaks(peaks: Sequence[Window], config: InitClusterConfig) -> list[Cluster]:
     """Cluster the peaks of `peaks` (all of them; empty windows count), best score first."""
     tau, rank, win, gcc = _flatten(peaks)
+    origin = _origins(peaks)
     n = len(peaks)
     thr = config.threshold_s
     left = np.ones(tau.size, dtype=bool)
@@ -365,11 +416,14 @@ def cluster_peaks(peaks: Sequence[TdoaPeaks], config: InitClusterConfig) -> list
         artefact = config.zero == "exclude" and abs(centre) <= config.zero_width_s
         clusters.append(Cluster(centre, freq, mean_rank, score, freq >= config.min_frequency, artefact))
         # Never empty: some member lies within the threshold of the members' mean, so the loop ends.
-        left[np.flatnonzero(left)[np.abs(t - centre) <= thr]] = False
+        # A peak it takes is taken under both front/back hypotheses of a turn: the other copy would
+        # make a mirror cluster as strong as this one (its scores are the same peaks').
+        taken = np.flatnonzero(left)[np.abs(t - centre) <= thr]
+        left[np.isin(origin, origin[taken])] = False
     return sorted(clusters, key=lambda c: -c.score)
 
 
-def evidence(peaks: Sequence[TdoaPeaks], centres: np.ndarray, threshold_s: float) -> np.ndarray:
+def evidence(peaks: Sequence[Window], centres: np.ndarray, threshold_s: float) -> np.ndarray:
     """Evidence series (centres, windows): the GCC-PHAT score of the peak nearest each centre (s) within
     `threshold_s` in each window, 0 where there is none (a gated window has none)."""
     tau, _, win, gcc = _flatten(peaks)
@@ -411,7 +465,7 @@ def coactivity(series: np.ndarray) -> np.ndarray:
     return rho
 
 
-def _energy_contrast(peaks: Sequence[TdoaPeaks], series: np.ndarray, weight: float) -> np.ndarray:
+def _energy_contrast(peaks: Sequence[Window], series: np.ndarray, weight: float) -> np.ndarray:
     """1 + w |eta_i - eta_j| for every pair of rows of `series` (module docstring); ones when w = 0."""
     contrast = np.ones((series.shape[0], series.shape[0]))
     if weight > 0:
@@ -422,7 +476,7 @@ def _energy_contrast(peaks: Sequence[TdoaPeaks], series: np.ndarray, weight: flo
 
 
 def _best_set(
-    peaks: Sequence[TdoaPeaks],
+    peaks: Sequence[Window],
     centres: np.ndarray,
     k: int,
     fixed: int,
@@ -451,7 +505,7 @@ def _best_set(
     return chosen
 
 
-def _coactive_choice(peaks: Sequence[TdoaPeaks], candidates: list[Cluster], config: InitClusterConfig) -> list[Cluster]:
+def _coactive_choice(peaks: Sequence[Window], candidates: list[Cluster], config: InitClusterConfig) -> list[Cluster]:
     """The K candidates of `_best_set` (w = `energy_contrast`); the K best-scored if no K candidates are
     2 x threshold apart."""
     centres = np.array([c.tdoa for c in candidates])
@@ -463,7 +517,7 @@ OnsetCorrelation = Callable[[np.ndarray], np.ndarray]  # delays (s) -> onset cor
 
 
 def _anchored_choice(
-    peaks: Sequence[TdoaPeaks],
+    peaks: Sequence[Window],
     anchor: float,
     candidates: list[Cluster],
     config: InitClusterConfig,
@@ -481,7 +535,7 @@ def _anchored_choice(
     return [] if chosen is None else [float(centres[i]) for i in chosen]
 
 
-def _stats_at(peaks: Sequence[TdoaPeaks], tau: float, config: InitClusterConfig) -> tuple[float, float]:
+def _stats_at(peaks: Sequence[Window], tau: float, config: InitClusterConfig) -> tuple[float, float]:
     """Frequency and mean rank of the peaks within the threshold of `tau` (s), one per window."""
     t, rank, win, _ = _flatten(peaks)
     if not t.size:
@@ -512,7 +566,7 @@ def _not_enough(clusters: list[Cluster], n: int, config: InitClusterConfig) -> B
 
 
 def init_cluster(
-    peaks: Sequence[TdoaPeaks],
+    peaks: Sequence[Window],
     config: InitClusterConfig,
     anchor: float | None = None,
     onsets: OnsetCorrelation | None = None,
@@ -530,7 +584,7 @@ def init_cluster(
     """
     if not peaks:
         raise BadInput("no /tdoa/peaks windows to cluster")
-    p = max(int(np.isfinite(pk.tdoa).sum()) for pk in peaks)
+    p = max(int(np.isfinite(pk.tdoa).sum()) // getattr(pk, "hypotheses", 1) for pk in peaks)
     if p == 0:
         raise BadInput(f"all {len(peaks)} windows are empty (gated): no peaks to cluster; is the source playing?")
     if config.sources > p:
@@ -566,7 +620,7 @@ def _onset_choice(candidates: list[Cluster], power: float, onsets: OnsetCorrelat
     return candidates[int(np.argmax(np.array([c.score for c in candidates]) * strength))]
 
 
-def _result(peaks: Sequence[TdoaPeaks], taus: list[float], config: InitClusterConfig) -> TdoaInit:
+def _result(peaks: Sequence[Window], taus: list[float], config: InitClusterConfig) -> TdoaInit:
     stats = [_stats_at(peaks, t, config) for t in taus]
     return TdoaInit(
         stamp=peaks[-1].stamp,
@@ -591,8 +645,10 @@ class VoiceListener:
         self.anchor: HarmonicAnchor | None = None
         self._resampler: StreamingResampler | None = None
 
-    def listen(self, audio: Audio) -> None:
-        """Add one `/audio` block (any rate, resampled to 16 kHz once; the first block's rate is kept)."""
+    def listen(self, audio: Audio, delta: float = 0.0, still: bool = True) -> None:
+        """Add one `/audio` block (any rate, resampled to 16 kHz once; the first block's rate is kept),
+        heard with the robot turned by `delta` (rad) from the reference heading; `still`: during the
+        first step's still windows (the voiced anchor listens to those only)."""
         if not self.config.listens:
             return
         if self.onsets is None:
@@ -606,23 +662,41 @@ class VoiceListener:
         x = as_float(audio.samples)
         if self._resampler is not None:
             x = self._resampler.process(x)
-        if self.evidence is not None:
+        if self.evidence is not None and still:
             self.evidence.push(x)
-        self.onsets.push(x)
+        self.onsets.push(x, delta)
 
-    def result(self, peaks: Sequence[TdoaPeaks]) -> TdoaInit:
+    def result(self, peaks: Sequence[Window]) -> TdoaInit:
         """init_cluster of `peaks`, anchored on the voice heard if there is one (with the onset cue)."""
         if self.evidence is not None and peaks:
             c = self.config
             self.anchor = self.evidence.anchor(peaks[0].a, c.min_voicing, c.zero_width_s if c.zero == "exclude" else 0)
         tau = self.anchor.tdoa if self.anchor is not None else None
-        onsets = self.onsets.correlation if self.onsets is not None and self.onsets.weight > 0 else None
+        onsets = None
+        if self.onsets is not None and self.onsets.weight > 0 and peaks:
+            heard, a = self.onsets, peaks[0].a
+            onsets = lambda taus: heard.correlation(taus, a)  # noqa: E731
         return init_cluster(peaks, self.config, anchor=tau, onsets=onsets)
 
 
+class FirstStepHeading:
+    """The robot's turn from the heading the first step started at, from `/odom` (the reference of a
+    turning first step, `stages.turn`); 0 until an odometry message came (a still recording)."""
+
+    def __init__(self) -> None:
+        self.reference: float | None = None
+        self.delta = 0.0  # rad, the latest
+
+    def observe(self, odom: Odometry) -> None:
+        if self.reference is None:
+            self.reference = odom.theta
+        self.delta = heading_change(odom.theta, self.reference)
+
+
 class InitClusterStage:
-    """Stage: consume `/tdoa/peaks` (and `/audio` for a voiced anchor and the onset cue), emit one
-    `/tdoa/init` after N windows (or at the end of input)."""
+    """Stage: consume `/tdoa/peaks` (and `/audio` for a voiced anchor and the onset cue, `/odom` for
+    the turn of a turning first step), emit one `/tdoa/init` after its windows (or at the end of
+    input). Offline, a log without /odom is taken as heard with the robot still."""
 
     name = "init_cluster"
     writes = frozenset({INIT})
@@ -630,7 +704,10 @@ class InitClusterStage:
     def __init__(self, config: InitClusterConfig) -> None:
         self.config = config
         self.topics = frozenset({PEAKS, AUDIO}) if config.listens else frozenset({PEAKS})
-        self._peaks: list[TdoaPeaks] = []
+        if config.turning:
+            self.topics = self.topics | {ODOM}
+        self.heading = FirstStepHeading()
+        self._peaks: list[Window] = []
         self._last_time = 0
         self.result: TdoaInit | None = None
         self.clusters: list[Cluster] = []
@@ -639,12 +716,15 @@ class InitClusterStage:
     def process(self, msg: Message) -> list[Message]:
         if self.result is not None:
             return []
+        if isinstance(msg.record, Odometry):
+            self.heading.observe(msg.record)
+            return []
         if isinstance(msg.record, Audio):
-            self.listener.listen(msg.record)
+            self.listener.listen(msg.record, self.heading.delta, len(self._peaks) < self.config.still_count)
             return []
         if not isinstance(msg.record, TdoaPeaks):
             return []
-        self._peaks.append(msg.record)
+        self._peaks.append(turned(msg.record, self.heading.delta))
         self._last_time = msg.log_time
         return self._emit() if len(self._peaks) >= self.config.window_count else []
 

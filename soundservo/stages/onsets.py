@@ -23,6 +23,11 @@ total weight: 1 = every onset frame a pure delay tau. It is linear in the frames
 dozen complex numbers), and blocks of any size give the same result. The frame, band and reference
 were set before measuring; the hop was then chosen among eight settings on the tuning rooms of
 bench/bench_first_step.py (README, "First step").
+
+While the robot turns in place (the first step's turn, `soundservo.stages.turn`), each block comes with
+the robot's turn from the reference heading; the sums are kept per turn (0.25 deg bins: at most 0.07
+samples of TDOA at 16 kHz) and read at each delay's TDOA at that turn, under both front/back
+hypotheses, the better kept.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 
 from soundservo.errors import BadInput
 from soundservo.stages.harmonic import RATE  # the first step's analysis rate (the caller resamples)
+from soundservo.stages.turn import from_reference
 
 __all__ = ["OnsetEvidence"]
 
@@ -38,6 +44,7 @@ FRAME = 128  # samples (8 ms)
 HOP = 64  # samples (4 ms)
 BACK = (2, 4)  # the reference frames: hops 2-4 before (their power's mean)
 BAND = (500.0, 8000.0)  # Hz
+TURN_BIN = np.radians(0.25)  # rad, the turns the sums are kept apart by
 
 
 class OnsetEvidence:
@@ -51,8 +58,9 @@ class OnsetEvidence:
         self.freq = freq[self._band]  # Hz, the bins summed
         self._history = np.zeros(0)  # the last BACK[1] frames' powers
         self._seen = 0  # frames analysed so far
-        self._cross = np.zeros(self.freq.size, dtype=complex)
+        self._cross = np.zeros(self.freq.size, dtype=complex)  # still (at the reference heading)
         self._weight = 0.0
+        self._turned: dict[int, np.ndarray] = {}  # turn bin -> its sum, while the robot turns
 
     @property
     def frames(self) -> int:
@@ -63,8 +71,9 @@ class OnsetEvidence:
         """The summed onset weights (about the number of onset frames)."""
         return self._weight
 
-    def push(self, samples: np.ndarray) -> None:
-        """Add a block (n, 2) of 16 kHz float audio (full scale 1; channel 0 left, 1 right).
+    def push(self, samples: np.ndarray, delta: float = 0.0) -> None:
+        """Add a block (n, 2) of 16 kHz float audio (full scale 1; channel 0 left, 1 right), heard with
+        the robot turned by `delta` (rad) from the reference heading (the frames this block completes).
 
         Raises:
             BadInput: not two channels, or NaN or infinite samples.
@@ -87,7 +96,11 @@ class OnsetEvidence:
         w = self._onset(power)
         cross = right * np.conj(left)
         phat = cross / np.maximum(np.abs(cross), 1e-20)
-        self._cross += w @ phat
+        turn = round(delta / TURN_BIN)
+        if turn == 0:
+            self._cross += w @ phat
+        else:
+            self._turned[turn] = self._turned.get(turn, 0.0) + w @ phat
         self._weight += float(w.sum())
 
     def _onset(self, power: np.ndarray) -> np.ndarray:
@@ -106,11 +119,23 @@ class OnsetEvidence:
         self._seen += power.size
         return w
 
-    def correlation(self, taus: np.ndarray) -> np.ndarray:
-        """The onset correlation (-1..1) at each delay of `taus` (s; right relative to left); zeros while
-        no onset was heard."""
+    def correlation(self, taus: np.ndarray, a: float | None = None) -> np.ndarray:
+        """The onset correlation (-1..1) at each delay of `taus` (s at the reference heading; right
+        relative to left); zeros while no onset was heard. `a` = d / c (s) is needed once a block came
+        with a turn (ValueError otherwise)."""
         taus = np.atleast_1d(np.asarray(taus, dtype=np.float64))
         if self._weight <= 0:
             return np.zeros(taus.size)
-        steer = np.exp(2j * np.pi * self.freq[None, :] * taus[:, None])
-        return np.real(steer @ self._cross) / (self._weight * self.freq.size)
+        still = np.real(self._steer(taus) @ self._cross)
+        if self._turned:
+            if a is None:
+                raise ValueError("the onset correlation of a turn needs a = d / c")
+            both = np.zeros((2, taus.size))
+            for turn, cross in self._turned.items():
+                for h, heard in enumerate(from_reference(taus, turn * TURN_BIN, a)):
+                    both[h] += np.real(self._steer(heard) @ cross)
+            still = still + both.max(axis=0)
+        return still / (self._weight * self.freq.size)
+
+    def _steer(self, taus: np.ndarray) -> np.ndarray:
+        return np.exp(2j * np.pi * self.freq[None, :] * taus[:, None])

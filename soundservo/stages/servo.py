@@ -3,7 +3,9 @@
 Each window: the tracker (paper III-B/C) predicts the TDOAs with the command it sent for the previous
 window and takes the nearest peaks; the task (paper II, eq. 8) turns the tracked TDOAs and their
 desired values into (u, omega). Without an init, the stage first runs init-cluster on its own first
-windows while commanding zero (the robot must be still for it, paper III-B), then starts tracking.
+windows while commanding zero (the robot must be still for it, paper III-B); with two or more sources
+it then commands a slow turn in place (init-cluster's `turn`, the heading read back from the robot's
+odometry, `odometry()`), and then starts tracking.
 
 The stage is pure: the command it emits on `/cmd_vel` is the one it feeds back to its prediction, so
 `soundservo track` replayed on its log reproduces its `/track` bit for bit. Sending the command to a
@@ -22,7 +24,7 @@ import numpy as np
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
-from soundservo.log.records import Audio, CmdVel, Distance, Message, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.log.records import Audio, CmdVel, Distance, Message, Odometry, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.robot.kinematics import DEFAULT_MODEL, RobotModel
 from soundservo.stages.approach import Approach
 from soundservo.stages.control import (
@@ -38,8 +40,11 @@ from soundservo.stages.control import (
 )
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import check_tdoa_range
-from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener
+from soundservo.stages.init_cluster import FirstStepHeading, InitClusterConfig, VoiceListener, Window
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt
+from soundservo.stages.turn import turn_profile, turned
+
+TURN_GAIN = 1.0  # 1/s, the first step's turn: heading error (rad) fed back from odometry to omega
 
 __all__ = ["CMD_TOPIC", "INIT_TOPIC", "TRACK_TOPIC", "ServoConfig", "ServoStage"]
 
@@ -197,11 +202,12 @@ class ServoStage:
         elif self.init_config.sources != k:
             raise BadInput(f"init-cluster is set for {self.init_config.sources} sources, desired values for {k}")
         self._init_given = self.init is not None
+        self._heading = FirstStepHeading()  # the first step's turn in place, from odometry()
         self._listener = VoiceListener(self.init_config)
         if not self._init_given and self.init_config.listens:  # the first step also listens (voice, onsets)
             self.topics = self.topics | {topics.AUDIO}
         self.tracker: Tracker | None = None
-        self._first: list[TdoaPeaks] = []
+        self._first: list[Window] = []
         self._previous: int | None = None
         self._cmd = CmdVel(0.0, 0.0)
         self._integral: np.ndarray | None = None
@@ -223,7 +229,7 @@ class ServoStage:
         peaks = msg.record
         if isinstance(peaks, Audio):
             if self.init is None:
-                self._listener.listen(peaks)
+                self._listener.listen(peaks, self._heading.delta, len(self._first) < self.init_config.still_count)  # type: ignore[union-attr]
             return []
         if isinstance(peaks, Distance) and self.approach is not None:
             self.approach.observe(peaks)
@@ -245,9 +251,10 @@ class ServoStage:
 
     def _initialise(self, t: int, peaks: TdoaPeaks) -> list[Message]:
         if self.init is None:
-            self._first.append(peaks)
+            self._first.append(turned(peaks, self._heading.delta))
             if len(self._first) < self.init_config.window_count:  # type: ignore[union-attr]
                 self._previous = peaks.stamp
+                self._cmd = self._turn_command()
                 return []
             self.init = self._listener.result(self._first)
             self.topics = self.topics - {topics.AUDIO}  # heard enough: the run no longer decodes /audio
@@ -257,6 +264,24 @@ class ServoStage:
         check_tdoa_range(self.config.desired, peaks.a)
         self.tracker = Tracker(self.init, self.tracker_config, desired=np.array(self.config.desired), a=peaks.a)
         return out
+
+    def odometry(self, odom: Odometry) -> None:
+        """The robot's odometry after a command (the caller's, as it logs /odom): the first step's turn
+        in place reads its heading from it."""
+        if self.init is None:
+            self._heading.observe(odom)
+
+    def _turn_command(self) -> CmdVel:
+        """The first step's command after its latest window: zero while it listens still, then the turn
+        in place (`stages.turn.turn_profile`, its heading error from odometry fed back)."""
+        c = self.init_config
+        done = len(self._first) - c.still_count  # type: ignore[union-attr]
+        if not c.turning or done < 0:  # type: ignore[union-attr]
+            return CmdVel(0.0, 0.0)
+        period = (self._first[-1].stamp - self._first[0].stamp) * 1e-9 / max(len(self._first) - 1, 1)
+        target, rate = turn_profile(done / c.turn_windows, math.radians(c.turn), c.turn_windows * period)  # type: ignore[union-attr]
+        omega = rate + TURN_GAIN * (target - self._heading.delta)
+        return CmdVel(0.0, float(np.clip(omega, -self.config.max_omega, self.config.max_omega)))
 
     def _command(self, track: TdoaTrack, peaks: TdoaPeaks, dt: float) -> CmdVel:
         """The law's command for this window; dt (s) since the previous one (for the integral)."""

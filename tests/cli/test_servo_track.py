@@ -52,8 +52,13 @@ def test_init_cluster_not_enough_sources(run_cli, peaks_log, tmp_path):
     assert res.exit_code == 2
     # Two sources listen multi_windows (150) windows: the log's 60 are all clustered.
     assert "1 consistent TDOA in 60 windows" in res.stderr and "second source playing" in res.stderr
-    res = run_cli("init-cluster", peaks_log, "--sources", "2", "--multi-windows", "40", "-o", tmp_path / "j.mcap")
+    res = run_cli(
+        "init-cluster", peaks_log, "--sources", "2", "--multi-windows", "40", "--turn", "0", "-o", tmp_path / "j.mcap"
+    )
     assert res.exit_code == 2 and "1 consistent TDOA in 40 windows" in res.stderr
+    res = run_cli("init-cluster", peaks_log, "--sources", "2", "--multi-windows", "40", "--turn-windows", "10",
+                  "-o", tmp_path / "k.mcap")  # fmt: skip
+    assert res.exit_code == 2 and "1 consistent TDOA in 50 windows" in res.stderr
 
 
 @pytest.mark.parametrize(

@@ -275,11 +275,13 @@ def test_stage_emits_once_after_n_windows_or_at_finish() -> None:
 def test_two_sources_listen_multi_windows_with_the_coactivity_selection() -> None:
     peaks, _ = reverberant_pair(60, 4)
     msgs = [Message("/tdoa/peaks", p.stamp, p) for p in peaks]
-    cases = [  # (config, windows clustered)
-        (InitClusterConfig(sources=2, windows=20, multi_windows=50), 50),
-        (InitClusterConfig(sources=2, windows=20, multi_windows=None), 20),
-        (InitClusterConfig(sources=2, windows=20, multi_windows=50, selection="best"), 20),  # type: ignore[arg-type]
+    cases = [  # (config, windows clustered): N still, and the turn's windows after them (two sources)
+        (InitClusterConfig(sources=2, windows=20, multi_windows=50, turn=0.0), 50),
+        (InitClusterConfig(sources=2, windows=20, multi_windows=None, turn=0.0), 20),
+        (InitClusterConfig(sources=2, windows=20, multi_windows=50, selection="best", turn=0.0), 20),  # type: ignore[arg-type]
         (InitClusterConfig(sources=1, windows=20, multi_windows=50), 20),
+        (InitClusterConfig(sources=2, windows=20, multi_windows=50, turn_windows=10), 60),
+        (InitClusterConfig(sources=2, windows=20, multi_windows=None, turn_windows=30), 50),
     ]
     for config, n in cases:
         assert config.window_count == n
@@ -465,16 +467,18 @@ def test_the_stage_anchors_on_the_voice_it_hears_in_the_audio() -> None:
     msgs = sorted([Message("/audio", a.stamp, a) for a in audio] + [Message("/tdoa/peaks", p.stamp, p) for p in peaks],
                   key=lambda m: m.log_time)  # fmt: skip
     stage = InitClusterStage(InitClusterConfig(sources=2))
-    assert stage.topics == {"/audio", "/tdoa/peaks"}
+    assert stage.topics == {"/audio", "/tdoa/peaks", "/odom"}  # /odom: the turn after the still windows
     (out,) = run_stage(stage, msgs)
     assert stage.listener.anchor is not None and stage.listener.anchor.found
     np.testing.assert_allclose(out.record.tdoa, [-9.0 * SAMPLE, 6.0 * SAMPLE], atol=0.5 * SAMPLE)
     assert 6.0 * SAMPLE - 0.5 * SAMPLE < stage.listener.anchor.tdoa < 6.0 * SAMPLE + 0.5 * SAMPLE
-    # the audio heard is the first step's: it stops at the N-th window
+    # the voice is heard in the first step's still windows: it stops at the N-th window (8.5 s of audio:
+    # the stage emits at the end of input, 9 windows into the turn's 150)
     assert stage.listener.evidence.frames <= (peaks[149].stamp * RATE / 1e9) / 256
+    assert out.record.windows == len(peaks) > 150
     for config in (InitClusterConfig(sources=1, onset_weight=0.0), InitClusterConfig(sources=2, anchor="none")):  # type: ignore[arg-type]
         plain = InitClusterStage(config)
-        assert plain.topics == {"/tdoa/peaks"}
+        assert plain.topics - {"/odom"} == {"/tdoa/peaks"}
         assert len(list(run_stage(plain, msgs))) == 1
         assert plain.listener.anchor is None and plain.listener.onsets is None
     # one source with the onset cue (the default) reads /audio for the onsets only, never for a voice

@@ -295,8 +295,9 @@ def test_two_sources_self_initialise_on_the_voice_heard_in_the_audio():
     audio = [Message("/audio", round(i * 1e9 / 16000), Audio(round(i * 1e9 / 16000), 16000, x[i : i + 256]))
              for i in range(0, x.shape[0], 256)]  # fmt: skip
     msgs = sorted(audio + [Message("/tdoa/peaks", p.stamp, p) for p in peaks], key=lambda m: m.log_time)
-    (reference,) = run_stage(InitClusterStage(InitClusterConfig(sources=2)), msgs)
-    stage = ServoStage(ServoConfig(desired=(-5e-4, 4e-4)))
+    still = InitClusterConfig(sources=2, turn=0.0)  # 9 s of audio: the still windows, no turn after them
+    (reference,) = run_stage(InitClusterStage(still), msgs)
+    stage = ServoStage(ServoConfig(desired=(-5e-4, 4e-4)), init_config=still)
     assert "/audio" in stage.topics
     out = [m for msg in msgs if msg.topic in stage.topics for m in stage.process(msg)]
     inits = [m.record for m in out if m.topic == "/tdoa/init"]
@@ -304,3 +305,41 @@ def test_two_sources_self_initialise_on_the_voice_heard_in_the_audio():
     assert "/audio" not in stage.topics
     given = ServoStage(ServoConfig(desired=(-5e-4, 4e-4)), init=reference.record)
     assert "/audio" not in given.topics  # an init given: nothing to listen for
+
+
+def test_two_sources_first_step_turns_in_place_and_gives_the_start_headings_tdoas():
+    """The servo's own first step with a turn (init-cluster's `turn`): still for its N windows, then it
+    commands the turn in place, reads the heading back from odometry, and its init holds the TDOAs at
+    the heading it started at; the robot is back there (within 3 deg) when the tracker starts."""
+    from soundservo.stages.init_cluster import InitClusterConfig
+
+    rng = np.random.default_rng(4)
+    sources = [(2.0, 1.7), (2.5, -1.2)]
+    start = (0.0, 0.0, 0.2)
+    robot = Unicycle(pose=start, limits=Limits(0.3, math.radians(45)), accel=Accel(0.5, 2.0), latency=0.03)
+    config = InitClusterConfig(sources=2, anchor="none", multi_windows=30, turn=20.0)  # the turn's 150 windows
+    truth = sorted(_exact_tdoa(start, s) for s in sources)
+    stage = ServoStage(ServoConfig(desired=tuple(truth)), TrackerConfig(), init_config=config)
+    headings, cmds, inits = [], [], []
+    for i in range(1, 190):
+        t = i * WINDOW_NS
+        odom = robot.advance_to(t)
+        headings.append(odom.theta - start[2])
+        true = [_exact_tdoa((odom.x, odom.y, odom.theta), s) + rng.normal(0, 5e-6) for s in sources]
+        out = stage.process(_peaks(t, [*true, *rng.uniform(-A, A, 3)]))
+        for m in out:
+            if m.topic == "/cmd_vel":
+                robot.command(m.record.u, m.record.omega, t)
+                cmds.append(m.record)
+            if m.topic == "/tdoa/init":
+                inits.append((i, m.record))
+        stage.odometry(robot.odometry())
+    assert all(c == CmdVel(0.0, 0.0) for c in cmds[:29])  # still for the first step's 30 windows
+    turning = cmds[29:179]
+    assert all(c.u == 0.0 and 0 < abs(c.omega) <= math.radians(45) for c in turning)
+    assert math.degrees(max(headings)) == pytest.approx(20.0, abs=2.0)
+    assert math.degrees(min(headings)) == pytest.approx(-20.0, abs=2.0)
+    assert abs(math.degrees(headings[179])) < 3.0  # back at the start heading when the first step ends
+    ((when, init),) = inits
+    assert when == 180 and init.windows == 180
+    assert np.allclose(init.tdoa, truth, atol=0.5 / 16000)
