@@ -31,6 +31,49 @@ def test_servo_then_track_replays_bit_for_bit(run_cli, peaks_log, tmp_path):
     assert len(again) == len(tracks) and all(a == b for a, b in zip(tracks, again, strict=True))
 
 
+def test_servo_turns_in_place_during_a_two_source_first_step(run_cli, tmp_path, caplog, monkeypatch):
+    """Two sources and no --init: the robot listens still, then turns in place (its heading read back
+    from the robot's odometry, which the command feeds to the stage) and says so; --turn 0 keeps it still."""
+    import math
+
+    import numpy as np
+
+    from soundservo.log.records import TdoaPeaks
+
+    rng = np.random.default_rng(5)
+    peaks = tmp_path / "two.mcap"
+    with LogWriter(peaks) as w:
+        for i in range(1, 121):
+            t = i * 53_333_333
+            taus = [-4e-4 + rng.normal(0, 4e-6), 3e-4 + rng.normal(0, 4e-6), *rng.uniform(-A, A, 3)]
+            w.write(Message("/tdoa/peaks", t, TdoaPeaks(t, taus, [0.9, 0.8, 0.2, 0.1, 0.05], A)))
+    config = tmp_path / "first.toml"
+    config.write_text("[init_cluster]\nmulti_windows = 20\nturn_windows = 80\n")  # 28 deg/s, under max_omega
+    from soundservo.stages.servo import ServoStage
+
+    heard = []  # what the command feeds the stage (the turn's heading comes from it)
+    original = ServoStage.odometry
+    monkeypatch.setattr(ServoStage, "odometry", lambda self, odom: (heard.append(odom.theta), original(self, odom)))
+    runs = {}
+    for turn in ("30", "0"):
+        run = tmp_path / f"run-{turn}.mcap"
+        caplog.clear()
+        with caplog.at_level("INFO", logger="soundservo"):
+            res = run_cli("servo", peaks, "--robot", "sim", "--desired", "-4e-4,3e-4", "--config",
+                          config, "--turn", turn, "-o", run)  # fmt: skip
+        assert res.exit_code == 0, res.output
+        runs[turn] = (_topic(run, "/cmd_vel"), [o.theta for o in _topic(run, "/odom")], caplog.text)
+    cmds, theta, said = runs["30"]
+    assert all(c == CmdVel(0.0, 0.0) for c in cmds[:19])  # still for the first step's 20 windows
+    assert all(c.u == 0.0 and c.omega != 0.0 for c in cmds[20:99])  # then the turn in place
+    assert math.degrees(max(theta)) > 25 and math.degrees(min(theta)) < -25
+    assert "turning in place +-30 deg and back" in said
+    assert np.allclose(heard[: len(theta)], theta, rtol=0, atol=1e-12)  # every window's odometry, as logged
+    cmds, theta, said = runs["0"]
+    assert all(c == CmdVel(0.0, 0.0) for c in cmds[:19]) and max(abs(v) for v in theta[:20]) == 0.0
+    assert "with the robot still" in said and "turning" not in said
+
+
 def test_servo_with_init_log_and_no_robot(run_cli, peaks_log, tmp_path):
     init = tmp_path / "init.mcap"
     res = run_cli("init-cluster", peaks_log, "--sources", "1", "--no-passthrough", "-o", init)
