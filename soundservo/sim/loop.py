@@ -86,8 +86,9 @@ def desired_from_goal_pose(
     """tau* as in the paper's experiment b: init-cluster on a recording simulated at the goal pose."""
     if scenario.task.goal_pose is None:
         raise BadInput(f"{scenario.path}: [task] desired = 'from_goal_pose' needs goal_pose")
+    # a recording with the robot still at the goal (the paper's): the first step's still windows, no turn
+    init = dataclasses.replace(init, sources=len(scenario.sources), desired=True, turn=0.0)
     seconds = 1.25 * init.window_count * tdoa.frames * tdoa.frame_length
-    init = dataclasses.replace(init, sources=len(scenario.sources), desired=True)
     result = _first_step_at(scenario, scenario.task.goal_pose, seconds, tdoa, init, rate)
     return tuple(float(v) for v in result.tdoa)
 

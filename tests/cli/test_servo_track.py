@@ -69,6 +69,12 @@ def test_servo_turns_in_place_during_a_two_source_first_step(run_cli, tmp_path, 
     assert math.degrees(max(theta)) > 25 and math.degrees(min(theta)) < -25
     assert "turning in place +-30 deg and back" in said
     assert np.allclose(heard[: len(theta)], theta, rtol=0, atol=1e-12)  # every window's odometry, as logged
+    # offline, init-cluster reads the servo log's /odom in the same order: the same init
+    again = tmp_path / "again.mcap"
+    res = run_cli("init-cluster", tmp_path / "run-30.mcap", "--sources", "2", "--config", config, "-o", again)
+    assert res.exit_code == 0, res.output
+    (live,), (offline,) = _topic(tmp_path / "run-30.mcap", "/tdoa/init"), _topic(again, "/tdoa/init")
+    assert offline.windows == live.windows == 100 and np.array_equal(offline.tdoa, live.tdoa), (live, offline)
     cmds, theta, said = runs["0"]
     assert all(c == CmdVel(0.0, 0.0) for c in cmds[:19]) and max(abs(v) for v in theta[:20]) == 0.0
     assert "with the robot still" in said and "turning" not in said
