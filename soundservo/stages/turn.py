@@ -17,14 +17,15 @@ reference,
               A sin(asin(tau / A) - delta)   (behind it),
 
 and two microphones cannot say which: every window's peaks are taken to the reference under both
-hypotheses (`TurnedPeaks`, twice as many peaks, each with its own rank and score), and evidence curves
-of a delay (the onset correlation) are read at `from_reference` under both, the better kept. The true
-hypothesis stays put over the turn, the mirror one moves by 2 A cos(beta) delta and does not cluster.
-Against the simulator's exact near-field TDOA (microphones 0.1 m ahead of the axle, turns up to 20 deg,
-400,000 random sources): the worst error is 0.25 samples at 16 kHz for sources 2-4 m away at the
-microphones' height, 0.44 for sources 3-4 m away and up to 0.3 m above them, 0.63 at 2-4 m (99 % of
-them within 0.2 samples); the height shrinks |tau| (by cos(elevation)) most near the microphone axis.
-The tests check these bounds.
+hypotheses (`TurnedPeaks`, twice as many peaks, both copies with the peak's rank and score), and
+evidence curves of a delay (the onset correlation) are read at `from_reference` under both, the better
+kept. The true hypothesis stays put over the turn, the mirror one moves by 2 A cos(beta) delta and does
+not cluster. Against the simulator's exact near-field TDOA (microphones 0.1 m ahead of the axle, turns
+up to 30 deg, 400,000 random sources): the worst error is 0.36 samples at 16 kHz for sources 2-4 m
+away at the microphones' height, 0.64 for sources 3-4 m away and up to 0.3 m above them, 0.94 at 2-4 m
+(99 % of them within 0.3 samples), 1.9 at 1.5-4 m and up to 0.5 m above; the height shrinks |tau| (by
+cos(elevation)) and the model does not know it, which matters most near the microphone axis. The tests
+check the first three bounds.
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ WINDOW_NS = 53_333_333
     bearing=st.floats(-180, 180),
     r=st.floats(2.0, 4.0),
     dz=st.floats(0.0, 0.3),
-    turn=st.floats(-20, 20),
+    turn=st.floats(-30, 30),
 )
 def test_a_tdoa_heard_turned_is_taken_back_to_the_reference_heading(bearing, r, dz, turn):
     """The far-field mapping against the simulator's exact near-field TDOA (microphones 0.1 m ahead of the
@@ -38,7 +38,7 @@ def test_a_tdoa_heard_turned_is_taken_back_to_the_reference_heading(bearing, r, 
     reference = float(exact_tdoa((0.0, 0.0, 0.0), src, D_X, D, C, dz=dz))
     heard = float(exact_tdoa((0.0, 0.0, delta), src, D_X, D, C, dz=dz))
     both = to_reference(np.array([heard]), delta, A)[:, 0]
-    bound = 0.3 if dz == 0 else 0.5 if r >= 3 else 0.7  # the far-field model's worst (module docstring)
+    bound = 0.4 if dz == 0 else 0.7 if r >= 3 else 1.0  # the far-field model's worst (module docstring)
     assert np.min(np.abs(both - reference)) <= bound * SAMPLE
 
 
