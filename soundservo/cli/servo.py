@@ -162,9 +162,9 @@ def _announce_first_step(stage: Any, period: float) -> None:
     if stage.init is not None:
         return
     still = c.still_count * period
-    if c.turning:
-        log.info("first step: %.1f s with the robot still, then %.1f s turning in place +-%g deg and back "
-                 "(init_cluster.turn = 0: still)", still, c.turn_windows * period, c.turn)  # fmt: skip
+    if c.turning:  # the robot moves without a goal to move to: said by default, not only with -v
+        log.warning("first step: %.1f s with the robot still, then %.1f s turning in place +-%g deg and back "
+                    "(init_cluster.turn = 0: still)", still, c.turn_windows * period, c.turn)  # fmt: skip
     else:
         log.info("first step: %.1f s with the robot still", still)
 
