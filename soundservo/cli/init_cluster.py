@@ -84,8 +84,8 @@ __all__ = ["command"]
     "turn",
     help="Two or more sources: after the N still windows the robot turns in place to +TURN, -TURN and back "
     "(deg; servo and sim command it) while the first step listens --turn-windows more, every window taken "
-    "back to the start heading with its heading from /odom (an image moves differently from its source); "
-    "0 = still (the paper).",
+    "back to the start heading with its heading from /odom (an image whose floor and ceiling reflections "
+    "pile up in one peak at the start heading splits as the robot turns); 0 = still (the paper).",
 )
 @field_option("init_cluster", "turn_windows", help="Windows heard while turning (150: 8.0 s, 15 deg/s at 30 deg).")
 @click.option(
