@@ -168,7 +168,7 @@ def _print_table(stage: object) -> None:
 
     from soundservo.stages.init_cluster import directness, evidence
 
-    peaks, config = stage._peaks, stage.config  # type: ignore[attr-defined]
+    peaks, config = stage.first.windows, stage.config  # type: ignore[attr-defined]
     a = peaks[0].a  # (A of the input's microphone pair)
     shown = clusters[:8]
     # what --selection coactivity weighs
@@ -176,7 +176,7 @@ def _print_table(stage: object) -> None:
     series = evidence(peaks, centres, config.threshold_s)
     onsets = stage.listener.onsets  # type: ignore[attr-defined]
     heard = onsets is not None and onsets.weight > 0  # what the choice weighs (one source, or beside a voice)
-    onset = [f"{v:.3f}" for v in onsets.correlation(centres)] if heard else ["-"] * len(shown)
+    onset = [f"{v:.3f}" for v in onsets.correlation(centres, a)] if heard else ["-"] * len(shown)
     for c, direct, on in zip(shown, directness(series), onset, strict=True):
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
         note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")

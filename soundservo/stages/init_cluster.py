@@ -104,6 +104,7 @@ from soundservo.stages.turn import TurnedPeaks, heading_change, turned
 __all__ = [
     "Anchor",
     "Cluster",
+    "FirstStep",
     "FirstStepHeading",
     "InitClusterConfig",
     "InitClusterStage",
@@ -693,6 +694,34 @@ class FirstStepHeading:
         self.delta = heading_change(odom.theta, self.reference)
 
 
+class FirstStep:
+    """The first step as its windows come, for the init-cluster stage and for servo's own first step:
+    the robot's heading (`/odom`), the audio heard (`VoiceListener`: the voice in the still windows
+    only, the onsets at each turn) and each window's peaks taken to the start heading
+    (`stages.turn.turned`)."""
+
+    def __init__(self, config: InitClusterConfig) -> None:
+        self.config = config
+        self.heading = FirstStepHeading()
+        self.listener = VoiceListener(config)
+        self.windows: list[Window] = []
+
+    def odometry(self, odom: Odometry) -> None:
+        self.heading.observe(odom)
+
+    def audio(self, audio: Audio) -> None:
+        self.listener.listen(audio, self.heading.delta, len(self.windows) < self.config.still_count)
+
+    def window(self, peaks: TdoaPeaks) -> bool:
+        """Add a window; True once the first step has all its windows."""
+        self.windows.append(turned(peaks, self.heading.delta))
+        return len(self.windows) >= self.config.window_count
+
+    def result(self) -> TdoaInit:
+        """init_cluster of the windows so far (see `VoiceListener.result`)."""
+        return self.listener.result(self.windows)
+
+
 class InitClusterStage:
     """Stage: consume `/tdoa/peaks` (and `/audio` for a voiced anchor and the onset cue, `/odom` for
     the turn of a turning first step), emit one `/tdoa/init` after its windows (or at the end of
@@ -706,36 +735,33 @@ class InitClusterStage:
         self.topics = frozenset({PEAKS, AUDIO}) if config.listens else frozenset({PEAKS})
         if config.turning:
             self.topics = self.topics | {ODOM}
-        self.heading = FirstStepHeading()
-        self._peaks: list[Window] = []
+        self.first = FirstStep(config)
+        self.heading, self.listener = self.first.heading, self.first.listener  # for the command's report
         self._last_time = 0
         self.result: TdoaInit | None = None
         self.clusters: list[Cluster] = []
-        self.listener = VoiceListener(config)
 
     def process(self, msg: Message) -> list[Message]:
         if self.result is not None:
             return []
         if isinstance(msg.record, Odometry):
-            self.heading.observe(msg.record)
-            return []
-        if isinstance(msg.record, Audio):
-            self.listener.listen(msg.record, self.heading.delta, len(self._peaks) < self.config.still_count)
-            return []
-        if not isinstance(msg.record, TdoaPeaks):
-            return []
-        self._peaks.append(turned(msg.record, self.heading.delta))
-        self._last_time = msg.log_time
-        return self._emit() if len(self._peaks) >= self.config.window_count else []
+            self.first.odometry(msg.record)
+        elif isinstance(msg.record, Audio):
+            self.first.audio(msg.record)
+        elif isinstance(msg.record, TdoaPeaks):
+            self._last_time = msg.log_time
+            return self._emit() if self.first.window(msg.record) else []
+        return []
 
     def finish(self) -> list[Message]:
         return self._emit() if self.result is None else []
 
     def _emit(self) -> list[Message]:
         # Clusters are kept for the table the command prints, also when init_cluster refuses.
-        self.clusters = cluster_peaks(self._peaks, self.config) if self._peaks else []
+        windows = self.first.windows
+        self.clusters = cluster_peaks(windows, self.config) if windows else []
         self.topics = frozenset({PEAKS})  # done listening: the rest of a long log's /audio is not decoded
-        self.result = self.listener.result(self._peaks)
+        self.result = self.first.result()
         return [Message(INIT, self._last_time, self.result)]
 
     def parameters(self) -> dict[str, Any]:

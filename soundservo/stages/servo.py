@@ -40,9 +40,9 @@ from soundservo.stages.control import (
 )
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import check_tdoa_range
-from soundservo.stages.init_cluster import FirstStepHeading, InitClusterConfig, VoiceListener, Window
+from soundservo.stages.init_cluster import FirstStep, InitClusterConfig
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt
-from soundservo.stages.turn import turn_profile, turned
+from soundservo.stages.turn import turn_profile
 
 TURN_GAIN = 1.0  # 1/s, the first step's turn: heading error (rad) fed back from odometry to omega
 
@@ -202,12 +202,10 @@ class ServoStage:
         elif self.init_config.sources != k:
             raise BadInput(f"init-cluster is set for {self.init_config.sources} sources, desired values for {k}")
         self._init_given = self.init is not None
-        self._heading = FirstStepHeading()  # the first step's turn in place, from odometry()
-        self._listener = VoiceListener(self.init_config)
+        self._first = FirstStep(self.init_config)  # its own first step, when no init was given
         if not self._init_given and self.init_config.listens:  # the first step also listens (voice, onsets)
             self.topics = self.topics | {topics.AUDIO}
         self.tracker: Tracker | None = None
-        self._first: list[Window] = []
         self._previous: int | None = None
         self._cmd = CmdVel(0.0, 0.0)
         self._integral: np.ndarray | None = None
@@ -229,7 +227,7 @@ class ServoStage:
         peaks = msg.record
         if isinstance(peaks, Audio):
             if self.init is None:
-                self._listener.listen(peaks, self._heading.delta, len(self._first) < self.init_config.still_count)  # type: ignore[union-attr]
+                self._first.audio(peaks)
             return []
         if isinstance(peaks, Distance) and self.approach is not None:
             self.approach.observe(peaks)
@@ -251,12 +249,11 @@ class ServoStage:
 
     def _initialise(self, t: int, peaks: TdoaPeaks) -> list[Message]:
         if self.init is None:
-            self._first.append(turned(peaks, self._heading.delta))
-            if len(self._first) < self.init_config.window_count:  # type: ignore[union-attr]
+            if not self._first.window(peaks):
                 self._previous = peaks.stamp
                 self._cmd = self._turn_command()
                 return []
-            self.init = self._listener.result(self._first)
+            self.init = self._first.result()
             self.topics = self.topics - {topics.AUDIO}  # heard enough: the run no longer decodes /audio
             out = [Message(INIT_TOPIC, t, self.init)]
         else:
@@ -269,18 +266,18 @@ class ServoStage:
         """The robot's odometry after a command (the caller's, as it logs /odom): the first step's turn
         in place reads its heading from it."""
         if self.init is None:
-            self._heading.observe(odom)
+            self._first.odometry(odom)
 
     def _turn_command(self) -> CmdVel:
         """The first step's command after its latest window: zero while it listens still, then the turn
         in place (`stages.turn.turn_profile`, its heading error from odometry fed back)."""
-        c = self.init_config
-        done = len(self._first) - c.still_count  # type: ignore[union-attr]
-        if not c.turning or done < 0:  # type: ignore[union-attr]
+        c, windows = self._first.config, self._first.windows
+        done = len(windows) - c.still_count
+        if not c.turning or done < 0:
             return CmdVel(0.0, 0.0)
-        period = (self._first[-1].stamp - self._first[0].stamp) * 1e-9 / max(len(self._first) - 1, 1)
-        target, rate = turn_profile(done / c.turn_windows, math.radians(c.turn), c.turn_windows * period)  # type: ignore[union-attr]
-        omega = rate + TURN_GAIN * (target - self._heading.delta)
+        period = (windows[-1].stamp - windows[0].stamp) * 1e-9 / max(len(windows) - 1, 1)
+        target, rate = turn_profile(done / c.turn_windows, math.radians(c.turn), c.turn_windows * period)
+        omega = rate + TURN_GAIN * (target - self._first.heading.delta)
         return CmdVel(0.0, float(np.clip(omega, -self.config.max_omega, self.config.max_omega)))
 
     def _command(self, track: TdoaTrack, peaks: TdoaPeaks, dt: float) -> CmdVel:

@@ -67,3 +67,34 @@ def test_init_cluster_shows_and_takes_the_onset_cue(run_cli, tmp_path):
     res = run_cli("init-cluster", peaks, "--sources", "2", "--anchored-onset-weight", "-1", "-o", tmp_path / "k.mcap")
     assert res.exit_code == 2 and "anchored_onset_weight" in res.stderr
     assert "--anchored-onset-weight" in run_cli("init-cluster", "--help").output
+
+
+def test_init_cluster_reads_a_turn_from_the_logs_odometry(run_cli, tmp_path):
+    """A log with /audio and /odom whose heading turns after the still windows (as a servo log has
+    them): init-cluster takes the turn into account and its table reads the onset evidence at each
+    turn's TDOA (it raised before the table knew A). The scene is still, so a 3 deg turn read from /odom
+    moves its pooled TDOAs by under a sample."""
+    import math
+
+    from soundservo.log.records import Message, Odometry
+    from soundservo.log.writer import LogWriter
+
+    wav = tmp_path / "scene.wav"
+    sf.write(wav, scene(seconds=9.0, rate=48000), 48000, subtype="PCM_16")
+    audio, peaks, turned = tmp_path / "a.mcap", tmp_path / "p.mcap", tmp_path / "t.mcap"
+    assert run_cli("capture", "--wav", wav, "-o", audio).exit_code == 0
+    assert run_cli("tdoa", audio, "-o", peaks).exit_code == 0
+    with LogReader(peaks) as r, LogWriter(turned) as w:
+        windows = 0
+        for m in r:
+            if m.topic == "/tdoa/peaks":
+                windows += 1
+                theta = math.radians(3.0) * math.sin(math.pi * max(0, windows - 100) / 60)
+                w.write(Message("/odom", m.log_time, Odometry(m.log_time, 0.0, 0.0, theta)))
+            w.write(m)
+    args = ("--sources", "2", "--multi-windows", "100", "--turn-windows", "60")
+    res = run_cli("init-cluster", turned, *args, "-o", tmp_path / "i.mcap")
+    assert res.exit_code == 0, res.stderr
+    np.testing.assert_allclose(_init(tmp_path / "i.mcap"), [-9 * SAMPLE, 6 * SAMPLE], atol=1.0 * SAMPLE)
+    onset_column = [line.split("│")[7].strip() for line in res.stderr.splitlines() if line.count("│") >= 9]
+    assert onset_column and all(v != "-" for v in onset_column), onset_column  # the onset evidence, per turn
