@@ -103,6 +103,9 @@ def test_servo_view_serves_what_it_sends_the_robot(tmp_path):
     with ArcosEmulator() as emu:
         proc = _servo(emu.url, peaks, out, "--no-realtime", "--view", "0", "--view-wait")
         session = _watch(proc, WATCHED)
+        # the command has exited, but the emulator may still be handling its last packets (a loaded
+        # machine): wait for the session's end (its CLOSE handled) before reading what it received
+        assert emu.wait_client_gone(timeout=60)
         rvel = [r.arg for r in emu.received() if r.name == "RVEL"]
     _assert_served_as_logged(session, out)
     # what the viewer saw on /cmd_vel is what went down the wire (whole deg/s; the driver coalesces
@@ -128,6 +131,7 @@ def test_a_viewer_can_stop_servo_like_ctrl_c(tmp_path):
         _, err = proc.communicate(timeout=60)
         viewer.close()
         assert proc.returncode == 130, err
+        assert emu.wait_client_gone(timeout=60)  # its last packets handled (see above)
         names = [r.name for r in emu.received() if r.name != "PULSE"]
     assert names[-4:] == ["VEL", "RVEL", "ENABLE", "CLOSE"]  # stopped exactly as after Ctrl-C
     reader = LogReader(out)
