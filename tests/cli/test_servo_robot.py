@@ -79,6 +79,8 @@ def _sequence(emu):
 
 
 def _assert_stopped_last(emu):
+    # the command can exit while the emulator still handles its last packets: wait for the session's end
+    assert emu.wait_client_gone(HANG), "the emulator's session did not end"
     seq = _sequence(emu)
     names = [n for n, _ in seq]
     assert names[:3] == ["SYNC0", "SYNC1", "SYNC2"] and "OPEN" in names
