@@ -8,11 +8,14 @@ paper's bursts, still sources 1-3 m away) and `paper-b` (its start pose, 3 m fro
 rendered block by block with the robot's heading (bench/rooms.render_turning; the scenario's renderer
 for paper-b). Against the still first step over N windows (the default before the turn) and over N + M
 windows (as long a listen, the robot still), in the same run; within 2 samples of both truths at the
-start heading = found. Closed loop with the servo commanding the turn: bench/bench_sim.py.
+start heading = found. `ism`: the generated rooms through pyroomacoustics' image sources
+(bench/rooms.render_ism_turning: the responses recomputed every 0.5 deg of heading). Closed loop with
+the servo commanding the turn: bench/bench_sim.py.
 
-Tuning seeds 0-39, report seeds 1000-1039 (say which in the README).
+Tuning seeds 0-39, report seeds 1000-1039 and 2000-2039 (the second drawn at the straight-ahead release,
+unseen before its choice; say which in the README).
 
-Run: python bench/bench_turn.py [--seeds 0:40] [--condition rooms paper-b] [--turn 20] [--cache DIR]
+Run: python bench/bench_turn.py [--seeds 0:40] [--condition rooms paper-b ism] [--turn 20] [--cache DIR]
 """
 
 from __future__ import annotations
@@ -54,9 +57,10 @@ def turning_audio(condition: str, seed: int, config: InitClusterConfig, period: 
     at the start heading."""
     seconds = (config.window_count + 3) * period
     at = headings(config, period)
-    if condition == "rooms":
+    if condition in ("rooms", "ism"):
         room = rooms.still(seed, seconds)
-        return rooms.render_turning(room, config.still_count * period, at).astype(np.float64), rooms.truth(room)[0]
+        render = rooms.render_turning if condition == "rooms" else rooms.render_ism_turning
+        return render(room, config.still_count * period, at).astype(np.float64), rooms.truth(room)[0]
     s = dataclasses.replace(load_scenario(ROOT / "data" / "scenarios" / "paper-b.toml"), seed=seed)
     x, y, th = s.start_pose()
     tag = f"{config.still_count}-{config.turn_windows}-{config.turn:g}" if config.turning else "still"
@@ -102,8 +106,8 @@ def found(condition: str, seed: int, config: InitClusterConfig, tdoa: TdoaConfig
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
-    ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b"])
+    ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040, 2000:2040)")
+    ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "ism"])
     ap.add_argument("--turn", type=float, nargs="*", default=[20.0], help="turn amplitudes (deg) to measure")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
     args = ap.parse_args()

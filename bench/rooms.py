@@ -225,6 +225,94 @@ def render_turning(room: Room, still_s: float, heading: Callable[[float], float]
     return out
 
 
+ISM_TURN_STEP = math.radians(0.5)  # rad, the headings render_ism_turning computes responses at
+
+
+def _ism_emitters(room: Room) -> list[tuple[LoopedSignal, float, tuple[float, ...] | None, bool]]:
+    """render_ism's emitters: (signal, gain dB, room position or None for the robot's fan, target)."""
+    out: list[tuple[LoopedSignal, float, tuple[float, ...] | None, bool]] = []
+    if room.speaks:
+        out.append((_speech(room), 0.0, (*room.speech_path[0], room.heights[0]), True))
+    if room.bursts_xy is not None:
+        out.append((noise_bursts(RATE, room.seed + 7), room.bursts_db, (*room.bursts_xy, room.heights[1]), True))
+    out.append((fan_noise(RATE, room.seed + 8), -22.0, None, False))
+    out.append((ventilation_noise(RATE, room.seed + 9), -10.0, (room.size[0] - 0.4, 0.4, room.size[2] - 0.3), False))
+    return out
+
+
+def _ism_responses(room: Room, turns: np.ndarray, max_order: int) -> list[list[np.ndarray]]:
+    """pyroomacoustics responses per emitter of `_ism_emitters`, per robot turn (rad): [e][t] (2, L)."""
+    import pyroomacoustics as pra
+
+    e_abs, order = pra.inverse_sabine(room.rt60, room.size)
+    x, y, th = room.robot
+    poses = [(x, y, th + t) for t in turns]
+    mics = np.concatenate([mic_positions(p, D_X, D) for p in poses])  # (2 T, 2): left, right per turn
+
+    def shoebox(source: tuple[float, ...], at: np.ndarray) -> list[np.ndarray]:
+        r = pra.ShoeBox(list(room.size), fs=RATE, materials=pra.Material(e_abs), max_order=min(order, max_order),
+                        air_absorption=True)  # fmt: skip
+        r.add_source(list(source))
+        r.add_microphone_array(np.column_stack([at, np.full(len(at), MIC_HEIGHT)]).T)
+        r.compute_rir()
+        n = max(len(h[0]) for h in r.rir)
+        return [np.stack([np.pad(r.rir[m][0], (0, n - len(r.rir[m][0]))) for m in (i, i + 1)])
+                for i in range(0, len(at), 2)]  # fmt: skip
+
+    out = []
+    for _, _, pos, _ in _ism_emitters(room):
+        if pos is not None:  # a room-fixed emitter: one image set, every heading's pair as microphones
+            out.append(shoebox(pos, mics))
+        else:  # the robot's fan turns with it
+            out.append([shoebox((*robot_to_room(p, (-0.1, 0.0)), 0.3), mic_positions(p, D_X, D))[0] for p in poses])
+    return out
+
+
+def render_ism_turning(
+    room: Room, still_s: float, heading: Callable[[float], float], max_order: int = 40
+) -> np.ndarray:
+    """`render_ism` of a robot that turns in place as `render_turning` says (still for `still_s` s, then
+    `heading(t)` per BLOCK): each output sample is the sum of the emitters' signals through the image-source
+    response of its block's heading (rounded to ISM_TURN_STEP); levels, noise and scale as `render_ism`.
+    (n, 2) at 16 kHz, cached in CACHE."""
+    n, step = round(room.seconds * RATE), round(BLOCK * RATE)
+    first = round(still_s / BLOCK) * step
+    starts = list(range(first, n, step))
+    turns = [round(heading((lo + min(step, n - lo) / 2) / RATE) / ISM_TURN_STEP) for lo in starts]
+    tag = hashlib.sha1(json.dumps([room.key(), first, max_order, turns]).encode()).hexdigest()[:16]
+    path = CACHE / f"ism-turning-{tag}.npy"
+    if path.exists():
+        return np.load(path)
+    steps = sorted(set(turns) | {0})
+    responses = _ism_responses(room, np.array(steps) * ISM_TURN_STEP, max_order)
+    blocks = [(0, first, steps.index(0))] + [
+        (lo, min(step, n - lo), steps.index(t)) for lo, t in zip(starts, turns, strict=True)
+    ]
+    parts = []
+    for (sig, gain_db, _, _), hs in zip(_ism_emitters(room), responses, strict=True):
+        s = 10 ** (gain_db / 20) * sig.samples(0, n)
+        out = np.zeros((n, 2))
+        for lo, m, k in blocks:  # y[t] = sum_j h[j] s[t - j] with h the response of t's block
+            h, tail = hs[k], hs[k].shape[1] - 1
+            seg = np.concatenate([np.zeros(max(0, tail - lo)), s[max(0, lo - tail) : lo + m]])
+            out[lo : lo + m] = np.stack([fftconvolve(seg, h[c])[tail : tail + m] for c in range(2)], axis=1)
+        parts.append(out)
+    return _ism_mix(room, parts, [e[3] for e in _ism_emitters(room)], path)
+
+
+def _ism_mix(room: Room, parts: list[np.ndarray], targets: list[bool], path: Path) -> np.ndarray:
+    """The emitters' parts (n, 2) summed, sensor noise at the room's SNR against the target ones, scaled to
+    -30 dBFS of the targets; saved to `path` (float32)."""
+    target = sum(p for p, t in zip(parts, targets, strict=True) if t)
+    ref = float(np.mean(target**2))
+    rng = np.random.default_rng([room.seed, 13])
+    out = sum(parts) + np.sqrt(ref * 10 ** (-room.snr_db / 10)) * rng.standard_normal(parts[0].shape)
+    out = (out * 0.0316 / np.sqrt(ref)).astype(np.float32)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    np.save(path, out)
+    return out
+
+
 def peaks_of(room: Room, tdoa: TdoaConfig) -> list[TdoaPeaks]:
     """The TDOA stage's peaks of the room's audio (int16-quantised as captured; streaming = batch)."""
     audio = np.round(np.clip(render(room).astype(np.float64), -1, 1) * 32767) / 32768
@@ -281,11 +369,4 @@ def render_ism(room: Room, max_order: int = 40, talker: bool = False) -> np.ndar
         r.compute_rir()
         s = 10 ** (gain_db / 20) * sig.samples(0, n)
         parts.append(np.stack([fftconvolve(s, r.rir[m][0])[:n] for m in range(2)], axis=1))
-    target = sum(p for p, e in zip(parts, emitters, strict=True) if e[3])
-    ref = float(np.mean(target**2))
-    rng = np.random.default_rng([room.seed, 13])
-    out = sum(parts) + np.sqrt(ref * 10 ** (-room.snr_db / 10)) * rng.standard_normal((n, 2))
-    out = (out * 0.0316 / np.sqrt(ref)).astype(np.float32)
-    CACHE.mkdir(parents=True, exist_ok=True)
-    np.save(path, out)
-    return out
+    return _ism_mix(room, parts, [e[3] for e in emitters], path)

@@ -74,6 +74,11 @@ __all__ = ["command"]
 )
 @field_option(
     "init_cluster",
+    "turned_onset_weight",
+    help="The same power when the first step turned (the onset evidence pooled over the headings).",
+)
+@field_option(
+    "init_cluster",
     "onset_weight",
     help="One source: power of each cluster's onset correlation (also read from /audio) in its score, the "
     "best product chosen (the direct sound leads its reflections at every onset); 0 = the best-scored "
@@ -88,6 +93,13 @@ __all__ = ["command"]
     "pile up in one peak at the start heading splits as the robot turns); 0 = still (the paper).",
 )
 @field_option("init_cluster", "turn_windows", help="Windows heard while turning (150: 8.0 s, 15 deg/s at 30 deg).")
+@field_option(
+    "init_cluster",
+    "straight_onset",
+    help="Turning: a cluster at tau = 0 is a source straight ahead, not the artefact, when it stays there in "
+    "the windows turned 5 deg or more (the artefact turns with the robot) and its onset correlation is at least "
+    "this times the best other cluster's (a preset or --config with none: always excluded).",
+)
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )

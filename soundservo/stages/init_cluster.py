@@ -57,8 +57,8 @@ voiced source's TDOA from the bins at its pitch harmonics (`soundservo.stages.ha
 one of the K, and the K - 1 others are chosen among the clusters more than 2 x threshold from it by the
 co-activity rule above, the anchor's evidence series taken at its TDOA, with the energy cue on
 (`anchored_energy_contrast`: the anchor is the voice that drives the energy) and each candidate's
-directness multiplied by its onset correlation to the power `anchored_onset_weight`
-(`soundservo.stages.onsets`: how strongly its delay is heard in the 8 ms frames where the sound's power
+directness multiplied by its onset correlation to the power `anchored_onset_weight`, or
+`turned_onset_weight` when the first step turned (`soundservo.stages.onsets`: how strongly its delay is heard in the 8 ms frames where the sound's power
 rises; the direct sound leads its reflections, and a source that never stops, the paper's bursts, has
 no activity that would tell its direct path from its reflections). Without a voice (fewer
 than `min_voicing` of the most harmonic frames continue the pitch of the frame before) or without
@@ -78,7 +78,15 @@ The tau = 0 artefact: crosstalk, electrical noise or a fan heard equally by both
 peak at exactly tau = 0 in almost every window (the paper sees it "at alpha = 90 deg during all the
 frames", section IV). By default (`zero="exclude"`) a cluster whose centre is within `zero_width` samples
 of 0 is never chosen as a source; with `zero="keep"` it is an ordinary cluster (a source straight ahead,
-e.g. a recording of tau* = 0 at the goal pose of an orientation task).
+e.g. a recording of tau* = 0 at the goal pose of an orientation task). A turning first step can tell
+a source straight ahead from the artefact (`straight_onset`, beyond the paper, the default): the
+artefact stays at tau = 0 in the robot's frame, so taken to the start heading it leaves the zone as the
+robot turns, while a source straight ahead stays in it. A consistent cluster of the zone is then a
+source like any other when it is heard in at least `min_frequency` of the windows turned by 5 deg or
+more and in at least 3/4 as many of them as of the still windows (the artefact only as often as the
+turned windows' clutter), and its onset correlation is at least `straight_onset` times the best of the
+other candidates' (a room-fixed noise near tau = 0, a ventilation outlet ahead, has no onsets to speak
+of).
 """
 
 from __future__ import annotations
@@ -86,7 +94,7 @@ from __future__ import annotations
 import enum
 import itertools
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -115,6 +123,7 @@ __all__ = [
     "directness",
     "evidence",
     "init_cluster",
+    "straight_ahead",
 ]
 
 
@@ -203,12 +212,26 @@ class InitClusterConfig:
         anchored_onset_weight: with a voiced anchor, the power g of each other candidate's onset
             correlation (onsets.OnsetEvidence, floored at 1e-6) that multiplies its directness; 0 = off
             (the rule before). bench_first_step, tune seeds, generated rooms / paper-b / the same rooms
-            through pyroomacoustics, g = 0 / 0.25 / 0.5 / 1: 72/88/75, 85/85/82, 85/80/85, 88/70/85 %.
+            through pyroomacoustics, g = 0 / 0.25 / 0.5 / 1: 72/88/75, 85/85/82, 85/80/85, 88/70/85 %
+            (still, 150 windows: 0.25 chosen; bench_turn.py's still rows, both found of 40, tune:
+            0.25 34/34/33, 0.75 35/28/34). A turning first step uses `turned_onset_weight`.
+        turned_onset_weight: `anchored_onset_weight` when the first step's windows include turned
+            ones (the onset evidence then pooled over the headings, stages.onsets). bench_turn.py, the
+            same three, both found of 40 each, tune, g = 0.25 / 0.5 / 0.75 / 1 / 2: 37/40/34,
+            37/40/36, 37/40/36, 37/40/36, 37/39/36: 0.75, the middle of the best.
         turn: K >= 2: the turn in place after the still windows (deg each way, module docstring);
             0 = the robot stays still (the paper). bench/bench_turn.py, both found, tune seeds,
             generated rooms / paper-b's start pose: still over 150 windows 85/85 %, still over 300
             82/98 %, turning 20 / 30 / 40 deg 88/95, 90/100, 90/100 % (README, "First step").
         turn_windows: the windows heard while turning (150 = 8.0 s: 15 deg/s at turn = 30).
+        straight_onset: a turning first step with zero "exclude": a consistent cluster of the tau = 0
+            zone heard in the windows turned 5 deg or more (at least min_frequency of them, and 3/4 as
+            often as in the still ones) is a source straight ahead when its onset correlation is at
+            least straight_onset x the best other candidate's (module docstring); None = the zone
+            always excluded. bench/bench_turn.py, tune seeds, generated rooms, both found (measured
+            before the 3/4 test was added; with it, 0.8: the same 37): off 36 of 40, 0.65 36, 0.8 37,
+            1.0 37 (the turned-window share 0.3-0.6 and turns of 5 or 10 deg alike); paper-b 40 of 40
+            in all.
     """
 
     sources: int = 1
@@ -229,9 +252,11 @@ class InitClusterConfig:
     min_voicing: float = 0.4
     anchored_energy_contrast: float = 1.0
     anchored_onset_weight: float = 0.25
+    turned_onset_weight: float = 0.75
     onset_weight: float = 2.0
     turn: float = 30.0
     turn_windows: int = 150
+    straight_onset: float | None = 0.8
 
     def __post_init__(self) -> None:
         if self.sources < 1:
@@ -256,7 +281,8 @@ class InitClusterConfig:
             raise BadInput(f"init-cluster: multi_windows must be at least 1, got {self.multi_windows}")
         if self.candidates < 1:
             raise BadInput(f"init-cluster: candidates must be at least 1, got {self.candidates}")
-        for name in ("energy_contrast", "anchored_energy_contrast", "anchored_onset_weight", "onset_weight"):
+        weights = ("anchored_onset_weight", "turned_onset_weight", "onset_weight")
+        for name in ("energy_contrast", "anchored_energy_contrast", *weights):
             if not getattr(self, name) >= 0:  # also refuses NaN
                 raise BadInput(f"init-cluster: {name} must be >= 0, got {getattr(self, name)}")
         try:
@@ -265,6 +291,8 @@ class InitClusterConfig:
             raise BadInput(f"anchor must be 'harmonic' or 'none', got {self.anchor!r}") from None
         if not np.isfinite(self.min_voicing):
             raise BadInput(f"init-cluster: min_voicing must be a number, got {self.min_voicing}")
+        if self.straight_onset is not None and not self.straight_onset >= 0:
+            raise BadInput(f"init-cluster: straight_onset must be >= 0 or None, got {self.straight_onset}")
         if not (0 <= self.turn <= 45 and self.turn_windows >= 0):
             got = f"{self.turn}, {self.turn_windows}"
             raise BadInput(f"init-cluster: turn must be 0-45 deg and turn_windows >= 0, got {got}")
@@ -424,6 +452,36 @@ def cluster_peaks(peaks: Sequence[Window], config: InitClusterConfig) -> list[Cl
     return sorted(clusters, key=lambda c: -c.score)
 
 
+STRAIGHT_TURN = np.radians(5.0)  # rad, the turn from which the tau = 0 artefact has left the zone
+# a source straight ahead is heard about as often turned as still; the artefact only as often as the
+# turned windows' clutter (twice a still window's: every peak under two hypotheses)
+STRAIGHT_KEPT = 0.75
+
+
+def straight_ahead(
+    peaks: Sequence[Window], clusters: list[Cluster], config: InitClusterConfig, onsets: OnsetCorrelation | None
+) -> list[Cluster]:
+    """`clusters` with the tau = 0 zone's clusters that a turn shows to be a source straight ahead made
+    eligible (`straight_onset`, module docstring); unchanged without onsets, turned windows or the rule."""
+    turned_away = [p for p in peaks if abs(getattr(p, "delta", 0.0)) >= STRAIGHT_TURN]
+    if config.straight_onset is None or onsets is None or not turned_away:
+        return clusters
+    still = [p for p in peaks if getattr(p, "delta", 0.0) == 0.0]
+    others = np.array([c.tdoa for c in clusters if c.eligible][: config.candidates])
+
+    def ahead(c: Cluster) -> bool:
+        if not (c.artefact and c.consistent):
+            return False
+        heard_turned = _stats_at(turned_away, c.tdoa, config)[0]
+        heard_still = _stats_at(still, c.tdoa, config)[0] if still else 0.0
+        if heard_turned < max(config.min_frequency, STRAIGHT_KEPT * heard_still):
+            return False
+        heard = onsets(np.r_[c.tdoa, others])
+        return not others.size or bool(heard[0] >= config.straight_onset * heard[1:].max())
+
+    return [replace(c, artefact=False) if ahead(c) else c for c in clusters]
+
+
 def evidence(peaks: Sequence[Window], centres: np.ndarray, threshold_s: float) -> np.ndarray:
     """Evidence series (centres, windows): the GCC-PHAT score of the peak nearest each centre (s) within
     `threshold_s` in each window, 0 where there is none (a gated window has none)."""
@@ -526,12 +584,15 @@ def _anchored_choice(
 ) -> list[float]:
     """The anchor and the K - 1 candidates of `_best_set` with the anchor fixed (its evidence series taken
     at its TDOA; w = `anchored_energy_contrast`; each directness times the onset correlation to the power
-    `anchored_onset_weight` when `onsets` is given), all more than 2 x threshold apart; [] if too few."""
+    `anchored_onset_weight`, or `turned_onset_weight` over a turn, when `onsets` is given), all more
+    than 2 x threshold apart; [] if too few."""
     thr = config.threshold_s
     centres = np.array([anchor] + [c.tdoa for c in candidates if abs(c.tdoa - anchor) > 2 * thr])
     factor = None
-    if onsets is not None and config.anchored_onset_weight > 0:
-        factor = np.maximum(onsets(centres), 1e-6) ** config.anchored_onset_weight
+    turned = any(getattr(p, "delta", 0.0) for p in peaks)
+    power = config.turned_onset_weight if turned else config.anchored_onset_weight
+    if onsets is not None and power > 0:
+        factor = np.maximum(onsets(centres), 1e-6) ** power
     chosen = _best_set(peaks, centres, config.sources, 1, config.anchored_energy_contrast, thr, factor)
     return [] if chosen is None else [float(centres[i]) for i in chosen]
 
@@ -590,7 +651,7 @@ def init_cluster(
         raise BadInput(f"all {len(peaks)} windows are empty (gated): no peaks to cluster; is the source playing?")
     if config.sources > p:
         raise BadInput(f"{config.sources} sources is more than the {p} peaks per window in the input")
-    clusters = cluster_peaks(peaks, config)
+    clusters = straight_ahead(peaks, cluster_peaks(peaks, config), config, onsets)
     eligible = [c for c in clusters if c.eligible]
     if anchor is not None and np.isfinite(anchor) and config.sources > 1:
         candidates = eligible[: max(config.candidates, config.sources)]
@@ -673,11 +734,15 @@ class VoiceListener:
             c = self.config
             self.anchor = self.evidence.anchor(peaks[0].a, c.min_voicing, c.zero_width_s if c.zero == "exclude" else 0)
         tau = self.anchor.tdoa if self.anchor is not None else None
-        onsets = None
-        if self.onsets is not None and self.onsets.weight > 0 and peaks:
-            heard, a = self.onsets, peaks[0].a
-            onsets = lambda taus: heard.correlation(taus, a)  # noqa: E731
-        return init_cluster(peaks, self.config, anchor=tau, onsets=onsets)
+        return init_cluster(peaks, self.config, anchor=tau, onsets=self.onset_correlation(peaks))
+
+    def onset_correlation(self, peaks: Sequence[Window]) -> OnsetCorrelation | None:
+        """The onset correlation heard so far, at delays (s) of `peaks`' reference heading; None if no
+        onset was heard (or no /audio)."""
+        if self.onsets is None or self.onsets.weight <= 0 or not peaks:
+            return None
+        heard, a = self.onsets, peaks[0].a
+        return lambda taus: heard.correlation(taus, a)
 
 
 class FirstStepHeading:
@@ -759,7 +824,9 @@ class InitClusterStage:
     def _emit(self) -> list[Message]:
         # Clusters are kept for the table the command prints, also when init_cluster refuses.
         windows = self.first.windows
-        self.clusters = cluster_peaks(windows, self.config) if windows else []
+        if windows:
+            onsets = self.listener.onset_correlation(windows)
+            self.clusters = straight_ahead(windows, cluster_peaks(windows, self.config), self.config, onsets)
         self.topics = frozenset({PEAKS})  # done listening: the rest of a long log's /audio is not decoded
         self.result = self.first.result()
         return [Message(INIT, self._last_time, self.result)]

@@ -93,14 +93,20 @@ def test_the_key_of_a_speaking_room_is_the_one_before_the_field():
     assert room.key() == hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def test_a_turning_render_hears_the_bursts_at_each_headings_tdoa(room):
+@pytest.mark.parametrize(
+    ("render", "still_render", "cached"),
+    [(rooms.render_turning, None, "turning-*.npy"), (rooms.render_ism_turning, rooms.render_ism, "ism-turning-*.npy")],
+    ids=["simulator", "pyroomacoustics"],
+)
+def test_a_turning_render_hears_the_bursts_at_each_headings_tdoa(room, render, still_render, cached):
     """bench_turn's rooms: still for the first second, then the robot turned by 30 deg (a step, to see
     it): the bursts' whole-signal GCC-PHAT peak is at the start heading's TDOA before and at the turned
-    heading's after; cached by the headings, a still heading is the still render's room."""
+    heading's after; cached by the headings. Through pyroomacoustics (the responses recomputed per
+    heading, each sample through its block's) a render that never turns is `render_ism` exactly."""
     import math
 
     silent = dataclasses.replace(room, speaks=False)
-    turned = rooms.render_turning(silent, 1.0, lambda t: math.radians(30.0)).astype(np.float64)
+    turned = render(silent, 1.0, lambda t: math.radians(30.0)).astype(np.float64)
     assert turned.shape == (round(room.seconds * rooms.RATE), 2) and np.all(np.isfinite(turned))
     x, y, th = room.robot
     after = dataclasses.replace(silent, robot=(x, y, th + math.radians(30.0)))
@@ -108,6 +114,8 @@ def test_a_turning_render_hears_the_bursts_at_each_headings_tdoa(room):
     assert abs(start - end) > 2.0  # the turn moves the bursts' TDOA by more than the test's tolerance
     assert abs(_gcc_phat_peaks(turned[:16000], 16)[0] - start) <= 0.5
     assert abs(_gcc_phat_peaks(turned[16000 + 800 :], 16)[0] - end) <= 0.5
-    still = rooms.render_turning(silent, 1.0, lambda t: 0.0)
-    assert len(list(rooms.CACHE.glob("turning-*.npy"))) == 2
-    np.testing.assert_array_equal(rooms.render_turning(silent, 1.0, lambda t: 0.0), still)
+    still = render(silent, 1.0, lambda t: 0.0)
+    assert len(list(rooms.CACHE.glob(cached))) == 2
+    np.testing.assert_array_equal(render(silent, 1.0, lambda t: 0.0), still)
+    if still_render is not None:
+        np.testing.assert_allclose(still, still_render(silent), atol=1e-6)

@@ -523,7 +523,7 @@ def test_the_anchored_choice_weighs_the_onset_cue(seed: int) -> None:
         return np.where(np.abs(taus - echo) < 0.5 * SAMPLE, 0.5, 0.001)
 
     default = InitClusterConfig(sources=2)
-    assert default.anchored_onset_weight == 0.25
+    assert default.anchored_onset_weight == 0.25 and default.turned_onset_weight == 0.75
     for config, used, expected in [
         (default, None, s1),
         (default, lambda taus: np.full(taus.shape, 0.3), s1),

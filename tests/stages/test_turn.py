@@ -156,3 +156,49 @@ def test_the_turn_is_two_sources_only_and_validated():
     assert InitClusterConfig(sources=2, turn=0.0).window_count == 150
     with pytest.raises(Exception, match="turn must be 0-45 deg"):
         InitClusterConfig(sources=2, turn=90.0)
+
+
+def _zero_zone_windows(ahead: bool, seed: int = 0) -> list:
+    """60 still and 120 turned windows (+-20 deg): a source 40 deg left in 90 % of them, another 20 deg
+    right in 60 %, and a peak at tau = 0 in every still window that is either a source straight ahead
+    (`ahead`: it stays at tau = 0 at the start heading) or the robot-frame artefact (heard at 0 at every
+    heading); two random peaks each."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(180):
+        heading = 0.0 if i < 60 else math.radians(20.0) * math.sin(2 * math.pi * (i - 60) / 120)
+        zero = A * math.sin(-heading) if ahead else 0.0
+        taus = [zero]
+        for bearing, share in ((40.0, 0.9), (-20.0, 0.6)):
+            if rng.random() < share:
+                taus.append(A * math.sin(math.radians(bearing) - heading) + rng.normal(0, 0.1 * SAMPLE))
+        taus = np.r_[taus, rng.uniform(-A, A, 2)]
+        out.append(turned(TdoaPeaks(i, taus, np.linspace(1.0, 0.5, taus.size), A), heading))
+    return out
+
+
+def _onsets_peaking_at(tau0: float):
+    return lambda taus: 0.3 * np.exp(-(((np.asarray(taus) - tau0) / SAMPLE) ** 2))  # an onset peak at tau0
+
+
+@pytest.mark.parametrize(
+    ("ahead", "onset_at", "straight_onset", "chosen_zero"),
+    [
+        (True, 0.0, 0.8, True),  # stays at tau = 0 over the turn, the onsets from straight ahead: a source
+        (False, 0.0, 0.8, False),  # the artefact turns with the robot: never a source
+        (True, A * math.sin(math.radians(40)), 0.8, False),  # no onsets from ahead (a room-fixed noise)
+        (True, 0.0, None, False),  # the rule off: the zone excluded as in the paper
+    ],
+    ids=["source-ahead", "artefact", "no-onsets", "off"],
+)
+def test_a_turn_tells_a_source_straight_ahead_from_the_tau_0_artefact(ahead, onset_at, straight_onset, chosen_zero):
+    config = InitClusterConfig(sources=2, anchor="none", turn=20.0, straight_onset=straight_onset)
+    windows = _zero_zone_windows(ahead)
+    out = init_cluster(windows, config, onsets=_onsets_peaking_at(onset_at))
+    left, right = A * math.sin(math.radians(40)), A * math.sin(math.radians(-20))
+    expected = [0.0, left] if chosen_zero else [right, left]
+    assert np.allclose(out.tdoa, expected, atol=0.5 * SAMPLE), np.array(out.tdoa) / SAMPLE
+    # a still recording has no turned windows: the zone stays excluded whatever its onsets
+    still = [w for w in windows if getattr(w, "delta", 0.0) == 0.0]
+    again = init_cluster(still, config, onsets=_onsets_peaking_at(0.0))
+    assert np.allclose(again.tdoa, [right, left], atol=0.5 * SAMPLE)
