@@ -58,9 +58,10 @@ one of the K, and the K - 1 others are chosen among the clusters more than 2 x t
 co-activity rule above, the anchor's evidence series taken at its TDOA, with the energy cue on
 (`anchored_energy_contrast`: the anchor is the voice that drives the energy) and each candidate's
 directness multiplied by its onset correlation to the power `anchored_onset_weight`, or
-`turned_onset_weight` when the first step turned (`soundservo.stages.onsets`: how strongly its delay is heard in the 8 ms frames where the sound's power
-rises; the direct sound leads its reflections, and a source that never stops, the paper's bursts, has
-no activity that would tell its direct path from its reflections). Without a voice (fewer
+`turned_onset_weight` when the first step turned (`soundservo.stages.onsets`: how strongly its delay
+is heard in the 8 ms frames where the sound's power rises; the direct sound leads its reflections,
+and a source that never stops, the paper's bursts, has no activity that would tell its direct path
+from its reflections). Without a voice (fewer
 than `min_voicing` of the most harmonic frames continue the pitch of the frame before) or without
 `/audio` in the input, the rules above apply alone.
 
