@@ -186,9 +186,8 @@ def _print_table(stage: object) -> None:
     # what --selection coactivity weighs
     centres = np.array([c.tdoa for c in shown])
     series = evidence(peaks, centres, config.threshold_s)
-    onsets = stage.listener.onsets  # type: ignore[attr-defined]
-    heard = onsets is not None and onsets.weight > 0  # what the choice weighs (one source, or beside a voice)
-    onset = [f"{v:.3f}" for v in onsets.correlation(centres, a)] if heard else ["-"] * len(shown)
+    onsets = stage.listener.onset_correlation(peaks)  # type: ignore[attr-defined]  # what the choice weighs
+    onset = [f"{v:.3f}" for v in onsets(centres)] if onsets is not None else ["-"] * len(shown)
     for c, direct, on in zip(shown, directness(series), onset, strict=True):
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
         note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")

@@ -453,6 +453,11 @@ def cluster_peaks(peaks: Sequence[Window], config: InitClusterConfig) -> list[Cl
     return sorted(clusters, key=lambda c: -c.score)
 
 
+def _turn(window: Window) -> float:
+    """A window's turn from the first step's start heading (rad); 0 for a still window."""
+    return getattr(window, "delta", 0.0)
+
+
 STRAIGHT_TURN = np.radians(5.0)  # rad, the turn from which the tau = 0 artefact has left the zone
 # a source straight ahead is heard about as often turned as still; the artefact only as often as the
 # turned windows' clutter (twice a still window's: every peak under two hypotheses)
@@ -464,10 +469,10 @@ def straight_ahead(
 ) -> list[Cluster]:
     """`clusters` with the tau = 0 zone's clusters that a turn shows to be a source straight ahead made
     eligible (`straight_onset`, module docstring); unchanged without onsets, turned windows or the rule."""
-    turned_away = [p for p in peaks if abs(getattr(p, "delta", 0.0)) >= STRAIGHT_TURN]
+    turned_away = [p for p in peaks if abs(_turn(p)) >= STRAIGHT_TURN]
     if config.straight_onset is None or onsets is None or not turned_away:
         return clusters
-    still = [p for p in peaks if getattr(p, "delta", 0.0) == 0.0]
+    still = [p for p in peaks if _turn(p) == 0.0]
     others = np.array([c.tdoa for c in clusters if c.eligible][: config.candidates])
 
     def ahead(c: Cluster) -> bool:
@@ -590,8 +595,7 @@ def _anchored_choice(
     thr = config.threshold_s
     centres = np.array([anchor] + [c.tdoa for c in candidates if abs(c.tdoa - anchor) > 2 * thr])
     factor = None
-    turned = any(getattr(p, "delta", 0.0) for p in peaks)
-    power = config.turned_onset_weight if turned else config.anchored_onset_weight
+    power = config.turned_onset_weight if any(_turn(p) for p in peaks) else config.anchored_onset_weight
     if onsets is not None and power > 0:
         factor = np.maximum(onsets(centres), 1e-6) ** power
     chosen = _best_set(peaks, centres, config.sources, 1, config.anchored_energy_contrast, thr, factor)

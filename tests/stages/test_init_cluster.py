@@ -24,6 +24,7 @@ from soundservo.stages.init_cluster import (
     init_cluster,
 )
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
+from soundservo.stages.turn import turned
 
 RATE = 16000.0
 A = 0.31 / 343.0
@@ -534,6 +535,25 @@ def test_the_anchored_choice_weighs_the_onset_cue(seed: int) -> None:
         np.testing.assert_allclose(init.tdoa, sorted([voice, expected]), atol=0.3 * SAMPLE)
     with pytest.raises(BadInput, match="anchored_onset_weight"):
         InitClusterConfig(anchored_onset_weight=-0.5)
+
+
+def test_a_turned_first_step_weighs_the_onset_cue_with_its_own_power() -> None:
+    """The same scene heard over a turn (every window taken back from a 1e-6 rad turn: the same TDOAs,
+    each peak under both hypotheses): the onset power is `turned_onset_weight`, not the still step's."""
+    peaks, where = drowned_voice(150, 0)
+    voice, s1, echo = where["voice"], where["s1"], where["reflection"]
+    windows = [turned(p, 1e-6) for p in peaks]
+
+    def onsets(taus: np.ndarray) -> np.ndarray:
+        return np.where(np.abs(taus - echo) < 0.5 * SAMPLE, 0.5, 0.001)
+
+    for still_power, turned_power, expected in [(1.0, 0.0, s1), (0.0, 1.0, echo)]:
+        config = InitClusterConfig(sources=2, anchored_onset_weight=still_power, turned_onset_weight=turned_power)
+        init = init_cluster(windows, config, anchor=voice, onsets=onsets)
+        np.testing.assert_allclose(init.tdoa, sorted([voice, expected]), atol=0.3 * SAMPLE)
+    for bad in ({"turned_onset_weight": -1.0}, {"straight_onset": -0.1}, {"straight_onset": float("nan")}):
+        with pytest.raises(BadInput, match=next(iter(bad))):
+            InitClusterConfig(**bad)
 
 
 def test_one_source_weighs_the_onset_cue() -> None:
