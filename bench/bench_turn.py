@@ -12,8 +12,9 @@ start heading = found. `ism`: the generated rooms through pyroomacoustics' image
 (bench/rooms.render_ism_turning: the responses recomputed every 0.5 deg of heading). Closed loop with
 the servo commanding the turn: bench/bench_sim.py.
 
-Tuning seeds 0-39, report seeds 1000-1039 and 2000-2039 (the second drawn at the straight-ahead release,
-unseen before its choice; say which in the README).
+Tuning seeds 0-39; report seeds 1000-1039, 2000-2039 (drawn at the straight-ahead release, unseen
+before its choice) and 3000-3039 (drawn at the anchor's cluster release, after its rule was written);
+say which in the README.
 
 Run: python bench/bench_turn.py [--seeds 0:40] [--condition rooms paper-b ism] [--turn 20] [--cache DIR]
 """
@@ -106,7 +107,8 @@ def found(condition: str, seed: int, config: InitClusterConfig, tdoa: TdoaConfig
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040, 2000:2040)")
+    seeds = "START:STOP seeds (tuning 0:40, report 1000:1040, 2000:2040, 3000:3040)"
+    ap.add_argument("--seeds", default="0:40", help=seeds)
     ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "ism"])
     ap.add_argument("--turn", type=float, nargs="*", default=[20.0], help="turn amplitudes (deg) to measure")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")

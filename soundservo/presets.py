@@ -44,7 +44,7 @@ _PAPER: dict[str, dict[str, Any]] = {
         "zero_width": 0.25, "weighting": "rank", "selection": "best", "multi_windows": None,
         "candidates": 8, "energy_contrast": 0.0, "anchor": "none", "min_voicing": 0.4,
         "anchored_energy_contrast": 0.0, "anchored_onset_weight": 0.0, "turned_onset_weight": 0.0,
-        "onset_weight": 0.0, "turn": 0.0, "turn_windows": 150, "straight_onset": None,
+        "turned_anchor_reach": 0.0, "onset_weight": 0.0, "turn": 0.0, "turn_windows": 150, "straight_onset": None,
     },
     "track": {
         "gate": 1.5, "max_lost": 10, "widen_after": 3, "widen_rate": 2.0, "filter": "paper", "alpha": 0.3,
@@ -92,6 +92,7 @@ UNITS: dict[str, str] = {
     "init_cluster.multi_windows": "", "init_cluster.energy_contrast": "", "init_cluster.anchor": "",
     "init_cluster.min_voicing": "share", "init_cluster.anchored_energy_contrast": "",
     "init_cluster.anchored_onset_weight": "", "init_cluster.turned_onset_weight": "", "init_cluster.onset_weight": "",
+    "init_cluster.turned_anchor_reach": "thresholds",
     "init_cluster.turn": "deg", "init_cluster.turn_windows": "", "init_cluster.straight_onset": "",
     "track.gate": "samples", "track.max_lost": "windows", "track.widen_after": "windows",
     "track.widen_rate": "samples/window", "track.filter": "", "track.alpha": "", "track.beta": "",

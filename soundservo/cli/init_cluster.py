@@ -79,6 +79,13 @@ __all__ = ["command"]
 )
 @field_option(
     "init_cluster",
+    "turned_anchor_reach",
+    help="When the first step turned: the voiced anchor's co-activity is read at the cluster nearest it "
+    "within this many thresholds (its own source's peaks), not at its TDOA; 0 = at its TDOA (a still first "
+    "step always).",
+)
+@field_option(
+    "init_cluster",
     "onset_weight",
     help="One source: power of each cluster's onset correlation (also read from /audio) in its score, the "
     "best product chosen (the direct sound leads its reflections at every onset); 0 = the best-scored "

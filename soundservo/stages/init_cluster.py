@@ -55,7 +55,9 @@ broadband source a talker's direct path is often not among the clusters at all (
 owns most bins of every window). The stage then also reads the first step's `/audio` and finds the
 voiced source's TDOA from the bins at its pitch harmonics (`soundservo.stages.harmonic`); that TDOA is
 one of the K, and the K - 1 others are chosen among the clusters more than 2 x threshold from it by the
-co-activity rule above, the anchor's evidence series taken at its TDOA, with the energy cue on
+co-activity rule above, the anchor's evidence series taken at its TDOA (over a turn at its own cluster,
+the candidate nearest it within `turned_anchor_reach` x threshold; the output keeps the anchor's TDOA),
+with the energy cue on
 (`anchored_energy_contrast`: the anchor is the voice that drives the energy) and each candidate's
 directness multiplied by its onset correlation to the power `anchored_onset_weight`, or
 `turned_onset_weight` when the first step turned (`soundservo.stages.onsets`: how strongly its delay
@@ -220,6 +222,15 @@ class InitClusterConfig:
             ones (the onset evidence then pooled over the headings, stages.onsets). bench_turn.py, the
             same three, both found of 40 each, tune, g = 0.25 / 0.5 / 0.75 / 1 / 2: 37/40/34,
             37/40/36, 37/40/36, 37/40/36, 37/39/36: 0.75, the middle of the best.
+        turned_anchor_reach: when the first step turned, the anchor's evidence series is read at the
+            candidate cluster nearest it within turned_anchor_reach x threshold (its own source's
+            cluster), else at its TDOA (`_anchor_series_centre`); 0 = at its TDOA, as a still first
+            step always reads it. bench_turn.py, both found of 40, generated rooms / paper-b / ism, 0
+            against 2: tune 37/40/36 both; report 1000s 37/39/40 -> 38/39/40, 2000s 37/40/36 ->
+            38/40/37, and a set drawn after the rule was written, 3000s, 37/38/39 -> 39/38/39. Read so
+            in a still first step too it cost: still, tune 34/34/33 -> 33/33/31, 1000s 36/32/38 ->
+            36/30/38, 2000s rooms / paper-b 34/38 -> 34/34 (without a turn a source's images pile
+            up into clusters beside it, and the nearest may be one).
         turn: K >= 2: the turn in place after the still windows (deg each way, module docstring);
             0 = the robot stays still (the paper). bench/bench_turn.py, both found, tune seeds,
             generated rooms / paper-b's start pose: still over 150 windows 85/85 %, still over 300
@@ -254,6 +265,7 @@ class InitClusterConfig:
     anchored_energy_contrast: float = 1.0
     anchored_onset_weight: float = 0.25
     turned_onset_weight: float = 0.75
+    turned_anchor_reach: float = 2.0
     onset_weight: float = 2.0
     turn: float = 30.0
     turn_windows: int = 150
@@ -292,6 +304,8 @@ class InitClusterConfig:
             raise BadInput(f"anchor must be 'harmonic' or 'none', got {self.anchor!r}") from None
         if not np.isfinite(self.min_voicing):
             raise BadInput(f"init-cluster: min_voicing must be a number, got {self.min_voicing}")
+        if not 0 <= self.turned_anchor_reach < np.inf:  # also refuses NaN
+            raise BadInput(f"init-cluster: turned_anchor_reach must be >= 0 and finite, got {self.turned_anchor_reach}")
         if self.straight_onset is not None and not self.straight_onset >= 0:
             raise BadInput(f"init-cluster: straight_onset must be >= 0 or None, got {self.straight_onset}")
         if not (0 <= self.turn <= 45 and self.turn_windows >= 0):
@@ -589,17 +603,37 @@ def _anchored_choice(
     onsets: OnsetCorrelation | None = None,
 ) -> list[float]:
     """The anchor and the K - 1 candidates of `_best_set` with the anchor fixed (its evidence series taken
-    at its TDOA; w = `anchored_energy_contrast`; each directness times the onset correlation to the power
-    `anchored_onset_weight`, or `turned_onset_weight` over a turn, when `onsets` is given), all more
-    than 2 x threshold apart; [] if too few."""
+    at its TDOA, or over a turn at `_anchor_series_centre` within `turned_anchor_reach`; w =
+    `anchored_energy_contrast`; each directness times the onset correlation to the power
+    `anchored_onset_weight`, or `turned_onset_weight` over a turn, when `onsets` is given), all more than
+    2 x threshold from the anchor and from where its series is read; [] if too few. The anchor's own
+    TDOA is returned."""
     thr = config.threshold_s
-    centres = np.array([anchor] + [c.tdoa for c in candidates if abs(c.tdoa - anchor) > 2 * thr])
+    turning = any(_turn(p) for p in peaks)
+    others = [c.tdoa for c in candidates if abs(c.tdoa - anchor) > 2 * thr]
+    reach = config.turned_anchor_reach * thr if turning else 0.0
+    centres = np.array([_anchor_series_centre(anchor, candidates, reach), *others])
     factor = None
-    power = config.turned_onset_weight if any(_turn(p) for p in peaks) else config.anchored_onset_weight
+    power = config.turned_onset_weight if turning else config.anchored_onset_weight
     if onsets is not None and power > 0:
-        factor = np.maximum(onsets(centres), 1e-6) ** power
+        factor = np.maximum(onsets(centres), 1e-6) ** power  # the anchor's own is a common factor, unused
     chosen = _best_set(peaks, centres, config.sources, 1, config.anchored_energy_contrast, thr, factor)
-    return [] if chosen is None else [float(centres[i]) for i in chosen]
+    return [] if chosen is None else [anchor, *(float(centres[i]) for i in chosen[1:])]
+
+
+def _anchor_series_centre(anchor: float, candidates: list[Cluster], reach: float) -> float:
+    """Where the anchor's evidence series is read (s): at the candidate cluster nearest the anchor within
+    `reach` (s; its own source's cluster, set aside as a candidate), else at the anchor's TDOA.
+
+    Why: the harmonic curve's maximum may lie a sample or more from its source's cluster centre (on a
+    voice near the microphone axis, or on a noise that leaks into the harmonic bins), and the series
+    takes the peaks within thr of its centre: read at the anchor's TDOA it then holds a part of its
+    source's peaks and strays from a neighbouring cluster, and its co-activity with the candidates is
+    noise. Measured (`turned_anchor_reach`): over a turn the tuning rooms are unchanged and the report
+    and fresh sets gain 1-2 rooms each; without a turn it costs.
+    """
+    near = [c.tdoa for c in candidates if abs(c.tdoa - anchor) <= reach]
+    return min(near, key=lambda t: abs(t - anchor)) if near else anchor
 
 
 def _stats_at(peaks: Sequence[Window], tau: float, config: InitClusterConfig) -> tuple[float, float]:

@@ -18,6 +18,7 @@ from soundservo.stages.init_cluster import (
     InitClusterConfig,
     InitClusterStage,
     VoiceListener,
+    _best_set,
     cluster_peaks,
     coactivity,
     evidence,
@@ -508,6 +509,34 @@ def test_the_anchored_choice_weighs_the_energy_cue(seed: int) -> None:
     np.testing.assert_allclose(init_cluster(peaks, on, anchor=where["s1"]).tdoa, right, atol=0.3 * SAMPLE)
     with pytest.raises(BadInput, match="anchored_energy_contrast"):
         InitClusterConfig(anchored_energy_contrast=-1.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])  # seed 2: the random peaks near the anchor happen to favour S2
+def test_over_a_turn_the_anchors_evidence_is_read_at_its_own_cluster(seed: int) -> None:
+    """loud_and_steady with the anchor 1.3 samples off S1's cluster (a harmonic curve's maximum beside
+    its source's peaks): read at the anchor's TDOA its evidence series holds only random peaks (no
+    co-activity, no energy cue: R, the more direct-looking, is taken); read at S1's cluster, the nearest
+    within turned_anchor_reach x threshold, it is S1's, and the choice is S2, as with the anchor on S1.
+    Over a turn (every window taken back from a 1e-6 rad turn) it is read at the cluster, the output
+    keeping the anchor's own TDOA; still, or with reach 0, or with no cluster in reach, at the TDOA."""
+    peaks, where = loud_and_steady(150, seed)
+    off, s2, r = where["s1"] + 1.3 * SAMPLE, where["s2"], where["reflection"]
+    config = InitClusterConfig(sources=2)
+    at_anchor = _best_set(peaks, np.r_[off, s2, r], 2, 1, config.anchored_energy_contrast, config.threshold_s)
+    at_cluster = _best_set(peaks, np.r_[where["s1"], s2, r], 2, 1, config.anchored_energy_contrast, config.threshold_s)
+    assert at_anchor == [0, 2] and at_cluster == [0, 1]  # the trap: where the series is read decides
+    windows = [turned(p, 1e-6) for p in peaks]
+    init = init_cluster(windows, config, anchor=off)
+    np.testing.assert_allclose(init.tdoa, sorted([off, s2]), atol=0.3 * SAMPLE)
+    assert off in init.tdoa  # the anchor's own value, not its cluster's
+    np.testing.assert_allclose(init_cluster(peaks, config, anchor=off).tdoa, sorted([off, r]), atol=0.3 * SAMPLE)
+    no_reach = InitClusterConfig(sources=2, turned_anchor_reach=0.0)
+    np.testing.assert_allclose(init_cluster(windows, no_reach, anchor=off).tdoa, sorted([off, r]), atol=0.3 * SAMPLE)
+    short = InitClusterConfig(sources=2, turned_anchor_reach=1.0)  # S1's cluster is 1.3 thresholds away
+    np.testing.assert_allclose(init_cluster(windows, short, anchor=off).tdoa, sorted([off, r]), atol=0.3 * SAMPLE)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(BadInput, match="turned_anchor_reach"):
+            InitClusterConfig(turned_anchor_reach=bad)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
