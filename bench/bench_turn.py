@@ -17,12 +17,14 @@ before its choice) and 3000-3039 (drawn at the anchor's cluster release, after i
 say which in the README.
 
 Run: python bench/bench_turn.py [--seeds 0:40] [--condition rooms paper-b ism] [--turn 20] [--cache DIR]
+[--set NAME=VALUE ...] (an InitClusterConfig field for every variant: `--set turned_anchor_reach=0`)
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import sys
 from pathlib import Path
@@ -105,6 +107,22 @@ def found(condition: str, seed: int, config: InitClusterConfig, tdoa: TdoaConfig
     return bool(np.all(np.abs(taus - np.sort(truth)) <= 2 * SAMPLE))
 
 
+def overrides(pairs: list[str]) -> dict[str, object]:
+    """`--set NAME=VALUE` pairs as InitClusterConfig fields (VALUE read as JSON: 0, 0.5, null, "x")
+    for an ablation of the defaults, e.g. `--set turned_anchor_reach=0` (the rule before it)."""
+    fields = {f.name for f in dataclasses.fields(InitClusterConfig)}
+    out: dict[str, object] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or name not in fields:
+            raise SystemExit(f"--set {pair!r}: not NAME=VALUE with NAME a field of InitClusterConfig")
+        try:
+            out[name] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name] = value
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     seeds = "START:STOP seeds (tuning 0:40, report 1000:1040, 2000:2040, 3000:3040)"
@@ -112,12 +130,13 @@ def main() -> None:
     ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "ism"])
     ap.add_argument("--turn", type=float, nargs="*", default=[20.0], help="turn amplitudes (deg) to measure")
     ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="an InitClusterConfig field")
     args = ap.parse_args()
     rooms.CACHE = args.cache
     lo, hi = (int(v) for v in args.seeds.split(":"))
     tdoa = tdoa_config("default", [])
     period = tdoa.frames * tdoa.frame_length
-    base = InitClusterConfig(sources=2)
+    base = InitClusterConfig(sources=2, **overrides(args.set))
     n, m = base.still_count, base.turn_windows
     variants = {
         f"still N={n}": dataclasses.replace(base, turn=0.0),
