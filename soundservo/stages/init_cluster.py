@@ -627,9 +627,9 @@ def _anchor_series_centre(anchor: float, candidates: list[Cluster], reach: float
 
     Why: the harmonic curve's maximum may lie a sample or more from its source's cluster centre (on a
     voice near the microphone axis, or on a noise that leaks into the harmonic bins), and the series
-    takes the peaks within thr of its centre: read at the anchor's TDOA it then holds a part of its
-    source's peaks and strays from a neighbouring cluster, and its co-activity with the candidates is
-    noise. Measured (`turned_anchor_reach`): over a turn the tuning rooms are unchanged and the report
+    (`evidence`) takes the peaks within one threshold of its centre: read at the anchor's TDOA it holds
+    a part of its source's peaks and strays from a neighbouring cluster, and its co-activity with the
+    candidates is noise. Measured (`turned_anchor_reach`): over a turn the tuning rooms are unchanged and the report
     and fresh sets gain 1-2 rooms each; without a turn it costs.
     """
     near = [c.tdoa for c in candidates if abs(c.tdoa - anchor) <= reach]
