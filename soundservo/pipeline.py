@@ -24,8 +24,9 @@ from typing import Any, TypeVar
 
 from soundservo.config import build_config, config_dict, load_toml
 from soundservo.errors import BadInput
+from soundservo.model import RobotModel
 from soundservo.presets import PRESETS, Preset
-from soundservo.robot.kinematics import RobotModel
+from soundservo.settings import declarations
 from soundservo.stages.capture import CaptureConfig
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.init_cluster import InitClusterConfig
@@ -52,25 +53,25 @@ SECTIONS: dict[str, type] = {
     "init_cluster": InitClusterConfig,
     "track": TrackerConfig,
     "servo": ServoConfig,
-    "distance": DistanceConfig,  # issue 17: the distance feature and its task
+    "distance": DistanceConfig,  # the distance feature and its task (docs/design.md, "Distance by ear")
 }
+
+
+def _fields(kind: str) -> dict[str, dict[str, str]]:
+    """Per table, its fields declared `kind` ("derived": name -> the table it comes from; "run")."""
+    out: dict[str, dict[str, str]] = {}
+    for section, cls in SECTIONS.items():
+        decls = {n: d for n, d in declarations(cls).items() if d.kind == kind}
+        if decls:
+            out[section] = {n: d.source for n, d in decls.items()}
+    return out
+
 
 # Fields a stage config carries but does not own: filled from [model] (and the tracker's sample
 # counts from [tdoa] rate), never set in the stage's own table.
-DERIVED: dict[str, dict[str, str]] = {
-    "tdoa": {"d": "model", "c": "model"},
-    "init_cluster": {"rate": "tdoa"},
-    "track": {"l_hat": "model", "d_x": "model", "rate": "tdoa"},
-    "servo": {"l_hat": "model", "d_x": "model"},
-    "distance": {"d": "model", "c": "model"},
-}
-
+DERIVED: dict[str, dict[str, str]] = _fields("derived")
 # Fields that belong to one run (the goal, the number of sources), not to a preset.
-RUN_FIELDS: dict[str, frozenset[str]] = {
-    "servo": frozenset({"desired"}),
-    "init_cluster": frozenset({"sources", "desired"}),
-    "distance": frozenset({"desired"}),
-}
+RUN_FIELDS: dict[str, frozenset[str]] = {section: frozenset(f) for section, f in _fields("run").items()}
 
 Layer = tuple[str, Mapping[str, Any]]
 C = TypeVar("C")

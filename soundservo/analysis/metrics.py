@@ -79,7 +79,7 @@ from soundservo.log.records import (
     TdoaTrack,
 )
 from soundservo.log.writer import METADATA_NAME
-from soundservo.robot.kinematics import DEFAULT_MODEL
+from soundservo.model import DEFAULT_MODEL
 
 __all__ = [
     "METRICS",

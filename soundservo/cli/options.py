@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 import typing
@@ -13,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import click
 
 from soundservo.errors import BadInput
-from soundservo.presets import PRESETS, UNITS
+from soundservo.presets import PRESETS
 
 if TYPE_CHECKING:
     from soundservo.pipeline import Layer, PipelineConfig
@@ -118,7 +117,7 @@ def config_option(f: F) -> F:
 def preset_option(f: F) -> F:
     return click.option(
         "--preset",
-        type=click.Choice([p.value for p in PRESETS]),
+        type=click.Choice(list(PRESETS)),
         help="Start from this preset: default (the best measured) or paper (the paper's values); "
         'a --config file may say preset = "..."; `soundservo presets` lists them. [default: default]',
     )(f)
@@ -137,45 +136,47 @@ def _section_class(section: str) -> type:
     return SECTIONS[section]
 
 
-def _default_text(value: Any, unit: str) -> str:
-    if value is None:
-        return "off"
-    if isinstance(value, enum.Enum):
-        return str(value.value)
-    if isinstance(value, tuple):
-        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
-    text = f"{value:g}" if isinstance(value, float) else str(value).lower() if isinstance(value, bool) else str(value)
-    return f"{text} {unit}".rstrip() if unit and unit not in ("samples", "windows") else text
-
-
-def field_option(section: str, name: str, *flags: str, help: str, **kwargs: Any) -> Callable[[F], F]:
-    """A click option for one config field: its type (choices from the field's enum) and its
-    `[default: ...]` (from the `default` preset) generated from the code, so `--help` cannot drift.
+def setting_option(section: str, name: str, *flags: str, help: str | None = None, **kwargs: Any) -> Callable[[F], F]:
+    """A click option for one declared setting: its type (choices from the field's enum), its help (the
+    declaration's, unless `help` says more) and its `[default: ...]`, all from the declaration, so `--help`
+    cannot drift. `name` may be dotted into a group ("grid.sigma").
 
     The option's value goes to `options[section][name]` via `pipeline_options`; None = not given.
     """
+    from soundservo.settings import _hints, declarations, value_text
+
     cls = _section_class(section)
-    field = next(f for f in dataclasses.fields(cls) if f.name == name)
-    hint = typing.get_type_hints(cls)[name]
+    *groups, leaf = name.split(".")
+    for g in groups:
+        cls = _hints(cls)[g]
+    decl = declarations(cls)[leaf]
+    hint = _hints(cls)[leaf]
     args = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
     kind = args[0]
     if isinstance(kind, type) and issubclass(kind, enum.Enum):
         kwargs.setdefault("type", click.Choice([m.value for m in kind]))
     elif kind in (int, float) and "callback" not in kwargs:
         kwargs.setdefault("type", kind)
-    default = field.default if field.default is not dataclasses.MISSING else None
-    text = f"{help} [default: {_default_text(default, UNITS.get(f'{section}.{name}', ''))}]"
-    dest = f"{section}__{name}"
-    return click.option(*(flags or (f"--{name.replace('_', '-')}",)), dest, help=text, **kwargs)
+    text = f"{help or decl.help} [default: {value_text(decl.default, decl.unit)}]"
+    dest = f"{section}__{name.replace('.', '__')}"
+    return click.option(*(flags or (f"--{leaf.replace('_', '-')}",)), dest, help=text, **kwargs)
+
+
+field_option = setting_option  # the name the commands use
 
 
 def pipeline_options(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """The `field_option` values of a command, as tables: {"tdoa": {"pooling": "sum"}, ...}, None dropped."""
     tables: dict[str, dict[str, Any]] = {}
     for key, value in options.items():
-        section, sep, name = key.partition("__")
-        if sep and value is not None:
-            tables.setdefault(section, {})[name] = value
+        parts = key.split("__")
+        if len(parts) < 2 or value is None:
+            continue
+        section, *groups, name = parts
+        table = tables.setdefault(section, {})
+        for g in groups:
+            table = table.setdefault(g, {})
+        table[name] = value
     return tables
 
 

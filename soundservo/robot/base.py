@@ -26,7 +26,7 @@ import os
 from typing import TYPE_CHECKING, Any, Protocol, Self, runtime_checkable
 
 from soundservo.errors import BadInput
-from soundservo.robot.kinematics import DEFAULT_LIMITS, P3DX_LIMITS, Limits, check_limits, clamp
+from soundservo.model import DEFAULT_LIMITS, P3DX_LIMITS, Limits, check_limits, clamp
 
 if TYPE_CHECKING:
     from collections.abc import Callable

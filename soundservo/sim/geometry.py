@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from soundservo.robot.kinematics import DEFAULT_MODEL
+from soundservo.model import DEFAULT_MODEL
 
 __all__ = [
     "SPEED_OF_SOUND",

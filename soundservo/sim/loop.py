@@ -26,10 +26,10 @@ import numpy as np
 from soundservo.errors import BadInput
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks
 from soundservo.log.topics import AUDIO
+from soundservo.model import Accel, Limits
 from soundservo.pipeline import Layer, PipelineConfig, resolve_config
-from soundservo.robot.base import Limits
 from soundservo.robot.drive import odometry_messages, send_commands
-from soundservo.robot.unicycle import Accel, Unicycle
+from soundservo.robot.unicycle import Unicycle
 from soundservo.sim.approach import desired_distance
 from soundservo.sim.scenario import Scenario
 from soundservo.sim.truth import truth_messages

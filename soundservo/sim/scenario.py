@@ -39,7 +39,7 @@ from typing import Any, Literal
 import numpy as np
 
 from soundservo.errors import BadInput
-from soundservo.robot.kinematics import DEFAULT_MODEL
+from soundservo.model import DEFAULT_MODEL
 from soundservo.sim.acoustics import Emitter, Renderer, RenderOptions, RoomModel
 from soundservo.sim.geometry import exact_tdoa
 from soundservo.sim.signals import NOISE_KINDS, LoopedSignal, file_signal

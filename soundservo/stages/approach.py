@@ -9,7 +9,7 @@ dl/dt = -(v_x cos beta + v_y sin beta), and a turn does not change it, so
 
     ds/dt = L_s @ (v_x, v_y, omega_z),   L_s = (20 kappa / (ln 10 l)) [cos beta, sin beta, 0],
 
-and with the robot Jacobian J_r (kinematics.robot_jacobian): J_s = L_s J_r
+and with the robot Jacobian J_r (`soundservo.model.robot_jacobian`): J_s = L_s J_r
 = (20 kappa / (ln 10 l)) [cos beta, D_x sin beta].
 
 The task stacks the TDOA row (features.tdoa_jacobian) and J_s into a 2 x 2 J and applies each row its
@@ -31,7 +31,7 @@ import math
 import numpy as np
 
 from soundservo.log.records import CmdVel, Distance
-from soundservo.robot.kinematics import Limits, RobotModel
+from soundservo.model import Limits, RobotModel
 from soundservo.stages.control import ServoStep, pseudo_inverse
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import nu_of, tdoa_jacobian

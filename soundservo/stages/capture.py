@@ -16,6 +16,7 @@ from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import Audio, Message
+from soundservo.settings import Settings, setting
 
 __all__ = ["AUDIO_TOPIC", "MIN_RATE", "CaptureConfig", "CaptureStage", "to_int16"]
 
@@ -24,7 +25,7 @@ MIN_RATE = 8000  # Hz: below this the speech band and sub-sample TDOAs are gone
 
 
 @dataclass(frozen=True)
-class CaptureConfig:
+class CaptureConfig(Settings):
     """Capture parameters.
 
     Attributes:
@@ -36,11 +37,23 @@ class CaptureConfig:
             depend on it; 48000 (1 s at 48 kHz) makes reading and writing the log ~100x fewer messages.
     """
 
-    frame: int = 256
-    channels: tuple[int, int] = (0, 1)
-    file_frame: int | None = 48000
+    frame: int = setting(
+        256,
+        paper=256,
+        unit="samples",
+        help="Samples per `/audio` message (the paper's sound card gives 256 at 48 kHz).",
+    )
+    channels: tuple[int, int] = setting(
+        (0, 1), paper=(0, 1), help="Indices of the (left, right) microphones among the input channels."
+    )
+    file_frame: int | None = setting(
+        48000,
+        paper=None,
+        unit="samples",
+        help="Samples per `/audio` message when the samples come from a sound file (offline, where nothing waits for 256-sample messages).",
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if self.frame < 1:
             raise ValueError(f"frame must be >= 1 sample, got {self.frame}")
         if self.file_frame is not None and self.file_frame < 1:

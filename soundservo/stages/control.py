@@ -6,7 +6,7 @@ a source in front of the pair at range l from the midpoint M, M at (D_x, 0) in t
     dtau_i/dt = J_i (u, omega)^T,   J_i = L_i J_r = [tau_i nu_i / (A l_i),  -nu_i (1 + D_x nu_i / (A l_i))],
 
 L_i the interaction matrix (paper eq. 9, `features.interaction_matrix`), J_r the robot Jacobian
-(eq. 7, `robot.kinematics.robot_jacobian`). The law is paper eq. 8 with e = tau - tau* (eq. 1):
+(eq. 7, `soundservo.model.robot_jacobian`). The law is paper eq. 8 with e = tau - tau* (eq. 1):
 
     (u, omega) = -lambda(||e||_inf) J^+ e,   J = stack of the J_i (k x 2; eq. 16 for k = 2).
 
@@ -46,7 +46,7 @@ from typing import Protocol
 import numpy as np
 
 from soundservo.log.records import TdoaTrack
-from soundservo.robot.kinematics import DEFAULT_MODEL, Limits, RobotModel, clamp
+from soundservo.model import DEFAULT_MODEL, Limits, RobotModel, clamp
 from soundservo.stages.features import FeatureError, TdoaFeature
 
 __all__ = [
@@ -323,7 +323,7 @@ def control_law(
     Args:
         L: stacked interaction matrices (k x 3), s per (m/s, m/s, rad/s) of the microphone frame.
         e: stacked errors (k,), s.
-        sensor_jacobian: J_r (3 x 2), from `soundservo.robot.kinematics.robot_jacobian`.
+        sensor_jacobian: J_r (3 x 2), from `soundservo.model.robot_jacobian`.
         gain: lambda as a function of ||e||_inf (s), in 1/s.
         inputs: OMEGA (u = 0) or U_OMEGA.
         rcond: relative cut-off of the pseudo-inverse's singular values.

@@ -37,7 +37,8 @@ from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import Audio, Distance, Message
-from soundservo.robot.kinematics import DEFAULT_MODEL
+from soundservo.model import DEFAULT_MODEL
+from soundservo.settings import Settings, derived, run_value, setting
 
 __all__ = ["DISTANCE_TOPIC", "DistanceConfig", "DistanceKind", "DistanceStage", "direct_share", "distance_of_signal"]
 
@@ -53,7 +54,7 @@ class DistanceKind(enum.StrEnum):
 
 
 @dataclass(frozen=True)
-class DistanceConfig:
+class DistanceConfig(Settings):
     """Parameters of the distance feature and of its use by the servo (defaults: the `default` preset).
 
     Attributes:
@@ -74,21 +75,40 @@ class DistanceConfig:
         deadband: |s - s*| (dB) under which the distance row commands no forward speed.
     """
 
-    feature: DistanceKind = DistanceKind.DRR
-    frame: float = 512 / 48000
-    window: float = 850 / 16000
-    smoothing: float = 1.0
-    band: tuple[float, float] = (300.0, 8000.0)
-    d: float = DEFAULT_MODEL.d
-    c: float = DEFAULT_MODEL.c
-    servo: bool = False
-    desired: float | None = None
-    gain: float = 0.5
-    slope: float = 1.0
-    gate: float = 5e-5
-    deadband: float = 0.0
+    feature: DistanceKind = setting(
+        DistanceKind.DRR, paper="drr", help="The value the servo drives: 'drr' (measured best), 'level' or 'direct'."
+    )
+    frame: float = setting(512 / 48000, paper=0.010666666666666666, unit="s", help="Analysis frame (s).")
+    window: float = setting(850 / 16000, paper=0.053125, unit="s", help="One output per window (s).")
+    smoothing: float = setting(
+        1.0, paper=1.0, unit="s", help="Time constant (s) of the recursive average of the spectra."
+    )
+    band: tuple[float, float] = setting(
+        (300.0, 8000.0), paper=(300.0, 8000.0), unit="Hz", help="(low, high) band of the estimate (Hz)."
+    )
+    d: float = derived(DEFAULT_MODEL.d, source="model", help="Microphone spacing (m).")
+    c: float = derived(DEFAULT_MODEL.c, source="model", help="Speed of sound (m/s).")
+    servo: bool = setting(
+        False, paper=False, help="The servo stacks the distance feature with the TDOA (off: the paper's task)."
+    )
+    desired: float | None = run_value(
+        None, help="The goal's feature value (dB), from a recording at the goal (a run field)."
+    )
+    gain: float = setting(0.5, paper=0.5, unit="1/s", help="Lambda_d (1/s) of the distance row of the stacked law.")
+    slope: float = setting(
+        1.0, paper=1.0, help="Kappa, the feature's fall in units of 20 log10 of the distance (1: an ideal DRR)."
+    )
+    gate: float = setting(
+        5e-5,
+        paper=5e-05,
+        unit="s",
+        help="The distance row is driven only while |tau - tau*| is below this (s), and the robot only turns before (face the speaker first, then approach).",
+    )
+    deadband: float = setting(
+        0.0, paper=0.0, unit="dB", help="|s - s*| (dB) under which the distance row commands no forward speed."
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         try:
             object.__setattr__(self, "feature", DistanceKind(self.feature))
         except ValueError:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soundservo.errors import BadInput
-from soundservo.robot.kinematics import DEFAULT_MODEL, robot_jacobian
+from soundservo.model import DEFAULT_MODEL, interaction_matrix, nu_of, tdoa_jacobian
 
 __all__ = [
     "FeatureError",
@@ -27,31 +27,6 @@ __all__ = [
     "nu_of",
     "tdoa_jacobian",
 ]
-
-
-def nu_of(tau: np.ndarray | float, a: float) -> np.ndarray:
-    """nu = sqrt(A^2 - tau^2) (s), with tau clipped into [-A, A] so that nu is always real."""
-    t = np.clip(np.asarray(tau, dtype=np.float64), -a, a)
-    return np.sqrt(a * a - t * t)
-
-
-def interaction_matrix(tau: np.ndarray | float, a: float, l_hat: np.ndarray | float) -> np.ndarray:
-    """Stacked interaction matrices L_tau (k x 3) of k TDOAs (s), for ranges l_hat (m) from M.
-
-    Columns: v_x (m/s), v_y (m/s), omega_z (rad/s) of the microphone frame; rows in s per unit.
-    """
-    t = np.atleast_1d(np.asarray(tau, dtype=np.float64))
-    nu = nu_of(t, a)
-    ell = np.broadcast_to(np.asarray(l_hat, dtype=np.float64), t.shape)
-    return np.column_stack([t * nu / (a * ell), -nu * nu / (a * ell), -nu])
-
-
-def tdoa_jacobian(tau: np.ndarray | float, a: float, l_hat: np.ndarray | float, d_x: float) -> np.ndarray:
-    """J_tau = L_tau @ J_r (k x 2): how k TDOAs (s) move with the robot input (u m/s, omega rad/s).
-
-    Row i is (tau nu / (A l), -nu (1 + D_x nu / (A l))), the model of SPEC section 1 (paper eq. 12).
-    """
-    return interaction_matrix(tau, a, l_hat) @ robot_jacobian(d_x)
 
 
 # Relative tolerance on |tau| <= A: round-off from A = d / c computed in another unit or order.

@@ -106,6 +106,7 @@ from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log.records import Audio, Message, Odometry, TdoaInit, TdoaPeaks
 from soundservo.log.topics import AUDIO, INIT, ODOM, PEAKS
+from soundservo.settings import Settings, derived, run_value, setting
 from soundservo.stages.harmonic import RATE as ANCHOR_RATE
 from soundservo.stages.harmonic import HarmonicAnchor, HarmonicEvidence, as_float
 from soundservo.stages.onsets import OnsetEvidence
@@ -162,7 +163,7 @@ _REFINE = 10  # mean-shift iterations per cluster (it settles in 2-3 on real dat
 
 
 @dataclass(frozen=True)
-class InitClusterConfig:
+class InitClusterConfig(Settings):
     """Parameters of the first step.
 
     Attributes:
@@ -246,32 +247,103 @@ class InitClusterConfig:
             in all.
     """
 
-    sources: int = 1
-    windows: int = 40
-    threshold: float = 1.0
-    rate: float = 16000.0
-    min_frequency: float = 0.4
-    rank_weight: float = 0.5
-    zero: ZeroPolicy = ZeroPolicy.EXCLUDE
-    zero_width: float = 0.25
-    desired: bool = False
-    weighting: Weighting = Weighting.RANK
-    selection: Selection = Selection.COACTIVITY
-    multi_windows: int | None = 150
-    candidates: int = 8
-    energy_contrast: float = 0.0
-    anchor: Anchor = Anchor.HARMONIC
-    min_voicing: float = 0.4
-    anchored_energy_contrast: float = 1.0
-    anchored_onset_weight: float = 0.25
-    turned_onset_weight: float = 0.75
-    turned_anchor_reach: float = 2.0
-    onset_weight: float = 2.0
-    turn: float = 30.0
-    turn_windows: int = 150
-    straight_onset: float | None = 0.8
+    sources: int = run_value(1, help="K, the number of sources to find.")
+    windows: int = setting(40, paper=40, help="N, the number of windows to cluster (the stage emits after N windows).")
+    threshold: float = setting(1.0, paper=1.0, unit="samples", help="Clustering distance (samples at `rate`).")
+    rate: float = derived(
+        16000.0, source="tdoa", help="The processing rate (Hz) that `threshold` and `zero_width` are counted at."
+    )
+    min_frequency: float = setting(
+        0.4, paper=0.4, help="Smallest fraction of the N windows a cluster must appear in to be consistent."
+    )
+    rank_weight: float = setting(0.5, paper=0.5, help="W in `score = frequency / (1 + w * mean_rank)`.")
+    zero: ZeroPolicy = setting(
+        ZeroPolicy.EXCLUDE,
+        paper="exclude",
+        help="'exclude' (default) never chooses a cluster centred within `zero_width` of tau = 0, the typical artefact.",
+    )
+    zero_width: float = setting(
+        0.25, paper=0.25, unit="samples", help="Half-width (samples at `rate`) of the artefact zone around tau = 0."
+    )
+    desired: bool = run_value(False, help="Mark the result as desired TDOAs tau* (a recording made at the goal pose).")
+    weighting: Weighting = setting(
+        Weighting.RANK,
+        paper="rank",
+        help="'rank' (the paper: frequency / (1 + rank_weight * mean rank)) or 'score' (the sum of the members' GCC-PHAT scores over N, the peaks' confidences).",
+    )
+    selection: Selection = setting(
+        Selection.COACTIVITY,
+        paper="best",
+        help="'best' (the paper: the K best-scored consistent clusters) or 'coactivity' (K >= 2: the most direct-looking cluster of each group of clusters whose evidence rises and falls together.",
+    )
+    multi_windows: int | None = setting(
+        150,
+        paper=None,
+        help="N when K >= 2 and selection is 'coactivity' (None: `windows`): the rank correlations need more windows than a single source's clustering (their standard error is about 1 / sqrt(N): 0.16 at N = 40, 0.08 at 150).",
+    )
+    candidates: int = setting(
+        8,
+        paper=8,
+        help="With selection 'coactivity', how many of the best-scored consistent clusters are candidates (the K chosen are among them.",
+    )
+    energy_contrast: float = setting(
+        0.0,
+        paper=0.0,
+        help="With selection 'coactivity', the weight w of the energy cue: each pair of chosen clusters multiplies the value by 1 + w |eta_i - eta_j| (module docstring).",
+    )
+    anchor: Anchor = setting(
+        Anchor.HARMONIC,
+        paper="none",
+        help="'harmonic' (K >= 2: a voiced source's TDOA found in the first step's /audio is one of the K, module docstring) or 'none' (the peaks alone, the paper).",
+    )
+    min_voicing: float = setting(
+        0.4,
+        paper=0.4,
+        unit="share",
+        help="The voicing under which there is no voice to anchor on: the share of the most harmonic frames whose pitch continues the frame before's (noise of any colour 0.07-0.23, a talker next to noise bursts 0.55 or more.",
+    )
+    anchored_energy_contrast: float = setting(
+        1.0,
+        paper=0.0,
+        help="The energy cue's weight w when a voiced anchor is one of the K (the anchor, the louder source, follows the windows' energy.",
+    )
+    anchored_onset_weight: float = setting(
+        0.25,
+        paper=0.0,
+        help="With a voiced anchor, the power g of each other candidate's onset correlation (onsets.OnsetEvidence, floored at 1e-6) that multiplies its directness.",
+    )
+    turned_onset_weight: float = setting(
+        0.75,
+        paper=0.0,
+        help="`anchored_onset_weight` when the first step's windows include turned ones (the onset evidence then pooled over the headings, stages.onsets).",
+    )
+    turned_anchor_reach: float = setting(
+        2.0,
+        paper=0.0,
+        unit="thresholds",
+        help="When the first step turned, the anchor's evidence series is read at the candidate cluster nearest it within turned_anchor_reach x threshold (its own source's cluster), else at its TDOA (`_anchor_series_centre`).",
+    )
+    onset_weight: float = setting(
+        2.0,
+        paper=0.0,
+        help="One source: the power g of the onset correlation (onsets.OnsetEvidence, floored at 1e-6) that multiplies each of the `candidates` best clusters' score, the best product chosen (the stage then also reads /audio).",
+    )
+    turn: float = setting(
+        30.0,
+        paper=0.0,
+        unit="deg",
+        help="K >= 2: the turn in place after the still windows (deg each way, module docstring).",
+    )
+    turn_windows: int = setting(
+        150, paper=150, help="The windows heard while turning (150 = 8.0 s: 15 deg/s at turn = 30)."
+    )
+    straight_onset: float | None = setting(
+        0.8,
+        paper=None,
+        help="A turning first step with zero 'exclude': a consistent cluster of the tau = 0 zone heard in the windows turned 5 deg or more (at least min_frequency of them, and 3/4 as often as in the still ones) is a source straight ahead when its onset correlation is at least straight_onset x the best other candidate's (module docstring).",
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if self.sources < 1:
             raise BadInput(f"init-cluster: sources must be at least 1, got {self.sources}")
         if self.windows < 1:

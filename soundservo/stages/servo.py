@@ -25,7 +25,8 @@ from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import Audio, CmdVel, Distance, Message, Odometry, TdoaInit, TdoaPeaks, TdoaTrack
-from soundservo.robot.kinematics import DEFAULT_MODEL, RobotModel
+from soundservo.model import DEFAULT_MODEL, RobotModel
+from soundservo.settings import Settings, derived, run_value, setting
 from soundservo.stages.approach import Approach
 from soundservo.stages.control import (
     AdaptiveGain,
@@ -68,7 +69,7 @@ class GainKind(enum.StrEnum):
 
 
 @dataclass(frozen=True)
-class ServoConfig:
+class ServoConfig(Settings):
     """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
 
     The default law is the paper's regulator plus the moving-target term of issue 12 (`compensation`,
@@ -110,35 +111,86 @@ class ServoConfig:
             2 z sigma; 0 = off (measured: the grid's sigma is 1.5-2 samples/s whatever the source does).
     """
 
-    desired: tuple[float, ...] = (0.0,)
-    l_hat: float = DEFAULT_MODEL.l_hat
-    d_x: float = DEFAULT_MODEL.d_x
-    inputs: InputsChoice = InputsChoice.AUTO
-    use_l: WhichL = WhichL.CURRENT
-    gain: GainKind = GainKind.PAPER
-    gain_scale: float = 5.0
-    gain_rate: float = 4000.0
-    gain_zero: float = 5.0
-    gain_infinity: float = 0.5
-    gain_slope: float = 20000.0
-    max_u: float = 0.3
-    max_omega: float = math.radians(45)
-    integral_gain: float = 0.0
-    integral_limit: float = 1e-3
-    axis_margin: float = 0.05
-    stop_error: float | None = None
-    stop_hold: float = 1.0
-    hold_when_lost: bool = True
-    compensation: bool = True
-    compensation_max: float = 4e-4
-    compensation_sigma: float = 1.5e-4
-    compensation_hold: float = 0.5
-    compensation_ahead: float | None = None
-    compensation_shrink: bool = True
-    compensation_gain: float = 1.0
-    compensation_significance: float = 0.0
+    desired: tuple[float, ...] = run_value(
+        (0.0,), help="Tau* of each source (s), in label order (ascending init order)."
+    )
+    l_hat: float = derived(DEFAULT_MODEL.l_hat, source="model", help="Approximated range of the sources (m).")
+    d_x: float = derived(DEFAULT_MODEL.d_x, source="model", help="Microphone midpoint ahead of the drive axle (m).")
+    inputs: InputsChoice = setting(
+        InputsChoice.AUTO,
+        paper="auto",
+        help="'auto' (omega only for one source, (u, omega) for more, as in the paper), 'omega' or 'u-omega'.",
+    )
+    use_l: WhichL = setting(
+        WhichL.CURRENT,
+        paper="current",
+        help="Where the interaction matrix is evaluated: 'current' (paper), 'goal' or 'mean'.",
+    )
+    gain: GainKind = setting(
+        GainKind.PAPER,
+        paper="paper",
+        help="'paper' (lambda(x) = gain_scale exp(-gain_rate x), x = ||e||_inf in s), 'adaptive' (ViSP: gain_zero, gain_infinity, gain_slope) or 'constant' (gain_zero).",
+    )
+    gain_scale: float = setting(5.0, paper=5.0, unit="1/s", help="TODO.")
+    gain_rate: float = setting(4000.0, paper=4000.0, unit="1/s", help="TODO.")
+    gain_zero: float = setting(5.0, paper=5.0, unit="1/s", help="TODO.")
+    gain_infinity: float = setting(0.5, paper=0.5, unit="1/s", help="TODO.")
+    gain_slope: float = setting(20000.0, paper=20000.0, unit="1/s^2", help="TODO.")
+    max_u: float = setting(0.3, paper=0.3, unit="m/s", help="Limits (m/s, rad/s).")
+    max_omega: float = setting(math.radians(45), paper=0.7853981633974483, unit="rad/s", help="Limits (m/s, rad/s).")
+    integral_gain: float = setting(
+        0.0, paper=0.0, unit="1/s^2", help="K_i (1/s^2) of the optional integral term (0 = off, the paper's law)."
+    )
+    integral_limit: float = setting(1e-3, paper=0.001, unit="s s", help="Anti-windup clamp of each integral (s s).")
+    axis_margin: float = setting(
+        0.05, paper=0.05, help="Nu floor as a fraction of A on the microphone axis (see control.Task)."
+    )
+    stop_error: float | None = setting(
+        None, paper=None, unit="s", help="Stop when ||e||_inf stays below this (s) for stop_hold (s)."
+    )
+    stop_hold: float = setting(1.0, paper=1.0, unit="s", help="How long the error must stay small (s).")
+    hold_when_lost: bool = setting(
+        True, paper=True, help="Command zero while any source is lost (the tracker predicts blind)."
+    )
+    compensation: bool = setting(
+        True,
+        paper=False,
+        help="The moving-target term -J^+ de/dt_hat (control.target_motion): the tracker's estimate of each TDOA's own rate fed forward (paper: off).",
+    )
+    compensation_max: float = setting(4e-4, paper=0.0004, unit="s/s", help="Bound on |de/dt_hat| per source (s/s).")
+    compensation_sigma: float = setting(
+        1.5e-4,
+        paper=0.00015,
+        unit="s/s",
+        help="Rate uncertainty (s/s, the Kalman filter's) from which the term fades out, gone at twice it.",
+    )
+    compensation_hold: float = setting(
+        0.5, paper=0.5, unit="s", help="A track predicted only for this long (s) gets no feedforward (linear fade)."
+    )
+    compensation_ahead: float | None = setting(
+        None,
+        paper=None,
+        unit="s",
+        help="Error (s) ahead of the source's estimated motion at which the term is gone (a source that stops: the filter's rate lags.",
+    )
+    compensation_shrink: bool = setting(
+        True,
+        paper=False,
+        help="Scale each rate by r^2 / (r^2 + sigma^2), so that a rate within its own noise (a still source) does not jitter the command (control.target_motion).",
+    )
+    compensation_gain: float = setting(
+        1.0,
+        paper=1.0,
+        help="K in [0, 1], the share of the rate fed forward (k < 1: a peak that turns with the robot, read as r = -J qdot, is not commanded back in full.",
+    )
+    compensation_significance: float = setting(
+        0.0,
+        paper=0.0,
+        unit="sigma",
+        help="Z (in the rate's sigmas): no term below |r| = z sigma, whole from 2 z sigma.",
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         for name, kind in (("inputs", InputsChoice), ("use_l", WhichL), ("gain", GainKind)):
             try:
                 object.__setattr__(self, name, kind(getattr(self, name)))

@@ -32,7 +32,8 @@ from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import Audio, Message, TdoaPeaks
-from soundservo.robot.kinematics import DEFAULT_MODEL
+from soundservo.model import DEFAULT_MODEL
+from soundservo.settings import Settings, derived, setting
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
 from soundservo.stages._windows import firwin  # numpy, bit-identical to scipy.signal's (~0.8 s to import)
 from soundservo.stages.capture import MIN_RATE
@@ -89,7 +90,7 @@ class Taper(enum.StrEnum):
 
 
 @dataclass(frozen=True)
-class TdoaConfig:
+class TdoaConfig(Settings):
     """Parameters of the TDOA stage; defaults are the `default` preset, the best measured
     (bench/bench_perception.py, issue 11); `paper` (soundservo.presets) is SPEC section 4.
 
@@ -168,38 +169,92 @@ class TdoaConfig:
         workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
     """
 
-    rate: int = 16000
-    frames: int = 10
-    frame_length: float = 256 / 48000
-    hop: float | None = None
-    taper: Taper = Taper.HANN
-    pooling: Pooling = Pooling.SUM
-    peaks: int = 5
-    min_separation: float = 1 / 16000
-    lag_margin: float = 1 / 16000
-    padding: int = 4
-    nfft: int | None = None
-    phat_eps: float = 1e-8
-    phat_beta: float = 1.0
-    band: tuple[float, float] | None = None
-    onset_frames: int = 4
-    analysis_frame: float | None = 340 / 16000
-    frame_overlap: float = 0.5
-    context: int = 3
-    context_decay: float = 0.7
-    pool_context: bool = True
-    weighting: Weighting = Weighting.MSC
-    coherence_power: float = 1.0
-    gate_dbfs: float | None = -60.0
-    gate_floor_db: float | None = None
-    gate_floor_window: float = 3.0
-    gate_score: float | None = None
-    gate_confidence: float | None = None
-    d: float = DEFAULT_MODEL.d
-    c: float = DEFAULT_MODEL.c
-    workers: int = 1
+    rate: int = setting(
+        16000, paper=16000, unit="Hz", help="Processing rate (Hz) the audio is resampled to (16 kHz in the paper)."
+    )
+    frames: int = setting(10, paper=10, help="N, frames pooled per window (10).")
+    frame_length: float = setting(256 / 48000, paper=0.005333333333333333, unit="s", help="One frame (s).")
+    hop: float | None = setting(None, paper=None, unit="s", help="Time between window starts (s).")
+    taper: Taper = setting(Taper.HANN, paper="rect", help="Analysis window of each frame, 'hann' or 'rect'.")
+    pooling: Pooling = setting(Pooling.SUM, paper="max", help="'max' (eq.")
+    peaks: int = setting(5, paper=5, help="P, the number of peaks kept per window (p > k sources).")
+    min_separation: float = setting(
+        1 / 16000, paper=6.25e-05, unit="s", help="Smallest distance between two reported peaks (s)."
+    )
+    lag_margin: float = setting(
+        1 / 16000,
+        paper=6.25e-05,
+        unit="s",
+        help="Searched beyond |tau| = A (s), so that a source on the axis still makes a local maximum.",
+    )
+    padding: int = setting(
+        4, paper=4, help="Zero-padding (interpolation) factor of the correlation before the parabolic fit."
+    )
+    nfft: int | None = setting(None, paper=None, unit="samples", help="FFT size of a frame.")
+    phat_eps: float = setting(
+        1e-8,
+        paper=1e-08,
+        help="PHAT guard: cross-spectrum magnitudes below phat_eps times the window's largest are floored there instead of being amplified to unit weight.",
+    )
+    phat_beta: float = setting(1.0, paper=1.0, help="PHAT-beta exponent, weight |phi|^-beta (1 = the paper's PHAT.")
+    band: tuple[float, float] | None = setting(
+        None,
+        paper=None,
+        unit="Hz",
+        help="(low, high) Hz: only these frequencies take part (speech band weighting, SPEC section 7).",
+    )
+    onset_frames: int = setting(4, paper=0, help="Onset weighting of frames (SPEC section 7.")
+    analysis_frame: float | None = setting(
+        340 / 16000, paper=None, unit="s", help="Length (s) of the frames whose cross-spectra are pooled."
+    )
+    frame_overlap: float = setting(
+        0.5,
+        paper=0.0,
+        help="Fraction of an analysis frame shared with the next one (0: the paper's contiguous frames).",
+    )
+    context: int = setting(
+        3,
+        paper=1,
+        unit="windows",
+        help="Windows whose frames a window's statistics span, the current one and context - 1 before it (1: the paper).",
+    )
+    context_decay: float = setting(
+        0.7,
+        paper=1.0,
+        help="In the sums over the context (sum pooling, coherence), a frame weighs context_decay ** (its age in whole windows).",
+    )
+    pool_context: bool = setting(True, paper=True, help="True: phi pools every frame of the context.")
+    weighting: Weighting = setting(Weighting.MSC, paper="phat", help="'phat' (the paper).")
+    coherence_power: float = setting(1.0, paper=1.0, help="Exponent of the coherence weight (1 = the weight as it is).")
+    gate_dbfs: float | None = setting(
+        -60.0,
+        paper=-60.0,
+        unit="dBFS",
+        help="Energy gate: a window whose mean square (both channels, full scale 1, so a full-scale sine is -3 dBFS) is below this many dB is gated.",
+    )
+    gate_floor_db: float | None = setting(
+        None,
+        paper=None,
+        unit="dB",
+        help="Relative gate: a window less than this many dB above the running noise floor (the smallest window energy of the last gate_floor_window seconds, this window included) is gated.",
+    )
+    gate_floor_window: float = setting(3.0, paper=3.0, unit="s", help="Length of the noise-floor memory (s).")
+    gate_score: float | None = setting(
+        None, paper=None, help="Confidence gate: a window whose best peak scores below this gives no peaks."
+    )
+    gate_confidence: float | None = setting(
+        None,
+        paper=None,
+        unit="probability",
+        help="Calibrated confidence gate: a window whose confidence (the probability that its best peak is a direct path, `stages.confidence`: best score, its margin over the second peak, dB over the running noise floor.",
+    )
+    d: float = derived(DEFAULT_MODEL.d, source="model", help="Microphone distance (m).")
+    c: float = derived(DEFAULT_MODEL.c, source="model", help="TODO.")
+    workers: int = setting(
+        1, paper=1, help="Threads for scipy.fft (1: leave the other core to the rest of the pipeline)."
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         for name, kind in (("pooling", Pooling), ("taper", Taper), ("weighting", Weighting)):
             try:
                 object.__setattr__(self, name, kind(getattr(self, name)))

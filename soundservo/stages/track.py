@@ -63,9 +63,8 @@ import numpy as np
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks, TdoaTrack
-from soundservo.robot.base import Limits
-from soundservo.robot.kinematics import DEFAULT_MODEL
-from soundservo.robot.unicycle import Accel, Unicycle
+from soundservo.model import DEFAULT_MODEL, Accel, UnicycleModel
+from soundservo.settings import Settings, derived, setting
 from soundservo.stages.confidence import NoiseFloor, window_confidence
 from soundservo.stages.features import check_tdoa_range, tdoa_jacobian
 
@@ -82,7 +81,7 @@ class FilterMode(enum.StrEnum):
 
 
 @dataclass(frozen=True)
-class TrackerConfig:
+class TrackerConfig(Settings):
     """Parameters of the tracker. Widths are in samples at `rate` (seconds = samples / rate).
 
     Attributes:
@@ -158,46 +157,132 @@ class TrackerConfig:
         ego_accel_u, ego_accel_omega: the model's acceleration limits (m/s^2, rad/s^2; None = none).
     """
 
-    gate: float = 2.5
-    rate: float = 16000.0
-    l_hat: float = DEFAULT_MODEL.l_hat
-    d_x: float = DEFAULT_MODEL.d_x
-    max_lost: int = 10
-    widen_after: int = 3
-    widen_rate: float = 2.0
-    filter: FilterMode = FilterMode.GRID
-    alpha: float = 0.3
-    beta: float = 0.01
-    meas_sigma: float = 1.0
-    source_accel: float = 2.0
-    model_sigma: float = 0.5
-    score_weight: float = 0.0
-    zero_width: float = 0.25
-    min_score: float = 0.35
-    gate_confidence: float | None = 0.44
-    confidence_memory: int = 56
-    gate_per_source: bool = False
-    zero_penalty: float = 0.0
-    reacquire_windows: int = 10
-    reacquire_count: int = 4
-    reacquire_score: float = 0.35
-    reacquire_width: float = 1.0
-    max_rate: float = 0.0
-    rate_decay: float = 0.0
-    grid_step: float = 0.25
-    grid_rate: float = 8.0
-    grid_rate_step: float = 1.0
-    grid_diffusion: float = 0.65
-    grid_rate_diffusion: float = 2.2
-    grid_sigma: float = 0.7
-    grid_contrast: float = 5.0
-    grid_zero_weight: float = 0.3
+    gate: float = setting(
+        2.5, paper=1.5, unit="samples", help="Half-width of each source's gate around its prediction (samples)."
+    )
+    rate: float = derived(16000.0, source="tdoa", help="The processing rate (Hz) the widths are counted at.")
+    l_hat: float = derived(
+        DEFAULT_MODEL.l_hat, source="model", help="Approximated source range l_hat used by the prediction (m)."
+    )
+    d_x: float = derived(DEFAULT_MODEL.d_x, source="model", help="Microphone midpoint ahead of the drive axle D_x (m).")
+    max_lost: int = setting(
+        10, paper=10, unit="windows", help="Consecutive predicted windows after which a source is reported lost."
+    )
+    widen_after: int = setting(
+        3, paper=3, unit="windows", help="Consecutive predicted windows after which the gate starts to widen."
+    )
+    widen_rate: float = setting(
+        2.0,
+        paper=2.0,
+        unit="samples/window",
+        help="Gate growth per further predicted window (samples), up to the whole range.",
+    )
+    filter: FilterMode = setting(
+        FilterMode.GRID,
+        paper="paper",
+        help="'paper' (the prediction, then the nearest peak), 'alpha-beta' or 'kalman'.",
+    )
+    alpha: float = setting(0.3, paper=0.3, help="Gains of the alpha-beta filter (dimensionless).")
+    beta: float = setting(0.01, paper=0.01, help="Gains of the alpha-beta filter (dimensionless).")
+    meas_sigma: float = setting(
+        1.0, paper=1.0, unit="samples", help="Standard deviation of a measured TDOA, for the Kalman filter (samples)."
+    )
+    source_accel: float = setting(
+        2.0,
+        paper=2.0,
+        unit="samples/s^1.5",
+        help="Spectral density of the source's TDOA acceleration, for the Kalman filter, as a standard deviation (samples / s^1.5).",
+    )
+    model_sigma: float = setting(
+        0.5,
+        paper=0.5,
+        unit="samples/s^0.5",
+        help="Random walk of the TDOA not explained by the model (l_hat error), for the Kalman filter (samples / s^0.5).",
+    )
+    score_weight: float = setting(
+        0.0, paper=0.0, help="W in the cost of taking a peak, (distance / gate)^2 - w * score."
+    )
+    zero_width: float = setting(
+        0.25,
+        paper=0.25,
+        unit="samples",
+        help="Half-width of the tau = 0 artefact zone (samples): re-acquisition (a widened gate, or the motion-consistency test) never takes a peak there (see init_cluster).",
+    )
+    min_score: float = setting(
+        0.35, paper=0.0, help="Peaks scoring below this are never taken (0, the paper: every peak is a candidate)."
+    )
+    gate_confidence: float | None = setting(
+        0.44,
+        paper=None,
+        unit="probability",
+        help="The grid filter takes no peak of a window whose confidence (stages.confidence: its best score, that score's margin over the second peak's, its energy over the noise floor) is below this: the window is predicted over, as if empty (None = off, the paper).",
+    )
+    confidence_memory: int = setting(
+        56, paper=56, unit="windows", help="Windows of the noise floor's memory (the smallest window energy."
+    )
+    gate_per_source: bool = setting(
+        False,
+        paper=False,
+        help="With K >= 2 sources, gate each source on its own confidence: that of the peaks outside the other sources' gates (its best one's margin over the other peaks there, not over the other source).",
+    )
+    zero_penalty: float = setting(
+        0.0, paper=0.0, help="Added to the cost of taking a peak in the tau = 0 zone (0, the paper)."
+    )
+    reacquire_windows: int = setting(
+        10,
+        paper=0,
+        unit="windows",
+        help="M, the windows of strong peaks remembered for the motion-consistency test (0, the paper: off).",
+    )
+    reacquire_count: int = setting(
+        4, paper=4, unit="windows", help="N, how many of the M windows must hold a strong peak of one cluster."
+    )
+    reacquire_score: float = setting(0.35, paper=0.4, help="A peak is strong when its score is at least this.")
+    reacquire_width: float = setting(1.0, paper=1.0, unit="samples", help="Cluster half-width of the test (samples).")
+    max_rate: float = setting(0.0, paper=0.0, unit="samples/s", help="Largest source rate the filters keep (samples/s.")
+    rate_decay: float = setting(
+        0.0, paper=0.0, unit="s", help="Time constant (s) with which a predicted source's own rate decays to 0 (0, the."
+    )
+    grid_step: float = setting(0.25, paper=0.25, unit="samples", help="TDOA cell of the 'grid' filter (samples).")
+    grid_rate: float = setting(
+        8.0, paper=8.0, unit="samples/s", help="Largest source rate of the grid filter (samples/s)."
+    )
+    grid_rate_step: float = setting(1.0, paper=1.0, unit="samples/s", help="TODO.")
+    grid_diffusion: float = setting(
+        0.65,
+        paper=0.65,
+        unit="samples/s^0.5",
+        help="Random walk of the TDOA per source (samples / s^0.5), grid filter.",
+    )
+    grid_rate_diffusion: float = setting(
+        2.2, paper=2.2, unit="samples/s^1.5", help="Random walk of the source rate (samples/s / s^0.5), grid filter."
+    )
+    grid_sigma: float = setting(
+        0.7, paper=0.7, unit="samples", help="Width of one peak's likelihood (samples), grid filter."
+    )
+    grid_contrast: float = setting(
+        5.0,
+        paper=5.0,
+        help="C in a peak's likelihood 1 + c * score^2 * exp(-d^2 / 2 sigma^2) (1: the peak is clutter or the source is silent), grid filter.",
+    )
+    grid_zero_weight: float = setting(
+        0.3, paper=0.3, help="Factor on the likelihood of a peak in the tau = 0 artefact zone (zero_width),."
+    )
     # the P3-DX firmware's TransAccel / RotAccel and the scenarios' 50 ms (issue 12, measured)
-    ego_latency: float = 0.05
-    ego_accel_u: float | None = 0.3
-    ego_accel_omega: float | None = math.radians(100)
+    ego_latency: float = setting(
+        0.05,
+        paper=0.0,
+        unit="s",
+        help="Delay (s) between a command and the robot acting on it, in the model of the robot that turns each command into the velocity equation 21 is driven with (0 with both.",
+    )
+    ego_accel_u: float | None = setting(
+        0.3, paper=None, unit="m/s^2", help="The model's acceleration limits (m/s^2, rad/s^2."
+    )
+    ego_accel_omega: float | None = setting(
+        math.radians(100), paper=None, unit="rad/s^2", help="The model's acceleration limits (m/s^2, rad/s^2."
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         try:
             object.__setattr__(self, "filter", FilterMode(self.filter))
         except ValueError:
@@ -450,11 +535,11 @@ class Tracker:
         self.reacquired = 0
         self._grids: list[_Grid] | None = None  # the grid filter's posteriors, made at the first window
         self._floor = NoiseFloor(c.confidence_memory)  # for the confidence gate
-        self._ego: Unicycle | None = None  # the robot's response to the commands (ego_*), None = the command
+        self._ego: UnicycleModel | None = None  # the robot's response to the commands (ego_*), None = the command
         if c.ego_latency > 0 or c.ego_accel_u is not None or c.ego_accel_omega is not None:
             accel = Accel(c.ego_accel_u or math.inf, c.ego_accel_omega or math.inf)
             # no velocity limits: the commands it gets were clamped by the law and the robot already
-            self._ego = Unicycle((0.0, 0.0, 0.0), Limits(1e6, 1e6), accel, c.ego_latency)
+            self._ego = UnicycleModel((0.0, 0.0, 0.0), accel, c.ego_latency)
 
     @property
     def lost(self) -> np.ndarray:
@@ -512,7 +597,8 @@ class Tracker:
             return cmd
         ego = self._ego
         x0, y0, th0 = ego.x, ego.y, ego.theta
-        ego.command(0.0 if cmd is None else cmd.u, 0.0 if cmd is None else cmd.omega, ego.time)
+        ego.advance_to(ego.time)  # a command due now takes effect before the new one is queued
+        ego.schedule(0.0 if cmd is None else cmd.u, 0.0 if cmd is None else cmd.omega)
         ego.step(dt)
         forward = (ego.x - x0) * math.cos(th0) + (ego.y - y0) * math.sin(th0)
         return CmdVel(forward / dt, (ego.theta - th0) / dt)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from soundservo.log.records import CmdVel, Distance, Message, TdoaInit, TdoaPeaks
 from soundservo.log.topics import DISTANCE, PEAKS
-from soundservo.robot.kinematics import RobotModel
+from soundservo.model import RobotModel
 from soundservo.sim.geometry import bearing, exact_tdoa, mic_midpoint
 from soundservo.stages.approach import Approach, distance_interaction, distance_jacobian
 from soundservo.stages.distance import DistanceConfig

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from soundservo.log.records import TdoaTrack
-from soundservo.robot.kinematics import RobotModel
+from soundservo.model import RobotModel
 from soundservo.stages.control import (
     AdaptiveGain,
     Inputs,
