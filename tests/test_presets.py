@@ -1,4 +1,4 @@
-"""Presets and the one config path (issue 10): what each command records, layering, conflicts, errors."""
+"""Presets and the one config path: what each command records, layering, conflicts, errors."""
 
 from __future__ import annotations
 
@@ -12,18 +12,19 @@ import pytest
 
 from soundservo.errors import BadInput
 from soundservo.log.reader import LogReader
-from soundservo.pipeline import DERIVED, RUN_FIELDS, SECTIONS, resolve_config
-from soundservo.presets import PRESETS, UNITS
+from soundservo.pipeline import SECTIONS, resolve_config
+from soundservo.presets import PRESETS
+from soundservo.settings import walk
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "data" / "scenarios"
 A = 0.31 / 343
 
-# SPEC section 4 (the paper's Fig. 4 and section IV), written out here, not read from the code.
+# The paper's values (its Fig. 4 and section IV), written out here, not read from the code.
 SPEC_PAPER = {
     ("model", "d"): 0.31,
     ("model", "c"): 343.0,
     ("model", "l_hat"): 1.0,
-    ("model", "d_x"): 0.1,  # not in the paper: SPEC's default
+    ("model", "d_x"): 0.1,  # not in the paper: the product's default
     ("capture", "frame"): 256,
     ("tdoa", "rate"): 16000,
     ("tdoa", "frames"): 10,
@@ -71,13 +72,18 @@ def test_the_paper_preset_is_spec_section_4():
     assert paper.model.a == pytest.approx(0.00090379, abs=1e-8)
 
 
-def test_the_paper_preset_lists_every_field_and_every_field_has_a_unit():
-    """A new field must be given its paper value (and a unit): the paper preset never follows a new default."""
+def _flat(table: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in table.items():
+        out |= _flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value}
+    return out
+
+
+def test_the_paper_preset_lists_every_setting():
+    """Every declared setting has its own paper value: the paper preset never follows a new default."""
     for section, cls in SECTIONS.items():
-        fields = {f.name for f in dataclasses.fields(cls)} - set(DERIVED.get(section, {}))
-        fields -= RUN_FIELDS.get(section, frozenset())
-        assert set(PRESETS["paper"][section]) == fields, section
-        assert {f"{section}.{f}" for f in fields} <= set(UNITS), section
+        settings = {path for path, _c, _n, decl in walk(cls) if decl.kind == "setting"}
+        assert set(_flat(PRESETS["paper"][section])) == settings, section
 
 
 def test_the_default_preset_is_the_best_measured_not_the_papers():
@@ -119,7 +125,7 @@ def test_the_model_is_handed_to_every_stage():
         ({"tdoa": {"pooling": "mean"}}, r"c\.toml: \[tdoa\]: pooling: expected one of 'max', 'sum'"),
         ({"tdoa": 3}, r"c\.toml: \[tdoa\] must be a table"),
         ({"preset": "robust"}, r"c\.toml: unknown preset 'robust' \(known: default, paper\)"),
-        ({"model": {"l_hat": -1.0}}, r"c\.toml: \[model\]: model l_hat must be a positive number"),
+        ({"model": {"l_hat": -1.0}}, r"c\.toml: \[model\]: l_hat must be > 0, got -1\.0"),
     ],
 )
 def test_bad_layers_are_bad_input_naming_the_source(tables, message):
@@ -233,10 +239,11 @@ def test_an_option_is_layered_over_the_file_and_a_conflict_names_both(run_cli, p
     cfg = tmp_path / "c.toml"
     cfg.write_text("preset = 'paper'\n[model]\nl_hat = 2.0\n[servo]\ngain_scale = 3.0\n")
     run = tmp_path / "r.mcap"
-    res = run_cli("servo", peaks_log, "--robot", "sim", "--desired", "0", "--config", cfg, "--l-hat", "1.5", "-o", run)
+    res = run_cli("servo", peaks_log, "--robot", "sim", "--desired", "0", "--config", cfg, "--max-u", "0.2", "-o", run)
     assert res.exit_code == 0, res.output
     meta = _params(run)[0]
-    assert meta["preset"] == "paper" and meta["model"]["l_hat"] == 1.5 and meta["track"]["l_hat"] == 1.5
+    assert meta["preset"] == "paper" and meta["model"]["l_hat"] == 2.0 and meta["track"]["l_hat"] == 2.0
+    assert meta["servo"]["max_u"] == 0.2
     assert meta["servo"]["gain_scale"] == 3.0 and meta["track"]["filter"] == "paper"
     cfg.write_text("[track]\nl_hat = 2.0\n")
     res = run_cli("servo", peaks_log, "--robot", "sim", "--desired", "0", "--config", cfg, "-o", tmp_path / "x.mcap")
@@ -244,13 +251,13 @@ def test_an_option_is_layered_over_the_file_and_a_conflict_names_both(run_cli, p
 
 
 def test_the_presets_command_prints_every_value_with_its_unit(run_cli, monkeypatch):
-    monkeypatch.setenv("COLUMNS", "120")  # one row per line
+    monkeypatch.setenv("COLUMNS", "250")  # one row per line
     res = run_cli("presets")
     assert res.exit_code == 0, res.output
     rows = {line.split("│")[1].strip(): [c.strip() for c in line.split("│")[2:-1]] for line in res.output.splitlines()
             if line.startswith("│")}  # fmt: skip
-    assert rows["[tdoa] pooling"] == ["", "sum", "max"]
-    assert rows["[servo] max_omega"] == ["rad/s", "0.785398", "0.785398"]
-    assert rows["[model] l_hat"] == ["m", "1", "1"]
+    assert rows["[tdoa] pooling"][:3] == ["", "sum", "max"]
+    assert rows["[servo] max_omega"][:3] == ["rad/s", "0.785398", "0.785398"]
+    assert rows["[model] l_hat"][:3] == ["m", "1", "1"]
     assert "[track] d_x" not in rows  # the model's, listed once under [model]
     assert run_cli("presets", "--table", "tdaa").exit_code == 2

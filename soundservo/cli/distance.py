@@ -14,8 +14,6 @@ __all__ = ["command"]
 @field_option("distance", "feature", help="Which value /distance carries: drr (measured best), level or direct.")
 @field_option("distance", "smoothing", help="Time constant of the recursive spectra (s).")
 @field_option("distance", "band", callback=float_list, metavar="LO,HI", help="Band of the estimate (Hz).")
-@field_option("model", "d", "--d", help="Microphone distance (m).")
-@field_option("model", "c", "--c", help="Speed of sound (m/s).")
 @stage_options
 def command(
     input: str,

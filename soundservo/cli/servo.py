@@ -47,14 +47,9 @@ log = logging.getLogger("soundservo")
     "place to +TURN, -TURN and back (deg, over init_cluster.turn_windows, 8 s), its heading read from the "
     "robot's odometry; 0 = the robot stays still (the paper).",
 )
-@field_option("model", "l_hat", help="Assumed source range l_hat (m).")
-@field_option("model", "d_x", help="Microphone midpoint ahead of the drive axle D_x (m).")
-@field_option("servo", "inputs", help="Inputs driven: auto = omega for one source, u-omega for more.")
-@field_option("servo", "gain", help="Gain: paper gain_scale exp(-gain_rate x), ViSP adaptive, constant.")
-@field_option("servo", "integral_gain", help="Integral term k_i (1/s^2); 0 = off.")
 @field_option("servo", "max_u", help="Largest |u| (m/s).")
 @field_option("servo", "max_omega", help="Largest |omega| (rad/s, as in [servo] max_omega; 45 deg/s = 0.785).")
-@field_option("servo", "stop_error", help="Stop when ||e||_inf stays below this (s) for stop_hold; off = never.")
+@field_option("servo", "stop_error")
 @click.option("--duration", type=SECONDS, help="Stop after this many seconds of input [never].")
 @click.option("--realtime/--no-realtime", default=None, help="Pace a file at its log times [on for serial robots].")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
@@ -65,8 +60,7 @@ log = logging.getLogger("soundservo")
     "--distance-desired",
     type=float,
     metavar="DB",
-    help="Also stop at a distance (issue 17): the goal's /distance feature (dB); needs `soundservo distance` "
-    "in the chain.",
+    help="Also stop at a distance: the goal's /distance feature (dB); needs `soundservo distance` in the chain.",
 )
 @click.option(
     "--distance-from",

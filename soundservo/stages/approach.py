@@ -115,7 +115,5 @@ class Approach:
             return CmdVel(0.0, step.command[1])
         e_s = self.latest.value - c.desired  # type: ignore[operator]
         self.last_error = e_s
-        if abs(e_s) < c.deadband:
-            e_s = 0.0
         u, omega = stacked_command(e_tau, e_s, tau, a, robot, step.lam, c.gain, c.slope, limits)
         return CmdVel(u, omega)

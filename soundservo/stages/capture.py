@@ -26,39 +26,20 @@ MIN_RATE = 8000  # Hz: below this the speech band and sub-sample TDOAs are gone
 
 @dataclass(frozen=True)
 class CaptureConfig(Settings):
-    """Capture parameters.
+    """Capture settings (the `[capture]` table).
 
-    Attributes:
-        frame: samples per `/audio` message (the paper's sound card gives 256 at 48 kHz).
-        channels: indices of the (left, right) microphones among the input channels.
-        file_frame: samples per `/audio` message when the samples come from a sound file (offline,
-            where nothing waits for 256-sample messages); None = `frame`. The stages downstream cut
-            their own frames (the TDOA frame is `TdoaConfig.frame_length`), so their results do not
-            depend on it; 48000 (1 s at 48 kHz) makes reading and writing the log ~100x fewer messages.
+    From a sound file nothing waits for 256-sample messages and the stages downstream cut their own
+    frames, so their results do not depend on `file_frame`; 48000 (1 s at 48 kHz) makes ~100x fewer messages.
     """
 
-    frame: int = setting(
-        256,
-        paper=256,
-        unit="samples",
-        help="Samples per `/audio` message (the paper's sound card gives 256 at 48 kHz).",
-    )
-    channels: tuple[int, int] = setting(
-        (0, 1), paper=(0, 1), help="Indices of the (left, right) microphones among the input channels."
-    )
+    frame: int = setting(256, paper=256, unit="samples", ge=1, help="Samples per /audio message (live).")
+    channels: tuple[int, int] = setting((0, 1), paper=(0, 1), ge=0, help="Input channels of the left and right mics.")
     file_frame: int | None = setting(
-        48000,
-        paper=None,
-        unit="samples",
-        help="Samples per `/audio` message when the samples come from a sound file (offline, where nothing waits for 256-sample messages).",
+        48000, paper=None, unit="samples", ge=1, help="Samples per /audio message from a sound file; off = frame."
     )
 
     def validate(self) -> None:
-        if self.frame < 1:
-            raise ValueError(f"frame must be >= 1 sample, got {self.frame}")
-        if self.file_frame is not None and self.file_frame < 1:
-            raise ValueError(f"file_frame must be >= 1 sample, got {self.file_frame}")
-        if len(self.channels) != 2 or len(set(self.channels)) != 2 or min(self.channels) < 0:
+        if len(self.channels) != 2 or len(set(self.channels)) != 2:
             raise ValueError(f"channels must be two different indices L,R, got {self.channels}")
 
 

@@ -55,74 +55,36 @@ class DistanceKind(enum.StrEnum):
 
 @dataclass(frozen=True)
 class DistanceConfig(Settings):
-    """Parameters of the distance feature and of its use by the servo (defaults: the `default` preset).
+    """Settings of the distance feature and of its use by the servo (the `[distance]` table).
 
-    Attributes:
-        feature: the value the servo drives: "drr" (measured best), "level" or "direct".
-        frame: analysis frame (s); 512 samples at 48 kHz.
-        window: one output per window (s); the TDOA stage's default window (850 samples at 16 kHz).
-        smoothing: time constant (s) of the recursive average of the spectra.
-        band: (low, high) band of the estimate (Hz); below ~300 Hz the diffuse coherence of a
-            0.31 m pair is near 1 and the CDR is undefined.
-        d: microphone spacing (m); from [model].
-        c: speed of sound (m/s); from [model].
-        servo: the servo stacks the distance feature with the TDOA (off: the paper's task).
-        desired: the goal's feature value (dB), from a recording at the goal (a run field).
-        gain: lambda_d (1/s) of the distance row of the stacked law.
-        slope: kappa, the feature's fall in units of 20 log10 of the distance (1: an ideal DRR).
-        gate: the distance row is driven only while |tau - tau*| is below this (s), and the robot
-            only turns before (face the speaker first, then approach).
-        deadband: |s - s*| (dB) under which the distance row commands no forward speed.
+    The band stops at 300 Hz: below it the diffuse coherence of a 0.31 m pair is near 1 and the CDR is
+    undefined. docs/design.md, "Distance by ear", explains the feature and the stacked law.
     """
 
     feature: DistanceKind = setting(
-        DistanceKind.DRR, paper="drr", help="The value the servo drives: 'drr' (measured best), 'level' or 'direct'."
+        DistanceKind.DRR, paper=DistanceKind.DRR, help="The value the servo drives: drr (measured best), level, direct."
     )
-    frame: float = setting(512 / 48000, paper=0.010666666666666666, unit="s", help="Analysis frame (s).")
-    window: float = setting(850 / 16000, paper=0.053125, unit="s", help="One output per window (s).")
-    smoothing: float = setting(
-        1.0, paper=1.0, unit="s", help="Time constant (s) of the recursive average of the spectra."
+    frame: float = setting(512 / 48000, paper=512 / 48000, unit="s", gt=0, help="Analysis frame (512 at 48 kHz).")
+    window: float = setting(
+        850 / 16000, paper=850 / 16000, unit="s", gt=0, help="One output per window (the TDOA stage's window)."
     )
+    smoothing: float = setting(1.0, paper=1.0, unit="s", gt=0, help="Time constant of the spectra's running average.")
     band: tuple[float, float] = setting(
-        (300.0, 8000.0), paper=(300.0, 8000.0), unit="Hz", help="(low, high) band of the estimate (Hz)."
+        (300.0, 8000.0), paper=(300.0, 8000.0), unit="Hz", ge=0, help="(low, high) band of the estimate."
     )
-    d: float = derived(DEFAULT_MODEL.d, source="model", help="Microphone spacing (m).")
-    c: float = derived(DEFAULT_MODEL.c, source="model", help="Speed of sound (m/s).")
-    servo: bool = setting(
-        False, paper=False, help="The servo stacks the distance feature with the TDOA (off: the paper's task)."
-    )
-    desired: float | None = run_value(
-        None, help="The goal's feature value (dB), from a recording at the goal (a run field)."
-    )
-    gain: float = setting(0.5, paper=0.5, unit="1/s", help="Lambda_d (1/s) of the distance row of the stacked law.")
-    slope: float = setting(
-        1.0, paper=1.0, help="Kappa, the feature's fall in units of 20 log10 of the distance (1: an ideal DRR)."
-    )
+    d: float = derived(DEFAULT_MODEL.d, source="model", unit="m", help="Microphone spacing, from [model].")
+    c: float = derived(DEFAULT_MODEL.c, source="model", unit="m/s", help="Speed of sound, from [model].")
+    servo: bool = setting(False, paper=False, help="The servo stacks the distance feature with the TDOA's.")
+    desired: float | None = run_value(None, unit="dB", help="The goal's feature value, from a recording at the goal.")
+    gain: float = setting(0.5, paper=0.5, unit="1/s", gt=0, help="lambda_d of the distance row of the stacked law.")
+    slope: float = setting(1.0, paper=1.0, gt=0, help="kappa: the feature's fall per 20 log10 of the distance.")
     gate: float = setting(
-        5e-5,
-        paper=5e-05,
-        unit="s",
-        help="The distance row is driven only while |tau - tau*| is below this (s), and the robot only turns before (face the speaker first, then approach).",
-    )
-    deadband: float = setting(
-        0.0, paper=0.0, unit="dB", help="|s - s*| (dB) under which the distance row commands no forward speed."
+        5e-5, paper=5e-5, unit="s", gt=0, help="Approach only while |tau - tau*| is below this (face first)."
     )
 
     def validate(self) -> None:
-        try:
-            object.__setattr__(self, "feature", DistanceKind(self.feature))
-        except ValueError:
-            choices = ", ".join(m.value for m in DistanceKind)
-            raise ValueError(f"feature must be one of {choices}, got {self.feature!r}") from None
-        checks = [
-            (self.frame > 0 and self.window > 0 and self.smoothing > 0, "frame, window and smoothing must be > 0 s"),
-            (len(self.band) == 2 and 0 <= self.band[0] < self.band[1], "band must be (low, high) Hz, low < high"),
-            (self.gain > 0 and self.slope > 0, "gain and slope must be > 0"),
-            (self.gate > 0 and self.deadband >= 0, "gate must be > 0 s and deadband >= 0 dB"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise ValueError(msg)
+        if len(self.band) != 2 or not self.band[0] < self.band[1]:
+            raise ValueError("band must be (low, high) Hz, low < high")
 
 
 def direct_share(gamma: np.ndarray, diffuse: np.ndarray) -> np.ndarray:

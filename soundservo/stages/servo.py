@@ -68,145 +68,67 @@ class GainKind(enum.StrEnum):
     CONSTANT = "constant"  # gain_zero
 
 
+# The moving-target term's fades (control.target_motion): |de/dt_hat| at most 4e-4 s/s per source (a
+# bearing rate of about 0.45 rad/s in front of the pair, A = 0.9 ms: about the robot's max_omega); faded
+# out from a rate uncertainty of 1.5e-4 s/s (gone at twice it) and over a track's first 0.5 s of prediction.
+COMPENSATION_MAX = 4e-4
+COMPENSATION_SIGMA = 1.5e-4
+COMPENSATION_HOLD = 0.5
+# How long ||e||_inf must stay under stop_error before the run ends (s): a few control periods.
+STOP_HOLD = 1.0
+
+
 @dataclass(frozen=True)
 class ServoConfig(Settings):
-    """Parameters of the control law and of the run (defaults: the `default` preset; paper: Fig. 4).
+    """Settings of the control law and of the run (the `[servo]` table); docs/design.md, "The control law".
 
-    The default law is the paper's regulator plus the moving-target term of issue 12 (`compensation`,
-    with `compensation_shrink`, fed by the tracker that models the robot's response, TrackerConfig
-    ego_*, and gates unreliable windows, TrackerConfig gate_confidence): it halves the lag; without the
-    tracker's gate it lost one run of 40 on hard-behind and on paper-a (README, closed-loop table).
-
-    Attributes:
-        desired: tau* of each source (s), in label order (ascending init order).
-        l_hat: approximated range of the sources (m); from [model].
-        d_x: microphone midpoint ahead of the drive axle (m); from [model].
-        inputs: "auto" (omega only for one source, (u, omega) for more, as in the paper), "omega" or
-            "u-omega".
-        use_l: where the interaction matrix is evaluated: "current" (paper), "goal" or "mean".
-        gain: "paper" (lambda(x) = gain_scale exp(-gain_rate x), x = ||e||_inf in s), "adaptive"
-            (ViSP: gain_zero, gain_infinity, gain_slope) or "constant" (gain_zero).
-        max_u, max_omega: limits (m/s, rad/s); the command is scaled into them, direction kept.
-        integral_gain: k_i (1/s^2) of the optional integral term (0 = off, the paper's law).
-        integral_limit: anti-windup clamp of each integral (s s).
-        axis_margin: nu floor as a fraction of A on the microphone axis (see control.Task).
-        stop_error: stop when ||e||_inf stays below this (s) for stop_hold (s); None = never.
-        stop_hold: how long the error must stay small (s).
-        hold_when_lost: command zero while any source is lost (the tracker predicts blind).
-        compensation: the moving-target term -J^+ de/dt_hat (control.target_motion): the tracker's
-            estimate of each TDOA's own rate fed forward (paper: off). Needs a tracker filter that
-            estimates it ("kalman"; "alpha-beta" without its uncertainty); with "paper" it is 0.
-        compensation_max: bound on |de/dt_hat| per source (s/s); 4e-4 is a bearing rate of about
-            0.45 rad/s in front of the pair (A = 0.9 ms), about the robot's max_omega.
-        compensation_sigma: rate uncertainty (s/s, the Kalman filter's) from which the term fades
-            out, gone at twice it.
-        compensation_hold: a track predicted only for this long (s) gets no feedforward (linear fade).
-        compensation_ahead: error (s) ahead of the source's estimated motion at which the term is gone
-            (a source that stops: the filter's rate lags; see control.target_motion); None = never.
-        compensation_shrink: scale each rate by r^2 / (r^2 + sigma^2), so that a rate within its own
-            noise (a still source) does not jitter the command (control.target_motion).
-        compensation_gain: k in [0, 1], the share of the rate fed forward (k < 1: a peak that turns with
-            the robot, read as r = -J qdot, is not commanded back in full; measured, 1 kept).
-        compensation_significance: z (in the rate's sigmas): no term below |r| = z sigma, whole from
-            2 z sigma; 0 = off (measured: the grid's sigma is 1.5-2 samples/s whatever the source does).
+    The default law is the paper's regulator (eq. 8) plus the moving-target term -J^+ de/dt_hat fed by the
+    tracker's estimate of each TDOA's own rate (`compensation`); the `paper` preset turns that off.
     """
 
-    desired: tuple[float, ...] = run_value(
-        (0.0,), help="Tau* of each source (s), in label order (ascending init order)."
-    )
-    l_hat: float = derived(DEFAULT_MODEL.l_hat, source="model", help="Approximated range of the sources (m).")
-    d_x: float = derived(DEFAULT_MODEL.d_x, source="model", help="Microphone midpoint ahead of the drive axle (m).")
+    desired: tuple[float, ...] = run_value((0.0,), unit="s", help="tau* of each source, in label order.")
+    l_hat: float = derived(DEFAULT_MODEL.l_hat, source="model", unit="m", help="l_hat, from [model].")
+    d_x: float = derived(DEFAULT_MODEL.d_x, source="model", unit="m", help="D_x, from [model].")
     inputs: InputsChoice = setting(
-        InputsChoice.AUTO,
-        paper="auto",
-        help="'auto' (omega only for one source, (u, omega) for more, as in the paper), 'omega' or 'u-omega'.",
+        InputsChoice.AUTO, paper=InputsChoice.AUTO, help="Inputs driven: auto = omega for one source, u-omega for more."
     )
     use_l: WhichL = setting(
-        WhichL.CURRENT,
-        paper="current",
-        help="Where the interaction matrix is evaluated: 'current' (paper), 'goal' or 'mean'.",
+        WhichL.CURRENT, paper=WhichL.CURRENT, help="Where the interaction matrix is evaluated: current, goal or mean."
     )
     gain: GainKind = setting(
-        GainKind.PAPER,
-        paper="paper",
-        help="'paper' (lambda(x) = gain_scale exp(-gain_rate x), x = ||e||_inf in s), 'adaptive' (ViSP: gain_zero, gain_infinity, gain_slope) or 'constant' (gain_zero).",
+        GainKind.PAPER, paper=GainKind.PAPER, help="lambda(x): paper (scale exp(-rate x)), adaptive (ViSP), constant."
     )
-    gain_scale: float = setting(5.0, paper=5.0, unit="1/s", help="TODO.")
-    gain_rate: float = setting(4000.0, paper=4000.0, unit="1/s", help="TODO.")
-    gain_zero: float = setting(5.0, paper=5.0, unit="1/s", help="TODO.")
-    gain_infinity: float = setting(0.5, paper=0.5, unit="1/s", help="TODO.")
-    gain_slope: float = setting(20000.0, paper=20000.0, unit="1/s^2", help="TODO.")
-    max_u: float = setting(0.3, paper=0.3, unit="m/s", help="Limits (m/s, rad/s).")
-    max_omega: float = setting(math.radians(45), paper=0.7853981633974483, unit="rad/s", help="Limits (m/s, rad/s).")
-    integral_gain: float = setting(
-        0.0, paper=0.0, unit="1/s^2", help="K_i (1/s^2) of the optional integral term (0 = off, the paper's law)."
+    gain_scale: float = setting(5.0, paper=5.0, unit="1/s", gt=0, help="Paper gain: lambda at zero error.")
+    gain_rate: float = setting(4000.0, paper=4000.0, unit="1/s", ge=0, help="Paper gain: decay with ||e||_inf (s).")
+    gain_zero: float = setting(
+        5.0, paper=5.0, unit="1/s", gt=0, help="Adaptive gain at zero error (constant: the gain)."
     )
-    integral_limit: float = setting(1e-3, paper=0.001, unit="s s", help="Anti-windup clamp of each integral (s s).")
-    axis_margin: float = setting(
-        0.05, paper=0.05, help="Nu floor as a fraction of A on the microphone axis (see control.Task)."
-    )
+    gain_infinity: float = setting(0.5, paper=0.5, unit="1/s", gt=0, help="Adaptive gain at a large error.")
+    gain_slope: float = setting(20000.0, paper=20000.0, unit="1/s^2", gt=0, help="Adaptive gain's slope at zero error.")
+    max_u: float = setting(0.3, paper=0.3, unit="m/s", gt=0, help="Largest |u|; the command is scaled into the limits.")
+    max_omega: float = setting(math.radians(45), paper=math.radians(45), unit="rad/s", gt=0, help="Largest |omega|.")
+    integral_gain: float = setting(0.0, paper=0.0, unit="1/s^2", ge=0, help="k_i of the integral term (0 = off).")
     stop_error: float | None = setting(
-        None, paper=None, unit="s", help="Stop when ||e||_inf stays below this (s) for stop_hold (s)."
+        None, paper=None, unit="s", gt=0, help="End the run once ||e||_inf stays below this for 1 s; off = never."
     )
-    stop_hold: float = setting(1.0, paper=1.0, unit="s", help="How long the error must stay small (s).")
-    hold_when_lost: bool = setting(
-        True, paper=True, help="Command zero while any source is lost (the tracker predicts blind)."
-    )
-    compensation: bool = setting(
-        True,
-        paper=False,
-        help="The moving-target term -J^+ de/dt_hat (control.target_motion): the tracker's estimate of each TDOA's own rate fed forward (paper: off).",
-    )
-    compensation_max: float = setting(4e-4, paper=0.0004, unit="s/s", help="Bound on |de/dt_hat| per source (s/s).")
-    compensation_sigma: float = setting(
-        1.5e-4,
-        paper=0.00015,
-        unit="s/s",
-        help="Rate uncertainty (s/s, the Kalman filter's) from which the term fades out, gone at twice it.",
-    )
-    compensation_hold: float = setting(
-        0.5, paper=0.5, unit="s", help="A track predicted only for this long (s) gets no feedforward (linear fade)."
-    )
+    hold_when_lost: bool = setting(True, paper=True, help="Command zero while any source is lost (predicted blind).")
+    compensation: bool = setting(True, paper=False, help="The moving-target term: feed the sources' own rates forward.")
     compensation_ahead: float | None = setting(
-        None,
-        paper=None,
-        unit="s",
-        help="Error (s) ahead of the source's estimated motion at which the term is gone (a source that stops: the filter's rate lags.",
+        None, paper=None, unit="s", gt=0, help="Error ahead of the source's motion at which the term lets go."
     )
     compensation_shrink: bool = setting(
-        True,
-        paper=False,
-        help="Scale each rate by r^2 / (r^2 + sigma^2), so that a rate within its own noise (a still source) does not jitter the command (control.target_motion).",
+        True, paper=False, help="Scale each rate r by r^2 / (r^2 + sigma^2): no jitter from a still source."
     )
-    compensation_gain: float = setting(
-        1.0,
-        paper=1.0,
-        help="K in [0, 1], the share of the rate fed forward (k < 1: a peak that turns with the robot, read as r = -J qdot, is not commanded back in full.",
-    )
+    compensation_gain: float = setting(1.0, paper=1.0, ge=0, le=1, help="Share of the rate fed forward.")
     compensation_significance: float = setting(
-        0.0,
-        paper=0.0,
-        unit="sigma",
-        help="Z (in the rate's sigmas): no term below |r| = z sigma, whole from 2 z sigma.",
+        0.0, paper=0.0, unit="sigma", ge=0, help="No term below |r| = z sigma, whole from 2 z sigma (0 = off)."
     )
 
     def validate(self) -> None:
-        for name, kind in (("inputs", InputsChoice), ("use_l", WhichL), ("gain", GainKind)):
-            try:
-                object.__setattr__(self, name, kind(getattr(self, name)))
-            except ValueError:
-                choices = ", ".join(m.value for m in kind)
-                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}") from None
         if not self.desired:
             raise ValueError("desired needs one TDOA per source")
         if self.l_hat <= 0:
             raise ValueError(f"l_hat must be > 0 m, got {self.l_hat}")
-        if not (self.compensation_max >= 0 and min(self.compensation_sigma, self.compensation_hold) > 0):
-            raise ValueError("compensation_max must be >= 0, compensation_sigma and compensation_hold > 0")
-        if not (0 <= self.compensation_gain <= 1 and self.compensation_significance >= 0):
-            raise ValueError("compensation_gain must be in [0, 1] and compensation_significance >= 0")
-        if self.compensation_ahead is not None and not self.compensation_ahead > 0:
-            raise ValueError(f"compensation_ahead must be > 0 s or None, got {self.compensation_ahead}")
 
     def make_gain(self) -> Gain:
         """The gain lambda(||e||_inf) this config names."""
@@ -341,7 +263,7 @@ class ServoStage:
         task = Task(
             pairs_from_track(track, peaks.a, c.l_hat), gain=self._gain, use_l=WhichL(c.use_l),
             inputs=None if c.inputs == "auto" else Inputs(c.inputs), limits=c.limits,
-            axis_margin=c.axis_margin, integral_gain=c.integral_gain, integral_limit=c.integral_limit,
+            integral_gain=c.integral_gain,
         )  # fmt: skip
         step = task.step(self._robot, integral=self._integral, feedforward=self._feedforward(task.error(), dt))
         if c.integral_gain > 0:
@@ -351,7 +273,7 @@ class ServoStage:
         if self._stop_reached(float(np.max(np.abs(step.error))), peaks.stamp):
             self.done = True
             return CmdVel(0.0, 0.0)
-        if self.approach is not None:  # issue 17: face the speaker, then approach to the goal distance
+        if self.approach is not None:  # face the speaker, then approach to the goal distance
             return self.approach.command(step, float(track.tdoa[0]), peaks.a, self._robot, c.limits)
         return CmdVel(*step.command)
 
@@ -362,8 +284,8 @@ class ServoStage:
         if not c.compensation:
             return None
         rate, sigma, windows = self.tracker.source_motion()  # type: ignore[union-attr]
-        return target_motion(rate, sigma, windows * dt, limit=c.compensation_max, sigma_ref=c.compensation_sigma,
-                             hold=c.compensation_hold, error=error,
+        return target_motion(rate, sigma, windows * dt, limit=COMPENSATION_MAX, sigma_ref=COMPENSATION_SIGMA,
+                             hold=COMPENSATION_HOLD, error=error,
                              ahead=math.inf if c.compensation_ahead is None else c.compensation_ahead,
                              shrink=c.compensation_shrink, gain=c.compensation_gain,
                              significance=c.compensation_significance)  # fmt: skip
@@ -378,7 +300,7 @@ class ServoStage:
             self._small_since = None
             return False
         self._small_since = stamp if self._small_since is None else self._small_since
-        return (stamp - self._small_since) * 1e-9 >= self.config.stop_hold
+        return (stamp - self._small_since) * 1e-9 >= STOP_HOLD
 
     def finish(self) -> list[Message]:
         return []

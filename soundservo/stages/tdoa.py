@@ -5,13 +5,13 @@ streaming polyphase filter -> windows of N x frame_length (the paper's 53 ms) ->
 (the paper: the window's N frames; by default 340-sample frames at 50 % overlap reaching back over the
 `context` windows before, past samples only) the cross-spectrum X_right X_left^* (optionally weighted
 by how much the frame's power rose over the frames before it, `onset_frames`), pooled ("max", eq. 19,
-or "sum", eq. 18) -> PHAT, times the per-bin coherence of those frames (`weighting`, issue 11) ->
+or "sum", eq. 18) -> PHAT, times the per-bin coherence of those frames (`weighting`) ->
 correlation on a zero-padded grid over |tau| <= A plus a margin -> the p best local maxima,
 parabola-refined -> `/tdoa/peaks` (records.TdoaPeaks, log_time = stamp = end of the window on the
 sample clock).
 
 tau = t_right - t_left (s): a source on the left reaches the left microphone first, so tau > 0
-(SPEC section 1). A window whose energy fails the gate yields a TdoaPeaks with empty arrays, so the
+(docs/design.md, "Conventions"). A window whose energy fails the gate yields a TdoaPeaks with empty arrays, so the
 tracker predicts instead of jumping to noise.
 
 Minimal use:
@@ -75,7 +75,7 @@ class Pooling(enum.StrEnum):
 
 
 class Weighting(enum.StrEnum):
-    """The per-bin weight on the PHAT cross-spectrum (issue 11)."""
+    """The per-bin weight on the PHAT cross-spectrum."""
 
     PHAT = "phat"  # the paper: none
     MSC = "msc"  # magnitude-squared coherence over the context
@@ -89,180 +89,102 @@ class Taper(enum.StrEnum):
     RECT = "rect"  # the paper's plain frames
 
 
+# Smallest distance between two reported peaks and the search beyond |tau| = A (s): one sample at the
+# paper's 16 kHz, so that a source on the microphone axis still makes a local maximum (reported TDOAs are
+# then clipped into [-A, A]).
+MIN_SEPARATION = 1 / 16000
+LAG_MARGIN = 1 / 16000
+# PHAT guard: cross-spectrum magnitudes below this share of the window's largest are floored there
+# instead of being amplified to unit weight (bins with no signal would otherwise count fully).
+PHAT_EPS = 1e-8
+# The running noise floor of the relative gate and the confidence: the smallest window energy of the
+# last 3 s (a speaker's pauses are shorter, so the floor is the room's).
+GATE_FLOOR_WINDOW = 3.0
+
+
 @dataclass(frozen=True)
 class TdoaConfig(Settings):
-    """Parameters of the TDOA stage; defaults are the `default` preset, the best measured
-    (bench/bench_perception.py, issue 11); `paper` (soundservo.presets) is SPEC section 4.
+    """Settings of the TDOA stage (the `[tdoa]` table); docs/design.md, "The front end", explains them.
 
-    The paper's front end (SPEC section 4, Fig. 4) is: taper "rect", pooling "max", analysis_frame
-    None, frame_overlap 0, context 1, weighting "phat" (the `paper` preset). The defaults keep its
-    53 ms window and its output rate, but pool 21 ms frames at 50 % overlap over the current window
-    and the two before it (160 ms, past samples only, each older window at half the weight of the
-    next) and weight each bin by its magnitude-squared coherence: in reverberant rooms nobody tuned
-    on this puts the best peak within one sample far more often than the paper's form or one plain
-    53 ms GCC-PHAT window (README, "TDOA stage").
-
-    Attributes:
-        rate: processing rate (Hz) the audio is resampled to (16 kHz in the paper).
-        frames: N, frames pooled per window (10).
-        frame_length: one frame (s); 256 samples of the 48 kHz capture, i.e. 85 samples at 16 kHz.
-        hop: time between window starts (s); None = one window (the paper's non-overlapping windows).
-        taper: analysis window of each frame, "hann" or "rect". The paper does not say; "rect" leaks
-            the strong low frequencies of speech into every bin of a short (5 ms) frame, where PHAT
-            turns the leakage (nearly in phase at both microphones) into a false peak at tau = 0.
-        pooling: "max" (eq. 19, the paper's choice) or "sum" (eq. 18) of the frames' cross-spectra.
-        peaks: p, the number of peaks kept per window (p > k sources).
-        min_separation: smallest distance between two reported peaks (s).
-        lag_margin: searched beyond |tau| = A (s), so that a source on the axis still makes a local
-            maximum; reported TDOAs are then clipped into [-A, A].
-        padding: zero-padding (interpolation) factor of the correlation before the parabolic fit.
-        nfft: FFT size of a frame; None = the next power of two >= frame + largest lag (no wrap-around).
-        phat_eps: PHAT guard: cross-spectrum magnitudes below phat_eps times the window's largest are
-            floored there instead of being amplified to unit weight.
-        phat_beta: PHAT-beta exponent, weight |phi|^-beta (1 = the paper's PHAT; < 1 keeps some of the
-            spectral shape, SPEC section 7). Off (1.0) by default.
-        band: (low, high) Hz: only these frequencies take part (speech band weighting, SPEC section 7);
-            None = all (the paper).
-        onset_frames: onset weighting of frames (SPEC section 7; 0 = off, the paper): with L >= 1 each
-            frame's cross-spectrum is weighted, per 1 kHz band, by the fraction of its power that is new
-            over the mean of the L frames before it, max(0, 1 - P_ref / P_n), before pooling; in a
-            reverberant room the direct sound dominates the onsets. The L frames before a window are
-            the previous window's last ones (silence before the first), so the stream carries them.
-            4 (the default: 4 x 10.6 ms before each frame) gave +0.025 hits on speech and bursts of the
-            tune rooms for 1.17x the kernel's time (README, "Perception in reverberant rooms").
-        analysis_frame: length (s) of the frames whose cross-spectra are pooled; None = frame_length
-            (the paper). The window (frames x frame_length, the output's period) stays what it is.
-        frame_overlap: fraction of an analysis frame shared with the next one (0: the paper's
-            contiguous frames); the frame step is analysis_frame x (1 - frame_overlap).
-        context: windows whose frames a window's statistics span, the current one and context - 1
-            before it (1: the paper); past samples only, so the latency stays one window.
-        context_decay: in the sums over the context (sum pooling, coherence), a frame weighs
-            context_decay ** (its age in whole windows); 1: all alike; < 1 follows a moving source or
-            a turning robot with less lag (paper-b's closed loop needed it) for slightly fewer hits on
-            a still one; 0.7 (the default) with onset weighting.
-        pool_context: True: phi pools every frame of the context; False: only the frames of the
-            current window (the coherence weight still uses the whole context).
-        weighting: "phat" (the paper); "msc": PHAT times the magnitude-squared coherence of the
-            context's frames per bin; "cdr": PHAT times the direct share CDR / (1 + CDR) of the
-            coherent-to-diffuse ratio (Schwarz and Kellermann 2015, DOA-independent estimator,
-            diffuse coherence sinc(2 pi f d / c)). Bins that reverberation or noise make incoherent
-            then count little, and a peak's score is the share of coherent power at its lag.
-        coherence_power: exponent of the coherence weight (1 = the weight as it is).
-        gate_dbfs: energy gate: a window whose mean square (both channels, full scale 1, so a full-scale
-            sine is -3 dBFS) is below this many dB is gated; None = no absolute gate.
-        gate_floor_db: relative gate: a window less than this many dB above the running noise floor (the
-            smallest window energy of the last gate_floor_window seconds, this window included) is
-            gated; None = off. Note it gates a source that never pauses.
-        gate_floor_window: length of the noise-floor memory (s).
-        gate_score: confidence gate: a window whose best peak scores below this gives no peaks; None =
-            off (the paper). With coherence weighting the score is the coherence-weighted agreement
-            of the bins' phases at the peak's lag, 1 for a pure delay; 0.42 keeps about 2/3 of the
-            speech windows of reverberant rooms and 3/4 of those kept are right (README, "TDOA stage"),
-            but it starves the first step of a two-source scene (paper-b: no second source), so it is
-            off by default and the tracker's min_score uses the score per peak instead.
-        gate_confidence: calibrated confidence gate: a window whose confidence (the probability that
-            its best peak is a direct path, `stages.confidence`: best score, its margin over the
-            second peak, dB over the running noise floor; fitted for the default front end) is below
-            this gives no peaks; None = off (the paper).
-        d: microphone distance (m); c: speed of sound (m/s). A = d / c. Set from the robot model
-            ([model] d, c) by `soundservo.pipeline`.
-        workers: threads for scipy.fft (1: leave the other core to the rest of the pipeline).
+    The paper's front end (Fig. 4; the `paper` preset) is: rect frames of 85 samples at 16 kHz, max
+    pooling (eq. 19) of 10 of them, PHAT. The defaults keep its 53 ms window and output rate, but pool
+    21 ms frames at 50 % overlap over the current window and the two before it (160 ms, past samples
+    only) and weight each bin by its magnitude-squared coherence; docs/benchmarks.md has the measurements.
     """
 
-    rate: int = setting(
-        16000, paper=16000, unit="Hz", help="Processing rate (Hz) the audio is resampled to (16 kHz in the paper)."
+    rate: int = setting(16000, paper=16000, unit="Hz", ge=MIN_RATE, help="Processing rate the audio is resampled to.")
+    frames: int = setting(10, paper=10, ge=1, help="N, frames per window; the window is N x frame_length.")
+    frame_length: float = setting(
+        256 / 48000, paper=256 / 48000, unit="s", gt=0, help="One frame of the window (256 samples at 48 kHz)."
     )
-    frames: int = setting(10, paper=10, help="N, frames pooled per window (10).")
-    frame_length: float = setting(256 / 48000, paper=0.005333333333333333, unit="s", help="One frame (s).")
-    hop: float | None = setting(None, paper=None, unit="s", help="Time between window starts (s).")
-    taper: Taper = setting(Taper.HANN, paper="rect", help="Analysis window of each frame, 'hann' or 'rect'.")
-    pooling: Pooling = setting(Pooling.SUM, paper="max", help="'max' (eq.")
-    peaks: int = setting(5, paper=5, help="P, the number of peaks kept per window (p > k sources).")
-    min_separation: float = setting(
-        1 / 16000, paper=6.25e-05, unit="s", help="Smallest distance between two reported peaks (s)."
+    hop: float | None = setting(None, paper=None, unit="s", gt=0, help="Time between window starts; off = one window.")
+    taper: Taper = setting(Taper.HANN, paper=Taper.RECT, help="Analysis window of each frame.")
+    pooling: Pooling = setting(
+        Pooling.SUM, paper=Pooling.MAX, help="Pooling of the frames' cross-spectra: max (eq. 19) or sum (eq. 18)."
     )
-    lag_margin: float = setting(
-        1 / 16000,
-        paper=6.25e-05,
-        unit="s",
-        help="Searched beyond |tau| = A (s), so that a source on the axis still makes a local maximum.",
-    )
-    padding: int = setting(
-        4, paper=4, help="Zero-padding (interpolation) factor of the correlation before the parabolic fit."
-    )
-    nfft: int | None = setting(None, paper=None, unit="samples", help="FFT size of a frame.")
-    phat_eps: float = setting(
-        1e-8,
-        paper=1e-08,
-        help="PHAT guard: cross-spectrum magnitudes below phat_eps times the window's largest are floored there instead of being amplified to unit weight.",
-    )
-    phat_beta: float = setting(1.0, paper=1.0, help="PHAT-beta exponent, weight |phi|^-beta (1 = the paper's PHAT.")
-    band: tuple[float, float] | None = setting(
+    peaks: int = setting(5, paper=5, ge=1, help="p, the peaks kept per window (p > k sources).")
+    padding: int = setting(4, paper=4, ge=1, help="Zero-padding (interpolation) factor before the parabolic fit.")
+    nfft: int | None = setting(
         None,
         paper=None,
-        unit="Hz",
-        help="(low, high) Hz: only these frequencies take part (speech band weighting, SPEC section 7).",
+        unit="samples",
+        ge=8,
+        help="FFT size of a frame; off = the next power of 2 without wrap-around.",
     )
-    onset_frames: int = setting(4, paper=0, help="Onset weighting of frames (SPEC section 7.")
+    phat_beta: float = setting(1.0, paper=1.0, ge=0, le=1, help="PHAT-beta: weight |phi|^-beta (1 = PHAT).")
+    band: tuple[float, float] | None = setting(
+        None, paper=None, unit="Hz", ge=0, help="(low, high): only these frequencies take part; off = all."
+    )
+    onset_frames: int = setting(
+        4, paper=0, ge=0, help="L: weigh each frame by its power's rise over the L frames before (0 = off)."
+    )
     analysis_frame: float | None = setting(
-        340 / 16000, paper=None, unit="s", help="Length (s) of the frames whose cross-spectra are pooled."
+        340 / 16000, paper=None, unit="s", gt=0, help="Frames whose cross-spectra are pooled; off = frame_length."
     )
-    frame_overlap: float = setting(
-        0.5,
-        paper=0.0,
-        help="Fraction of an analysis frame shared with the next one (0: the paper's contiguous frames).",
-    )
+    frame_overlap: float = setting(0.5, paper=0.0, ge=0, lt=1, help="Share of an analysis frame shared with the next.")
     context: int = setting(
-        3,
-        paper=1,
-        unit="windows",
-        help="Windows whose frames a window's statistics span, the current one and context - 1 before it (1: the paper).",
+        3, paper=1, unit="windows", ge=1, help="Windows a window's statistics span, itself and those before it."
     )
     context_decay: float = setting(
-        0.7,
-        paper=1.0,
-        help="In the sums over the context (sum pooling, coherence), a frame weighs context_decay ** (its age in whole windows).",
+        0.7, paper=1.0, gt=0, le=1, help="Weight of a frame per window of age in the context's sums."
     )
-    pool_context: bool = setting(True, paper=True, help="True: phi pools every frame of the context.")
-    weighting: Weighting = setting(Weighting.MSC, paper="phat", help="'phat' (the paper).")
-    coherence_power: float = setting(1.0, paper=1.0, help="Exponent of the coherence weight (1 = the weight as it is).")
+    pool_context: bool = setting(
+        True, paper=True, help="Pool every frame of the context (false: only the current window's)."
+    )
+    weighting: Weighting = setting(Weighting.MSC, paper=Weighting.PHAT, help="Per-bin weight on the PHAT spectrum.")
+    coherence_power: float = setting(1.0, paper=1.0, gt=0, help="Exponent of the coherence weight.")
     gate_dbfs: float | None = setting(
         -60.0,
         paper=-60.0,
         unit="dBFS",
-        help="Energy gate: a window whose mean square (both channels, full scale 1, so a full-scale sine is -3 dBFS) is below this many dB is gated.",
+        help="Energy gate: a quieter window (both channels' mean square) gives no peaks.",
     )
     gate_floor_db: float | None = setting(
-        None,
-        paper=None,
-        unit="dB",
-        help="Relative gate: a window less than this many dB above the running noise floor (the smallest window energy of the last gate_floor_window seconds, this window included) is gated.",
+        None, paper=None, unit="dB", help="Relative gate: a window less than this above the noise floor gives no peaks."
     )
-    gate_floor_window: float = setting(3.0, paper=3.0, unit="s", help="Length of the noise-floor memory (s).")
     gate_score: float | None = setting(
-        None, paper=None, help="Confidence gate: a window whose best peak scores below this gives no peaks."
+        None, paper=None, ge=0, help="Score gate: a window whose best peak scores below this gives no peaks."
     )
     gate_confidence: float | None = setting(
-        None,
-        paper=None,
-        unit="probability",
-        help="Calibrated confidence gate: a window whose confidence (the probability that its best peak is a direct path, `stages.confidence`: best score, its margin over the second peak, dB over the running noise floor.",
+        None, paper=None, ge=0, lt=1, unit="probability", help="Confidence gate (stages.confidence); off = none."
     )
-    d: float = derived(DEFAULT_MODEL.d, source="model", help="Microphone distance (m).")
-    c: float = derived(DEFAULT_MODEL.c, source="model", help="TODO.")
-    workers: int = setting(
-        1, paper=1, help="Threads for scipy.fft (1: leave the other core to the rest of the pipeline)."
-    )
+    d: float = derived(DEFAULT_MODEL.d, source="model", unit="m", help="Microphone spacing, from [model].")
+    c: float = derived(DEFAULT_MODEL.c, source="model", unit="m/s", help="Speed of sound, from [model].")
+    workers: int = setting(1, paper=1, ge=1, help="Threads for scipy.fft (1 leaves a core to the rest of the chain).")
 
     def validate(self) -> None:
-        for name, kind in (("pooling", Pooling), ("taper", Taper), ("weighting", Weighting)):
-            try:
-                object.__setattr__(self, name, kind(getattr(self, name)))
-            except ValueError:
-                raise BadInput(f"tdoa: {name} must be {' or '.join(repr(m.value) for m in kind)}") from None
-        if self.band is not None:
-            object.__setattr__(self, "band", (float(self.band[0]), float(self.band[1])))
-        _check_config(self)
+        checks = [
+            (round(self.frame_length * self.rate) >= 8, "frame_length must be >= 8 samples at the processing rate"),
+            (self.band is None or self.band[0] < self.band[1], "band must be (low, high) with low < high"),
+            (
+                self.analysis_frame is None or round(self.analysis_frame * self.rate) >= 8,
+                "analysis_frame must be >= 8 samples at the processing rate",
+            ),
+            (self.d > 0 and self.c > 0, "d and c must be > 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise BadInput(f"tdoa: {message}")
 
     @property
     def window_length(self) -> float:
@@ -282,7 +204,7 @@ class TdoaConfig(Settings):
         # Frames that end inside the current window and the context - 1 before it (the paper: 10).
         pooled = max(1, self.context * window // step)
         current = max(1, window // step)
-        lag_samples = (self.a + self.lag_margin) * self.rate
+        lag_samples = (self.a + LAG_MARGIN) * self.rate
         nfft = self.nfft or 1 << math.ceil(math.log2(frame + math.ceil(lag_samples)))
         if nfft < frame + lag_samples:
             raise BadInput(f"tdoa: nfft {nfft} < frame {frame} + largest lag {lag_samples:.1f} samples")
@@ -301,10 +223,10 @@ class TdoaConfig(Settings):
             nfft=nfft,
             padding=self.padding,
             max_lag=math.ceil(lag_samples * self.padding),
-            min_sep=self.min_separation * self.rate * self.padding,
+            min_sep=MIN_SEPARATION * self.rate * self.padding,
             peaks=self.peaks,
             pooling="sum" if self.pooling == "sum" else "max",
-            phat_eps=self.phat_eps,
+            phat_eps=PHAT_EPS,
             phat_beta=self.phat_beta,
             bin_weight=_band_weight(nfft, self.rate, self.band),
             taper=None if self.taper == "rect" else _hann(frame),
@@ -322,40 +244,6 @@ def _hann(n: int) -> np.ndarray:
         return np.ones(n)
     fac = np.linspace(-np.pi, np.pi, n + 1)
     return (0.5 * np.cos(0.0 * fac) + 0.5 * np.cos(fac))[:-1]
-
-
-def _check_config(cfg: TdoaConfig) -> None:
-    """Raise BadInput naming the first parameter out of range."""
-    checks = [
-        (cfg.rate >= MIN_RATE, f"rate must be >= {MIN_RATE} Hz"),
-        (cfg.frames >= 1, "frames must be >= 1"),
-        (round(cfg.frame_length * cfg.rate) >= 8, "frame_length must be >= 8 samples at the processing rate"),
-        (cfg.hop is None or cfg.hop > 0, "hop must be > 0"),
-        (cfg.peaks >= 1, "peaks must be >= 1"),
-        (cfg.min_separation >= 0, "min_separation must be >= 0"),
-        (cfg.lag_margin >= 0, "lag_margin must be >= 0"),
-        (cfg.padding >= 1, "padding must be >= 1"),
-        (cfg.phat_eps >= 0, "phat_eps must be >= 0"),
-        (0 <= cfg.phat_beta <= 1, "phat_beta must be in [0, 1]"),
-        (cfg.band is None or 0 <= cfg.band[0] < cfg.band[1], "band must be (low, high) with 0 <= low < high"),
-        (cfg.onset_frames >= 0, "onset_frames must be >= 0"),
-        (
-            cfg.analysis_frame is None or round(cfg.analysis_frame * cfg.rate) >= 8,
-            "analysis_frame must be >= 8 samples at the processing rate",
-        ),
-        (0 <= cfg.frame_overlap < 1, "frame_overlap must be in [0, 1)"),
-        (cfg.context >= 1, "context must be >= 1"),
-        (0 < cfg.context_decay <= 1, "context_decay must be in (0, 1]"),
-        (cfg.coherence_power > 0, "coherence_power must be > 0"),
-        (cfg.gate_floor_window > 0, "gate_floor_window must be > 0"),
-        (cfg.gate_score is None or cfg.gate_score >= 0, "gate_score must be >= 0"),
-        (cfg.gate_confidence is None or 0 <= cfg.gate_confidence < 1, "gate_confidence must be in [0, 1)"),
-        (cfg.d > 0 and cfg.c > 0, "d and c must be > 0"),
-        (cfg.workers >= 1, "workers must be >= 1"),
-    ]
-    for ok, message in checks:
-        if not ok:
-            raise BadInput(f"tdoa: {message}")
 
 
 def _band_weight(nfft: int, rate: int, band: tuple[float, float] | None) -> np.ndarray:
@@ -534,7 +422,7 @@ class _EnergyGate:
     def __init__(self, cfg: TdoaConfig, plan: GccPlan) -> None:
         self._absolute = -np.inf if cfg.gate_dbfs is None else 10.0 ** (cfg.gate_dbfs / 10.0)
         self._relative = None if cfg.gate_floor_db is None else 10.0 ** (cfg.gate_floor_db / 10.0)
-        self._floor = NoiseFloor(round(cfg.gate_floor_window * plan.rate / plan.hop))
+        self._floor = NoiseFloor(round(GATE_FLOOR_WINDOW * plan.rate / plan.hop))
         # the floor costs a Python loop per window: kept only when a gate or the confidence needs it
         self._track = self._relative is not None or cfg.gate_confidence is not None
         self.snr_db = np.zeros(0)  # of the last windows passed to `open`: dB over the running floor
@@ -551,7 +439,7 @@ class _EnergyGate:
 
 def window_snr_db(energy: np.ndarray, config: TdoaConfig | None = None) -> np.ndarray:
     """dB over the running noise floor of each window of a stream, from its energies (W,) in order,
-    as the stage's gates see them (the floor: the smallest energy of the last gate_floor_window s)."""
+    as the stage's gates see them (the floor: the smallest energy of the last GATE_FLOOR_WINDOW s)."""
     cfg = config or TdoaConfig()
     gate = _EnergyGate(cfg, cfg.plan())
     gate.open(np.asarray(energy, dtype=np.float64), track=True)
