@@ -4,7 +4,7 @@ A log is read once into `LogData` (columns of numbers per topic; `/audio` is nev
 `compute_metrics` turns it into named cells. A cell whose topics are missing is left empty (None) and
 its reason is kept, so a table of many logs still lines up and the JSON says why a cell is blank.
 
-Conventions (SPEC section 1): tau = t_right - t_left (s); a TDOA tau maps to the far-field bearing
+Conventions (docs/design.md, "Conventions"): tau = t_right - t_left (s); a TDOA tau maps to the far-field bearing
 beta = asin(tau / A) (A = d / c, from the `/tdoa/peaks` records, else the default model's);
 times are the log's nanoseconds on the audio sample clock.
 
@@ -21,7 +21,7 @@ Definitions (thresholds are fields of `Thresholds`):
   the tracked TDOA's error is, per window and label, tracked minus true. Each is summarised as the
   median, RMS and 95th percentile (numpy's linear percentile) of its absolute value, in microseconds
   and in degrees (|asin(tau_est / A) - asin(tau_true / A)|). An outlier is an absolute error larger
-  than `outlier_s` (default one sample at 16 kHz, 62.5 us, the "within one sample" of SPEC section 7);
+  than `outlier_s` (default one sample at 16 kHz, 62.5 us, the "within one sample" of docs/benchmarks.md);
   `*_outlier_rate` is the fraction of outliers.
 - Label swaps (k >= 2 sources): in each window where the true TDOAs are more than 2 * outlier_s apart,
   the labels' assignment is the permutation of the true TDOAs that minimises the summed absolute error,

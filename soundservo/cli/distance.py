@@ -1,4 +1,4 @@
-"""`soundservo distance`: the distance feature of each window of `/audio` (issue 17)."""
+"""`soundservo distance`: the distance feature of each window of `/audio`."""
 
 from __future__ import annotations
 

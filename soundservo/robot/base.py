@@ -1,6 +1,6 @@
 """What every robot is to soundservo: the `Robot` protocol, velocity limits and `open_robot`.
 
-Three kinds stand behind the protocol (SPEC section 6):
+Three kinds stand behind the protocol (docs/design.md, "Robot"):
 
 - `"sim"`: a kinematic unicycle with acceleration limits and an optional command latency, integrated
   on the `stamp` clock given to `command()`, so offline runs are deterministic

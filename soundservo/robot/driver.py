@@ -1,4 +1,4 @@
-"""The Pioneer 3-DX driver: ARCOS over pyserial, with the safety behaviours of SPEC section 6.
+"""The Pioneer 3-DX driver: ARCOS over pyserial, with the safety behaviours of docs/design.md, "Robot".
 
 `ArcosRobot.connect(spec)` opens a serial device (9600 baud by default) or any pyserial URL
 (`socket://HOST:8101`), retrying a refused connection for `connect_timeout` (10 s: a robot still

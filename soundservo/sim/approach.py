@@ -1,4 +1,4 @@
-"""Simulated recordings for the distance feature (issue 17): a still robot, a fixed microphone gain.
+"""Simulated recordings for the distance feature: a still robot, a fixed microphone gain.
 
 The renderer scales its output so that the target sources' power at the first block's geometry is
 -30 dBFS (`acoustics.Renderer._start`). A fresh renderer at every pose would then hide the level cue

@@ -1,4 +1,4 @@
-"""Exact planar geometry of the robot, its microphone pair and the sources (SPEC section 1).
+"""Exact planar geometry of the robot, its microphone pair and the sources (docs/design.md, "Conventions").
 
 A robot pose is (x, y, theta): the drive-axle position in the room (m) and the heading (rad, CCW from
 the room's x axis). The microphone midpoint M is at (D_x, 0) in the robot frame, the left microphone at
@@ -27,7 +27,7 @@ __all__ = [
 ]
 
 SPEED_OF_SOUND = DEFAULT_MODEL.c
-"""c (m/s), SPEC section 4."""
+"""c (m/s), the paper's."""
 
 
 def _pose(pose: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

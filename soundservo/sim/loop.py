@@ -147,7 +147,7 @@ class SimRun:
         else:
             self.desired = desired_from_goal_pose(s, config.tdoa, config.init_cluster, self.rate)
         self.config = config.replace("servo", desired=self.desired)
-        if config.distance.servo and config.distance.desired is None:  # issue 17: s* from the goal pose
+        if config.distance.servo and config.distance.desired is None:  # the distance goal s* from the goal pose
             self.config = self.config.replace("distance", desired=desired_distance(s, config.distance, self.rate))
         c = self.config
         given = None
@@ -186,7 +186,7 @@ class SimRun:
         # the TDOA stage takes the step's frames as one block: its streaming resampler costs per
         # call, and the peaks are the same (the window boundaries do not depend on the blocking)
         tdoa = TdoaStage(self.tdoa, batch=n)
-        # issue 17: the distance feature, only when the servo stacks it (a paper-a run is unchanged)
+        # the distance feature, only when the servo stacks it (a paper-a run is unchanged)
         distance = DistanceStage(self.config.distance) if self.servo.approach is not None else None  # type: ignore[union-attr]
         total = math.ceil(self.seconds * rate / n) * n
         for start, length in window_blocks(self.tdoa, rate, capture.config.frame, total):

@@ -179,7 +179,7 @@ class TaskSpec:
         duration: simulated time (s).
         desired_tdoa: tau* of each source (s), or None when taken from a recording at `goal_pose`.
         goal_pose: (x m, y m, theta rad) where tau* is measured, for desired = "from_goal_pose"; with
-            desired = "tdoa" it may be given too, for the distance feature's s* (issue 17).
+            desired = "tdoa" it may be given too, for the distance feature's s*.
         tables: the stage tables ([task.servo], [task.tdoa], ...) as written, by config table name
             ("servo", "tdoa", "track", "init_cluster", "model", "distance"); checked when the file is loaded.
         preset: the file's `preset` (None: not given).

@@ -6,7 +6,7 @@ transforms row by row, elementwise arithmetic, exact reductions such as max/argm
 So the stream (one window per call) and the file (all windows in one call) give bit-identical peaks.
 
 Sign: the cross-spectrum is X_right(f) X_left*(f), so the correlation peaks at
-tau = t_right - t_left (SPEC section 1); the paper's (17) writes X_1 X_2^*, the opposite order.
+tau = t_right - t_left (docs/design.md, "Conventions"); the paper's (17) writes X_1 X_2^*, the opposite order.
 """
 
 from __future__ import annotations

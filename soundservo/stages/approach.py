@@ -1,4 +1,4 @@
-"""Face the speaker and stop at a distance, by ear (issue 17): the distance feature's interaction
+"""Face the speaker and stop at a distance, by ear: the distance feature's interaction
 matrix and the task that stacks it with the TDOA.
 
 The distance feature s (dB, `stages.distance`) is modelled as s = s_0 - 20 kappa log10(l), l the range

@@ -1,4 +1,4 @@
-"""Window confidence: the probability that a window's best peak is a direct path (issue 11).
+"""Window confidence: the probability that a window's best peak is a direct path.
 
 A logistic model of three things the TDOA stage knows about every window, with no look-ahead:
 

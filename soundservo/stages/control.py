@@ -1,6 +1,6 @@
 """Sound-based control laws (paper section II): gains, saturation, the law and the task.
 
-Model (SPEC section 1, REP-103: x forward, y left, omega > 0 turns left; tau = t_right - t_left). For
+Model (docs/design.md, "Conventions"; REP-103: x forward, y left, omega > 0 turns left; tau = t_right - t_left). For
 a source in front of the pair at range l from the midpoint M, M at (D_x, 0) in the robot frame:
 
     dtau_i/dt = J_i (u, omega)^T,   J_i = L_i J_r = [tau_i nu_i / (A l_i),  -nu_i (1 + D_x nu_i / (A l_i))],
@@ -22,7 +22,7 @@ velocity does not explain), bounded and faded out when it is uncertain (`target_
 
 Modes (`Inputs`): OMEGA keeps only the omega column, u = 0 (eq. 11 for k = 1:
 omega = lambda e / (nu (1 + D_x nu / (A l_hat)))); U_OMEGA uses both columns: for k = 1 the
-pseudo-inverse J^+ = J^T (J J^T)^-1 of the 1 x 2 row (SPEC section 5: the printed eqs. 13-14 are not
+pseudo-inverse J^+ = J^T (J J^T)^-1 of the 1 x 2 row (the paper's printed eqs. 13-14 are not
 it), for k = 2 the inverse of the square eq. 16, for k >= 3 the least-squares (J^T J)^-1 J^T.
 
 Signs: a source on the left (tau > 0) with tau* = 0 gives e > 0 and J_omega < 0, hence omega > 0: the
@@ -182,7 +182,7 @@ def saturate(command: Sequence[float] | np.ndarray, limits: Limits) -> tuple[tup
 def pseudo_inverse(J: np.ndarray, *, rcond: float = 1e-6, atol: float = 1e-12) -> tuple[np.ndarray, int]:
     """Moore-Penrose pseudo-inverse of J (k x m) and the numerical rank of J.
 
-    Full row rank (k <= m): J^+ = J^T (J J^T)^-1 (SPEC section 5). Full column rank (k > m):
+    Full row rank (k <= m): J^+ = J^T (J J^T)^-1 (not the printed eqs. 13-14). Full column rank (k > m):
     (J^T J)^-1 J^T. Otherwise the SVD truncated at singular values <= max(rcond * s_max, atol), so a
     zero J gives a zero J^+ rather than a division by zero. `atol` is in the units of J (s per unit
     input): TDOA Jacobians are of order A = 1e-3 s, so 1e-12 only catches exact singularities.

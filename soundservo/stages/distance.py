@@ -1,4 +1,4 @@
-"""The distance stage: how far the speaker is, by ear (issue 17), from the same /audio as the TDOA.
+"""The distance stage: how far the speaker is, by ear, from the same /audio as the TDOA.
 
 With one source a TDOA fixes a bearing and nothing else. Distance is in the balance of direct and
 reverberant sound: the direct sound falls as 1/r^2 (6 dB per doubling of distance), while a room's
@@ -13,9 +13,8 @@ coherent-to-diffuse ratio of each frequency bin is Schwarz and Kellermann's DOA-
 clipped at 0. The window's direct share D is the mean of CDR / (1 + CDR) over the band's bins, and
 the feature is the direct-to-reverberant ratio DRR = 10 log10(D / (1 - D)) (dB). Two more values are
 published for comparison: the band level (dB re full scale) and the level of the direct part
-(level + 10 log10 D). What was measured (README, "Distance by ear"; bench/bench_distance.py): in the
-paper-a room the level stops falling beyond about 1 m (the critical distance), the DRR keeps
-falling to 3 m.
+(level + 10 log10 D). The level stops falling beyond the critical distance (about 1 m in a room
+like paper-a's), the DRR keeps falling beyond it (docs/benchmarks.md, "Distance by ear").
 
 Streaming: frames of `frame` s with a 50 % hop, Hann-tapered; the auto- and cross-spectra are
 averaged recursively with time constant `smoothing` (s) (the coherence needs an average, and a long

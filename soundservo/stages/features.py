@@ -1,6 +1,6 @@
 """The TDOA as a sensor feature: its value and its interaction matrix (paper equations 3-4).
 
-Conventions of SPEC section 1: tau = t_right - t_left = A sin(beta), beta the bearing from straight
+Conventions (docs/design.md, "Conventions"): tau = t_right - t_left = A sin(beta), beta the bearing from straight
 ahead (CCW positive), A = d / c, nu = sqrt(A^2 - tau^2). In front of the pair, with the source at
 distance l from M, the TDOA moves with the twist (v_x, v_y, omega_z) of the microphone frame as
 
@@ -53,7 +53,7 @@ class TdoaFeature:
 
     A goal (tau*) is a second TdoaFeature; `error(goal)` is tau - tau* (paper eq. 1): a TDOA is not
     an angle, so there is no wrapping. The interaction matrix is the front-of-the-pair model
-    (`interaction_matrix`); behind the pair the true one has the opposite sign of nu (SPEC section 1).
+    (`interaction_matrix`); behind the pair the true one has the opposite sign of nu (the rear equilibrium is unstable).
     """
 
     tau: float
@@ -100,7 +100,7 @@ class TdoaFeature:
             nu_min: floor on nu (s) for control: on the microphone axis (nu = 0) L is 0 and a
                 pseudo-inverse would not move the robot; evaluating L at nu = nu_min instead (the same
                 side, |tau| reduced) keeps the law turning toward the source. 0 gives the exact model.
-            l_min: floor on l_hat (m), for the singular case of SPEC section 5 (see control.Task).
+            l_min: floor on l_hat (m), for the singular case l_hat <= D_x nu / A (see control.Task).
         """
         tau, nu = self.tau, min(nu_min, self.a)
         if self.nu < nu:  # move tau inward to where nu = nu_min, keeping its side

@@ -152,7 +152,7 @@ class ServoStage:
         tracker_config: the tracker's (shared with `soundservo track`).
         init: the initial TDOAs (from `init-cluster`); None = cluster the first windows.
         init_config: used when init is None.
-        distance: the distance task (issue 17, `stages.approach`): with distance.servo on, the stage
+        distance: the distance task (`stages.approach`): with distance.servo on, the stage
             also takes `/distance` and stacks that feature with the TDOA; None or off = the paper's task.
     """
 

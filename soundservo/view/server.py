@@ -45,7 +45,7 @@ log = logging.getLogger("soundservo")
 DEFAULT_HOST = "127.0.0.1"
 STOP_TOPIC = "/soundservo/stop"
 EXTRA_HINT = "pip install 'soundservo[view]'"
-# the ROS 2 type of each topic of the topic table (SPEC section 3), from the record it carries and the
+# the ROS 2 type of each topic of the topic table (soundservo.log.topics), from the record it carries and the
 # codec's record -> type map, so that a channel can be advertised before its first message
 TOPIC_TYPES: dict[str, str] = {
     topic: ROS_TYPE[record]
