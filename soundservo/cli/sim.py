@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import re
 
 import click
 
@@ -11,30 +12,61 @@ from soundservo.cli.options import SECONDS, config_option, output_log, overwrite
 from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
 
-__all__ = ["command"]
+__all__ = ["MAX_SEEDS", "command", "parse_seeds"]
 
 log = logging.getLogger("soundservo")
+
+
+MAX_SEEDS = 1_000_000  # a sweep larger than this is a typo, not a plan (and would fill the memory)
+_SEED_PART = re.compile(r"([0-9]+)\s*(?:([-:])\s*([0-9]+))?")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """The seeds a `--seeds` text names, in the order given.
+
+    Comma-separated parts, each one seed `N`, a range `A-B` (A to B, both included: "0-39" is 40
+    seeds) or a range `A:B` (A to B - 1, as Python's range(A, B): "0:40" is the same 40 seeds).
+    Raises ValueError with a one-line message for anything else, an empty range, a seed named twice
+    or more than MAX_SEEDS seeds.
+    """
+    seeds: list[int] = []
+    for raw in text.split(","):
+        part = raw.strip()
+        match = _SEED_PART.fullmatch(part)
+        if match is None:
+            raise ValueError(f"expected seeds like 0-99, 0:100 or 1,5,7; got {text!r}")
+        first, sep, last = match.groups()
+        start = int(first)
+        stop = start + 1 if sep is None else int(last) + (sep == "-")  # A-B includes B, A:B does not
+        if stop <= start:
+            need = "A <= B" if sep == "-" else "A < B"
+            raise ValueError(f"{part!r} is an empty range (A{sep}B needs {need})")
+        if len(seeds) + stop - start > MAX_SEEDS:
+            raise ValueError(f"{text!r} names more than {MAX_SEEDS} seeds")
+        seeds += range(start, stop)
+    seen: set[int] = set()
+    for seed in seeds:
+        if seed in seen:
+            raise ValueError(f"{text!r} names seed {seed} twice")
+        seen.add(seed)
+    return seeds
 
 
 def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> list[int] | None:
     if value is None:
         return None
     try:
-        seeds: list[int] = []
-        for part in value.split(","):
-            lo, _, hi = part.partition("-")
-            if hi and int(hi) < int(lo):
-                raise click.BadParameter(f"{part!r} is an empty range (A-B needs A <= B)")
-            seeds += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
-    except ValueError:
-        raise click.BadParameter(f"expected seeds like 0-99 or 1,5,7; got {value!r}") from None
-    return seeds
+        return parse_seeds(value)
+    except ValueError as err:
+        raise click.BadParameter(str(err)) from None
 
 
 @click.command("sim")
 @click.argument("scenario", metavar="SCENARIO.toml", type=click.Path(dir_okay=False))
 @click.option("--seed", type=int, help="Replace the scenario's seed (start heading, noises, sensor noise).")
-@click.option("--seeds", callback=_seeds, metavar="A-B", help="Sweep seeds: one log per seed in the -o folder.")
+@click.option("--seeds", callback=_seeds, metavar="A-B",
+              help="Sweep seeds, one log per seed in the -o folder: A-B (both included), A:B (B excluded) "
+                   "or a list such as 1,5,7.")  # fmt: skip
 @click.option("--duration", type=SECONDS, help="Simulated seconds [the scenario's].")
 @click.option("--realtime", is_flag=True, help="Pace the output like a sound card (for live pipe chains).")
 @click.option("--jobs", type=click.IntRange(min=0), default=1, show_default=True,
