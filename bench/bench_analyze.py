@@ -7,24 +7,21 @@ of 2 worker processes, and with figures on a few logs. The peak resident memory 
 (ru_maxrss) is measured after 10 % of the logs and after all of them, in fresh pools: it should not
 grow with the number of logs.
 
-    python bench/bench_analyze.py [--logs 100] [--seconds 30] [--dask] [--plots 10] [--repeat 1]
+    python -m bench.bench_analyze [--logs 100] [--seconds 30] [--dask] [--plots 10] [--repeat 1]
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import resource
-import sys
 import tempfile
 import time
 from functools import partial
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "analysis"))
-from synthetic_logs import write_run
-
+from bench.options import BenchParser
 from soundservo.analysis.batch import analyze_log, analyze_logs, map_logs
+from tests.analysis.synthetic_logs import write_run
 
 
 def _write(item: tuple[str, int], seconds: float) -> str:
@@ -77,7 +74,7 @@ def _peak_worker_mib(paths: list[str]) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = BenchParser(description=__doc__.split("\n")[0])
     ap.add_argument("--logs", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--plots", type=int, default=10, help="logs to analyse with figures (0: skip)")

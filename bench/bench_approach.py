@@ -1,11 +1,11 @@
-"""Bench: come to the speaker and stop 1 m in front of it, by ear (issue 17), on `approach.toml`.
+"""Bench: come to the speaker and stop 1 m in front of it, by ear, on `approach.toml`.
 
 Each seed is one closed-loop run of the simulator (its own random start heading, noise and tail
 draws), 3 m from the speaker; s* and tau* come from a recording simulated at the goal pose. Measured
 from the simulator's truth at the end of the run: the range from the pair's midpoint M to the speaker
 and the bearing of the speaker seen from M.
 
-    success: |range - 1 m| <= 0.25 m and |bearing| <= 5 deg at the end (the issue's target: >= 90 %);
+    success: |range - 1 m| <= 0.25 m and |bearing| <= 5 deg at the end (the target: >= 90 %);
     range err: |range - goal| at the end (m), median and 90th percentile over the seeds;
     bearing: |bearing| at the end (deg), median and 90th percentile;
     t reach: first time within 0.25 m and 5 deg (s), median over the seeds that got there.
@@ -13,14 +13,13 @@ and the bearing of the speaker seen from M.
 Variants are option layers on top of the scenario (`--set table.key=value`, repeatable: each --variant
 is a name followed by its settings), e.g.
 
-    python bench/bench_approach.py --seeds 0-7 --variant base --variant s05 distance.smoothing=0.5
+    python -m bench.bench_approach --seeds 0-7 --variant base --variant s05 distance.smoothing=0.5
 
 Tuning seeds: 0-19; report seeds: 1000-1039 (disjoint). Runs in parallel with --jobs (default 1).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -32,21 +31,15 @@ from typing import Any
 
 import numpy as np
 
+from bench.options import BenchParser, add_seeds, seeds_text
+from soundservo.log.records import Pose2D
+from soundservo.log.topics import TRUTH_ROBOT
+from soundservo.sim.geometry import bearing, mic_midpoint
+from soundservo.sim.loop import SimRun
+from soundservo.sim.scenario import load_scenario
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from soundservo.log.records import Pose2D  # noqa: E402
-from soundservo.log.topics import TRUTH_ROBOT  # noqa: E402
-from soundservo.sim.geometry import bearing, mic_midpoint  # noqa: E402
-from soundservo.sim.loop import SimRun  # noqa: E402
-from soundservo.sim.scenario import load_scenario  # noqa: E402
-
 GOAL_M, RANGE_TOL, BEARING_TOL = 1.0, 0.25, 5.0
-
-
-def seeds_of(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def layer(settings: list[str]) -> dict[str, dict[str, Any]]:
@@ -83,17 +76,17 @@ def run_one(args: tuple[str, int, dict[str, dict[str, Any]], float | None]) -> d
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = BenchParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "data/scenarios/approach.toml"))
-    ap.add_argument("--seeds", default="0-7")
+    add_seeds(ap, "0-7", "tuning 0-19, report 1000-1039")
     ap.add_argument("--duration", type=float, default=None, help="s (default: the scenario's)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--variant", nargs="+", action="append", metavar="NAME [table.key=value ...]")
     ap.add_argument("--details", action="store_true")
     args = ap.parse_args()
     variants = args.variant or [["default"]]
-    seeds = seeds_of(args.seeds)
-    print(f"scenario {Path(args.scenario).name}, seeds {args.seeds}, goal {GOAL_M} m")
+    seeds: list[int] = args.seeds
+    print(f"scenario {Path(args.scenario).name}, seeds {seeds_text(seeds)}, goal {GOAL_M} m")
     print(f"{'variant':12} {'success':>8} {'range err med/p90 (m)':>22} {'bearing med/p90 (deg)':>22} {'t reach':>8}")
     for name, *settings in variants:
         tables = layer(settings)

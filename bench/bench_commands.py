@@ -15,12 +15,13 @@ Every row is a fresh process, timed from outside (start-up and imports included)
 - the baseline: a plain script that reads the file, resamples it to 16 kHz (scipy.signal.resample_poly)
   and runs the widely copied per-window gcc_phat (bench/bench_tdoa.py) on every 53 ms window.
 
-    python bench/bench_commands.py [--minutes 10] [--cache DIR] [--skip-baseline] [--before OLD_TREE]
+    python -m bench.bench_commands [--minutes 10] [--cache DIR] [--skip-baseline] [--before OLD_TREE]
+
+The generated sound file is cached (folder commands-noise-48k of the cache root, see --cache).
 """
 
 from __future__ import annotations
 
-import argparse
 import inspect
 import os
 import resource
@@ -32,9 +33,13 @@ from pathlib import Path
 
 import numpy as np
 import soundfile as sf
-from bench_tdoa import gcc_phat  # bench/ is on the path when this script runs
+
+from bench import cache
+from bench.bench_tdoa import gcc_phat
+from bench.options import BenchParser
 
 RATE = 48000
+SOUND = "commands-noise-48k"  # cache folder: the generated sound files (noise bursts, 48 kHz int16 WAV)
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 SS = [sys.executable, "-m", "soundservo"]
 
@@ -100,6 +105,16 @@ np.save(sys.argv[2], np.array(tau))
 """
 
 
+def sound_file(minutes: float) -> Path:
+    """The generated sound file of `minutes` (made when absent), named by its length and its code."""
+    path = cache.cache_dir(SOUND) / f"bursts-{minutes:g}min-{cache.digest(minutes, inspect.getsource(_wav))}.wav"
+    if not path.exists():
+        part = path.with_name(f".{path.stem}.{os.getpid()}.part.wav")
+        _wav(part, minutes)
+        part.replace(path)
+    return path
+
+
 def _wav(path: Path, minutes: float) -> None:
     """Noise bursts from one source on the left (the right channel 8 samples late), 48 kHz int16."""
     rng = np.random.default_rng(1)
@@ -141,19 +156,16 @@ def _peak_count(path: Path) -> int:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = BenchParser(description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--cache", help="folder to keep the generated sound file in (default: a temporary one)")
+    cache.add_option(ap)
     ap.add_argument("--repeat", type=int, default=2, help="runs of each command; the best is kept")
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument("--before", help="a source tree of an older soundservo (its `soundservo/` inside): time it too")
     args = ap.parse_args()
+    cache.use(args.cache)
+    wav = sound_file(args.minutes)
     with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(args.cache or tmp)
-        folder.mkdir(parents=True, exist_ok=True)
-        wav = folder / f"bench_{args.minutes:g}min.wav"
-        if not wav.exists():
-            _wav(wav, args.minutes)
         a, a256, p = Path(tmp) / "a.mcap", Path(tmp) / "a256.mcap", Path(tmp) / "p.mcap"
         runs = {
             "capture --wav (1 s messages)": [*SS, "capture", "--wav", str(wav), "-o", str(a), "--overwrite"],

@@ -1,37 +1,36 @@
-"""Which sound feature tracks the distance to the speaker (issue 17)? A still robot facing the speaker
+"""Which sound feature tracks the distance to the speaker? A still robot facing the speaker
 of `approach.toml` (the paper-a room, RT60 0.58 s) at distances 0.5..3 m from the pair's midpoint M.
 
 For each candidate (the DRR from the coherence, the band level, the level of the direct part) and each
 distance: the mean over windows and its spread across windows and seeds; then the slope (dB per doubling
 of distance), whether the means fall monotonically, and the distance noise of one window at 1 m (the
 spread over the local slope, in m). Audio is rendered with the gain of a fixed capture (calibrated at
-the scenario's start pose, as along a run) and cached under --cache.
+the scenario's start pose, as along a run) and cached (folder approach-distances-48k of the cache
+root, see --cache).
 
-    python bench/bench_distance.py --seeds 0-2            # tuning seeds
-    python bench/bench_distance.py --seeds 100-109        # report seeds (disjoint)
+    python -m bench.bench_distance --seeds 0-2            # tuning seeds
+    python -m bench.bench_distance --seeds 100-109        # report seeds (disjoint)
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import inspect
 import math
 from pathlib import Path
 
 import numpy as np
 
+from bench import cache
+from bench.options import BenchParser, add_seeds, seeds_text
 from soundservo.sim.approach import still_recording
 from soundservo.sim.scenario import load_scenario
 from soundservo.stages.distance import DistanceConfig, distance_of_signal
 
 ROOT = Path(__file__).resolve().parents[1]
+RECORDINGS = "approach-distances-48k"  # cache folder: still recordings at each distance from the speaker
 DISTANCES = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
 KINDS = ("drr", "level", "direct")
-
-
-def seeds_of(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def facing_pose(
@@ -45,33 +44,33 @@ def facing_pose(
     return (m[0] - d_x * math.cos(theta), m[1] - d_x * math.sin(theta), theta)
 
 
-def recording(scenario, r: float, seconds: float, cache: Path, offset_deg: float) -> np.ndarray:
+def recording(scenario, r: float, seconds: float, offset_deg: float) -> np.ndarray:
+    """`seconds` of the still robot with M at r (m) from the speaker, turned by `offset_deg` (float32,
+    cached in RECORDINGS, named by the scenario, the pose and the code that renders)."""
     source, start = scenario.source_positions(0.0)[0], scenario.robot.position
-    tag = f"{source[0]:.2f},{source[1]:.2f}-{start[0]:.2f},{start[1]:.2f}"
-    path = cache / f"{scenario.name}-{tag}-s{scenario.seed}-r{r:.2f}-o{offset_deg:.0f}-{seconds:g}s.npy"
-    if path.exists():
-        return np.load(path)
     pose = facing_pose(source, start, r, scenario.robot.d_x, math.radians(offset_deg))
-    x = still_recording(scenario, pose, seconds).astype(np.float32)
-    cache.mkdir(parents=True, exist_ok=True)
-    np.save(path, x)
-    return x
+    code = [inspect.getsource(f) for f in (recording, facing_pose)]
+    tag = cache.scenario_digest(scenario, pose, seconds, code, files=cache.module_files("soundservo.sim.approach"))
+    path = cache.cache_dir(RECORDINGS) / f"{scenario.name}-s{scenario.seed}-r{r:.2f}-o{offset_deg:.0f}-{tag}.npy"
+    return cache.cached_array(path, lambda: still_recording(scenario, pose, seconds).astype(np.float32))
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = BenchParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "data/scenarios/approach.toml"))
-    ap.add_argument("--seeds", default="0-2")
+    add_seeds(ap, "0-2", "tuning 0-2, report 100-109")
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--settle", type=float, default=1.5, help="s dropped at the start of each recording")
     ap.add_argument("--smoothing", type=float, nargs="+", default=[0.5])
     ap.add_argument("--band", type=float, nargs=2, default=None)
     ap.add_argument("--offset-deg", type=float, default=0.0, help="the robot turned away from the speaker")
-    ap.add_argument("--cache", default="/tmp/i17-cache")
+    cache.add_option(ap)
     args = ap.parse_args()
+    cache.use(args.cache)
     base = load_scenario(args.scenario)
-    seeds = seeds_of(args.seeds)
-    print(f"scenario {base.name}, seeds {args.seeds}, {args.seconds:g} s per distance, windows after {args.settle:g} s")
+    seeds: list[int] = args.seeds
+    print(f"scenario {base.name}, seeds {seeds_text(seeds)}, {args.seconds:g} s per distance, "
+          f"windows after {args.settle:g} s")  # fmt: skip
     for smoothing in args.smoothing:
         cfg = DistanceConfig(smoothing=smoothing)
         if args.band:
@@ -81,7 +80,7 @@ def main() -> None:
         for seed in seeds:
             s = dataclasses.replace(base, seed=seed)
             for r in DISTANCES:
-                x = recording(s, r, args.seconds, Path(args.cache), args.offset_deg)
+                x = recording(s, r, args.seconds, args.offset_deg)
                 recs = [q for q in distance_of_signal(x, 48000, cfg) if q.stamp * 1e-9 >= args.settle]
                 for k in KINDS:
                     values[k][r].append(np.array([getattr(q, k) for q in recs]))

@@ -1,6 +1,6 @@
 """Bench: the ARCOS driver's pacing against the emulator (TCP and pty): rate on the wire, latency.
 
-    python bench/bench_driver.py [--seconds 2] [--n 60]
+    python -m bench.bench_driver [--seconds 2] [--n 60]
 
 The driver coalesces commands to the robot's cycle (at most one VEL/RVEL pair per `command_cycle`,
 the latest command wins; stops are never held back). For each transport and cycle this prints:
@@ -18,7 +18,6 @@ wake-up. A pty has no baud-rate pacing: a real 9600-baud line carries 18 bytes p
 
 from __future__ import annotations
 
-import argparse
 import random
 import statistics
 import time
@@ -26,6 +25,7 @@ from typing import Literal
 
 import numpy as np
 
+from bench.options import BenchParser
 from soundservo.log.records import Message, TdoaInit, TdoaPeaks
 from soundservo.robot.base import open_robot
 from soundservo.robot.drive import send_commands
@@ -121,7 +121,7 @@ def p99(values: list[float]) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = BenchParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--n", type=int, default=60)
     args = parser.parse_args()

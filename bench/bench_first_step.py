@@ -1,4 +1,4 @@
-"""Bench: the first step (init-cluster) on still two-source rooms with exact truth (issue 11).
+"""Bench: the first step (init-cluster) on still two-source rooms with exact truth.
 
 Conditions (the robot still; see bench/rooms.py):
     rooms:   generated rooms, speech and the paper's 25 ms noise bursts (3 to 9 dB below the speech),
@@ -17,18 +17,18 @@ Conditions (the robot still; see bench/rooms.py):
              two-source first step's N windows, both right: the level these detectors reach without the
              other source (not a strict bound: a voice's anchor can be right only with the bursts on).
 Each room's audio (12 s by default: N = 150 and 200 need 8.1 and 10.7 s) is rendered once at 16 kHz
-(about 0.5 s per room) and cached in --cache (default /tmp/i11b-cache, which holds 6 s renders;
-/tmp/s2-fs-cache holds the 12 s ones); the TDOA stage runs with
-the settings given by --tdoa (so a new front end is measured by passing its settings).
+(about 0.5 s per room) and cached (bench/cache.py: under --cache, else $SOUNDSERVO_BENCH_CACHE, else
+~/.cache/soundservo-bench; folders rooms-sim-16k, rooms-ism-16k and paper-b-16k); the TDOA stage runs
+with the settings given by --tdoa (so a new front end is measured by passing its settings).
 
 Per init-cluster variant: all found = each true TDOA (the one of "speech") has a chosen TDOA within 2
 samples (125 us at 16 kHz; the K chosen ascending against the truth ascending); also the share of rooms
 where init-cluster refused (fewer than K consistent clusters), and per source how often its truth is
 within one sample of some peak (what any clustering can work with).
 
-Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
+Run: python -m bench.bench_first_step [--seeds 0-39] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
 [--condition rooms paper-b ism talkers speech bursts paper-b-speech paper-b-bursts] [--alone] [--seconds 12]
-[--cache /tmp/s2-fs-cache]
+[--cache DIR]
 "default" = the dataclass defaults (for two sources: the voiced anchor from the audio, then selection
 "coactivity" for the other, N = multi_windows = 150); "coact N=150" = the same without the anchor (the
 default before it);
@@ -42,22 +42,22 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import sys
-from pathlib import Path
+import inspect
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from bench import cache, rooms
+from bench.options import BenchParser, add_seeds, seeds_text
+from soundservo.errors import BadInput
+from soundservo.log.records import Audio, TdoaInit, TdoaPeaks
+from soundservo.presets import PRESETS
+from soundservo.sim.scenario import load_scenario
+from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener
+from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
 
-from bench import rooms  # noqa: E402
-from soundservo.errors import BadInput  # noqa: E402
-from soundservo.log.records import Audio, TdoaInit, TdoaPeaks  # noqa: E402
-from soundservo.presets import PRESETS  # noqa: E402
-from soundservo.sim.scenario import load_scenario  # noqa: E402
-from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener  # noqa: E402
-from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
-
+ROOT = rooms.ROOT
+PAPER_B = ROOT / "data" / "scenarios" / "paper-b.toml"
+PAPER_B_AUDIO = "paper-b-16k"  # cache folder: paper-b at its start pose, still or turning, at 16 kHz
 SAMPLE = rooms.SAMPLE
 NONE = {"anchor": "none"}  # the peaks alone (every rule before the voiced anchor)
 BEST = {"selection": "best", **NONE}  # the K best-scored clusters (the paper; the default before the co-activity)
@@ -131,22 +131,23 @@ ALONE = {"rooms": ("speech", "bursts"), "paper-b": ("paper-b-speech", "paper-b-b
 
 
 def paper_b(seed: int, seconds: float, alone: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Audio (n, 2) at 16 kHz of paper-b at its start pose with scenario seed `seed`, and the truth (2,),
-    or with `alone` ("speech" or "bursts") that source alone (the other silent) and its truth (1,)."""
-    s = dataclasses.replace(load_scenario(ROOT / "data" / "scenarios" / "paper-b.toml"), seed=seed)
+    """Audio (n, 2) at 16 kHz (float32) of paper-b at its start pose with scenario seed `seed`, and the
+    truth (2,), or with `alone` ("speech" or "bursts") that source alone (the other silent) and its
+    truth (1,). Cached in PAPER_B_AUDIO."""
+    s = dataclasses.replace(load_scenario(PAPER_B), seed=seed)
     pose = s.start_pose()
     truth = s.true_tdoa(pose, 0.0)
     if alone is not None:
         i = [src.name for src in s.sources].index(alone)
         s, truth = dataclasses.replace(s, sources=s.sources[i : i + 1]), truth[i : i + 1]
-    path = rooms.CACHE / f"paper-b{'-' + alone if alone else ''}-{seed}-{seconds:g}.npy"
-    if path.exists():
-        audio = np.load(path)
-    else:
-        audio = s.renderer(rate=rooms.RATE).render(0, round(seconds * rooms.RATE), pose, s.source_positions(0.0))
-        rooms.CACHE.mkdir(parents=True, exist_ok=True)
-        np.save(path, audio.astype(np.float32))
-    return audio, truth
+
+    def render() -> np.ndarray:
+        n = round(seconds * rooms.RATE)
+        return s.renderer(rate=rooms.RATE).render(0, n, pose, s.source_positions(0.0)).astype(np.float32)
+
+    tag = cache.scenario_digest(s, seconds, inspect.getsource(paper_b))
+    name = f"still{'-' + alone if alone else ''}-{seed}-{seconds:g}s-{tag}.npy"
+    return cache.cached_array(cache.cache_dir(PAPER_B_AUDIO) / name, render), truth
 
 
 def scene(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> tuple[list[TdoaPeaks], np.ndarray, Audio]:
@@ -215,8 +216,8 @@ def alone_found(condition: str, seed: int, tdoa: TdoaConfig, seconds: float) -> 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
+    ap = BenchParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_seeds(ap, "0-39", "tuning 0-39, report 1000-1039")
     ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
     ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
     conditions = ["rooms", "paper-b", "ism", "talkers", *ONE]
@@ -227,18 +228,18 @@ def main() -> None:
         help="rooms, paper-b: also each source alone (the anchor on the voice, one source's first step on the bursts)",
     )
     ap.add_argument("--seconds", type=float, default=12.0, help="audio per room (s); N=150 needs 8.1 s, 200 11 s")
-    ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
+    cache.add_option(ap)
     args = ap.parse_args()
-    rooms.CACHE = args.cache
-    lo, hi = (int(v) for v in args.seeds.split(":"))
+    cache.use(args.cache)
+    seeds: list[int] = args.seeds
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
-    print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}; seeds {lo}-{hi - 1}")
+    print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}; seeds {seeds_text(seeds)}")
     for condition in args.condition:
         k = 1 if condition in ONE else 2
         variants = ONE_SOURCE if k == 1 else VARIANTS
         results: dict[str, list] = {name: [] for name in variants}
         present, alone = [], []
-        for seed in range(lo, hi):
+        for seed in seeds:
             if args.alone and condition in ALONE:
                 alone.append(alone_found(condition, seed, tdoa, args.seconds))
             peaks, truth, audio = scene(condition, seed, tdoa, args.seconds)
@@ -251,10 +252,10 @@ def main() -> None:
         names = ["bursts"] if condition in ("bursts", "paper-b-bursts") else ["speech", "bursts"][:k]
         shares = ", ".join(f"{n} {p:.0%}" for n, p in zip(names, pres, strict=True))
         heard = f"truth within 1 sample of a peak: {shares} of windows"
-        print(f"\n{condition}: {hi - lo} rooms; {heard}")
+        print(f"\n{condition}: {len(seeds)} rooms; {heard}")
         print(f"{'init-cluster':>20} {'all found':>10} {'refused':>8}")
         for name, r in results.items():
-            if len(r) < hi - lo:
+            if len(r) < len(seeds):
                 print(f"{name:>20} {'-':>10} {'-':>8}  (needs longer --seconds)")
                 continue
             arr = np.array(r)

@@ -1,6 +1,6 @@
-"""Bench: the live delay from a window's last sample to its command on the wire (issue 12).
+"""Bench: the live delay from a window's last sample to its command on the wire.
 
-    python bench/bench_latency.py [--seconds 20]
+    python -m bench.bench_latency [--seconds 20]
 
 The live chain in one process, without the pipes between `capture | tdoa | servo`: 256-sample
 `/audio` frames of a two-microphone signal (noise with a 10-sample delay between the channels, so
@@ -18,11 +18,11 @@ serial line and the robot's own latency, which this bench cannot see.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
+from bench.options import BenchParser
 from soundservo.log.records import TdoaInit
 from soundservo.robot.base import open_robot
 from soundservo.robot.drive import send_commands
@@ -65,7 +65,7 @@ def measure(seconds: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = BenchParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     args = ap.parse_args()
     wait, compute = measure(args.seconds)

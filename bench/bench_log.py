@@ -7,26 +7,28 @@ and decoder on the same messages (its Python CDR codec), measured on a shorter s
 codec alone per message, soundservo's fast path against rosbags' generic (de)serialiser (which
 soundservo used before), and a file of 1 s messages (what `capture --wav` writes).
 
-    python bench/bench_log.py [--minutes 60]
+    python -m bench.bench_log [--minutes 60]
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
+from bench.options import BenchParser
 from soundservo.log.reader import LogReader
 from soundservo.log.records import Audio, Message
 from soundservo.log.writer import LogWriter
 
 RATE, FRAME = 48000, 256
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def audio_block(seconds: float) -> np.ndarray:
@@ -34,7 +36,7 @@ def audio_block(seconds: float) -> np.ndarray:
     import soundfile as sf
     from scipy.signal import resample_poly
 
-    path = "data/speech/cmu_arctic_us_axb_a0004.wav"
+    path = ROOT / "data" / "speech" / "cmu_arctic_us_axb_a0004.wav"
     rng = np.random.default_rng(0)
     if os.path.exists(path):
         x, fs = sf.read(path)
@@ -71,8 +73,7 @@ def bench_file(block, repeat, path):
 
 WRITE_STREAM = """
 import sys, numpy as np
-sys.path.insert(0, 'bench')
-from bench_log import audio_block, messages
+from bench.bench_log import audio_block, messages
 from soundservo.log.writer import LogWriter
 block = audio_block(60.0)
 with LogWriter('-') as w:
@@ -85,9 +86,9 @@ def bench_stream(repeat):
     """Writer process -> pipe -> reader (this process); writer time measured alone into /dev/null."""
     t0 = time.perf_counter()
     with open(os.devnull, "wb") as null:
-        subprocess.run([sys.executable, "-c", WRITE_STREAM, str(repeat)], stdout=null, check=True)
+        subprocess.run([sys.executable, "-c", WRITE_STREAM, str(repeat)], stdout=null, check=True, cwd=ROOT)
     t_write = time.perf_counter() - t0
-    proc = subprocess.Popen([sys.executable, "-c", WRITE_STREAM, str(repeat)], stdout=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, "-c", WRITE_STREAM, str(repeat)], stdout=subprocess.PIPE, cwd=ROOT)
     t0 = time.perf_counter()
     n = sum(1 for m in LogReader(proc.stdout) if m.record.samples.shape[0] == FRAME)
     t_pipe = time.perf_counter() - t0
@@ -187,7 +188,7 @@ def bench_baseline(block, repeat, path):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = BenchParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=int, default=60)
     ap.add_argument("--baseline-minutes", type=int, default=5)
     args = ap.parse_args()

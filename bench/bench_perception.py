@@ -1,17 +1,18 @@
 """Perception benchmark of the TDOA front end: per-window accuracy in many rooms, every candidate in one run.
 
-Run:  python bench/bench_perception.py [--split report|tune] [--rooms N] [--variants NAME,...]
-      python bench/bench_perception.py --generate-only --split report   # fill the room cache only
+Run:  python -m bench.bench_perception [--split report|tune] [--rooms N] [--variants NAME,...] [--cache DIR]
+      python -m bench.bench_perception --generate-only --split report   # fill the room cache only
 Prints Markdown tables.
 
-Data (SPEC section 7, issue 11):
+Data (reverberant rooms, where the paper's front end is weak, and two measured sets):
 - generated shoebox rooms (pyroomacoustics image sources): random size (4-9 x 3-7 x 2.5-3.5 m),
   target RT60 uniform 0.3-0.9 s (the table reports the RT60 measured on the responses), SNR uniform
   10-25 dB of white sensor noise, random robot position and heading, one source at 1-3 m in any
   direction (behind the pair too), heights 0.4-1.2 m (microphones) and 1.0-1.8 m (source). Each room is
   heard with speech (LibriSpeech 198 and CMU Arctic axb, alternating by seed: two speakers) and with a
   noise-burst source (white bursts of 50-300 ms). Seeds: TUNE = 0-39 (what the defaults were chosen
-  on), REPORT = 1000-1099 (never looked at while tuning). Responses cached in /tmp/i11a-cache.
+  on), REPORT = 1000-1099 (never looked at while tuning). Responses cached in the folder RESPONSES of the
+  cache root (bench/cache.py; --cache).
 - the BRIR room A x speech set (data/brir, truth from the anechoic responses' direct sound) and the
   Multi_SSL recordings (data/multi_ssl, truth from the geometry), as in bench_tdoa.py.
 
@@ -24,8 +25,8 @@ and, in the second table, a confidence gate (a floor on the best peak's score) o
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import inspect
 import sys
 import time
 from pathlib import Path
@@ -34,10 +35,12 @@ import numpy as np
 import soundfile as sf
 from scipy.signal import fftconvolve
 
+from bench import cache
+from bench.options import BenchParser
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
 
 DATA = Path(__file__).resolve().parents[1] / "data"
-CACHE = Path("/tmp/i11a-cache")
+RESPONSES = "perception-responses-16k"  # cache folder: each room's two impulse responses and measured RT60
 FS = 16000
 C = 343.0
 D = 0.31
@@ -76,12 +79,16 @@ def room_geometry(seed: int) -> dict:
 
 
 def room_response(seed: int) -> dict:
-    """Geometry plus the two impulse responses (left, right) of a seed's room, cached on disk."""
-    path = CACHE / f"room-{seed}.npz"
+    """Geometry plus the two impulse responses (left, right) of a seed's room, cached in RESPONSES
+    (named by the geometry and the code that computes the responses)."""
     geo = room_geometry(seed)
-    if path.exists():
-        with np.load(path) as f:
-            return {**geo, "h": f["h"], "rt60_measured": float(f["rt60_measured"])}
+    tag = cache.digest(geo, FS, inspect.getsource(_responses))
+    saved = cache.cached_arrays(cache.cache_dir(RESPONSES) / f"room-{seed}-{tag}.npz", lambda: _responses(geo))
+    return {**geo, "h": saved["h"], "rt60_measured": float(saved["rt60_measured"])}
+
+
+def _responses(geo: dict) -> dict[str, np.ndarray]:
+    """pyroomacoustics' responses (2, n) of the room `geo` and their median measured RT60 (s)."""
     import pyroomacoustics as pra
 
     e_abs, order = pra.inverse_sabine(geo["rt60"], geo["dims"])
@@ -94,10 +101,7 @@ def room_response(seed: int) -> dict:
     h = np.zeros((2, n))
     for m in range(2):
         h[m, : len(room.rir[m][0])] = room.rir[m][0]
-    rt60 = float(np.median(room.measure_rt60()))
-    CACHE.mkdir(parents=True, exist_ok=True)
-    np.savez(path, h=h, rt60_measured=rt60)
-    return {**geo, "h": h, "rt60_measured": rt60}
+    return {"h": h, "rt60_measured": np.float64(np.median(room.measure_rt60()))}
 
 
 def _speech_sources() -> list[np.ndarray]:
@@ -342,14 +346,16 @@ def candidate(name: str) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = BenchParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split", choices=sorted(SPLITS), default="report")
     parser.add_argument("--generate-only", action="store_true")
     parser.add_argument("--rooms", type=int, help="first N rooms of the split only")
     parser.add_argument("--variants", default="", help="extra candidates, comma-separated (see candidate())")
     parser.add_argument("--sets", default="speech,burst,brir,multi_ssl")
     parser.add_argument("--floors", default="0.1,0.15,0.2,0.25,0.3,0.35,0.4")
+    cache.add_option(parser)
     args = parser.parse_args()
+    cache.use(args.cache)
     seeds = SPLITS[args.split][: args.rooms]
     if args.generate_only:
         generate(seeds)
@@ -377,10 +383,10 @@ def main() -> None:
     tallies = {}
     for vname, kw in variants.items():
         cfg = TdoaConfig(**kw)
-        cache: dict[int, Tally] = {}  # a case shared by several sets (the RT60 halves) runs once
+        tallied: dict[int, Tally] = {}  # a case shared by several sets (the RT60 halves) runs once
 
-        def tally(cases: list[dict], cfg: TdoaConfig = cfg, cache: dict[int, Tally] = cache) -> Tally:
-            parts = [cache.setdefault(id(c), evaluate([c], cfg)) for c in cases]
+        def tally(cases: list[dict], cfg: TdoaConfig = cfg, tallied: dict[int, Tally] = tallied) -> Tally:
+            parts = [tallied.setdefault(id(c), evaluate([c], cfg)) for c in cases]
             return Tally(
                 *(sum(getattr(t, f) for t in parts) for f in ("active", "best", "among", "kept", "kept_best")),
                 sum(t.kept_all for t in parts),

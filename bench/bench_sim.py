@@ -1,6 +1,6 @@
-"""Bench: the simulated closed loop over seeds, the paper's settings against the "robust" preset (issue 6).
+"""Bench: the simulated closed loop over seeds, the paper's settings against the default preset.
 
-For each shipped scenario (paper-a, paper-b, hard-behind) and each preset, `--seeds` seeds are run
+For each shipped scenario (paper-a, paper-b, hard-behind) and each variant, the `--seeds` are run
 with `soundservo sim` machinery (one log each, in a temporary folder, two at a time with
 analysis.batch.map_logs) and measured from the simulator's truth with analysis.metrics:
 
@@ -15,11 +15,13 @@ analysis.batch.map_logs) and measured from the simulator's truth with analysis.m
 Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario, nothing copied):
     default: the scenario files as shipped (they name the `default` preset, and may change single
              settings of it, each with its reason in the file);
-    paper:   `--preset paper`, with the robot's own speed limits (the Pioneer's, SPEC section 4) in
-             place of a scenario's slower [task.servo] limits: every stage at the paper's values.
+    paper:   `--preset paper`, with the robot's own speed limits (the scenario's [robot] max_u and
+             max_omega, the Pioneer's) in place of a scenario's slower [task.servo] limits: every
+             stage at the paper's values.
     law-off: the default preset with the paper's law (the regulator, the paper's gain, no
-             moving-target term; issue 12), the tracker as in the default (it models the robot);
-    before-12: the default of before issue 12 (law-off, and equation 21 driven by the command);
+             moving-target term), the tracker as in the default (it models the robot);
+    law-off-no-ego: the default before the moving-target law (law-off, and equation 21 driven by
+             the command);
     term-no-ego: the default law with equation 21 driven by the command (the tracker without ego_*);
              ff-paper-gain, floor-only, term+floor, default+i, no-shrink, default+ahead: the parts
              of the law one at a time;
@@ -29,17 +31,16 @@ Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario
              table is [servo]'s), e.g. "compensation_gain=0.7;track.ego_latency=0.1" (for tuning).
 The ratio lines give default / paper and default / law-off from the same run.
 
-Seeds: `--first-seed N --seeds K` runs seeds N .. N+K-1. Settings were tuned on seeds 0-39; report on
-a disjoint set (the README's table: --first-seed 1000 --seeds 40).
+Seeds: `--seeds 1000-1039` (or 1000:1040, as `soundservo sim --seeds`). Settings were tuned on seeds
+0-39; report on a disjoint set (the README's table: --seeds 1000-1039).
 
-Run: python bench/bench_sim.py [--first-seed 1000] [--seeds 40] [--jobs 2] [--duration S]
+Run: python -m bench.bench_sim [--seeds 1000-1039] [--jobs 2] [--duration S]
 [--scenarios paper-a,paper-b] [--variants default,paper] [--details] (40 seeds x 3 scenarios x 2
 variants: about 15 min on 2 cores).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import tempfile
@@ -49,14 +50,13 @@ from typing import Any
 
 import numpy as np
 
+from bench.options import BenchParser, add_seeds, seeds_text
+from soundservo.analysis.batch import map_logs
+from soundservo.analysis.metrics import Thresholds, _source_moving, compute_metrics, load_log
+from soundservo.sim.run import SimJob, run_job
+from soundservo.sim.scenario import load_scenario
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from soundservo.analysis.batch import map_logs  # noqa: E402
-from soundservo.analysis.metrics import Thresholds, _source_moving, compute_metrics, load_log  # noqa: E402
-from soundservo.sim.run import SimJob, run_job  # noqa: E402
-from soundservo.sim.scenario import load_scenario  # noqa: E402
-
 SCENARIOS = ROOT / "data" / "scenarios"
 ONE_SAMPLE_US = 1e6 / 16000
 
@@ -66,7 +66,7 @@ def _pioneer_limits(scenario: str) -> dict[str, dict[str, float]]:
     return {"servo": {"max_u": r.max_u, "max_omega": r.max_omega}}
 
 
-# The control law's variants (issue 12) on top of the default preset: the paper's law (the regulator
+# The control law's variants on top of the default preset: the paper's law (the regulator
 # with the paper's gain, no moving-target term) and the parts of the default law one at a time.
 LAW_OFF = {"compensation": False, "gain": "paper", "integral_gain": 0.0}
 _LAW = {
@@ -78,7 +78,7 @@ _LAW = {
     "no-shrink": {"compensation_shrink": False},
     "default+ahead": {"compensation_ahead": 3e-5},
 }
-# equation 21 driven by the command (the paper's, and the tracker before issue 12)
+# equation 21 driven by the command (the paper's, and the tracker before the moving-target law)
 EGO_OFF = {"ego_latency": 0.0, "ego_accel_u": None, "ego_accel_omega": None}
 
 # name -> (preset, function of the scenario name giving option tables on top of the scenario)
@@ -86,9 +86,9 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "default": (None, lambda scenario: {}),
     "paper": ("paper", _pioneer_limits),
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
-    "before-12": (None, lambda scenario: {"servo": LAW_OFF, "track": EGO_OFF}),
+    "law-off-no-ego": (None, lambda scenario: {"servo": LAW_OFF, "track": EGO_OFF}),
     "term-no-ego": (None, lambda scenario: {"track": EGO_OFF}),
-    # the first step (issue 11): the paper's selection of the K best-scored clusters, and longer listening
+    # the first step: the paper's selection of the K best-scored clusters, and longer listening
     "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
     "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
     "first-n100": (None, lambda scenario: {"init_cluster": {"multi_windows": 100}}),
@@ -97,7 +97,7 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "first-n200": (None, lambda scenario: {"init_cluster": {"multi_windows": 200}}),
     "first-onset-0.5": (None, lambda scenario: {"init_cluster": {"onset_weight": 0.5}}),  # one source, before
     "first-still": (None, lambda scenario: {"init_cluster": {"turn": 0.0}}),  # two sources: no turn (before)
-    # front-end candidates of issue 11 (onset weighting over the 4 frames before each frame)
+    # front-end candidates (onset weighting over the 4 frames before each frame)
     "onset4": (None, lambda scenario: {"tdoa": {"onset_frames": 4}}),
     "onset4-d0.7": (None, lambda scenario: {"tdoa": {"onset_frames": 4, "context_decay": 0.7}}),
     "no-onset": (None, lambda scenario: {"tdoa": {"onset_frames": 0, "context_decay": 0.5}}),  # before
@@ -195,9 +195,8 @@ def summarise(rows: list[dict[str, Any]], scenario: str) -> dict[str, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--first-seed", type=int, default=1000, help="first seed (tuning used 0-39)")
+    ap = BenchParser(description=__doc__.split("\n")[0])
+    add_seeds(ap, "1000-1019", "tuning 0-39, report 1000-1039")
     ap.add_argument("--variants", default="default,paper")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--duration", type=float, default=None, help="simulated seconds [each scenario's]")
@@ -211,7 +210,7 @@ def main() -> None:
         variants = args.variants.split(",")
         for name in names:
             for variant in variants:
-                for seed in range(args.first_seed, args.first_seed + args.seeds):
+                for seed in args.seeds:
                     jobs.append(_job(name, variant, seed, folder, args.duration))
                     keys.append((name, variant))
         t0 = time.monotonic()
@@ -225,8 +224,8 @@ def main() -> None:
         results.setdefault(key, []).append(o.value)
         if args.details:
             print(key, o.value)
-    seeds = f"seeds {args.first_seed}-{args.first_seed + args.seeds - 1}"
-    print(f"{args.seeds} seeds per scenario and variant ({seeds}), {len(jobs)} runs in {elapsed:.0f} s\n")
+    seeds = f"seeds {seeds_text(args.seeds)}"
+    print(f"{len(args.seeds)} seeds per scenario and variant ({seeds}), {len(jobs)} runs in {elapsed:.0f} s\n")
     print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | tdoa err us | wall/sim |")
     print("|---|---|---|---|---|---|---|---|")
     for name in names:

@@ -1,6 +1,6 @@
 """Benchmark of the TDOA stage: throughput, latency, accuracy on real and simulated rooms.
 
-Run:  python bench/bench_tdoa.py [--quick]
+Run:  python -m bench.bench_tdoa [--quick]
 Prints Markdown tables. Throughput is measured on one core (scipy.fft workers=1), best of 3.
 
 Baseline: the widely copied per-window `gcc_phat` (numpy FFT over a 53 ms window, PHAT, x16 zero
@@ -10,7 +10,6 @@ the paper's front end needs (forward rfft of every frame of both channels; and w
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import scipy.fft
 import soundfile as sf
 from scipy.signal import fftconvolve, resample
 
+from bench.options import BenchParser
 from soundservo.log.records import Audio, Message
 from soundservo.stages.base import run_stage
 from soundservo.stages.tdoa import TdoaConfig, TdoaStage, tdoa_of_signal
@@ -282,7 +282,7 @@ def accuracy(quick: bool) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = BenchParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="1 min of audio, one room")
     args = parser.parse_args()
     throughput(1.0 if args.quick else 10.0)

@@ -1,6 +1,7 @@
-"""Bench: the tracker on generated reverberant rooms with a source moving around the still robot (issues 4, 11).
+"""Bench: the tracker on generated reverberant rooms with a source moving around the still robot.
 
-Conditions (see bench/rooms.py; audio cached in /tmp/i11b-cache, the TDOA stage run with --tdoa):
+Conditions (see bench/rooms.py; audio cached in the folder rooms-sim-16k of the cache root, see
+--cache; the TDOA stage run with --tdoa):
     arc:        one speech source, still for 1 s, then on an arc around the robot at 4-20 deg/s over
                 40-100 deg, 1-2.5 m away; room 5-9 x 4-7 x 2.6-3.4 m, RT60 --rt60 (0.58 s), SNR 10-25 dB,
                 the paper-b robot fan and a ventilation noise; 8 s (150 windows);
@@ -11,8 +12,8 @@ Init: the true TDOAs (--init truth: the tracker alone) or init-cluster on the st
 one sample (62.5 us) of the exact TDOA (mean over rooms), rooms where it is under 50 %, the 10th
 percentile over rooms, and the CPU time of one Tracker.step (us; ratios between rows are what count).
 
-Run: python bench/bench_track.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
-[--condition arc arc+bursts] [--init truth cluster] [--gate-confidence T ...]
+Run: python -m bench.bench_track [--seeds 0-39] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
+[--condition arc arc+bursts] [--init truth cluster] [--gate-confidence T ...] [--cache DIR]
 `--gate-confidence none 0.3 0.44` adds rows "default, gate T": the default tracker with its window-confidence
 gate (`TrackerConfig.gate_confidence`, K = 1 only) at T, or off with none; `--gate-per-source` adds the
 same rows with `gate_per_source` (K >= 2: each source gated on the confidence of its own peaks).
@@ -22,23 +23,19 @@ Tuning seeds: 0-39; report seeds: 1000-1039.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from bench import rooms  # noqa: E402
-from bench.bench_first_step import parse_settings, tdoa_config  # noqa: E402
-from soundservo.errors import BadInput  # noqa: E402
-from soundservo.log.records import Audio, TdoaPeaks  # noqa: E402
-from soundservo.presets import PRESETS  # noqa: E402
-from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener  # noqa: E402
-from soundservo.stages.tdoa import TdoaConfig  # noqa: E402
-from soundservo.stages.track import Tracker, TrackerConfig, window_dt  # noqa: E402
+from bench import cache, rooms
+from bench.bench_first_step import parse_settings, tdoa_config
+from bench.options import BenchParser, add_seeds, seeds_text
+from soundservo.errors import BadInput
+from soundservo.log.records import Audio, TdoaPeaks
+from soundservo.presets import PRESETS
+from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener
+from soundservo.stages.tdoa import TdoaConfig
+from soundservo.stages.track import Tracker, TrackerConfig, window_dt
 
 SAMPLE = rooms.SAMPLE
 GEOMETRY = {"d_x": rooms.D_X, "l_hat": 1.5}
@@ -101,7 +98,7 @@ def run(peaks: list[TdoaPeaks], init: np.ndarray, config: TrackerConfig) -> tupl
 
 def table(
     condition: str,
-    seeds: range,
+    seeds: list[int],
     rt60: float,
     tdoa: TdoaConfig,
     how: str,
@@ -128,7 +125,7 @@ def table(
             cost[name].append(c)
     fb, f5 = np.mean(front, axis=0)
     print(f"\n{condition}, RT60 {rt60:g} s, init from {how}, {len(seeds)} rooms "
-          f"(seeds {seeds.start}-{seeds.stop - 1}); "
+          f"(seeds {seeds_text(seeds)}); "
           f"front end: best peak within 1 sample {fb:.0%}, truth among the peaks {f5:.0%}")  # fmt: skip
     print(f"{'tracker':>26} {'within 1':>8} {'rooms <50%':>10} {'p10':>5} {'us/step':>7}")
     for name in names:
@@ -138,8 +135,8 @@ def table(
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", default="0:40", help="START:STOP seeds (tuning 0:40, report 1000:1040)")
+    ap = BenchParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_seeds(ap, "0-39", "tuning 0-39, report 1000-1039")
     ap.add_argument("--tdoa-preset", default="default", choices=["default", "paper"], help="TDOA settings base")
     ap.add_argument("--tdoa", nargs="*", default=[], metavar="KEY=VALUE", help="TdoaConfig settings on top")
     ap.add_argument("--condition", nargs="*", default=["arc", "arc+bursts"], choices=["arc", "arc+bursts"])
@@ -151,7 +148,9 @@ def main() -> None:
     )
     ap.add_argument("--gate-per-source", action="store_true", help="also the gate rows per source (K >= 2)")
     ap.add_argument("--init-cluster", nargs="*", default=[], metavar="KEY=VALUE", help="first-step settings on top")
+    cache.add_option(ap)
     args = ap.parse_args()
+    cache.use(args.cache)
     first_step = parse_settings(args.init_cluster)
     for per_source in (False, True) if args.gate_per_source else (False,):
         for value in args.gate_confidence:
@@ -159,12 +158,11 @@ def main() -> None:
             name = f"default, gate {value.lower()}" + (" per source" if per_source else "")
             TRACKERS[name] = {"gate_confidence": gate, "gate_per_source": per_source}
             args.trackers.append(name)
-    lo, hi = (int(v) for v in args.seeds.split(":"))
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
     print(f"tdoa: preset {args.tdoa_preset}, then {parse_settings(args.tdoa) or 'nothing'}")
     for condition in args.condition:
         for how in args.init:
-            table(condition, range(lo, hi), args.rt60, tdoa, how, args.trackers, first_step)
+            table(condition, args.seeds, args.rt60, tdoa, how, args.trackers, first_step)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Bench: the two-source first step with a turn in place (issue 11; `soundservo.stages.turn`).
+"""Bench: the two-source first step with a turn in place (`soundservo.stages.turn`).
 
 The robot listens still for N windows, then turns in place (+turn, -turn and back, at a constant rate)
 for M more windows; the init-cluster stage pools every window at the heading it started at, each
@@ -10,13 +10,14 @@ for paper-b). Against the still first step over N windows (the default before th
 windows (as long a listen, the robot still), in the same run; within 2 samples of both truths at the
 start heading = found. `ism`: the generated rooms through pyroomacoustics' image sources
 (bench/rooms.render_ism_turning: the responses recomputed every 0.5 deg of heading). Closed loop with
-the servo commanding the turn: bench/bench_sim.py.
+the servo commanding the turn: bench/bench_sim.py. The audio is cached (folders rooms-sim-16k,
+rooms-ism-16k and paper-b-16k of the cache root, see --cache).
 
 Tuning seeds 0-39; report seeds 1000-1039, 2000-2039 (drawn at the straight-ahead release, unseen
 before its choice) and 3000-3039 (drawn at the anchor's cluster release, after its rule was written);
 say which in the README.
 
-Run: python bench/bench_turn.py [--seeds 0:40] [--condition rooms paper-b ism] [--turn 20] [--cache DIR]
+Run: python -m bench.bench_turn [--seeds 0-39] [--condition rooms paper-b ism] [--turn 20] [--cache DIR]
 [--set NAME=VALUE ...] (an InitClusterConfig field for every variant: `--set turned_anchor_reach=0`)
 """
 
@@ -24,25 +25,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from bench import rooms  # noqa: E402
-from bench.bench_first_step import SAMPLE, tdoa_config  # noqa: E402
-from soundservo.errors import BadInput  # noqa: E402
-from soundservo.log.records import Audio, Message, Odometry, TdoaPeaks  # noqa: E402
-from soundservo.log.topics import AUDIO, ODOM, PEAKS  # noqa: E402
-from soundservo.sim.scenario import load_scenario  # noqa: E402
-from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage  # noqa: E402
-from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
-from soundservo.stages.turn import turn_profile  # noqa: E402
+from bench import cache, rooms
+from bench.bench_first_step import PAPER_B, PAPER_B_AUDIO, SAMPLE, tdoa_config
+from bench.options import BenchParser, add_seeds, seeds_text
+from soundservo.errors import BadInput
+from soundservo.log.records import Audio, Message, Odometry, TdoaPeaks
+from soundservo.log.topics import AUDIO, ODOM, PEAKS
+from soundservo.sim.scenario import load_scenario
+from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage
+from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
+from soundservo.stages.turn import turn_profile
 
 
 def headings(config: InitClusterConfig, period: float):
@@ -57,26 +55,28 @@ def headings(config: InitClusterConfig, period: float):
 
 def turning_audio(condition: str, seed: int, config: InitClusterConfig, period: float) -> tuple[np.ndarray, np.ndarray]:
     """The first step's audio (n, 2) at 16 kHz, the robot turning as `config` says, and the truth (2,)
-    at the start heading."""
+    at the start heading. paper-b's is cached in PAPER_B_AUDIO, named by the headings of its blocks."""
     seconds = (config.window_count + 3) * period
     at = headings(config, period)
     if condition in ("rooms", "ism"):
         room = rooms.still(seed, seconds)
         render = rooms.render_turning if condition == "rooms" else rooms.render_ism_turning
         return render(room, config.still_count * period, at).astype(np.float64), rooms.truth(room)[0]
-    s = dataclasses.replace(load_scenario(ROOT / "data" / "scenarios" / "paper-b.toml"), seed=seed)
+    s = dataclasses.replace(load_scenario(PAPER_B), seed=seed)
     x, y, th = s.start_pose()
-    tag = f"{config.still_count}-{config.turn_windows}-{config.turn:g}" if config.turning else "still"
-    path = rooms.CACHE / f"paper-b-turning-{seed}-{seconds:.3f}-{tag}.npy"
-    if not path.exists():
-        r, n, step = s.renderer(rate=rooms.RATE), round(seconds * rooms.RATE), round(rooms.BLOCK * rooms.RATE)
-        out = np.zeros((n, 2))
-        for lo in range(0, n, step):
-            m = min(step, n - lo)
-            out[lo : lo + m] = r.render(lo, m, (x, y, th + at((lo + m / 2) / rooms.RATE)), s.source_positions(0.0))
-        rooms.CACHE.mkdir(parents=True, exist_ok=True)
-        np.save(path, out.astype(np.float32))
-    return np.load(path).astype(np.float64), s.true_tdoa((x, y, th), 0.0)
+    n, step = round(seconds * rooms.RATE), round(rooms.BLOCK * rooms.RATE)
+    blocks = [(lo, min(step, n - lo)) for lo in range(0, n, step)]
+    turns = [at((lo + m / 2) / rooms.RATE) for lo, m in blocks]
+
+    def render() -> np.ndarray:
+        r, out = s.renderer(rate=rooms.RATE), np.zeros((n, 2))
+        for (lo, m), turn in zip(blocks, turns, strict=True):
+            out[lo : lo + m] = r.render(lo, m, (x, y, th + turn), s.source_positions(0.0))
+        return out.astype(np.float32)
+
+    tag = cache.scenario_digest(s, n, step, turns, inspect.getsource(turning_audio))
+    path = cache.cache_dir(PAPER_B_AUDIO) / f"turning-{seed}-{seconds:.3f}s-{tag}.npy"
+    return cache.cached_array(path, render).astype(np.float64), s.true_tdoa((x, y, th), 0.0)
 
 
 def first_step(audio: np.ndarray, config: InitClusterConfig, tdoa: TdoaConfig, period: float) -> np.ndarray:
@@ -124,16 +124,15 @@ def overrides(pairs: list[str]) -> dict[str, object]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    seeds = "START:STOP seeds (tuning 0:40, report 1000:1040, 2000:2040, 3000:3040)"
-    ap.add_argument("--seeds", default="0:40", help=seeds)
+    ap = BenchParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_seeds(ap, "0-39", "tuning 0-39, report 1000-1039, 2000-2039, 3000-3039")
     ap.add_argument("--condition", nargs="*", default=["rooms", "paper-b"], choices=["rooms", "paper-b", "ism"])
     ap.add_argument("--turn", type=float, nargs="*", default=[20.0], help="turn amplitudes (deg) to measure")
-    ap.add_argument("--cache", type=Path, default=rooms.CACHE, help="audio cache directory (rendered if absent)")
+    cache.add_option(ap)
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="an InitClusterConfig field")
     args = ap.parse_args()
-    rooms.CACHE = args.cache
-    lo, hi = (int(v) for v in args.seeds.split(":"))
+    cache.use(args.cache)
+    seeds: list[int] = args.seeds
     tdoa = tdoa_config("default", [])
     period = tdoa.frames * tdoa.frame_length
     base = InitClusterConfig(sources=2, **overrides(args.set))
@@ -143,11 +142,11 @@ def main() -> None:
         f"still N={n + m}": dataclasses.replace(base, turn=0.0, multi_windows=n + m),
         **{f"turn {t:g} deg, {n}+{m}": dataclasses.replace(base, turn=t) for t in args.turn},
     }
-    print(f"seeds {lo}-{hi - 1}; both sources within 2 samples at the start heading")
+    print(f"seeds {seeds_text(seeds)}; both sources within 2 samples at the start heading")
     head = " ".join(f"{name:>20}" for name in variants)
     print(f"{'condition':>10} {head}  misses (seed: one digit per variant)")
     for condition in args.condition:
-        rows = {seed: [found(condition, seed, c, tdoa, period) for c in variants.values()] for seed in range(lo, hi)}
+        rows = {seed: [found(condition, seed, c, tdoa, period) for c in variants.values()] for seed in seeds}
         rates = np.mean(list(rows.values()), axis=0)
         misses = " ".join(f"{s}:{''.join(str(int(v)) for v in r)}" for s, r in rows.items() if not all(r))
         print(f"{condition:>10} " + " ".join(f"{r:20.0%}" for r in rates) + f"  {misses}")

@@ -1,6 +1,6 @@
 """Bench: does serving a live view delay servo? Peaks-in -> RVEL-on-the-wire latency with and without --view.
 
-    python bench/bench_view.py [--n 1000] [--block 50] [--period 0.02]
+    python -m bench.bench_view [--n 1000] [--block 50] [--period 0.02]
 
 Each window goes the way `servo` takes it (cli/runner.py and servo's hook): its input is written to the
 log (passed through: the window's ten /audio messages of a live chain, then its /tdoa/peaks), the
@@ -19,7 +19,6 @@ on its own block:
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import subprocess
 import sys
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.options import BenchParser
 from soundservo.log.codec import encode
 from soundservo.log.records import Audio, Message, Raw, TdoaInit, TdoaPeaks
 from soundservo.log.writer import LogWriter
@@ -138,7 +138,7 @@ def ratio_interval(a: list[float], base: list[float], block: int, draws: int = 2
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = BenchParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=1000, help="windows per condition")
     parser.add_argument("--period", type=float, default=0.02, help="s between two windows")
     parser.add_argument("--block", type=int, default=50, help="windows in a row under one condition")

@@ -1,28 +1,28 @@
 """Fit the window confidence (soundservo/stages/confidence.py) on the tune rooms, report the gate on the
 report rooms.
 
-Run:  python bench/fit_confidence.py            # prints the weights and Markdown tables
+Run:  python -m bench.fit_confidence [--cache DIR]    # prints the weights and Markdown tables
 
-The rooms are bench_perception.py's (cached in /tmp/i11a-cache; speech and white noise bursts): the
-model is fitted by maximum likelihood on every window of the TUNE rooms (seeds 0-39, silent windows
-included: a gate must reject them too), label = best peak within one sample of the true TDOA. The gate
-threshold is chosen on the tune speech rooms (the highest precision that keeps at least 65 % of their
-active windows: 5 points of margin over the issue's 60 %), then both are reported on the REPORT rooms
-(1000-1099), which the fit never saw, by running the stage itself with `gate_confidence`.
+The rooms are bench_perception.py's (speech and white noise bursts; their responses cached as it caches
+them): the model is fitted by maximum likelihood on every window of the TUNE rooms (seeds 0-39, silent
+windows included: a gate must reject them too), label = best peak within one sample of the true TDOA.
+The gate threshold is chosen on the tune speech rooms (the highest precision that keeps at least 65 %
+of their active windows: 5 points of margin over the 60 % asked of the gate), then both are reported
+on the REPORT rooms (1000-1099), which the fit never saw, by running the stage itself with
+`gate_confidence`.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
-import sys
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import minimize
 
-sys.path.insert(0, str(Path(__file__).parent))
-import bench_perception as bp
-
+from bench import bench_perception as bp
+from bench import cache
+from bench.options import BenchParser
 from soundservo.stages.confidence import CONFIDENCE_WEIGHTS, confidence_features
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal, window_snr_db
 
@@ -60,6 +60,9 @@ def gate(cases: list[dict], cfg: TdoaConfig, threshold: float | None) -> tuple[f
 
 
 def main() -> None:
+    ap = BenchParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    cache.add_option(ap)
+    cache.use(ap.parse_args().cache)
     speech = bp._speech_sources()
     cfg = TdoaConfig()
     sets = {

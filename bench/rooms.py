@@ -1,9 +1,11 @@
-"""Generated rooms with exact truth for the first-step and tracker benchmarks (issue 11).
+"""Generated rooms with exact truth for the first-step, turn and tracker benchmarks.
 
 Every room is drawn from `numpy.random.default_rng([seed, 11])`, so a seed names one room; the audio
 is rendered by the simulator's `Renderer` (image sources up to 50 ms, a diffuse statistical tail,
 sensor noise, the paper-b robot fan and a ventilation noise) with the robot still, at 16 kHz, and
-cached on disk (`CACHE`): the peaks of any TDOA settings are then computed from the cached audio.
+cached (bench/cache.py: folder SIM_AUDIO, and ISM_AUDIO for the pyroomacoustics renders), named by
+the room, the render's parameters and what renders it (this module, the simulator's modules, the
+recordings): the peaks of any TDOA settings are then computed from the cached audio.
 
 Two kinds of rooms:
     still(seed): two still sources, real speech (one of three speakers' recordings, random start) and
@@ -16,8 +18,6 @@ Two kinds of rooms:
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import fftconvolve
 
+from bench.cache import SIMULATOR, cache_dir, cached_array, digest, module_files
 from soundservo.log.records import TdoaPeaks
 from soundservo.sim.acoustics import Emitter, Renderer, RoomModel
 from soundservo.sim.geometry import exact_tdoa, mic_positions, robot_to_room
@@ -33,7 +34,8 @@ from soundservo.sim.signals import LoopedSignal, fan_noise, file_signal, noise_b
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
 
 ROOT = Path(__file__).resolve().parents[1]
-CACHE = Path("/tmp/i11b-cache")
+SIM_AUDIO = "rooms-sim-16k"  # cache folder: the simulator's renders (still, arc and turning rooms)
+ISM_AUDIO = "rooms-ism-16k"  # cache folder: pyroomacoustics' image-source renders of the still rooms
 RATE = 16000
 SAMPLE = 1.0 / RATE
 D, D_X, MIC_HEIGHT, C = 0.31, 0.1, 0.8, 343.0
@@ -43,6 +45,7 @@ SPEECH = [
     ROOT / "data" / "speech" / "cmu_arctic_us_axb_a0006.wav",
 ]
 BLOCK = 0.05  # s of audio rendered per geometry (a moving source is held over a block)
+MADE_BY = (__file__, *module_files(*SIMULATOR), *SPEECH)  # the code and recordings, in every audio's name
 
 
 @dataclass(frozen=True)
@@ -64,10 +67,8 @@ class Room:
     speaks: bool = True  # False: the speech is silent (the bursts alone, the same levels and noises)
 
     def key(self) -> str:
-        fields = asdict(self)
-        if self.speaks:  # the key of every room drawn before the field existed (their cached audio)
-            del fields["speaks"]
-        return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
+        """The room's name in the cache: its fields and MADE_BY (the code and the recordings)."""
+        return digest(asdict(self), files=MADE_BY)
 
 
 def _mid(robot: tuple[float, float, float]) -> np.ndarray:
@@ -161,10 +162,11 @@ def _speech(room: Room) -> LoopedSignal:
 
 
 def render(room: Room) -> np.ndarray:
-    """The room's two-channel audio (n, 2) at 16 kHz, cached in CACHE."""
-    path = CACHE / f"audio-{room.key()}.npy"
-    if path.exists():
-        return np.load(path)
+    """The room's two-channel audio (n, 2) at 16 kHz, cached in SIM_AUDIO."""
+    return cached_array(cache_dir(SIM_AUDIO) / f"audio-{room.key()}.npy", lambda: _render(room))
+
+
+def _render(room: Room) -> np.ndarray:
     r, _, xy = _renderer(room)
     n = round(room.seconds * RATE)
     step = round(BLOCK * RATE)
@@ -177,10 +179,7 @@ def render(room: Room) -> np.ndarray:
             m = min(step, n - lo)
             if m > 0:
                 out[lo : lo + m] = r.render(lo, m, room.robot, np.array([x[b] for x in xy]))
-    out = out.astype(np.float32)
-    CACHE.mkdir(parents=True, exist_ok=True)
-    np.save(path, out)
-    return out
+    return out.astype(np.float32)
 
 
 def _renderer(room: Room) -> tuple[Renderer, list[Emitter], list[np.ndarray]]:
@@ -202,16 +201,19 @@ def _renderer(room: Room) -> tuple[Renderer, list[Emitter], list[np.ndarray]]:
 def render_turning(room: Room, still_s: float, heading: Callable[[float], float]) -> np.ndarray:
     """A still room (`still`) heard while the robot turns in place: still for `still_s` seconds, then
     each BLOCK rendered with the robot's heading `heading(t)` (rad from its start heading, t in s at the
-    block's centre), for room.seconds in all. (n, 2) at 16 kHz, cached in CACHE (keyed by the room,
-    still_s and the headings)."""
+    block's centre), for room.seconds in all. (n, 2) at 16 kHz, cached in SIM_AUDIO (named by the
+    room, still_s and the headings)."""
     n, step = round(room.seconds * RATE), round(BLOCK * RATE)
     first = round(still_s / BLOCK) * step
     starts = list(range(first, n, step))
     turns = [heading((lo + min(step, n - lo) / 2) / RATE) for lo in starts]
-    tag = hashlib.sha1(json.dumps([room.key(), first, np.round(turns, 6).tolist()]).encode()).hexdigest()[:16]
-    path = CACHE / f"turning-{tag}.npy"
-    if path.exists():
-        return np.load(path)
+    tag = digest(room.key(), first, np.round(turns, 6).tolist())
+    return cached_array(cache_dir(SIM_AUDIO) / f"turning-{tag}.npy", lambda: _render_turning(room, first, turns))
+
+
+def _render_turning(room: Room, first: int, turns: list[float]) -> np.ndarray:
+    n, step = round(room.seconds * RATE), round(BLOCK * RATE)
+    starts = list(range(first, n, step))
     r, _, xy = _renderer(room)
     x, y, th = room.robot
     out = np.zeros((n, 2))
@@ -219,10 +221,7 @@ def render_turning(room: Room, still_s: float, heading: Callable[[float], float]
     for lo, turn in zip(starts, turns, strict=True):
         m = min(step, n - lo)
         out[lo : lo + m] = r.render(lo, m, (x, y, th + turn), np.array([p[0] for p in xy]))
-    out = out.astype(np.float32)
-    CACHE.mkdir(parents=True, exist_ok=True)
-    np.save(path, out)
-    return out
+    return out.astype(np.float32)
 
 
 ISM_TURN_STEP = math.radians(0.5)  # rad, the headings render_ism_turning computes responses at
@@ -274,15 +273,19 @@ def render_ism_turning(
     """`render_ism` of a robot that turns in place as `render_turning` says (still for `still_s` s, then
     `heading(t)` per BLOCK): each output sample is the sum of the emitters' signals through the image-source
     response of its block's heading (rounded to ISM_TURN_STEP); levels, noise and scale as `render_ism`.
-    (n, 2) at 16 kHz, cached in CACHE."""
+    (n, 2) at 16 kHz, cached in ISM_AUDIO."""
     n, step = round(room.seconds * RATE), round(BLOCK * RATE)
     first = round(still_s / BLOCK) * step
     starts = list(range(first, n, step))
     turns = [round(heading((lo + min(step, n - lo) / 2) / RATE) / ISM_TURN_STEP) for lo in starts]
-    tag = hashlib.sha1(json.dumps([room.key(), first, max_order, turns]).encode()).hexdigest()[:16]
-    path = CACHE / f"ism-turning-{tag}.npy"
-    if path.exists():
-        return np.load(path)
+    tag = digest(room.key(), first, max_order, turns)
+    path = cache_dir(ISM_AUDIO) / f"ism-turning-{tag}.npy"
+    return cached_array(path, lambda: _render_ism_turning(room, first, turns, max_order))
+
+
+def _render_ism_turning(room: Room, first: int, turns: list[int], max_order: int) -> np.ndarray:
+    n, step = round(room.seconds * RATE), round(BLOCK * RATE)
+    starts = list(range(first, n, step))
     steps = sorted(set(turns) | {0})
     responses = _ism_responses(room, np.array(steps) * ISM_TURN_STEP, max_order)
     blocks = [(0, first, steps.index(0))] + [
@@ -297,20 +300,17 @@ def render_ism_turning(
             seg = np.concatenate([np.zeros(max(0, tail - lo)), s[max(0, lo - tail) : lo + m]])
             out[lo : lo + m] = np.stack([fftconvolve(seg, h[c])[tail : tail + m] for c in range(2)], axis=1)
         parts.append(out)
-    return _ism_mix(room, parts, [e[3] for e in _ism_emitters(room)], path)
+    return _ism_mix(room, parts, [e[3] for e in _ism_emitters(room)])
 
 
-def _ism_mix(room: Room, parts: list[np.ndarray], targets: list[bool], path: Path) -> np.ndarray:
+def _ism_mix(room: Room, parts: list[np.ndarray], targets: list[bool]) -> np.ndarray:
     """The emitters' parts (n, 2) summed, sensor noise at the room's SNR against the target ones, scaled to
-    -30 dBFS of the targets; saved to `path` (float32)."""
+    -30 dBFS of the targets (float32)."""
     target = sum(p for p, t in zip(parts, targets, strict=True) if t)
     ref = float(np.mean(target**2))
     rng = np.random.default_rng([room.seed, 13])
     out = sum(parts) + np.sqrt(ref * 10 ** (-room.snr_db / 10)) * rng.standard_normal(parts[0].shape)
-    out = (out * 0.0316 / np.sqrt(ref)).astype(np.float32)
-    CACHE.mkdir(parents=True, exist_ok=True)
-    np.save(path, out)
-    return out
+    return (out * 0.0316 / np.sqrt(ref)).astype(np.float32)
 
 
 def peaks_of(room: Room, tdoa: TdoaConfig) -> list[TdoaPeaks]:
@@ -339,12 +339,14 @@ def render_ism(room: Room, max_order: int = 40, talker: bool = False) -> np.ndar
     the drawn RT60 in the largest, most reverberant rooms), the same levels, sensor noise at the room's
     SNR against the target sources, -30 dBFS; `speaks=False` leaves the speech out. With `talker`, the
     burst source plays a second speaker's speech (`second_talker`) 3 dB louder than the bursts would
-    (0-6 dB below the first voice). (n, 2) at 16 kHz, cached in CACHE."""
+    (0-6 dB below the first voice). (n, 2) at 16 kHz, cached in ISM_AUDIO."""
+    path = cache_dir(ISM_AUDIO) / f"ism-{max_order}{'-talker' if talker else ''}-{room.key()}.npy"
+    return cached_array(path, lambda: _render_ism(room, max_order, talker))
+
+
+def _render_ism(room: Room, max_order: int, talker: bool) -> np.ndarray:
     import pyroomacoustics as pra
 
-    path = CACHE / f"ism-{max_order}{'-talker' if talker else ''}-{room.key()}.npy"
-    if path.exists():
-        return np.load(path)
     n = round(room.seconds * RATE)
     emitters = [(_speech(room), 0.0, (*room.speech_path[0], room.heights[0]), True)] if room.speaks else []
     if room.bursts_xy is not None:
@@ -369,4 +371,4 @@ def render_ism(room: Room, max_order: int = 40, talker: bool = False) -> np.ndar
         r.compute_rir()
         s = 10 ** (gain_db / 20) * sig.samples(0, n)
         parts.append(np.stack([fftconvolve(s, r.rir[m][0])[:n] for m in range(2)], axis=1))
-    return _ism_mix(room, parts, [e[3] for e in emitters], path)
+    return _ism_mix(room, parts, [e[3] for e in emitters])

@@ -4,18 +4,18 @@ The robot is driven open loop (turning at 20 deg/s, 0.1 m/s forward, bouncing of
 start) so that the geometry changes every block, as in a closed-loop run; the sources follow their
 scenario motion. Blocks of 2560 samples (10 frames of 256 at 48 kHz, one control step of 53 ms).
 
-    python bench/sim_acoustics_speed.py [--seconds 20] [--rate 48000]
+    python -m bench.sim_acoustics_speed [--seconds 20] [--rate 48000]
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench.options import BenchParser
 from soundservo.sim.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "data" / "scenarios"
@@ -41,7 +41,7 @@ def run(path: Path, seconds: float, rate: int, block: int) -> tuple[float, float
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = BenchParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rate", type=int, default=48000)
     ap.add_argument("--block", type=int, default=2560)

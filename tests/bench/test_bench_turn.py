@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from bench.bench_turn import overrides
 from soundservo.stages.init_cluster import InitClusterConfig
 

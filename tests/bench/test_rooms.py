@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from bench import rooms
+from bench.cache import ENV, cache_dir
 
 
 @pytest.fixture
 def room(tmp_path, monkeypatch):
-    monkeypatch.setattr(rooms, "CACHE", tmp_path)
+    monkeypatch.setenv(ENV, str(tmp_path))
     # a dry room, both sources within reach of their direct sound: the TDOAs must be the geometry's
     return dataclasses.replace(rooms.still(3, 2.0), rt60=0.3, snr_db=30.0)
 
@@ -45,7 +44,7 @@ def test_ism_render_hears_each_source_at_its_true_tdoa(room):
 
 def test_ism_render_is_cached_and_repeatable(room):
     first = rooms.render_ism(room)
-    assert list(rooms.CACHE.glob("ism-*.npy"))
+    assert list(cache_dir(rooms.ISM_AUDIO).glob("ism-*.npy"))
     np.testing.assert_array_equal(rooms.render_ism(room), first)
 
 
@@ -54,7 +53,7 @@ def test_ism_render_with_a_second_talker(room):
     first voice), cached apart from the bursts' render."""
     bursts, talker = rooms.render_ism(room), rooms.render_ism(room, talker=True)
     assert talker.shape == bursts.shape and np.all(np.isfinite(talker))
-    assert len(list(rooms.CACHE.glob("ism-*.npy"))) == 2 and not np.allclose(talker, bursts)
+    assert len(list(cache_dir(rooms.ISM_AUDIO).glob("ism-*.npy"))) == 2 and not np.allclose(talker, bursts)
     first, second = rooms._speech(room), rooms.second_talker(room)
     assert first.name != second.name
 
@@ -70,7 +69,7 @@ def test_a_room_with_the_speech_silent_is_the_bursts_alone(room):
     silent = dataclasses.replace(room, speaks=False)
     assert silent.key() != room.key()
     both, alone = rooms.render(room).astype(np.float64), rooms.render(silent).astype(np.float64)
-    assert len(list(rooms.CACHE.glob("audio-*.npy"))) == 2
+    assert len(list(cache_dir(rooms.SIM_AUDIO).glob("audio-*.npy"))) == 2
     assert alone.shape == both.shape and np.all(np.isfinite(alone))
     assert abs(_gcc_phat_peaks(alone, 16)[0] - bursts) <= 0.5
     ism = rooms.render_ism(silent).astype(np.float64)  # pyroomacoustics leaves the speech out too
@@ -83,14 +82,25 @@ def test_a_room_with_the_speech_silent_is_the_bursts_alone(room):
     assert heard == [True, False, False]
 
 
-def test_the_key_of_a_speaking_room_is_the_one_before_the_field():
-    """The audio cached before `speaks` existed is still found: a speaking room's key leaves the field out."""
-    import hashlib
-    import json
-
+def test_a_rooms_name_in_the_cache_changes_with_each_field_and_with_the_code(monkeypatch, tmp_path):
+    """Every field of the room, and the content of each file it is made by (this module, the simulator,
+    the recordings), names its audio; the same room drawn again has the same name."""
     room = rooms.still(5, 2.0)
-    fields = {k: v for k, v in dataclasses.asdict(room).items() if k != "speaks"}
-    assert room.key() == hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
+    before = room.key()
+    assert rooms.still(5, 2.0).key() == before
+    changed = {
+        "seed": 6, "rt60": room.rt60 + 0.01, "snr_db": room.snr_db + 1, "speech": room.speech + 1,
+        "speech_start": room.speech_start + 0.1, "bursts_db": None, "bursts_xy": None, "seconds": 3.0,
+        "speaks": False, "size": (6.0, 5.0, 3.0), "robot": (1.0, 1.0, 0.0), "heights": (1.2, 1.2),
+        "speech_path": ((2.0, 2.0),),
+    }  # fmt: skip
+    assert set(changed) == {f.name for f in dataclasses.fields(room)}
+    keys = {dataclasses.replace(room, **{name: value}).key() for name, value in changed.items()}
+    assert len(keys) == len(changed) and before not in keys
+    copy = tmp_path / "acoustics.py"  # the simulator's code edited: a new name
+    copy.write_text(Path(rooms.MADE_BY[1]).read_text() + "\n# edited\n")
+    monkeypatch.setattr(rooms, "MADE_BY", (rooms.MADE_BY[0], str(copy), *rooms.MADE_BY[2:]))
+    assert rooms.still(5, 2.0).key() not in {before, *keys}
 
 
 @pytest.mark.parametrize(
@@ -115,7 +125,8 @@ def test_a_turning_render_hears_the_bursts_at_each_headings_tdoa(room, render, s
     assert abs(_gcc_phat_peaks(turned[:16000], 16)[0] - start) <= 0.5
     assert abs(_gcc_phat_peaks(turned[16000 + 800 :], 16)[0] - end) <= 0.5
     still = render(silent, 1.0, lambda t: 0.0)
-    assert len(list(rooms.CACHE.glob(cached))) == 2
+    folder = rooms.SIM_AUDIO if render is rooms.render_turning else rooms.ISM_AUDIO
+    assert len(list(cache_dir(folder).glob(cached))) == 2
     np.testing.assert_array_equal(render(silent, 1.0, lambda t: 0.0), still)
     if still_render is not None:
         np.testing.assert_allclose(still, still_render(silent), atol=1e-6)
