@@ -17,7 +17,10 @@ from typing import Any, TypeVar
 
 from soundservo.errors import BadInput
 
-__all__ = ["build_config", "config_dict", "load_toml"]
+__all__ = ["OFF", "build_config", "config_dict", "load_toml"]
+
+# The value that turns off an optional setting in a TOML file (`soundservo presets` prints None as it).
+OFF = "off"
 
 C = TypeVar("C")
 
@@ -41,8 +44,8 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(hint) if a is not type(None)]
-        if value is None:
-            return None
+        if value is None or (value == OFF and type(None) in typing.get_args(hint)):
+            return None  # TOML has no null: "off" turns an optional setting off
         return _coerce(value, args[0], where) if len(args) == 1 else value
     if origin is tuple:
         (inner, *_rest) = typing.get_args(hint) or (Any,)

@@ -94,9 +94,9 @@ def test_options_and_config_reach_the_log(stereo_wav, tmp_path, run_cli):
     audio = tmp_path / "a.mcap"
     assert run_cli("capture", "--wav", stereo_wav, "-o", audio).exit_code == 0
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[tdoa]\npooling = 'sum'\npeaks = 3\n")
+    cfg.write_text("[tdoa]\npooling = 'sum'\npeaks = 4\ngate_dbfs = 'off'\n")
     out = tmp_path / "p.mcap"
-    res = run_cli("tdoa", audio, "--config", cfg, "--peaks", "4", "--no-gate", "-o", out)
+    res = run_cli("tdoa", audio, "--config", cfg, "-o", out)
     assert res.exit_code == 0, res.output
     assert all(len(p.tdoa) <= 4 for p in _peaks(out))
     reader = LogReader(out)
@@ -104,7 +104,7 @@ def test_options_and_config_reach_the_log(stereo_wav, tmp_path, run_cli):
     params = __import__("json").loads(dict(reader.metadata[0][1])["parameters"])
     tdoa = params["tdoa"]
     assert params["preset"] == "default"
-    assert (tdoa["pooling"], tdoa["peaks"], tdoa["gate_dbfs"]) == ("sum", 4, None)  # option over file
+    assert (tdoa["pooling"], tdoa["peaks"], tdoa["gate_dbfs"]) == ("sum", 4, None)  # "off" turns the gate off
     bad = tmp_path / "bad.toml"
     bad.write_text("[tdoa]\npoolng = 'sum'\n")
     res = run_cli("tdoa", audio, "--config", bad, "-o", tmp_path / "q.mcap")
@@ -160,7 +160,7 @@ def test_closed_downstream_pipe(stereo_wav):
 
 
 def test_front_end_options_reach_the_stage_and_the_log(stereo_wav, tmp_path, run_cli):
-    """The issue-11 options: the paper's form from the command line equals the paper's config, and
+    """The front end's settings: the paper's form from a --config file equals the paper's config, and
     the defaults (coherence-weighted context) are what the log says they are."""
     import dataclasses
 
@@ -168,10 +168,13 @@ def test_front_end_options_reach_the_stage_and_the_log(stereo_wav, tmp_path, run
 
     audio = tmp_path / "a.mcap"
     assert run_cli("capture", "--wav", stereo_wav, "-o", audio).exit_code == 0
-    paper = ["--taper", "rect", "--pooling", "max", "--analysis-frame", str(256 / 48000)]
-    paper += ["--frame-overlap", "0", "--context", "1", "--weighting", "phat", "--gate-score", "0.2"]
+    toml = tmp_path / "paper-form.toml"
+    toml.write_text(
+        f"[tdoa]\ntaper = 'rect'\npooling = 'max'\nanalysis_frame = {256 / 48000!r}\nframe_overlap = 0\n"
+        "context = 1\nweighting = 'phat'\ngate_score = 0.2\n"
+    )
     out = tmp_path / "p.mcap"
-    res = run_cli("tdoa", audio, *paper, "-o", out)
+    res = run_cli("tdoa", audio, "--config", toml, "-o", out)
     assert res.exit_code == 0, res.output
     samples = np.concatenate([m.record.samples for m in LogReader(audio) if m.topic == "/audio"]) / 32768.0
     cfg = TdoaConfig(

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from soundservo.errors import BadInput
 from soundservo.stages.base import run_stage
 from soundservo.stages.confidence import CONFIDENCE_WEIGHTS, window_confidence
-from soundservo.stages.tdoa import TdoaConfig, TdoaStage, tdoa_of_signal, window_snr_db
+from soundservo.stages.tdoa import GATE_FLOOR_WINDOW, TdoaConfig, TdoaStage, tdoa_of_signal, window_snr_db
 from tests.stages.test_tdoa import tdoa_audio_messages, tdoa_delayed_pair
 
 FS = 16000
@@ -49,8 +49,8 @@ def test_confidence_grows_with_the_score_its_margin_and_the_snr(s1: float, gap: 
 def test_snr_is_the_energy_over_the_running_minimum() -> None:
     rng = np.random.default_rng(4)
     energy = 10 ** rng.uniform(-6, -2, 300)
-    cfg = TdoaConfig(gate_floor_window=1.0)
-    memory = round(1.0 * FS / cfg.plan().hop)  # windows in the floor's memory
+    cfg = TdoaConfig()
+    memory = round(GATE_FLOOR_WINDOW * FS / cfg.plan().hop)  # windows in the floor's memory
     floor = np.array([energy[max(0, i - memory + 1) : i + 1].min() for i in range(energy.size)])  # brute force
     np.testing.assert_allclose(window_snr_db(energy, cfg), 10 * np.log10(energy / floor), rtol=1e-12)
 

@@ -90,7 +90,7 @@ def test_feature_choice_and_bad_input():
     x = _direct_plus_diffuse(0.0, 1.0, 4)
     r = distance_of_signal(x, RATE, DistanceConfig(feature="level"))[-1]
     assert r.value == r.level and r.direct < r.level
-    with pytest.raises(ValueError, match="feature must be one of"):
+    with pytest.raises(BadInput, match="feature must be 'drr' or 'level' or 'direct', got 'loudness'"):
         DistanceConfig(feature="loudness")
     with pytest.raises(ValueError, match="band"):
         DistanceConfig(band=(4000.0, 300.0))

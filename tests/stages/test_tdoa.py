@@ -16,7 +16,14 @@ from soundservo.log.records import Audio, Message, TdoaPeaks
 from soundservo.pipeline import preset_config
 from soundservo.stages._gcc import gcc_windows, pick_peaks
 from soundservo.stages.base import run_stage
-from soundservo.stages.tdoa import PEAKS_TOPIC, StreamingResampler, TdoaConfig, TdoaStage, tdoa_of_signal
+from soundservo.stages.tdoa import (
+    MIN_SEPARATION,
+    PEAKS_TOPIC,
+    StreamingResampler,
+    TdoaConfig,
+    TdoaStage,
+    tdoa_of_signal,
+)
 
 FS = 16000
 # The paper's frames (85 contiguous samples, one window, PHAT) with this module's pooling and taper.
@@ -249,7 +256,7 @@ def test_peaks_are_best_first_separated_and_within_a() -> None:
         assert np.all(np.diff(p.score) <= 0)
         assert np.all(np.abs(p.tdoa) <= cfg.a)
         gaps = np.abs(p.tdoa[:, None] - p.tdoa[None, :])[np.triu_indices(p.tdoa.size, 1)]
-        assert np.all(gaps >= cfg.min_separation * 0.5)  # grid separation, minus parabola shifts <= 1/2 step
+        assert np.all(gaps >= MIN_SEPARATION * 0.5)  # grid separation, minus parabola shifts <= 1/2 step
 
 
 # ---------------------------------------------------------------- accuracy and sign
