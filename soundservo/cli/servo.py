@@ -204,7 +204,7 @@ class _RobotHook:
 
     def after(self, msg: Any, outputs: list[Any]) -> list[Any]:
         from soundservo.log.records import Audio, CmdVel
-        from soundservo.robot.drive import odometry_messages, send_commands
+        from soundservo.robot.drive import as_logged, odometry_messages, send_commands
 
         if isinstance(msg.record, Audio):  # the first step's listening: nothing to send, no odometry
             return outputs
@@ -214,7 +214,7 @@ class _RobotHook:
                 self.stage.applied(out.record)
         odom = self.robot.odometry()
         if odom is not None:
-            self.stage.odometry(odom)  # the first step's turn in place reads its heading from it
+            self.stage.odometry(as_logged(odom))  # the first step's turn reads its heading as the log has it
         return [*sent, *odometry_messages(odom, msg.log_time)]
 
     def done(self) -> bool:

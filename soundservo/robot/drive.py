@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from soundservo.log import topics
+from soundservo.log.codec import decode, encode, ros_type_of
 from soundservo.log.records import CmdVel, Message, Odometry, Transform2D
 from soundservo.robot.base import Robot
 
-__all__ = ["ODOM_TOPIC", "TF_TOPIC", "odometry_messages", "send_commands"]
+__all__ = ["ODOM_TOPIC", "TF_TOPIC", "as_logged", "odometry_messages", "send_commands"]
 
 ODOM_TOPIC, TF_TOPIC = topics.ODOM, topics.TF
 
@@ -29,3 +30,12 @@ def odometry_messages(odom: Odometry | None, log_time: int) -> list[Message]:
         return []
     tf = Transform2D(odom.stamp, odom.x, odom.y, odom.theta, odom.frame_id, odom.child_frame_id)
     return [Message(ODOM_TOPIC, log_time, odom), Message(TF_TOPIC, log_time, tf)]
+
+
+def as_logged(odom: Odometry) -> Odometry:
+    """`odom` as a reader of the log gets it back: the heading through the quaternion /odom stores.
+
+    The live stages are fed this, not the robot's own value, so that a replay of the log (init-cluster
+    on a servo log) computes with the same bits: yaw(quaternion(theta)) is not always theta to the last bit.
+    """
+    return decode(ros_type_of(odom), encode(odom))  # type: ignore[return-value]

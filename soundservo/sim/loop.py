@@ -28,7 +28,7 @@ from soundservo.log.records import CmdVel, Message, TdoaInit, TdoaPeaks
 from soundservo.log.topics import AUDIO
 from soundservo.model import Accel, Limits
 from soundservo.pipeline import Layer, PipelineConfig, resolve_config
-from soundservo.robot.drive import odometry_messages, send_commands
+from soundservo.robot.drive import as_logged, odometry_messages, send_commands
 from soundservo.robot.unicycle import Unicycle
 from soundservo.sim.approach import desired_distance
 from soundservo.sim.scenario import Scenario
@@ -217,5 +217,5 @@ class SimRun:
         yield from sent
         odom = self.robot.odometry()
         if odom is not None:
-            self.servo.odometry(odom)  # the first step's turn in place reads its heading from it
+            self.servo.odometry(as_logged(odom))  # the first step's turn reads its heading as the log has it
         yield from odometry_messages(odom, peaks.log_time)
