@@ -12,6 +12,7 @@ import enum
 import math
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -76,22 +77,36 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     return value
 
 
-def build_config(cls: type[C], *layers: tuple[str, dict[str, Any] | None]) -> C:
+def _sub_source(source: str, key: str) -> str:
+    """The name of a layer's sub-table: "c.toml: [track]" -> "c.toml: [track.grid]"."""
+    return f"{source[:-1]}.{key}]" if source.endswith("]") else f"{source}: [{key}]"
+
+
+def build_config(cls: type[C], *layers: tuple[str, Mapping[str, Any] | None]) -> C:
     """Build `cls` from its defaults overlaid by each (source name, mapping) layer in turn.
 
     Unknown keys, wrong types and values the dataclass rejects (ValueError in __post_init__) raise
-    BadInput naming the source and the key. Keys may use '-' or '_'.
+    BadInput naming the source and the key. Keys may use '-' or '_'. A field whose type is itself a
+    config dataclass (a group, TOML sub-table) is built the same way from the layers' sub-tables.
     """
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     values: dict[str, Any] = {}
+    groups: dict[str, list[tuple[str, Mapping[str, Any]]]] = {}
     for source, mapping in layers:
         for key, value in (mapping or {}).items():
             name = key.replace("-", "_")
             if name not in fields:
                 raise BadInput(f"{source}: unknown setting {key!r} (known: {', '.join(sorted(fields))})")
+            if dataclasses.is_dataclass(hints[name]):
+                if not isinstance(value, Mapping):
+                    raise BadInput(f"{_sub_source(source, key)} must be a table, got {value!r}")
+                groups.setdefault(name, []).append((_sub_source(source, key), value))
+                continue
             # an explicit None (a log's parameters) is kept; options not given are dropped before
             values[name] = None if value is None else _coerce(value, hints[name], f"{source}: {key}")
+    for name, sub_layers in groups.items():
+        values[name] = build_config(hints[name], *sub_layers)
     given = [source for source, mapping in layers if mapping]
     where = given[-1] if given else cls.__name__
     try:
@@ -105,6 +120,8 @@ def build_config(cls: type[C], *layers: tuple[str, dict[str, Any] | None]) -> C:
 def _plain(value: Any) -> Any:
     if isinstance(value, enum.Enum):
         return value.value
+    if isinstance(value, dict):  # a group (a sub-table)
+        return {k: _plain(v) for k, v in value.items()}
     return list(value) if isinstance(value, tuple) else value
 
 

@@ -10,6 +10,7 @@ import click
 from soundservo.cli.goals import desired_options, load_init, resolve_desired
 from soundservo.cli.options import field_option, input_log, pipeline_config, pipeline_options, stage_options
 from soundservo.errors import BadInput
+from soundservo.stages.trackers import TRACKERS
 
 __all__ = ["command", "logged_tracker"]
 
@@ -70,19 +71,12 @@ def _metadata(path: str) -> list[tuple[str, dict[str, str]]]:
 @field_option("track", "gate", help="Gate half-width (samples at the processing rate).")
 @field_option("model", "l_hat", help="Assumed source range l_hat (m) of the prediction.")
 @field_option("model", "d_x", help="Microphone midpoint ahead of the drive axle D_x (m).")
-@field_option("track", "max_lost", help="Windows predicted before a source is reported lost.")
 @field_option(
     "track",
     "filter",
+    type=click.Choice(list(TRACKERS)),
     help="Tracker: paper = the nearest peak to the eq. 21 prediction; grid = a histogram Bayes filter over "
     "TDOA and source rate that weighs every peak by its score instead of taking one.",
-)
-@field_option("track", "max_rate", help="Bound on a source's own TDOA rate (samples/s), alpha-beta and kalman.")
-@field_option(
-    "track", "rate_decay", help="Decay time (s) of a predicted source's own rate (0: held), alpha-beta and kalman."
-)
-@field_option(
-    "track", "gate_confidence", help="Grid, one source: windows whose confidence is below this are predicted over."
 )
 @stage_options
 def command(
@@ -102,7 +96,8 @@ def command(
 
     The prediction (paper eq. 21) uses the /cmd_vel of the input when it has one. On a servo or sim
     log the tracker starts from the parameters recorded in it, so the replay gives its /track bit for
-    bit; options and --config change them on top.
+    bit; options and --config change them on top. The filters' own settings live in --config files
+    ([track.nearest], [track.alpha_beta], [track.kalman], [track.grid]; `soundservo presets --table track`).
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
     from soundservo.stages.track import TrackStage

@@ -472,7 +472,7 @@ def _check_tables(path: Path, task: TaskSpec, robot: RobotSpec, preset: str | No
     except BadInput as err:
         message = str(err)
         for name in _TASK_TABLES:
-            message = message.replace(f"[{name}]", f"[task.{name}]")
+            message = message.replace(f"[{name}]", f"[task.{name}]").replace(f"[{name}.", f"[task.{name}.")
         raise BadInput(message) from err
 
 

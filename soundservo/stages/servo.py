@@ -42,7 +42,7 @@ from soundservo.stages.control import (
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import FirstStep, InitClusterConfig
-from soundservo.stages.track import Tracker, TrackerConfig, window_dt
+from soundservo.stages.track import Tracker, TrackerConfig, make_tracker, window_dt
 from soundservo.stages.turn import turn_profile
 
 TURN_GAIN = 1.0  # 1/s, the first step's turn: heading error (rad) fed back from odometry to omega
@@ -74,7 +74,7 @@ class ServoConfig(Settings):
 
     The default law is the paper's regulator plus the moving-target term of issue 12 (`compensation`,
     with `compensation_shrink`, fed by the tracker that models the robot's response, TrackerConfig
-    ego_*, and gates unreliable windows, TrackerConfig gate_confidence): it halves the lag; without the
+    ego_*, and gates unreliable windows, TrackerConfig grid.gate_confidence): it halves the lag; without the
     tracker's gate it lost one run of 40 on hard-behind and on paper-a (README, closed-loop table).
 
     Attributes:
@@ -311,7 +311,7 @@ class ServoStage:
         else:
             out = []
         check_tdoa_range(self.config.desired, peaks.a)
-        self.tracker = Tracker(self.init, self.tracker_config, desired=np.array(self.config.desired), a=peaks.a)
+        self.tracker = make_tracker(self.init, self.tracker_config, desired=np.array(self.config.desired), a=peaks.a)
         return out
 
     def odometry(self, odom: Odometry) -> None:
