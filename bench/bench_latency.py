@@ -31,6 +31,7 @@ from soundservo.stages.capture import CaptureConfig, CaptureStage
 from soundservo.stages.servo import ServoConfig, ServoStage
 from soundservo.stages.tdoa import TdoaConfig, TdoaStage
 from soundservo.stages.track import TrackerConfig
+from soundservo.stages.trackers import NearestConfig
 
 RATE, DELAY = 48000, 10  # Hz; samples of right-channel delay: the source on the left
 
@@ -47,8 +48,8 @@ def measure(seconds: float) -> tuple[np.ndarray, np.ndarray]:
     first = TdoaStage(TdoaConfig(pooling="sum"))
     tau0 = float(np.median([p.record.tdoa[0] for f in frames[:200] for p in first.process(f)]))  # the init
     tdoa = TdoaStage(TdoaConfig(pooling="sum"))
-    tracker = TrackerConfig(filter="kalman", gate=2.5, min_score=0.35, reacquire_windows=10, reacquire_count=4,
-                            reacquire_score=0.35)  # fmt: skip
+    test = NearestConfig(reacquire_windows=10, reacquire_count=4, reacquire_score=0.35)  # motion-consistency
+    tracker = TrackerConfig(filter="kalman", gate=2.5, min_score=0.35, nearest=test)
     servo = ServoStage(ServoConfig(desired=(0.0,)), tracker, init=TdoaInit(0, [tau0], [1.0], [0.0], 40))
     waits, computes = [], []
     with ArcosEmulator(transport="tcp") as emu, open_robot(emu.url, sync_timeout=0.5) as robot:

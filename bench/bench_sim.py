@@ -130,7 +130,11 @@ def _variant(variant: str) -> tuple[str | None, Any]:
     for part in variant.split(";"):
         key, value = part.split("=", 1)
         table, _, name = key.rpartition(".")
-        tables.setdefault(table or "servo", {})[name] = _parsed(value)
+        head, *groups = (table or "servo").split(".")  # "track.grid.sigma": [track.grid] sigma
+        node = tables.setdefault(head, {})
+        for group in groups:
+            node = node.setdefault(group, {})
+        node[name] = _parsed(value)
     return None, lambda scenario: tables
 
 

@@ -14,7 +14,7 @@ percentile over rooms, and the CPU time of one Tracker.step (us; ratios between 
 Run: python bench/bench_track.py [--seeds 0:40] [--tdoa-preset default|paper] [--tdoa KEY=VALUE ...]
 [--condition arc arc+bursts] [--init truth cluster] [--gate-confidence T ...]
 `--gate-confidence none 0.3 0.44` adds rows "default, gate T": the default tracker with its window-confidence
-gate (`TrackerConfig.gate_confidence`, K = 1 only) at T, or off with none; `--gate-per-source` adds the
+gate (`[track.grid] gate_confidence`, K = 1 only) at T, or off with none; `--gate-per-source` adds the
 same rows with `gate_per_source` (K >= 2: each source gated on the confidence of its own peaks).
 Tuning seeds: 0-39; report seeds: 1000-1039.
 """
@@ -33,28 +33,37 @@ sys.path.insert(0, str(ROOT))
 
 from bench import rooms  # noqa: E402
 from bench.bench_first_step import parse_settings, tdoa_config  # noqa: E402
+from soundservo.config import build_config  # noqa: E402
 from soundservo.errors import BadInput  # noqa: E402
 from soundservo.log.records import Audio, TdoaPeaks  # noqa: E402
 from soundservo.presets import PRESETS  # noqa: E402
 from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener  # noqa: E402
 from soundservo.stages.tdoa import TdoaConfig  # noqa: E402
-from soundservo.stages.track import Tracker, TrackerConfig, window_dt  # noqa: E402
+from soundservo.stages.track import TrackerConfig, make_tracker, window_dt  # noqa: E402
 
 SAMPLE = rooms.SAMPLE
 GEOMETRY = {"d_x": rooms.D_X, "l_hat": 1.5}
-PAPER = dict(PRESETS["paper"]["track"])  # every field at the paper's value
-ROBUST = {"gate": 2.5, "min_score": 0.35, "reacquire_windows": 10, "reacquire_count": 4, "reacquire_score": 0.35}
-TRACKERS = {  # rows: the paper preset with these fields changed ("default" = the code's dataclass defaults)
-    "paper": PAPER,
-    "alpha-beta": {**PAPER, "filter": "alpha-beta"},
-    "kalman": {**PAPER, "filter": "kalman"},
-    "alpha-beta robust": {**PAPER, "filter": "alpha-beta", **ROBUST},
-    "kalman robust": {**PAPER, "filter": "kalman", **ROBUST},
-    "kalman robust max_rate 8": {**PAPER, "filter": "kalman", **ROBUST, "max_rate": 8.0},
-    "grid": {**PAPER, "filter": "grid"},
-    "grid robust": {**PAPER, "filter": "grid", **ROBUST},
-    "default": {},
+PAPER = PRESETS["paper"]["track"]  # every field at the paper's value
+ROBUST = {"gate": 2.5, "min_score": 0.35}
+TEST = {"nearest": {"reacquire_windows": 10, "reacquire_count": 4, "reacquire_score": 0.35}}  # motion-consistency
+TRACKERS: dict[str, tuple[str, dict]] = {  # rows: a preset and a [track] table on top
+    "paper": ("paper", {}),
+    "alpha-beta": ("paper", {"filter": "alpha-beta"}),
+    "kalman": ("paper", {"filter": "kalman"}),
+    "alpha-beta robust": ("paper", {"filter": "alpha-beta", **ROBUST, **TEST}),
+    "kalman robust": ("paper", {"filter": "kalman", **ROBUST, **TEST}),
+    "kalman robust max_rate 8": ("paper", {"filter": "kalman", **ROBUST, **TEST, "kalman": {"max_rate": 8.0}}),
+    "grid": ("paper", {"filter": "grid"}),
+    "grid robust": ("paper", {"filter": "grid", **ROBUST}),
+    "default": ("default", {}),
 }
+
+
+def tracker_config(name: str) -> TrackerConfig:
+    """The row's config: its preset's [track] (default: the code's defaults), then the row's table."""
+    preset, table = TRACKERS[name]
+    base = [("paper preset", PAPER)] if preset == "paper" else []
+    return build_config(TrackerConfig, ("geometry", GEOMETRY), *base, (name, table))
 
 
 def scene(condition: str, seed: int, rt60: float, tdoa: TdoaConfig) -> tuple[list[TdoaPeaks], np.ndarray, int, Audio]:
@@ -91,7 +100,7 @@ def initial(
 
 def run(peaks: list[TdoaPeaks], init: np.ndarray, config: TrackerConfig) -> tuple[np.ndarray, float]:
     """Tracked TDOAs (windows, K) and the CPU time per step (s)."""
-    tracker, previous, out = Tracker(init, config), None, []
+    tracker, previous, out = make_tracker(init, config), None, []
     t0 = time.process_time()
     for p in peaks:
         out.append(tracker.step(p, None, window_dt(previous, p.stamp)).tdoa)
@@ -123,7 +132,7 @@ def table(
             if init is None:
                 within[name].append(0.0)
                 continue
-            est, c = run(peaks, init, TrackerConfig(**{**GEOMETRY, **TRACKERS[name]}))  # type: ignore[arg-type]
+            est, c = run(peaks, init, tracker_config(name))
             within[name].append(float(np.mean(np.abs(est[:, label] - truth[:, label]) <= SAMPLE)))
             cost[name].append(c)
     fb, f5 = np.mean(front, axis=0)
@@ -157,7 +166,7 @@ def main() -> None:
         for value in args.gate_confidence:
             gate = None if value.lower() == "none" else float(value)
             name = f"default, gate {value.lower()}" + (" per source" if per_source else "")
-            TRACKERS[name] = {"gate_confidence": gate, "gate_per_source": per_source}
+            TRACKERS[name] = ("default", {"grid": {"gate_confidence": gate, "gate_per_source": per_source}})
             args.trackers.append(name)
     lo, hi = (int(v) for v in args.seeds.split(":"))
     tdoa = tdoa_config(args.tdoa_preset, args.tdoa)
