@@ -155,12 +155,33 @@ def test_track_bad_inputs(run_cli, peaks_log, tmp_path):
     assert res.exit_code == 2 and "outside" in res.stderr
 
 
-@pytest.mark.parametrize("value", ["2", "-0.5", "nan"])
-def test_track_bad_gate_confidence_is_one_line_exit_2_and_no_output(run_cli, peaks_log, tmp_path, value):
+@pytest.mark.parametrize(
+    ("args", "table", "key"),
+    [
+        (["--gate", "0"], None, "gate"),
+        (["--gate", "nan"], None, "gate"),
+        ([], "[track.grid]\ngate_confidence = 2\n", "gate_confidence"),
+        ([], "[track.grid]\ngate_confidence = -0.5\n", "gate_confidence"),
+        ([], "[track.nearest]\nreacquire_count = 0\n", "reacquire_count"),
+    ],
+)
+def test_track_bad_tracker_setting_is_one_line_exit_2_and_no_output(run_cli, peaks_log, tmp_path, args, table, key):
     init = tmp_path / "init.mcap"
     assert run_cli("init-cluster", peaks_log, "-o", init).exit_code == 0
+    if table is not None:
+        (tmp_path / "c.toml").write_text(table)
+        args = [*args, "--config", tmp_path / "c.toml"]
     out = tmp_path / "t.mcap"
-    res = run_cli("track", peaks_log, "--init", init, "--gate-confidence", value, "-o", out)
+    res = run_cli("track", peaks_log, "--init", init, *args, "-o", out)
     assert res.exit_code == 2, res.output
-    assert "gate_confidence" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert key in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert not out.exists()
+
+
+def test_track_keeps_only_filter_and_gate_of_the_tracker_on_the_command_line(run_cli, peaks_log, tmp_path):
+    res = run_cli("track", "--help")
+    assert res.exit_code == 0 and "--filter [paper|alpha-beta|kalman|grid]" in res.output and "--gate" in res.output
+    for gone in ("--max-lost", "--max-rate", "--rate-decay", "--gate-confidence"):
+        assert gone not in res.output
+    res = run_cli("track", peaks_log, "--init", peaks_log, "--filter", "particle", "-o", tmp_path / "t.mcap")
+    assert res.exit_code == 2 and "particle" in res.stderr

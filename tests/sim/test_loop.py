@@ -155,7 +155,7 @@ def test_the_scenarios_stage_tables_and_a_config_file_reach_the_stages(tmp_path,
     assert run.config.track.filter == "grid" and run.config.track.min_score == 0.35
     params = run.parameters()
     assert params["preset"] == "default" and params["tdoa"]["pooling"] == "sum"
-    assert params["track"]["reacquire_windows"] == 10
+    assert params["track"]["grid"]["gate_confidence"] == 0.44 and params["track"]["nearest"]["reacquire_windows"] == 10
     paper = SimRun(s, duration=0.2, preset="paper")
     assert (paper.tdoa.pooling, paper.config.track.filter, paper.config.servo.inputs) == ("max", "paper", "omega")
     config = tmp_path / "c.toml"
