@@ -6,6 +6,7 @@ The filters themselves are tested in tests/stages/trackers/.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -223,6 +224,14 @@ def test_bounds_cover_the_settings_that_had_range_checks_and_nan_is_refused() ->
         resolve_config(("c.toml", {"track": {"grid": {"gate_confidence": math.nan}}}))
     with pytest.raises(BadInput, match=r"gate_confidence must be \[0, 1\)"):
         TrackerConfig(grid={"gate_confidence": 1.0})
+
+
+def test_a_filters_table_is_layered_key_by_key() -> None:
+    """A file that sets one key of [track.grid] over the paper preset keeps the preset's other keys there."""
+    cfg = resolve_config(("c.toml", {"track": {"filter": "grid", "grid": {"sigma": 1.0}}}), preset="paper").track
+    assert (cfg.filter, cfg.grid.sigma, cfg.grid.gate_confidence, cfg.gate) == ("grid", 1.0, None, 1.5)
+    logged = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("rate", "l_hat", "d_x")}  # [model]'s
+    assert resolve_config(("log", {"track": logged})).track == cfg  # a log's parameters, replayed on the default
 
 
 def test_the_paper_preset_is_the_papers_tracker() -> None:
