@@ -42,7 +42,7 @@ from soundservo.stages.control import (
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import FirstStep, InitClusterConfig
-from soundservo.stages.track import Tracker, TrackerConfig, window_dt
+from soundservo.stages.track import Tracker, TrackerConfig, make_tracker, window_dt
 from soundservo.stages.turn import turn_profile
 
 TURN_GAIN = 1.0  # 1/s, the first step's turn: heading error (rad) fed back from odometry to omega
@@ -233,7 +233,7 @@ class ServoStage:
         else:
             out = []
         check_tdoa_range(self.config.desired, peaks.a)
-        self.tracker = Tracker(self.init, self.tracker_config, desired=np.array(self.config.desired), a=peaks.a)
+        self.tracker = make_tracker(self.init, self.tracker_config, desired=np.array(self.config.desired), a=peaks.a)
         return out
 
     def odometry(self, odom: Odometry) -> None:
