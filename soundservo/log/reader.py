@@ -29,8 +29,8 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Header, Metadata, Schema
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
-from mcap.writer import MCAP0_MAGIC
 
+from soundservo.log._mcap import MAGIC, OP_LEN, ChunkHead
 from soundservo.log.codec import ROS_TYPE, decode
 from soundservo.log.errors import LogError
 from soundservo.log.records import Message
@@ -42,10 +42,7 @@ log = logging.getLogger("soundservo")
 _KNOWN = set(ROS_TYPE.values())
 _RECORD_LIMIT = 1 << 28  # 256 MiB: anything larger is garbage, not a record we wrote
 _CUT_ERRORS = (EndOfFile, struct.error, zstandard.ZstdError, McapError, ValueError, UnicodeDecodeError)
-_OP_LEN = struct.Struct("<BQ")  # a record's opcode and body length
 _MSG = struct.Struct("<HIQQ")  # Message: channel id, sequence, log time, publish time; then the data
-_CHUNK = struct.Struct("<QQQII")  # Chunk: start, end, uncompressed size, crc, compression name length
-_U64 = struct.Struct("<Q")
 _PARSED = {Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata}
 
 
@@ -61,20 +58,18 @@ def _parse(opcode: int, body: bytes) -> object:
 def _chunk_records(body: bytes) -> bytes | memoryview:
     """The uncompressed records of a Chunk record's body (a view of it when stored uncompressed: the
     messages are copied out one by one anyway)."""
-    _, _, size, _, n = _CHUNK.unpack_from(body, 0)
-    compression = body[32 : 32 + n].decode()
-    (length,) = _U64.unpack_from(body, 32 + n)
-    data = memoryview(body)[40 + n : 40 + n + length]
-    if len(data) != length:
+    head = ChunkHead.parse(body)
+    data = memoryview(body)[head.records_at : head.records_at + head.records_length]
+    if len(data) != head.records_length:
         raise _Cut
-    if compression == "zstd":
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if compression == "lz4":
+    if head.compression == "zstd":
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=head.uncompressed_size)
+    if head.compression == "lz4":  # soundservo writes none; other tools do
         import lz4.frame
 
         return lz4.frame.decompress(data)
-    if compression:
-        raise McapError(f"unsupported chunk compression {compression!r}")
+    if head.compression:
+        raise McapError(f"unsupported chunk compression {head.compression!r}")
     return data
 
 
@@ -249,7 +244,7 @@ class LogReader:
             head = read(9)
             if len(head) < 9:
                 raise _Cut
-            opcode, length = _OP_LEN.unpack(head)
+            opcode, length = OP_LEN.unpack(head)
             if length > _RECORD_LIMIT:
                 raise McapError(f"record of {length} bytes")
             body = read(length) if length else b""
@@ -257,9 +252,9 @@ class LogReader:
             if len(body) < length:
                 raise _Cut
             if opcode == Opcode.FOOTER:
-                magic = read(len(MCAP0_MAGIC))
+                magic = read(len(MAGIC))
                 self._count += len(magic)
-                if magic != MCAP0_MAGIC:
+                if magic != MAGIC:
                     raise _Cut
                 return
             yield opcode, body
@@ -270,7 +265,7 @@ class LogReader:
         The message case of `_message` is written out here: this loop runs once per message.
         """
         o, end = 0, len(data)
-        unpack, unpack_msg = _OP_LEN.unpack_from, _MSG.unpack_from
+        unpack, unpack_msg = OP_LEN.unpack_from, _MSG.unpack_from
         routes, counts, first, stop = self._routes, self.counts, self.start, self.end
         while o < end:
             opcode, length = unpack(data, o)
@@ -300,10 +295,10 @@ class LogReader:
         if found is None:
             return False
         named, schemas, index = found
-        start, stop = _U64.unpack_from(body, 0)[0], _U64.unpack_from(body, 8)[0]
+        head = ChunkHead.parse(body)
         topics = frozenset(named[c][0] for c in index)
         count = sum(len(v) for v in index.values())
-        chunk = ChunkCopy(body, named, schemas, index, topics, count, start, stop)
+        chunk = ChunkCopy(body, named, schemas, index, topics, count, head.message_start_time, head.message_end_time)
         return bool(self.on_chunk(chunk))  # type: ignore[misc]
 
     def _scan(
@@ -318,7 +313,7 @@ class LogReader:
         schemas, channels = dict(self._schemas), dict(self._channels)
         inside: set[int] = set()  # Channel records inside the chunk
         schema_ids: dict[int, tuple[str, bytes]] = {}  # Schema records inside the chunk
-        unpack, unpack_msg = _OP_LEN.unpack_from, _MSG.unpack_from
+        unpack, unpack_msg = OP_LEN.unpack_from, _MSG.unpack_from
         while o < end:
             opcode, length = unpack(data, o)
             if o + 9 + length > end:
@@ -380,13 +375,13 @@ class LogReader:
         return route
 
     def _check_magic(self) -> None:
-        magic = self._stream.read(len(MCAP0_MAGIC))
+        magic = self._stream.read(len(MAGIC))
         self._magic_len = len(magic)
         if not magic:
             raise LogError(f"{self.name}: empty, not a readable MCAP log")
-        if magic != MCAP0_MAGIC[: len(magic)]:
+        if magic != MAGIC[: len(magic)]:
             raise LogError(f"{self.name}: not an MCAP file")
-        if len(magic) < len(MCAP0_MAGIC):
+        if len(magic) < len(MAGIC):
             raise LogError(f"{self.name}: truncated in its header, not a readable MCAP log")
 
     def _check_header(self, record: object) -> None:

@@ -13,13 +13,14 @@ Two modes, chosen from the target:
   (SIGKILL, power) leaves the `.part` file, readable up to its last whole record;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
+The records are written by soundservo's own MCAP writer (`_mcap.py`), which also copies an input's
+chunks as stored for a pass-through.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import struct
 import sys
 import tempfile
 import threading
@@ -28,18 +29,11 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, BinaryIO
 
-import mcap.records
-import mcap.writer
-import zstandard
-from mcap.data_stream import RecordBuilder
-from mcap.opcode import Opcode
-from mcap.records import ChunkIndex
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
-from mcap.writer import CompressionType, IndexType, Writer
 
 import soundservo
 from soundservo import signals
-from soundservo.log._streams import CountingStream
+from soundservo.log._mcap import McapWriter
 from soundservo.log.codec import encode, ros_type_of
 from soundservo.log.errors import LogError, LogExistsError
 from soundservo.log.records import Message, Record
@@ -52,55 +46,10 @@ __all__ = ["METADATA_NAME", "LogWriter", "stage_metadata"]
 
 METADATA_NAME = "soundservo"
 _FLUSH_PERIOD_S = 1.0
+# zstd's level for chunks: on int16 audio level 1 takes 0.17 s per 10 min of 48 kHz stereo where
+# level 3 (zstd's default, and mcap's Writer's) takes 0.48 s, for 86 % of the raw size instead of
+# 83 %. Every zstd reader decodes either.
 ZSTD_LEVEL = 1
-
-
-class _ChunkCompressor:
-    """What mcap's Writer calls to compress a chunk (`zstandard.compress(data)`, zstd's level 3, with
-    no setting for the level), at ZSTD_LEVEL instead: on int16 audio level 1 takes 0.17 s per 10 min of
-    48 kHz stereo where level 3 takes 0.48 s (the writer's largest cost), for 86 % of the raw size
-    instead of 83 %. Every zstd reader decodes either."""
-
-    @staticmethod
-    def compress(data: bytes) -> bytes:
-        return zstandard.compress(data, level=ZSTD_LEVEL)
-
-
-mcap.writer.zstandard = _ChunkCompressor  # type: ignore[attr-defined]
-
-# mcap writes a Message record in 7 small writes and 2 seeks, and a MessageIndex in 2 writes per
-# message: most of the writer's cost per message (a 10-min log of 256-sample /audio has 112,500).
-# The same bytes in one pack each (tests/log/test_writer_records.py compares them with mcap's own).
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
-_OP_LEN = struct.Struct("<BQ")  # a record's opcode and body length
-_U32, _U64 = struct.Struct("<I"), struct.Struct("<Q")
-_MCAP_MESSAGE_WRITE = mcap.records.Message.write
-_MCAP_INDEX_WRITE = mcap.records.MessageIndex.write
-
-
-def _write_message(self: mcap.records.Message, stream: RecordBuilder) -> None:
-    head = _MESSAGE_HEAD.pack(
-        Opcode.MESSAGE, 22 + len(self.data), self.channel_id, self.sequence, self.log_time, self.publish_time
-    )
-    stream.write(head)
-    stream.write(self.data)
-
-
-def _write_message_index(self: mcap.records.MessageIndex, stream: RecordBuilder) -> None:
-    n = len(self.records)
-    flat = [v for pair in self.records for v in pair]  # (log time, offset) of each message
-    stream.write(struct.pack(f"<BQHI{2 * n}Q", Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n, *flat))
-
-
-mcap.records.Message.write = _write_message  # type: ignore[method-assign]
-mcap.records.MessageIndex.write = _write_message_index  # type: ignore[method-assign]
-
-# What copy_chunk needs of mcap's Writer besides its public methods: the output stream (its offsets),
-# the chunk indexes and the statistics of the summary, and whether it keeps a CRC of the data section
-# (which a record written past it would break). A Writer without them (another mcap) copies nothing.
-_WRITER_STATE = ("_Writer__stream", "_Writer__chunk_indices", "_Writer__statistics", "_Writer__index_types",
-                 "_Writer__enable_data_crcs", "_Writer__schemas", "_Writer__chunk_builder", "_Writer__chunk_size",
-                 "_Writer__finalize_chunk")  # fmt: skip
 
 
 def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:
@@ -135,15 +84,14 @@ class LogWriter:
         if self.streaming:
             if str(target) == "-" and sys.stdout.isatty():
                 raise LogError("-o -: standard output is a terminal, not a pipe; give -o FILE or pipe it to a stage")
-            raw = sys.stdout.buffer if str(target) == "-" else target
-            self._out: Any = CountingStream(raw)  # type: ignore[arg-type]
-            self._writer = Writer(self._out, use_chunking=False, compression=CompressionType.NONE)
+            self._out: BinaryIO = sys.stdout.buffer if str(target) == "-" else target  # type: ignore[assignment]
+            self._writer = McapWriter(self._out, chunk_size=None)
         else:
             self.target = Path(target)
             self._file = self._open_partial(self.target, overwrite)
             self._out = self._file
-            compression = CompressionType.ZSTD if compress else CompressionType.NONE
-            self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
+            compression = "zstd" if compress else ""
+            self._writer = McapWriter(self._file, chunk_size=chunk_size, compression=compression, zstd_level=ZSTD_LEVEL)
         self._writer.start(profile=Profile.ROS2, library=f"soundservo {soundservo.__version__}")
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
@@ -155,8 +103,6 @@ class LogWriter:
         # A file's open chunk is closed by a timer too, so that what was written before a quiet spell
         # is on disk within about a second even if no further message comes to trigger the flush.
         self._lock = threading.Lock()
-        self._copies = not self.streaming and all(hasattr(self._writer, a) for a in _WRITER_STATE)
-        self._copies = self._copies and not self._writer._Writer__enable_data_crcs  # type: ignore[attr-defined]
         self.chunks_copied = 0
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
@@ -234,15 +180,11 @@ class LogWriter:
             signals.leave()
 
     def write_all(self, messages: list[Message]) -> None:
-        """Write a stage's outputs for one input message (the same bytes as `write` one by one).
-
-        A file is appended to mcap's chunk the way mcap's `Writer.add_message` does it (statistics,
-        the chunk's message index and times, our packed Message record), without its Message object
-        and our per-message lock and signal bookkeeping: a 10-min run writes 11,294 /tdoa/peaks
-        messages, ~5 us each this way instead of ~10. A stream (flushed after every message) and a
-        writer without the mcap state it needs write them one by one.
+        """Write a stage's outputs for one input message (the same bytes as `write` one by one), in one
+        lock and signal section: a 10-min run writes 11,294 /tdoa/peaks messages. A stream (flushed
+        after every message) writes them one by one.
         """
-        if self.streaming or not self._copies or len(messages) < 2:
+        if self.streaming or len(messages) < 2:
             for msg in messages:
                 self.write(msg)
             return
@@ -250,35 +192,10 @@ class LogWriter:
         signals.enter()
         try:
             with self._lock:
-                w = self._writer
-                stats, builder = w._Writer__statistics, w._Writer__chunk_builder  # type: ignore[attr-defined]
-                counts, records = stats.channel_message_counts, builder.record_writer
+                add = self._writer.add_message
                 for msg, payload in payloads:
                     cid = self._channel_id(msg.topic, ros_type_of(msg.record))
-                    t = msg.log_time
-                    if stats.message_count == 0:
-                        stats.message_start_time = t
-                    else:
-                        stats.message_start_time = min(t, stats.message_start_time)
-                    stats.message_end_time = max(t, stats.message_end_time)
-                    counts[cid] += 1
-                    stats.message_count += 1
-                    if builder.num_messages == 0:
-                        builder.message_start_time = t
-                    else:
-                        builder.message_start_time = min(builder.message_start_time, t)
-                    builder.message_end_time = max(builder.message_end_time, t)
-                    index = builder.message_indices.get(cid)
-                    if not index:
-                        index = builder.message_indices[cid] = mcap.records.MessageIndex(channel_id=cid, records=[])
-                    index.records.append((t, records.count))
-                    builder.num_messages += 1
-                    records.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(payload), cid, 0, t, t))
-                    records.write(payload)
-                    if builder.count > w._Writer__chunk_size:  # type: ignore[attr-defined]
-                        w._Writer__finalize_chunk()  # type: ignore[attr-defined]
-                        builder = w._Writer__chunk_builder  # type: ignore[attr-defined]
-                        records = builder.record_writer
+                    add(cid, msg.log_time, payload, msg.log_time)
                 self.count += len(payloads)
                 self.produced += len(payloads)
                 self._dirty = True
@@ -295,15 +212,14 @@ class LogWriter:
         the caller writes its messages one by one. The chunk in progress is closed first, so the log's
         messages stay in the order they were given. A stream is never written whole chunks (False).
         """
-        if not self._copies:
+        if self.streaming:
             return False
         signals.enter()  # Ctrl-C or SIGTERM: raised after the whole chunk, not inside it
         try:
             with self._lock:
                 if not self._same_ids(chunk):
                     return False
-                self._writer.flush()  # the chunk in progress first
-                self._copy(chunk)
+                self._writer.copy_chunk(chunk.body, chunk.index)  # the chunk in progress first
                 self.count += chunk.count
                 self.chunks_copied += 1
                 self._last_flush = time.monotonic()
@@ -319,56 +235,10 @@ class LogWriter:
         for cid, (topic, sid, name, data) in sorted(chunk.channels.items()):
             if self._schema_id(name, data) != sid or self._channel_id(topic, name, data) != cid:
                 return False
-        registered = self._writer._Writer__schemas  # type: ignore[attr-defined]
-        return all(registered[sid].data == data for sid, (_, data) in chunk.schemas.items()) and all(
-            registered[sid].data == data for _, sid, _, data in chunk.channels.values()
+        registered = self._writer.schema_data
+        return all(registered(sid) == data for sid, (_, data) in chunk.schemas.items()) and all(
+            registered(sid) == data for _, sid, _, data in chunk.channels.values()
         )
-
-    def _copy(self, chunk: ChunkCopy) -> None:
-        w = self._writer
-        stream = w._Writer__stream  # type: ignore[attr-defined]
-        # Schema and Channel records registered since the last chunk wait in mcap's chunk builder for
-        # a chunk with messages: they go first, outside any chunk, so that a reader in file order
-        # knows every channel before the copied chunk's messages.
-        pending = w._Writer__chunk_builder  # type: ignore[attr-defined]
-        if pending.num_messages == 0 and pending.count:
-            stream.write(pending.record_writer.end())
-        start = stream.tell()
-        stream.write(_OP_LEN.pack(Opcode.CHUNK, len(chunk.body)))
-        stream.write(chunk.body)
-        offsets: dict[int, int] = {}
-        if w._Writer__index_types & IndexType.MESSAGE:  # type: ignore[attr-defined]
-            builder = RecordBuilder()
-            at = stream.tell()
-            for cid, records in chunk.index.items():
-                offsets[cid] = at + builder.count
-                mcap.records.MessageIndex(channel_id=cid, records=records).write(builder)
-            stream.write(builder.end())
-        n = _U32.unpack_from(chunk.body, 28)[0]  # the compression name's length
-        compression = chunk.body[32 : 32 + n].decode()
-        (size,) = _U64.unpack_from(chunk.body, 32 + n)
-        index = ChunkIndex(
-            message_start_time=chunk.start,
-            message_end_time=chunk.end,
-            chunk_start_offset=start,
-            chunk_length=9 + len(chunk.body),
-            message_index_offsets=offsets,
-            message_index_length=stream.tell() - start - 9 - len(chunk.body),
-            compression=compression,
-            compressed_size=size,
-            uncompressed_size=_U64.unpack_from(chunk.body, 16)[0],
-        )
-        w._Writer__chunk_indices.append(index)  # type: ignore[attr-defined]
-        stats = w._Writer__statistics  # type: ignore[attr-defined]
-        if chunk.count:
-            stats.message_start_time = (
-                chunk.start if stats.message_count == 0 else min(stats.message_start_time, chunk.start)
-            )
-            stats.message_end_time = max(stats.message_end_time, chunk.end)
-        stats.message_count += chunk.count
-        stats.chunk_count += 1
-        for cid, records in chunk.index.items():
-            stats.channel_message_counts[cid] += len(records)
 
     def write_metadata(self, values: dict[str, Any], *, name: str = METADATA_NAME) -> None:
         """Write a metadata record; values that are not strings are stored as JSON."""
