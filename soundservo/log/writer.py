@@ -181,9 +181,7 @@ class LogWriter:
 
     def write_all(self, messages: list[Message]) -> None:
         """Write a stage's outputs for one input message (the same bytes as `write` one by one), in one
-        lock and signal section: a 10-min run writes 11,294 /tdoa/peaks messages. A stream (flushed
-        after every message) writes them one by one.
-        """
+        lock and signal section. A stream (flushed after every message) writes them one by one."""
         if self.streaming or len(messages) < 2:
             for msg in messages:
                 self.write(msg)
