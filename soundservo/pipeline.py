@@ -36,6 +36,7 @@ from soundservo.stages.track import TrackerConfig
 
 __all__ = [
     "DERIVED",
+    "MOVED",
     "RUN_FIELDS",
     "SECTIONS",
     "Layer",
@@ -43,6 +44,7 @@ __all__ = [
     "file_layer",
     "preset_config",
     "resolve_config",
+    "upgrade_logged",
 ]
 
 # table -> the config it builds
@@ -72,6 +74,62 @@ def _fields(kind: str) -> dict[str, dict[str, str]]:
 DERIVED: dict[str, dict[str, str]] = _fields("derived")
 # Fields that belong to one run (the goal, the number of sources), not to a preset.
 RUN_FIELDS: dict[str, frozenset[str]] = {section: frozenset(f) for section, f in _fields("run").items()}
+
+# Settings of earlier releases, for reading the parameters a log was made with: where each now lives
+# (table path -> key), or None where it became a named constant (it never took another value in a
+# measurement, so a log's value is the constant's). A --config file naming one gets an error that says so.
+_GRID = {f"grid_{k}": ("track.grid", k) for k in ("step", "rate_step", "diffusion", "rate_diffusion", "sigma")}
+MOVED: dict[str, tuple[str, str] | None] = {
+    **{f"tdoa.{k}": None for k in ("min_separation", "lag_margin", "phat_eps", "gate_floor_window")},
+    **{f"servo.{k}": None for k in ("integral_limit", "axis_margin", "stop_hold")},
+    **{f"servo.compensation_{k}": None for k in ("max", "sigma", "hold")},
+    "distance.deadband": None,
+    **{f"track.{k}": None for k in ("max_lost", "widen_after", "widen_rate", "zero_width", "confidence_memory")},
+    **{f"track.{k}": None for k in ("zero_penalty", "reacquire_width", "alpha", "beta", "model_sigma")},
+    **{f"track.{old}": where for old, where in _GRID.items()},
+    "track.grid_rate": ("track.grid", "max_rate"),
+    "track.grid_contrast": ("track.grid", "contrast"),
+    "track.grid_zero_weight": ("track.grid", "zero_weight"),
+    "track.gate_confidence": ("track.grid", "gate_confidence"),
+    "track.gate_per_source": ("track.grid", "gate_per_source"),
+    **{f"track.{k}": ("track.nearest", k) for k in ("score_weight", "reacquire_windows", "reacquire_count")},
+    "track.reacquire_score": ("track.nearest", "reacquire_score"),
+    **{f"track.{k}": ("track.kalman", k) for k in ("meas_sigma", "source_accel")},
+}
+# the own-rate bounds were one pair for both filters that keep a rate
+_BOTH_RATE_FILTERS = {"track.max_rate": "max_rate", "track.rate_decay": "rate_decay"}
+
+
+def upgrade_logged(tables: Mapping[str, Any]) -> dict[str, Any]:
+    """A log's parameters (tables of an earlier release too) in today's shape: moved keys moved,
+    retired ones dropped. Tables of today pass unchanged."""
+    out: dict[str, Any] = {name: dict(t) if isinstance(t, Mapping) else t for name, t in tables.items()}
+    for name, table in list(out.items()):
+        if not isinstance(table, dict):
+            continue
+        for key in list(table):
+            path = f"{name}.{key}"
+            if path in _BOTH_RATE_FILTERS and not isinstance(table[key], dict):
+                value = table.pop(key)
+                for group in ("alpha_beta", "kalman"):
+                    table.setdefault(group, {}).setdefault(_BOTH_RATE_FILTERS[path], value)
+            elif path in MOVED:
+                value, where = table.pop(key), MOVED[path]
+                if where is not None:
+                    section, group = where[0].split(".")
+                    out[section].setdefault(group, {}).setdefault(where[1], value)
+    return out
+
+
+def moved_message(section: str, key: str) -> str | None:
+    """Why `key` of [section] is unknown when an earlier release had it, else None."""
+    where = MOVED.get(f"{section}.{key}", ...)
+    if where is ...:
+        return None
+    if where is None:
+        return f"[{section}] {key} is no longer a setting (a named constant now; docs/design.md)"
+    return f"[{section}] {key} is now [{where[0]}] {where[1]}"
+
 
 Layer = tuple[str, Mapping[str, Any]]
 C = TypeVar("C")
@@ -132,6 +190,9 @@ def _tables(source: str, tables: Mapping[str, Any]) -> dict[str, dict[str, Any]]
         if not isinstance(table, Mapping):
             raise BadInput(f"{source}: [{name}] must be a table")
         for key in table:
+            moved = moved_message(name, str(key).replace("-", "_"))
+            if moved is not None:
+                raise BadInput(f"{source}: {moved}")
             owner = DERIVED.get(name, {}).get(str(key).replace("-", "_"))
             if owner is not None:
                 raise BadInput(

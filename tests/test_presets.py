@@ -12,7 +12,7 @@ import pytest
 
 from soundservo.errors import BadInput
 from soundservo.log.reader import LogReader
-from soundservo.pipeline import SECTIONS, resolve_config
+from soundservo.pipeline import SECTIONS, resolve_config, upgrade_logged
 from soundservo.presets import PRESETS
 from soundservo.settings import walk
 
@@ -131,6 +131,26 @@ def test_the_model_is_handed_to_every_stage():
 def test_bad_layers_are_bad_input_naming_the_source(tables, message):
     with pytest.raises(BadInput, match=message):
         resolve_config(("c.toml", tables))
+
+
+def test_a_setting_of_an_earlier_release_says_where_it_went():
+    with pytest.raises(BadInput, match=r"c\.toml: \[track\] grid_sigma is now \[track\.grid\] sigma"):
+        resolve_config(("c.toml", {"track": {"grid_sigma": 0.5}}))
+    with pytest.raises(BadInput, match=r"c\.toml: \[tdoa\] phat_eps is no longer a setting"):
+        resolve_config(("c.toml", {"tdoa": {"phat_eps": 1e-6}}))
+
+
+def test_a_logged_tracker_of_an_earlier_release_is_read_in_todays_shape():
+    old = {"filter": "kalman", "gate": 2.0, "grid_sigma": 0.5, "gate_confidence": 0.3, "max_rate": 8.0,
+           "meas_sigma": 1.5, "reacquire_windows": 4, "max_lost": 10, "alpha": 0.3}  # fmt: skip
+    cfg = resolve_config(("log", upgrade_logged({"track": old})))
+    t = cfg.track
+    assert (t.filter, t.gate, t.grid.sigma, t.grid.gate_confidence) == ("kalman", 2.0, 0.5, 0.3)
+    assert (t.kalman.max_rate, t.alpha_beta.max_rate, t.kalman.meas_sigma, t.nearest.reacquire_windows) == (
+        8.0, 8.0, 1.5, 4,
+    )  # fmt: skip
+    today = {"track": {"gate": 2.0, "grid": {"sigma": 0.5}}}
+    assert upgrade_logged(today) == today
 
 
 def test_a_model_value_fixed_by_the_scenario_conflicts_with_another():

@@ -40,9 +40,9 @@ def logged_tracker(path: str) -> dict[str, Any] | None:
 
 def _replay_tables(track: dict[str, Any], model: Any) -> dict[str, Any]:
     """A logged tracker's settings as layer tables: its model fields go to [model], where they live."""
-    from soundservo.pipeline import DERIVED
+    from soundservo.pipeline import DERIVED, upgrade_logged
 
-    own = {k: v for k, v in track.items() if k not in DERIVED["track"]}
+    own = {k: v for k, v in upgrade_logged({"track": track})["track"].items() if k not in DERIVED["track"]}
     logged_model = dict(model) if isinstance(model, dict) else {}
     logged_model.update({k: track[k] for k in ("l_hat", "d_x") if k in track})
     return {"model": logged_model, "track": own}
