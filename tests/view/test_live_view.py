@@ -108,13 +108,16 @@ def test_servo_view_serves_what_it_sends_the_robot(tmp_path):
         assert emu.wait_client_gone(timeout=60)
         rvel = [r.arg for r in emu.received() if r.name == "RVEL"]
     _assert_served_as_logged(session, out)
-    # what the viewer saw on /cmd_vel is what went down the wire (whole deg/s; the driver coalesces
-    # commands to the robot's cycle, so a value is served at every window until the next goes out),
-    # then the final stop
+    # what went down the wire is what the viewer saw on /cmd_vel (whole deg/s), in the same order: the
+    # driver coalesces commands to the robot's cycle (the latest wins), so on a loaded machine a served
+    # value may be superseded before it goes out, but nothing unserved is sent, the last one always is,
+    # and then the final stop
     served = [round(math.degrees(session.decode(m).angular.z)) for m in session.on("/cmd_vel")]
     runs = [v for i, v in enumerate(served) if i == 0 or v != served[i - 1]]
     wire = [v for i, v in enumerate(rvel[:-1]) if i == 0 or v != rvel[i - 1]]
-    assert runs == wire[-len(runs) :] and rvel[-1] == 0
+    rest = iter(runs)
+    assert wire and all(any(v == r for r in rest) for v in wire), (wire, runs)  # a subsequence
+    assert wire[-1] == runs[-1] and rvel[-1] == 0
 
 
 def test_a_viewer_can_stop_servo_like_ctrl_c(tmp_path):
