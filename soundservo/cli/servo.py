@@ -12,6 +12,7 @@ from typing import Any
 import click
 
 from soundservo.cli.goals import desired_options, load_init, resolve_desired
+from soundservo.cli._ros2 import ros2_options, ros2_robot_options
 from soundservo.cli.options import SECONDS, field_option, input_log, pipeline_config, pipeline_options, stage_options
 from soundservo.cli.view import open_view, view_options
 from soundservo.errors import RunFailure
@@ -28,7 +29,8 @@ log = logging.getLogger("soundservo")
     "robot_spec",
     required=True,
     metavar="SPEC",
-    help="sim (kinematic unicycle), none (log only), a serial device (/dev/ttyUSB0) or a pyserial URL (socket://HOST:8101).",
+    help="sim (kinematic unicycle), none (log only), a serial device (/dev/ttyUSB0), a pyserial URL "
+    "(socket://HOST:8101) or ros2 (any ROS 2 robot: cmd_vel and odom over DDS, ROS_DOMAIN_ID).",
 )
 @click.option(
     "--init",
@@ -60,7 +62,9 @@ log = logging.getLogger("soundservo")
 @click.option("--baud", type=int, help="Serial baud rate [9600].")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
 @click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
-@click.option("--connect-timeout", type=float, help="Seconds to keep retrying a robot URL that refuses [10].")
+@click.option("--connect-timeout", type=float,
+              help="Seconds to keep retrying a robot URL that refuses, or to wait for ROS 2 odometry [10].")  # fmt: skip
+@ros2_options(rate=True)
 @click.option(
     "--distance-desired",
     type=float,
@@ -89,6 +93,9 @@ def command(
     retries: int | None,
     sync_timeout: float | None,
     connect_timeout: float | None,
+    ros_namespace: str | None,
+    ros_twist: str | None,
+    ros_rate: float | None,
     distance_desired: float | None,
     distance_from: str | None,
     preset: str | None,
@@ -111,7 +118,7 @@ def command(
     also stops it when no command came for 0.5 s.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
-    from soundservo.robot.base import Limits, open_robot
+    from soundservo.robot.base import Limits, open_robot, robot_kind
     from soundservo.stages.servo import ServoStage
 
     tables = pipeline_options(options)
@@ -129,6 +136,7 @@ def command(
     _announce_first_step(stage, config.tdoa.frames * config.tdoa.frame_length)
     given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout, "connect_timeout": connect_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
+    robot_options |= ros2_robot_options(robot_kind(robot_spec), ros_namespace, ros_twist, ros_rate)
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
     with _terminate_on_sigterm():
         # the robot first: no log file is left when it never connects; it closes (stops) before the log

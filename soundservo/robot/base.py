@@ -8,7 +8,9 @@ Three kinds stand behind the protocol (SPEC section 6):
 - `"none"`: records the commands only, has no odometry (`soundservo.robot.unicycle.NoRobot`);
 - a serial device path (`/dev/ttyUSB0`, 9600 baud by default) or any pyserial URL
   (`socket://HOST:8101` for the vendor simulator or a serial-over-TCP bridge, `loop://`): a Pioneer
-  3-DX over ARCOS (`soundservo.robot.driver.ArcosRobot`).
+  3-DX over ARCOS (`soundservo.robot.driver.ArcosRobot`);
+- `"ros2"`: any ROS 2 robot, over DDS: `geometry_msgs/msg/Twist` on `cmd_vel`, `nav_msgs/msg/Odometry`
+  from `odom` (`soundservo.robot.ros2.Ros2Robot`, the optional `ros2` extra).
 
 Every robot is a context manager whose `__exit__` calls `close()` on every path. Minimal loop::
 
@@ -113,6 +115,7 @@ ROBOT_KINDS: dict[str, str] = {
     "sim": "soundservo.robot.unicycle:Unicycle",
     "none": "soundservo.robot.unicycle:NoRobot",
     "serial": "soundservo.robot.driver:ArcosRobot.connect",
+    "ros2": "soundservo.robot.ros2:Ros2Robot.connect",
 }
 
 
@@ -122,7 +125,7 @@ def robot_kind(spec: str) -> str:
         return spec
     if _is_serial_spec(spec):
         return "serial"
-    raise BadInput(f"robot {spec!r}: expected 'sim', 'none', a device path or a pyserial URL")
+    raise BadInput(f"robot {spec!r}: expected 'sim', 'none', 'ros2', a device path or a pyserial URL")
 
 
 def _factory(kind: str) -> Callable[..., Robot]:
@@ -134,18 +137,21 @@ def _factory(kind: str) -> Callable[..., Robot]:
 
 
 def open_robot(spec: str, *, limits: Limits = DEFAULT_LIMITS, **options: Any) -> Robot:
-    """Open the robot named by `spec`: "sim", "none", a serial device path or a pyserial URL.
+    """Open the robot named by `spec`: "sim", "none", "ros2", a serial device path or a pyserial URL.
 
     Args:
-        spec: "sim", "none", "/dev/ttyUSB0", "socket://HOST:PORT", "loop://", ...
+        spec: "sim", "none", "ros2", "/dev/ttyUSB0", "socket://HOST:PORT", "loop://", ...
         limits: the user's velocity limits; above the Pioneer 3-DX's physical ones -> BadInput.
         options: passed to the robot's constructor: for "sim" `pose`, `accel`, `latency`, `start`
             (see `Unicycle`); for a device `baud`, `bauds`, `hostbaud`, timeouts and retries (see
-            `ArcosRobot.connect`).
+            `ArcosRobot.connect`); for "ros2" `namespace`, `twist`, `rate` and timeouts (see
+            `Ros2Robot.connect`).
 
     Raises:
-        BadInput: unknown spec or option, limits too high, a device that does not exist.
-        RunFailure: a device or endpoint that does not answer ARCOS after the retries.
+        BadInput: unknown spec or option, limits too high, a device that does not exist, the `ros2`
+            extra not installed.
+        RunFailure: a device or endpoint that does not answer ARCOS after the retries; no ROS 2
+            odometry within the connect timeout.
     """
     check_limits(limits)
     kind = robot_kind(spec)
