@@ -23,8 +23,8 @@ def ros2_options(*, rate: bool) -> Callable[[Callable[..., Any]], Callable[..., 
             f = click.option("--ros-rate", type=float, metavar="HZ",
                              help="--robot ros2: most commands per second on cmd_vel [20].")(f)  # fmt: skip
         f = click.option("--ros-twist", type=click.Choice(TWIST_KINDS), help=_HELP_TWIST)(f)
-        return click.option("--ros-namespace", metavar="NS",
-                            help="ROS 2 namespace of cmd_vel and odom (topics /NS/cmd_vel, /NS/odom) [none].")(f)  # fmt: skip
+        namespace_help = "ROS 2 namespace of cmd_vel and odom (topics /NS/cmd_vel, /NS/odom) [none]."
+        return click.option("--ros-namespace", metavar="NS", help=namespace_help)(f)
 
     return wrap
 

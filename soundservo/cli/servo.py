@@ -11,8 +11,8 @@ from typing import Any
 
 import click
 
-from soundservo.cli.goals import desired_options, load_init, resolve_desired
 from soundservo.cli._ros2 import ros2_options, ros2_robot_options
+from soundservo.cli.goals import desired_options, load_init, resolve_desired
 from soundservo.cli.options import SECONDS, field_option, input_log, pipeline_config, pipeline_options, stage_options
 from soundservo.cli.view import open_view, view_options
 from soundservo.errors import RunFailure
@@ -63,7 +63,7 @@ log = logging.getLogger("soundservo")
 @click.option("--retries", type=int, help="Handshake attempts before giving up [5].")
 @click.option("--sync-timeout", type=float, help="Seconds to wait for each handshake reply [1].")
 @click.option("--connect-timeout", type=float,
-              help="Seconds to keep retrying a robot URL that refuses, or to wait for ROS 2 odometry [10].")  # fmt: skip
+              help="Seconds to retry a robot URL that refuses, or to wait for ROS 2 odometry [10].")  # fmt: skip
 @ros2_options(rate=True)
 @click.option(
     "--distance-desired",

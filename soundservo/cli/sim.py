@@ -7,6 +7,7 @@ import logging
 
 import click
 
+from soundservo.cli._ros2 import ros2_options
 from soundservo.cli.options import SECONDS, config_option, output_log, overwrite_option, preset_option
 from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
@@ -43,13 +44,18 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @click.option("--serve-robot", "serve_robot", type=int, metavar="PORT",
               help="Be the world for an external controller: an ARCOS robot on 127.0.0.1:PORT and the "
                    "room's audio paced like a sound card (see soundservo.sim.live).")  # fmt: skip
+@click.option("--serve-ros2", "serve_ros2", is_flag=True,
+              help="Be the world as a ROS 2 robot: cmd_vel in, odom out over DDS (ROS_DOMAIN_ID), the room's "
+                   "audio paced like a sound card (see soundservo.sim.live_ros2).")  # fmt: skip
+@ros2_options(rate=False)
 @config_option
 @preset_option
 @output_log
 @overwrite_option
 @view_options()
 def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: float | None, realtime: bool,
-            jobs: int, scheduler: str | None, serve_robot: int | None, config_file: str | None,
+            jobs: int, scheduler: str | None, serve_robot: int | None, serve_ros2: bool,
+            ros_namespace: str | None, ros_twist: str | None, config_file: str | None,
             preset: str | None, output: str, overwrite: bool, view: object, view_wait: bool) -> None:  # fmt: skip
     """Run SCENARIO.toml in closed loop and log what the live path logs plus /sim/truth/*.
 
@@ -71,6 +77,12 @@ def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: 
     sim_config(loaded, *job_layers(SimJob(scenario, output, config=config_file)), preset=preset)
     if view is not None and seeds is not None:
         raise BadInput("--view serves one run: it does not take --seeds")
+    if not serve_ros2 and (ros_namespace is not None or ros_twist is not None):
+        raise BadInput("--ros-namespace and --ros-twist need --serve-ros2")
+    if serve_ros2:
+        ros = {"namespace": ros_namespace or "", "twist": ros_twist or "plain"}
+        _serve_ros2(loaded, seed, duration, ros, serve_robot, seeds, output, overwrite, view, view_wait)
+        return
     if serve_robot is not None:
         _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite, view, view_wait)
         return
@@ -117,6 +129,27 @@ def _serve(scenario: object, seed: int | None, duration: float | None, port: int
     seconds = duration if duration is not None else scenario.task.duration  # type: ignore[attr-defined]
     with open_view(LogWriter(output, overwrite=overwrite), view, command="sim-world", wait=view_wait) as writer:
         serve_world(scenario, writer, port=port, duration=seconds)  # type: ignore[arg-type]
+
+
+def _serve_ros2(scenario: object, seed: int | None, duration: float | None, ros: dict[str, str],
+                serve_robot: int | None, seeds: list[int] | None, output: str, overwrite: bool, view: object,
+                view_wait: bool) -> None:  # fmt: skip
+    import dataclasses
+
+    from soundservo.log.writer import LogWriter
+    from soundservo.robot.ros2_dds import domain_id, load, qualified_topic
+    from soundservo.sim.live_ros2 import serve_world_ros2
+
+    if seeds is not None or serve_robot is not None:
+        raise BadInput("--serve-ros2 runs one world: it does not take --seeds or --serve-robot")
+    qualified_topic("odom", ros["namespace"])  # bad settings or a missing extra: exit 2 before any output
+    domain_id()
+    load()
+    if seed is not None:
+        scenario = dataclasses.replace(scenario, seed=seed)  # type: ignore[type-var]
+    seconds = duration if duration is not None else scenario.task.duration  # type: ignore[attr-defined]
+    with open_view(LogWriter(output, overwrite=overwrite), view, command="sim-world", wait=view_wait) as writer:
+        serve_world_ros2(scenario, writer, duration=seconds, **ros)  # type: ignore[arg-type]
 
 
 def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str, jobs: int,
