@@ -179,8 +179,8 @@ class Peer:
         self.received: list[Received] = []
         self.odom_sent = 0
         self.odom_hz = odom_hz
-        self.pose = [0.0, 0.0, 0.0]
-        self._velocity = (0.0, 0.0)
+        self.pose = [0.0, 0.0, 0.0]  # x m, y m, theta rad; moved by `velocity` (u m/s, omega rad/s)
+        self.velocity = (0.0, 0.0)
         self._lock = threading.Condition()
         self._publishing = threading.Event()
         self._publishing.set()
@@ -211,7 +211,7 @@ class Peer:
                 twist = s.twist if self.kind is TwistStamped else s
                 with self._lock:
                     self.received.append(Received(time.monotonic(), twist.linear.x, twist.angular.z, s))
-                    self._velocity = (twist.linear.x, twist.angular.z)
+                    self.velocity = (twist.linear.x, twist.angular.z)
                     self._lock.notify_all()
 
     def _odom_loop(self) -> None:
@@ -224,7 +224,7 @@ class Peer:
 
     def publish_odom(self, dt: float = 0.0) -> None:
         """Move the pose by the last command over dt s and publish it."""
-        u, w = self._velocity
+        u, w = self.velocity
         x, y, th = self.pose
         self.pose = [x + u * math.cos(th) * dt, y + u * math.sin(th) * dt, th + w * dt]
         q = Quaternion(0.0, 0.0, math.sin(self.pose[2] / 2), math.cos(self.pose[2] / 2))
@@ -232,7 +232,14 @@ class Peer:
         twist = TwistWithCovariance(Twist(Vector3(u, 0.0, 0.0), Vector3(0.0, 0.0, w)))
         ns = time.time_ns()
         self.odom_writer.write(Odometry(Header(Time(ns // 10**9, ns % 10**9), "odom"), "base_link", pose, twist))
-        self.odom_sent += 1
+        with self._lock:
+            self.odom_sent += 1
+            self._lock.notify_all()
+
+    def wait_odom(self, count: int, timeout: float = HANG) -> bool:
+        """Wait until `count` odometry messages have been published; whether they were."""
+        with self._lock:
+            return self._lock.wait_for(lambda: self.odom_sent >= count, timeout)
 
     def pause_odom(self) -> None:
         """Stop publishing odometry (a robot whose driver died)."""
