@@ -47,6 +47,7 @@ TWIST_KINDS = ros2_dds.TWIST_KINDS
 _WATCH_PERIOD = 0.02  # s between two looks of the writer thread at the timeouts
 _POLL = 0.02  # s the reader thread waits for odometry before it looks at its stop flag
 _ACK_WAIT = 1.0  # s close() waits for the robot to acknowledge the final zero Twist
+_MATCH_WAIT = 2.0  # s after the first odometry for the robot's cmd_vel subscriber to be discovered
 _NS = 1_000_000_000
 
 
@@ -167,7 +168,20 @@ class Ros2Robot(RobotContext):
                     f"{connect_timeout:g} s in ROS_DOMAIN_ID {domain}; is the robot's driver running, in this "
                     "domain and namespace, and can DDS reach it (CYCLONEDDS_URI)? robot stopped"
                 )
+        robot._check_subscribed()
         return robot
+
+    def _check_subscribed(self) -> None:
+        """Warn when nothing subscribes cmd_vel with our type: the robot would not move (a type that
+        differs, Twist against TwistStamped, does not match in DDS)."""
+        deadline = time.monotonic() + _MATCH_WAIT
+        while self._dds.matched(self._writer) == 0:
+            if time.monotonic() > deadline:
+                kind, other = ("Twist", "stamped") if self.twist == "plain" else ("TwistStamped", "plain")
+                log.warning("robot ros2: odometry arrives but nothing subscribes /%s as geometry_msgs/msg/%s: the "
+                            "robot will not move (try --ros-twist %s)", self.cmd_topic[3:], kind, other)  # fmt: skip
+                return
+            time.sleep(0.01)  # discovery of the subscriber: a few ms on a LAN
 
     # -- publishing --------------------------------------------------------------------------------
 

@@ -4,8 +4,9 @@ here (not imported from soundservo), and a peer that plays a ROS 2 robot or list
 Every DDS participant of these tests runs inside a private network namespace with nothing but
 loopback, and Cyclone is bound to loopback with multicast off and 127.0.0.1 as its only peer
 (`cyclonedds-loopback.xml`), so discovery never leaves the machine. A test marked with `@in_netns`
-re-runs itself, alone, in a pytest inside `unshare -n` and passes or fails with it; inside, it runs
-as written, and every process it starts (the soundservo commands) is in the same namespace.
+re-runs in a pytest inside `unshare -n` and passes or fails with it there; inside, it runs
+as written, and every process it starts (the soundservo commands) is in the same namespace. A
+skip inside counts as a failure: these tests must run where they are collected.
 """
 
 # No `from __future__ import annotations`: Cyclone resolves the IDL field types from the annotations.
@@ -42,8 +43,17 @@ def netns_command(argv: list[str]) -> list[str]:
     return ["unshare", flags, "bash", "-c", 'ip link set lo up && exec "$@"', "netns", *argv]
 
 
+_REGISTRY: dict[str, list[str]] = {}  # test file -> names of its @in_netns tests
+_RESULTS: dict[str, str | None] = {}  # node id -> None (passed) or the failure's text
+
+
 def in_netns(test: Callable[..., Any]) -> Callable[..., Any]:
-    """Run `test` inside a private network namespace (see the module docstring)."""
+    """Run `test` inside a private network namespace (see the module docstring).
+
+    The first such test of a file runs all of that file's `@in_netns` tests in one pytest inside
+    the namespace (one start-up instead of one each); each then passes or fails with its result."""
+    path = Path(sys.modules[test.__module__].__file__ or "").resolve()
+    _REGISTRY.setdefault(str(path), []).append(test.__name__)
 
     @functools.wraps(test)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -51,16 +61,39 @@ def in_netns(test: Callable[..., Any]) -> Callable[..., Any]:
             assert os.environ.get("CYCLONEDDS_URI") == CONFIG.resolve().as_uri()
             return test(*args, **kwargs)
         node = os.environ["PYTEST_CURRENT_TEST"].rsplit(" (", 1)[0]
-        argv = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:randomly", "-p", "no:cacheprovider", node]
-        env = dict(netns_env(), **{_INSIDE: "1"})
-        env.pop("PYTEST_ADDOPTS", None)
-        res = subprocess.run(netns_command(argv), env=env, capture_output=True, text=True, timeout=HANG * 3,
-                             cwd=Path(__file__).parents[2])  # fmt: skip
-        if res.returncode != 0 or " passed" not in res.stdout:
-            pytest.fail(f"in the network namespace ({res.returncode}):\n{res.stdout[-6000:]}\n{res.stderr[-3000:]}")
+        if node not in _RESULTS:
+            _run_file_in_netns(path, node.split("::")[0])
+        if node not in _RESULTS:
+            pytest.fail(f"{node} did not run in the network namespace")
+        if _RESULTS[node] is not None:
+            pytest.fail(f"in the network namespace:\n{_RESULTS[node]}", pytrace=False)
         return None
 
     return wrapper
+
+
+def _run_file_in_netns(path: Path, file_node: str) -> None:
+    """Run the @in_netns tests of `path` in a pytest inside a namespace; fill _RESULTS from its JUnit XML."""
+    import tempfile
+    import xml.etree.ElementTree as ET
+
+    root = Path(__file__).parents[2]
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / "junit.xml"
+        nodes = [f"{file_node}::{name}" for name in _REGISTRY[str(path)]]
+        argv = [sys.executable, "-m", "pytest", "-q", "-p", "no:randomly", "-p", "no:cacheprovider",
+                f"--junitxml={report}", "-o", "junit_family=xunit1", *nodes]  # fmt: skip
+        env = dict(netns_env(), **{_INSIDE: "1"})
+        env.pop("PYTEST_ADDOPTS", None)
+        res = subprocess.run(netns_command(argv), env=env, capture_output=True, text=True, timeout=HANG * 10,
+                             cwd=root)  # fmt: skip
+        if not report.exists():
+            pytest.fail(f"the namespace's pytest did not run ({res.returncode}):\n{res.stdout[-4000:]}\n"
+                        f"{res.stderr[-3000:]}")  # fmt: skip
+        for case in ET.parse(report).getroot().iter("testcase"):
+            node = f"{file_node}::{case.get('name')}"
+            bad = [e for e in case if e.tag in ("failure", "error", "skipped")]
+            _RESULTS[node] = None if not bad else "\n".join(f"{e.tag}: {e.get('message')}\n{e.text or ''}" for e in bad)
 
 
 # -- ROS 2's types, as ROS 2 names them on DDS (written from the .msg files, independent of soundservo)

@@ -103,6 +103,16 @@ def test_odometry_is_the_peers_pose_on_a_clock_that_never_goes_back():
         assert robot.counters().odometry >= 10
 
 
+@in_netns
+def test_a_robot_that_wants_twist_stamped_is_named_in_a_warning(caplog):
+    with Peer(stamped=True) as peer, open_robot("ros2", limits=LIMITS) as robot:
+        assert peer.writers() == 0  # Twist and TwistStamped on one topic do not match in DDS
+        robot.command(0.0, 0.2, 0)
+    assert "nothing subscribes /cmd_vel as geometry_msgs/msg/Twist" in caplog.text
+    assert "--ros-twist stamped" in caplog.text
+    assert peer.received == []
+
+
 # -- without DDS ---------------------------------------------------------------------------------
 
 

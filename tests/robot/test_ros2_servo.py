@@ -64,13 +64,19 @@ def test_end_of_input_turns_left_within_limits_then_a_zero_twist(tmp_path):
     logged = [(m.record.u, m.record.omega) for m in msgs if m.topic == "/cmd_vel"]
     assert len(logged) == 30 and sum(m.topic == "/odom" for m in msgs) == 30
     assert sum(m.topic == "/tf" for m in msgs) == 30
-    # what was published, in its order, is what the log says the robot was sent (the last published
-    # command may follow the last window's log entry: the latest always goes, at its cycle)
+    # what the log says the robot was sent at each window was published, in that order; between two
+    # windows a held command may go out at its cycle and be replaced before the next window logs
     on_wire = _runs([(r.u, r.omega) for r in peer.received[:-1]])
     in_log = _runs(logged)
-    assert in_log == on_wire[: len(in_log)] and len(on_wire) - len(in_log) <= 1, (in_log, on_wire)
+    assert _is_subsequence(in_log, on_wire), (in_log, on_wire)
+    assert in_log[-1] in on_wire[-2:] and len(on_wire) <= 30  # the last one went; no more than one a window
     stamps = [m.record.stamp for m in msgs if m.topic == "/odom"]
     assert stamps == sorted(stamps)
+
+
+def _is_subsequence(a, b):
+    it = iter(b)
+    return all(x in it for x in a)
 
 
 def _runs(values):
