@@ -11,9 +11,10 @@ ROS 2 install is needed on this side. The safety behaviours are the ARCOS driver
   per cycle (`rate`, 20 Hz): a command inside a cycle waits for the next one and a newer one replaces
   it (the latest wins, and the last one is always sent); a stop after motion is never held back;
 - command timeout: no `command()` for `command_timeout` (0.5 s) -> a zero Twist;
-- odometry: none within `connect_timeout` (10 s) of connecting -> RunFailure (after a zero Twist);
-  none for `odom_timeout` (1 s) later -> the link is lost: a zero Twist, and every later `command()`
-  raises RunFailure;
+- odometry is read best effort, so a driver that publishes it reliable (ROS 2's default) or best
+  effort (sensor-data QoS) is heard alike; none within `connect_timeout` (10 s) of connecting ->
+  RunFailure (after a zero Twist); none for `odom_timeout` (1 s) later -> the link is lost: a zero
+  Twist, and every later `command()` raises RunFailure;
 - `close()` (also `__exit__`, and at interpreter exit) publishes a zero Twist and waits (at most
   1 s) until the robot's subscriber has acknowledged it before the participant goes; SIGINT and
   SIGTERM wait for it.
@@ -106,7 +107,7 @@ class Ros2Robot(RobotContext):
         self._types = rt
         self._dds = ros2_dds.Endpoints(domain)
         self._writer: Any = self._dds.writer(self.cmd_topic, rt.TwistStamped if twist == "stamped" else rt.Twist)
-        self._reader: Any = self._dds.reader(self.odom_topic, rt.Odometry)
+        self._reader: Any = self._dds.reader(self.odom_topic, rt.Odometry, reliable=False)  # any odom QoS
         self._io = threading.Condition()  # publishing and the command state
         self._state = threading.Lock()  # odometry
         self._first_odom = threading.Event()

@@ -41,7 +41,7 @@ def load() -> Any:
         import cyclonedds.topic
         import cyclonedds.util
     except ImportError as err:
-        raise BadInput(f"robot ros2 needs Cyclone DDS (the 'ros2' extra): {PIP_HINT} ({err})") from err
+        raise BadInput(f"ROS 2 over DDS needs Cyclone DDS (the 'ros2' extra): {PIP_HINT} ({err})") from err
     return cyclonedds
 
 
@@ -81,14 +81,21 @@ class Endpoints:
         dds = load()
         self._dds = dds
         core = dds.core
-        self.qos = core.Qos(
-            core.Policy.Reliability.Reliable(dds.util.duration(milliseconds=_BLOCKING_MS)),
+        common = (
             core.Policy.Durability.Volatile,
             core.Policy.History.KeepLast(_HISTORY),
             core.Policy.DataRepresentation(use_cdrv0_representation=True),
         )
+        self.qos = core.Qos(core.Policy.Reliability.Reliable(dds.util.duration(milliseconds=_BLOCKING_MS)), *common)
+        # A best-effort reader matches reliable and best-effort writers alike (some robot drivers publish
+        # odometry with ROS 2's sensor-data QoS); for a latest-wins stream a lost sample costs nothing.
+        self.best_effort = core.Qos(core.Policy.Reliability.BestEffort, *common)
         self.domain = domain
-        self._participant: Any = dds.domain.DomainParticipant(domain)
+        try:
+            self._participant: Any = dds.domain.DomainParticipant(domain)
+        except dds.core.DDSException as err:  # Cyclone has said why on standard error
+            uri = os.environ.get("CYCLONEDDS_URI")
+            raise BadInput(f"cannot join DDS domain {domain}: check CYCLONEDDS_URI ({uri or 'unset'}): {err}") from err
         self._topics: dict[str, Any] = {}
         self._waits: dict[int, tuple[Any, Any]] = {}
 
@@ -101,10 +108,11 @@ class Endpoints:
         """A DataWriter of `kind` samples on the DDS topic `name` (see `qualified_topic`)."""
         return self._dds.pub.DataWriter(self._participant, self._topic(name, kind), qos=self.qos)
 
-    def reader(self, name: str, kind: type) -> Any:
-        """A DataReader of `kind` samples on the DDS topic `name`."""
+    def reader(self, name: str, kind: type, *, reliable: bool = True) -> Any:
+        """A DataReader of `kind` samples on the DDS topic `name`; best effort when not `reliable`."""
         core = self._dds.core
-        reader = self._dds.sub.DataReader(self._participant, self._topic(name, kind), qos=self.qos)
+        qos = self.qos if reliable else self.best_effort
+        reader = self._dds.sub.DataReader(self._participant, self._topic(name, kind), qos=qos)
         waitset = core.WaitSet(self._participant)
         condition = core.ReadCondition(reader, core.SampleState.Any | core.ViewState.Any | core.InstanceState.Any)
         waitset.attach(condition)

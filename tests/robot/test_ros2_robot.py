@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +114,13 @@ def test_a_robot_that_wants_twist_stamped_is_named_in_a_warning(caplog):
     assert peer.received == []
 
 
+@in_netns
+def test_a_bad_cyclone_configuration_is_bad_input(tmp_path, monkeypatch):
+    monkeypatch.setenv("CYCLONEDDS_URI", (tmp_path / "missing.xml").as_uri())
+    with pytest.raises(BadInput, match=r"cannot join DDS domain 0: check CYCLONEDDS_URI \(file://"):
+        open_robot("ros2")
+
+
 # -- without DDS ---------------------------------------------------------------------------------
 
 
@@ -197,3 +205,30 @@ def test_bad_serve_ros2_options_exit_2(tmp_path, extra, message):
     cmd = [sys.executable, "-m", "soundservo", "sim", str(PAPER_A), *extra, "-o", str(tmp_path / "s")]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=HANG, env=netns_env())
     assert res.returncode == 2 and res.stderr.startswith("Error:") and message in res.stderr, res.stderr
+
+
+@in_netns
+def test_odometry_published_best_effort_is_heard_too():
+    from cyclonedds.core import Policy, Qos
+    from cyclonedds.pub import DataWriter
+
+    from tests.robot.ros2_peer import Odometry, Point, Pose, PoseWithCovariance
+
+    with Peer(odom_hz=0) as peer:
+        qos = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(5),
+                  Policy.DataRepresentation(use_cdrv0_representation=True))  # ROS 2's sensor-data QoS
+        writer = DataWriter(peer.participant, peer.odom_writer.topic, qos=qos)  # the peer's reliable one is idle
+        stop = threading.Event()
+
+        def publish():
+            while not stop.wait(0.05):
+                writer.write(Odometry(pose=PoseWithCovariance(Pose(Point(0.5, 0.0, 0.0)))))
+
+        thread = threading.Thread(target=publish, daemon=True)
+        thread.start()
+        try:
+            with open_robot("ros2", limits=LIMITS, connect_timeout=20) as robot:
+                assert robot.odometry().x == 0.5
+        finally:
+            stop.set()
+            thread.join(timeout=5)
