@@ -10,14 +10,15 @@ loopback (tests/robot/cyclonedds-loopback.xml), so no DDS packet leaves the mach
   robot: per window, wall time from the frame that completes it being handed over to the next
   command arriving at the robot's side. ARCOS: the VEL/RVEL pair reaching the emulator over TCP
   (robot cycle 100 ms: a window's command may wait for its cycle); ROS 2: the Twist reaching a DDS
-  subscriber in another participant that plays the robot (rate 20 Hz, a window every 53 ms: none
+  subscriber in another process that plays the robot (rate 20 Hz, a window every 53 ms: none
   waits). The same frames, tracker and law on both paths.
 - commands per second: `command()` calls as fast as they go, with the cycle taken off (ARCOS
   command_cycle 1 us, ROS 2 rate 1 MHz), each one a new value, until the robot's side has received
   the last; ROS 2 with its default QoS (reliable, keep last 10).
 
-Both participants (product and peer) share this process; the DDS path is the same as between two
-processes on one machine (loopback UDP), which `tests/robot` checks.
+The DDS peer is another process (`--peer`), so the samples go through loopback UDP as between two
+machines' nodes, less the wire (Cyclone delivers within one process without the network); the ARCOS
+emulator is a thread of this process behind a real TCP socket.
 """
 
 from __future__ import annotations
@@ -53,37 +54,34 @@ def signal(seconds: float, seed: int = 0) -> np.ndarray:
 
 
 class Peer:
-    """The robot's side of DDS: counts cmd_vel samples with their arrival time, publishes odom at 20 Hz."""
+    """The robot's side of DDS, in another process (`--peer`): it publishes odom at 20 Hz and reports
+    each cmd_vel sample's arrival (perf_counter ns, CLOCK_MONOTONIC: one clock for both processes)."""
 
     def __init__(self) -> None:
-        from soundservo.robot import ros2_types as rt
-        from soundservo.robot.ros2_dds import Endpoints
+        import subprocess
 
-        self._dds = Endpoints(0)
-        self._cmd = self._dds.reader("rt/cmd_vel", rt.Twist)
-        self._odom = self._dds.writer("rt/odom", rt.Odometry)
-        self._rt = rt
         self.arrivals: list[int] = []  # perf_counter ns
         self.values: list[float] = []  # angular.z
         self._cv = threading.Condition()
-        self._stop = threading.Event()
-        self._threads = [threading.Thread(target=f, daemon=True) for f in (self._listen, self._publish)]
-        for t in self._threads:
-            t.start()
+        self._ready = False
+        argv = [sys.executable, "-m", "bench.bench_ros2", "--peer"]
+        self._proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+        with self._cv:  # the peer says "ready" once its participant exists
+            self._cv.wait_for(lambda: self._ready, 30)
 
-    def _listen(self) -> None:
-        while not self._stop.is_set():
-            samples = self._dds.wait(self._cmd, 0.02)
-            now = time.perf_counter_ns()
+    def _read(self) -> None:
+        assert self._proc.stdout is not None
+        for line in self._proc.stdout:
             with self._cv:
-                for s in samples:
-                    self.arrivals.append(now)
-                    self.values.append(s.angular.z)
+                if line.startswith("ready"):
+                    self._ready = True
+                else:
+                    t, w = line.split()
+                    self.arrivals.append(int(t))
+                    self.values.append(float(w))
                 self._cv.notify_all()
-
-    def _publish(self) -> None:
-        while not self._stop.wait(0.05):
-            self._odom.write(self._rt.Odometry())
 
     def wait_count(self, n: int, timeout: float = 5.0) -> bool:
         with self._cv:
@@ -94,10 +92,42 @@ class Peer:
             return self._cv.wait_for(lambda: bool(self.values) and self.values[-1] == value, timeout)
 
     def close(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=5)
-        self._dds.close()
+        assert self._proc.stdin is not None
+        self._proc.stdin.close()  # the peer ends when its standard input does
+        self._proc.wait(timeout=10)
+        self._thread.join(timeout=5)
+
+
+def run_peer() -> None:
+    """`--peer`: subscribe rt/cmd_vel, publish rt/odom at 20 Hz, print "t_ns omega" per sample."""
+    from soundservo.robot import ros2_types as rt
+    from soundservo.robot.ros2_dds import Endpoints
+
+    dds = Endpoints(0)
+    cmd, odom = dds.reader("rt/cmd_vel", rt.Twist), dds.writer("rt/odom", rt.Odometry)
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.wait(0.05):
+            odom.write(rt.Odometry())
+
+    def listen() -> None:
+        while not stop.is_set():
+            samples = dds.wait(cmd, 0.02)
+            now = time.perf_counter_ns()
+            if samples:
+                sys.stdout.write("".join(f"{now} {s.angular.z!r}\n" for s in samples))
+                sys.stdout.flush()
+
+    threads = [threading.Thread(target=f, daemon=True) for f in (publish, listen)]
+    for t in threads:
+        t.start()
+    print("ready", flush=True)
+    sys.stdin.read()  # until the bench closes it
+    stop.set()
+    for t in threads:
+        t.join(timeout=5)
+    dds.close()
 
 
 def _stages(frames: list) -> tuple[TdoaStage, ServoStage]:
@@ -233,11 +263,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="audio for the latency runs (s)")
     ap.add_argument("--commands", type=int, default=1000, help="commands for the throughput runs")
+    ap.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if os.environ.get(_INSIDE) != "1":
         _reexec_in_netns()
+    if args.peer:
+        run_peer()
+        return
     lat = latency(args.seconds)
-    print(f"{args.seconds:.0f} s of 48 kHz audio, frames at a sound card's pace; one process, loopback only\n")
+    print(f"{args.seconds:.0f} s of 48 kHz audio, frames at a sound card's pace; DDS peer in another process\n")
     print("| window's completing frame -> command at the robot | windows | compute median ms | median ms "
           "| p99 ms | max ms |")
     print("|---|---:|---:|---:|---:|---:|")
