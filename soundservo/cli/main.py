@@ -29,7 +29,9 @@ log = logging.getLogger("soundservo")
 # subcommand name -> module in soundservo.cli; imported only when the subcommand runs
 COMMANDS: dict[str, str] = {
     "analyze": "analyze",
+    "calibrate": "calibrate",
     "capture": "capture",
+    "check": "check",
     "devices": "devices",
     "distance": "distance",
     "info": "info",

@@ -90,6 +90,7 @@ def serve_world(
             for msg in truth_messages(scenario, t_mid, pose, labels, desired):
                 writer.write(msg)
             y = renderer.render(k * block, block, pose, scenario.source_positions(t_mid / _NS))
+            y = scenario.rig.apply(y, k * block, scenario.seed)  # the card's faults, if the scenario has any
             # a sound card delivers a block once its last sample has been captured
             time.sleep(max(0.0, t0 + (k + 1) * block / rate - time.monotonic()))
             for msg in capture.push(y):

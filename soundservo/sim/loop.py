@@ -196,7 +196,8 @@ class SimRun:
             pose = (odom.x, odom.y, odom.theta)
             sources = s.source_positions(t_mid_ns / _NS)
             yield from truth_messages(s, t_mid_ns, pose, self.labels, self.desired)
-            for frame in capture.push(renderer.render(start, length, pose, sources)):
+            y = s.rig.apply(renderer.render(start, length, pose, sources), start, s.seed)  # the card's faults
+            for frame in capture.push(y):
                 yield frame  # the ten /audio frames, as a live capture logs them
                 if AUDIO in self.servo.topics:
                     self.servo.process(frame)  # the first step listens for a voice

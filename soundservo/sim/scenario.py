@@ -13,6 +13,8 @@ Layout of a scenario file (every key is listed in `data/scenarios/paper-a.toml`,
     [[noise]]   name, kind ("fan", "ventilation", "white", "bursts") or signal (a path), level_db,
                 position (m), height (m), frame ("room" or "robot": a robot-frame noise moves with it)
     preset = "default"            # the stages' preset (`soundservo presets`); --preset replaces it
+    [rig]     swapped (bool: channel 0 carries the right microphone), dead (0 or 1: that channel carries
+              only the sound card's own noise), gain_db ([left, right] dB: input gain, +30 clips speech)
     [task]    duration (s), desired ("tdoa" or "from_goal_pose"), desired_tdoa_us (one per source),
               goal_pose ([x m, y m, heading deg]); and the stage tables on top of the preset, in the
               shape of a --config file: [task.servo], [task.tdoa], [task.track], [task.init_cluster],
@@ -47,6 +49,7 @@ from soundservo.sim.signals import NOISE_KINDS, LoopedSignal, file_signal
 __all__ = [
     "Motion",
     "NoiseSpec",
+    "RigSpec",
     "RobotSpec",
     "Scenario",
     "SignalSpec",
@@ -172,6 +175,35 @@ class RobotSpec:
 
 
 @dataclass(frozen=True)
+class RigSpec:
+    """The sound card as the robot's user wired it: the faults `soundservo check` must find.
+
+    Attributes:
+        swapped: channel 0 carries the right microphone. dead: the channel (0 or 1) that carries only
+            the card's own noise (1 LSB RMS), None for none. gain_db: input gain of each channel (dB),
+            applied before the conversion to int16, which clips.
+    """
+
+    swapped: bool = False
+    dead: int | None = None
+    gain_db: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def faulty(self) -> bool:
+        return self.swapped or self.dead is not None or self.gain_db != (0.0, 0.0)
+
+    def apply(self, y: np.ndarray, start: int, seed: int) -> np.ndarray:
+        """The block `y` (n, 2) from sample `start` as the card delivers it (`y` itself when no fault)."""
+        if not self.faulty:
+            return y
+        out = y * (10.0 ** (np.asarray(self.gain_db) / 20.0))[None, :]
+        if self.dead is not None:
+            card = np.random.default_rng([seed, 300, start]).standard_normal(len(y))
+            out[:, self.dead] = card / 32768.0
+        return out[:, ::-1] if self.swapped else out
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     """What the controller must do.
 
@@ -204,6 +236,7 @@ class Scenario:
     noises: tuple[NoiseSpec, ...]
     robot: RobotSpec
     task: TaskSpec
+    rig: RigSpec = RigSpec()
 
     @property
     def name(self) -> str:
@@ -433,6 +466,15 @@ def _robot(t: _Table, room: RoomModel) -> RobotSpec:
     return spec
 
 
+def _rig(t: _Table) -> RigSpec:
+    dead = t.raw("dead", None)
+    if dead is not None and (isinstance(dead, bool) or dead not in (0, 1)):
+        raise t.fail("dead", f"must be channel 0 or 1, got {dead!r}")
+    spec = RigSpec(t.boolean("swapped", False), dead, t.vector("gain_db", 2, (0.0, 0.0)))  # type: ignore[arg-type]
+    t.done()
+    return spec
+
+
 def _task(t: _Table, n_sources: int, room: RoomModel) -> TaskSpec:
     duration = t.number("duration", positive=True)
     mode = t.string("desired", "tdoa", choices=("tdoa", "from_goal_pose"))
@@ -489,13 +531,14 @@ def parse_scenario(data: Mapping[str, Any], path: Path | str) -> Scenario:
         raise top.fail("source", "a scenario needs at least one [[source]]")
     noises = tuple(_noise(t, i, room) for i, t in enumerate(top.tables("noise")))
     robot = _robot(top.table("robot"), room)
+    rig = _rig(top.table("rig"))
     preset = top.raw("preset", None)
     if preset is not None and not isinstance(preset, str):
         raise top.fail("preset", f"must be a preset name, got {preset!r}")
     task = dataclasses.replace(_task(top.table("task"), len(sources), room), preset=preset)
     _check_tables(p, task, robot, preset)
     top.done()
-    return Scenario(p, description, seed, room, sources, noises, robot, task)
+    return Scenario(p, description, seed, room, sources, noises, robot, task, rig)
 
 
 def load_scenario(path: Path | str) -> Scenario:

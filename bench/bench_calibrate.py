@@ -1,0 +1,172 @@
+"""Bench: `soundservo calibrate`'s fit of d, the channel order and D_x from a turn in place.
+
+Each run draws a room (5-8 x 4-7 x 2.7-3.2 m, RT60 given, SNR 15-25 dB, the robot's fan and a
+ventilation noise as in data/scenarios/paper-a.toml), a rig (d given, D_x uniform in 0-0.2 m, the
+channels swapped in every other run) and a steady source (real speech or white noise, 1-2.5 m from
+the axle, within 45 deg of straight ahead, at the microphones' height). The robot's turn is closed
+offline: `CalibrateStage` commands it, a unicycle with the Pioneer's acceleration (100 deg/s^2) turns,
+the room's audio is rendered by the simulator's `Renderer` block by block (53 ms) at the heading of
+each block, and the stage gets the odometry as the ARCOS driver gives it (heading in 4096 units per
+turn, one block late). The live path (the sim's served world, the driver, pipes) is tested in
+tests/cli/test_calibrate_cli.py; it runs in real time, too slow for hundreds of runs.
+
+A run is counted right when |d - d_true| <= 1 % of d_true and the channel order is right; a run the
+stage refuses counts as wrong. D_x is scored (within 2 cm) on the runs given the source's distance
+(`--distance`), where it says it estimated it.
+
+Tuning seeds 0-29 (thresholds of soundservo.stages.calibrate chosen on them); report seeds 1000-1059.
+
+Run: python -m bench.bench_calibrate [--seeds 1000:1060] [--d 0.15 0.25 0.40] [--rt60 0.3 0.6 0.9]
+     [--distance] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from soundservo.log.records import Odometry
+from soundservo.sim.acoustics import Emitter, Renderer, RoomModel
+from soundservo.sim.signals import fan_noise, file_signal, ventilation_noise, white_noise
+from soundservo.stages.calibrate import CalibrateStage, CalibrationRefused, TurnPlan
+from soundservo.stages.capture import CaptureConfig, CaptureStage
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEECH = ROOT / "data" / "speech" / "librispeech_198-209-0000.ogg"
+RATE, BLOCK = 48000, 2560
+MIC_HEIGHT, C = 0.8, 343.0
+ACCEL = math.radians(100)  # rad/s^2, the P3-DX firmware default
+ARCOS_UNIT = 2 * math.pi / 4096  # rad: the heading's resolution in a SIP
+
+
+def draw(seed: int, d: float, rt60: float) -> dict:
+    """One run's room, rig and source (SI units), from default_rng([seed, 32])."""
+    rng = np.random.default_rng([seed, 32, round(d * 1000), round(rt60 * 100)])
+    size = (rng.uniform(5, 8), rng.uniform(4, 7), rng.uniform(2.7, 3.2))
+    robot = (rng.uniform(1.5, size[0] - 1.5), rng.uniform(1.5, size[1] - 1.5), rng.uniform(-math.pi, math.pi))
+    for _ in range(100):
+        dist, bearing = rng.uniform(1.0, 2.5), rng.uniform(-math.pi / 4, math.pi / 4)
+        sx = robot[0] + dist * math.cos(robot[2] + bearing)
+        sy = robot[1] + dist * math.sin(robot[2] + bearing)
+        if 0.5 < sx < size[0] - 0.5 and 0.5 < sy < size[1] - 0.5:
+            break
+    return {
+        "seed": seed, "d": d, "rt60": rt60, "size": size, "snr_db": rng.uniform(15, 25), "robot": robot,
+        "source": (sx, sy), "distance": dist, "bearing": bearing, "d_x": rng.uniform(0.0, 0.2),
+        "swapped": bool(seed % 2), "speech": bool(rng.integers(0, 3) > 0),
+    }  # fmt: skip
+
+
+def renderer(run: dict) -> Renderer:
+    room = RoomModel(tuple(run["size"]), run["rt60"], run["snr_db"])
+    seed = run["seed"]
+    signal = file_signal(SPEECH, RATE) if run["speech"] else white_noise(RATE, seed)
+    source = Emitter(signal, 0.0, MIC_HEIGHT)
+    x, y, _ = run["robot"]
+    noises = [
+        Emitter(fan_noise(RATE, seed + 1), -22.0, 0.3, (-0.1, 0.0), True, False),
+        Emitter(ventilation_noise(RATE, seed + 2), -10.0, 2.5, (run["size"][0] - 0.4, run["size"][1] - 0.4), False,
+                False),
+    ]  # fmt: skip
+    del x, y
+    return Renderer(room, [source], noises, d_x=run["d_x"], d=run["d"], mic_height=MIC_HEIGHT, rate=RATE, seed=seed)
+
+
+def simulate(run: dict, *, with_distance: bool = False, turn_rate: float = 20.0) -> dict:
+    """Close the turn offline (see the module docstring); the run's outcome."""
+    r = renderer(run)
+    stage = CalibrateStage(
+        TurnPlan(rate=math.radians(turn_rate)), c=C, distance=run["distance"] if with_distance else None
+    )
+    capture = CaptureStage(RATE, 2, CaptureConfig())
+    x, y, th0 = run["robot"]
+    theta, omega, target = 0.0, 0.0, 0.0
+    odom_lag = theta
+    dt = BLOCK / RATE
+    src = np.array([run["source"]])
+    outcome: dict = {"run": run}
+    try:
+        for k in range(int(120 / dt)):
+            y_block = r.render(k * BLOCK, BLOCK, (x, y, th0 + theta + 0.5 * omega * dt), src)
+            if run["swapped"]:
+                y_block = y_block[:, ::-1]
+            t_ns = ((k + 1) * BLOCK * 1_000_000_000) // RATE
+            for msg in capture.push(y_block):
+                for out in stage.process(msg):
+                    if out.topic == "/cmd_vel":
+                        target = out.record.omega
+            # the unicycle: omega ramps to the target at ACCEL
+            step = max(-ACCEL * dt, min(ACCEL * dt, target - omega))
+            theta += (omega + 0.5 * step) * dt
+            omega += step
+            stage.odometry(Odometry(t_ns, 0.0, 0.0, round(odom_lag / ARCOS_UNIT) * ARCOS_UNIT), t_ns)
+            odom_lag = theta
+            if stage.done:
+                break
+        fit = stage.fit()
+    except CalibrationRefused as err:
+        outcome.update(ok=False, refused=str(err))
+        return outcome
+    err = fit.d / run["d"] - 1
+    outcome.update(
+        ok=abs(err) <= 0.01 and fit.swapped == run["swapped"], refused=None, d=fit.d, d_err=err,
+        order=fit.swapped == run["swapped"], d_x=fit.d_x, residual=fit.residual,
+        inliers=fit.inliers / fit.windows, bearing_err=math.degrees(fit.bearing - run["bearing"]),
+    )  # fmt: skip
+    return outcome
+
+
+def _one(args: tuple[int, float, float, bool, str]) -> dict:
+    seed, d, rt60, with_distance, signal = args
+    run = draw(seed, d, rt60)
+    if signal != "mixed":
+        run["speech"] = signal == "speech"
+    return simulate(run, with_distance=with_distance)
+
+
+def _seeds(text: str) -> list[int]:
+    lo, _, hi = text.partition(":")
+    return list(range(int(lo), int(hi))) if hi else [int(lo)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="1000:1060", help="A:B, half-open (tuning 0:30, report 1000:1060)")
+    ap.add_argument("--d", type=float, nargs="+", default=[0.15, 0.25, 0.40])
+    ap.add_argument("--rt60", type=float, nargs="+", default=[0.3, 0.6, 0.9])
+    ap.add_argument("--distance", action="store_true", help="give the stage the source's distance (D_x fitted)")
+    ap.add_argument("--signal", choices=["mixed", "speech", "noise"], default="mixed",
+                    help="the loudspeaker's signal: speech in 2 of 3 runs (mixed), always speech, always noise")
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args()
+    seeds = _seeds(args.seeds)
+    cases = [(s, d, rt, args.distance, args.signal) for d in args.d for rt in args.rt60 for s in seeds]
+    with ProcessPoolExecutor(args.jobs) as pool:
+        results = list(pool.map(_one, cases))
+    print(f"seeds {args.seeds}, signal {args.signal}, source distance {'given' if args.distance else 'unknown'}")
+    print(f"{'d (m)':>6} {'RT60':>5} {'runs':>5} {'right':>6} {'d err med':>10} {'d err p95':>10} "
+          f"{'order':>6} {'refused':>8} {'D_x est':>8} {'D_x 2cm':>8}")  # fmt: skip
+    for d in args.d:
+        for rt in args.rt60:
+            rs = [o for (s, dd, r, _, _), o in zip(cases, results, strict=True) if dd == d and r == rt]
+            fitted = [o for o in rs if o["refused"] is None]
+            errs = np.abs([o["d_err"] for o in fitted]) * 100 if fitted else np.array([np.nan])
+            dx = [o for o in fitted if o["d_x"] is not None]
+            dx_ok = sum(abs(o["d_x"] - o["run"]["d_x"]) <= 0.02 for o in dx)
+            print(f"{d:6.2f} {rt:5.2f} {len(rs):5d} {sum(o['ok'] for o in rs) / len(rs):6.0%} "
+                  f"{np.median(errs):9.2f}% {np.percentile(errs, 95):9.2f}% "
+                  f"{sum(o.get('order', False) for o in rs) / len(rs):6.0%} {len(rs) - len(fitted):8d} "
+                  f"{len(dx):8d} {dx_ok:8d}")  # fmt: skip
+    total = sum(o["ok"] for o in results)
+    print(f"all: {total}/{len(results)} right ({total / len(results):.1%})")
+    for o in results:
+        if o["refused"] is not None:
+            print(f"refused seed {o['run']['seed']} d {o['run']['d']} rt60 {o['run']['rt60']}: {o['refused']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,515 @@
+"""Calibrate the microphone pair from a slow turn in place before a steady source (docs/design.md, "The rig").
+
+The robot turns about its drive axle through `turn` radians while a loudspeaker plays; each window of
+`/audio` gives one TDOA, paired with the odometry heading theta at its middle. A far source at bearing
+beta0 (from the axle, at the start of the turn) then gives the far-field model of the conventions,
+
+    tau(theta) = A sin(beta0 - theta) + (A D_x / 2 l) sin 2 (beta0 - theta) + tau_0,
+
+A = d / c, the second harmonic being the near-field term of the midpoint M circling the axle at D_x
+(l: the source's distance from the axle), tau_0 a constant inter-channel delay of the sound card. It
+is linear in its coefficients: a robust least-squares fit (outliers, i.e. reflections, dropped by
+their residual) gives A, beta0 and the residual. With the source's distance given, the exact 3D
+geometry (`exact_tau`) is fitted instead, which also gives D_x and accounts for a source above or
+below the microphones: a turn in place only ever measures A cos(elevation).
+
+The channel order: a swapped pair gives -tau, which is the same curve for the source at beta0 + pi;
+the source is placed where the user says (`stated_bearing`, ahead by default), so a fit that puts it
+behind means swapped channels.
+
+Pure: `CalibrateStage` takes `/audio` messages and odometry, returns `/tdoa/peaks` (one peak per
+window, for the log) and the turn's `/cmd_vel`; `fit_turn` does the maths.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from soundservo.errors import RunFailure
+from soundservo.log.records import Audio, CmdVel, Message, Odometry, TdoaPeaks
+from soundservo.log.topics import AUDIO, CMD_VEL, ODOM, PEAKS, TF
+from soundservo.stages._pair import UPSAMPLE, frames_of, pair_correlation, refine_peak
+
+__all__ = [
+    "CalibrateStage",
+    "CalibrationRefused",
+    "TurnFit",
+    "TurnPlan",
+    "exact_tau",
+    "fit_turn",
+    "follow_curve",
+]
+
+_NS = 1_000_000_000
+WINDOW = 0.085  # s of audio per TDOA (4096 samples at 48 kHz): the turn moves the source < 2 deg in it
+MAX_SPACING = 1.0  # m: the widest pair looked for (lags searched within +-MAX_SPACING / c)
+PEAK_MIN = 0.12  # PHAT score of a window's peak below which no source was heard (independent noise: ~0.05)
+HEARD_MIN = 0.5  # share of the still windows that must hear the source before the robot turns
+INLIERS_MIN = 0.6  # share of the heard windows the model must explain
+RESIDUAL_MAX = 20e-6  # s: RMS residual of the explained windows (about one sample at 48 kHz)
+D_SIGMA_MAX = 0.004  # relative standard error of d above which the fit is refused
+D_X_SIGMA_MAX = 0.01  # m: standard error of D_x above which D_x is not claimed
+TURN_MIN = math.radians(180)  # rad: a shorter turn cannot tell A from beta0
+HARMONIC2_MIN = math.radians(270)  # rad: the second harmonic is fitted only over this much turn
+_OUTLIER_K = 3.0  # residuals beyond this many robust standard deviations are reflections
+_OUTLIER_FLOOR = 5e-6  # s: never call a residual below this an outlier (a quarter sample)
+
+
+class CalibrationRefused(RunFailure):
+    """The turn's data do not support a calibration (no source, too little turn, a poor fit)."""
+
+
+# -------------------------------------------------------------------------------------------- the fit
+
+
+def exact_tau(
+    theta: np.ndarray, *, d: float, beta0: float, d_x: float, distance: float, dz: float, c: float, offset: float = 0.0
+) -> np.ndarray:
+    """Exact TDOA (s) at headings `theta` (rad) of a robot turning about its axle, the source at
+    `distance` (m, horizontal, from the axle) and bearing `beta0` (rad, at theta = 0), `dz` (m) above
+    the microphones; left microphone at (D_x, +d/2) in the robot frame."""
+    th = np.asarray(theta, dtype=np.float64)
+    mx, my = d_x * np.cos(th), d_x * np.sin(th)
+    ox, oy = -0.5 * d * np.sin(th), 0.5 * d * np.cos(th)  # M -> left microphone
+    sx, sy = distance * math.cos(beta0), distance * math.sin(beta0)
+    r_left = np.sqrt((sx - mx - ox) ** 2 + (sy - my - oy) ** 2 + dz**2)
+    r_right = np.sqrt((sx - mx + ox) ** 2 + (sy - my + oy) ** 2 + dz**2)
+    return (r_right - r_left) / c + offset
+
+
+@dataclass(frozen=True)
+class TurnFit:
+    """What a turn says about the rig (SI units; angles in rad).
+
+    Attributes:
+        d: microphone spacing (m), d_sigma its standard error. a: A = d / c (s) as measured, times
+            cos(elevation) when the source's height is not known.
+        swapped: the channels are in the wrong order (channel 0 is the right microphone).
+        bearing: the source's bearing from the axle at the start of the turn (rad, true channel order).
+        d_x: D_x (m) when estimated, else None; d_x_sigma its standard error.
+        near_field: the second harmonic's ratio D_x / l (the source's distance unknown), else None.
+        offset: constant inter-channel delay tau_0 (s). residual: RMS residual of the inliers (s).
+        windows: windows fitted; inliers: those the model explains. turn: the range turned (rad).
+        exact: the exact geometry was fitted (the source's distance was given).
+    """
+
+    d: float
+    d_sigma: float
+    a: float
+    swapped: bool
+    bearing: float
+    d_x: float | None
+    d_x_sigma: float | None
+    near_field: float | None
+    offset: float
+    residual: float
+    windows: int
+    inliers: int
+    turn: float
+    exact: bool
+
+
+def _design(theta: np.ndarray, harmonics: int) -> np.ndarray:
+    cols = [np.ones_like(theta)]
+    for k in range(1, harmonics + 1):
+        cols += [np.cos(k * theta), np.sin(k * theta)]
+    return np.stack(cols, axis=1)
+
+
+def _robust_lstsq(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares with iterated rejection of residuals beyond _OUTLIER_K robust sigmas: (coef, inliers)."""
+    keep = np.ones(len(y), dtype=bool)
+    coef = np.zeros(X.shape[1])
+    for _ in range(8):
+        coef = np.linalg.lstsq(X[keep], y[keep], rcond=None)[0]
+        res = y - X @ coef
+        sigma = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep])))
+        new = np.abs(res) <= max(_OUTLIER_K * sigma, _OUTLIER_FLOOR)
+        if np.array_equal(new, keep) or new.sum() < X.shape[1] + 2:
+            break
+        keep = new
+    return coef, keep
+
+
+def _sigma_of(X: np.ndarray, res: np.ndarray) -> np.ndarray:
+    """Covariance of least-squares coefficients for design X and residuals `res`."""
+    dof = max(1, len(res) - X.shape[1])
+    return np.linalg.pinv(X.T @ X) * float(res @ res) / dof
+
+
+def _harmonic_fit(theta: np.ndarray, tau: np.ndarray, harmonics: int) -> tuple[dict[str, float], np.ndarray, float]:
+    """The linear model's A, beta0, B (second harmonic's amplitude), tau_0 and sigma(A); inliers; rms."""
+    X = _design(theta, harmonics)
+    coef, keep = _robust_lstsq(X, tau)
+    res = tau[keep] - X[keep] @ coef
+    cov = _sigma_of(X[keep], res)
+    o, c1, s1 = coef[0], coef[1], coef[2]  # A sin(b0 - th) = A sin b0 cos th - A cos b0 sin th
+    a, beta0 = math.hypot(c1, s1), math.atan2(c1, -s1)
+    g = np.array([0.0, c1 / a, s1 / a] + [0.0] * (len(coef) - 3))  # dA/dcoef
+    b = 0.0
+    if harmonics >= 2:  # B sin 2(b0 - th): coefficients B sin 2b0 (cos 2th), -B cos 2b0 (sin 2th)
+        b = coef[3] * math.sin(2 * beta0) - coef[4] * math.cos(2 * beta0)
+    out = {"a": a, "beta0": beta0, "b": b, "offset": o, "a_sigma": math.sqrt(max(0.0, float(g @ cov @ g)))}
+    return out, keep, float(np.sqrt(np.mean(res**2)))
+
+
+def _exact_fit(
+    theta: np.ndarray, tau: np.ndarray, start: dict[str, float], *, distance: float, dz: float, c: float,
+    d_x: float, with_d_x: bool,
+) -> tuple[np.ndarray, np.ndarray, float]:  # fmt: skip
+    """The exact geometry fitted to the inliers: params (d, beta0, tau_0[, D_x]), their sigmas, rms."""
+    from scipy.optimize import least_squares
+
+    def model(p: np.ndarray) -> np.ndarray:
+        dx = p[3] if with_d_x else d_x
+        return exact_tau(theta, d=p[0], beta0=p[1], d_x=dx, distance=distance, dz=dz, c=c, offset=p[2])
+
+    p0 = [start["a"] * c, start["beta0"], start["offset"], *([d_x] if with_d_x else [])]
+    sol = least_squares(lambda p: model(p) - tau, p0, x_scale=[0.01, 0.01, 1e-6, 0.01][: len(p0)])
+    res = sol.fun
+    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(res @ res) / max(1, len(res) - len(p0))
+    return sol.x, np.sqrt(np.maximum(np.diag(cov), 0.0)), float(np.sqrt(np.mean(res**2)))
+
+
+_GRID_A = 8  # coarse grid step of A, in correlation lags (1 / UPSAMPLE sample each)
+_GRID_BETA = math.radians(2)  # coarse grid step of beta0
+_PICK_WIDE, _PICK_NARROW = 4.0, 1.5  # samples: where a window's peak is looked for around the curve
+
+
+def _surface(theta: np.ndarray, corr: np.ndarray, a_values: np.ndarray, betas: np.ndarray) -> np.ndarray:
+    """S[b, a] = sum over windows k of corr[k] at the lag of a sin(beta_b - theta_k) (lags of the rows)."""
+    reach = corr.shape[1] // 2
+    rows = np.arange(len(theta))[None, :]
+    out = np.empty((len(betas), len(a_values)))
+    for i, b in enumerate(betas):
+        lag = np.rint(a_values[:, None] * np.sin(b - theta)[None, :]).astype(np.int64) + reach
+        out[i] = corr[rows, np.clip(lag, 0, 2 * reach)].sum(axis=1)
+    return out
+
+
+def _pick(corr: np.ndarray, centre: np.ndarray, half: int) -> np.ndarray:
+    """Each row's highest local maximum within +-half lags of `centre` (lags from the row's middle),
+    refined; NaN where the range holds no local maximum."""
+    reach = corr.shape[1] // 2
+    out = np.full(len(corr), np.nan)
+    for k, row in enumerate(corr):
+        c = round(centre[k]) + reach
+        lo, hi = max(1, c - half), min(len(row) - 1, c + half + 1)
+        if hi - lo < 3:
+            continue
+        i = lo + int(np.argmax(row[lo:hi]))
+        if row[i - 1] < row[i] >= row[i + 1]:
+            out[k] = refine_peak(row, i) - reach
+    return out
+
+
+def follow_curve(theta: np.ndarray, corr: np.ndarray, lag_step: float) -> np.ndarray:
+    """The TDOA (s) of each window on the one curve tau = A sin(beta0 - theta) (+ harmonics) that
+    collects the most correlation over all windows, NaN where a window has no peak near it.
+
+    Summing every window's GCC along a candidate curve (a Hough transform of the turn) finds the direct
+    sound even where reverberation makes most windows' best peak a reflection.
+
+    Args:
+        theta: heading of each window (rad). corr: (windows, 2 reach + 1) GCC at lags -reach..reach.
+        lag_step: seconds per lag.
+    """
+    reach = corr.shape[1] // 2
+    a_values = np.arange(_GRID_A, reach + 1, _GRID_A, dtype=np.float64)
+    betas = np.arange(-math.pi, math.pi, _GRID_BETA)
+    s = _surface(theta, corr, a_values, betas)
+    ib, ia = np.unravel_index(int(np.argmax(s)), s.shape)
+    fine_a = np.arange(a_values[ia] - _GRID_A, a_values[ia] + _GRID_A + 1, 1.0)
+    fine_b = betas[ib] + np.linspace(-_GRID_BETA, _GRID_BETA, 21)
+    s = _surface(theta, corr, fine_a, fine_b)
+    ib, ia = np.unravel_index(int(np.argmax(s)), s.shape)
+    centre = fine_a[ia] * np.sin(fine_b[ib] - theta)
+    picks = _pick(corr, centre, int(_PICK_WIDE * UPSAMPLE))
+    ok = np.isfinite(picks)
+    if ok.sum() > 10:  # the harmonics and the offset the first curve left out, then closer picks
+        harmonics = 2 if np.ptp(theta) >= HARMONIC2_MIN else 1
+        X = _design(theta, harmonics)
+        coef, _ = _robust_lstsq(X[ok], picks[ok])
+        picks = _pick(corr, X @ coef, int(_PICK_NARROW * UPSAMPLE))
+    return picks * lag_step
+
+
+def _wrap(x: float) -> float:
+    return math.atan2(math.sin(x), math.cos(x))
+
+
+def fit_turn(
+    theta: np.ndarray,
+    tau: np.ndarray,
+    *,
+    c: float,
+    d_x: float,
+    distance: float | None = None,
+    dz: float = 0.0,
+    stated_bearing: float = 0.0,
+) -> TurnFit:
+    """Fit the turn's TDOAs `tau` (s) against the headings `theta` (rad, unwrapped, any origin).
+
+    Args:
+        c: speed of sound (m/s). d_x: the assumed D_x (m), kept when it cannot be estimated.
+        distance: the source's horizontal distance from the axle (m), None when unknown.
+        dz: the source's height above the microphones (m); used only with `distance`.
+        stated_bearing: where the user put the source (rad, at the start of the turn): within 90 deg of
+            it the channel order is right, opposite it the channels are swapped.
+
+    Raises:
+        CalibrationRefused: too few windows, too little turn, a poor or uncertain fit.
+    """
+    theta = np.asarray(theta, dtype=np.float64) - float(theta[0]) if len(theta) else np.zeros(0)
+    tau = np.asarray(tau, dtype=np.float64)
+    turn = float(np.ptp(theta)) if len(theta) else 0.0
+    heard = len(tau)
+    on_curve = np.isfinite(tau)  # NaN: a window with no peak near the source's curve
+    theta, tau = theta[on_curve], tau[on_curve]
+    if turn < TURN_MIN:
+        raise CalibrationRefused(
+            f"the robot turned only {math.degrees(turn):.0f} deg while the source was heard; "
+            f"a calibration needs at least {math.degrees(TURN_MIN):.0f} deg (360 is best)"
+        )
+    if len(tau) < 20:
+        raise CalibrationRefused(f"only {len(tau)} windows heard the source; play it louder or longer")
+    harmonics = 2 if turn >= HARMONIC2_MIN else 1
+    lin, keep, rms = _harmonic_fit(theta, tau, harmonics)
+    swapped = abs(_wrap(lin["beta0"] - stated_bearing)) > math.pi / 2
+    inliers = int(keep.sum())
+    _refuse_poor(inliers, heard, rms)
+    sign = -1.0 if swapped else 1.0
+    beta0 = _wrap(lin["beta0"] + (math.pi if swapped else 0.0))
+    a, a_sigma = lin["a"], lin["a_sigma"]
+    d_x_fit = d_x_sigma = near = None
+    offset = sign * lin["offset"]
+    exact = distance is not None
+    if distance is not None:
+        start = {**lin, "beta0": beta0, "offset": offset}
+        with_d_x = harmonics == 2
+        p, s, rms = _exact_fit(theta[keep], sign * tau[keep], start, distance=distance, dz=dz, c=c, d_x=d_x,
+                               with_d_x=with_d_x)  # fmt: skip
+        d, d_sigma, beta0, offset = float(p[0]), float(s[0]), _wrap(float(p[1])), float(p[2])
+        if with_d_x and s[3] <= D_X_SIGMA_MAX:
+            d_x_fit, d_x_sigma = float(p[3]), float(s[3])
+        a = d / c
+    else:
+        d, d_sigma = a * c, a_sigma * c
+        if harmonics == 2:
+            near = sign * 2.0 * lin["b"] / a  # B = A D_x / (2 l); swapped channels flip its sign
+    if not (0.0 < d <= MAX_SPACING) or d_sigma > D_SIGMA_MAX * d:
+        raise CalibrationRefused(
+            f"the fit is too uncertain (d = {d * 100:.1f} +- {d_sigma * 100:.2f} cm); "
+            "turn slower, through 360 deg, with the source louder and nearer (1-2 m)"
+        )
+    return TurnFit(d, d_sigma, a, swapped, beta0, d_x_fit, d_x_sigma, near, offset, rms, heard, inliers, turn,
+                   exact)  # fmt: skip
+
+
+def _refuse_poor(inliers: int, windows: int, rms: float) -> None:
+    if inliers < INLIERS_MIN * windows:
+        raise CalibrationRefused(
+            f"only {inliers} of {windows} windows fit one source turning (too much reverberation or noise, "
+            "or the source moved); bring the source nearer (1-2 m), away from walls"
+        )
+    if rms > RESIDUAL_MAX:
+        raise CalibrationRefused(
+            f"the TDOAs scatter by {rms * 1e6:.0f} us around the fit (more than {RESIDUAL_MAX * 1e6:.0f}); "
+            "too much reverberation or noise: bring the source nearer (1-2 m)"
+        )
+
+
+# ------------------------------------------------------------------------------------------- the stage
+
+
+@dataclass(frozen=True)
+class TurnPlan:
+    """The calibration turn: still for `settle` s (is a source there?), then in place at `rate` rad/s
+    until the odometry has turned `turn` rad, then still for `settle_after` s. `timeout_factor`: the
+    turn is refused when it takes longer than this many times turn / rate (plus the ramps)."""
+
+    turn: float = 2 * math.pi
+    rate: float = math.radians(20)
+    settle: float = 2.0
+    settle_after: float = 0.5
+    timeout_factor: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not (0 < self.turn <= 4 * math.pi and self.rate > 0 and self.settle > 0 and self.settle_after >= 0):
+            raise ValueError(f"bad turn plan {self}")
+
+
+@dataclass
+class CalibrateStage:
+    """Listen still, turn in place, then fit (see the module docstring).
+
+    `process(/audio)` returns the windows' `/tdoa/peaks` and the `/cmd_vel` to send now; the caller
+    sends it and gives back the robot's odometry with `odometry(odom, log_time)`. `done` is true once
+    the turn and the last still period are over; then `fit()` gives the result.
+
+    `d`, `d_x`: the model the run starts from (the `/tdoa/peaks` carry A = d / c; D_x is kept when the
+    turn cannot estimate it).
+
+    Raises (from `process`): CalibrationRefused when the still windows hear no source (before any
+    motion), or when the odometry does not turn.
+    """
+
+    plan: TurnPlan = field(default_factory=TurnPlan)
+    c: float = 343.0
+    d: float = 0.31
+    d_x: float = 0.1
+    distance: float | None = None
+    dz: float = 0.0
+    stated_bearing: float = 0.0
+    name: str = "calibrate"
+    topics: frozenset[str] = frozenset({AUDIO})
+    writes: frozenset[str] = frozenset({PEAKS, CMD_VEL, ODOM, TF})
+
+    def __post_init__(self) -> None:
+        self._buf: np.ndarray | None = None
+        self._buf_start = 0  # ns of the buffer's first sample
+        self._rate = 0
+        self._t0: int | None = None
+        self._windows: list[tuple[int, float, float]] = []  # (middle ns, best peak's tau s, its score)
+        self._corr: list[np.ndarray] = []  # each window's GCC at the lags of MAX_SPACING
+        self._headings: list[tuple[int, float]] = []  # (log_time ns, theta rad)
+        self.phase = "settle"  # settle -> turn -> after -> done
+        self._phase_t = 0
+        self._theta0: float | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    # -- input ---------------------------------------------------------------------------------
+
+    def odometry(self, odom: Odometry, log_time: int) -> None:
+        """The robot's heading as it was when the audio up to `log_time` (ns) had arrived (unwrapped here:
+        a robot's odometry may wrap it into (-pi, pi])."""
+        theta = odom.theta
+        if self._headings:
+            last = self._headings[-1][1]
+            theta = last + _wrap(theta - last)
+        self._headings.append((log_time, theta))
+
+    def process(self, msg: Message) -> list[Message]:
+        audio = msg.record
+        if not isinstance(audio, Audio):
+            return []
+        self._check_audio(audio)
+        out = self._windows_of(audio)
+        return [*out, *self._command(audio.end)]
+
+    def finish(self) -> list[Message]:
+        return []
+
+    def _check_audio(self, audio: Audio) -> None:
+        from soundservo.errors import BadInput
+
+        if audio.channels != 2:
+            raise BadInput(f"/audio has {audio.channels} channel(s); a calibration needs two (left, right)")
+        if self._rate and audio.rate != self._rate:
+            raise BadInput(f"/audio changes its rate from {self._rate} to {audio.rate} Hz")
+        self._rate = audio.rate
+
+    def _windows_of(self, audio: Audio) -> list[Message]:
+        if self._buf is None:
+            self._buf, self._buf_start, self._t0 = audio.samples[:0], audio.stamp, audio.stamp
+        self._buf = np.concatenate([self._buf, audio.samples])
+        n = round(WINDOW * audio.rate)
+        out = []
+        while len(self._buf) >= n:
+            x, self._buf = self._buf[:n], self._buf[n:]
+            mid = self._buf_start + (n * _NS) // (2 * audio.rate)
+            end = self._buf_start + (n * _NS) // audio.rate
+            self._buf_start = end
+            corr = pair_correlation(frames_of(x / 32768.0), audio.rate, MAX_SPACING / self.c)
+            i = int(np.argmax(corr))
+            tau = (refine_peak(corr, i) - len(corr) // 2) / (audio.rate * UPSAMPLE)
+            self._windows.append((mid, tau, float(corr[i])))
+            self._corr.append(corr.astype(np.float32))
+            heard = corr[i] >= PEAK_MIN
+            peaks = TdoaPeaks(end, [tau] if heard else [], [float(corr[i])] if heard else [], self.d / self.c)
+            out.append(Message(PEAKS, end, peaks))
+        return out
+
+    # -- the turn ------------------------------------------------------------------------------
+
+    def _heading(self) -> float | None:
+        return self._headings[-1][1] if self._headings else None
+
+    def _command(self, now: int) -> list[Message]:
+        assert self._t0 is not None
+        elapsed = (now - self._t0) / _NS
+        p = self.plan
+        if self.phase == "settle" and elapsed >= p.settle:
+            self._check_heard()
+            self.phase, self._phase_t, self._theta0 = "turn", now, self._heading()
+        if self.phase == "turn":
+            return self._turning(now)
+        if self.phase == "after" and (now - self._phase_t) / _NS >= p.settle_after:
+            self.phase = "done"
+        return [Message(CMD_VEL, now, CmdVel(0.0, 0.0))] if self.phase != "settle" else []
+
+    def _turning(self, now: int) -> list[Message]:
+        p = self.plan
+        theta = self._heading()
+        if self._theta0 is None:
+            self._theta0 = theta
+        turned = 0.0 if theta is None or self._theta0 is None else theta - self._theta0
+        if turned >= p.turn:
+            self.phase, self._phase_t = "after", now
+            return [Message(CMD_VEL, now, CmdVel(0.0, 0.0))]
+        took = (now - self._phase_t) / _NS
+        if took > p.timeout_factor * p.turn / p.rate + 3.0:
+            raise CalibrationRefused(
+                f"the robot did not turn: its odometry says {math.degrees(turned):.0f} deg after {took:.0f} s "
+                f"of commanding {math.degrees(p.rate):.0f} deg/s (motors off, e-stop, or blocked?)"
+            )
+        return [Message(CMD_VEL, now, CmdVel(0.0, p.rate))]
+
+    def _check_heard(self) -> None:
+        scores = np.array([s for _, _, s in self._windows])
+        heard = float(np.mean(scores >= PEAK_MIN)) if len(scores) else 0.0
+        if heard < HEARD_MIN:
+            raise CalibrationRefused(
+                f"no steady source: only {heard:.0%} of the first {self.plan.settle:g} s of windows heard one "
+                "(play speech or noise from a loudspeaker 1-3 m in front of the robot); the robot did not move"
+            )
+
+    # -- the result ----------------------------------------------------------------------------
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray]:
+        """(theta rad, tau s) of the windows on the source's curve (`follow_curve`), each window's
+        heading interpolated from the odometry on the audio clock; windows of silence left out."""
+        if not self._headings or not self._windows:
+            return np.zeros(0), np.zeros(0)
+        t_h = np.array([t for t, _ in self._headings], dtype=np.float64)
+        th = np.array([h for _, h in self._headings])
+        mid = np.array([t for t, _, _ in self._windows], dtype=np.float64)
+        score = np.array([sc for _, _, sc in self._windows])
+        use = (mid >= t_h[0]) & (mid <= t_h[-1]) & (score >= PEAK_MIN)
+        if use.sum() < 20:
+            return np.zeros(0), np.zeros(int(use.sum()))
+        theta = np.interp(mid[use], t_h, th)
+        corr = np.stack([c for c, u in zip(self._corr, use, strict=True) if u]).astype(np.float64)
+        tau = follow_curve(theta - theta[0], corr, 1.0 / (self._rate * UPSAMPLE))
+        return theta, tau
+
+    def fit(self) -> TurnFit:
+        """Fit the turn (see `fit_turn`); CalibrationRefused when the data do not support it."""
+        theta, tau = self.samples()
+        return fit_turn(theta, tau, c=self.c, d_x=self.d_x, distance=self.distance, dz=self.dz,
+                        stated_bearing=self.stated_bearing)  # fmt: skip
+
+    def parameters(self) -> dict[str, Any]:
+        p = self.plan
+        return {
+            "turn_deg": math.degrees(p.turn), "rate_deg_s": math.degrees(p.rate), "settle": p.settle,
+            "c": self.c, "d_x": self.d_x, "distance": self.distance, "dz": self.dz,
+            "stated_bearing_deg": math.degrees(self.stated_bearing), "window": WINDOW,
+        }  # fmt: skip
