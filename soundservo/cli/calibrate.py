@@ -42,7 +42,7 @@ log = logging.getLogger("soundservo")
 @preset_option
 def command(input: str | None, robot_spec: str, device: str | None, output: str, log_path: str | None,
             overwrite: bool, turn_deg: float, rate_deg: float, source_distance: float | None,
-            source_height: float | None, bearing_deg: float, config_file: str | None, preset: str | None) -> None:  # fmt: skip
+            source_height: float | None, bearing_deg: float, config_file: str | None, preset: str | None) -> None:
     """Turn the robot in place before a steady source and measure the microphone pair; write TOML.
 
     Put a loudspeaker playing noise (best) or speech 1-3 m from the robot, at the microphones' height,

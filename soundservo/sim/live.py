@@ -20,6 +20,7 @@ import fcntl
 import logging
 import math
 import os
+import select
 import stat
 import sys
 import termios
@@ -126,11 +127,13 @@ def _wait_drained(fd: int | None, limit: int) -> None:
     if fd is None:
         return
     unread = array.array("i", [0])
+    gone = select.poll()
+    gone.register(fd, select.POLLERR)  # a pipe whose reader has closed: its unread bytes stay forever
     while True:
         try:
             fcntl.ioctl(fd, termios.FIONREAD, unread)
         except OSError:
             return
-        if unread[0] <= limit:
-            return
+        if unread[0] <= limit or gone.poll(0):
+            return  # drained, or nobody reads any more (the next write fails: the world ends)
         time.sleep(0.002)

@@ -2,8 +2,9 @@
 
 The servo's front end (`soundservo.stages.tdoa`) is tuned for a moving robot and several sources; a
 calibration wants one source, the finest lag it can get and a score that says whether a source was
-heard at all. Here: Hann frames, their cross-spectra summed ("sum" pooling, the
-paper's equation 18), PHAT on the sum weighted by the frames' magnitude-squared coherence in a wide band, the correlation interpolated 8x by zero-padding and refined by a
+heard at all. Here: Hann frames, their cross-spectra
+summed ("sum" pooling, the paper's equation 18), PHAT on the sum weighted by the frames'
+magnitude-squared coherence in a wide band, the correlation interpolated 8x by zero-padding and refined by a
 parabola. Convention: tau = t_right - t_left (s), a source on the left gives tau > 0.
 """
 
@@ -14,12 +15,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.fft import irfft, rfft
 
-__all__ = ["PairTdoa", "frames_of", "pair_correlation", "pair_tdoa", "refine_peak"]
+__all__ = ["AGREE", "PairTdoa", "agreement", "frames_of", "pair_correlation", "pair_tdoa", "refine_peak"]
 
 FRAME = 1024  # samples (21 ms at 48 kHz): short enough for a clap, long enough for the band's low end
 BAND = (200.0, 20000.0)  # Hz: below, room modes and fans; the coherence weighting drops empty bins
 UPSAMPLE = 8  # correlation interpolation (zero-padded spectrum); the parabola then refines it
 _EPS = 1e-12
+AGREE = 2.0 / 48000  # s: two windows hearing one still source agree within this (2 samples at 48 kHz)
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,7 @@ def pair_correlation(frames: np.ndarray, rate: int, max_tau: float) -> np.ndarra
     weight = np.where(band, coherence, 0.0) if len(frames) > 1 else band.astype(np.float64)
     phat = weight * cross / np.maximum(mag, _EPS)
     m = n * UPSAMPLE
-    corr = irfft(phat, m) * m / max(_EPS, float(weight.sum()))
+    corr = irfft(phat, m) * m / max(_EPS, 2.0 * float(weight.sum()))  # irfft counts each bin twice
     reach = min(m // 2 - 1, reach)
     return np.asarray(corr[np.arange(-reach, reach + 1) % m])
 
@@ -84,3 +86,14 @@ def pair_tdoa(frames: np.ndarray, rate: int, max_tau: float) -> PairTdoa:
     if values[i] <= 0:
         return PairTdoa(0.0, 0.0)
     return PairTdoa(float((refine_peak(values, i) - reach) / (rate * UPSAMPLE)), float(values[i]))
+
+
+def agreement(taus: np.ndarray) -> tuple[float, float]:
+    """(median tau s, share of `taus` within AGREE of it): a still source gives the same TDOA window
+    after window; independent noise (no source, a dead microphone) scatters over the whole lag range.
+    A single window's score cannot tell them apart in a reverberant room."""
+    t = np.asarray(taus, dtype=np.float64)
+    if t.size == 0:
+        return 0.0, 0.0
+    med = float(np.median(t))
+    return med, float(np.mean(np.abs(t - med) <= AGREE))

@@ -32,7 +32,7 @@ import numpy as np
 from soundservo.errors import RunFailure
 from soundservo.log.records import Audio, CmdVel, Message, Odometry, TdoaPeaks
 from soundservo.log.topics import AUDIO, CMD_VEL, ODOM, PEAKS, TF
-from soundservo.stages._pair import UPSAMPLE, frames_of, pair_correlation, refine_peak
+from soundservo.stages._pair import UPSAMPLE, agreement, frames_of, pair_correlation, refine_peak
 
 __all__ = [
     "CalibrateStage",
@@ -47,8 +47,7 @@ __all__ = [
 _NS = 1_000_000_000
 WINDOW = 0.085  # s of audio per TDOA (4096 samples at 48 kHz): the turn moves the source < 2 deg in it
 MAX_SPACING = 1.0  # m: the widest pair looked for (lags searched within +-MAX_SPACING / c)
-PEAK_MIN = 0.12  # PHAT score of a window's peak below which no source was heard (independent noise: ~0.05)
-HEARD_MIN = 0.5  # share of the still windows that must hear the source before the robot turns
+HEARD_MIN = 0.25  # share of the still windows whose TDOAs agree (one source) before the robot turns
 INLIERS_MIN = 0.6  # share of the heard windows the model must explain
 RESIDUAL_MAX = 20e-6  # s: RMS residual of the explained windows (about one sample at 48 kHz)
 D_SIGMA_MAX = 0.004  # relative standard error of d above which the fit is refused
@@ -432,8 +431,7 @@ class CalibrateStage:
             tau = (refine_peak(corr, i) - len(corr) // 2) / (audio.rate * UPSAMPLE)
             self._windows.append((mid, tau, float(corr[i])))
             self._corr.append(corr.astype(np.float32))
-            heard = corr[i] >= PEAK_MIN
-            peaks = TdoaPeaks(end, [tau] if heard else [], [float(corr[i])] if heard else [], self.d / self.c)
+            peaks = TdoaPeaks(end, [tau], [float(corr[i])], self.d / self.c)
             out.append(Message(PEAKS, end, peaks))
         return out
 
@@ -473,11 +471,10 @@ class CalibrateStage:
         return [Message(CMD_VEL, now, CmdVel(0.0, p.rate))]
 
     def _check_heard(self) -> None:
-        scores = np.array([s for _, _, s in self._windows])
-        heard = float(np.mean(scores >= PEAK_MIN)) if len(scores) else 0.0
+        _, heard = agreement(np.array([tau for _, tau, _ in self._windows]))
         if heard < HEARD_MIN:
             raise CalibrationRefused(
-                f"no steady source: only {heard:.0%} of the first {self.plan.settle:g} s of windows heard one "
+                f"no steady source: only {heard:.0%} of the first {self.plan.settle:g} s of windows agree on one "
                 "(play speech or noise from a loudspeaker 1-3 m in front of the robot); the robot did not move"
             )
 
@@ -485,14 +482,13 @@ class CalibrateStage:
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
         """(theta rad, tau s) of the windows on the source's curve (`follow_curve`), each window's
-        heading interpolated from the odometry on the audio clock; windows of silence left out."""
+        heading interpolated from the odometry on the audio clock."""
         if not self._headings or not self._windows:
             return np.zeros(0), np.zeros(0)
         t_h = np.array([t for t, _ in self._headings], dtype=np.float64)
         th = np.array([h for _, h in self._headings])
         mid = np.array([t for t, _, _ in self._windows], dtype=np.float64)
-        score = np.array([sc for _, _, sc in self._windows])
-        use = (mid >= t_h[0]) & (mid <= t_h[-1]) & (score >= PEAK_MIN)
+        use = (mid >= t_h[0]) & (mid <= t_h[-1])
         if use.sum() < 20:
             return np.zeros(0), np.zeros(int(use.sum()))
         theta = np.interp(mid[use], t_h, th)

@@ -1,0 +1,155 @@
+"""The calibration's maths: the pair's TDOA estimator, the exact turn geometry against the simulator's,
+the fit of d, the channel order and D_x, and its refusals."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from soundservo.log.records import Audio, Message, Odometry
+from soundservo.sim.geometry import exact_tdoa
+from soundservo.stages._pair import agreement, frames_of, pair_correlation, pair_tdoa
+from soundservo.stages.calibrate import (
+    CalibrateStage,
+    CalibrationRefused,
+    TurnPlan,
+    exact_tau,
+    fit_turn,
+    follow_curve,
+)
+
+C = 343.0
+RATE = 48000
+
+
+def _delayed_noise(delay_samples: float, n: int = 8192, seed: int = 0) -> np.ndarray:
+    """White noise, the right channel delayed by a fractional number of samples (frequency domain)."""
+    x = np.random.default_rng(seed).standard_normal(n)
+    f = np.fft.rfftfreq(n)
+    right = np.fft.irfft(np.fft.rfft(x) * np.exp(-2j * np.pi * f * delay_samples), n)
+    return np.stack([x, right], axis=1)[1024:-1024]
+
+
+@pytest.mark.parametrize("delay", [-17.3, -2.5, 0.0, 0.4, 11.75])
+def test_pair_tdoa_finds_a_fractional_delay(delay):
+    est = pair_tdoa(frames_of(0.1 * _delayed_noise(delay)), RATE, 1.0 / C)
+    assert est.tau * RATE == pytest.approx(delay, abs=0.03)  # right lags left: tau > 0 for delay > 0
+    assert est.score > 0.5
+
+
+def test_windows_of_independent_noise_do_not_agree_and_of_a_source_do():
+    rng = np.random.default_rng(1)
+    noise = [pair_tdoa(frames_of(rng.standard_normal((4096, 2))), RATE, 1.0 / C).tau for _ in range(40)]
+    assert agreement(np.array(noise))[1] < 0.15  # calibrate's HEARD_MIN is 0.25
+    source = [pair_tdoa(frames_of(_delayed_noise(3.2, seed=s)), RATE, 1.0 / C).tau for s in range(10)]
+    tau, share = agreement(np.array(source))
+    assert share == 1.0 and tau * RATE == pytest.approx(3.2, abs=0.05)
+    assert pair_correlation(frames_of(np.zeros((4096, 2))), RATE, 1.0 / C).max() == 0.0
+
+
+def test_exact_tau_is_the_simulators_geometry():
+    theta = np.linspace(0, 2 * np.pi, 37)
+    dist, beta0, d, d_x, dz = 1.7, 0.4, 0.27, 0.12, 0.3
+    ours = exact_tau(theta, d=d, beta0=beta0, d_x=d_x, distance=dist, dz=dz, c=C)
+    poses = np.stack([np.zeros_like(theta), np.zeros_like(theta), theta], axis=1)
+    src = np.array([dist * math.cos(beta0), dist * math.sin(beta0)])
+    theirs = exact_tdoa(poses, src, d_x, d, C, dz=dz)
+    np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12)
+
+
+def _turn(d=0.25, d_x=0.1, dist=1.5, beta0=0.3, dz=0.0, n=300, noise=3e-6, outliers=0.2, turn=2 * np.pi, seed=0):
+    rng = np.random.default_rng(seed)
+    theta = np.linspace(0, turn, n) + 1.0  # any origin
+    tau = exact_tau(theta - 1.0, d=d, beta0=beta0, d_x=d_x, distance=dist, dz=dz, c=C) + rng.normal(0, noise, n)
+    bad = rng.random(n) < outliers  # reflections: anywhere in the physical range
+    tau[bad] = rng.uniform(-d / C, d / C, bad.sum())
+    return theta, tau
+
+
+def test_fit_recovers_d_and_the_bearing_from_a_noisy_turn():
+    theta, tau = _turn()
+    fit = fit_turn(theta, tau, c=C, d_x=0.1)
+    assert fit.d == pytest.approx(0.25, rel=0.003)
+    assert not fit.swapped and fit.bearing == pytest.approx(0.3, abs=0.01)
+    assert fit.d_x is None and fit.near_field == pytest.approx(0.1 / 1.5, abs=0.01)  # D_x / l, l unknown
+    assert fit.inliers >= 0.75 * fit.windows and fit.residual < 5e-6
+
+
+def test_swapped_channels_are_found_and_d_is_unchanged():
+    theta, tau = _turn(beta0=-0.5)
+    fit = fit_turn(theta, -tau, c=C, d_x=0.1)
+    assert fit.swapped and fit.d == pytest.approx(0.25, rel=0.003)
+    assert fit.bearing == pytest.approx(-0.5, abs=0.01)  # in the true channel order
+
+
+def test_with_the_distance_and_height_d_x_and_the_elevation_are_fitted():
+    theta, tau = _turn(d=0.31, d_x=0.07, dist=1.2, dz=0.3)
+    fit = fit_turn(theta, tau, c=C, d_x=0.1, distance=1.2, dz=0.3)
+    assert fit.exact and fit.d == pytest.approx(0.31, rel=0.002)
+    assert fit.d_x == pytest.approx(0.07, abs=0.005)
+    # ignoring the height, the turn measures A cos(elevation): d about 3 % small here
+    assumed = fit_turn(theta, tau, c=C, d_x=0.1)
+    assert assumed.d == pytest.approx(0.31 * math.cos(math.atan2(0.3, 1.2)), rel=0.01)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"turn": math.radians(120)}, "turned only 120 deg"),
+        ({"outliers": 0.7}, "windows fit one source|scatter"),
+        ({"noise": 60e-6, "outliers": 0.0}, "scatter"),
+    ],
+)
+def test_a_poor_turn_is_refused(kwargs, message):
+    theta, tau = _turn(**kwargs)
+    with pytest.raises(CalibrationRefused, match=message):
+        fit_turn(theta, tau, c=C, d_x=0.1)
+
+
+def test_follow_curve_finds_the_source_under_stronger_clutter():
+    """Each window's GCC: a weak peak on the source's curve, a stronger one elsewhere in half of them."""
+    rng = np.random.default_rng(3)
+    theta = np.linspace(0, 2 * np.pi, 200)
+    lag_step = 1.0 / (RATE * 8)
+    reach = int(np.ceil(1.0 / C / lag_step))
+    lags = np.arange(-reach, reach + 1)
+    truth = 0.2 / C * np.sin(0.7 - theta)
+    corr = rng.normal(0, 0.02, (200, lags.size))
+    for k, t in enumerate(truth):
+        corr[k] += 0.3 * np.exp(-0.5 * ((lags - t / lag_step) / 6) ** 2)
+        if k % 2:
+            corr[k] += 0.6 * np.exp(-0.5 * ((lags - rng.uniform(-reach, reach)) / 6) ** 2)
+    picks = follow_curve(theta, corr, lag_step)
+    ok = np.isfinite(picks)
+    assert ok.mean() > 0.9
+    assert np.median(np.abs(picks[ok] - truth[ok])) < 2e-6
+
+
+def test_the_stage_listens_then_turns_then_stops_and_refuses_silence():
+    stage = CalibrateStage(TurnPlan(rate=math.radians(30), settle=1.0))
+    rng = np.random.default_rng(0)
+    t = 0
+    with pytest.raises(CalibrationRefused, match="no steady source"):
+        for _ in range(400):
+            samples = (rng.standard_normal((2400, 2)) * 300).astype(np.int16)  # independent noise: no source
+            out = stage.process(Message("/audio", t, Audio(t, RATE, samples)))
+            assert all(m.record.omega == 0 for m in out if m.topic == "/cmd_vel")  # never a turn
+            stage.odometry(Odometry(t, 0, 0, 0), t)
+            t += 50_000_000
+    assert stage.phase == "settle"
+
+
+def test_the_stage_refuses_a_robot_that_does_not_turn():
+    stage = CalibrateStage(TurnPlan(rate=math.radians(45), settle=0.5))
+    x = _delayed_noise(5.0, n=2400 * 400 + 2048)
+    t, commanded = 0, []
+    with pytest.raises(CalibrationRefused, match="did not turn"):
+        for k in range(400):
+            samples = (x[k * 2400 : (k + 1) * 2400] * 3000).astype(np.int16)
+            out = stage.process(Message("/audio", t, Audio(t, RATE, samples)))
+            commanded += [m.record.omega for m in out if m.topic == "/cmd_vel"]
+            stage.odometry(Odometry(t, 0, 0, 0), t)  # the odometry never moves
+            t += 50_000_000
+    assert max(commanded) == pytest.approx(math.radians(45))
