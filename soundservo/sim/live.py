@@ -20,6 +20,7 @@ import fcntl
 import logging
 import math
 import os
+import select
 import stat
 import sys
 import termios
@@ -90,6 +91,7 @@ def serve_world(
             for msg in truth_messages(scenario, t_mid, pose, labels, desired):
                 writer.write(msg)
             y = renderer.render(k * block, block, pose, scenario.source_positions(t_mid / _NS))
+            y = scenario.rig.apply(y, k * block, scenario.seed)  # the card's faults, if the scenario has any
             # a sound card delivers a block once its last sample has been captured
             time.sleep(max(0.0, t0 + (k + 1) * block / rate - time.monotonic()))
             for msg in capture.push(y):
@@ -125,11 +127,13 @@ def _wait_drained(fd: int | None, limit: int) -> None:
     if fd is None:
         return
     unread = array.array("i", [0])
+    gone = select.poll()
+    gone.register(fd, select.POLLERR)  # a pipe whose reader has closed: its unread bytes stay forever
     while True:
         try:
             fcntl.ioctl(fd, termios.FIONREAD, unread)
         except OSError:
             return
-        if unread[0] <= limit:
-            return
+        if unread[0] <= limit or gone.poll(0):
+            return  # drained, or nobody reads any more (the next write fails: the world ends)
         time.sleep(0.002)
