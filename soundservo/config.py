@@ -85,6 +85,7 @@ def build_config(cls: type[C], *layers: tuple[str, dict[str, Any] | None]) -> C:
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     values: dict[str, Any] = {}
+    origin: dict[str, str] = {}  # the layer each value came from
     for source, mapping in layers:
         for key, value in (mapping or {}).items():
             name = key.replace("-", "_")
@@ -92,11 +93,13 @@ def build_config(cls: type[C], *layers: tuple[str, dict[str, Any] | None]) -> C:
                 raise BadInput(f"{source}: unknown setting {key!r} (known: {', '.join(sorted(fields))})")
             # an explicit None (a log's parameters) is kept; options not given are dropped before
             values[name] = None if value is None else _coerce(value, hints[name], f"{source}: {key}")
+            origin[name] = source
     given = [source for source, mapping in layers if mapping]
     where = given[-1] if given else cls.__name__
     try:
         return cls(**values)
     except BadInput as err:  # the config's own range checks do not know where the values came from
+        where = origin.get(str(err).split(" ", 1)[0], where)  # a bound's message starts with its field
         raise err if str(err).startswith(where) else BadInput(f"{where}: {err}") from err
     except (ValueError, TypeError) as err:
         raise BadInput(f"{where}: {err}") from err

@@ -126,15 +126,34 @@ def setting(
     return dataclasses.field(default=default, metadata={_KEY: decl})
 
 
-def derived(default: Any, *, source: str, help: str, unit: str = "") -> Any:
+def derived(
+    default: Any,
+    *,
+    source: str,
+    help: str,
+    unit: str = "",
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+) -> Any:
     """Declare a field filled from another table (`source`) by `soundservo.pipeline`; no preset sets it."""
-    decl = Setting(default, default, help, unit, kind="derived", source=source)
+    decl = Setting(default, default, help, unit, ge, gt, le, lt, kind="derived", source=source)
     return dataclasses.field(default=default, metadata={_KEY: decl})
 
 
-def run_value(default: Any, *, help: str, unit: str = "") -> Any:
+def run_value(
+    default: Any,
+    *,
+    help: str,
+    unit: str = "",
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+) -> Any:
     """Declare a value of one run (the goal, the number of sources): set by options, never by a preset."""
-    decl = Setting(default, default, help, unit, kind="run")
+    decl = Setting(default, default, help, unit, ge, gt, le, lt, kind="run")
     return dataclasses.field(default=default, metadata={_KEY: decl})
 
 
