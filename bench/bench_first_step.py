@@ -32,7 +32,7 @@ Run: python bench/bench_first_step.py [--seeds 0:40] [--tdoa-preset default|pape
 "default" = the dataclass defaults (for two sources: the voiced anchor from the audio, then selection
 "coactivity" for the other, N = multi_windows = 150); "coact N=150" = the same without the anchor (the
 default before it);
-"coact" = selection "coactivity" with that N (init_cluster module docstring); "paper"/"score" =
+"coact" = selection "coactivity" with that N (soundservo/stages/init_cluster/selection.py); "paper"/"score" =
 selection "best" (the K best-scored clusters: "paper N=40" is the default before the co-activity).
 Tuning seeds: 0-39; report seeds: 1000-1039 (say which in the README).
 """
@@ -59,20 +59,20 @@ from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener  # n
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
 
 SAMPLE = rooms.SAMPLE
-NONE = {"anchor": "none"}  # the peaks alone (every rule before the voiced anchor)
-BEST = {"selection": "best", **NONE}  # the K best-scored clusters (the paper; the default before the co-activity)
+COACT = {"selection": "coactivity"}  # the peaks alone (every rule before the voiced anchor)
+BEST = {"selection": "best"}  # the K best-scored clusters (the paper; the default before the co-activity)
 VARIANTS = {  # name: InitClusterConfig fields on top of sources=2 (all given but "default")
     "default": {},
     "paper N=40": {**BEST},
     "paper N=100": {**BEST, "windows": 100},
     "score N=40": {**BEST, "weighting": "score"},
     "score N=100": {**BEST, "weighting": "score", "windows": 100},
-    "coact N=40": {"selection": "coactivity", "multi_windows": 40, **NONE},
-    "coact N=100": {"selection": "coactivity", "multi_windows": 100, **NONE},
-    "coact N=150": {"selection": "coactivity", "multi_windows": 150, **NONE},  # the default before the anchor
-    "coact N=200": {"selection": "coactivity", "multi_windows": 200, **NONE},
-    "coact score N=100": {"selection": "coactivity", "weighting": "score", "multi_windows": 100, **NONE},
-    "coact N=150 E=1": {"selection": "coactivity", "multi_windows": 150, "energy_contrast": 1.0, **NONE},
+    "coact N=40": {**COACT, "multi_windows": 40},
+    "coact N=100": {**COACT, "multi_windows": 100},
+    "coact N=150": {**COACT, "multi_windows": 150},  # the default before the anchor
+    "coact N=200": {**COACT, "multi_windows": 200},
+    "coact score N=100": {**COACT, "weighting": "score", "multi_windows": 100},
+    "coact N=150 E=1": {**COACT, "multi_windows": 150, "energy_contrast": 1.0},
     "anchor N=100": {"multi_windows": 100},  # the voiced anchor with fewer / more windows
     "anchor N=200": {"multi_windows": 200},
     "anchor E=0": {"anchored_energy_contrast": 0.0},  # the energy cue's weight with the anchor

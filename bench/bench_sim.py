@@ -92,7 +92,7 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
     "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
     "first-n100": (None, lambda scenario: {"init_cluster": {"multi_windows": 100}}),
-    "first-no-anchor": (None, lambda scenario: {"init_cluster": {"anchor": "none"}}),  # before the voiced anchor
+    "first-no-anchor": (None, lambda scenario: {"init_cluster": {"selection": "coactivity"}}),  # before the anchor
     "first-no-onset": (None, lambda scenario: {"init_cluster": {"anchored_onset_weight": 0.0, "onset_weight": 0.0}}),
     "first-n200": (None, lambda scenario: {"init_cluster": {"multi_windows": 200}}),
     "first-onset-0.5": (None, lambda scenario: {"init_cluster": {"onset_weight": 0.5}}),  # one source, before

@@ -1,4 +1,4 @@
-"""Bench: the two-source first step with a turn in place (issue 11; `soundservo.stages.turn`).
+"""Bench: the two-source first step with a turn in place (issue 11; `soundservo.stages.init_cluster.turn`).
 
 The robot listens still for N windows, then turns in place (+turn, -turn and back, at a constant rate)
 for M more windows; the init-cluster stage pools every window at the heading it started at, each
@@ -41,8 +41,8 @@ from soundservo.log.records import Audio, Message, Odometry, TdoaPeaks  # noqa: 
 from soundservo.log.topics import AUDIO, ODOM, PEAKS  # noqa: E402
 from soundservo.sim.scenario import load_scenario  # noqa: E402
 from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage  # noqa: E402
+from soundservo.stages.init_cluster.turn import turn_profile  # noqa: E402
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal  # noqa: E402
-from soundservo.stages.turn import turn_profile  # noqa: E402
 
 
 def headings(config: InitClusterConfig, period: float):

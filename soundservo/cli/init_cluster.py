@@ -13,100 +13,10 @@ __all__ = ["command"]
 
 @click.command("init-cluster")
 @input_log()
-@field_option("init_cluster", "sources", help="K, the number of sources.")
-@field_option(
-    "init_cluster",
-    "windows",
-    help="N, windows to cluster for one source (or --selection best): the first step listens N x 53 ms (40: 2.1 s).",
-)
-@field_option(
-    "init_cluster",
-    "multi_windows",
-    help="N for two or more sources with --selection coactivity (150: the first step listens 8.0 s; the "
-    "co-activity needs the longer record).",
-)
-@field_option("init_cluster", "threshold", help="Clustering distance (samples at the processing rate).")
-@field_option(
-    "init_cluster",
-    "weighting",
-    help="Cluster score: rank = frequency / (1 + 0.5 mean rank) (the paper); score = the members' summed "
-    "GCC-PHAT scores / N (their confidences).",
-)
-@field_option(
-    "init_cluster",
-    "selection",
-    help="How K >= 2 clusters are chosen: best = the K best-scored (the paper); coactivity = the most "
-    "direct-looking cluster (highest mean peak score) of each group of clusters that rise and fall together "
-    "(one source's direct path and reflections), so a reflection is not taken for the second source.",
-)
-@field_option("init_cluster", "candidates", help="With --selection coactivity: the best-scored clusters considered.")
-@field_option(
-    "init_cluster",
-    "energy_contrast",
-    help="With --selection coactivity: weight of the energy cue (two sources follow the windows' energy "
-    "differently, a source and its reflections alike); 0 = off.",
-)
-@field_option(
-    "init_cluster",
-    "anchor",
-    help="Two or more sources: harmonic = also read the log's /audio (tdoa passes it through) and take a "
-    "voice's TDOA, found from the bins at its pitch harmonics, as one of the sources (a talker next to "
-    "broadband noise is often in no window's peaks); none = the peaks alone (the paper).",
-)
-@field_option(
-    "init_cluster",
-    "min_voicing",
-    help="With --anchor harmonic: the voicing (share of the most harmonic frames whose pitch continues the "
-    "frame before's) under which no voice is heard and the peaks alone decide (noise 0.07-0.23, speech 0.55+).",
-)
-@field_option(
-    "init_cluster",
-    "anchored_energy_contrast",
-    help="With a voiced anchor: weight of the energy cue in choosing the other sources (the voice drives "
-    "the windows' energy; a second source's peaks give way to it, its reflections do not); 0 = off.",
-)
-@field_option(
-    "init_cluster",
-    "anchored_onset_weight",
-    help="With a voiced anchor: power of each other cluster's onset correlation (how strongly its TDOA is "
-    "heard in the 8 ms frames where the sound's power rises: the direct sound leads its reflections) in "
-    "its directness; 0 = off.",
-)
-@field_option(
-    "init_cluster",
-    "turned_onset_weight",
-    help="The same power when the first step turned (the onset evidence pooled over the headings).",
-)
-@field_option(
-    "init_cluster",
-    "turned_anchor_reach",
-    help="When the first step turned: the voiced anchor's co-activity is read at the cluster nearest it "
-    "within this many thresholds (its own source's peaks), not at its TDOA; 0 = at its TDOA (a still first "
-    "step always).",
-)
-@field_option(
-    "init_cluster",
-    "onset_weight",
-    help="One source: power of each cluster's onset correlation (also read from /audio) in its score, the "
-    "best product chosen (the direct sound leads its reflections at every onset); 0 = the best-scored "
-    "cluster (the paper).",
-)
-@field_option(
-    "init_cluster",
-    "turn",
-    help="Two or more sources: after the N still windows the robot turns in place to +TURN, -TURN and back "
-    "(deg; servo and sim command it) while the first step listens --turn-windows more, every window taken "
-    "back to the start heading with its heading from /odom (an image whose floor and ceiling reflections "
-    "pile up in one peak at the start heading splits as the robot turns); 0 = still (the paper).",
-)
-@field_option("init_cluster", "turn_windows", help="Windows heard while turning (150: 8.0 s, 15 deg/s at 30 deg).")
-@field_option(
-    "init_cluster",
-    "straight_onset",
-    help="Turning: a cluster at tau = 0 is a source straight ahead, not the artefact, when it stays there in "
-    "the windows turned 5 deg or more (the artefact turns with the robot) and its onset correlation is at least "
-    "this times the best other cluster's (a preset or --config with none: always excluded).",
-)
+@field_option("init_cluster", "sources")
+@field_option("init_cluster", "windows")
+@field_option("init_cluster", "selection")
+@field_option("init_cluster", "turn")
 @click.option(
     "--keep-zero", is_flag=True, default=None, help="Accept a cluster at tau = 0 (normally excluded as an artefact)."
 )
@@ -130,21 +40,14 @@ def command(
 ) -> None:
     """Cluster the /tdoa/peaks of LOG (the sources still) and write /tdoa/init.
 
-    Clusters are scored by frequency / (1 + 0.5 mean rank): how often a TDOA appears, and how high
-    among a window's peaks (or, with --weighting score, by the summed GCC-PHAT scores of their peaks).
-    The robot must stay still during the N windows. With two or more sources the robot then turns in
-    place (--turn, default 30 deg each way and back over --turn-windows, 8 s) and every window is taken
-    back to the heading the first step started at, its heading from LOG's /odom (a log without /odom
-    is taken as heard still: all its windows pooled as they are). The K chosen consistent clusters,
-    ascending, are the sources' labels: by default (--selection coactivity) no two of them rise and
-    fall together, so a source's reflection is not taken for a second source.
-    With two or more sources and /audio in LOG (`tdoa` copies it by default), a voice heard in the
-    same seconds is one of the K (--anchor harmonic): its TDOA from the bins at its pitch harmonics,
-    the others chosen among the clusters as above, each weighed by its onset correlation (how strongly
-    its TDOA is heard where the sound's power rises: the direct sound leads its reflections). One
-    source with /audio: the best-scored clusters reranked by that onset correlation (--onset-weight).
-    Without a voice, or without /audio, the peaks alone.
-    A cluster at tau = 0 (electrical noise, a fan on the axis) is excluded unless --keep-zero.
+    Clusters are scored by how often a TDOA appears and how high among a window's peaks (the paper).
+    With two or more sources the robot turns in place after the still windows (--turn; LOG's /odom
+    gives each window's heading; without /odom the windows are taken as heard still), and --selection
+    says how the K are chosen: best = the K best-scored (the paper); coactivity = no two chosen that
+    rise and fall together (a source's reflection is not a second source); anchored (default) = a
+    voice heard in LOG's /audio is one source, the others by co-activity. One source with /audio: the
+    best-scored clusters reranked by their onsets. Every other setting is in a --config file's
+    [init_cluster] table (`soundservo presets`). A cluster at tau = 0 is excluded unless --keep-zero.
     """
     from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
     from soundservo.stages.init_cluster import InitClusterStage
@@ -187,14 +90,13 @@ def _print_table(stage: object) -> None:
 
     from soundservo.stages.init_cluster import directness, evidence
 
-    peaks, config = stage.first.windows, stage.config  # type: ignore[attr-defined]
-    a = peaks[0].a  # (A of the input's microphone pair)
+    heard = stage.evidence  # type: ignore[attr-defined]
+    a = heard.windows[0].a  # (A of the input's microphone pair)
     shown = clusters[:8]
-    # what --selection coactivity weighs
+    # what the co-activity and the onset cue weigh
     centres = np.array([c.tdoa for c in shown])
-    series = evidence(peaks, centres, config.threshold_s)
-    onsets = stage.listener.onset_correlation(peaks)  # type: ignore[attr-defined]  # what the choice weighs
-    onset = [f"{v:.3f}" for v in onsets(centres)] if onsets is not None else ["-"] * len(shown)
+    series = evidence(heard.windows, centres, heard.threshold)
+    onset = [f"{v:.3f}" for v in heard.onsets(centres)] if heard.onsets is not None else ["-"] * len(shown)
     for c, direct, on in zip(shown, directness(series), onset, strict=True):
         bearing = math.degrees(math.asin(max(-1.0, min(1.0, c.tdoa / a))))
         note = "yes" if round(c.tdoa, 12) in chosen else ("artefact (tau=0)" if c.artefact else "")

@@ -42,8 +42,8 @@ from soundservo.stages.control import (
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import FirstStep, InitClusterConfig
+from soundservo.stages.init_cluster.turn import turn_profile
 from soundservo.stages.track import Tracker, TrackerConfig, window_dt
-from soundservo.stages.turn import turn_profile
 
 TURN_GAIN = 1.0  # 1/s, the first step's turn: heading error (rad) fed back from odometry to omega
 

@@ -13,8 +13,8 @@ from soundservo.stages.init_cluster import InitClusterConfig
 
 
 def test_set_pairs_become_config_fields() -> None:
-    got = overrides(["turned_anchor_reach=0", "straight_onset=null", "anchor=none", "candidates=12"])
-    assert got == {"turned_anchor_reach": 0, "straight_onset": None, "anchor": "none", "candidates": 12}
+    got = overrides(["turned_anchor_reach=0", "straight_onset=null", "selection=coactivity", "candidates=12"])
+    assert got == {"turned_anchor_reach": 0, "straight_onset": None, "selection": "coactivity", "candidates": 12}
     config = InitClusterConfig(sources=2, **got)
     assert config.turned_anchor_reach == 0 and config.straight_onset is None and config.candidates == 12
     assert overrides([]) == {}

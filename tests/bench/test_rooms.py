@@ -64,7 +64,7 @@ def test_a_room_with_the_speech_silent_is_the_bursts_alone(room):
     voice silent, the whole-signal GCC-PHAT of the simulator's render peaks at the bursts' TDOA, and the
     voiced anchor hears no voice in it (it does in the room with the voice); the same through
     pyroomacoustics."""
-    from soundservo.stages.harmonic import HarmonicEvidence
+    from soundservo.stages.init_cluster.harmonic import HarmonicEvidence
 
     _, bursts = rooms.truth(room)[0] * rooms.RATE
     silent = dataclasses.replace(room, speaks=False)
@@ -77,7 +77,7 @@ def test_a_room_with_the_speech_silent_is_the_bursts_alone(room):
     assert abs(_gcc_phat_peaks(ism, 16)[0] - bursts) <= 0.5
     heard = []
     for x in (both, alone, ism):
-        evidence = HarmonicEvidence(rooms.RATE)
+        evidence = HarmonicEvidence(rooms.RATE, rooms.D / rooms.C)
         evidence.push(x)
         heard.append(bool(np.isfinite(evidence.anchor(rooms.D / rooms.C, 0.4, 0.0).tdoa)))
     assert heard == [True, False, False]

@@ -23,7 +23,7 @@ def _init(path: Path) -> np.ndarray:
 def test_init_cluster_anchors_on_the_voice_of_the_logs_audio(run_cli, tmp_path, caplog):
     """capture --wav -> tdoa (which keeps /audio) -> init-cluster --sources 2: the voice (+6 samples,
     next to a white noise 3 dB louder at -9) and the noise; the table says the anchor. Without /audio
-    (tdoa --no-passthrough) a warning says the peaks alone decide, and --anchor none is the same."""
+    (tdoa --no-passthrough) a warning says the peaks alone decide, and --selection coactivity is the same."""
     wav = tmp_path / "scene.wav"
     sf.write(wav, scene(seconds=9.0, rate=48000), 48000, subtype="PCM_16")
     audio, peaks, bare = tmp_path / "a.mcap", tmp_path / "p.mcap", tmp_path / "bare.mcap"
@@ -37,22 +37,27 @@ def test_init_cluster_anchors_on_the_voice_of_the_logs_audio(run_cli, tmp_path, 
     res = run_cli("init-cluster", bare, "--sources", "2", "-o", tmp_path / "j.mcap")
     assert res.exit_code == 0 and "no /audio" in caplog.text and "bare.mcap" in caplog.text
     caplog.clear()
-    res = run_cli("init-cluster", peaks, "--sources", "2", "--anchor", "none", "-o", tmp_path / "k.mcap")
+    res = run_cli("init-cluster", peaks, "--sources", "2", "--selection", "coactivity", "-o", tmp_path / "k.mcap")
     assert res.exit_code == 0 and "no /audio" not in caplog.text and "anchor" not in res.stderr
     np.testing.assert_array_equal(_init(tmp_path / "j.mcap"), _init(tmp_path / "k.mcap"))
-    assert "--anchor [harmonic|none]" in run_cli("init-cluster", "--help").output
+    assert "--selection [best|coactivity|anchored]" in run_cli("init-cluster", "--help").output
 
 
 def test_init_cluster_shows_and_takes_the_onset_cue(run_cli, tmp_path):
     """The table gives each cluster's onset correlation when a voice was heard (a dash without /audio);
-    --anchored-onset-weight sets the cue's power (0 = off) and is in --help and the log's metadata."""
+    a --config file's anchored_onset_weight sets the cue's power (0 = off) and is in the log's metadata;
+    a bad one is refused in one line naming the file, the table and the key. Settings beyond the run's
+    few live in --config files: the command line has no option for them."""
     wav = tmp_path / "scene.wav"
     sf.write(wav, scene(seconds=9.0), 16000, subtype="PCM_16")
     audio, peaks, bare = tmp_path / "a.mcap", tmp_path / "p.mcap", tmp_path / "bare.mcap"
     assert run_cli("capture", "--wav", wav, "-o", audio).exit_code == 0
     assert run_cli("tdoa", audio, "-o", peaks).exit_code == 0
     assert run_cli("tdoa", audio, "--no-passthrough", "-o", bare).exit_code == 0
-    res = run_cli("init-cluster", peaks, "--sources", "2", "--anchored-onset-weight", "0", "-o", tmp_path / "i.mcap")
+    off, bad = tmp_path / "off.toml", tmp_path / "bad.toml"
+    off.write_text("[init_cluster]\nanchored_onset_weight = 0.0\n")
+    bad.write_text("[init_cluster]\nanchored_onset_weight = -1.0\n")
+    res = run_cli("init-cluster", peaks, "--sources", "2", "--config", off, "-o", tmp_path / "i.mcap")
     assert res.exit_code == 0 and "onset" in res.stderr
     rows = [line for line in res.stderr.splitlines() if "yes" in line]
     assert len(rows) == 1 and "-" not in rows[0].split("│")[7]  # a number in the onset column
@@ -64,9 +69,12 @@ def test_init_cluster_shows_and_takes_the_onset_cue(run_cli, tmp_path):
     res = run_cli("init-cluster", bare, "--sources", "2", "-o", tmp_path / "j.mcap")
     rows = [line for line in res.stderr.splitlines() if "yes" in line]
     assert rows and all(row.split("│")[7].strip() == "-" for row in rows)
-    res = run_cli("init-cluster", peaks, "--sources", "2", "--anchored-onset-weight", "-1", "-o", tmp_path / "k.mcap")
-    assert res.exit_code == 2 and "anchored_onset_weight" in res.stderr
-    assert "--anchored-onset-weight" in run_cli("init-cluster", "--help").output
+    res = run_cli("init-cluster", peaks, "--sources", "2", "--config", bad, "-o", tmp_path / "k.mcap")
+    assert res.exit_code == 2 and not (tmp_path / "k.mcap").exists()
+    (line,) = res.stderr.strip().splitlines()
+    assert line == f"Error: {bad}: [init_cluster]: anchored_onset_weight must be >= 0, got -1.0"
+    usage = run_cli("init-cluster", "--help").output
+    assert "--anchored-onset-weight" not in usage and "--multi-windows" not in usage and "--keep-zero" in usage
 
 
 def test_init_cluster_reads_a_turn_from_the_logs_odometry(run_cli, tmp_path):
@@ -92,8 +100,9 @@ def test_init_cluster_reads_a_turn_from_the_logs_odometry(run_cli, tmp_path):
                 theta = math.radians(3.0) * math.sin(math.pi * max(0, windows - 100) / 60)
                 w.write(Message("/odom", m.log_time, Odometry(m.log_time, 0.0, 0.0, theta)))
             w.write(m)
-    args = ("--sources", "2", "--multi-windows", "100", "--turn-windows", "60")
-    res = run_cli("init-cluster", turned, *args, "-o", tmp_path / "i.mcap")
+    config = tmp_path / "first.toml"
+    config.write_text("[init_cluster]\nmulti_windows = 100\nturn_windows = 60\n")
+    res = run_cli("init-cluster", turned, "--sources", "2", "--config", config, "-o", tmp_path / "i.mcap")
     assert res.exit_code == 0, res.stderr
     np.testing.assert_allclose(_init(tmp_path / "i.mcap"), [-9 * SAMPLE, 6 * SAMPLE], atol=1.0 * SAMPLE)
     onset_column = [line.split("│")[7].strip() for line in res.stderr.splitlines() if line.count("│") >= 9]

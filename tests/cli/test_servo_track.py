@@ -101,12 +101,13 @@ def test_init_cluster_not_enough_sources(run_cli, peaks_log, tmp_path):
     assert res.exit_code == 2
     # Two sources listen multi_windows (150) windows: the log's 60 are all clustered.
     assert "1 consistent TDOA in 60 windows" in res.stderr and "second source playing" in res.stderr
-    res = run_cli(
-        "init-cluster", peaks_log, "--sources", "2", "--multi-windows", "40", "--turn", "0", "-o", tmp_path / "j.mcap"
-    )
+    shorter, turning = tmp_path / "shorter.toml", tmp_path / "turning.toml"
+    shorter.write_text("[init_cluster]\nmulti_windows = 40\n")
+    turning.write_text("[init_cluster]\nmulti_windows = 40\nturn_windows = 10\n")
+    res = run_cli("init-cluster", peaks_log, "--sources", "2", "--config", shorter, "--turn", "0",
+                  "-o", tmp_path / "j.mcap")  # fmt: skip
     assert res.exit_code == 2 and "1 consistent TDOA in 40 windows" in res.stderr
-    res = run_cli("init-cluster", peaks_log, "--sources", "2", "--multi-windows", "40", "--turn-windows", "10",
-                  "-o", tmp_path / "k.mcap")  # fmt: skip
+    res = run_cli("init-cluster", peaks_log, "--sources", "2", "--config", turning, "-o", tmp_path / "k.mcap")
     assert res.exit_code == 2 and "1 consistent TDOA in 50 windows" in res.stderr
 
 

@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from soundservo.errors import BadInput
-from soundservo.stages import harmonic
-from soundservo.stages.harmonic import HarmonicEvidence
+from soundservo.stages.init_cluster import constants, harmonic
+from soundservo.stages.init_cluster.harmonic import HarmonicEvidence
 from soundservo.stages.tdoa import StreamingResampler
 
 RATE = 16000
@@ -69,12 +69,12 @@ def test_the_voice_is_found_next_to_louder_broadband_noise(noise_db: float, boun
     (measured: 0.07 / 0.17 / 0.34 samples at -6 / 0 / +3 dB), hence the bounds."""
     x = scene(noise_db=noise_db)
     assert plain_gcc_best(x) == pytest.approx(-9.0 * SAMPLE, abs=0.1 * SAMPLE)  # PHAT hears the noise
-    ev = HarmonicEvidence(RATE)
+    ev = HarmonicEvidence(RATE, A)
     ev.push(x)
     anchor = ev.anchor(A, min_voicing=0.4)
     assert anchor.found and anchor.voicing > 0.5
     assert anchor.tdoa == pytest.approx(6.0 * SAMPLE, abs=bound * SAMPLE)
-    assert anchor.frames == (x.shape[0] - harmonic.FRAME) // harmonic.HOP + 1
+    assert anchor.frames == (x.shape[0] - constants.VOICE_FRAME) // constants.VOICE_HOP + 1
 
 
 @pytest.mark.parametrize("colour", [0.0, 1.0, 2.0])
@@ -86,23 +86,23 @@ def test_noise_of_any_colour_is_no_voice(colour: float) -> None:
     f[0] = f[1]
     w = np.fft.irfft(np.fft.rfft(rng.standard_normal(n)) / f ** (colour / 2), n)
     x = delayed(w / np.abs(w).max() * 0.3, 4.0 * SAMPLE)
-    ev = HarmonicEvidence(RATE)
+    ev = HarmonicEvidence(RATE, A)
     ev.push(np.round(x * 32767).astype(np.int16))
     anchor = ev.anchor(A, min_voicing=0.4)
     assert not anchor.found and anchor.voicing < 0.3
 
 
 def test_no_audio_or_silence_is_no_voice() -> None:
-    anchor = HarmonicEvidence(RATE).anchor(A, min_voicing=0.4)
+    anchor = HarmonicEvidence(RATE, A).anchor(A, min_voicing=0.4)
     assert not anchor.found and anchor.frames == 0
-    ev = HarmonicEvidence(RATE)
+    ev = HarmonicEvidence(RATE, A)
     ev.push(np.zeros((3 * RATE, 2), dtype=np.int16))  # a muted card: flat, every frame "continues"
     anchor = ev.anchor(A, min_voicing=0.4)
     assert not anchor.found and anchor.voicing == 0.0 and anchor.frames > 0
 
 
 def test_bad_audio_is_refused_with_a_message() -> None:
-    ev = HarmonicEvidence(RATE)
+    ev = HarmonicEvidence(RATE, A)
     with pytest.raises(BadInput, match="2 channels, got shape"):
         ev.push(np.zeros((100, 4), dtype=np.int16))
     bad = np.zeros((100, 2))
@@ -113,7 +113,7 @@ def test_bad_audio_is_refused_with_a_message() -> None:
 
 def test_48_khz_audio_gives_the_same_anchor() -> None:
     x = scene(rate=48000)
-    ev = HarmonicEvidence(48000)
+    ev = HarmonicEvidence(48000, A)
     ev.push(x)
     assert ev.anchor(A, min_voicing=0.4).tdoa == pytest.approx(6.0 * SAMPLE, abs=0.25 * SAMPLE)
 
@@ -122,7 +122,7 @@ def test_the_zero_zone_and_the_aperture_bound_the_anchor() -> None:
     """A voice at tau = 0 (straight ahead) is found, and not taken when the tau = 0 zone is excluded;
     the anchor stays within the aperture plus one sample."""
     x = scene(tau_voice=0.0, tau_noise=9.0 * SAMPLE)
-    ev = HarmonicEvidence(RATE)
+    ev = HarmonicEvidence(RATE, A)
     ev.push(x)
     assert abs(ev.anchor(A, 0.4).tdoa) <= 0.25 * SAMPLE  # (pulled off 0 by the contrast, see above)
     kept = ev.anchor(A, 0.4, exclude=0.25 * SAMPLE).tdoa
@@ -133,9 +133,9 @@ def test_the_zero_zone_and_the_aperture_bound_the_anchor() -> None:
 @given(cuts=st.lists(st.integers(1, 9000), min_size=1, max_size=12))
 def test_streaming_equals_batch(cuts: list[int]) -> None:
     x = scene(seconds=2.0)
-    whole = HarmonicEvidence(RATE)
+    whole = HarmonicEvidence(RATE, A)
     whole.push(x)
-    parts = HarmonicEvidence(RATE)
+    parts = HarmonicEvidence(RATE, A)
     edges = np.unique(np.clip(np.cumsum(cuts), 0, x.shape[0]))
     for a, b in zip(np.r_[0, edges], np.r_[edges, x.shape[0]], strict=True):
         parts.push(x[a:b])
@@ -153,13 +153,13 @@ def test_streaming_equals_batch(cuts: list[int]) -> None:
 def test_onset_weight_is_the_new_share_of_each_bins_power(power: np.ndarray, split: int) -> None:
     """Brute force: 1 - mean(power of the ONSET frames before) / power, clipped to [0, 1], frame 0 = 1,
     the same when the frames arrive in two batches."""
-    ev = HarmonicEvidence(RATE)
+    ev = HarmonicEvidence(RATE, A)
     ev._recent = np.zeros((0, power.shape[1]))  # three bins instead of a frame's 257
     split = min(split, power.shape[0])
     got = np.vstack([ev._onset(power[:split]), ev._onset(power[split:])])
     want = np.empty_like(power)
     for t in range(power.shape[0]):
-        before = power[max(t - harmonic.ONSET, 0) : t]
+        before = power[max(t - constants.VOICE_ONSET, 0) : t]
         mean = before.mean(axis=0) if t else np.zeros(power.shape[1])
         want[t] = np.clip(1 - mean / power[t], 0, 1)
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)  # (running sums: rounding ~1e-10)
@@ -176,18 +176,53 @@ def test_moving_average_against_a_convolution(values: list[float], width: int) -
 
 def test_a_pure_harmonic_comb_gives_its_pitch() -> None:
     """One frame of harmonics of 150 Hz: the harmonicity is highest at f0 = 150 Hz (+-2 Hz grid)."""
-    t = np.arange(harmonic.FRAME * 8) / RATE
+    t = np.arange(constants.VOICE_FRAME * 8) / RATE
     x = sum(np.sin(2 * np.pi * 150 * k * t) / k for k in range(1, 26))
-    ev = HarmonicEvidence(RATE)
-    frames = np.stack([x[: harmonic.FRAME]] * 2, axis=1)[None] * ev._window[None, :, None]
+    ev = HarmonicEvidence(RATE, A)
+    frames = np.stack([x[: constants.VOICE_FRAME]] * 2, axis=1)[None] * ev._window[None, :, None]
     spec = np.fft.rfft(frames, axis=1)
     logp = np.log(np.abs(spec[..., 0]) ** 2 * 2 + 1e-20)
-    white = logp - harmonic._moving_average(logp, harmonic.SMOOTH)
+    white = logp - harmonic._moving_average(logp, constants.SMOOTH)
     hs = (white[:, ev._table] * ev._valid).sum(axis=-1) / ev._valid.sum(axis=-1)
-    assert abs(harmonic.F0[int(np.argmax(hs[0]))] - 150) <= 2
+    assert abs(constants.F0[int(np.argmax(hs[0]))] - 150) <= 2
 
 
 def test_the_resampler_is_the_tdoa_stages() -> None:
     """48 kHz input goes through the same polyphase filter as the TDOA stage's (no new resampler)."""
-    ev = HarmonicEvidence(48000)
-    assert isinstance(ev._resampler, StreamingResampler) and HarmonicEvidence(RATE)._resampler is None
+    ev = HarmonicEvidence(48000, A)
+    assert isinstance(ev._resampler, StreamingResampler) and HarmonicEvidence(RATE, A)._resampler is None
+
+
+@settings(max_examples=50, deadline=None)
+@given(d=st.floats(0.01, 2.0), c=st.floats(300.0, 360.0))
+def test_the_lag_grid_follows_the_pair(d: float, c: float) -> None:
+    """The harmonic curve's lags: a symmetric 1/4-sample grid reaching the anchor's search (A + 1 sample)
+    and at most one step past A + LAG_MARGIN samples; the paper's pair has the +-1 ms grid of 64 steps."""
+    a = d / c
+    lags = harmonic.lag_grid(a)
+    np.testing.assert_array_equal(lags, -lags[::-1])
+    np.testing.assert_allclose(np.diff(lags), SAMPLE / constants.LAG_STEP, rtol=1e-9)
+    assert a + constants.ANCHOR_REACH * SAMPLE <= lags[-1] < a + (constants.LAG_MARGIN + 0.25) * SAMPLE
+    assert harmonic.lag_grid(A).size == 129 and harmonic.lag_grid(A)[-1] == 1e-3
+
+
+def test_a_wider_pair_hears_a_voice_beyond_a_millisecond() -> None:
+    """d = 0.5 m (A = 1.46 ms): a voice at 20 samples (1.25 ms, beyond 0.34 m / c = 0.99 ms) next to
+    louder noise is found, by the evidence and by the first step's listener built from [model] d and c.
+    Evidence built for the paper's pair refuses the wider pair's peaks instead of capping the search."""
+    from soundservo.log.records import Audio
+    from soundservo.stages.init_cluster import InitClusterConfig, VoiceListener
+
+    wide = 0.5 / 343.0
+    x = scene(tau_voice=20.0 * SAMPLE, tau_noise=-9.0 * SAMPLE)
+    ev = HarmonicEvidence(RATE, wide)
+    ev.push(x)
+    anchor = ev.anchor(wide)
+    assert anchor.tdoa > 0.34 / 343.0 and anchor.tdoa == pytest.approx(20.0 * SAMPLE, abs=0.5 * SAMPLE)
+    listener = VoiceListener(InitClusterConfig(sources=2, d=0.5))
+    listener.listen(Audio(0, RATE, x))
+    assert listener.evidence is not None and listener.evidence.anchor(wide).tdoa == anchor.tdoa
+    narrow = HarmonicEvidence(RATE, A)
+    narrow.push(x)
+    with pytest.raises(BadInput, match=r"^the peaks' A = 1457.7 us is beyond the A = 903.8 us \(d / c of \[model\]\)"):
+        narrow.anchor(wide)

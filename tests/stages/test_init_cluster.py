@@ -18,14 +18,15 @@ from soundservo.stages.init_cluster import (
     InitClusterConfig,
     InitClusterStage,
     VoiceListener,
-    _best_set,
+    best_set,
     cluster_peaks,
     coactivity,
     evidence,
     init_cluster,
 )
+from soundservo.stages.init_cluster.constants import RANK_WEIGHT
+from soundservo.stages.init_cluster.turn import turned
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
-from soundservo.stages.turn import turned
 
 RATE = 16000.0
 A = 0.31 / 343.0
@@ -109,9 +110,10 @@ def test_empty_windows_count_as_windows_without_peaks() -> None:
 def test_more_frequent_beats_better_ranked_as_documented() -> None:
     # Cluster P: rank 0 in 50 % of windows (score 0.5); Q: rank 1 in every window (1 / 1.5 = 0.67).
     peaks = [_window(i, [2 * SAMPLE, -6 * SAMPLE] if i % 2 else [9 * SAMPLE, -6 * SAMPLE]) for i in range(40)]
-    best = cluster_peaks(peaks, InitClusterConfig(rank_weight=0.5, weighting="rank"))
-    assert best[0].tdoa == -6 * SAMPLE and best[0].score == pytest.approx(1 / 1.5)
-    assert init_cluster(peaks, InitClusterConfig(rank_weight=3.0, weighting="rank")).tdoa[0] != -6 * SAMPLE
+    best = cluster_peaks(peaks, InitClusterConfig(weighting="rank"))
+    assert RANK_WEIGHT == 0.5 and best[0].tdoa == -6 * SAMPLE and best[0].score == pytest.approx(1 / 1.5)
+    assert [c.score for c in best[1:3]] == pytest.approx([0.5, 0.5])  # P and its twin at +9, rank 0
+    assert init_cluster(peaks, InitClusterConfig(weighting="rank")).tdoa[0] == -6 * SAMPLE
 
 
 def test_score_weighting_prefers_strong_peaks_and_sums_the_scores() -> None:
@@ -249,10 +251,10 @@ def test_evidence_is_the_nearest_member_score_per_window() -> None:
 @pytest.mark.parametrize(
     ("config", "message"),
     [
-        (dict(selection="loudest"), "selection must be"),
-        (dict(candidates=0), "candidates must be at least 1"),
-        (dict(multi_windows=0), "multi_windows must be at least 1"),
-        (dict(sources=0), "at least 1"),
+        (dict(selection="loudest"), "^selection must be 'best' or 'coactivity' or 'anchored', got 'loudest'$"),
+        (dict(candidates=0), "^candidates must be >= 1, got 0$"),
+        (dict(multi_windows=0), "^multi_windows must be >= 1, got 0$"),
+        (dict(sources=0), "^sources must be >= 1, got 0$"),
         (dict(sources=4), "more than the 3 peaks per window"),
     ],
 )
@@ -478,7 +480,8 @@ def test_the_stage_anchors_on_the_voice_it_hears_in_the_audio() -> None:
     # the stage emits at the end of input, 9 windows into the turn's 150)
     assert stage.listener.evidence.frames <= (peaks[149].stamp * RATE / 1e9) / 256
     assert out.record.windows == len(peaks) > 150
-    for config in (InitClusterConfig(sources=1, onset_weight=0.0), InitClusterConfig(sources=2, anchor="none")):  # type: ignore[arg-type]
+    peaks_alone = (InitClusterConfig(sources=1, onset_weight=0.0), InitClusterConfig(sources=2, selection="coactivity"))  # type: ignore[arg-type]
+    for config in peaks_alone:
         plain = InitClusterStage(config)
         assert plain.topics - {"/odom"} == {"/tdoa/peaks"}
         assert len(list(run_stage(plain, msgs))) == 1
@@ -491,8 +494,8 @@ def test_the_stage_anchors_on_the_voice_it_hears_in_the_audio() -> None:
     assert np.min(np.abs(init.record.tdoa[0] - np.array([-9.0, 6.0]) * SAMPLE)) <= 0.5 * SAMPLE
     assert one.listener.onsets is not None and one.listener.onsets.weight > 0
     assert one.listener.evidence is None and one.listener.anchor is None
-    with pytest.raises(BadInput, match="anchor"):
-        InitClusterConfig(anchor="pitch")  # type: ignore[arg-type]
+    with pytest.raises(BadInput, match="selection"):
+        InitClusterConfig(selection="pitch")  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -522,8 +525,8 @@ def test_over_a_turn_the_anchors_evidence_is_read_at_its_own_cluster(seed: int) 
     peaks, where = loud_and_steady(150, seed)
     off, s2, r = where["s1"] + 1.3 * SAMPLE, where["s2"], where["reflection"]
     config = InitClusterConfig(sources=2)
-    at_anchor = _best_set(peaks, np.r_[off, s2, r], 2, 1, config.anchored_energy_contrast, config.threshold_s)
-    at_cluster = _best_set(peaks, np.r_[where["s1"], s2, r], 2, 1, config.anchored_energy_contrast, config.threshold_s)
+    at_anchor = best_set(peaks, np.r_[off, s2, r], 2, 1, config.anchored_energy_contrast, config.threshold_s)
+    at_cluster = best_set(peaks, np.r_[where["s1"], s2, r], 2, 1, config.anchored_energy_contrast, config.threshold_s)
     assert at_anchor == [0, 2] and at_cluster == [0, 1]  # the trap: where the series is read decides
     windows = [turned(p, 1e-6) for p in peaks]
     init = init_cluster(windows, config, anchor=off)

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from test_harmonic import delayed
 
 from soundservo.errors import BadInput
-from soundservo.stages.onsets import OnsetEvidence
+from soundservo.stages.init_cluster.onsets import OnsetEvidence
 
 RATE = 16000
 SAMPLE = 1.0 / RATE

@@ -317,7 +317,7 @@ def test_two_sources_first_step_turns_in_place_and_gives_the_start_headings_tdoa
     sources = [(2.0, 1.7), (2.5, -1.2)]
     start = (0.0, 0.0, 0.2)
     robot = Unicycle(pose=start, limits=Limits(0.3, math.radians(45)), accel=Accel(0.5, 2.0), latency=0.03)
-    config = InitClusterConfig(sources=2, anchor="none", multi_windows=30, turn=20.0)  # the turn's 150 windows
+    config = InitClusterConfig(sources=2, selection="coactivity", multi_windows=30, turn=20.0)  # the turn's 150 windows
     truth = sorted(_exact_tdoa(start, s) for s in sources)
     stage = ServoStage(ServoConfig(desired=tuple(truth)), TrackerConfig(), init_config=config)
     headings, cmds, inits = [], [], []

@@ -14,8 +14,8 @@ from soundservo.log.records import Message, Odometry, TdoaPeaks
 from soundservo.sim.geometry import exact_tdoa
 from soundservo.stages.base import run_stage
 from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage, init_cluster
-from soundservo.stages.onsets import OnsetEvidence
-from soundservo.stages.turn import from_reference, heading_change, to_reference, turn_profile, turned
+from soundservo.stages.init_cluster.onsets import OnsetEvidence
+from soundservo.stages.init_cluster.turn import from_reference, heading_change, to_reference, turn_profile, turned
 
 D, C, D_X = 0.31, 343.0, 0.1
 A = D / C
@@ -132,7 +132,7 @@ def _turning_scene(n_still: int, n_turn: int, turn_deg: float, seed: int) -> tup
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_stage_pools_a_turn_at_the_heading_it_started_at(seed):
-    config = InitClusterConfig(sources=2, anchor="none", multi_windows=30, turn=20.0, turn_windows=60)
+    config = InitClusterConfig(sources=2, selection="coactivity", multi_windows=30, turn=20.0, turn_windows=60)
     msgs, truth = _turning_scene(30, 60, 20.0, seed)
     (out,) = run_stage(InitClusterStage(config), msgs)
     assert out.record.windows == 90
@@ -147,14 +147,14 @@ def test_the_stage_pools_a_turn_at_the_heading_it_started_at(seed):
 def test_a_turned_window_counts_its_peaks_once():
     p = TdoaPeaks(1, np.array([1e-4, -2e-4]), np.array([1.0, 0.5]), A)
     with pytest.raises(Exception, match="3 sources is more than the 2 peaks"):
-        init_cluster([turned(p, 0.1)] * 5, InitClusterConfig(sources=3, anchor="none"))
+        init_cluster([turned(p, 0.1)] * 5, InitClusterConfig(sources=3, selection="coactivity"))
 
 
 def test_the_turn_is_two_sources_only_and_validated():
     assert InitClusterConfig(sources=2).turning and InitClusterConfig(sources=2).window_count == 300
     assert not InitClusterConfig(sources=1).turning and InitClusterConfig(sources=1).window_count == 40
     assert InitClusterConfig(sources=2, turn=0.0).window_count == 150
-    with pytest.raises(Exception, match="turn must be 0-45 deg"):
+    with pytest.raises(Exception, match=r"^turn must be \[0, 45\], got 90.0$"):
         InitClusterConfig(sources=2, turn=90.0)
 
 
@@ -192,7 +192,7 @@ def _onsets_peaking_at(tau0: float):
     ids=["source-ahead", "artefact", "no-onsets", "off"],
 )
 def test_a_turn_tells_a_source_straight_ahead_from_the_tau_0_artefact(ahead, onset_at, straight_onset, chosen_zero):
-    config = InitClusterConfig(sources=2, anchor="none", turn=20.0, straight_onset=straight_onset)
+    config = InitClusterConfig(sources=2, selection="coactivity", turn=20.0, straight_onset=straight_onset)
     windows = _zero_zone_windows(ahead)
     out = init_cluster(windows, config, onsets=_onsets_peaking_at(onset_at))
     left, right = A * math.sin(math.radians(40)), A * math.sin(math.radians(-20))

@@ -1,33 +1,12 @@
-"""Onset evidence for the first step: how strongly each delay is heard at the sound's onsets.
+"""The onset evidence: how strongly each delay is heard at the sound's onsets.
 
-Beyond the paper (issue 11); used by init_cluster for one source (the best-scored clusters reranked)
-and for the other sources beside a voiced anchor. The co-activity rule of the first step tells two
-sources apart, but not the direct path of the second source from its own reflections when that source
-never stops (the paper's noise bursts, 25 ms on and 25 ms off, are in every 53 ms window): its
-family's members then co-vary only by who wins a window's peaks, and a weak member that shows when the
-voice pauses looks more "other" than the direct path heard through it. One source's clusters have the
-same trouble: a strong reflection scores as well as the direct path. What does tell a direct path from
-its reflections is precedence: at an onset the direct sound arrives first and its reflections
-milliseconds later.
-
-Over the first step's audio (16 kHz), per 8 ms frame (128 samples, Hann, a hop of 4 ms):
-
-    1. the frame's power P(t) over 500 Hz-8 kHz, both channels (summed over the bins, so a stationary
-       noise's bin-by-bin fluctuations do not make onsets);
-    2. its onset weight w(t) = max(0, 1 - mean(P(t - 4), P(t - 3), P(t - 2)) / P(t)): the share of its power
-       that is new against the frames 8-16 ms before (0 for the first four frames);
-    3. the weighted sum of the PHAT cross-spectrum X_right X_left^* / |.| over the frames.
-
-The onset correlation at a delay tau is the real part of that sum steered to tau, over its bins and its
-total weight: 1 = every onset frame a pure delay tau. It is linear in the frames, so it streams (a few
-dozen complex numbers), and blocks of any size give the same result. The frame, band and reference
-were set before measuring; the hop was then chosen among eight settings on the tuning rooms of
-bench/bench_first_step.py (README, "First step").
-
-While the robot turns in place (the first step's turn, `soundservo.stages.turn`), each block comes with
-the robot's turn from the reference heading; the sums are kept per turn (0.25 deg bins: at most 0.07
-samples of TDOA at 16 kHz) and read at each delay's TDOA at that turn, under both front/back
-hypotheses, the better kept.
+A source's direct sound reaches the microphones before its reflections, so at an onset (a frame whose
+power rises over the frames 8-16 ms before it) the direct path's delay dominates. Per 8 ms frame over
+500 Hz-8 kHz, the PHAT cross-spectrum weighted by the share of the frame's power that is new is summed;
+the onset correlation at a delay is that sum steered to it (1 = every onset a pure delay there). It is
+linear in the frames, so it streams. Over the first step's turn each block comes with the robot's turn
+from the start heading: the sums are kept per turn and read at each delay's TDOA at that turn, under
+both front/back hypotheses (`turn.from_reference`), the better kept.
 """
 
 from __future__ import annotations
@@ -35,16 +14,17 @@ from __future__ import annotations
 import numpy as np
 
 from soundservo.errors import BadInput
-from soundservo.stages.harmonic import RATE  # the first step's analysis rate (the caller resamples)
-from soundservo.stages.turn import from_reference
+from soundservo.stages.init_cluster.constants import (  # the caller resamples to RATE
+    ONSET_BACK,
+    ONSET_BAND,
+    ONSET_FRAME,
+    ONSET_HOP,
+    RATE,
+    TURN_BIN,
+)
+from soundservo.stages.init_cluster.turn import from_reference
 
 __all__ = ["OnsetEvidence"]
-
-FRAME = 128  # samples (8 ms)
-HOP = 64  # samples (4 ms)
-BACK = (2, 4)  # the reference frames: hops 2-4 before (their power's mean)
-BAND = (500.0, 8000.0)  # Hz
-TURN_BIN = np.radians(0.25)  # rad, the turns the sums are kept apart by
 
 
 class OnsetEvidence:
@@ -52,11 +32,11 @@ class OnsetEvidence:
 
     def __init__(self) -> None:
         self._buffer = np.zeros((0, 2))
-        self._window = np.hanning(FRAME)
-        freq = np.fft.rfftfreq(FRAME, 1.0 / RATE)
-        self._band = (freq >= BAND[0]) & (freq <= BAND[1])
+        self._window = np.hanning(ONSET_FRAME)
+        freq = np.fft.rfftfreq(ONSET_FRAME, 1.0 / RATE)
+        self._band = (freq >= ONSET_BAND[0]) & (freq <= ONSET_BAND[1])
         self.freq = freq[self._band]  # Hz, the bins summed
-        self._history = np.zeros(0)  # the last BACK[1] frames' powers
+        self._history = np.zeros(0)  # the last ONSET_BACK[1] frames' powers
         self._seen = 0  # frames analysed so far
         self._cross = np.zeros(self.freq.size, dtype=complex)  # still (at the reference heading)
         self._weight = 0.0
@@ -84,12 +64,12 @@ class OnsetEvidence:
         if not np.all(np.isfinite(x)):
             raise BadInput("/audio for the onset evidence holds NaN or infinite samples")
         self._buffer = np.concatenate([self._buffer, x])
-        n = (self._buffer.shape[0] - FRAME) // HOP + 1
+        n = (self._buffer.shape[0] - ONSET_FRAME) // ONSET_HOP + 1
         if n <= 0:
             return
-        starts = np.arange(n) * HOP
-        frames = self._buffer[starts[:, None] + np.arange(FRAME)[None, :]] * self._window[None, :, None]
-        self._buffer = self._buffer[n * HOP :]
+        starts = np.arange(n) * ONSET_HOP
+        frames = self._buffer[starts[:, None] + np.arange(ONSET_FRAME)[None, :]] * self._window[None, :, None]
+        self._buffer = self._buffer[n * ONSET_HOP :]
         spec = np.fft.rfft(frames, axis=1)[:, self._band]  # (F, bins, 2)
         left, right = spec[..., 0], spec[..., 1]
         power = (np.abs(left) ** 2 + np.abs(right) ** 2).sum(axis=1)
@@ -104,18 +84,18 @@ class OnsetEvidence:
         self._weight += float(w.sum())
 
     def _onset(self, power: np.ndarray) -> np.ndarray:
-        """Onset weight of each new frame (F,): the share of its power new against hops BACK before."""
+        """Onset weight of each new frame (F,): the share of its power new against hops ONSET_BACK before."""
         history = np.concatenate([self._history, power])
         t = self._seen + np.arange(power.size)  # the frames' indices in the whole stream
         i = self._history.size + np.arange(power.size)  # and in `history`
-        ok = t >= BACK[1]
-        lags = np.arange(BACK[0], BACK[1] + 1)
+        ok = t >= ONSET_BACK[1]
+        lags = np.arange(ONSET_BACK[0], ONSET_BACK[1] + 1)
         before = np.zeros(power.size)
         before[ok] = history[i[ok, None] - lags[None, :]].mean(axis=1)
         w = np.zeros(power.size)
         live = ok & (power > 0)
         w[live] = np.maximum(0.0, 1.0 - before[live] / power[live])
-        self._history = history[-BACK[1] :]
+        self._history = history[-ONSET_BACK[1] :]
         self._seen += power.size
         return w
 

@@ -1,63 +1,49 @@
-"""Harmonic anchoring for the first step: the TDOA of a voiced source from the bins at its pitch harmonics.
+"""The voiced anchor: the TDOA of a voiced source from the bins at its pitch harmonics.
 
-Beyond the paper (issue 11). Next to a broadband source (the paper's noise bursts, a fan, a vacuum
-cleaner), a talker loses the GCC-PHAT peaks: PHAT gives every bin the same weight, and the broadband
-source owns the bins between the speech's harmonics and every bin above them, so in a reverberant room
-the speech's direct path is among a window's peaks in under half of the windows, and often not among
-the clusters at all. Voiced speech tells its own bins apart: its power sits at the harmonics of its
-pitch f0. Over the first step's audio (the robot and the sources still), per 32 ms frame:
-
-    1. the log power spectrum of the two channels, minus its 9-bin (280 Hz) moving average: what stands
-       out of the local spectrum, whatever its tilt (a fan's or a pink noise's slope is not a harmonic);
-    2. the harmonicity h(f0) = the mean of (1) at k f0 up to 4 kHz, for f0 = 80-320 Hz; the frame's
-       h = max over f0, its f0 the argmax;
-    3. each bin's onset weight, the share of its power that is new over the 4 frames before (the direct
-       sound leads an onset, its reverberation follows, as the TDOA stage's `onset_frames`);
-    4. the PHAT cross-spectrum X_right X_left^* / |.|, steered to every lag tau of a 1/4-sample grid over
-       +-1 ms: summed over the frame's harmonic bins (k f0 from 300 Hz to 4 kHz) weighted by their onset
-       weight, and over all its bins weighted likewise.
-
-At the end, the 30 % most harmonic frames are the voiced ones; the harmonic curve is the h-weighted
-mean of their harmonic sums, minus half the mean of every frame's all-bin sum (a broadband source that
-leaks into the harmonic bins is there too, and there relatively weaker). Its maximum, parabola-refined,
-is the voiced source's TDOA, unless the voicing is under `min_voicing`. The voicing is the share of the
-voiced frames whose f0 continues the frame before's (within 6 Hz): a voice's pitch glides, a noise's
-best f0 jumps at random (noise of any colour, in a room or arriving as one pure delay: 0.07-0.23; a
-talker next to the noise bursts: 0.55-0.95; measured on bench/rooms.py's tuning rooms and on white,
-pink and brown noise; the harmonicity itself does not separate them, its maximum over f0 of a noise
-periodogram reaches 0.8 when both channels carry the same noise). Every constant here was chosen on
-the tuning rooms 0-39 of bench/bench_first_step.py (see the README).
-
-Streaming: `push` takes the audio in blocks of any size (resampled to 16 kHz by the TDOA stage's
-polyphase resampler, whose output does not depend on the blocks), frames are analysed as they complete,
-and `anchor` may be asked at any time; the result does not depend on how the audio was cut.
+Next to a broadband source (noise bursts, a fan) a talker loses the GCC-PHAT peaks: PHAT weighs every
+bin alike and the broadband source owns the bins between the harmonics. Voiced speech marks its own
+bins: its power sits at k f0. Per 32 ms frame: the whitened log spectrum, the harmonicity of each
+pitch candidate, each bin's onset weight, and the PHAT cross-spectrum of the frame's harmonic bins
+(and of all its bins) steered to every lag of a 1/4-sample grid over A = d / c plus a margin. The most
+harmonic frames' curve, minus half the all-bin curve, peaks at the voice's TDOA when the pitch glides
+as a voice's does (a noise's best f0 jumps). Blocks of any size give the same frames.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from soundservo.errors import BadInput
+from soundservo.stages.init_cluster.constants import (
+    ANCHOR_REACH,
+    CONTRAST,
+    F0,
+    F_MAX,
+    F_MIN,
+    GLIDE,
+    LAG_MARGIN,
+    LAG_STEP,
+    MIN_HARMONICITY,
+    MIN_VOICING,
+    RATE,
+    SMOOTH,
+    VOICE_FRAME,
+    VOICE_HOP,
+    VOICE_ONSET,
+    VOICED,
+)
 from soundservo.stages.tdoa import StreamingResampler
 
-__all__ = ["RATE", "HarmonicAnchor", "HarmonicEvidence", "as_float"]
+__all__ = ["HarmonicAnchor", "HarmonicEvidence", "as_float", "lag_grid"]
 
-RATE = 16000  # Hz, the analysis rate
-FRAME = 512  # samples (32 ms): harmonics 31 Hz apart are resolved for f0 >= 80 Hz
-HOP = FRAME // 2
-F0 = np.arange(80.0, 320.0, 2.0)  # Hz, the pitch candidates
-F_MAX = 4000.0  # Hz, highest harmonic used (voiced speech has little harmonic power above)
-F_MIN = 300.0  # Hz, lowest harmonic used for the TDOA (below, the GCC peak is too wide; a fan hums)
-SMOOTH = 9  # bins of the moving average the log spectrum is whitened by
-ONSET = 4  # frames of the onset weight
-VOICED = 0.3  # share of the frames taken as voiced (the most harmonic ones)
-CONTRAST = 0.5  # weight of the all-bin curve subtracted from the harmonic one
-GLIDE = 6.0  # Hz, the largest f0 change between two frames 16 ms apart that counts as the same voice
-MIN_HARMONICITY = 0.3  # the voiced frames' mean harmonicity under which nothing is voiced (silence: 0)
-MAX_LAG = 1e-3  # s, the lag grid's half width (any pair up to 0.34 m apart)
-_LAGS = np.arange(-round(MAX_LAG * RATE * 4), round(MAX_LAG * RATE * 4) + 1) / (4.0 * RATE)  # s
+
+def lag_grid(a: float) -> np.ndarray:
+    """The harmonic curve's lags (s): a 1/4-sample grid over |tau| <= A + LAG_MARGIN samples, A = d / c (s)."""
+    half = math.ceil((a * RATE + LAG_MARGIN) * LAG_STEP)
+    return np.arange(-half, half + 1) / (LAG_STEP * RATE)
 
 
 @dataclass(frozen=True)
@@ -66,8 +52,8 @@ class HarmonicAnchor:
 
     Attributes:
         tdoa: its TDOA (s), or NaN if there was no voice (`voicing` under the threshold) or no audio.
-        voicing: share of the voiced frames whose pitch continues the frame before's (0..1; noise
-            0.07-0.23, a talker next to noise bursts 0.55 or more).
+        voicing: share of the voiced frames whose pitch continues the frame before's (0..1; a voice's
+            glides, a noise's jumps).
         frames: how many 32 ms frames the evidence holds.
     """
 
@@ -99,7 +85,7 @@ def _harmonic_table(n_bins: int) -> tuple[np.ndarray, np.ndarray]:
     k = np.arange(1, int(F_MAX // F0[0]) + 1)
     freq = F0[:, None] * k[None, :]
     valid = freq <= F_MAX
-    idx = np.minimum(np.round(freq * FRAME / RATE).astype(int), n_bins - 1)
+    idx = np.minimum(np.round(freq * VOICE_FRAME / RATE).astype(int), n_bins - 1)
     return np.where(valid, idx, 0), valid
 
 
@@ -114,21 +100,23 @@ def _moving_average(p: np.ndarray, width: int) -> np.ndarray:
 class HarmonicEvidence:
     """Accumulates the harmonic evidence of two-channel audio (module docstring); streaming."""
 
-    def __init__(self, rate: int) -> None:
-        """`rate`: the audio's sample rate (Hz); it is resampled to 16 kHz."""
+    def __init__(self, rate: int, a: float) -> None:
+        """`rate`: the audio's sample rate (Hz; resampled to 16 kHz); `a` = d / c (s) of the pair."""
         self._resampler = None if rate == RATE else StreamingResampler(rate, RATE)
         self._buffer = np.zeros((0, 2))
-        self._window = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(FRAME) / FRAME)  # periodic Hann
-        freq = np.fft.rfftfreq(FRAME, 1.0 / RATE)
-        self._steer = np.exp(2j * np.pi * freq[None, :] * _LAGS[:, None])  # (lags, bins)
+        self._window = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(VOICE_FRAME) / VOICE_FRAME)  # periodic Hann
+        freq = np.fft.rfftfreq(VOICE_FRAME, 1.0 / RATE)
+        self.a = a  # s, the A the lag grid was built for
+        self.lags = lag_grid(a)  # s
+        self._steer = np.exp(2j * np.pi * freq[None, :] * self.lags[:, None])  # (lags, bins)
         self._table, self._valid = _harmonic_table(freq.size)
         self._usable = freq[self._table] >= F_MIN  # harmonic entries used for the TDOA
-        self._recent = np.zeros((0, freq.size))  # power of the last ONSET frames
+        self._recent = np.zeros((0, freq.size))  # power of the last VOICE_ONSET frames
         self._h: list[np.ndarray] = []  # per batch of frames: harmonicity (F,), best f0 (F,)
         self._f0: list[np.ndarray] = []
         self._harmonic: list[np.ndarray] = []  # onset-weighted harmonic-bin sums (F, lags), their weights (F,)
         self._harmonic_w: list[np.ndarray] = []
-        self._all = np.zeros(_LAGS.size)  # onset-weighted all-bin sum over every frame so far, its weight
+        self._all = np.zeros(self.lags.size)  # onset-weighted all-bin sum over every frame so far, its weight
         self._all_w = 0.0
 
     @property
@@ -145,12 +133,12 @@ class HarmonicEvidence:
         if self._resampler is not None:
             x = self._resampler.process(x)
         self._buffer = np.concatenate([self._buffer, x])
-        n = (self._buffer.shape[0] - FRAME) // HOP + 1
+        n = (self._buffer.shape[0] - VOICE_FRAME) // VOICE_HOP + 1
         if n <= 0:
             return
-        starts = np.arange(n) * HOP
-        frames = self._buffer[starts[:, None] + np.arange(FRAME)[None, :]]  # (F, FRAME, 2)
-        self._buffer = self._buffer[n * HOP :]
+        starts = np.arange(n) * VOICE_HOP
+        frames = self._buffer[starts[:, None] + np.arange(VOICE_FRAME)[None, :]]  # (F, VOICE_FRAME, 2)
+        self._buffer = self._buffer[n * VOICE_HOP :]
         self._analyse(np.fft.rfft(frames * self._window[None, :, None], axis=1))
 
     def _analyse(self, spec: np.ndarray) -> None:
@@ -177,22 +165,22 @@ class HarmonicEvidence:
         self._all_w += float(onset.sum())
 
     def _onset(self, power: np.ndarray) -> np.ndarray:
-        """Share of each bin's power that is new over the ONSET frames before it (F, bins), in [0, 1]."""
+        """Share of each bin's power that is new over the VOICE_ONSET frames before it (F, bins), in [0, 1]."""
         history = np.concatenate([self._recent, power])
         t = np.arange(self._recent.shape[0], history.shape[0])
         total, count = np.zeros(power.shape), np.zeros(t.size)
-        for j in range(1, ONSET + 1):  # the frames before, summed one by one (exact, whatever the range)
+        for j in range(1, VOICE_ONSET + 1):  # the frames before, summed one by one (exact, whatever the range)
             ok = t - j >= 0
             total[ok] += history[t[ok] - j]
             count += ok
         before = total / np.maximum(count, 1)[:, None]
-        self._recent = history[-ONSET:]
+        self._recent = history[-VOICE_ONSET:]
         return np.clip(1.0 - before / np.maximum(power, 1e-30), 0.0, 1.0)
 
     def curve(self) -> tuple[np.ndarray, np.ndarray, float]:
         """The harmonic curve (module docstring) on its lag grid: (lags s, values, voicing); NaNs if empty."""
         if not self._h:
-            return _LAGS, np.full(_LAGS.size, np.nan), float("nan")
+            return self.lags, np.full(self.lags.size, np.nan), float("nan")
         h, f0 = np.concatenate(self._h), np.concatenate(self._f0)
         voiced = h >= np.quantile(h, 1.0 - VOICED)
         continues = np.r_[False, np.abs(np.diff(f0)) <= GLIDE]
@@ -202,16 +190,26 @@ class HarmonicEvidence:
         broadband = self._all / max(self._all_w, 1e-20)
         # digital silence has a flat spectrum: every frame's best f0 the same, "continuous", harmonicity 0
         voicing = float(np.mean(continues[voiced])) if np.mean(wh) >= MIN_HARMONICITY else 0.0
-        return _LAGS, harmonic - CONTRAST * broadband, voicing
+        return self.lags, harmonic - CONTRAST * broadband, voicing
 
-    def anchor(self, a: float, min_voicing: float, exclude: float = 0.0) -> HarmonicAnchor:
-        """The voiced source's TDOA within |tau| <= a + 1 sample (s), |tau| > `exclude` (s; the tau = 0
-        artefact zone), or NaN when the voicing is under `min_voicing` or there is no audio."""
+    def anchor(self, a: float, min_voicing: float = MIN_VOICING, exclude: float = 0.0) -> HarmonicAnchor:
+        """The voiced source's TDOA within |tau| <= a + ANCHOR_REACH samples (s), |tau| > `exclude` (s; the
+        tau = 0 artefact zone), or NaN when the voicing is under `min_voicing` or there is no audio.
+
+        Raises:
+            BadInput: `a` (the peaks' d / c) reaches beyond the lag grid this evidence was built for.
+        """
+        reach = a + ANCHOR_REACH / RATE
+        if reach > self.lags[-1]:
+            raise BadInput(
+                f"the peaks' A = {a * 1e6:.1f} us is beyond the A = {self.a * 1e6:.1f} us (d / c of [model]) the "
+                "voice was listened for: set [model] d and c as the tdoa stage had them"
+            )
         lags, values, voicing = self.curve()
         frames = self.frames
         if not voicing >= min_voicing:  # also NaN
             return HarmonicAnchor(float("nan"), voicing, frames)
-        allowed = (np.abs(lags) <= a + 1.0 / RATE) & (np.abs(lags) > exclude)
+        allowed = (np.abs(lags) <= reach) & (np.abs(lags) > exclude)
         if not allowed.any():
             return HarmonicAnchor(float("nan"), voicing, frames)
         v = np.where(allowed, values, -np.inf)

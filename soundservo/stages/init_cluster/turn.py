@@ -1,31 +1,19 @@
-"""The first step's turn in place: TDOAs heard at one heading, taken to another (issue 11).
+"""The first step's turn in place: TDOAs heard at one heading, taken to another.
 
-Beyond the paper. With two still sources, a still robot cannot tell a source's direct path from one of
-its images that scores as well (paper-b's bursts at 3 m: their image in the wall behind the robot sits
-near tau = 0, where its floor and ceiling reflections share its TDOA and add up in one peak). When the
-robot turns in place, each image's TDOA moves by its own amount and its vertical family splits; the
-direct path stays one source. So after its still windows the first step turns the robot slowly in place
-(+turn, -turn and back, `InitClusterConfig.turn`) and pools the evidence of every window at the heading
-the first step started at (the reference), the heading of each window taken from /odom.
-
-Far-field model (the source's range and height unknown): a source at bearing beta is heard at
-tau = A sin(beta) (up to the sign convention), and turning the robot by delta (rad, CCW) makes its
-bearing beta - delta. A TDOA tau heard with the robot turned by delta from the reference was, at the
-reference,
+A still robot cannot tell a source's direct path from an image that scores as well; when it turns in
+place each image's TDOA moves by its own amount and an image's vertical family (floor and ceiling
+reflections piled in one peak) splits, while the direct path stays one source. So after its still
+windows the first step turns (+turn, -turn and back) and takes every window to the heading it started
+at (the reference). Far field (range and height unknown): tau = A sin(beta), and a turn by delta (rad,
+CCW) makes the bearing beta - delta, so a TDOA heard turned was, at the reference,
 
     tau_ref = A sin(asin(tau / A) + delta)   (the source in front of the pair) or
-              A sin(asin(tau / A) - delta)   (behind it),
+              A sin(asin(tau / A) - delta)   (behind it);
 
-and two microphones cannot say which: every window's peaks are taken to the reference under both
-hypotheses (`TurnedPeaks`, twice as many peaks, both copies with the peak's rank and score), and
-evidence curves of a delay (the onset correlation) are read at `from_reference` under both, the better
-kept. The true hypothesis stays put over the turn, the mirror one moves by 2 A cos(beta) delta and does
-not cluster. Against the simulator's exact near-field TDOA (microphones 0.1 m ahead of the axle, turns
-up to 30 deg, 400,000 random sources): the worst error is 0.36 samples at 16 kHz for sources 2-4 m
-away at the microphones' height, 0.64 for sources 3-4 m away and up to 0.3 m above them, 0.94 at 2-4 m
-(99 % of them within 0.3 samples), 1.9 at 1.5-4 m and up to 0.5 m above; the height shrinks |tau| (by
-cos(elevation)) and the model does not know it, which matters most near the microphone axis. The tests
-check the first three bounds.
+two microphones cannot say which, so every peak is kept under both hypotheses (`TurnedPeaks`). The
+true one stays put over the turn; the mirror one moves by 2 A cos(beta) delta and does not cluster. A
+source above the microphones shrinks |tau| by cos(elevation), which the model does not know
+(tests/stages/test_turn.py bounds the error against the exact geometry; docs/benchmarks.md).
 """
 
 from __future__ import annotations
