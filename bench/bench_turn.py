@@ -1,4 +1,4 @@
-"""Bench: the two-source first step with a turn in place (`soundservo.stages.turn`).
+"""Bench: the two-source first step with a turn in place (`soundservo.stages.init_cluster.turn`).
 
 The robot listens still for N windows, then turns in place (+turn, -turn and back, at a constant rate)
 for M more windows; the init-cluster stage pools every window at the heading it started at, each
@@ -39,8 +39,8 @@ from soundservo.log.records import Audio, Message, Odometry, TdoaPeaks
 from soundservo.log.topics import AUDIO, ODOM, PEAKS
 from soundservo.sim.scenario import load_scenario
 from soundservo.stages.init_cluster import InitClusterConfig, InitClusterStage
+from soundservo.stages.init_cluster.turn import turn_profile
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
-from soundservo.stages.turn import turn_profile
 
 
 def headings(config: InitClusterConfig, period: float):

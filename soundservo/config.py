@@ -96,6 +96,7 @@ def build_config(cls: type[C], *layers: tuple[str, Mapping[str, Any] | None]) ->
     fields = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     values: dict[str, Any] = {}
     groups: dict[str, list[tuple[str, Mapping[str, Any]]]] = {}
+    origin: dict[str, str] = {}  # the layer each value came from
     for source, mapping in layers:
         for key, value in (mapping or {}).items():
             name = key.replace("-", "_")
@@ -108,6 +109,7 @@ def build_config(cls: type[C], *layers: tuple[str, Mapping[str, Any] | None]) ->
                 continue
             # an explicit None (a log's parameters) is kept; options not given are dropped before
             values[name] = None if value is None else _coerce(value, hints[name], f"{source}: {key}")
+            origin[name] = source
     for name, sub_layers in groups.items():
         values[name] = build_config(hints[name], *sub_layers)
     given = [source for source, mapping in layers if mapping]
@@ -115,6 +117,7 @@ def build_config(cls: type[C], *layers: tuple[str, Mapping[str, Any] | None]) ->
     try:
         return cls(**values)
     except BadInput as err:  # the config's own range checks do not know where the values came from
+        where = origin.get(str(err).split(" ", 1)[0], where)  # a bound's message starts with its field
         raise err if str(err).startswith(where) else BadInput(f"{where}: {err}") from err
     except (ValueError, TypeError) as err:
         raise BadInput(f"{where}: {err}") from err

@@ -42,8 +42,8 @@ from soundservo.stages.control import (
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster import FirstStep, InitClusterConfig
+from soundservo.stages.init_cluster.turn import turn_profile
 from soundservo.stages.track import Tracker, TrackerConfig, make_tracker, window_dt
-from soundservo.stages.turn import turn_profile
 
 TURN_GAIN = 1.0  # 1/s, the first step's turn: heading error (rad) fed back from odometry to omega
 
@@ -244,7 +244,7 @@ class ServoStage:
 
     def _turn_command(self) -> CmdVel:
         """The first step's command after its latest window: zero while it listens still, then the turn
-        in place (`stages.turn.turn_profile`, its heading error from odometry fed back)."""
+        in place (`init_cluster.turn.turn_profile`, its heading error from odometry fed back)."""
         c, windows = self._first.config, self._first.windows
         done = len(windows) - c.still_count
         if not c.turning or done < 0:
