@@ -84,6 +84,7 @@ MOVED: dict[str, tuple[str, str] | None] = {
     **{f"servo.{k}": None for k in ("integral_limit", "axis_margin", "stop_hold")},
     **{f"servo.compensation_{k}": None for k in ("max", "sigma", "hold")},
     "distance.deadband": None,
+    **{f"init_cluster.{k}": None for k in ("rank_weight", "zero_width", "min_voicing")},
     **{f"track.{k}": None for k in ("max_lost", "widen_after", "widen_rate", "zero_width", "confidence_memory")},
     **{f"track.{k}": None for k in ("zero_penalty", "reacquire_width", "alpha", "beta", "model_sigma")},
     **{f"track.{old}": where for old, where in _GRID.items()},
@@ -104,6 +105,10 @@ def upgrade_logged(tables: Mapping[str, Any]) -> dict[str, Any]:
     """A log's parameters (tables of an earlier release too) in today's shape: moved keys moved,
     retired ones dropped. Tables of today pass unchanged."""
     out: dict[str, Any] = {name: dict(t) if isinstance(t, Mapping) else t for name, t in tables.items()}
+    first = out.get("init_cluster")
+    if isinstance(first, dict) and "anchor" in first:  # the voiced anchor was a switch beside the selection
+        if first.pop("anchor") == "harmonic":
+            first["selection"] = "anchored"
     for name, table in list(out.items()):
         if not isinstance(table, dict):
             continue
@@ -123,6 +128,8 @@ def upgrade_logged(tables: Mapping[str, Any]) -> dict[str, Any]:
 
 def moved_message(section: str, key: str) -> str | None:
     """Why `key` of [section] is unknown when an earlier release had it, else None."""
+    if (section, key) == ("init_cluster", "anchor"):
+        return '[init_cluster] anchor is now selection = "anchored" (harmonic) or "coactivity" (none)'
     where = MOVED.get(f"{section}.{key}", ...)
     if where is ...:
         return None

@@ -149,6 +149,8 @@ def test_a_logged_tracker_of_an_earlier_release_is_read_in_todays_shape():
     assert (t.kalman.max_rate, t.alpha_beta.max_rate, t.kalman.meas_sigma, t.nearest.reacquire_windows) == (
         8.0, 8.0, 1.5, 4,
     )  # fmt: skip
+    first = upgrade_logged({"init_cluster": {"anchor": "harmonic", "selection": "coactivity", "rank_weight": 0.5}})
+    assert first == {"init_cluster": {"selection": "anchored"}}
     today = {"track": {"gate": 2.0, "grid": {"sigma": 0.5}}}
     assert upgrade_logged(today) == today
 
