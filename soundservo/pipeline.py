@@ -80,7 +80,7 @@ RUN_FIELDS: dict[str, frozenset[str]] = {section: frozenset(f) for section, f in
 # measurement, so a log's value is the constant's). A --config file naming one gets an error that says so.
 _GRID = {f"grid_{k}": ("track.grid", k) for k in ("step", "rate_step", "diffusion", "rate_diffusion", "sigma")}
 MOVED: dict[str, tuple[str, str] | None] = {
-    **{f"tdoa.{k}": None for k in ("min_separation", "lag_margin", "phat_eps", "gate_floor_window")},
+    **{f"tdoa.{k}": None for k in ("min_separation", "phat_eps", "gate_floor_window")},
     **{f"servo.{k}": None for k in ("integral_limit", "axis_margin", "stop_hold")},
     **{f"servo.compensation_{k}": None for k in ("max", "sigma", "hold")},
     "distance.deadband": None,

@@ -20,29 +20,73 @@ log = logging.getLogger("soundservo")
 
 @click.command("calibrate")
 @input_log(required=False)
-@click.option("--robot", "robot_spec", required=True, metavar="SPEC",
-              help="The robot that turns: a serial device (/dev/ttyUSB0) or a pyserial URL (socket://HOST:8101).")
+@click.option(
+    "--robot",
+    "robot_spec",
+    required=True,
+    metavar="SPEC",
+    help="The robot that turns: a serial device (/dev/ttyUSB0) or a pyserial URL (socket://HOST:8101).",
+)
 @click.option("--device", metavar="NAME|INDEX", help="Listen on this sound card (`soundservo devices`) instead of LOG.")
-@click.option("-o", "--output", required=True, metavar="TOML",
-              help="The rig file to write: a [model] table (and [capture] channels) for --config.")
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    metavar="TOML",
+    help="The rig file to write: a [model] table (and [capture] channels) for --config.",
+)
 @click.option("--log", "log_path", metavar="LOG", help="Also write what was heard and done to this MCAP log.")
 @click.option("--overwrite", is_flag=True, help="Replace the output files if they exist.")
-@click.option("--turn", "turn_deg", type=click.FloatRange(180, 720), default=360.0, show_default=True,
-              help="How far the robot turns in place (deg); 360 is best.")
-@click.option("--rate", "rate_deg", type=click.FloatRange(2, 45), default=20.0, show_default=True,
-              help="How fast it turns (deg/s).")
-@click.option("--source-distance", type=click.FloatRange(0.3, 10), metavar="M",
-              help="The loudspeaker's horizontal distance from the robot's axle (m): D_x is then fitted too.")
+@click.option(
+    "--turn",
+    "turn_deg",
+    type=click.FloatRange(180, 720),
+    default=360.0,
+    show_default=True,
+    help="How far the robot turns in place (deg); 360 is best.",
+)
+@click.option(
+    "--rate",
+    "rate_deg",
+    type=click.FloatRange(2, 45),
+    default=20.0,
+    show_default=True,
+    help="How fast it turns (deg/s).",
+)
+@click.option(
+    "--source-distance",
+    type=click.FloatRange(0.3, 10),
+    metavar="M",
+    help="The loudspeaker's horizontal distance from the robot's axle (m): D_x is then fitted too.",
+)
 @click.option("--source-height", type=click.FloatRange(-3, 3), metavar="M",
               help="The loudspeaker's height above the microphones (m; needs --source-distance) "
                    "[0: at their height].")  # fmt: skip
-@click.option("--source-bearing", "bearing_deg", type=click.FloatRange(-180, 180), default=0.0, show_default=True,
-              help="Where the loudspeaker is at the start, seen from the robot (deg, left positive).")
+@click.option(
+    "--source-bearing",
+    "bearing_deg",
+    type=click.FloatRange(-180, 180),
+    default=0.0,
+    show_default=True,
+    help="Where the loudspeaker is at the start, seen from the robot (deg, left positive).",
+)
 @config_option
 @preset_option
-def command(input: str | None, robot_spec: str, device: str | None, output: str, log_path: str | None,
-            overwrite: bool, turn_deg: float, rate_deg: float, source_distance: float | None,
-            source_height: float | None, bearing_deg: float, config_file: str | None, preset: str | None) -> None:
+def command(
+    input: str | None,
+    robot_spec: str,
+    device: str | None,
+    output: str,
+    log_path: str | None,
+    overwrite: bool,
+    turn_deg: float,
+    rate_deg: float,
+    source_distance: float | None,
+    source_height: float | None,
+    bearing_deg: float,
+    config_file: str | None,
+    preset: str | None,
+) -> None:
     """Turn the robot in place before a steady source and measure the microphone pair; write TOML.
 
     Put a loudspeaker playing noise (best) or speech 1-3 m from the robot, at the microphones' height,
@@ -100,9 +144,7 @@ def _run(stage: Any, input: str | None, device: str | None, robot_spec: str, log
         raise BadInput(f"--robot {robot_spec}: calibrate needs a real robot or the sim's served one (a device or URL)")
     limits = Limits(0.1, math.radians(rate_deg) * 1.2)  # only the turn: anything faster is refused on the wire
     with contextlib.ExitStack() as stack:
-        messages = stack.enter_context(
-            audio_messages(input, device, rate=LIVE_RATE, channels=config.capture.channels)
-        )
+        messages = stack.enter_context(audio_messages(input, device, rate=LIVE_RATE, channels=config.capture.channels))
         robot = stack.enter_context(open_robot(robot_spec, limits=limits))
         writer = stack.enter_context(LogWriter(log_path, overwrite=overwrite)) if log_path else None
         if writer is not None:

@@ -23,14 +23,27 @@ _TICK = 0.05  # s between two commands when no sound card paces the check
 @input_log(required=False)
 @click.option("--device", metavar="NAME|INDEX", help="Check this sound card (`soundservo devices`) instead of LOG.")
 @click.option("--robot", "robot_spec", metavar="SPEC", help="Check this robot: a serial device or a pyserial URL.")
-@click.option("--move", is_flag=True,
-              help="Let the robot make a small turn left and a small move forward (after a countdown, slowly).")
+@click.option(
+    "--move",
+    is_flag=True,
+    help="Let the robot make a small turn left and a small move forward (after a countdown, slowly).",
+)
 @click.option("-o", "--output", metavar="LOG", help="Write everything heard and done to this MCAP log.")
 @click.option("--quiet-time", type=SECONDS, default=3.0, show_default=True, help="Seconds of background first.")
-@click.option("--prompt-time", type=SECONDS, default=4.0, show_default=True,
-              help="Seconds to clap or speak on the robot's left side.")
-@click.option("--countdown", type=click.FloatRange(0, 10), default=3.0, show_default=True,
-              help="Seconds announced before the robot moves.")
+@click.option(
+    "--prompt-time",
+    type=SECONDS,
+    default=4.0,
+    show_default=True,
+    help="Seconds to clap or speak on the robot's left side.",
+)
+@click.option(
+    "--countdown",
+    type=click.FloatRange(0, 10),
+    default=3.0,
+    show_default=True,
+    help="Seconds announced before the robot moves.",
+)
 @overwrite_option
 @config_option
 @preset_option

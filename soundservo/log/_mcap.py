@@ -105,9 +105,7 @@ class McapWriter:
         zstd_level: zstd's compression level.
     """
 
-    def __init__(
-        self, stream: BinaryIO, *, chunk_size: int | None, compression: str = "", zstd_level: int = 3
-    ) -> None:
+    def __init__(self, stream: BinaryIO, *, chunk_size: int | None, compression: str = "", zstd_level: int = 3) -> None:
         if compression not in COMPRESSIONS:
             raise ValueError(f"chunk compression {compression!r}: expected one of {COMPRESSIONS}")
         self._stream = stream

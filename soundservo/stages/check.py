@@ -125,12 +125,24 @@ def _channel_verdicts(k: int, name: str, quiet: np.ndarray, prompt: np.ndarray, 
                            f"{clipped:.3%} of samples at full scale",
                            "lower the input gain a little" if clipped > 0 else ""))  # fmt: skip
     dc = float(np.mean(x)) if x.size else 0.0
-    out.append(Verdict(f"{name}: DC offset", "warning" if abs(dc) > DC_WARN else "ok", f"{dc:+.3%} of full scale",
-                       "a DC offset: a faulty preamp or the card's high-pass is off" if abs(dc) > DC_WARN else ""))
+    out.append(
+        Verdict(
+            f"{name}: DC offset",
+            "warning" if abs(dc) > DC_WARN else "ok",
+            f"{dc:+.3%} of full scale",
+            "a DC offset: a faulty preamp or the card's high-pass is off" if abs(dc) > DC_WARN else "",
+        )
+    )
     floor = float(np.percentile(_frame_dbfs(quiet / FULL_SCALE, max(1, round(_FRAME * rate))), 10))
     noisy = floor > NOISY_DBFS
-    out.append(Verdict(f"{name}: noise floor", "warning" if noisy else "ok", f"{floor:.0f} dBFS",
-                       "a loud background or too much gain: quieten the room or lower the gain" if noisy else ""))
+    out.append(
+        Verdict(
+            f"{name}: noise floor",
+            "warning" if noisy else "ok",
+            f"{floor:.0f} dBFS",
+            "a loud background or too much gain: quieten the room or lower the gain" if noisy else "",
+        )
+    )
     return out
 
 
@@ -140,8 +152,14 @@ def sound_verdicts(quiet: np.ndarray, prompt: np.ndarray, rate: int, *, a: float
 
     `a` = d / c (s) of the configured pair, to judge the prompt's TDOA.
     """
-    out = [Verdict("audio: format", "ok" if rate == expected_rate else "warning", f"{rate} Hz, 2 channels",
-                   "" if rate == expected_rate else f"the stages expect {expected_rate} Hz: capture at that rate")]
+    out = [
+        Verdict(
+            "audio: format",
+            "ok" if rate == expected_rate else "warning",
+            f"{rate} Hz, 2 channels",
+            "" if rate == expected_rate else f"the stages expect {expected_rate} Hz: capture at that rate",
+        )
+    ]
     levels = [_dbfs(np.concatenate([quiet[:, k], prompt[:, k]]) / FULL_SCALE) for k in (0, 1)]
     for k, name in ((0, "left (0)"), (1, "right (1)")):
         out += _channel_verdicts(k, name, quiet[:, k], prompt[:, k], rate, levels[1 - k])
@@ -179,8 +197,12 @@ def _order_verdict(prompt: np.ndarray, rate: int, *, a: float, c: float) -> Verd
     tau, agree = agreement(taus)
     value = f"tau = {tau * 1e6:+.0f} us ({agree:.0%} of the loud windows agree)"
     if agree < AGREE_MIN:
-        return Verdict("channels: order", "warning", value,
-                       "heard no one sound on both microphones during the prompt: clap louder, 1 m from the robot")
+        return Verdict(
+            "channels: order",
+            "warning",
+            value,
+            "heard no one sound on both microphones during the prompt: clap louder, 1 m from the robot",
+        )
     if tau > SIDE_MIN * a:
         return Verdict("channels: order", "ok", value + ": the left microphone is channel 0")
     if tau < -SIDE_MIN * a:
@@ -198,8 +220,14 @@ def robot_verdicts(*, identity: str | None, error: str | None, battery: float | 
                    motors: bool | None) -> list[Verdict]:  # fmt: skip
     """The robot's connection lines: `error` when it did not connect, else its identity and status."""
     if error is not None:
-        return [Verdict("robot: connection", "fail", error,
-                        "check the cable or URL, the robot's power, and that no other program holds the port")]
+        return [
+            Verdict(
+                "robot: connection",
+                "fail",
+                error,
+                "check the cable or URL, the robot's power, and that no other program holds the port",
+            )
+        ]
     out = [Verdict("robot: connection", "ok", identity or "connected")]
     if battery is not None and battery > 0:
         status: Status = "fail" if battery < 11.0 else "warning" if battery < 11.5 else "ok"
@@ -222,8 +250,12 @@ def _motion_verdict(name: str, expected: float, measured: float, unit: str, scal
     ratio = measured / expected
     if 0.8 <= ratio <= 1.25:
         return Verdict(f"robot: {name}", "ok", value)
-    return Verdict(f"robot: {name}", "warning", value,
-                   "odometry and command disagree: check the wheel size (RevCount, DriftFactor) and the floor")
+    return Verdict(
+        f"robot: {name}",
+        "warning",
+        value,
+        "odometry and command disagree: check the wheel size (RevCount, DriftFactor) and the floor",
+    )
 
 
 # ----------------------------------------------------------------------------------------- the stage

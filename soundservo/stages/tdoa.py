@@ -89,11 +89,8 @@ class Taper(enum.StrEnum):
     RECT = "rect"  # the paper's plain frames
 
 
-# Smallest distance between two reported peaks and the search beyond |tau| = A (s): one sample at the
-# paper's 16 kHz, so that a source on the microphone axis still makes a local maximum (reported TDOAs are
-# then clipped into [-A, A]).
+# Smallest distance between two reported peaks (s): one sample at the paper's 16 kHz.
 MIN_SEPARATION = 1 / 16000
-LAG_MARGIN = 1 / 16000
 # PHAT guard: cross-spectrum magnitudes below this share of the window's largest are floored there
 # instead of being amplified to unit weight (bins with no signal would otherwise count fully).
 PHAT_EPS = 1e-8
@@ -124,6 +121,9 @@ class TdoaConfig(Settings):
     )
     peaks: int = setting(5, paper=5, ge=1, help="p, the peaks kept per window (p > k sources).")
     padding: int = setting(4, paper=4, ge=1, help="Zero-padding (interpolation) factor before the parabolic fit.")
+    lag_margin: float = setting(
+        1 / 16000, paper=1 / 16000, unit="s", ge=0, help="Search beyond |tau| = A, so an axial source is a maximum."
+    )
     nfft: int | None = setting(
         None,
         paper=None,
@@ -204,7 +204,7 @@ class TdoaConfig(Settings):
         # Frames that end inside the current window and the context - 1 before it (the paper: 10).
         pooled = max(1, self.context * window // step)
         current = max(1, window // step)
-        lag_samples = (self.a + LAG_MARGIN) * self.rate
+        lag_samples = (self.a + self.lag_margin) * self.rate
         nfft = self.nfft or 1 << math.ceil(math.log2(frame + math.ceil(lag_samples)))
         if nfft < frame + lag_samples:
             raise BadInput(f"tdoa: nfft {nfft} < frame {frame} + largest lag {lag_samples:.1f} samples")

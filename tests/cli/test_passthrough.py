@@ -30,7 +30,9 @@ def test_tdoa_again_replaces_the_peaks(run_cli, tmp_path):
     audio, once, twice = tmp_path / "a.mcap", tmp_path / "p1.mcap", tmp_path / "p2.mcap"
     assert run_cli("capture", "--wav", wav, "-o", audio).exit_code == 0
     assert run_cli("tdoa", audio, "-o", once).exit_code == 0
-    res = run_cli("tdoa", once, "--peaks", "3", "-o", twice)
+    three = tmp_path / "three.toml"
+    three.write_text("[tdoa]\npeaks = 3\n")
+    res = run_cli("tdoa", once, "--config", three, "-o", twice)
     assert res.exit_code == 0, res.output
     first, second = _counts(once), _counts(twice)
     assert second == first and second["/tdoa/peaks"] == 18  # 1 s / 53.3 ms, once

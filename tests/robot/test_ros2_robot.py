@@ -215,8 +215,11 @@ def test_odometry_published_best_effort_is_heard_too():
     from tests.robot.ros2_peer import Odometry, Point, Pose, PoseWithCovariance
 
     with Peer(odom_hz=0) as peer:
-        qos = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(5),
-                  Policy.DataRepresentation(use_cdrv0_representation=True))  # ROS 2's sensor-data QoS
+        qos = Qos(
+            Policy.Reliability.BestEffort,
+            Policy.History.KeepLast(5),
+            Policy.DataRepresentation(use_cdrv0_representation=True),
+        )  # ROS 2's sensor-data QoS
         writer = DataWriter(peer.participant, peer.odom_writer.topic, qos=qos)  # the peer's reliable one is idle
         stop = threading.Event()
 

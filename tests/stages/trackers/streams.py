@@ -138,7 +138,6 @@ def clutter_stream(truth: np.ndarray, seed: int, presence: float = 0.4, spurious
     return out
 
 
-
 def turning_rms(config: _track.TrackerConfig) -> float:
     """RMS error (samples, after 20 windows) of the track of a still source while the robot turns at
     0.3 rad/s, its peaks jittered by 0.5 sample (l_hat = 2 m, the source's range)."""

@@ -57,7 +57,6 @@ def test_grid_filter_follows_a_moving_source_through_clutter_where_kalman_is_dra
     assert min(kalman) < 0.5 and np.mean(kalman) < np.mean(grid) - 0.15, (grid, kalman)
 
 
-
 def test_grid_filter_estimates_the_sources_own_rate() -> None:
     """A source at a constant 3 samples/s (robot still): source_rate() within 1 sample/s of it (the cell is
     1 sample/s), with the posterior's spread narrower than its prior's, RATE_PRIOR."""

@@ -119,7 +119,6 @@ def test_prediction_follows_a_forward_drive() -> None:
     assert np.max(np.abs(pred - exact)) < 0.1 * SAMPLE
 
 
-
 # --- equation 21 driven by the robot's response, not the command -------------------------------------
 
 
