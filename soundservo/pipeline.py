@@ -106,9 +106,9 @@ def upgrade_logged(tables: Mapping[str, Any]) -> dict[str, Any]:
     retired ones dropped. Tables of today pass unchanged."""
     out: dict[str, Any] = {name: dict(t) if isinstance(t, Mapping) else t for name, t in tables.items()}
     first = out.get("init_cluster")
-    if isinstance(first, dict) and "anchor" in first:  # the voiced anchor was a switch beside the selection
-        if first.pop("anchor") == "harmonic":
-            first["selection"] = "anchored"
+    # the voiced anchor was a switch beside the selection
+    if isinstance(first, dict) and "anchor" in first and first.pop("anchor") == "harmonic":
+        first["selection"] = "anchored"
     for name, table in list(out.items()):
         if not isinstance(table, dict):
             continue
