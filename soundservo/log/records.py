@@ -1,7 +1,7 @@
 """Typed records exchanged between stages, one frozen dataclass per ROS message type.
 
 Times are integer nanoseconds on the audio sample clock (since the first sample, or wall time for live
-capture). Angles in rad, distances in m, TDOAs in s, velocities in m/s and rad/s (SPEC section 1).
+capture). Angles in rad, distances in m, TDOAs in s, velocities in m/s and rad/s (docs/design.md, "Conventions").
 Each record maps to exactly one ROS 2 type (see `soundservo.log.codec`); `Message` is the envelope
 that carries a record on a topic.
 """
@@ -149,7 +149,7 @@ class TdoaInit:
 
 @dataclass(frozen=True, slots=True)
 class Distance:
-    """The distance feature of one window (`soundservo_msgs/msg/Distance`, issue 17).
+    """The distance feature of one window (`soundservo_msgs/msg/Distance`).
 
     Attributes:
         stamp: end of the window (ns).

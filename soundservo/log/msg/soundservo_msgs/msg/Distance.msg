@@ -1,4 +1,4 @@
-# The distance feature of one window (soundservo distance stage, issue 17).
+# The distance feature of one window (the soundservo distance stage).
 # header.stamp: end of the window, on the audio sample clock. header.frame_id: "mic".
 std_msgs/Header header
 
