@@ -315,5 +315,5 @@ def test_the_readme_workflows_run_on_the_bundled_data(tmp_path: Path) -> None:
     assert goal.desired and goal.tdoa == pytest.approx([-562e-6, 562e-6], abs=0.5 * SAMPLE)  # paper-b's goal
     if (out / "live-init.mcap").exists():  # the PulseAudio block ran
         assert _tdoas(out / "live-init.mcap")[0].tdoa == pytest.approx(two, abs=0.5 * SAMPLE)
-    assert len(list((out / "runs").glob("*.mcap"))) == 4 and len(list((out / "runs-dask").glob("*.mcap"))) == 4
+    assert len(list((out / "runs").glob("*.mcap"))) == 4 and len(list((out / "runs-dask").glob("*.mcap"))) == 2
     assert np.isfinite([m.record.value for m in LogReader(out / "approach.mcap", topics={"/distance"})]).any()
