@@ -1,10 +1,13 @@
-"""Signals that stop a run (Ctrl-C, SIGTERM) raise their exception between writes, never inside one.
+"""Signals that stop a run (Ctrl-C, SIGTERM, SIGHUP) raise their exception between writes, never inside one.
 
 A Python signal handler runs between any two bytecodes of the main thread; an exception raised from
 it inside the MCAP writer (halfway through a chunk or the summary) would leave a log that cannot be
 closed properly. The writer marks its critical sections with `enter()` / `leave()`; a signal that
 arrives inside one is held and raised by `leave()`, so the log is closed whole. Outside them the
 exception is raised at once, so a blocking read of a pipe is interrupted as before.
+
+`stopping()` is what every command runs under: SIGINT, SIGTERM and SIGHUP raise `Stopped`, whose exit
+status is the shell's 128 + the signal's number (130, 143, 129); docs/design.md has the ending rules.
 """
 
 from __future__ import annotations
@@ -12,10 +15,32 @@ from __future__ import annotations
 import signal
 import threading
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from types import FrameType
 
-__all__ = ["deferred", "enter", "leave"]
+__all__ = ["STOP_SIGNALS", "Stopped", "deferred", "enter", "install_stopping", "leave", "stopping"]
+
+# The signals that end a run cleanly: Ctrl-C, `kill`/`timeout`/systemd, the terminal closed.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class Stopped(KeyboardInterrupt):
+    """A signal asked the run to stop. A KeyboardInterrupt, so that no `except Exception` swallows it
+    and whatever already cleans up after Ctrl-C does so after SIGTERM and SIGHUP too."""
+
+    def __init__(self, signum: int = signal.SIGINT) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+    @property
+    def name(self) -> str:
+        """SIGINT, SIGTERM or SIGHUP."""
+        return signal.Signals(self.signum).name
+
+    @property
+    def exit_status(self) -> int:
+        """128 + the signal's number, as a shell reports a process the signal ended."""
+        return 128 + self.signum
 
 
 class _State:
@@ -42,18 +67,51 @@ def leave() -> None:
         raise exc
 
 
-@contextmanager
-def deferred(signum: int, make: Callable[[], BaseException]) -> Iterator[None]:
-    """While inside, `signum` raises `make()` in the main thread, held back in critical sections."""
-
+def _handler(
+    make: Callable[[], BaseException], quiet: Callable[[int], bool] | None = None
+) -> Callable[[int, FrameType | None], None]:
     def handler(sig: int, frame: FrameType | None) -> None:
+        if quiet is not None and quiet(sig):
+            return
         if _State.depth:
             _State.pending = _State.pending or make()
             return
         raise make()
 
-    previous = signal.signal(signum, handler)
+    return handler
+
+
+@contextmanager
+def deferred(signum: int, make: Callable[[], BaseException]) -> Iterator[None]:
+    """While inside, `signum` raises `make()` in the main thread, held back in critical sections."""
+    previous = signal.signal(signum, _handler(make))
     try:
         yield
     finally:
         signal.signal(signum, previous)
+
+
+def _wanted(signum: int) -> bool:
+    """A signal the process ignores (SIGINT of `cmd &`, SIGHUP under nohup) stays ignored."""
+    return signal.getsignal(signum) is not signal.SIG_IGN
+
+
+def install_stopping(quiet: Callable[[int], bool] | None = None) -> None:
+    """For good (a worker process): each of STOP_SIGNALS not ignored raises `Stopped` between writes,
+    unless `quiet(signum)` is true (the process notes the signal itself: a worker between items)."""
+    for signum in STOP_SIGNALS:
+        if _wanted(signum):
+            signal.signal(signum, _handler(lambda s=signum: Stopped(s), quiet))
+
+
+@contextmanager
+def stopping() -> Iterator[None]:
+    """While inside (main thread only), each of STOP_SIGNALS not ignored raises `Stopped` between writes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    with ExitStack() as stack:
+        for signum in STOP_SIGNALS:
+            if _wanted(signum):
+                stack.enter_context(deferred(signum, lambda s=signum: Stopped(s)))
+        yield

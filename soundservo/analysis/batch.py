@@ -16,18 +16,25 @@ simulator's seed sweeps. Backends:
 Items travel to the workers in batches (about 8 per worker, at most 64 items), so that thousands of
 short logs do not each pay a round trip. A rich progress bar (items done of total) shows on standard
 error when it is a terminal.
+
+A stopping signal (SIGINT, SIGTERM, SIGHUP: `soundservo.signals`), to this process or to a worker,
+stops every item in progress (each ends as its own run would: `Outcome.stopped`) and starts no new
+one; `map_logs` then raises `SweepStopped`, which carries every item's outcome.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import csv
 import io
 import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -35,8 +42,10 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
+from soundservo import signals
 from soundservo.analysis.metrics import METRICS, Thresholds, compute_metrics, load_log
 from soundservo.errors import BadInput, SoundservoError
+from soundservo.signals import Stopped
 
 __all__ = [
     "TABLE_COLUMNS",
@@ -44,6 +53,7 @@ __all__ = [
     "LogRow",
     "MetricSummary",
     "Outcome",
+    "SweepStopped",
     "aggregate",
     "analyze_log",
     "analyze_logs",
@@ -61,18 +71,76 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
+NOT_STARTED = "not started"
+
+
 @dataclass(frozen=True)
 class Outcome(Generic[R]):
-    """The result of one item: `value`, or `error` (one line) and whether it was bad input."""
+    """The result of one item: `value`, or `error` (one line) and whether it was bad input.
+
+    `stopped`: a signal stopped the sweep: the signal's name (SIGINT, ...) for an item it cut short,
+    `NOT_STARTED` for one it never began; `error` then says what the item kept.
+    """
 
     item: Any
     value: R | None = None
     error: str | None = None
     bad_input: bool = False
+    stopped: str | None = None
 
     @property
     def ok(self) -> bool:
         return self.error is None
+
+
+class SweepStopped(Stopped):
+    """A signal stopped `map_logs`: every item's outcome, in input order (finished, cut, not started)."""
+
+    def __init__(self, signum: int, outcomes: list[Outcome[Any]]) -> None:
+        super().__init__(signum)
+        self.outcomes = outcomes
+
+
+class _Stop:
+    """This process's stop request (a signal here, or the pool's stop event for a worker)."""
+
+    signum: int | None = None
+    busy = False  # a worker is running an item (a signal then stops it; between items it is only noted)
+    event: Any = None  # a worker's: the multiprocessing Event the whole pool shares
+    number: Any = None  # and the signal's number, shared
+
+
+def _stop_requested() -> bool:
+    return _Stop.signum is not None or (_Stop.event is not None and _Stop.event.is_set())
+
+
+def _request_stop(signum: int) -> None:
+    """Stop this process's later items, and the other workers' (the pool's event)."""
+    _Stop.signum = signum
+    if _Stop.event is not None:
+        _Stop.number.value = signum
+        _Stop.event.set()
+
+
+def _noted(signum: int) -> bool:
+    """A worker's signal handler, first: note the stop; raise Stopped (False) only inside an item, once."""
+    first = _Stop.signum is None
+    _Stop.signum = _Stop.signum or signum
+    return not (first and _Stop.busy)
+
+
+def _worker_init(event: Any, number: Any) -> None:
+    """A pool worker: a signal stops its item between two writes, as in a command; the pool's stop
+    event (the parent was signalled, or another worker) is turned into the same signal here."""
+    _Stop.event, _Stop.number = event, number
+    signals.install_stopping(quiet=_noted)
+
+    def relay() -> None:
+        event.wait()
+        if _Stop.signum is None:  # not already stopping on a signal of its own
+            os.kill(os.getpid(), number.value or signal.SIGTERM)
+
+    threading.Thread(target=relay, name="sweep-stop", daemon=True).start()
 
 
 def _call_many(fn: Callable[[Any], R], items: list[Any]) -> list[Outcome[R]]:
@@ -88,19 +156,37 @@ def _batches(n: int, workers: int) -> list[range]:
 
 def _call(fn: Callable[[Any], R], item: Any) -> Outcome[R]:
     """Run one item where the work runs (a worker), so that its errors travel back as text."""
+    if _stop_requested():
+        if _Stop.signum is not None:
+            _request_stop(_Stop.signum)  # noted between items: the other workers stop too
+        return Outcome(item, error=NOT_STARTED, stopped=NOT_STARTED)
+    _Stop.busy = True
     try:
         return Outcome(item, fn(item))
+    except Stopped as err:
+        _request_stop(err.signum)
+        return Outcome(item, error=f"stopped by {err.name}: {_kept()}", stopped=err.name)
     except SoundservoError as err:
         return Outcome(item, error=str(err), bad_input=isinstance(err, BadInput))
     except Exception as err:  # a bug on one log must not lose the other thousand
         return Outcome(item, error=f"{item}: internal error: {type(err).__name__}: {err}")
+    finally:
+        _Stop.busy = False
+
+
+def _kept() -> str:
+    """What the item that was just stopped kept (its log's ending), in this process."""
+    from soundservo.log.writer import take_endings
+
+    return "; ".join(e.describe() for e in take_endings()) or "no log written"
 
 
 @contextmanager
 def _executor(
     jobs: int, scheduler: str | None, timeout: float, preload: str | None = None
-) -> Iterator[tuple[cf.Executor, int]]:
-    """An executor and its number of workers (a Dask cluster's at connection time)."""
+) -> Iterator[tuple[cf.Executor, int, Callable[[int], None]]]:
+    """An executor, its number of workers (a Dask cluster's at connection time) and a function that
+    stops its workers' items on a signal (the signal's number)."""
     if scheduler is not None:
         try:
             from distributed import Client
@@ -112,7 +198,8 @@ def _executor(
             raise BadInput(f"{scheduler}: cannot reach the Dask scheduler ({err})") from err
         try:
             workers = len(client.scheduler_info().get("workers", {})) or 8  # none yet: assume a few
-            yield client.get_executor(pure=False), workers  # pure=False: the same log twice is analysed twice
+            # pure=False: the same log twice is analysed twice; a signal cancels what has not begun
+            yield client.get_executor(pure=False), workers, lambda signum: None
         finally:
             client.close()
         return
@@ -121,8 +208,15 @@ def _executor(
     if preload and preload != "__main__" and "forkserver" in methods:
         # the fork server imports the work's module once; each worker then starts without importing
         ctx.set_forkserver_preload([preload])  # type: ignore[attr-defined]
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        yield pool, jobs
+    event, number = ctx.Event(), ctx.Value("i", 0)
+
+    def stop(signum: int) -> None:  # every worker stops its item and starts no other
+        number.value = signum
+        event.set()
+
+    pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init, initargs=(event, number))
+    with pool:
+        yield pool, jobs, stop
 
 
 @contextmanager
@@ -171,26 +265,63 @@ def map_logs(
     """
     show = sys.stderr.isatty() if progress is None else progress
     results: list[Outcome[R] | None] = [None] * len(items)
-    with _bar(len(items), show and len(items) > 0, label) as advance:
-        if scheduler is None and jobs <= 1:
-            for i, item in enumerate(items):
-                results[i] = _call(fn, item)
-                advance()
-        else:
-            module = getattr(getattr(fn, "func", fn), "__module__", None)
-            with _executor(jobs, scheduler, connect_timeout, module) as (ex, workers):
-                batches = _batches(len(items), workers)
-                futures = {ex.submit(_call_many, fn, [items[i] for i in b]): b for b in batches}
-                try:
-                    for fut in cf.as_completed(futures):
-                        for i, outcome in zip(futures[fut], fut.result(), strict=True):
-                            results[i] = outcome
-                            advance()
-                except BaseException:
-                    for fut in futures:
-                        fut.cancel()
-                    raise
+    _Stop.signum = None
+    try:
+        with _bar(len(items), show and len(items) > 0, label) as advance:
+            if scheduler is None and jobs <= 1:
+                for i, item in enumerate(items):
+                    results[i] = _call(fn, item)
+                    advance()
+            else:
+                _map_pool(fn, items, results, advance, jobs, scheduler, connect_timeout)
+    except Stopped as err:
+        _request_stop(err.signum)
+    stopped = next((o.stopped for o in results if o is not None and o.stopped not in (None, NOT_STARTED)), None)
+    if _Stop.signum is not None or stopped is not None:
+        signum = _Stop.signum or getattr(signal, stopped or "SIGTERM")
+        _Stop.signum = None
+        done = [r or Outcome(items[i], error=NOT_STARTED, stopped=NOT_STARTED) for i, r in enumerate(results)]
+        raise SweepStopped(signum, done)
     return [r for r in results if r is not None]
+
+
+def _map_pool(
+    fn: Callable[[T], R],
+    items: Sequence[T],
+    results: list[Outcome[R] | None],
+    advance: Callable[[], None],
+    jobs: int,
+    scheduler: str | None,
+    connect_timeout: float,
+) -> None:
+    """map_logs on a process pool or a Dask cluster, filling `results`; on a signal here, the items in
+    progress are stopped (and waited for: each closes its log) and those not begun are not started."""
+    module = getattr(getattr(fn, "func", fn), "__module__", None)
+    with _executor(jobs, scheduler, connect_timeout, module) as (ex, workers, stop):
+        batches = _batches(len(items), workers)
+        futures = {ex.submit(_call_many, fn, [items[i] for i in b]): b for b in batches}
+
+        def collect(fut: cf.Future[list[Outcome[R]]]) -> None:
+            if fut.cancelled():
+                return
+            for i, outcome in zip(futures[fut], fut.result(), strict=True):
+                results[i] = outcome
+                advance()
+
+        try:
+            for fut in cf.as_completed(futures):
+                collect(fut)
+        except BaseException as err:
+            for fut in futures:
+                fut.cancel()
+            if isinstance(err, Stopped):
+                stop(err.signum)
+            if scheduler is None:  # the workers stop at their next message: wait for their outcomes
+                done, _ = cf.wait(futures)
+                for fut in done:
+                    with contextlib.suppress(Exception):
+                        collect(fut)
+            raise
 
 
 @dataclass

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import queue
+import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from typing import Any
 
 from soundservo.cli.runner import open_output, stage_metadata
@@ -17,10 +22,34 @@ __all__ = ["capture_live", "import_sounddevice"]
 log = logging.getLogger("soundservo")
 
 
+@contextlib.contextmanager
+def _c_stderr_aside() -> Iterator[None]:
+    """What C libraries print on file descriptor 2 meanwhile (PortAudio and ALSA probing devices)
+    goes to a temporary file, shown at -vv only: standard error keeps to Error:/Warning:/Info: lines."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no real descriptor 2 (an embedding host): nothing to set aside
+        yield
+        return
+    with tempfile.TemporaryFile() as aside:
+        os.dup2(aside.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            aside.seek(0)
+            text = aside.read().decode(errors="replace").strip()
+            if text:
+                log.debug("PortAudio said: %s", " | ".join(text.splitlines()))
+
+
 def import_sounddevice() -> Any:
     """sounddevice, or BadInput saying what to install when PortAudio is missing."""
     try:
-        import sounddevice
+        with _c_stderr_aside():
+            import sounddevice
     except OSError as err:  # the module loads libportaudio at import time
         raise BadInput(
             f"PortAudio is not installed ({err}); install it (Debian/Ubuntu: apt install libportaudio2)"
@@ -28,12 +57,20 @@ def import_sounddevice() -> Any:
     return sounddevice
 
 
-def _device(sd: Any, spec: str) -> int | str:
+def _device(sd: Any, spec: str, channels: tuple[int, ...] = ()) -> int | str:
+    """The input device's index; its channel indices checked against what the device has."""
     dev: int | str = int(spec) if spec.isdigit() else spec
     try:
-        info = sd.query_devices(dev, "input")
+        with _c_stderr_aside():
+            info = sd.query_devices(dev, "input")
     except (ValueError, sd.PortAudioError) as err:
         raise BadInput(f"--device {spec}: no such input device ({err}); see `soundservo devices`") from err
+    have = int(info.get("max_input_channels", 0))
+    if channels and max(channels) >= have:
+        raise BadInput(
+            f"--channels {','.join(map(str, channels))}: device {spec} has {have} input channel(s), "
+            f"indices 0 to {have - 1}; see `soundservo devices`"
+        )
     return int(info["index"])
 
 
@@ -49,7 +86,7 @@ def capture_live(
 ) -> None:
     """Capture until `duration` seconds of samples (or Ctrl-C), then close the log."""
     sd = import_sounddevice()
-    device = _device(sd, spec)
+    device = _device(sd, spec, tuple(config.channels))
     n_ch = max(config.channels) + 1
     blocks: queue.Queue[Any] = queue.Queue()  # unbounded: the callback must never block
     overflows = [0]
@@ -67,9 +104,12 @@ def capture_live(
         writer.write_metadata(stage_metadata("capture", stage.parameters(), source=f"device {spec}"))
         got = 0
         try:
-            with sd.InputStream(
-                device=device, channels=n_ch, samplerate=rate, dtype="int16", blocksize=config.frame, callback=callback
-            ):
+            with _c_stderr_aside():
+                stream = sd.InputStream(
+                    device=device, channels=n_ch, samplerate=rate, dtype="int16", blocksize=config.frame,
+                    callback=callback,
+                )  # fmt: skip
+            with stream:
                 while wanted is None or got < wanted:
                     try:
                         block = blocks.get(timeout=2.0)

@@ -106,7 +106,7 @@ def command(
         click.echo(f"Error: {o.error}", err=True)
     if plots is not None:
         n = sum(len(r.figures) for r in report.rows)
-        click.echo(f"{n} figure{'s' * (n != 1)} written in {plots}", err=True)
+        click.echo(f"Info: {n} figure{'s' * (n != 1)} written in {plots}", err=True)
     if fmt == "csv":
         click.echo(render_csv(report), nl=False)
     elif fmt == "json":

@@ -22,7 +22,7 @@ from soundservo.cli.runner import open_output, stage_metadata
 from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
 from soundservo.log.writer import LogWriter
-from soundservo.stages.capture import CaptureConfig, CaptureStage
+from soundservo.stages.capture import MIN_RATE, CaptureConfig, CaptureStage
 
 __all__ = ["command"]
 
@@ -78,12 +78,24 @@ def command(
         config = dataclasses.replace(config, file_frame=None)  # --frame alone: a file's messages too
     if wav is not None:
         _from_file(
-            wav, config, output, overwrite, preset=pipeline.preset, duration=duration, view=view, view_wait=view_wait
-        )
+            wav, config, output, overwrite, preset=pipeline.preset, duration=duration, view=view, view_wait=view_wait,
+            min_rate=pipeline.tdoa.rate,
+        )  # fmt: skip
     else:
         from soundservo.cli._live import capture_live
 
+        _check_rate(f"--rate {rate}", rate, pipeline.tdoa.rate)
         capture_live(device or "", rate, duration, config, output, overwrite, view, view_wait)
+
+
+def _check_rate(where: str, rate: int, processing_rate: int) -> None:
+    """A capture the TDOA stage downstream could not use is refused now, before any output exists."""
+    from soundservo.stages.tdoa import check_capture_rate
+
+    try:
+        check_capture_rate(rate, processing_rate)
+    except BadInput as err:
+        raise BadInput(f"{where}: {err}") from err
 
 
 def _from_file(
@@ -96,6 +108,7 @@ def _from_file(
     view: object,
     view_wait: bool,
     duration: float | None = None,
+    min_rate: int = 0,
 ) -> None:
     import soundfile as sf
 
@@ -108,6 +121,8 @@ def _from_file(
     with f:
         if f.frames == 0:
             raise BadInput(f"{path}: no samples")
+        if f.samplerate >= MIN_RATE:  # lower rates: the capture stage's own message
+            _check_rate(path, f.samplerate, min_rate)
         stage = CaptureStage(f.samplerate, f.channels, config, where=path, from_file=True)
         dtype = "int16" if f.subtype.startswith("PCM") else "float32"  # floats: checked for NaN
         frames = f.frames if duration is None else min(f.frames, max(1, round(duration * f.samplerate)))

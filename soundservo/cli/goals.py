@@ -11,7 +11,7 @@ import click
 from soundservo.cli.options import float_list
 from soundservo.errors import BadInput
 
-__all__ = ["desired_options", "load_init", "resolve_desired"]
+__all__ = ["check_source_count", "desired_options", "load_init", "resolve_desired"]
 
 F = Callable[..., Any]
 
@@ -66,9 +66,39 @@ def resolve_desired(
     if len(given) > 1:
         raise click.UsageError("give only one of --desired, --desired-bearing, --desired-from")
     if bearings is not None:
+        _check_bearings(bearings)
         values = tuple(a * math.sin(math.radians(b)) for b in bearings)
     elif from_log is not None:
         values = tuple(float(v) for v in load_init(from_log, desired=True).tdoa)  # type: ignore[attr-defined]
     if values is not None:
         check_tdoa_range(values, a)  # before any robot is opened
     return values
+
+
+def _check_bearings(bearings: tuple[float, ...]) -> None:
+    """Bearings a TDOA can stand for: within +-90 deg (behind the pair, 120 deg gives the TDOA of 60)."""
+    for b in bearings:
+        if not (math.isfinite(b) and -90.0 <= b <= 90.0):
+            twin = math.copysign(180.0, b) - b
+            mirror = f"; {b:g} deg gives the same TDOA as {twin:g} deg" if math.isfinite(b) else ""
+            raise BadInput(
+                f"--desired-bearing {b:g}: outside -90..90 deg (a TDOA does not tell front from back{mirror})"
+            )
+
+
+def check_source_count(
+    given: tuple[float, ...] | None, configured: tuple[float, ...], sources: int | None, init_log: str | None
+) -> None:
+    """More than one --desired value (`given`) servoes more than one source, and the first step then
+    turns the robot in place: only when --sources says so. `configured`: the desired values of the
+    config (a --config file's); an --init gives the sources itself (checked against it by the stage)."""
+    if init_log is not None:
+        return
+    k = len(given if given is not None else configured)
+    if sources is not None and sources != k:
+        raise BadInput(f"--sources {sources} needs {sources} desired values (--desired), one per source; got {k}")
+    if sources is None and given is not None and k > 1:
+        raise BadInput(
+            f"--desired gives {k} values for 1 source; servoing {k} sources (the robot first turns in place "
+            f"to tell them apart) needs --sources {k}"
+        )

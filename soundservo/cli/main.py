@@ -2,25 +2,26 @@
 
 Exit status: 0 success; 2 bad usage or bad input (one line `Error: ...` naming the file and the
 problem, no traceback unless --debug); 1 a failure at run time (after the robot is stopped and the
-log closed); 130 after Ctrl-C (same guarantees).
+log closed); after a signal 128 + its number (same guarantees): 130 Ctrl-C (SIGINT), 143 SIGTERM,
+129 SIGHUP. A run cut short (a signal or a failure) says on one `Info:` line where its log was kept
+(the writer's ending rule: `soundservo.log.writer`). Standard error carries `Error:`, `Warning:` and
+`Info:` lines only.
 """
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import importlib
 import logging
-import signal
 import sys
 import threading
-from collections.abc import Iterator
 from typing import Any
 
 import click
 
 from soundservo import __version__
 from soundservo.errors import BadInput, RunFailure
+from soundservo.signals import Stopped, stopping
 
 __all__ = ["cli", "main"]
 
@@ -62,9 +63,12 @@ class SoundservoGroup(click.Group):
         return command
 
     def invoke(self, ctx: click.Context) -> Any:
+        writer = sys.modules.get("soundservo.log.writer")
+        if writer is not None:  # in-process callers (tests): the endings of earlier runs are not this one's
+            writer.take_endings()
         try:
-            with _ctrl_c_between_writes():
-                return super().invoke(ctx)
+            with stopping():  # SIGINT, SIGTERM, SIGHUP: Stopped, raised between two writes of a log
+                result = super().invoke(ctx)
         except click.exceptions.NoArgsIsHelpError:
             raise
         except click.UsageError as err:  # one line, like every other error (the usage is in -h)
@@ -76,30 +80,33 @@ class SoundservoGroup(click.Group):
             _fail(BadInput(f"{err}{_cli_hint(err)}"), 2, _debug(ctx), err)
         except RunFailure as err:
             _fail(err, 1, _debug(ctx))
-        except KeyboardInterrupt:
-            click.echo("Interrupted.", err=True)
-            ctx.exit(130)
+        except KeyboardInterrupt as err:  # Stopped, or Ctrl-C before the handlers were in place
+            stop = err if isinstance(err, Stopped) else Stopped()
+            _report_endings(f"stopped by {stop.name}", always=True)
+            sys.exit(stop.exit_status)
         except BrokenPipeError as err:
             _fail(RunFailure("the output pipe was closed by the next stage"), 1, _debug(ctx), err)
         except Exception as err:
             if _debug(ctx):
                 raise
             _fail(RunFailure(f"internal error: {type(err).__name__}: {err} (run with --debug for details)"), 1, False)
+        _report_endings(None)
+        return result
 
 
-@contextlib.contextmanager
-def _ctrl_c_between_writes() -> Iterator[None]:
-    """Ctrl-C raises KeyboardInterrupt as usual, but never inside a write of a log (see signals)."""
-    if (
-        threading.current_thread() is not threading.main_thread()  # only the main thread has handlers
-        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler  # ignored (nohup, &): kept so
-    ):
-        yield
+def _report_endings(why: str | None, *, always: bool = False) -> None:
+    """One `Info:` line saying what the run kept where: after a signal, and after a failure that kept
+    a partial log (not with -q); for a run that ended, at -v only (the log is where it was asked)."""
+    writer = sys.modules.get("soundservo.log.writer")  # not loaded: the command wrote no log
+    endings = writer.take_endings() if writer is not None else []
+    said = "; ".join(e.describe() for e in endings)
+    if why is None and all(e.complete for e in endings):
+        if said:
+            log.info("%s", said)
         return
-    from soundservo.signals import deferred
-
-    with deferred(signal.SIGINT, KeyboardInterrupt):
-        yield
+    why = why or "cut short"
+    if (always or any(e.kept is not None for e in endings)) and log.isEnabledFor(logging.WARNING):  # not -q
+        click.echo(f"Info: {why}: {said or 'no log written'}", err=True)
 
 
 def _set_debug(ctx: click.Context, param: click.Parameter, value: bool) -> None:
@@ -136,6 +143,7 @@ def _fail(err: Exception, status: int, debug: bool, cause: BaseException | None 
 
         traceback.print_exception(cause or err, file=sys.stderr)
     click.echo(f"Error: {err}", err=True)
+    _report_endings("cut short")
     sys.exit(status)
 
 

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import logging
-import signal
 import time
-from collections.abc import Iterator
-from contextlib import closing, contextmanager
+from contextlib import closing
 from typing import Any
 
 import click
 
-from soundservo.cli.goals import desired_options, load_init, resolve_desired
+from soundservo.cli.goals import check_source_count, desired_options, load_init, resolve_desired
 from soundservo.cli.options import SECONDS, field_option, input_log, pipeline_config, pipeline_options, stage_options
 from soundservo.cli.view import open_view, view_options
 from soundservo.errors import RunFailure
@@ -40,6 +38,7 @@ log = logging.getLogger("soundservo")
 @click.option(
     "--keep-zero", is_flag=True, help="Without --init: accept a source at tau = 0 (straight ahead) when initialising."
 )
+@field_option("init_cluster", "sources", help="K, the number of sources to servo (one --desired value each).")
 @field_option(
     "init_cluster",
     "turn",
@@ -113,6 +112,8 @@ def command(
         tables.setdefault("init_cluster", {})["zero"] = "keep"
     config = pipeline_config(preset, config_file, tables)
     tau_star = resolve_desired(desired, desired_bearing, desired_from, a=config.model.a)
+    if desired_from is None:  # a --desired-from log gives its own sources
+        check_source_count(tau_star, config.servo.desired, options.get("init_cluster__sources"), init_log)
     if tau_star is not None:
         config = config.replace("servo", desired=tau_star)
     config = config.replace("init_cluster", sources=len(config.servo.desired))
@@ -124,20 +125,14 @@ def command(
     given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout, "connect_timeout": connect_timeout}
     robot_options = {k: v for k, v in given.items() if v is not None}
     pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
-    with _terminate_on_sigterm():
-        # the robot first: no log file is left when it never connects; it closes (stops) before the log
+    # the output is checked and opened before the robot is connected (a refused output never enables
+    # a robot), and the robot closes (stops) before the log does; one that never connects leaves no file
+    with open_view(
+        open_output(output, overwrite=overwrite, audio=passthrough), view, command="servo", wait=view_wait,
+        stop=view_stop,
+    ) as writer:  # fmt: skip
         robot = open_robot(robot_spec, limits=Limits(config.servo.max_u, config.servo.max_omega), **robot_options)
-        with (
-            closing(robot),
-            open_view(
-                open_output(output, overwrite=overwrite, audio=passthrough),
-                view,
-                command="servo",
-                wait=view_wait,
-                stop=view_stop,
-            ) as writer,
-            robot,
-        ):
+        with closing(robot), robot:
             hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)
             params = {**stage.parameters(), **config.parameters("distance")}
             meta = stage_metadata(stage.name, params, robot=type(robot).__name__)
@@ -227,16 +222,3 @@ def _report(stage: Any) -> None:
     if stage.tracker is not None and stage.tracker.lost.any():
         log.warning("source(s) %s lost at the end of the run", list(stage.tracker.lost.nonzero()[0]))
 
-
-class Terminated(RunFailure):
-    """SIGTERM arrived: the run stops like after an error (robot stopped, log closed, exit 1)."""
-
-
-@contextmanager
-def _terminate_on_sigterm() -> Iterator[None]:
-    """SIGTERM raises Terminated, and Ctrl-C KeyboardInterrupt, between two writes of the log."""
-    from soundservo.signals import deferred
-
-    with deferred(signal.SIGTERM, lambda: Terminated("terminated by SIGTERM; robot stopped, log closed")), \
-            deferred(signal.SIGINT, KeyboardInterrupt):  # fmt: skip
-        yield

@@ -5,12 +5,14 @@ from __future__ import annotations
 import functools
 import logging
 import re
+from pathlib import Path
 
 import click
 
 from soundservo.cli.options import SECONDS, config_option, output_log, overwrite_option, preset_option
 from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
+from soundservo.log.errors import LogExistsError
 
 __all__ = ["MAX_SEEDS", "command", "parse_seeds"]
 
@@ -63,7 +65,8 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 
 @click.command("sim")
 @click.argument("scenario", metavar="SCENARIO.toml", type=click.Path(dir_okay=False))
-@click.option("--seed", type=int, help="Replace the scenario's seed (start heading, noises, sensor noise).")
+@click.option("--seed", type=click.IntRange(min=0),
+              help="Replace the scenario's seed (start heading, noises, sensor noise).")  # fmt: skip
 @click.option("--seeds", callback=_seeds, metavar="A-B",
               help="Sweep seeds, one log per seed in the -o folder: A-B (both included), A:B (B excluded) "
                    "or a list such as 1,5,7.")  # fmt: skip
@@ -75,14 +78,17 @@ def _seeds(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @click.option("--serve-robot", "serve_robot", type=int, metavar="PORT",
               help="Be the world for an external controller: an ARCOS robot on 127.0.0.1:PORT and the "
                    "room's audio paced like a sound card (see soundservo.sim.live).")  # fmt: skip
+@click.option("--controller-timeout", type=SECONDS, default=60.0, show_default=True,
+              help="With --serve-robot: fail (exit 1) if no controller enabled the robot within this (s).")  # fmt: skip
 @config_option
 @preset_option
 @output_log
 @overwrite_option
 @view_options()
 def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: float | None, realtime: bool,
-            jobs: int, scheduler: str | None, serve_robot: int | None, config_file: str | None,
-            preset: str | None, output: str, overwrite: bool, view: object, view_wait: bool) -> None:  # fmt: skip
+            jobs: int, scheduler: str | None, serve_robot: int | None, controller_timeout: float,
+            config_file: str | None, preset: str | None, output: str, overwrite: bool, view: object,
+            view_wait: bool) -> None:  # fmt: skip
     """Run SCENARIO.toml in closed loop and log what the live path logs plus /sim/truth/*.
 
     The robot (a kinematic unicycle with the scenario's limits, accelerations and latency) is driven by
@@ -104,7 +110,7 @@ def command(scenario: str, seed: int | None, seeds: list[int] | None, duration: 
     if view is not None and seeds is not None:
         raise BadInput("--view serves one run: it does not take --seeds")
     if serve_robot is not None:
-        _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite, view, view_wait)
+        _serve(loaded, seed, duration, serve_robot, seeds, output, overwrite, view, view_wait, controller_timeout)
         return
     if seeds is None:
         job = SimJob(scenario, output, seed, duration, overwrite=overwrite, realtime=realtime, config=config_file,
@@ -136,7 +142,8 @@ def load_duration(path: str) -> float:
 
 
 def _serve(scenario: object, seed: int | None, duration: float | None, port: int, seeds: list[int] | None,
-           output: str, overwrite: bool, view: object = None, view_wait: bool = False) -> None:  # fmt: skip
+           output: str, overwrite: bool, view: object = None, view_wait: bool = False,
+           controller_timeout: float = 60.0) -> None:  # fmt: skip
     import dataclasses
 
     from soundservo.log.writer import LogWriter
@@ -148,23 +155,21 @@ def _serve(scenario: object, seed: int | None, duration: float | None, port: int
         scenario = dataclasses.replace(scenario, seed=seed)  # type: ignore[type-var]
     seconds = duration if duration is not None else scenario.task.duration  # type: ignore[attr-defined]
     with open_view(LogWriter(output, overwrite=overwrite), view, command="sim-world", wait=view_wait) as writer:
-        serve_world(scenario, writer, port=port, duration=seconds)  # type: ignore[arg-type]
+        serve_world(scenario, writer, port=port, duration=seconds, wait_controller=controller_timeout)  # type: ignore[arg-type]
 
 
 def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str, jobs: int,
            scheduler: str | None, make_job: object, run_job: object) -> None:  # fmt: skip
-    from pathlib import Path
+    from soundservo.analysis.batch import SweepStopped, default_jobs, map_logs
 
-    from soundservo.analysis.batch import map_logs
-
-    if folder == "-":
-        raise BadInput("--seeds writes one log per seed: -o must be a folder, not '-'")
     stem = Path(scenario).stem
-    jobs_list = [make_job(scenario, str(Path(folder) / f"{stem}-seed{s:03d}.mcap"), s, duration)  # type: ignore[operator]
-                 for s in seeds]  # fmt: skip
-    from soundservo.analysis.batch import default_jobs
-
-    outcomes = map_logs(run_job, jobs_list, jobs=jobs or default_jobs(), scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
+    targets = _sweep_targets(folder, stem, seeds, overwrite=make_job.keywords["overwrite"])  # type: ignore[attr-defined]
+    jobs_list = [make_job(scenario, str(t), s, duration) for s, t in zip(seeds, targets, strict=True)]  # type: ignore[operator]
+    try:
+        outcomes = map_logs(run_job, jobs_list, jobs=jobs or default_jobs(), scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
+    except SweepStopped as stop:
+        _say_stopped(stop, seeds, folder)
+        raise
     failed = [o for o in outcomes if not o.ok]
     for o in failed:
         click.echo(f"Error: {o.error}", err=True)
@@ -174,4 +179,51 @@ def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str,
             if all(o.bad_input for o in failed)
             else click.ClickException(f"{len(failed)} of {len(outcomes)} simulations failed")
         )
-    click.echo(f"{len(outcomes)} logs in {folder}", err=True)
+    click.echo(f"Info: {len(outcomes)} logs in {folder}", err=True)
+
+
+def _sweep_targets(folder: str, stem: str, seeds: list[int], *, overwrite: bool) -> list[Path]:
+    """The seeds' log paths in the -o folder, checked before any simulation starts."""
+    if folder == "-":
+        raise BadInput("--seeds writes one log per seed: -o must be a folder, not '-'")
+    where = Path(folder)
+    if where.exists() and not where.is_dir():
+        raise BadInput(f"-o {folder}: is a file; --seeds writes one log per seed into a folder")
+    if not where.exists() and where.suffix.lower() == ".mcap":
+        raise BadInput(f"-o {folder}: names a log file; --seeds writes one log per seed into a folder (-o DIR)")
+    targets = [where / f"{stem}-seed{s:03d}.mcap" for s in seeds]
+    existing = [t for t in targets if t.exists()]
+    if existing and not overwrite:
+        more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
+        raise LogExistsError(f"{existing[0]}: exists{more}")
+    if any(t.is_dir() for t in existing):
+        raise BadInput(f"{next(t for t in existing if t.is_dir())}: is a directory, not a log file")
+    return targets
+
+
+def _say_stopped(stop: object, seeds: list[int], folder: str) -> None:
+    """The one summary line of a sweep a signal stopped: the seeds complete, cut, not started."""
+    from soundservo.analysis.batch import NOT_STARTED
+    from soundservo.log.writer import take_endings
+
+    take_endings()  # the seeds run in this process said their own endings: the summary says them all
+    kinds: dict[str, list[int]] = {"complete": [], "cut": [], "not started": [], "failed": []}
+    for seed, o in zip(seeds, stop.outcomes, strict=True):  # type: ignore[attr-defined]
+        kind = ("complete" if o.ok else "not started" if o.stopped == NOT_STARTED
+                else "cut" if o.stopped else "failed")  # fmt: skip
+        kinds[kind].append(seed)
+    parts = [f"{k} {_seed_list(v)}" for k, v in kinds.items() if v]
+    click.echo(f"Info: sweep stopped by {stop.name} ({folder}): seeds {'; '.join(parts)}"  # type: ignore[attr-defined]
+               " (a cut seed's partial log is at its name, or at NAME.interrupted.mcap beside a log it would replace)",
+               err=True)  # fmt: skip
+
+
+def _seed_list(seeds: list[int]) -> str:
+    """'1-3,7': consecutive seeds as ranges."""
+    runs: list[list[int]] = []
+    for s in seeds:
+        if runs and s == runs[-1][-1] + 1:
+            runs[-1].append(s)
+        else:
+            runs.append([s])
+    return ",".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else str(r[0]) for r in runs)

@@ -83,9 +83,9 @@ def open_view(writer: Any, address: Any, *, command: str, wait: bool = False, st
         writer.close()
         raise
     tee = ViewTee(writer, view)
-    click.echo(f"view: serving on {view.url} (Foxglove: Open connection > Foxglove WebSocket)", err=True)
+    click.echo(f"Info: view: serving on {view.url} (Foxglove: Open connection > Foxglove WebSocket)", err=True)
     if wait:
-        click.echo("view: waiting for a viewer to subscribe", err=True)
+        click.echo("Info: view: waiting for a viewer to subscribe", err=True)
         try:
             view.wait_for_viewer()
         except BaseException:
@@ -123,13 +123,15 @@ def command(input: str, address: Any, rate: float, wait: bool) -> None:
         channels = log_channels(input)
         for topic, schema_name, schema_data in channels:
             view.advertise(topic, schema_name, schema_data)
-        click.echo(f"view: serving {input} on {view.url} (Foxglove: Open connection > Foxglove WebSocket)", err=True)
+        how = "Foxglove: Open connection > Foxglove WebSocket"
+        click.echo(f"Info: view: serving {input} on {view.url} ({how})", err=True)
         if wait and not channels:  # nothing to subscribe to before the first message: waiting would never end
-            click.echo(f"view: {input} has no summary (a stream or a cut log): starting without a viewer", err=True)
+            click.echo(f"Info: view: {input} has no summary (a stream or a cut log): starting without a viewer",
+                       err=True)  # fmt: skip
         elif wait:
-            click.echo("view: waiting for a viewer to subscribe", err=True)
+            click.echo("Info: view: waiting for a viewer to subscribe", err=True)
             view.wait_for_viewer()
         served = replay(input, view, rate=rate)
-        click.echo(f"view: served {served} messages", err=True)
+        click.echo(f"Info: view: served {served} messages", err=True)
     finally:
         view.close()

@@ -6,11 +6,15 @@ Two modes, chosen from the target:
   to read it); chunks are closed and the file flushed at least once
   a second (wall time; a timer thread does it when no message comes), so a crash loses at most about a
   second. The log is written beside its target (`TARGET.<random>.part`) and renamed onto the target
-  when it is closed, so a target is never half-replaced: a run that ends normally, or fails after
-  writing messages of its own (the partial log is the evidence: a robot lost, an upstream stage gone,
-  a bad message in mid-run), puts its log there; a run that fails before (bad input or options, or
-  having only copied its input through) leaves the target (and the folders) as they were. A crash
-  (SIGKILL, power) leaves the `.part` file, readable up to its last whole record;
+  when it is closed, so a target is never half-replaced: a run that ends normally puts its log there;
+  a run cut short after writing messages of its own (a signal, a robot lost, an upstream stage gone,
+  a bad message in mid-run: the partial log is the evidence) puts it there too when no file was
+  there, else beside it as `STEM.interrupted.mcap` (`interrupted_name`), so that a complete log is
+  never replaced by a partial one, `overwrite` or not; a run that fails before (bad input or
+  options, or having only copied its input through) leaves the target (and the folders) as they
+  were. Each file log's ending (`Ending`: where it was kept, whether whole) is kept for the command
+  line to report (`take_endings`). A crash (SIGKILL, power) leaves the `.part` file, readable up to
+  its last whole record;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
 The records are written by soundservo's own MCAP writer (`_mcap.py`), which also copies an input's
@@ -25,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, BinaryIO
@@ -42,7 +47,7 @@ from soundservo.log.schemas import schema_text
 if TYPE_CHECKING:
     from soundservo.log.reader import ChunkCopy
 
-__all__ = ["METADATA_NAME", "LogWriter", "stage_metadata"]
+__all__ = ["METADATA_NAME", "Ending", "LogWriter", "interrupted_name", "stage_metadata", "take_endings"]
 
 METADATA_NAME = "soundservo"
 _FLUSH_PERIOD_S = 1.0
@@ -50,6 +55,47 @@ _FLUSH_PERIOD_S = 1.0
 # level 3 (zstd's default, and mcap's Writer's) takes 0.48 s, for 86 % of the raw size instead of
 # 83 %. Every zstd reader decodes either.
 ZSTD_LEVEL = 1
+
+
+@dataclass(frozen=True)
+class Ending:
+    """How one file log ended: the target asked for, where the log is now, whether it is whole.
+
+    `kept` is None when nothing was kept (the run failed before writing data of its own): the
+    target was left as it was. `complete` is False for a run cut short (its log ends where it stopped).
+    """
+
+    target: Path
+    kept: Path | None
+    complete: bool
+    messages: int
+    stream: bool = False  # a stream: what was written is downstream, nothing to keep
+
+    def describe(self) -> str:
+        """One phrase for a person: 'partial log (120 messages) kept in x.interrupted.mcap'."""
+        if self.stream:
+            return f"the output stream closed after {self.messages} messages"
+        if self.kept is None:
+            return f"nothing written ({self.target} left as it was)"
+        kind = "log" if self.complete else "partial log"
+        return f"{kind} ({self.messages} messages) kept in {self.kept}"
+
+
+_ENDINGS: list[Ending] = []  # the file logs this process closed, for take_endings()
+_ENDINGS_LOCK = threading.Lock()
+
+
+def take_endings() -> list[Ending]:
+    """The endings of the file logs closed since the last call, oldest first (and forget them)."""
+    with _ENDINGS_LOCK:
+        taken = list(_ENDINGS)
+        _ENDINGS.clear()
+    return taken
+
+
+def interrupted_name(target: Path) -> Path:
+    """Where a partial log goes when a file is at its target: `run.mcap` -> `run.interrupted.mcap`."""
+    return target.with_name(f"{target.stem if target.suffix else target.name}.interrupted{target.suffix or '.mcap'}")
 
 
 def stage_metadata(stage_name: str, parameters: dict[str, Any], **extra: Any) -> dict[str, Any]:
@@ -259,18 +305,19 @@ class LogWriter:
         self._last_flush = time.monotonic()
         self._dirty = False
 
-    def close(self, *, keep: bool = True) -> None:
+    def close(self, *, keep: bool = True, cut: bool = False) -> None:
         """Write the summary and close; safe to call twice. A closed pipe downstream is not an error.
 
-        A file is renamed onto its target if `keep`, else deleted with any folder made for it.
+        A file is renamed onto its target if `keep`, else deleted with any folder made for it. `cut`:
+        the run was cut short, so its log does not replace a file at the target (`interrupted_name`).
         """
         signals.enter()  # the summary is written whole even if Ctrl-C or SIGTERM comes now
         try:
-            self._close(keep)
+            self._close(keep, cut)
         finally:
             signals.leave()
 
-    def _close(self, keep: bool) -> None:
+    def _close(self, keep: bool, cut: bool = False) -> None:
         with self._lock:
             if self._closed:
                 return
@@ -286,15 +333,24 @@ class LogWriter:
         finally:
             if self._file is not None:
                 self._file.close()
-                self._settle(keep)
+                self._settle(keep, cut)
+            else:
+                with _ENDINGS_LOCK:
+                    _ENDINGS.append(Ending(Path(self.name), None, not cut, self.count, stream=True))
 
-    def _settle(self, keep: bool) -> None:
+    def _settle(self, keep: bool, cut: bool) -> None:
         assert self.partial is not None and self.target is not None
+        kept: Path | None = None
         if keep:
-            os.replace(self.partial, self.target)  # atomic: the target is the old log or the new one
-            return
-        self.partial.unlink(missing_ok=True)
-        self._remove_made_dirs()
+            # a partial log never replaces a file at the target (with --overwrite, the complete log
+            # of an earlier run): it goes beside it under a name that says so
+            kept = interrupted_name(self.target) if cut and self.target.exists() else self.target
+            os.replace(self.partial, kept)  # atomic: the target is the old log or the new one
+        else:
+            self.partial.unlink(missing_ok=True)
+            self._remove_made_dirs()
+        with _ENDINGS_LOCK:
+            _ENDINGS.append(Ending(self.target, kept, complete=not cut, messages=self.count))
 
     def discard(self) -> None:
         """Close without keeping the file: the target stays as it was."""
@@ -306,6 +362,6 @@ class LogWriter:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        # kept: a run that ended; or one that failed (robot lost, upstream gone, Ctrl-C, a bad message)
+        # kept: a run that ended; or one cut short (a signal, robot lost, upstream gone, a bad message)
         # after writing data of its own, as the evidence. Failed before that: the target is untouched.
-        self.close(keep=exc is None or self.produced > 0)
+        self.close(keep=exc is None or self.produced > 0, cut=exc is not None)

@@ -755,7 +755,7 @@ class ArcosRobot(RobotContext):
     def close(self) -> None:
         """VEL 0, RVEL 0, ENABLE 0, CLOSE; read until the peer is done; release the port.
 
-        Idempotent, never raises on I/O. Ctrl-C or SIGTERM arriving during close waits until the
+        Idempotent, never raises on I/O. Ctrl-C, SIGTERM or SIGHUP arriving during close waits until the
         sequence is delivered (it is raised after), so a signal can never leave the robot enabled.
         """
         with _signals_deferred():
@@ -822,7 +822,7 @@ class ArcosRobot(RobotContext):
 
 
 _STOP_PACKETS = arcos.encode(Command.VEL, 0) + arcos.encode(Command.RVEL, 0)
-_DEFERRED = {signal.SIGINT, signal.SIGTERM}
+_DEFERRED = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
 
 
 @contextlib.contextmanager

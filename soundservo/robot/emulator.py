@@ -285,6 +285,11 @@ class ArcosEmulator:
             self._idle.wait(0.05)
         return False
 
+    @property
+    def client_gone(self) -> bool:
+        """A client had a session and it has ended (CLOSE, or the connection went away)."""
+        return bool(self.sessions) and self._idle.is_set()
+
     def wait_enabled(self, timeout: float) -> bool:
         """Wait until a client has opened a session and enabled the motors; whether it did."""
         return self._enabled.wait(timeout)

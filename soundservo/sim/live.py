@@ -16,17 +16,22 @@ the robot moves on it, and it waits for the chain rather than run ahead of it.
 from __future__ import annotations
 
 import array
+import contextlib
+import errno
 import fcntl
 import logging
 import math
 import os
+import select
 import stat
 import sys
 import termios
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
+from soundservo.errors import BadInput, RunFailure
 from soundservo.log.writer import LogWriter, stage_metadata
 from soundservo.robot.emulator import ArcosEmulator
 from soundservo.sim.scenario import Scenario
@@ -59,8 +64,12 @@ def serve_world(
     world's clock (the audio rendered so far), not the wall clock: when the chain downstream cannot
     keep up with real time, the pipes fill, the world waits on them, and the robot waits with it, so
     the scenario plays out the same (up to the loop's delay) however loaded the machine. The audio
-    starts once a controller has enabled the robot (at most `wait_controller` s). After the audio the
-    robot is still served until its client has closed it, so the controller can stop it.
+    starts once a controller has enabled the robot (RunFailure if none did within `wait_controller`
+    s), and ends early (RunFailure) when the controller disconnects. After the audio the robot is
+    still served until its client has closed it, so the controller can stop it.
+
+    Raises:
+        BadInput: `port` is taken by another program.
     """
     desired = tuple(scenario.task.desired_tdoa or ())
     labels = np.argsort(scenario.true_tdoa(scenario.start_pose(), 0.0), kind="stable")
@@ -70,15 +79,16 @@ def serve_world(
         )
     )
     world = [0]  # ns: the world's clock, the audio rendered so far; the robot moves on it
-    with ArcosEmulator(port=port, pose=scenario.start_pose(), clock=lambda: world[0]) as emu:
+    with _serving(ArcosEmulator(port=port, pose=scenario.start_pose(), clock=lambda: world[0]), port) as emu:
         if callable(on_ready):
             on_ready(emu)
         renderer = scenario.renderer(rate=rate)
         capture = CaptureStage(rate, 2, CaptureConfig())
         # The world starts when a controller has enabled the robot: a controller that is slow to
-        # start (a loaded machine) then misses none of the scenario.
+        # start (a loaded machine) then misses none of the scenario; one that never comes (it failed
+        # to start) ends the world rather than leave it serving nobody.
         if not emu.wait_enabled(wait_controller):
-            log.warning("sim: no controller enabled the robot on port %d within %g s; starting", port, wait_controller)
+            raise RunFailure(f"sim: no controller enabled the robot on port {port} within {wait_controller:g} s")
         t0 = time.monotonic()
         steps = math.ceil(duration * rate / block)
         pipe = _output_pipe(writer)
@@ -86,6 +96,8 @@ def serve_world(
             t_mid = ((2 * k + 1) * block * _NS) // (2 * rate)
             world[0] = (k * block * _NS) // rate
             _wait_drained(pipe, _MAX_UNREAD_BLOCKS * block * 4)  # 4 bytes a stereo int16 frame
+            if emu.client_gone:  # the controller closed the robot, or its connection went away
+                raise RunFailure(f"sim: the controller on port {port} disconnected; the world ends")
             pose = emu.pose
             for msg in truth_messages(scenario, t_mid, pose, labels, desired):
                 writer.write(msg)
@@ -102,6 +114,19 @@ def serve_world(
         if emu.sessions and not emu.wait_client_gone(_CLIENT_GONE_TIMEOUT):
             log.warning("sim: the robot's client did not close within %g s of the end", _CLIENT_GONE_TIMEOUT)
     return steps
+
+
+@contextlib.contextmanager
+def _serving(emu: ArcosEmulator, port: int) -> Iterator[ArcosEmulator]:
+    """The emulator, listening; a port another program holds is bad input (nothing served yet)."""
+    try:
+        emu.__enter__()
+    except OSError as err:
+        if err.errno in (errno.EADDRINUSE, errno.EACCES):
+            raise BadInput(f"--serve-robot {port}: the port is not free ({err.strerror}); pick another") from err
+        raise
+    with emu:
+        yield emu
 
 
 def _output_pipe(writer: LogWriter) -> int | None:
@@ -125,6 +150,8 @@ def _wait_drained(fd: int | None, limit: int) -> None:
     if fd is None:
         return
     unread = array.array("i", [0])
+    gone = select.poll()  # a pipe whose reader has exited reports POLLERR on its write end
+    gone.register(fd, select.POLLOUT)
     while True:
         try:
             fcntl.ioctl(fd, termios.FIONREAD, unread)
@@ -132,4 +159,6 @@ def _wait_drained(fd: int | None, limit: int) -> None:
             return
         if unread[0] <= limit:
             return
+        if any(ev & (select.POLLERR | select.POLLHUP) for _, ev in gone.poll(0)):
+            raise BrokenPipeError(errno.EPIPE, "the next stage closed its input")
         time.sleep(0.002)

@@ -49,6 +49,7 @@ __all__ = [
     "TdoaConfig",
     "TdoaStage",
     "Weighting",
+    "check_capture_rate",
     "tdoa_of_signal",
     "window_snr_db",
 ]
@@ -446,12 +447,24 @@ def window_snr_db(energy: np.ndarray, config: TdoaConfig | None = None) -> np.nd
     return gate.snr_db
 
 
+def check_capture_rate(rate: int, processing_rate: int) -> None:
+    """The audio's rate must reach the processing rate: upsampling adds no detail, and a TDOA is
+    only as fine as the samples it came from (at 8 kHz one sample is 125 us, 14 % of A = d / c)."""
+    if rate < processing_rate:
+        raise BadInput(
+            f"sample rate {rate} Hz is below the lowest accepted, {processing_rate} Hz: the TDOA stage "
+            f"works at [tdoa] rate = {processing_rate} Hz and upsampling adds no detail "
+            f"(one sample at {rate} Hz is {1e6 / rate:.0f} us)"
+        )
+
+
 class _WindowStream:
     """Processing-rate samples in, TdoaPeaks of each whole window out (shared by stream and file)."""
 
     def __init__(self, cfg: TdoaConfig, rate_in: int, stamp: int) -> None:
         self.plan = cfg.plan()
         self.rate_in = rate_in
+        check_capture_rate(rate_in, cfg.rate)
         self.resampler = StreamingResampler(rate_in, cfg.rate)
         self._gate = _EnergyGate(cfg, self.plan)
         self._gate_score = cfg.gate_score

@@ -126,6 +126,7 @@ class TrackStage:
         self._previous: int | None = None
         self._max_peaks = 0
         self.windows = 0
+        self._before_start = 0  # windows stamped before `start` (not tracked)
         self.lost_events = 0
         self.lost_windows = 0
 
@@ -145,6 +146,7 @@ class TrackStage:
         self._max_peaks = max(self._max_peaks, rec.tdoa.size)
         if self.start is not None and rec.stamp < self.start:
             self._previous = rec.stamp
+            self._before_start += 1
             return []
         was_lost = self.tracker.lost
         track = self.tracker.step(rec, self._cmd, window_dt(self._previous, rec.stamp))
@@ -159,6 +161,11 @@ class TrackStage:
             self._cmd = self._pending.pop(0)[1]
 
     def finish(self) -> list[Message]:
+        if self.windows == 0 and self._before_start:
+            raise BadInput(
+                f"its {self._before_start} /tdoa/peaks messages all come before the init's stamp "
+                f"({self.start * 1e-9:.3f} s), where tracking starts: nothing to track (a log cut short?)"
+            )
         if self.windows == 0:
             raise BadInput("no /tdoa/peaks messages in the input")
         if 0 < self._max_peaks < self.tracker.k:  # all windows gated says nothing about p

@@ -129,6 +129,7 @@ class LiveView:
         on_stop: Callable[[], None] | None = None,
     ) -> None:
         fg = import_foxglove()
+        _REFUSED.said = False  # one warning per view
         self._fg = fg
         self._context = fg.Context()
         self._channels: dict[tuple[str, str], Any] = {}
@@ -234,6 +235,29 @@ class LiveView:
                     log.warning("view: cannot serve %s (%s)", topic, err)
             if closing:
                 return
+
+
+class _RefusedViewers(logging.Filter):
+    """foxglove-sdk logs an error per refused WebSocket handshake (each retry of a viewer adds one):
+    the first becomes one warning that says the likely cause, the others are dropped."""
+
+    said = False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if "handshake failed" not in record.getMessage():
+            return True
+        if not self.said:
+            self.said = True
+            log.warning(
+                "view: a viewer's WebSocket handshake was refused (further refusals not shown): this server "
+                "speaks foxglove.sdk.v1 only, so a viewer offering only the older foxglove.websocket.v1 "
+                "subprotocol cannot connect; use a recent Foxglove app"
+            )
+        return False
+
+
+_REFUSED = _RefusedViewers()
+logging.getLogger("foxglove.websocket.server").addFilter(_REFUSED)
 
 
 def _interrupt_self() -> None:

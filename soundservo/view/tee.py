@@ -51,9 +51,9 @@ class ViewTee:
         """Metadata goes to the log only (the WebSocket protocol has no place for it)."""
         self.writer.write_metadata(values, name=name)
 
-    def close(self) -> None:
+    def close(self, *, keep: bool = True, cut: bool = False) -> None:
         try:
-            self.writer.close()
+            self.writer.close(keep=keep, cut=cut)
         finally:
             self.view.close()
 
@@ -66,4 +66,7 @@ class ViewTee:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        self.close()
+        try:  # the log's own ending rule (kept whole, kept partial, or discarded)
+            self.writer.__exit__(exc_type, exc, tb)
+        finally:
+            self.view.close()

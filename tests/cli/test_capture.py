@@ -66,10 +66,11 @@ def test_file_messages_are_file_frame_long_unless_frame_is_given(run_cli, tmp_pa
     [
         (_tone(4800, 1), 48000, [], "1 channel(s)"),
         (_tone(4800, 2), 6000, [], "below 8000 Hz"),
+        (_tone(4800, 2), 8000, [], "below the lowest accepted, 16000 Hz"),
         (_tone(4800, 2), 48000, ["--channels", "0,2"], "has 2"),
         (np.zeros((0, 2)), 48000, [], "no samples"),
     ],
-    ids=["mono", "low-rate", "missing-channel", "empty"],
+    ids=["mono", "low-rate", "below-processing-rate", "missing-channel", "empty"],
 )
 def test_capture_bad_files(run_cli, tmp_path, data, rate, args, expected):
     src = tmp_path / "in.wav"

@@ -126,7 +126,9 @@ def test_end_of_input_turns_left_within_limits_then_stops(tmp_path):
     assert len(tracks) == 20 and all(a == b for a, b in zip(tracks, again, strict=True))
 
 
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 1)], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize(
+    ("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)], ids=["SIGINT", "SIGTERM", "SIGHUP"]
+)
 def test_signal_stops_the_robot_and_closes_the_log(tmp_path, sig, code):
     peaks = _write_peaks(tmp_path / "peaks.mcap", 400)  # about 21 s if not interrupted
     out = tmp_path / "run.mcap"
@@ -137,6 +139,8 @@ def test_signal_stops_the_robot_and_closes_the_log(tmp_path, sig, code):
         _, err = proc.communicate(timeout=HANG)
         assert proc.returncode == code, err
         _assert_stopped_last(emu)
+    assert err.strip().splitlines()[-1].startswith(f"Info: stopped by {signal.Signals(sig).name}: partial log (")
+    assert f"kept in {out}" in err and not list(tmp_path.glob("*.part"))
     reader = LogReader(out)
     msgs = list(reader)
     assert not reader.truncated and any(m.topic == "/cmd_vel" for m in msgs)

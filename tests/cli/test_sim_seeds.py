@@ -87,6 +87,6 @@ def test_sim_sweeps_the_same_seeds_written_either_way(run_cli, tmp_path):
     for text in ("3-4", "3:5"):
         folder = tmp_path / text.replace(":", "colon")
         res = run_cli("sim", SCENARIO, "--seeds", text, "--duration", "0.2", "-o", folder)
-        assert res.exit_code == 0 and res.stderr.splitlines()[-1] == f"2 logs in {folder}"
+        assert res.exit_code == 0 and res.stderr.splitlines()[-1] == f"Info: 2 logs in {folder}"
         logs[text] = sorted(p.name for p in folder.iterdir())
     assert logs["3-4"] == logs["3:5"] == ["paper-a-seed003.mcap", "paper-a-seed004.mcap"]

@@ -119,10 +119,10 @@ class Viewer:
 
 
 def view_url(proc: subprocess.Popen) -> str:
-    """Read the command's standard error up to its 'view: serving on ws://...' line."""
+    """Read the command's standard error up to its 'Info: view: serving on ws://...' line."""
     lines = []
     for line in proc.stderr:
         lines.append(line)
-        if line.startswith("view: serving"):
+        if line.startswith("Info: view: serving"):
             return next(word for word in line.split() if word.startswith("ws://"))
     raise AssertionError(f"no view URL; stderr: {''.join(lines)}")
