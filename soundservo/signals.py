@@ -28,6 +28,8 @@ class Stopped(KeyboardInterrupt):
     """A signal asked the run to stop. A KeyboardInterrupt, so that no `except Exception` swallows it
     and whatever already cleans up after Ctrl-C does so after SIGTERM and SIGHUP too."""
 
+    said = False  # what the run kept was already said (a sweep's summary): no further Info line
+
     def __init__(self, signum: int = signal.SIGINT) -> None:
         super().__init__(signal.Signals(signum).name)
         self.signum = int(signum)

@@ -82,7 +82,7 @@ class SoundservoGroup(click.Group):
             _fail(err, 1, _debug(ctx))
         except KeyboardInterrupt as err:  # Stopped, or Ctrl-C before the handlers were in place
             stop = err if isinstance(err, Stopped) else Stopped()
-            _report_endings(f"stopped by {stop.name}", always=True)
+            _report_endings(f"stopped by {stop.name}", always=not stop.said)
             sys.exit(stop.exit_status)
         except BrokenPipeError as err:
             _fail(RunFailure("the output pipe was closed by the next stage"), 1, _debug(ctx), err)

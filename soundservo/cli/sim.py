@@ -169,6 +169,7 @@ def _sweep(scenario: str, seeds: list[int], duration: float | None, folder: str,
         outcomes = map_logs(run_job, jobs_list, jobs=jobs or default_jobs(), scheduler=scheduler, label=f"sim {stem}")  # type: ignore[arg-type]
     except SweepStopped as stop:
         _say_stopped(stop, seeds, folder)
+        stop.said = True
         raise
     failed = [o for o in outcomes if not o.ok]
     for o in failed:

@@ -29,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -47,7 +48,15 @@ from soundservo.log.schemas import schema_text
 if TYPE_CHECKING:
     from soundservo.log.reader import ChunkCopy
 
-__all__ = ["METADATA_NAME", "Ending", "LogWriter", "interrupted_name", "stage_metadata", "take_endings"]
+__all__ = [
+    "METADATA_NAME",
+    "Ending",
+    "LogWriter",
+    "close_abandoned",
+    "interrupted_name",
+    "stage_metadata",
+    "take_endings",
+]
 
 METADATA_NAME = "soundservo"
 _FLUSH_PERIOD_S = 1.0
@@ -85,8 +94,20 @@ _ENDINGS: list[Ending] = []  # the file logs this process closed, for take_endin
 _ENDINGS_LOCK = threading.Lock()
 
 
+_OPEN: weakref.WeakSet[LogWriter] = weakref.WeakSet()  # writers not closed yet
+
+
+def close_abandoned() -> None:
+    """Close the writers still open after a run ended by an exception (one that came between opening
+    a writer and entering its `with`): by the same rule as `__exit__` after an error."""
+    for writer in list(_OPEN):
+        writer.close(keep=writer.produced > 0, cut=True)
+
+
 def take_endings() -> list[Ending]:
-    """The endings of the file logs closed since the last call, oldest first (and forget them)."""
+    """The endings of the file logs closed since the last call, oldest first (and forget them);
+    writers still open are closed first (`close_abandoned`)."""
+    close_abandoned()
     with _ENDINGS_LOCK:
         taken = list(_ENDINGS)
         _ENDINGS.clear()
@@ -121,7 +142,20 @@ class LogWriter:
         chunk_size: int = 1 << 20,
         compress: bool = True,
     ) -> None:
+        signals.enter()  # a signal now is raised once the writer is whole (and known to close_abandoned)
+        try:
+            self._open(target, overwrite, chunk_size, compress)
+        finally:
+            signals.leave()
+
+    def _open(self, target: str | Path | BinaryIO, overwrite: bool, chunk_size: int, compress: bool) -> None:
         self.name = str(target) if isinstance(target, (str, Path)) else getattr(target, "name", "<stream>")
+        self._closed = True  # until the output is open: nothing to close
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
+        self.count = 0  # messages written
+        self.produced = 0  # of which the run's own (not copied from its input)
         self._file: BinaryIO | None = None
         self.target: Path | None = None  # the file the log goes to when it is closed (file mode)
         self.partial: Path | None = None  # the file being written (file mode), beside the target
@@ -134,24 +168,21 @@ class LogWriter:
             self._writer = McapWriter(self._out, chunk_size=None)
         else:
             self.target = Path(target)
+            compression = "zstd" if compress else ""
             self._file = self._open_partial(self.target, overwrite)
             self._out = self._file
-            compression = "zstd" if compress else ""
             self._writer = McapWriter(self._file, chunk_size=chunk_size, compression=compression, zstd_level=ZSTD_LEVEL)
+            self._closed = False
+            _OPEN.add(self)  # closed by close_abandoned if a signal comes before the caller's `with`
         self._writer.start(profile=Profile.ROS2, library=f"soundservo {soundservo.__version__}")
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
         self._last_flush = time.monotonic()
         self._closed = False
         self._dirty = False
-        self.count = 0  # messages written
-        self.produced = 0  # of which the run's own (not copied from its input)
         # A file's open chunk is closed by a timer too, so that what was written before a quiet spell
         # is on disk within about a second even if no further message comes to trigger the flush.
-        self._lock = threading.Lock()
         self.chunks_copied = 0
-        self._stop = threading.Event()
-        self._flusher: threading.Thread | None = None
         if not self.streaming:
             self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
             self._flusher.start()
@@ -322,11 +353,12 @@ class LogWriter:
             if self._closed:
                 return
             self._closed = True
+        _OPEN.discard(self)
         self._stop.set()
-        if self._flusher is not None:
+        if self._flusher is not None and self._flusher.is_alive():
             self._flusher.join()
         try:
-            self._writer.finish()
+            self._writer.finish()  # a writer closed in its __init__ (a signal) has its header at least
             self._out.flush()
         except BrokenPipeError:
             pass

@@ -123,10 +123,13 @@ def _serving(emu: ArcosEmulator, port: int) -> Iterator[ArcosEmulator]:
         emu.__enter__()
     except OSError as err:
         if err.errno in (errno.EADDRINUSE, errno.EACCES):
-            raise BadInput(f"--serve-robot {port}: the port is not free ({err.strerror}); pick another") from err
+            why = os.strerror(err.errno)
+            raise BadInput(f"--serve-robot {port}: the port is not free ({why}); pick another") from err
         raise
-    with emu:
+    try:
         yield emu
+    finally:
+        emu.close()
 
 
 def _output_pipe(writer: LogWriter) -> int | None:
