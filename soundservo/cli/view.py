@@ -80,7 +80,7 @@ def open_view(writer: Any, address: Any, *, command: str, wait: bool = False, st
     try:
         view = LiveView(address, name=f"soundservo {command}", topics=WRITES.get(command, ()), allow_stop=stop)
     except BaseException:
-        writer.close()
+        writer.discard()  # nothing written yet: the target stays as it was
         raise
     tee = ViewTee(writer, view)
     click.echo(f"Info: view: serving on {view.url} (Foxglove: Open connection > Foxglove WebSocket)", err=True)
@@ -89,7 +89,7 @@ def open_view(writer: Any, address: Any, *, command: str, wait: bool = False, st
         try:
             view.wait_for_viewer()
         except BaseException:
-            tee.close()
+            tee.close(keep=False)  # stopped before anything of its own was written
             raise
     return tee
 

@@ -80,9 +80,10 @@ def test_a_link_lost_at_the_end_is_exit_1_with_the_log_kept(run_cli, peaks_log, 
     out = tmp_path / "run.mcap"
     res = run_cli("servo", peaks_log, "--robot", "sim", "--desired", "0", "-o", out)
     assert res.exit_code == 1
-    assert res.stderr.splitlines()[-1] == (
-        "Error: robot sim: the link was lost during the run (no SIP for 1.10 s (link timeout 1 s)); log kept"
-    )
+    assert res.stderr.splitlines()[-2:] == [
+        "Error: robot sim: the link was lost during the run (no SIP for 1.10 s (link timeout 1 s)); log kept",
+        f"Info: cut short: partial log (262 messages) kept in {out}",
+    ]
     reader = LogReader(out)
     assert sum(m.topic == "/cmd_vel" for m in reader) == 60 and not reader.truncated
 

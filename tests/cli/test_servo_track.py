@@ -59,7 +59,7 @@ def test_servo_turns_in_place_during_a_two_source_first_step(run_cli, tmp_path, 
         run = tmp_path / f"run-{turn}.mcap"
         caplog.clear()
         with caplog.at_level("INFO", logger="soundservo"):
-            res = run_cli("servo", peaks, "--robot", "sim", "--desired", "-4e-4,3e-4", "--config",
+            res = run_cli("servo", peaks, "--robot", "sim", "--desired", "-4e-4,3e-4", "--sources", "2", "--config",
                           config, "--turn", turn, "-o", run)  # fmt: skip
         assert res.exit_code == 0, res.output
         runs[turn] = (_topic(run, "/cmd_vel"), [o.theta for o in _topic(run, "/odom")], caplog.text)

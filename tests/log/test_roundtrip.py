@@ -123,15 +123,24 @@ def test_a_failed_run_never_half_replaces_a_good_log(tmp_path, messages):
     with pytest.raises(RunFailure), LogWriter(path, overwrite=True):
         raise RunFailure("robot lost before the first window")
     assert path.read_bytes() == good and list(tmp_path.iterdir()) == [path]
-    # a failure after writing data of its own: the log up to there is the evidence, whole and indexed
+    # a failure after writing data of its own: the log up to there is the evidence, whole and indexed,
+    # beside the complete log (never over it), or at the target when nothing was there
+    cut = tmp_path / "good.interrupted.mcap"
     for error in (RunFailure("robot lost"), BadInput("bad message in mid-run"), KeyboardInterrupt()):
-        with pytest.raises(type(error)), LogWriter(path, overwrite=True) as w:
-            w.write(messages[0], copied=True)
-            w.write(messages[1])
-            raise error
-        reader = LogReader(path)
-        assert [m.topic for m in reader] == [m.topic for m in messages[:2]] and not reader.truncated
-        assert list(tmp_path.iterdir()) == [path]
+        for where in (cut, path):
+            with pytest.raises(type(error)), LogWriter(path, overwrite=True) as w:
+                w.write(messages[0], copied=True)
+                w.write(messages[1])
+                raise error
+            reader = LogReader(where)
+            assert [m.topic for m in reader] == [m.topic for m in messages[:2]] and not reader.truncated
+            if where == cut:
+                assert path.read_bytes() == good and set(tmp_path.iterdir()) == {path, cut}
+                path.unlink()
+            else:
+                assert set(tmp_path.iterdir()) == {path, cut}
+        cut.unlink()
+        path.write_bytes(good)
 
 
 def test_a_refused_run_leaves_no_file_and_no_folder(tmp_path, messages):

@@ -199,7 +199,7 @@ class _FakeSoundcard:
         self.blocks = blocks
 
     def query_devices(self, dev, kind):
-        return {"index": 0}
+        return {"index": 0, "max_input_channels": 2}
 
     def InputStream(self, *, callback, **kwargs):  # noqa: N802 (sounddevice's name)
         import threading
