@@ -127,7 +127,9 @@ def test_end_of_input_turns_left_within_limits_then_stops(tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)], ids=["SIGINT", "SIGTERM", "SIGHUP"]
+    ("sig", "code"),
+    [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)],
+    ids=["SIGINT", "SIGTERM", "SIGHUP"],
 )
 def test_signal_stops_the_robot_and_closes_the_log(tmp_path, sig, code):
     peaks = _write_peaks(tmp_path / "peaks.mcap", 400)  # about 21 s if not interrupted
