@@ -272,13 +272,17 @@ def main() -> None:
         return
     lat = latency(args.seconds)
     print(f"{args.seconds:.0f} s of 48 kHz audio, frames at a sound card's pace; DDS peer in another process\n")
-    print("| window's completing frame -> command at the robot | windows | compute median ms | median ms "
-          "| p99 ms | max ms |")
+    print(
+        "| window's completing frame -> command at the robot | windows | compute median ms | median ms "
+        "| p99 ms | max ms |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     for name, v in lat.items():
         t = v["total"]
-        print(f"| {name} | {t.size} | {np.median(v['compute']):.2f} | {np.median(t):.2f} | "
-              f"{np.percentile(t, 99):.2f} | {np.max(t):.2f} |")
+        print(
+            f"| {name} | {t.size} | {np.median(v['compute']):.2f} | {np.median(t):.2f} | "
+            f"{np.percentile(t, 99):.2f} | {np.max(t):.2f} |"
+        )
     print(f"\n| {args.commands} commands one by one, no cycle | commands/s | median ms | p99 ms |")
     print("|---|---:|---:|---:|")
     for name, v in one_by_one(args.commands).items():

@@ -229,4 +229,3 @@ def _report(stage: Any) -> None:
         log.info("goal reached after %d windows", stage.windows)
     if stage.tracker is not None and stage.tracker.lost.any():
         log.warning("source(s) %s lost at the end of the run", list(stage.tracker.lost.nonzero()[0]))
-

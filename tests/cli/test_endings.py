@@ -356,11 +356,17 @@ def test_servo_refuses_its_output_before_connecting_the_robot(tmp_path, inputs):
 @pytest.mark.parametrize(
     ("args", "expected"),
     [
-        (["--desired", "0,0"], "Error: --desired gives 2 values for 1 source; servoing 2 sources (the robot first "
-         "turns in place to tell them apart) needs --sources 2"),
+        (
+            ["--desired", "0,0"],
+            "Error: --desired gives 2 values for 1 source; servoing 2 sources (the robot first "
+            "turns in place to tell them apart) needs --sources 2",
+        ),
         (["--sources", "2"], "Error: --sources 2 needs 2 desired values (--desired), one per source; got 1"),
-        (["--desired-bearing", "120"], "Error: --desired-bearing 120: outside -90..90 deg (a TDOA does not tell "
-         "front from back; 120 deg gives the same TDOA as 60 deg)"),
+        (
+            ["--desired-bearing", "120"],
+            "Error: --desired-bearing 120: outside -90..90 deg (a TDOA does not tell "
+            "front from back; 120 deg gives the same TDOA as 60 deg)",
+        ),
         (["--desired-bearing", "-95"], "Error: --desired-bearing -95: outside -90..90 deg"),
     ],
     ids=["two-desired-one-source", "sources-without-desired", "bearing-behind", "bearing-behind-right"],
