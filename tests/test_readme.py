@@ -293,8 +293,14 @@ def test_the_two_commands_come_first() -> None:
 def test_every_command_shown_is_run_by_a_test() -> None:
     """Untagged blocks are not run here: besides system set-up, only the chain tests/sim/test_live.py runs."""
     shown = [b for b in readme_blocks() if b.lang != "bash" and "soundservo " in b.text]
-    live_chain = ["soundservo", "sim", "data/scenarios/paper-a.toml", "--serve-robot"]
-    assert [b.text.split()[:4] for b in shown] == [live_chain]
+    chains = [
+        "soundservo sim data/scenarios/paper-a.toml --serve-robot",  # tests/sim/test_live.py
+        "pip install '.[ros2]'",  # then the chain of tests/robot/test_ros2_sim.py
+        "soundservo sim data/scenarios/rig-swapped.toml --serve-robot",  # tests/test_readme_chains.py
+        "soundservo sim data/scenarios/rig-d025.toml --serve-robot",  # tests/test_readme_chains.py
+    ]
+    assert len(shown) == len(chains), [b.text for b in shown]
+    assert all(b.text.startswith(c) for b, c in zip(shown, chains, strict=True)), [b.text for b in shown]
     assert all(b.lang in ("", "bash") for b in readme_blocks())
 
 

@@ -8,6 +8,7 @@ moves on the world's clock, so what is asserted does not depend on the machine's
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +22,13 @@ ROOT = Path(__file__).resolve().parents[2]
 A = 0.31 / 343
 CHAIN = ("soundservo sim data/scenarios/paper-a.toml --serve-ros2 --duration 6 -o - | soundservo tdoa - -o - | "
          "soundservo servo - --robot ros2 --desired 0 -o {out}")  # fmt: skip
+
+
+def test_the_readme_shows_the_chain_this_test_runs() -> None:
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"```\n(pip install[^\n]*)\n(soundservo sim [^`]*--serve-ros2[^`]*)```", text)
+    assert block, "the README's ROS 2 chain is missing"
+    assert " ".join(block.group(2).split()) == CHAIN.replace(" --duration 6", "").format(out="run.mcap")
 
 
 @in_netns
