@@ -10,13 +10,16 @@ each block, and the stage gets the odometry as the ARCOS driver gives it (headin
 turn, one block late). The live path (the sim's served world, the driver, pipes) is tested in
 tests/cli/test_calibrate_cli.py; it runs in real time, too slow for hundreds of runs.
 
-A run is counted right when |d - d_true| <= 1 % of d_true and the channel order is right; a run the
-stage refuses counts as wrong. D_x is scored (within 2 cm) on the runs given the source's distance
-(`--distance`), where it says it estimated it.
+Each run is fitted twice from the same audio: without the source's distance (d and the channel order)
+and with it (`--source-distance`: D_x too). A run is right when |d - d_true| <= 1 % of d_true and the
+channel order is right, refused when the stage refuses (no rig file written), wrong otherwise (a wrong
+rig file: worse than a refusal). D_x is scored (within 2 cm) on the runs where it says it estimated it.
 
-Tuning seeds 0-29 (thresholds of soundservo.stages.calibrate chosen on them); report seeds 1000-1059.
+Tuning seeds 0-15 (noise) and 0-9 (speech): the thresholds of soundservo.stages.calibrate were chosen on
+them. Report seeds 2000-2007, never looked at before the report (the earlier report seeds 1000-1011
+were used while tuning).
 
-Run: python -m bench.bench_calibrate [--seeds 1000:1060] [--d 0.15 0.25 0.40] [--rt60 0.3 0.6 0.9]
+Run: python -m bench.bench_calibrate [--seeds 2000:2008] [--d 0.15 0.25 0.40] [--rt60 0.3 0.6 0.9]
      [--distance] [--jobs 2]
 """
 
@@ -76,19 +79,17 @@ def renderer(run: dict) -> Renderer:
     return Renderer(room, [source], noises, d_x=run["d_x"], d=run["d"], mic_height=MIC_HEIGHT, rate=RATE, seed=seed)
 
 
-def simulate(run: dict, *, with_distance: bool = False, turn_rate: float = 20.0) -> dict:
-    """Close the turn offline (see the module docstring); the run's outcome."""
+def simulate(run: dict, *, turn_rate: float = 20.0) -> dict:
+    """Close the turn offline (see the module docstring); the outcome without ("far") and with ("near")
+    the source's distance."""
     r = renderer(run)
-    stage = CalibrateStage(
-        TurnPlan(rate=math.radians(turn_rate)), c=C, distance=run["distance"] if with_distance else None
-    )
+    stage = CalibrateStage(TurnPlan(rate=math.radians(turn_rate)), c=C)
     capture = CaptureStage(RATE, 2, CaptureConfig())
     x, y, th0 = run["robot"]
     theta, omega, target = 0.0, 0.0, 0.0
     odom_lag = theta
     dt = BLOCK / RATE
     src = np.array([run["source"]])
-    outcome: dict = {"run": run}
     try:
         for k in range(int(120 / dt)):
             y_block = r.render(k * BLOCK, BLOCK, (x, y, th0 + theta + 0.5 * omega * dt), src)
@@ -107,25 +108,35 @@ def simulate(run: dict, *, with_distance: bool = False, turn_rate: float = 20.0)
             odom_lag = theta
             if stage.done:
                 break
+    except CalibrationRefused as err:
+        return {"run": run, "far": _refused(err), "near": _refused(err)}
+    far = _score(stage, run)
+    stage.distance = run["distance"]
+    return {"run": run, "far": far, "near": _score(stage, run)}
+
+
+def _refused(err: Exception) -> dict:
+    return {"verdict": "refused", "refused": str(err)}
+
+
+def _score(stage: CalibrateStage, run: dict) -> dict:
+    """Fit the stage's turn; right / refused / wrong, d's error, D_x."""
+    try:
         fit = stage.fit()
     except CalibrationRefused as err:
-        outcome.update(ok=False, refused=str(err))
-        return outcome
+        return _refused(err)
     err = fit.d / run["d"] - 1
-    outcome.update(
-        ok=abs(err) <= 0.01 and fit.swapped == run["swapped"], refused=None, d=fit.d, d_err=err,
-        order=fit.swapped == run["swapped"], d_x=fit.d_x, residual=fit.residual,
-        inliers=fit.inliers / fit.windows, bearing_err=math.degrees(fit.bearing - run["bearing"]),
-    )  # fmt: skip
-    return outcome
+    right = abs(err) <= 0.01 and fit.swapped == run["swapped"]
+    return {"verdict": "right" if right else "wrong", "refused": None, "d_err": err, "d_x": fit.d_x,
+            "order": fit.swapped == run["swapped"]}  # fmt: skip
 
 
-def _one(args: tuple[int, float, float, bool, str]) -> dict:
-    seed, d, rt60, with_distance, signal = args
+def _one(args: tuple[int, float, float, str]) -> dict:
+    seed, d, rt60, signal = args
     run = draw(seed, d, rt60)
     if signal != "mixed":
         run["speech"] = signal == "speech"
-    return simulate(run, with_distance=with_distance)
+    return simulate(run)
 
 
 def _seeds(text: str) -> list[int]:
@@ -133,39 +144,45 @@ def _seeds(text: str) -> list[int]:
     return list(range(int(lo), int(hi))) if hi else [int(lo)]
 
 
+def _row(d: float, rt: float, rs: list[dict]) -> str:
+    far, near = [o["far"] for o in rs], [o["near"] for o in rs]
+    n = {v: sum(o["verdict"] == v for o in far) for v in ("right", "refused", "wrong")}
+    errs = np.abs([o["d_err"] for o in far if o["refused"] is None]) * 100
+    med = f"{np.median(errs):9.2f}%" if errs.size else f"{'-':>10}"
+    dx = [(o, r["run"]) for o, r in zip(near, rs, strict=True) if o.get("d_x") is not None]
+    dx_ok = sum(abs(o["d_x"] - run["d_x"]) <= 0.02 for o, run in dx)
+    wrong_near = sum(o["verdict"] == "wrong" for o in near)
+    return (f"{d:6.2f} {rt:5.2f} {len(rs):5d} {n['right']:6d} {n['refused']:8d} {n['wrong']:6d} {med} "
+            f"{len(dx):8d} {dx_ok:8d} {wrong_near:11d}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="1000:1060", help="A:B, half-open (tuning 0:30, report 1000:1060)")
+    ap.add_argument("--seeds", default="2000:2008", help="A:B, half-open (tuning 0:16, report 2000:2008)")
     ap.add_argument("--d", type=float, nargs="+", default=[0.15, 0.25, 0.40])
     ap.add_argument("--rt60", type=float, nargs="+", default=[0.3, 0.6, 0.9])
-    ap.add_argument("--distance", action="store_true", help="give the stage the source's distance (D_x fitted)")
-    ap.add_argument("--signal", choices=["mixed", "speech", "noise"], default="mixed",
-                    help="the loudspeaker's signal: speech in 2 of 3 runs (mixed), always speech, always noise")
+    ap.add_argument("--signal", choices=["mixed", "speech", "noise"], default="noise",
+                    help="the loudspeaker's signal: always noise, always speech, or speech in 2 of 3 runs (mixed)")
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args()
     seeds = _seeds(args.seeds)
-    cases = [(s, d, rt, args.distance, args.signal) for d in args.d for rt in args.rt60 for s in seeds]
+    cases = [(s, d, rt, args.signal) for d in args.d for rt in args.rt60 for s in seeds]
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(_one, cases))
-    print(f"seeds {args.seeds}, signal {args.signal}, source distance {'given' if args.distance else 'unknown'}")
-    print(f"{'d (m)':>6} {'RT60':>5} {'runs':>5} {'right':>6} {'d err med':>10} {'d err p95':>10} "
-          f"{'order':>6} {'refused':>8} {'D_x est':>8} {'D_x 2cm':>8}")  # fmt: skip
+    print(f"seeds {args.seeds}, signal {args.signal}")
+    print(f"{'d (m)':>6} {'RT60':>5} {'runs':>5} {'right':>6} {'refused':>8} {'wrong':>6} {'|d err| med':>10} "
+          f"{'D_x est':>8} {'D_x 2cm':>8} {'wrong (l)':>11}")  # fmt: skip
     for d in args.d:
         for rt in args.rt60:
-            rs = [o for (s, dd, r, _, _), o in zip(cases, results, strict=True) if dd == d and r == rt]
-            fitted = [o for o in rs if o["refused"] is None]
-            errs = np.abs([o["d_err"] for o in fitted]) * 100 if fitted else np.array([np.nan])
-            dx = [o for o in fitted if o["d_x"] is not None]
-            dx_ok = sum(abs(o["d_x"] - o["run"]["d_x"]) <= 0.02 for o in dx)
-            print(f"{d:6.2f} {rt:5.2f} {len(rs):5d} {sum(o['ok'] for o in rs) / len(rs):6.0%} "
-                  f"{np.median(errs):9.2f}% {np.percentile(errs, 95):9.2f}% "
-                  f"{sum(o.get('order', False) for o in rs) / len(rs):6.0%} {len(rs) - len(fitted):8d} "
-                  f"{len(dx):8d} {dx_ok:8d}")  # fmt: skip
-    total = sum(o["ok"] for o in results)
-    print(f"all: {total}/{len(results)} right ({total / len(results):.1%})")
+            print(_row(d, rt, [o for (_, dd, r, _), o in zip(cases, results, strict=True) if dd == d and r == rt]))
+    for key, label in (("far", "distance unknown"), ("near", "distance given")):
+        n = {v: sum(o[key]["verdict"] == v for o in results) for v in ("right", "refused", "wrong")}
+        print(f"all, {label}: {n['right']}/{len(results)} right ({n['right'] / len(results):.1%}), "
+              f"{n['refused']} refused, {n['wrong']} wrong")  # fmt: skip
     for o in results:
-        if o["refused"] is not None:
-            print(f"refused seed {o['run']['seed']} d {o['run']['d']} rt60 {o['run']['rt60']}: {o['refused']}")
+        if o["far"]["refused"] is not None:
+            r = o["run"]
+            print(f"refused seed {r['seed']} d {r['d']} rt60 {r['rt60']}: {o['far']['refused']}")
 
 
 if __name__ == "__main__":

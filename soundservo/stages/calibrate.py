@@ -48,12 +48,17 @@ _NS = 1_000_000_000
 WINDOW = 0.085  # s of audio per TDOA (4096 samples at 48 kHz): the turn moves the source < 2 deg in it
 MAX_SPACING = 1.0  # m: the widest pair looked for (lags searched within +-MAX_SPACING / c)
 HEARD_MIN = 0.25  # share of the still windows whose TDOAs agree (one source) before the robot turns
+STILL_Z_MIN = 5.0  # or: the still windows' mean GCC peaks this many robust sigmas above its median lag
 INLIERS_MIN = 0.6  # share of the heard windows the model must explain
 RESIDUAL_MAX = 20e-6  # s: RMS residual of the explained windows (about one sample at 48 kHz)
 D_SIGMA_MAX = 0.004  # relative standard error of d above which the fit is refused
 D_X_SIGMA_MAX = 0.01  # m: standard error of D_x above which D_x is not claimed
+NOMINAL_DISTANCE = 1.5  # m: the source's distance assumed when not given (the pair's own near field, (d/2l)^2,
+# then biases d by < 0.3 % for l in 1-3 m at d = 0.4 m, against about 1 % for the far-field sinusoid)
 TURN_MIN = math.radians(180)  # rad: a shorter turn cannot tell A from beta0
 HARMONIC2_MIN = math.radians(270)  # rad: the second harmonic is fitted only over this much turn
+WIDTH_MAX = 15e-6  # s: the direct peak's median width above which the source's band is too narrow (speech) to
+# keep the floor's reflection (same bearing, a TDOA cos(elevation) smaller) from pulling d low
 _OUTLIER_K = 3.0  # residuals beyond this many robust standard deviations are reflections
 _OUTLIER_FLOOR = 5e-6  # s: never call a residual below this an outlier (a quarter sample)
 
@@ -176,6 +181,8 @@ def _exact_fit(
 
 _GRID_A = 8  # coarse grid step of A, in correlation lags (1 / UPSAMPLE sample each)
 _GRID_BETA = math.radians(2)  # coarse grid step of beta0
+_HOUGH_TOLERANCE = 12  # lags (1.5 samples): a curve collects each window's peak this near it (the harmonics,
+# the offset and the odometry's lag the first-harmonic curve leaves out)
 _PICK_WIDE, _PICK_NARROW = 4.0, 1.5  # samples: where a window's peak is looked for around the curve
 
 
@@ -217,7 +224,10 @@ def follow_curve(theta: np.ndarray, corr: np.ndarray, lag_step: float) -> np.nda
         theta: heading of each window (rad). corr: (windows, 2 reach + 1) GCC at lags -reach..reach.
         lag_step: seconds per lag.
     """
+    from scipy.ndimage import maximum_filter1d
+
     reach = corr.shape[1] // 2
+    corr_in, corr = corr, maximum_filter1d(corr, 2 * _HOUGH_TOLERANCE + 1, axis=1)
     a_values = np.arange(_GRID_A, reach + 1, _GRID_A, dtype=np.float64)
     betas = np.arange(-math.pi, math.pi, _GRID_BETA)
     s = _surface(theta, corr, a_values, betas)
@@ -227,6 +237,7 @@ def follow_curve(theta: np.ndarray, corr: np.ndarray, lag_step: float) -> np.nda
     s = _surface(theta, corr, fine_a, fine_b)
     ib, ia = np.unravel_index(int(np.argmax(s)), s.shape)
     centre = fine_a[ia] * np.sin(fine_b[ib] - theta)
+    corr = corr_in
     picks = _pick(corr, centre, int(_PICK_WIDE * UPSAMPLE))
     ok = np.isfinite(picks)
     if ok.sum() > 10:  # the harmonics and the offset the first curve left out, then closer picks
@@ -235,6 +246,29 @@ def follow_curve(theta: np.ndarray, corr: np.ndarray, lag_step: float) -> np.nda
         coef, _ = _robust_lstsq(X[ok], picks[ok])
         picks = _pick(corr, X @ coef, int(_PICK_NARROW * UPSAMPLE))
     return picks * lag_step
+
+
+def _peak_z(row: np.ndarray) -> float:
+    """How far a correlation's highest lag stands above its median lag, in robust sigmas (MAD)."""
+    med = float(np.median(row))
+    mad = 1.4826 * float(np.median(np.abs(row - med)))
+    return (float(row.max()) - med) / mad if mad > 0 else 0.0
+
+
+def peak_width(corr: np.ndarray, tau: np.ndarray, lag_step: float) -> float:
+    """Median width (s) of the windows' peaks at `tau` (s; NaN: none): sqrt(-g / g'') of each
+    correlation row g, g'' over +-half a sample; 1 / (2 pi B) for a band of RMS width B. NaN when no peak."""
+    reach = corr.shape[1] // 2
+    h = UPSAMPLE // 2
+    widths = []
+    for row, t in zip(corr, tau, strict=True):
+        if not np.isfinite(t):
+            continue
+        i = min(max(h, round(t / lag_step) + reach), len(row) - 1 - h)
+        curv = (row[i - h] - 2 * row[i] + row[i + h]) / (h * lag_step) ** 2
+        if curv < 0 < row[i]:
+            widths.append(math.sqrt(-row[i] / curv))
+    return float(np.median(widths)) if widths else math.nan
 
 
 def _wrap(x: float) -> float:
@@ -283,23 +317,19 @@ def fit_turn(
     _refuse_poor(inliers, heard, rms)
     sign = -1.0 if swapped else 1.0
     beta0 = _wrap(lin["beta0"] + (math.pi if swapped else 0.0))
-    a, a_sigma = lin["a"], lin["a_sigma"]
     d_x_fit = d_x_sigma = near = None
     offset = sign * lin["offset"]
     exact = distance is not None
-    if distance is not None:
-        start = {**lin, "beta0": beta0, "offset": offset}
-        with_d_x = harmonics == 2
-        p, s, rms = _exact_fit(theta[keep], sign * tau[keep], start, distance=distance, dz=dz, c=c, d_x=d_x,
-                               with_d_x=with_d_x)  # fmt: skip
-        d, d_sigma, beta0, offset = float(p[0]), float(s[0]), _wrap(float(p[1])), float(p[2])
-        if with_d_x and s[3] <= D_X_SIGMA_MAX:
-            d_x_fit, d_x_sigma = float(p[3]), float(s[3])
-        a = d / c
-    else:
-        d, d_sigma = a * c, a_sigma * c
-        if harmonics == 2:
-            near = sign * 2.0 * lin["b"] / a  # B = A D_x / (2 l); swapped channels flip its sign
+    start = {**lin, "beta0": beta0, "offset": offset}
+    with_d_x = harmonics == 2
+    p, s, rms = _exact_fit(theta[keep], sign * tau[keep], start, distance=distance or NOMINAL_DISTANCE, dz=dz, c=c,
+                           d_x=d_x, with_d_x=with_d_x)  # fmt: skip
+    d, d_sigma, beta0, offset = float(p[0]), float(s[0]), _wrap(float(p[1])), float(p[2])
+    if with_d_x and exact and s[3] <= D_X_SIGMA_MAX:
+        d_x_fit, d_x_sigma = float(p[3]), float(s[3])
+    if with_d_x and not exact:
+        near = float(p[3]) / NOMINAL_DISTANCE  # only D_x / l is known without the distance
+    a = d / c
     if not (0.0 < d <= MAX_SPACING) or d_sigma > D_SIGMA_MAX * d:
         raise CalibrationRefused(
             f"the fit is too uncertain (d = {d * 100:.1f} +- {d_sigma * 100:.2f} cm); "
@@ -379,6 +409,7 @@ class CalibrateStage:
         self.phase = "settle"  # settle -> turn -> after -> done
         self._phase_t = 0
         self._theta0: float | None = None
+        self.width = math.nan  # s: the direct peak's median width over the turn (`peak_width`), once fitted
 
     @property
     def done(self) -> bool:
@@ -471,8 +502,12 @@ class CalibrateStage:
         return [Message(CMD_VEL, now, CmdVel(0.0, p.rate))]
 
     def _check_heard(self) -> None:
+        """Refuse to turn when the still windows hear no source: their best peaks do not agree and
+        their pooled correlation has no peak above the lags' spread (speech's pauses and reflections
+        scatter single windows; independent noise has neither)."""
         _, heard = agreement(np.array([tau for _, tau, _ in self._windows]))
-        if heard < HEARD_MIN:
+        z = _peak_z(np.mean(self._corr, axis=0)) if self._corr else 0.0
+        if heard < HEARD_MIN and z < STILL_Z_MIN:
             raise CalibrationRefused(
                 f"no steady source: only {heard:.0%} of the first {self.plan.settle:g} s of windows agree on one "
                 "(play speech or noise from a loudspeaker 1-3 m in front of the robot); the robot did not move"
@@ -493,12 +528,19 @@ class CalibrateStage:
             return np.zeros(0), np.zeros(int(use.sum()))
         theta = np.interp(mid[use], t_h, th)
         corr = np.stack([c for c, u in zip(self._corr, use, strict=True) if u]).astype(np.float64)
-        tau = follow_curve(theta - theta[0], corr, 1.0 / (self._rate * UPSAMPLE))
+        lag_step = 1.0 / (self._rate * UPSAMPLE)
+        tau = follow_curve(theta - theta[0], corr, lag_step)
+        self.width = peak_width(corr, tau, lag_step)
         return theta, tau
 
     def fit(self) -> TurnFit:
         """Fit the turn (see `fit_turn`); CalibrationRefused when the data do not support it."""
         theta, tau = self.samples()
+        if self.width > WIDTH_MAX:
+            raise CalibrationRefused(
+                f"the source's sound is too narrow-band (its peaks are {self.width * 1e6:.0f} us wide, more than "
+                f"{WIDTH_MAX * 1e6:.0f}): the floor's reflection would bias d; play white noise instead of speech"
+            )
         return fit_turn(theta, tau, c=self.c, d_x=self.d_x, distance=self.distance, dz=self.dz,
                         stated_bearing=self.stated_bearing)  # fmt: skip
 

@@ -153,3 +153,40 @@ def test_the_stage_refuses_a_robot_that_does_not_turn():
             stage.odometry(Odometry(t, 0, 0, 0), t)  # the odometry never moves
             t += 50_000_000
     assert max(commanded) == pytest.approx(math.radians(45))
+
+
+def _shifted(spec, f, delay, n):
+    return np.fft.irfft(spec * np.exp(-2j * np.pi * f * delay), n)
+
+
+def _two_path_rows(theta, d, lowpass_hz, seed=0):
+    """Each window's GCC of a source at bearing 0.4 rad plus its floor reflection (0.7 of the
+    amplitude, 3 ms later, TDOA 0.8 of the direct one), as `pair_correlation` gives it."""
+    rng = np.random.default_rng(seed)
+    n = 4096 + 512
+    f = np.fft.rfftfreq(n, 1.0 / RATE)
+    rows = []
+    for th in theta:
+        tau = d / C * math.sin(0.4 - th)
+        spec = np.fft.rfft(rng.standard_normal(n)) * (f <= lowpass_hz)
+        left = _shifted(spec, f, 0.0, n) + 0.7 * _shifted(spec, f, 3e-3, n)
+        right = _shifted(spec, f, tau, n) + 0.7 * _shifted(spec, f, 3e-3 + 0.8 * tau, n)
+        x = np.stack([left, right], axis=1)[256:-256]
+        rows.append(pair_correlation(frames_of(x), RATE, 1.0 / C))
+    return np.array(rows)
+
+
+def test_a_floor_reflection_gives_the_right_d_with_noise_and_a_refusal_with_a_narrow_band():
+    """The trap: a reflection at the same bearing and a smaller TDOA. Broadband, the direct peak stands
+    apart (d right); band-limited like speech the two merge, and the width test refuses."""
+    from soundservo.stages.calibrate import WIDTH_MAX, peak_width
+
+    theta = np.linspace(0, 2 * np.pi, 120)
+    lag_step = 1.0 / (RATE * 8)
+    wide = _two_path_rows(theta, 0.15, 20000.0)
+    tau = follow_curve(theta, wide, lag_step)
+    assert peak_width(wide, tau, lag_step) < WIDTH_MAX
+    fit = fit_turn(theta, tau, c=C, d_x=0.0, distance=1e3)
+    assert fit.d == pytest.approx(0.15, rel=0.01)
+    narrow = _two_path_rows(theta, 0.15, 4000.0)
+    assert peak_width(narrow, follow_curve(theta, narrow, lag_step), lag_step) > WIDTH_MAX
