@@ -45,7 +45,8 @@ def command(input: str | None, robot_spec: str, device: str | None, output: str,
             source_height: float | None, bearing_deg: float, config_file: str | None, preset: str | None) -> None:
     """Turn the robot in place before a steady source and measure the microphone pair; write TOML.
 
-    Put a loudspeaker playing noise (best) or speech 1-3 m from the robot, at the microphones' height,
+    Put a loudspeaker playing white noise (speech is refused: too narrow a band to tell the direct sound
+    from the floor's reflection) 1-3 m from the robot, at the microphones' height,
     in front of it (or say where with --source-bearing). The robot listens still for 2 s, TURNS IN
     PLACE through --turn degrees at --rate deg/s, stops, and the TDOAs of the turn are fitted against
     its odometry: tau(theta) = A sin(beta0 - theta), d = A c. A turn cannot tell a smaller d from a
