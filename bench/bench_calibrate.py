@@ -8,7 +8,7 @@ offline: `CalibrateStage` commands it, a unicycle with the Pioneer's acceleratio
 the room's audio is rendered by the simulator's `Renderer` block by block (53 ms) at the heading of
 each block, and the stage gets the odometry as the ARCOS driver gives it (heading in 4096 units per
 turn, one block late). The live path (the sim's served world, the driver, pipes) is tested in
-tests/cli/test_calibrate_cli.py; it runs in real time, too slow for hundreds of runs.
+tests/cli/test_rig_cli.py; it runs in real time, too slow for hundreds of runs.
 
 Each run is fitted twice from the same audio: without the source's distance (d and the channel order)
 and with it (`--source-distance`: D_x too). A run is right when |d - d_true| <= 1 % of d_true and the
@@ -19,19 +19,19 @@ Tuning seeds 0-15 (noise) and 0-9 (speech): the thresholds of soundservo.stages.
 them. Report seeds 2000-2007, never looked at before the report (the earlier report seeds 1000-1011
 were used while tuning).
 
-Run: python -m bench.bench_calibrate [--seeds 2000:2008] [--d 0.15 0.25 0.40] [--rt60 0.3 0.6 0.9]
+Run: python -m bench.bench_calibrate [--seeds 2000-2007] [--d 0.15 0.25 0.40] [--rt60 0.3 0.6 0.9]
      [--distance] [--jobs 2]
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from bench.options import BenchParser, add_seeds, seeds_text
 from soundservo.log.records import Odometry
 from soundservo.sim.acoustics import Emitter, Renderer, RoomModel
 from soundservo.sim.signals import fan_noise, file_signal, ventilation_noise, white_noise
@@ -139,11 +139,6 @@ def _one(args: tuple[int, float, float, str]) -> dict:
     return simulate(run)
 
 
-def _seeds(text: str) -> list[int]:
-    lo, _, hi = text.partition(":")
-    return list(range(int(lo), int(hi))) if hi else [int(lo)]
-
-
 def _row(d: float, rt: float, rs: list[dict]) -> str:
     far, near = [o["far"] for o in rs], [o["near"] for o in rs]
     n = {v: sum(o["verdict"] == v for o in far) for v in ("right", "refused", "wrong")}
@@ -157,19 +152,23 @@ def _row(d: float, rt: float, rs: list[dict]) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="2000:2008", help="A:B, half-open (tuning 0:16, report 2000:2008)")
+    ap = BenchParser(description=__doc__.splitlines()[0])
+    add_seeds(ap, "2000-2007", "tuning 0-15, report 2000-2007")
     ap.add_argument("--d", type=float, nargs="+", default=[0.15, 0.25, 0.40])
     ap.add_argument("--rt60", type=float, nargs="+", default=[0.3, 0.6, 0.9])
-    ap.add_argument("--signal", choices=["mixed", "speech", "noise"], default="noise",
-                    help="the loudspeaker's signal: always noise, always speech, or speech in 2 of 3 runs (mixed)")
+    ap.add_argument(
+        "--signal",
+        choices=["mixed", "speech", "noise"],
+        default="noise",
+        help="the loudspeaker's signal: always noise, always speech, or speech in 2 of 3 runs (mixed)",
+    )
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args()
-    seeds = _seeds(args.seeds)
+    seeds = args.seeds
     cases = [(s, d, rt, args.signal) for d in args.d for rt in args.rt60 for s in seeds]
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(_one, cases))
-    print(f"seeds {args.seeds}, signal {args.signal}")
+    print(f"seeds {seeds_text(seeds)}, signal {args.signal}")
     print(f"{'d (m)':>6} {'RT60':>5} {'runs':>5} {'right':>6} {'refused':>8} {'wrong':>6} {'|d err| med':>10} "
           f"{'D_x est':>8} {'D_x 2cm':>8} {'wrong (l)':>11}")  # fmt: skip
     for d in args.d:

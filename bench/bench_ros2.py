@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.options import BenchParser
 from soundservo.log.records import TdoaInit
 from soundservo.robot.arcos import Command
 from soundservo.robot.base import open_robot
@@ -260,7 +261,7 @@ def _reexec_in_netns() -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = BenchParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="audio for the latency runs (s)")
     ap.add_argument("--commands", type=int, default=1000, help="commands for the throughput runs")
     ap.add_argument("--peer", action="store_true", help=argparse.SUPPRESS)
