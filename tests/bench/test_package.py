@@ -26,7 +26,9 @@ CACHING = {  # the benches that keep rendered audio or responses, each with --ca
     "bench_commands", "bench_distance", "bench_first_step", "bench_perception", "bench_track", "bench_turn",
     "fit_confidence",
 }  # fmt: skip
-SEEDED = {"bench_approach", "bench_calibrate", "bench_distance", "bench_first_step", "bench_sim", "bench_track", "bench_turn"}
+SEEDED = {
+    "bench_approach", "bench_calibrate", "bench_distance", "bench_first_step", "bench_sim", "bench_track", "bench_turn",
+}  # fmt: skip
 
 
 def _run(module: str, *args: str, home: Path) -> subprocess.CompletedProcess[str]:
