@@ -1,4 +1,4 @@
-"""The topics soundservo writes (docs/design.md, "Log format"): one table of names for every module.
+"""The topics soundservo writes (docs/design.md, "The log layer"): one table of names for every module.
 
 Their ROS 2 types are in `soundservo.log.schemas` (from the shipped .msg files).
 """

@@ -3,7 +3,7 @@
 Paper sections III-B and III-C. Each window the TDOAs are predicted with equation 21 from the command
 applied since the previous window, then corrected from the window's `/tdoa/peaks` by one filter of
 `soundservo.stages.trackers`, chosen by `[track] filter`: "paper" (the nearest peak), "alpha-beta",
-"kalman" or "grid" (the default; docs/design.md, "Trackers"). `servo` and the offline `TrackStage` share
+"kalman" or "grid" (the default; docs/design.md, "The tracker"). `servo` and the offline `TrackStage` share
 the trackers and the command rule, so replaying a servo log gives its `/track` bit for bit.
 """
 

@@ -4,7 +4,7 @@ Paper section III-B: the peaks of N windows are clustered by their distance in t
 scored by how often and how high it appears; the K best are the sources' TDOAs tau_i(t_0) (or tau_i^*
 on a recording made at the goal pose). Beyond the paper, in a reverberant room: other ways of choosing
 (selection.py), what they read (a voice's pitch harmonics, onsets, co-activity), and a turn in place
-that splits a source's images from its direct path (turn.py, gather.py). docs/design.md, "First step".
+that splits a source's images from its direct path (turn.py, gather.py). docs/design.md, "The first step".
 
 Layout: config.py (settings), constants.py (fixed numbers), clusters.py (the paper's clustering),
 cues.py (co-activity, directness, energy), gather.py (`Evidence`), selection.py (`Selection` and its

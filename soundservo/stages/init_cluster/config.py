@@ -36,7 +36,7 @@ class SelectionName(enum.StrEnum):
 
 @dataclass(frozen=True)
 class InitClusterConfig(Settings):
-    """Parameters of the first step (docs/design.md, "First step")."""
+    """Parameters of the first step (docs/design.md, "The first step")."""
 
     sources: int = run_value(1, ge=1, help="K, the number of sources to find.")
     windows: int = setting(
