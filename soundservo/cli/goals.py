@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -92,13 +93,15 @@ def check_source_count(
     """More than one --desired value (`given`) servoes more than one source, and the first step then
     turns the robot in place: only when --sources says so. `configured`: the desired values of the
     config (a --config file's); an --init gives the sources itself (checked against it by the stage)."""
-    if init_log is not None:
-        return
-    k = len(given if given is not None else configured)
-    if sources is not None and sources != k:
+    values = given if given is not None else configured
+    k = len(values)
+    if init_log is None and sources is not None and sources != k:
         raise BadInput(f"--sources {sources} needs {sources} desired values (--desired), one per source; got {k}")
-    if sources is None and given is not None and k > 1:
+    if init_log is None and sources is None and given is not None and k > 1:
         raise BadInput(
             f"--desired gives {k} values for 1 source; servoing {k} sources (the robot first turns in place "
             f"to tell them apart) needs --sources {k}"
         )
+    if any(b <= a for a, b in itertools.pairwise(values)):  # before the robot is connected, not mid-run
+        shown = ",".join(f"{v:g}" for v in values)
+        raise BadInput(f"--desired {shown}: the values must be ascending (label i is the i-th smallest TDOA)")

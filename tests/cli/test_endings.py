@@ -362,6 +362,7 @@ def test_servo_refuses_its_output_before_connecting_the_robot(tmp_path, inputs):
             "turns in place to tell them apart) needs --sources 2",
         ),
         (["--sources", "2"], "Error: --sources 2 needs 2 desired values (--desired), one per source; got 1"),
+        (["--sources", "2", "--desired", "0,0"], "Error: --desired 0,0: the values must be ascending"),
         (
             ["--desired-bearing", "120"],
             "Error: --desired-bearing 120: outside -90..90 deg (a TDOA does not tell "
@@ -369,7 +370,13 @@ def test_servo_refuses_its_output_before_connecting_the_robot(tmp_path, inputs):
         ),
         (["--desired-bearing", "-95"], "Error: --desired-bearing -95: outside -90..90 deg"),
     ],
-    ids=["two-desired-one-source", "sources-without-desired", "bearing-behind", "bearing-behind-right"],
+    ids=[
+        "two-desired-one-source",
+        "sources-without-desired",
+        "not-ascending",
+        "bearing-behind",
+        "bearing-behind-right",
+    ],
 )
 def test_servo_refuses_goals_it_would_change(run_cli, tmp_path, inputs, args, expected):
     peaks = tmp_path / "peaks.mcap"
