@@ -71,23 +71,42 @@ def test_configpac_maxima_tighten_the_limits() -> None:
         assert robot.command(1.0, 0.0, 0) == CmdVel(0.2, 0.0)
 
 
+def _until(condition, timeout: float = 60.0) -> bool:
+    """Poll `condition` until it holds (bounded: a guard against a hang, not a timing assertion)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def test_odometry_follows_the_robot_in_si_units() -> None:
     with ArcosEmulator() as emu, open_robot(emu.url, **FAST) as robot:
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.2:  # turn left while driving forward
+
+        def drive() -> bool:  # turn left while driving forward, until the robot has turned 0.4 rad
             robot.command(0.3, math.radians(40), round((time.monotonic() - t0) * 1e9))
-            time.sleep(0.04)
+            return emu.pose[2] > 0.4
+
+        assert _until(drive)
+        # moving steadily at the command (the ramps done): the odometry's twist is the robot's, in SI units
+        steady = (0.3, math.radians(40))
+        assert _until(lambda: drive() and emu.velocity == pytest.approx(steady, abs=1e-6))
+        assert _until(lambda: drive() and robot.odometry().u == pytest.approx(0.3, abs=0.002))
         odom = robot.odometry()
-        x, y, theta = emu.pose
-        # The last SIP is at most one SIP period old: allow 100 ms of motion (3 cm, 4 deg).
-        assert odom.x == pytest.approx(x, abs=0.035) and odom.y == pytest.approx(y, abs=0.035)
-        assert odom.theta == pytest.approx(theta, abs=math.radians(5))
-        assert odom.theta > 0.2 and odom.y > 0  # positive omega turned the robot left
-        assert odom.u == pytest.approx(emu.velocity[0], abs=0.04)
-        assert odom.omega == pytest.approx(math.radians(40), abs=0.02)
+        assert odom.omega == pytest.approx(steady[1], abs=0.02)
         assert (odom.frame_id, odom.child_frame_id) == ("odom", "base_link")
-        # Stamps count from the first SIP (before the commands): at least the 1.2 s of driving.
-        assert odom.stamp >= 1.1e9
+        # stopped, the robot stays where it is: the odometry's pose is then the robot's, to its units
+        assert _until(lambda: robot.command(0.0, 0.0, 0) is not None and emu.velocity == (0.0, 0.0))
+        still = emu.pose
+        assert _until(lambda: robot.odometry().u == 0.0 and robot.odometry().stamp > odom.stamp + 200_000_000)
+        odom = robot.odometry()
+        assert odom.x == pytest.approx(still[0], abs=0.002) and odom.y == pytest.approx(still[1], abs=0.002)
+        assert odom.theta == pytest.approx(still[2], abs=math.radians(0.2))
+        assert odom.theta > 0.4 and odom.y > 0  # positive omega turned the robot left
+        # Stamps count from the first SIP (before the commands): at least the time it took to turn.
+        assert odom.stamp >= 0.4 / math.radians(40) * 1e9
         status = robot.status()
         assert status.battery == 13.0 and status.motors_enabled and not status.estop_pressed
 

@@ -96,7 +96,7 @@ def test_commands_go_at_most_at_the_ros_rate_and_the_last_one_goes(tmp_path):
     assert 3 <= len(motion) < 40 and (gaps > 0.2 - 0.02).all(), gaps  # one per 0.2 s cycle, latest wins
 
 
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 1)], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 @in_netns
 def test_a_signal_publishes_a_zero_twist_and_closes_the_log(tmp_path, sig, code):
     peaks = _write_peaks(tmp_path / "peaks.mcap", 400)  # about 21 s if not interrupted

@@ -424,7 +424,7 @@ def test_stage_rejects_other_than_two_channels(channels: int) -> None:
 
 
 def test_stage_rejects_low_rate_and_rate_change() -> None:
-    with pytest.raises(BadInput, match="below the minimum"):
+    with pytest.raises(BadInput, match=r"sample rate 4000 Hz is below the lowest accepted, 16000 Hz"):
         TdoaStage().process(Message("/audio", 0, Audio(0, 4000, np.zeros((256, 2), np.int16))))
     stage = TdoaStage()
     stage.process(Message("/audio", 0, Audio(0, 48000, np.zeros((256, 2), np.int16))))
