@@ -115,7 +115,7 @@ def test_init_cluster_not_enough_sources(run_cli, peaks_log, tmp_path):
     ("args", "expected"),
     [
         (["--desired", "0.01"], "outside [-A, A]"),
-        (["--desired", "0,0"], "2 desired"),  # with a one-source init
+        (["--desired", "-1e-4,1e-4"], "2 desired"),  # with a one-source init
         (["--max-u", "5"], "exceed the Pioneer 3-DX"),
         (["--desired", "0", "--desired-bearing", "0"], "only one of"),
         (["--desired", "x"], "comma-separated numbers"),
