@@ -17,11 +17,10 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from soundservo.errors import BadInput
+from soundservo.settings import OFF, declarations
 
 __all__ = ["OFF", "build_config", "config_dict", "load_toml"]
 
-# The value that turns off an optional setting in a TOML file (`soundservo presets` prints None as it).
-OFF = "off"
 
 C = TypeVar("C")
 
@@ -49,9 +48,11 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             return None  # TOML has no null: "off" turns an optional setting off
         return _coerce(value, args[0], where) if len(args) == 1 else value
     if origin is tuple:
-        (inner, *_rest) = typing.get_args(hint) or (Any,)
+        (inner, *rest) = typing.get_args(hint) or (Any,)
         if not isinstance(value, (list, tuple)):
             raise BadInput(f"{where}: expected a list, got {value!r}")
+        if rest != [Ellipsis] and len(value) != 1 + len(rest):  # tuple[float, float]: exactly two
+            raise BadInput(f"{where}: expected {1 + len(rest)} values, got {len(value)}: {value!r}")
         return tuple(_coerce(v, inner, where) for v in value)
     if isinstance(hint, type) and issubclass(hint, enum.Enum):
         try:
@@ -101,7 +102,8 @@ def build_config(cls: type[C], *layers: tuple[str, Mapping[str, Any] | None]) ->
         for key, value in (mapping or {}).items():
             name = key.replace("-", "_")
             if name not in fields:
-                raise BadInput(f"{source}: unknown setting {key!r} (known: {', '.join(sorted(fields))})")
+                known = sorted(f for f in fields if declarations(cls)[f].kind != "derived")  # derived: [model]'s
+                raise BadInput(f"{source}: unknown setting {key!r} (known: {', '.join(known)})")
             if dataclasses.is_dataclass(hints[name]):
                 if not isinstance(value, Mapping):
                     raise BadInput(f"{_sub_source(source, key)} must be a table, got {value!r}")

@@ -17,6 +17,7 @@ error naming both places, and so is a layer that changes a model value `fixed` b
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,7 @@ from soundservo.stages.track import TrackerConfig
 __all__ = [
     "DERIVED",
     "MOVED",
+    "RETIRED",
     "RUN_FIELDS",
     "SECTIONS",
     "Layer",
@@ -76,17 +78,22 @@ DERIVED: dict[str, dict[str, str]] = _fields("derived")
 RUN_FIELDS: dict[str, frozenset[str]] = {section: frozenset(f) for section, f in _fields("run").items()}
 
 # Settings of earlier releases, for reading the parameters a log was made with: where each now lives
-# (table path -> key), or None where it became a named constant (it never took another value in a
-# measurement, so a log's value is the constant's). A --config file naming one gets an error that says so.
+# (table path -> key), or the value of the named constant it became (it never took another value in a
+# measurement). A --config file naming one gets an error that says so; a log that held another value
+# than the constant is replayed with a warning (its replay can differ).
 _GRID = {f"grid_{k}": ("track.grid", k) for k in ("step", "rate_step", "diffusion", "rate_diffusion", "sigma")}
+RETIRED: dict[str, float] = {
+    "tdoa.min_separation": 1 / 16000, "tdoa.phat_eps": 1e-8, "tdoa.gate_floor_window": 3.0,
+    "servo.integral_limit": 1e-3, "servo.axis_margin": 0.05, "servo.stop_hold": 1.0,
+    "servo.compensation_max": 4e-4, "servo.compensation_sigma": 1.5e-4, "servo.compensation_hold": 0.5,
+    "distance.deadband": 0.0,
+    "init_cluster.rank_weight": 0.5, "init_cluster.zero_width": 0.25, "init_cluster.min_voicing": 0.4,
+    "track.max_lost": 10, "track.widen_after": 3, "track.widen_rate": 2.0, "track.zero_width": 0.25,
+    "track.confidence_memory": 56, "track.zero_penalty": 0.0, "track.reacquire_width": 1.0, "track.alpha": 0.3,
+    "track.beta": 0.01, "track.model_sigma": 0.5,
+}  # fmt: skip
 MOVED: dict[str, tuple[str, str] | None] = {
-    **{f"tdoa.{k}": None for k in ("min_separation", "phat_eps", "gate_floor_window")},
-    **{f"servo.{k}": None for k in ("integral_limit", "axis_margin", "stop_hold")},
-    **{f"servo.compensation_{k}": None for k in ("max", "sigma", "hold")},
-    "distance.deadband": None,
-    **{f"init_cluster.{k}": None for k in ("rank_weight", "zero_width", "min_voicing")},
-    **{f"track.{k}": None for k in ("max_lost", "widen_after", "widen_rate", "zero_width", "confidence_memory")},
-    **{f"track.{k}": None for k in ("zero_penalty", "reacquire_width", "alpha", "beta", "model_sigma")},
+    **dict.fromkeys(RETIRED),
     **{f"track.{old}": where for old, where in _GRID.items()},
     "track.grid_rate": ("track.grid", "max_rate"),
     "track.grid_contrast": ("track.grid", "contrast"),
@@ -120,6 +127,9 @@ def upgrade_logged(tables: Mapping[str, Any]) -> dict[str, Any]:
                     table.setdefault(group, {}).setdefault(_BOTH_RATE_FILTERS[path], value)
             elif path in MOVED:
                 value, where = table.pop(key), MOVED[path]
+                if path in RETIRED and value != RETIRED[path]:
+                    log.warning("[%s] %s = %r in the log is now the constant %r: its replay can differ",
+                                name, key, value, RETIRED[path])  # fmt: skip
                 if where is not None:
                     section, group = where[0].split(".")
                     out[section].setdefault(group, {}).setdefault(where[1], value)
@@ -129,7 +139,9 @@ def upgrade_logged(tables: Mapping[str, Any]) -> dict[str, Any]:
 def moved_message(section: str, key: str) -> str | None:
     """Why `key` of [section] is unknown when an earlier release had it, else None."""
     if (section, key) == ("init_cluster", "anchor"):
-        return '[init_cluster] anchor is now selection = "anchored" (harmonic) or "coactivity" (none)'
+        return '[init_cluster] anchor is now part of selection: "anchored" for harmonic; for none, drop it'
+    if f"{section}.{key}" in _BOTH_RATE_FILTERS:
+        return f"[{section}] {key} is now [track.alpha_beta] {key} and [track.kalman] {key}"
     where = MOVED.get(f"{section}.{key}", ...)
     if where is ...:
         return None
@@ -140,6 +152,7 @@ def moved_message(section: str, key: str) -> str | None:
 
 Layer = tuple[str, Mapping[str, Any]]
 C = TypeVar("C")
+log = logging.getLogger("soundservo")
 
 
 @dataclass(frozen=True)

@@ -37,9 +37,9 @@ from typing import Any
 from soundservo.errors import BadInput
 
 __all__ = [
+    "OFF",
     "Setting",
     "Settings",
-    "declaration",
     "declarations",
     "derived",
     "group",
@@ -50,6 +50,8 @@ __all__ = [
 ]
 
 _KEY = "soundservo.setting"
+# How None (an optional setting turned off) is written: TOML has no null, `--help` and the docs print it.
+OFF = "off"
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,11 @@ class Setting:
             return f"<= {self.le:g}" if self.le is not None else f"< {self.lt:g}"
         return ""
 
+    def requirement(self) -> str:
+        """The bounds as an error says them: 'in [0, 1)', '> 0'."""
+        text = self.bounds_text()
+        return f"in {text}" if text.startswith(("[", "(")) else text
+
     def check(self, name: str, value: Any) -> None:
         """Raise BadInput when `value` (or an element of a tuple) is outside the bounds or not finite."""
         values = value if isinstance(value, tuple) else (value,)
@@ -99,7 +106,7 @@ class Setting:
             if isinstance(v, float) and not math.isfinite(v):
                 raise BadInput(f"{name} must be finite, got {value!r}")
             if not self._within(v):
-                raise BadInput(f"{name} must be {self.bounds_text()}, got {value!r}")
+                raise BadInput(f"{name} must be {self.requirement()}, got {value!r}")
 
     def _within(self, v: float) -> bool:
         return not (
@@ -161,11 +168,6 @@ def group(cls: type, *, help: str) -> Any:
     """Declare a nested config (a TOML sub-table), e.g. `grid: GridConfig = group(GridConfig, help=...)`."""
     decl = Setting(None, None, help, kind="group")
     return dataclasses.field(default_factory=cls, metadata={_KEY: decl})
-
-
-def declaration(cls: type, name: str) -> Setting:
-    """The declaration of field `name` of config class `cls`."""
-    return declarations(cls)[name]
 
 
 @functools.cache
@@ -248,7 +250,7 @@ def walk(cls: type, prefix: str = "") -> Iterator[tuple[str, type, str, Setting]
 def value_text(value: Any, unit: str = "") -> str:
     """A value as `--help` and the docs write it: 'off' for None, enums by value, numbers with %g."""
     if value is None:
-        return "off"
+        return OFF
     if isinstance(value, enum.Enum):
         return str(value.value)
     if isinstance(value, bool):

@@ -140,7 +140,7 @@ def test_a_setting_of_an_earlier_release_says_where_it_went():
         resolve_config(("c.toml", {"tdoa": {"phat_eps": 1e-6}}))
 
 
-def test_a_logged_tracker_of_an_earlier_release_is_read_in_todays_shape():
+def test_a_logged_tracker_of_an_earlier_release_is_read_in_todays_shape(caplog):
     old = {"filter": "kalman", "gate": 2.0, "grid_sigma": 0.5, "gate_confidence": 0.3, "max_rate": 8.0,
            "meas_sigma": 1.5, "reacquire_windows": 4, "max_lost": 10, "alpha": 0.3}  # fmt: skip
     cfg = resolve_config(("log", upgrade_logged({"track": old})))
@@ -151,6 +151,11 @@ def test_a_logged_tracker_of_an_earlier_release_is_read_in_todays_shape():
     )  # fmt: skip
     first = upgrade_logged({"init_cluster": {"anchor": "harmonic", "selection": "coactivity", "rank_weight": 0.5}})
     assert first == {"init_cluster": {"selection": "anchored"}}
+    with caplog.at_level("WARNING", logger="soundservo"):
+        assert upgrade_logged({"track": {"max_lost": 20}}) == {"track": {}}
+    assert "[track] max_lost = 20 in the log is now the constant 10" in caplog.text
+    with pytest.raises(BadInput, match=r"\[track\] max_rate is now \[track\.alpha_beta\] max_rate"):
+        resolve_config(("c.toml", {"track": {"max_rate": 8.0}}))
     today = {"track": {"gate": 2.0, "grid": {"sigma": 0.5}}}
     assert upgrade_logged(today) == today
 

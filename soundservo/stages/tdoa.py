@@ -185,7 +185,7 @@ class TdoaConfig(Settings):
         ]
         for ok, message in checks:
             if not ok:
-                raise BadInput(f"tdoa: {message}")
+                raise BadInput(message)
 
     @property
     def window_length(self) -> float:

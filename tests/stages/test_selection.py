@@ -144,7 +144,7 @@ def test_bounds_are_refused_in_one_line(name: str, decl) -> None:
         bad = kind(value)
         with pytest.raises(BadInput) as err:
             InitClusterConfig(**{name: bad})
-        assert str(err.value) == f"{name} must be {decl.bounds_text()}, got {bad!r}"
+        assert str(err.value) == f"{name} must be {decl.requirement()}, got {bad!r}"
     for edge in (decl.ge, decl.le):
         if edge is not None:
             InitClusterConfig(**{name: kind(edge)})

@@ -201,7 +201,7 @@ def test_coherence_score_is_near_one_for_a_pure_delay_and_low_for_noise() -> Non
 @pytest.mark.parametrize(
     ("values", "match"),
     [
-        ({"frame_overlap": 1.0}, r"frame_overlap must be \[0, 1\), got 1\.0"),
+        ({"frame_overlap": 1.0}, r"frame_overlap must be in \[0, 1\), got 1\.0"),
         ({"context": 0}, "context must be >= 1"),
         ({"weighting": "ml"}, "weighting must be"),
         ({"analysis_frame": 0.0001}, "analysis_frame must be >= 8 samples"),

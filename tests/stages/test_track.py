@@ -210,7 +210,7 @@ def test_a_value_out_of_bounds_is_one_line_naming_the_table_and_key(path: str, d
     with pytest.raises(BadInput) as err:
         resolve_config(("c.toml", {"track": table}))
     where = ".".join(["track", *groups])
-    assert str(err.value).startswith(f"c.toml: [{where}]: {key} must be {decl.bounds_text()}"), str(err.value)
+    assert str(err.value).startswith(f"c.toml: [{where}]: {key} must be {decl.requirement()}"), str(err.value)
     assert "\n" not in str(err.value)
 
 
@@ -222,7 +222,7 @@ def test_bounds_cover_the_settings_that_had_range_checks_and_nan_is_refused() ->
             "grid.contrast", "grid.zero_weight", "grid.gate_confidence"} <= bounded  # fmt: skip
     with pytest.raises(BadInput, match=r"c\.toml: \[track\.grid\]: gate_confidence: must be finite"):
         resolve_config(("c.toml", {"track": {"grid": {"gate_confidence": math.nan}}}))
-    with pytest.raises(BadInput, match=r"gate_confidence must be \[0, 1\)"):
+    with pytest.raises(BadInput, match=r"gate_confidence must be in \[0, 1\)"):
         TrackerConfig(grid={"gate_confidence": 1.0})
 
 

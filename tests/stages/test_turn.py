@@ -154,7 +154,7 @@ def test_the_turn_is_two_sources_only_and_validated():
     assert InitClusterConfig(sources=2).turning and InitClusterConfig(sources=2).window_count == 300
     assert not InitClusterConfig(sources=1).turning and InitClusterConfig(sources=1).window_count == 40
     assert InitClusterConfig(sources=2, turn=0.0).window_count == 150
-    with pytest.raises(Exception, match=r"^turn must be \[0, 45\], got 90.0$"):
+    with pytest.raises(Exception, match=r"^turn must be in \[0, 45\], got 90.0$"):
         InitClusterConfig(sources=2, turn=90.0)
 
 
