@@ -7,12 +7,12 @@ A logistic model of three things the TDOA stage knows about every window, with n
 - its margin over the second peak, s1 - s2 (a reflection as strong as the best peak makes the choice
   between them a coin toss; a window with one peak has s2 = 0);
 - the window's energy over the running noise floor (dB, the smallest window energy of the last
-  `gate_floor_window` seconds, clipped to 0-30 dB): a window of reverberation tail or of noise alone
+  `GATE_FLOOR_WINDOW` seconds (stages.tdoa), clipped to 0-30 dB): a window of reverberation tail or of noise alone
   is at the floor.
 
 P = 1 / (1 + exp(-(b + w_s s1 + w_m (s1 - s2) + w_e snr / 10))). The weights were fitted by maximum
 likelihood on the tune rooms of bench/bench_perception.py (seeds 0-39, speech and noise bursts, every
-window, silent ones included) with the default front end, by `python bench/fit_confidence.py`, which
+window, silent ones included) with the default front end, by `python -m bench.fit_confidence`, which
 also reports the gate on the report rooms (1000-1099). With other front-end settings (`--preset paper`)
 the scores mean something else: refit before gating on them.
 """
@@ -25,7 +25,7 @@ import numpy as np
 
 __all__ = ["CONFIDENCE_WEIGHTS", "NoiseFloor", "confidence_features", "window_confidence"]
 
-# (bias, best score, margin over the second peak, dB over the noise floor / 10): bench/fit_confidence.py
+# (bias, best score, margin over the second peak, dB over the noise floor / 10): python -m bench.fit_confidence
 CONFIDENCE_WEIGHTS = (-3.849, 5.109, 16.029, 0.583)
 SNR_CLIP_DB = 30.0
 

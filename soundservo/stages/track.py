@@ -58,14 +58,14 @@ class TrackerConfig(Settings):
         0.05, paper=0.0, unit="s", ge=0, help="Delay from a command to the robot acting on it, in eq. 21's input (s)."
     )
     ego_accel_u: float | None = setting(
-        0.3, paper=None, unit="m/s^2", gt=0, help="The robot's linear acceleration limit in eq. 21's input (none: inf)."
+        0.3, paper=None, unit="m/s^2", gt=0, help="The robot's linear acceleration limit in eq. 21's input (off: none)."
     )
     ego_accel_omega: float | None = setting(
         math.radians(100),
         paper=None,
         unit="rad/s^2",
         gt=0,
-        help="The robot's angular acceleration limit in eq. 21's input (none: inf).",
+        help="The robot's angular acceleration limit in eq. 21's input (off: none).",
     )
     nearest: NearestConfig = group(NearestConfig, help="The nearest-peak association of paper, alpha-beta, kalman.")
     alpha_beta: AlphaBetaConfig = group(AlphaBetaConfig, help="The alpha-beta filter.")

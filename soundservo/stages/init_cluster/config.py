@@ -62,7 +62,7 @@ class InitClusterConfig(Settings):
         help="How K >= 2 sources are chosen: 'best' (the paper), 'coactivity' or 'anchored' (on a voice).",
     )
     multi_windows: int | None = setting(
-        150, paper=None, unit="windows", ge=1, help="N for K >= 2 with 'coactivity' or 'anchored' (none: `windows`)."
+        150, paper=None, unit="windows", ge=1, help="N for K >= 2 with 'coactivity' or 'anchored' (off: `windows`)."
     )
     candidates: int = setting(
         8, paper=8, ge=1, help="The best-scored consistent clusters the rules beyond the paper choose among."

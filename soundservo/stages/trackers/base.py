@@ -49,10 +49,10 @@ MAX_LOST = 10
 WIDEN_AFTER = 3
 WIDEN_RATE = 2.0
 # Half-width (samples) of the tau = 0 artefact zone: a sound of the robot itself (its fan) arrives at
-# both microphones at once; re-acquisition never takes a peak there (see stages/init_cluster.py).
+# both microphones at once; re-acquisition never takes a peak there (see stages/init_cluster/).
 ZERO_WIDTH = 0.25
 # Windows of the confidence gate's noise floor (its smallest window energy): 56 windows of 53 ms, the
-# TDOA stage's 3 s gate_floor_window, so both gates weigh a window alike.
+# TDOA stage's 3 s GATE_FLOOR_WINDOW, so both gates weigh a window alike.
 NOISE_FLOOR_WINDOWS = 56
 
 

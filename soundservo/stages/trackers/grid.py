@@ -55,7 +55,7 @@ class GridConfig(Settings):
         unit="probability",
         ge=0,
         lt=1,
-        help="Windows whose confidence (stages.confidence) is below this are predicted over (none: off).",
+        help="Windows whose confidence (stages.confidence) is below this are predicted over (off: none).",
     )
     gate_per_source: bool = setting(
         False, paper=False, help="With K >= 2, gate each source on the peaks outside the others' gates."
