@@ -19,6 +19,7 @@ from soundservo.log.records import CmdVel, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.model import Accel, UnicycleModel, tdoa_jacobian
 from soundservo.stages.confidence import NoiseFloor, window_confidence
 from soundservo.stages.features import check_tdoa_range
+from soundservo.stages.init_cluster.constants import ZERO_WIDTH
 
 if TYPE_CHECKING:
     from soundservo.stages.track import TrackerConfig
@@ -48,9 +49,7 @@ MAX_LOST = 10
 # to the whole range [-A, A]), so that a source that comes back elsewhere is re-acquired.
 WIDEN_AFTER = 3
 WIDEN_RATE = 2.0
-# Half-width (samples) of the tau = 0 artefact zone: a sound of the robot itself (its fan) arrives at
-# both microphones at once; re-acquisition never takes a peak there (see stages/init_cluster/).
-ZERO_WIDTH = 0.25
+# ZERO_WIDTH (the tau = 0 artefact zone, the first step's): re-acquisition never takes a peak there.
 # Windows of the confidence gate's noise floor (its smallest window energy): 56 windows of 53 ms, the
 # TDOA stage's 3 s GATE_FLOOR_WINDOW, so both gates weigh a window alike.
 NOISE_FLOOR_WINDOWS = 56
