@@ -10,7 +10,7 @@ import argparse
 import sys
 from typing import Any, NoReturn
 
-from soundservo.cli.sim import parse_seeds
+from soundservo.cli.sim import parse_seeds, seed_ranges
 
 __all__ = ["BenchParser", "add_seeds", "seeds_text"]
 
@@ -45,12 +45,5 @@ def add_seeds(parser: argparse.ArgumentParser, default: str, uses: str) -> None:
 
 def seeds_text(seeds: list[int]) -> str:
     """Seeds as a bench prints them: `A-B` for a run of consecutive ones, runs joined by commas."""
-    runs: list[list[int]] = []
-    for s in seeds:
-        if runs and s == runs[-1][-1] + 1:
-            runs[-1].append(s)
-        else:
-            runs.append([s])
-    if len(runs) == 1:
-        return f"{runs[0][0]}-{runs[0][-1]}"  # one run, even of one seed: "5-5", as the benches printed it
-    return ",".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else str(r[0]) for r in runs)
+    one = len(seeds) == 1  # one seed: "5-5", as the benches printed it
+    return f"{seeds[0]}-{seeds[0]}" if one else seed_ranges(seeds)

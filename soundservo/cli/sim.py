@@ -15,7 +15,7 @@ from soundservo.cli.view import open_view, view_options
 from soundservo.errors import BadInput
 from soundservo.log.errors import LogExistsError
 
-__all__ = ["MAX_SEEDS", "command", "parse_seeds"]
+__all__ = ["MAX_SEEDS", "command", "parse_seeds", "seed_ranges"]
 
 log = logging.getLogger("soundservo")
 
@@ -245,13 +245,13 @@ def _say_stopped(stop: object, seeds: list[int], folder: str) -> None:
         kind = ("complete" if o.ok else "not started" if o.stopped == NOT_STARTED
                 else "cut" if o.stopped else "failed")  # fmt: skip
         kinds[kind].append(seed)
-    parts = [f"{k} {_seed_list(v)}" for k, v in kinds.items() if v]
+    parts = [f"{k} {seed_ranges(v)}" for k, v in kinds.items() if v]
     click.echo(f"Info: sweep stopped by {stop.name} ({folder}): seeds {'; '.join(parts)}"  # type: ignore[attr-defined]
                " (a cut seed's partial log is at its name, or at NAME.interrupted.mcap beside a log it would replace)",
                err=True)  # fmt: skip
 
 
-def _seed_list(seeds: list[int]) -> str:
+def seed_ranges(seeds: list[int]) -> str:
     """'1-3,7': consecutive seeds as ranges."""
     runs: list[list[int]] = []
     for s in seeds:
