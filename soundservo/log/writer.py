@@ -14,7 +14,9 @@ Two modes, chosen from the target:
   options, or having only copied its input through) leaves the target (and the folders) as they
   were. Each file log's ending (`Ending`: where it was kept, whether whole) is kept for the command
   line to report (`take_endings`). A crash (SIGKILL, power) leaves the `.part` file, readable up to
-  its last whole record;
+  its last whole record. An error of the file (a full disk), in a write or in the timer thread, is
+  raised as `LogError` by the next write or by `close`; the file is written no further and its log
+  is kept as a partial one;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
 The records are written by soundservo's own MCAP writer (`_mcap.py`), which also copies an input's
@@ -154,6 +156,8 @@ class LogWriter:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
+        self._failed: OSError | None = None  # the output's error (disk full), raised by every later write
+        self._told = False  # that error was raised once (close need not raise it again)
         self.count = 0  # messages written
         self.produced = 0  # of which the run's own (not copied from its input)
         self._file: BinaryIO | None = None
@@ -220,7 +224,22 @@ class LogWriter:
         while not self._stop.wait(_FLUSH_PERIOD_S / 2):
             with self._lock:
                 if self._dirty and not self._closed and time.monotonic() - self._last_flush >= _FLUSH_PERIOD_S:
-                    self._flush()
+                    try:
+                        self._flush()
+                    except OSError as err:  # disk full: the main thread raises it at its next write or close
+                        self._failed = err
+                        return
+
+    def _fail(self, err: OSError | None = None) -> None:
+        """Raise the output's error (`err`, or the one the flusher kept) as the log's own error; the
+        output is written no further, and the log is closed as a partial one."""
+        if err is not None:
+            self._failed = err
+        assert self._failed is not None
+        self._told = True
+        raise LogError(f"{self.target or self.name}: cannot write ({self._failed.strerror or self._failed})") from (
+            self._failed
+        )
 
     def _schema_id(self, name: str, data: bytes | None) -> int:
         if name not in self._schemas:
@@ -247,12 +266,18 @@ class LogWriter:
         signals.enter()  # Ctrl-C or SIGTERM: raised after this message, not inside the chunk
         try:
             with self._lock:
+                if self._failed is not None:
+                    self._fail()
                 cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
                 self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
                 self.count += 1
                 self.produced += not copied
                 self._dirty = True
                 self._maybe_flush()
+        except BrokenPipeError:
+            raise
+        except OSError as err:
+            self._fail(err)
         finally:
             signals.leave()
 
@@ -267,6 +292,8 @@ class LogWriter:
         signals.enter()
         try:
             with self._lock:
+                if self._failed is not None:
+                    self._fail()
                 add = self._writer.add_message
                 for msg, payload in payloads:
                     cid = self._channel_id(msg.topic, ros_type_of(msg.record))
@@ -275,6 +302,8 @@ class LogWriter:
                 self.produced += len(payloads)
                 self._dirty = True
                 self._maybe_flush()
+        except OSError as err:  # a file only: a stream wrote them one by one
+            self._fail(err)
         finally:
             signals.leave()
 
@@ -292,6 +321,8 @@ class LogWriter:
         signals.enter()  # Ctrl-C or SIGTERM: raised after the whole chunk, not inside it
         try:
             with self._lock:
+                if self._failed is not None:
+                    self._fail()
                 if not self._same_ids(chunk):
                     return False
                 self._writer.copy_chunk(chunk.body, chunk.index)  # the chunk in progress first
@@ -299,6 +330,8 @@ class LogWriter:
                 self.chunks_copied += 1
                 self._last_flush = time.monotonic()
                 return True
+        except OSError as err:  # a file only
+            self._fail(err)
         finally:
             signals.leave()
 
@@ -321,9 +354,15 @@ class LogWriter:
         signals.enter()
         try:
             with self._lock:
+                if self._failed is not None:
+                    self._fail()
                 self._writer.add_metadata(name, data)
                 self._dirty = True
                 self._maybe_flush(force=self.streaming)
+        except BrokenPipeError:
+            raise
+        except OSError as err:
+            self._fail(err)
         finally:
             signals.leave()
 
@@ -357,18 +396,27 @@ class LogWriter:
         self._stop.set()
         if self._flusher is not None and self._flusher.is_alive():
             self._flusher.join()
+        error = self._failed  # a failed output is written no further: its log ends at its last whole record
         try:
-            self._writer.finish()  # a writer closed in its __init__ (a signal) has its header at least
-            self._out.flush()
+            if error is None:
+                self._writer.finish()  # a writer closed in its __init__ (a signal) has its header at least
+                self._out.flush()
         except BrokenPipeError:
             pass
+        except OSError as err:
+            error = err
         finally:
             if self._file is not None:
-                self._file.close()
-                self._settle(keep, cut)
+                try:
+                    self._file.close()  # after a failure it tries the buffered bytes once more
+                except OSError as err:
+                    error = error or err
+                self._settle(keep, cut or error is not None)
             else:
                 with _ENDINGS_LOCK:
-                    _ENDINGS.append(Ending(Path(self.name), None, not cut, self.count, stream=True))
+                    _ENDINGS.append(Ending(Path(self.name), None, not cut and error is None, self.count, stream=True))
+        if error is not None and not self._told:
+            self._fail(error)
 
     def _settle(self, keep: bool, cut: bool) -> None:
         assert self.partial is not None and self.target is not None
