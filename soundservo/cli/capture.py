@@ -47,7 +47,7 @@ def _channels(ctx: click.Context, param: click.Parameter, value: str | None) -> 
 @click.option("--duration", type=SECONDS, help="Stop after this many seconds [live: until Ctrl-C; a file: its end].")
 @field_option("capture", "channels", callback=_channels, metavar="L,R", help="Channels of the left and right mics.")
 @field_option("capture", "frame", help="Samples per /audio message, live; from a file too when given alone.")
-@field_option("capture", "file_frame", type=int, help="Samples per /audio message from a sound file.")
+@field_option("capture", "file_frame", help="Samples per /audio message from a sound file; off = --frame's.")
 @config_option
 @preset_option
 @output_log

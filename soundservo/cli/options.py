@@ -13,9 +13,11 @@ import click
 
 from soundservo.errors import BadInput
 from soundservo.presets import PRESETS
+from soundservo.settings import OFF
 
 if TYPE_CHECKING:
     from soundservo.pipeline import Layer, PipelineConfig
+    from soundservo.settings import Setting
 
 __all__ = [
     "SECONDS",
@@ -153,13 +155,59 @@ def setting_option(section: str, name: str, *flags: str, help: str | None = None
     hint = _hints(cls)[leaf]
     args = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
     kind = args[0]
+    flags = flags or (f"--{leaf.replace('_', '-')}",)
     if isinstance(kind, type) and issubclass(kind, enum.Enum):
         kwargs.setdefault("type", click.Choice([m.value for m in kind]))
     elif kind in (int, float) and "callback" not in kwargs:
-        kwargs.setdefault("type", kind)
+        kwargs.setdefault("type", SettingNumber(kind, decl, optional=type(None) in typing.get_args(hint)))
+    elif "callback" in kwargs:
+        kwargs["callback"] = _within_bounds(kwargs["callback"], decl)
     text = f"{help or decl.help} [default: {value_text(decl.default, decl.unit)}]"
     dest = f"{section}__{name.replace('.', '__')}"
-    return click.option(*(flags or (f"--{leaf.replace('_', '-')}",)), dest, help=text, **kwargs)
+    return click.option(*flags, dest, help=text, **kwargs)
+
+
+class SettingNumber(click.ParamType):
+    """The number of one declared setting, checked against the declaration's bounds as it is parsed, so
+    that a bad value is an error naming its flag; `off` turns an optional setting off (None)."""
+
+    def __init__(self, kind: type[int] | type[float], decl: Setting, *, optional: bool) -> None:
+        self.kind, self.decl, self.optional = kind, decl, optional
+        self.name = "integer" if kind is int else "float"
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context) -> str:
+        return f"{self.name.upper()}{'|off' if self.optional else ''}"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if self.optional and value == OFF:
+            return OFF  # the options layer's word for None (TOML has no null): `config._coerce`
+        flag = _flag(param)
+        try:
+            number = self.kind(value)
+        except (TypeError, ValueError):
+            what = "an integer" if self.kind is int else "a number"
+            raise BadInput(f"{flag}: expected {what}{' or off' if self.optional else ''}, got {value!r}") from None
+        self.decl.check(f"{flag}:", number)
+        return number
+
+
+def _flag(param: click.Parameter | None) -> str:
+    """The option's long flag, as a message names it."""
+    if param is None:
+        return "value"
+    return max(param.opts, key=len)
+
+
+def _within_bounds(callback: Callable[..., Any], decl: Setting) -> Callable[..., Any]:
+    """`callback`, then the declaration's bounds on what it made (each element of a tuple)."""
+
+    def checked(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
+        value = callback(ctx, param, value)
+        if value is not None:
+            decl.check(f"{_flag(param)}:", value)
+        return value
+
+    return checked
 
 
 field_option = setting_option  # the name the commands use
