@@ -20,13 +20,13 @@ from soundservo.model import Accel, UnicycleModel, tdoa_jacobian
 from soundservo.stages.confidence import NoiseFloor, window_confidence
 from soundservo.stages.features import check_tdoa_range
 from soundservo.stages.init_cluster.constants import ZERO_WIDTH
+from soundservo.stages.tdoa import GATE_FLOOR_WINDOW
 
 if TYPE_CHECKING:
     from soundservo.stages.track import TrackerConfig
 
 __all__ = [
     "MAX_LOST",
-    "NOISE_FLOOR_WINDOWS",
     "WIDEN_AFTER",
     "WIDEN_RATE",
     "ZERO_WIDTH",
@@ -37,6 +37,7 @@ __all__ = [
     "TrackerBase",
     "TrackerFactory",
     "ego_rate",
+    "noise_floor_windows",
     "widened_gates",
 ]
 
@@ -50,9 +51,6 @@ MAX_LOST = 10
 WIDEN_AFTER = 3
 WIDEN_RATE = 2.0
 # ZERO_WIDTH (the tau = 0 artefact zone, the first step's): re-acquisition never takes a peak there.
-# Windows of the confidence gate's noise floor (its smallest window energy): 56 windows of 53 ms, the
-# TDOA stage's 3 s GATE_FLOOR_WINDOW, so both gates weigh a window alike.
-NOISE_FLOOR_WINDOWS = 56
 
 
 @runtime_checkable
@@ -94,6 +92,12 @@ def ego_rate(tau: np.ndarray, cmd: CmdVel | None, a: float, config: TrackerConfi
     """Equation 21's rate J_tau(tau) @ qdot (s/s) of each TDOA `tau` (s), qdot = (u, omega) of `cmd` (0 if none)."""
     qdot = np.zeros(2) if cmd is None else np.array([cmd.u, cmd.omega], dtype=np.float64)
     return tdoa_jacobian(tau, a, config.l_hat, config.d_x) @ qdot
+
+
+def noise_floor_windows(period: float) -> int:
+    """Windows in the confidence gate's noise floor at a window period of `period` s (> 0): the TDOA
+    stage's GATE_FLOOR_WINDOW seconds, counted as the stage counts them, so both gates weigh a window alike."""
+    return max(1, round(GATE_FLOOR_WINDOW / period))
 
 
 def widened_gates(gate: float, rate: float, lost_windows: np.ndarray, a: float) -> np.ndarray:
@@ -148,14 +152,15 @@ class ConfidenceGate:
     def __init__(self, threshold: float, per_source: bool, k: int) -> None:
         self.threshold = threshold
         self.active = k == 1 or per_source
-        self._floor = NoiseFloor(NOISE_FLOOR_WINDOWS)
+        self._floor: NoiseFloor | None = None  # its length needs the window period: made at the second window
+        self._first: tuple[int, list[float]] | None = None  # until then: the first stamp (ns), the energies
 
     def confident(self, peaks: TdoaPeaks, pred: np.ndarray, gate: float) -> np.ndarray:
         """Per source (K,): whether it may take this window's peaks; `pred` (s) the predictions, `gate` (s)."""
         if not self.active:
             return np.ones(pred.size, dtype=bool)
         energy = np.array([float(peaks.energy)])
-        snr = NoiseFloor.snr_db(energy, self._floor.floors(energy))
+        snr = NoiseFloor.snr_db(energy, self._floors(peaks.stamp, energy))
         tdoa, score = np.asarray(peaks.tdoa, dtype=np.float64), np.asarray(peaks.score, dtype=np.float64)
         out = np.ones(pred.size, dtype=bool)
         for i in range(pred.size):
@@ -164,6 +169,19 @@ class ConfidenceGate:
             best_first = -np.sort(-score[mine])[None, :]
             out[i] = bool(window_confidence(best_first, snr)[0] >= self.threshold)
         return out
+
+
+    def _floors(self, stamp: int, energy: np.ndarray) -> np.ndarray:
+        """The noise floor (1,) of this window's energy (1,); the window period is the stamps' first step."""
+        if self._floor is None and self._first is not None and stamp > self._first[0]:
+            self._floor = NoiseFloor(noise_floor_windows((stamp - self._first[0]) * 1e-9))
+            self._floor.floors(np.array(self._first[1]))  # the windows before, as if it had been there
+        if self._floor is not None:
+            return self._floor.floors(energy)
+        if self._first is None:
+            self._first = (stamp, [])
+        self._first[1].append(float(energy[0]))
+        return np.array([min(self._first[1])])
 
 
 def _desired_array(desired: Init | None, k: int) -> np.ndarray:

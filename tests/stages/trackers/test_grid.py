@@ -143,7 +143,7 @@ def test_tracker_confidence_gate_keeps_the_windows_the_tdoa_stage_gate_keeps(thr
     x[70 * 850 : 100 * 850] += tdoa_delayed_pair(30 * 850, 16000, tau, -5, seed=70)
     x[70 * 850 : 100 * 850] += tdoa_delayed_pair(30 * 850, 16000, -5 / 16000, -5, seed=71)
     cfg = TdoaConfig()
-    assert round(GATE_FLOOR_WINDOW * cfg.rate / cfg.plan().hop) == base.NOISE_FLOOR_WINDOWS
+    assert round(GATE_FLOOR_WINDOW * cfg.rate / cfg.plan().hop) == base.noise_floor_windows(cfg.plan().hop / cfg.rate)
     ungated = tdoa_of_signal(x, 16000, cfg)
     gated = tdoa_of_signal(x, 16000, dataclasses.replace(cfg, gate_confidence=threshold))
     dropped = sum(u.tdoa.size > 0 and g.tdoa.size == 0 for u, g in zip(ungated, gated, strict=True))
