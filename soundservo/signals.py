@@ -8,6 +8,10 @@ exception is raised at once, so a blocking read of a pipe is interrupted as befo
 
 `stopping()` is what every command runs under: SIGINT, SIGTERM and SIGHUP raise `Stopped`, whose exit
 status is the shell's 128 + the signal's number (130, 143, 129); docs/design.md has the ending rules.
+
+The first signal wins: once one has been raised or held, or the run is ending (`ending()`: its end, an
+error), a later stop signal is ignored (noted in `ignored()`), so that the ending (the robot stopped,
+the log closed whole) is not cut short by a second Ctrl-C and the exit status is the first cause's.
 """
 
 from __future__ import annotations
@@ -17,8 +21,19 @@ import threading
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from types import FrameType
+from typing import ClassVar
 
-__all__ = ["STOP_SIGNALS", "Stopped", "deferred", "enter", "install_stopping", "leave", "stopping"]
+__all__ = [
+    "STOP_SIGNALS",
+    "Stopped",
+    "deferred",
+    "ending",
+    "enter",
+    "ignored",
+    "install_stopping",
+    "leave",
+    "stopping",
+]
 
 # The signals that end a run cleanly: Ctrl-C, `kill`/`timeout`/systemd, the terminal closed.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -48,6 +63,13 @@ class Stopped(KeyboardInterrupt):
 class _State:
     depth = 0  # critical sections the main thread is in (handlers run in the main thread only)
     pending: BaseException | None = None
+    decided = False  # a signal was raised or held, or the run is ending: later signals are ignored
+    ignored: ClassVar[list[int]] = []  # the stop signals ignored since (in order)
+    installed = 0  # `deferred` handlers in place; the first one in starts a fresh state
+
+    @classmethod
+    def reset(cls) -> None:
+        cls.pending, cls.decided, cls.ignored = None, False, []
 
 
 _MAIN = threading.main_thread().ident
@@ -75,8 +97,12 @@ def _handler(
     def handler(sig: int, frame: FrameType | None) -> None:
         if quiet is not None and quiet(sig):
             return
+        if _State.decided:  # the first signal (or the ending under way) wins
+            _State.ignored.append(sig)
+            return
+        _State.decided = True
         if _State.depth:
-            _State.pending = _State.pending or make()
+            _State.pending = make()
             return
         raise make()
 
@@ -86,11 +112,27 @@ def _handler(
 @contextmanager
 def deferred(signum: int, make: Callable[[], BaseException]) -> Iterator[None]:
     """While inside, `signum` raises `make()` in the main thread, held back in critical sections."""
+    if _State.installed == 0:
+        _State.reset()
     previous = signal.signal(signum, _handler(make))
+    _State.installed += 1
     try:
         yield
     finally:
         signal.signal(signum, previous)
+        _State.installed -= 1
+
+
+def ending() -> None:
+    """The run is ending (its end, an error, or a signal already raised): from now on a stop signal is
+    ignored, so the ending is finished whole and the exit status stays the first cause's."""
+    if threading.current_thread() is threading.main_thread():
+        _State.decided = True
+
+
+def ignored() -> list[int]:
+    """The stop signals ignored since the handlers were put in place, in order (the first one won)."""
+    return list(_State.ignored)
 
 
 def _wanted(signum: int) -> bool:
@@ -101,6 +143,7 @@ def _wanted(signum: int) -> bool:
 def install_stopping(quiet: Callable[[int], bool] | None = None) -> None:
     """For good (a worker process): each of STOP_SIGNALS not ignored raises `Stopped` between writes,
     unless `quiet(signum)` is true (the process notes the signal itself: a worker between items)."""
+    _State.reset()
     for signum in STOP_SIGNALS:
         if _wanted(signum):
             signal.signal(signum, _handler(lambda s=signum: Stopped(s), quiet))

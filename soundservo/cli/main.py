@@ -15,11 +15,12 @@ import importlib
 import logging
 import sys
 import threading
+from collections.abc import Collection
 from typing import Any
 
 import click
 
-from soundservo import __version__
+from soundservo import __version__, signals
 from soundservo.errors import BadInput, RunFailure
 from soundservo.signals import Stopped, stopping
 
@@ -65,42 +66,58 @@ class SoundservoGroup(click.Group):
         return command
 
     def invoke(self, ctx: click.Context) -> Any:
-        writer = sys.modules.get("soundservo.log.writer")
-        if writer is not None:  # in-process callers (tests): the endings of earlier runs are not this one's
-            writer.take_endings()
-        try:
-            with stopping():  # SIGINT, SIGTERM, SIGHUP: Stopped, raised between two writes of a log
-                result = super().invoke(ctx)
-        except click.exceptions.NoArgsIsHelpError:
-            raise
-        except click.UsageError as err:  # one line, like every other error (the usage is in -h)
-            where = err.ctx.command_path if err.ctx is not None else "soundservo"
-            _fail(RuntimeError(f"{err.format_message()} (see '{where} -h')"), 2, _debug(ctx))
-        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
-            raise
-        except BadInput as err:
-            _fail(BadInput(f"{err}{_cli_hint(err)}"), 2, _debug(ctx), err)
-        except RunFailure as err:
-            _fail(err, 1, _debug(ctx))
-        except KeyboardInterrupt as err:  # Stopped, or Ctrl-C before the handlers were in place
-            stop = err if isinstance(err, Stopped) else Stopped()
-            _report_endings(f"stopped by {stop.name}", always=not stop.said)
-            sys.exit(stop.exit_status)
-        except BrokenPipeError as err:
-            _fail(RunFailure("the output pipe was closed by the next stage"), 1, _debug(ctx), err)
-        except Exception as err:
-            if _debug(ctx):
+        spare = _callers_writers()
+        # SIGINT, SIGTERM, SIGHUP: Stopped, raised between two writes of a log; the handlers stay in place
+        # while the run ends (a signal then is ignored: the first cause wins, docs/design.md)
+        with stopping():
+            try:
+                try:
+                    result = super().invoke(ctx)
+                finally:
+                    signals.ending()
+            except click.exceptions.NoArgsIsHelpError:
                 raise
-            _fail(RunFailure(f"internal error: {type(err).__name__}: {err} (run with --debug for details)"), 1, False)
-        _report_endings(None)
+            except click.UsageError as err:  # one line, like every other error (the usage is in -h)
+                where = err.ctx.command_path if err.ctx is not None else "soundservo"
+                _fail(RuntimeError(f"{err.format_message()} (see '{where} -h')"), 2, _debug(ctx), spare=spare)
+            except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
+                raise
+            except BadInput as err:
+                _fail(BadInput(f"{err}{_cli_hint(err)}"), 2, _debug(ctx), err, spare=spare)
+            except RunFailure as err:
+                _fail(err, 1, _debug(ctx), spare=spare)
+            except KeyboardInterrupt as err:  # Stopped, or Ctrl-C before the handlers were in place
+                stop = err if isinstance(err, Stopped) else Stopped()
+                _report_endings(f"stopped by {stop.name}", always=not stop.said, spare=spare)
+                sys.exit(stop.exit_status)
+            except BrokenPipeError as err:
+                _fail(RunFailure("the output pipe was closed by the next stage"), 1, _debug(ctx), err, spare=spare)
+            except Exception as err:
+                if _debug(ctx):
+                    raise
+                why = f"internal error: {type(err).__name__}: {err} (run with --debug for details)"
+                _fail(RunFailure(why), 1, False, spare=spare)
+            _report_endings(None, spare=spare)
         return result
 
 
-def _report_endings(why: str | None, *, always: bool = False) -> None:
+def _callers_writers() -> Collection[Any]:
+    """The log writers open before the run (an in-process caller's: a test's, a notebook's): not the
+    run's to close nor to report; the endings of earlier runs are forgotten."""
+    writer = sys.modules.get("soundservo.log.writer")  # not loaded: no writer is open
+    if writer is None:
+        return ()
+    spare = writer.open_writers()
+    writer.take_endings(spare=spare)
+    return spare
+
+
+def _report_endings(why: str | None, *, always: bool = False, spare: Collection[Any] = ()) -> None:
     """One `Info:` line saying what the run kept where: after a signal, and after a failure that kept
-    a partial log (not with -q); for a run that ended, at -v only (the log is where it was asked)."""
+    a partial log (not with -q); for a run that ended, at -v only (the log is where it was asked).
+    The writers in `spare` (open before the run) stay open."""
     writer = sys.modules.get("soundservo.log.writer")  # not loaded: the command wrote no log
-    endings = writer.take_endings() if writer is not None else []
+    endings = writer.take_endings(spare=spare) if writer is not None else []
     said = "; ".join(e.describe() for e in endings)
     if why is None and all(e.complete for e in endings):
         if said:
@@ -139,13 +156,15 @@ def _cli_hint(err: BadInput) -> str:
     return ""
 
 
-def _fail(err: Exception, status: int, debug: bool, cause: BaseException | None = None) -> None:
+def _fail(
+    err: Exception, status: int, debug: bool, cause: BaseException | None = None, *, spare: Collection[Any] = ()
+) -> None:
     if debug:
         import traceback
 
         traceback.print_exception(cause or err, file=sys.stderr)
     click.echo(f"Error: {err}", err=True)
-    _report_endings("cut short")
+    _report_endings("cut short", spare=spare)
     sys.exit(status)
 
 

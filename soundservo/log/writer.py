@@ -32,6 +32,7 @@ import tempfile
 import threading
 import time
 import weakref
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -56,6 +57,7 @@ __all__ = [
     "LogWriter",
     "close_abandoned",
     "interrupted_name",
+    "open_writers",
     "stage_metadata",
     "take_endings",
 ]
@@ -99,17 +101,24 @@ _ENDINGS_LOCK = threading.Lock()
 _OPEN: weakref.WeakSet[LogWriter] = weakref.WeakSet()  # writers not closed yet
 
 
-def close_abandoned() -> None:
+def open_writers() -> weakref.WeakSet[LogWriter]:
+    """The file writers open now (a copy that does not keep them alive)."""
+    return weakref.WeakSet(_OPEN)
+
+
+def close_abandoned(spare: Collection[LogWriter] = ()) -> None:
     """Close the writers still open after a run ended by an exception (one that came between opening
-    a writer and entering its `with`): by the same rule as `__exit__` after an error."""
+    a writer and entering its `with`): by the same rule as `__exit__` after an error. Those in `spare`
+    (a caller's, open before the run) stay open."""
     for writer in list(_OPEN):
-        writer.close(keep=writer.produced > 0, cut=True)
+        if writer not in spare:
+            writer.close(keep=writer.produced > 0, cut=True)
 
 
-def take_endings() -> list[Ending]:
+def take_endings(*, spare: Collection[LogWriter] = ()) -> list[Ending]:
     """The endings of the file logs closed since the last call, oldest first (and forget them);
-    writers still open are closed first (`close_abandoned`)."""
-    close_abandoned()
+    writers still open, but those in `spare`, are closed first (`close_abandoned`)."""
+    close_abandoned(spare)
     with _ENDINGS_LOCK:
         taken = list(_ENDINGS)
         _ENDINGS.clear()
