@@ -5,7 +5,8 @@ from __future__ import annotations
 import logging
 import time
 from contextlib import closing
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -14,6 +15,10 @@ from soundservo.cli.goals import check_source_count, desired_options, load_init,
 from soundservo.cli.options import SECONDS, field_option, input_log, pipeline_config, pipeline_options, stage_options
 from soundservo.cli.view import open_view, view_options
 from soundservo.errors import RunFailure
+
+if TYPE_CHECKING:
+    from soundservo.pipeline import PipelineConfig
+    from soundservo.stages.servo import ServoStage
 
 __all__ = ["command"]
 
@@ -110,10 +115,38 @@ def command(
     the robot (VEL 0, RVEL 0, ENABLE 0, CLOSE); the driver
     also stops it when no command came for 0.5 s.
     """
-    from soundservo.cli.runner import open_output, run_stage_on_logs, stage_metadata
-    from soundservo.robot.base import Limits, open_robot, robot_kind
-    from soundservo.stages.servo import ServoStage
+    from soundservo.cli.runner import open_output
 
+    goal = (desired, desired_bearing, desired_from)
+    config = _config(options, preset, config_file, goal, keep_zero=keep_zero, init_log=init_log)
+    config = _distance_goal(config, distance_desired, distance_from)
+    stage = _stage(config, init_log)
+    given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout, "connect_timeout": connect_timeout}
+    robot_options = _robot_options(robot_spec, given, (ros_namespace, ros_twist, ros_rate))
+    pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
+    # the output is checked and opened before the robot is connected (a refused output never enables
+    # a robot), and the robot closes (stops) before the log does; one that never connects leaves no file
+    with open_view(
+        open_output(output, overwrite=overwrite, audio=passthrough), view, command="servo", wait=view_wait,
+        stop=view_stop,
+    ) as writer:  # fmt: skip
+        run = _Run(input, robot_spec, pace=pace and input != "-", duration=duration, passthrough=passthrough)
+        _drive(stage, config, writer, run, robot_options)
+        _report(stage)
+
+
+def _config(
+    options: dict[str, Any],
+    preset: str | None,
+    config_file: str | None,
+    goal: tuple[tuple[float, ...] | None, tuple[float, ...] | None, str | None],
+    *,
+    keep_zero: bool,
+    init_log: str | None,
+) -> PipelineConfig:
+    """The run's config: the layers, then the goal (--desired, --desired-bearing or --desired-from, as
+    `goal`) and as many sources as desired values, checked against --sources and --init."""
+    desired, desired_bearing, desired_from = goal
     tables = pipeline_options(options)
     if keep_zero:
         tables.setdefault("init_cluster", {})["zero"] = "keep"
@@ -123,34 +156,59 @@ def command(
         check_source_count(tau_star, config.servo.desired, options.get("init_cluster__sources"), init_log)
     if tau_star is not None:
         config = config.replace("servo", desired=tau_star)
-    config = config.replace("init_cluster", sources=len(config.servo.desired))
-    config = _distance_goal(config, distance_desired, distance_from)
+    return config.replace("init_cluster", sources=len(config.servo.desired))
+
+
+def _stage(config: PipelineConfig, init_log: str | None) -> ServoStage:
+    """The servo stage of `config`, from the --init log or its own first step (said before it starts)."""
+    from soundservo.stages.servo import ServoStage
+
     init = load_init(init_log) if init_log else None
     distance = config.distance if config.distance.servo else None
     stage = ServoStage(config.servo, config.track, init=init, init_config=config.init_cluster, distance=distance)
     _announce_first_step(stage, config.tdoa.frames * config.tdoa.frame_length)
-    given = {"baud": baud, "retries": retries, "sync_timeout": sync_timeout, "connect_timeout": connect_timeout}
+    return stage
+
+
+def _robot_options(
+    robot_spec: str, given: dict[str, Any], ros: tuple[str | None, str | None, float | None]
+) -> dict[str, Any]:
+    """The robot's connection options that were given (`given`: the driver's; `ros`: namespace, twist
+    and rate, refused for a robot that is not ROS 2)."""
+    from soundservo.robot.base import robot_kind
+
     robot_options = {k: v for k, v in given.items() if v is not None}
-    robot_options |= ros2_robot_options(robot_kind(robot_spec), ros_namespace, ros_twist, ros_rate)
-    pace = realtime if realtime is not None else robot_spec not in ("sim", "none")
-    # the output is checked and opened before the robot is connected (a refused output never enables
-    # a robot), and the robot closes (stops) before the log does; one that never connects leaves no file
-    with open_view(
-        open_output(output, overwrite=overwrite, audio=passthrough), view, command="servo", wait=view_wait,
-        stop=view_stop,
-    ) as writer:  # fmt: skip
-        robot = open_robot(robot_spec, limits=Limits(config.servo.max_u, config.servo.max_omega), **robot_options)
-        with closing(robot), robot:
-            hook = _RobotHook(stage, robot, pace=pace and input != "-", duration=duration)
-            params = {**stage.parameters(), **config.parameters("distance")}
-            meta = stage_metadata(stage.name, params, robot=type(robot).__name__)
-            report = run_stage_on_logs(stage, input, writer, passthrough=passthrough, metadata=meta, hook=hook)
-            if report.truncated:
-                raise RunFailure(f"{input}: input {report.problem} (upstream stage gone?); robot stopped")
-            lost = getattr(robot, "lost", None)  # lost after the last command: the run did not end well
-            if lost:
-                raise RunFailure(f"robot {robot_spec}: the link was lost during the run ({lost}); log kept")
-        _report(stage)
+    return robot_options | ros2_robot_options(robot_kind(robot_spec), *ros)
+
+
+@dataclass(frozen=True)
+class _Run:
+    """How the stage runs: its input log, the robot, pacing at log times, --duration, pass-through."""
+
+    input: str
+    robot_spec: str
+    pace: bool
+    duration: float | None
+    passthrough: bool
+
+
+def _drive(stage: ServoStage, config: PipelineConfig, writer: Any, run: _Run, robot_options: dict[str, Any]) -> None:
+    """Connect the robot, run the stage on the input into `writer`, and stop the robot (before the log
+    closes); a run cut upstream or a robot lost on the way is a RunFailure, with the log kept."""
+    from soundservo.cli.runner import run_stage_on_logs, stage_metadata
+    from soundservo.robot.base import Limits, open_robot
+
+    robot = open_robot(run.robot_spec, limits=Limits(config.servo.max_u, config.servo.max_omega), **robot_options)
+    with closing(robot), robot:
+        hook = _RobotHook(stage, robot, pace=run.pace, duration=run.duration)
+        params = {**stage.parameters(), **config.parameters("distance")}
+        meta = stage_metadata(stage.name, params, robot=type(robot).__name__)
+        report = run_stage_on_logs(stage, run.input, writer, passthrough=run.passthrough, metadata=meta, hook=hook)
+        if report.truncated:
+            raise RunFailure(f"{run.input}: input {report.problem} (upstream stage gone?); robot stopped")
+        lost = getattr(robot, "lost", None)  # lost after the last command: the run did not end well
+        if lost:
+            raise RunFailure(f"robot {run.robot_spec}: the link was lost during the run ({lost}); log kept")
 
 
 def _announce_first_step(stage: Any, period: float) -> None:
