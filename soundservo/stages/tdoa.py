@@ -60,9 +60,9 @@ _CHUNK_WINDOWS = 128
 # Output samples per resampler gather: bounds the (chunk, taps) index arrays to a few MB.
 _RESAMPLE_CHUNK = 8192
 # Rows per GEMM of the decimating resampler (see StreamingResampler._emit_decimate): every call has
-# this shape, so BLAS computes each output the same way whatever the block. 64 rows (1408 outputs at
-# 48 -> 16 kHz): 0.14 s of GEMM per 10 min of stereo against 0.09 s at 512 rows (measured), while a
-# live call, which computes its whole block, stays cheap (a 256-sample call: 32 us in all).
+# this shape, so BLAS computes each output the same way whatever the block. Small blocks (64 rows:
+# 1408 outputs at 48 -> 16 kHz) keep a live call, which computes its whole block, cheap, at no cost
+# to a long file's resampling (docs/benchmarks.md, "Tuned constants").
 _GEMM_ROWS = 64
 # Width of the bands the onset weights are measured in (Hz): 8 bins of the paper's 128-point frames.
 _ONSET_BAND_HZ = 1000.0
