@@ -27,7 +27,7 @@ C = TypeVar("C")
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file; a missing or malformed file is BadInput naming it."""
-    import tomllib  # here: most runs read no file, and the parser costs ~2 ms to import
+    import tomllib  # here: most runs read no file, and need not pay for the parser's import
 
     try:
         with open(path, "rb") as f:

@@ -196,9 +196,9 @@ _TRIM_THRESHOLD = 128 << 20  # free memory the heap keeps for the next blocks in
 def _tune_malloc() -> None:
     """Let the heap keep and reuse the memory of the large, short-lived arrays and buffers a command
     makes per message (up to ~1 MB each: audio blocks, chunks), instead of mapping fresh zeroed pages
-    for each and unmapping them after: on 10 min of 48 kHz stereo that was ~75,000 page faults and
-    0.1-0.2 s of system time per command. At most _TRIM_THRESHOLD of free memory stays with the
-    process. glibc only; elsewhere nothing happens."""
+    for each and unmapping them after, a page fault per page and system time in every command that
+    reads a long log (docs/benchmarks.md, "Tuned constants"). At most _TRIM_THRESHOLD of free memory
+    stays with the process. glibc only; elsewhere nothing happens."""
     if not sys.platform.startswith("linux"):
         return
     try:
@@ -220,7 +220,7 @@ def _started() -> None:
     """The subcommand's modules are loaded: the objects made so far (modules, classes, the stage
     configs, tens of thousands) live as long as the process, so they leave the collector's generations
     for good (gc.freeze) and the collector runs again. Collections during the start then had nothing to
-    find, and each later one no longer walks them all: ~0.03 s of CPU per command."""
+    find, and each later one no longer walks them all (docs/benchmarks.md, "Tuned constants")."""
     if _STARTING.is_set():
         _STARTING.clear()
         gc.freeze()

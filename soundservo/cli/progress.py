@@ -15,7 +15,7 @@ class Progress:
     def __init__(
         self, total: float | None, *, enabled: bool, label: str, unit: str | None = None, console: Any = None
     ) -> None:
-        self._bar: Any = None  # a rich Progress; rich is imported only when a bar is shown (~50 ms)
+        self._bar: Any = None  # a rich Progress; rich is imported only when a bar is shown (a slow import)
         if enabled and total:
             from rich.console import Console
             from rich.progress import BarColumn, DownloadColumn, ProgressColumn, TextColumn, TimeRemainingColumn

@@ -2,12 +2,12 @@
 
 Reading is sequential, so a stream yields each message as soon as its record arrives, and a file cut by
 a crash yields every whole record before the cut (`truncated` says so). The record loop is our own
-(mcap's StreamReader builds a dataclass for every record, message indexes included, and spent ~1.8 s
-on 10 minutes of `/audio`): records are split with `struct` on the bytes as read, the summary and
-index records are skipped unparsed, and a message of a topic not asked for is counted and skipped
-without copying its data. Schema, Channel, Header and Metadata records are parsed by mcap's classes.
-Only `ros2` logs with `cdr` messages and `ros2msg` schemas are accepted; a known type whose schema
-differs from soundservo's definition is refused rather than decoded wrongly.
+(mcap's StreamReader builds a dataclass for every record, message indexes included, which made it slow
+on long logs of `/audio`: docs/benchmarks.md, "Log layer"): records are split with `struct` on the bytes
+as read, the summary and index records are skipped unparsed, and a message of a topic not asked for is
+counted and skipped without copying its data. Schema, Channel, Header and Metadata records are parsed by
+mcap's classes. Only `ros2` logs with `cdr` messages and `ros2msg` schemas are accepted; a known type
+whose schema differs from soundservo's definition is refused rather than decoded wrongly.
 """
 
 from __future__ import annotations

@@ -99,8 +99,9 @@ class TdoaPeaks:
     @classmethod
     def _checked_by_caller(cls, stamp: int, tdoa: np.ndarray, score: np.ndarray, a: float, energy: float) -> TdoaPeaks:
         """The record built without __post_init__: for the TDOA stage, which makes one per window
-        (11,294 per 10 min: ~1 us each instead of ~2.5). The caller guarantees what __post_init__ would
-        make of its arguments: tdoa and score 1-D float64, read-only, of one length."""
+        (thousands per minute of audio, where the checks would cost more than the record). The caller
+        guarantees what __post_init__ would make of its arguments: tdoa and score 1-D float64,
+        read-only, of one length."""
         peaks = object.__new__(cls)
         for name, value in (("stamp", stamp), ("tdoa", tdoa), ("score", score), ("a", a), ("energy", energy)):
             object.__setattr__(peaks, name, value)

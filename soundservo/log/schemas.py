@@ -80,7 +80,7 @@ def schema_text(typename: str) -> bytes:
 def typestore() -> Typestore:
     """A rosbags type store holding exactly the shipped definitions (CDR serialisation).
 
-    rosbags is imported here, on first use (~10 ms): the fast CDR paths of the hot topics need no
+    rosbags is imported here, on first use (its import is not free): the fast CDR paths of the hot topics need no
     type store, so `capture` and `tdoa` never load it."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 

@@ -2,21 +2,20 @@
 
 Two modes, chosen from the target:
 - a file path: chunked, indexed, zstd-compressed (or not: `compress=False`, for logs of audio, which
-  zstd shrinks by only 8-14 % for about 0.3 ms of CPU per second of 48 kHz stereo, paid again
-  to read it); chunks are closed and the file flushed at least once
-  a second (wall time; a timer thread does it when no message comes), so a crash loses at most about a
-  second. The log is written beside its target (`TARGET.<random>.part`) and renamed onto the target
-  when it is closed, so a target is never half-replaced: a run that ends normally puts its log there;
-  a run cut short after writing messages of its own (a signal, a robot lost, an upstream stage gone,
-  a bad message in mid-run: the partial log is the evidence) puts it there too when no file was
-  there, else beside it as `STEM.interrupted.mcap` (`interrupted_name`), so that a complete log is
-  never replaced by a partial one, `overwrite` or not; a run that fails before (bad input or
-  options, or having only copied its input through) leaves the target (and the folders) as they
-  were. Each file log's ending (`Ending`: where it was kept, whether whole) is kept for the command
-  line to report (`take_endings`). A crash (SIGKILL, power) leaves the `.part` file, readable up to
-  its last whole record. An error of the file (a full disk), in a write or in the timer thread, is
-  raised as `LogError` by the next write or by `close`; the file is written no further and its log
-  is kept as a partial one;
+  zstd hardly shrinks for CPU paid again at every read: docs/benchmarks.md, "Tuned constants");
+  chunks are closed and the file flushed at least once a second (wall time; a timer thread does it
+  when no message comes), so a crash loses at most about a second. The log is written beside its target
+  (`TARGET.<random>.part`) and renamed onto the target when it is closed, so a target is never
+  half-replaced: a run that ends normally puts its log there; a run cut short after writing messages of
+  its own (a signal, a robot lost, an upstream stage gone, a bad message in mid-run: the partial log is
+  the evidence) puts it there too when no file was there, else beside it as `STEM.interrupted.mcap`
+  (`interrupted_name`), so that a complete log is never replaced by a partial one, `overwrite` or not; a
+  run that fails before (bad input or options, or having only copied its input through) leaves the
+  target (and the folders) as they were. Each file log's ending (`Ending`: where it was kept, whether
+  whole) is kept for the command line to report (`take_endings`). A crash (SIGKILL, power) leaves the
+  `.part` file, readable up to its last whole record. An error of the file (a full disk), in a write or
+  in the timer thread, is raised as `LogError` by the next write or by `close`; the file is written no
+  further and its log is kept as a partial one;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
 The records are written by soundservo's own MCAP writer (`_mcap.py`), which also copies an input's
@@ -64,9 +63,8 @@ __all__ = [
 
 METADATA_NAME = "soundservo"
 _FLUSH_PERIOD_S = 1.0
-# zstd's level for chunks: on int16 audio level 1 takes 0.17 s per 10 min of 48 kHz stereo where
-# level 3 (zstd's default, and mcap's Writer's) takes 0.48 s, for 86 % of the raw size instead of
-# 83 %. Every zstd reader decodes either.
+# zstd's level for chunks: level 1 costs far less CPU than level 3 (zstd's default, and mcap's Writer's)
+# for files hardly larger (docs/benchmarks.md, "Tuned constants"). Every zstd reader decodes either.
 ZSTD_LEVEL = 1
 
 
