@@ -27,7 +27,9 @@ import stat
 import sys
 import termios
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -41,6 +43,7 @@ from soundservo.stages.capture import CaptureConfig, CaptureStage
 __all__ = ["serve_world"]
 
 _NS = 1_000_000_000
+Pose = tuple[float, float, float]  # (x m, y m, theta rad) in the room
 _CLIENT_GONE_TIMEOUT = 30.0  # s the robot is served after the audio ended, for the client to CLOSE it
 _MAX_UNREAD_BLOCKS = 1  # blocks of audio the world may have in its output pipe, unread by the chain
 
@@ -89,31 +92,67 @@ def serve_world(
         # to start) ends the world rather than leave it serving nobody.
         if not emu.wait_enabled(wait_controller):
             raise RunFailure(f"sim: no controller enabled the robot on port {port} within {wait_controller:g} s")
-        t0 = time.monotonic()
-        steps = math.ceil(duration * rate / block)
-        pipe = _output_pipe(writer)
-        for k in range(steps):
-            t_mid = ((2 * k + 1) * block * _NS) // (2 * rate)
-            world[0] = (k * block * _NS) // rate
-            _wait_drained(pipe, _MAX_UNREAD_BLOCKS * block * 4)  # 4 bytes a stereo int16 frame
+
+        def pose() -> Pose:
             if emu.client_gone:  # the controller closed the robot, or its connection went away
                 raise RunFailure(f"sim: the controller on port {port} disconnected; the world ends")
-            pose = emu.pose
-            for msg in truth_messages(scenario, t_mid, pose, labels, desired):
-                writer.write(msg)
-            y = renderer.render(k * block, block, pose, scenario.source_positions(t_mid / _NS))
-            y = scenario.rig.apply(y, k * block, scenario.seed)  # the card's faults, if the scenario has any
-            # a sound card delivers a block once its last sample has been captured
-            time.sleep(max(0.0, t0 + (k + 1) * block / rate - time.monotonic()))
-            for msg in capture.push(y):
-                writer.write(msg)
-            world[0] = ((k + 1) * block * _NS) // rate
+            return emu.pose
+
+        room = _Room(scenario, renderer, capture, labels, desired)
+        steps = _stream_world(room, writer, pose, world, rate=rate, block=block, duration=duration)
         # The audio ends here, the robot does not: the chain downstream is still working through what
         # is in the pipes, and its controller must be able to stop and CLOSE the robot. So end the
         # stream (downstream sees the end of its input) and keep serving until the client has gone.
         writer.close()
         if emu.sessions and not emu.wait_client_gone(_CLIENT_GONE_TIMEOUT):
             log.warning("sim: the robot's client did not close within %g s of the end", _CLIENT_GONE_TIMEOUT)
+    return steps
+
+
+@dataclass(frozen=True)
+class _Room:
+    """What a live world renders from: the scenario, its renderer and capture stage (made before the
+    world waits for its controller), the sources' label order and the desired TDOAs (for the truth)."""
+
+    scenario: Scenario
+    renderer: Any
+    capture: CaptureStage
+    labels: np.ndarray
+    desired: tuple[float, ...]
+
+
+def _stream_world(
+    room: _Room,
+    writer: LogWriter,
+    pose: Callable[[], Pose],
+    world: list[int],
+    *,
+    rate: int,
+    block: int,
+    duration: float,
+) -> int:
+    """A live world's audio: `duration` s in blocks of `block` samples at `rate` Hz, each rendered at
+    the robot's `pose()` then (the robot's server may end the world there by raising), with its truth
+    messages, at a sound card's pace and no faster than the chain downstream reads. `world[0]` is the
+    world's clock (ns, the audio rendered so far), which the robot moves on. Returns the blocks written."""
+    scenario, renderer, capture = room.scenario, room.renderer, room.capture
+    t0 = time.monotonic()
+    steps = math.ceil(duration * rate / block)
+    pipe = _output_pipe(writer)
+    for k in range(steps):
+        t_mid = ((2 * k + 1) * block * _NS) // (2 * rate)
+        world[0] = (k * block * _NS) // rate
+        _wait_drained(pipe, _MAX_UNREAD_BLOCKS * block * 4)  # 4 bytes a stereo int16 frame
+        now = pose()
+        for msg in truth_messages(scenario, t_mid, now, room.labels, room.desired):
+            writer.write(msg)
+        y = renderer.render(k * block, block, now, scenario.source_positions(t_mid / _NS))
+        y = scenario.rig.apply(y, k * block, scenario.seed)  # the card's faults, if the scenario has any
+        # a sound card delivers a block once its last sample has been captured
+        time.sleep(max(0.0, t0 + (k + 1) * block / rate - time.monotonic()))
+        for msg in capture.push(y):
+            writer.write(msg)
+        world[0] = ((k + 1) * block * _NS) // rate
     return steps
 
 

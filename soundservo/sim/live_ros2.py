@@ -30,9 +30,8 @@ from soundservo.model import Accel
 from soundservo.robot import ros2_dds
 from soundservo.robot.base import Limits
 from soundservo.robot.unicycle import Unicycle
-from soundservo.sim.live import _CLIENT_GONE_TIMEOUT, _MAX_UNREAD_BLOCKS, _output_pipe, _wait_drained
+from soundservo.sim.live import _CLIENT_GONE_TIMEOUT, _Room, _stream_world
 from soundservo.sim.scenario import Scenario
-from soundservo.sim.truth import truth_messages
 from soundservo.stages.capture import CaptureConfig, CaptureStage
 
 __all__ = ["Ros2World", "serve_world_ros2"]
@@ -179,21 +178,8 @@ def serve_world_ros2(
         capture = CaptureStage(rate, 2, CaptureConfig())
         if not robot.wait_controller(wait_controller):
             log.warning("sim: no controller published cmd_vel within %g s; starting", wait_controller)
-        t0 = time.monotonic()
-        steps = math.ceil(duration * rate / block)
-        pipe = _output_pipe(writer)
-        for k in range(steps):
-            t_mid = ((2 * k + 1) * block * _NS) // (2 * rate)
-            world[0] = (k * block * _NS) // rate
-            _wait_drained(pipe, _MAX_UNREAD_BLOCKS * block * 4)  # 4 bytes a stereo int16 frame
-            pose = robot.pose
-            for msg in truth_messages(scenario, t_mid, pose, labels, desired):
-                writer.write(msg)
-            y = renderer.render(k * block, block, pose, scenario.source_positions(t_mid / _NS))
-            time.sleep(max(0.0, t0 + (k + 1) * block / rate - time.monotonic()))  # a sound card's pace
-            for msg in capture.push(y):
-                writer.write(msg)
-            world[0] = ((k + 1) * block * _NS) // rate
+        room = _Room(scenario, renderer, capture, labels, desired)
+        steps = _stream_world(room, writer, lambda: robot.pose, world, rate=rate, block=block, duration=duration)
         writer.close()  # the audio ends; the robot is served until its controller has stopped it
         if robot.commands and not robot.wait_controller_gone(_CLIENT_GONE_TIMEOUT):
             log.warning("sim: the controller did not leave within %g s of the end", _CLIENT_GONE_TIMEOUT)

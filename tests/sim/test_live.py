@@ -70,3 +70,38 @@ def test_live_chain_as_written_faces_the_speaker(tmp_path: Path) -> None:
     assert any(abs(c.omega) > 0.1 for c in by["/cmd_vel"])  # and it was the servo's commands that turned it
     stamps = [o.stamp for o in by["/odom"]]
     assert stamps == sorted(stamps)
+
+
+def _world_audio(scenario, pose) -> tuple[np.ndarray, list[str]]:
+    """The audio (n, 2) and the topics, in order, of 0.16 s of a live world at `pose`."""
+    import io
+
+    from soundservo.log.writer import LogWriter
+    from soundservo.sim.live import _Room, _stream_world
+    from soundservo.stages.capture import CaptureConfig, CaptureStage
+
+    buf, world = io.BytesIO(), [0]
+    labels = np.argsort(scenario.true_tdoa(scenario.start_pose(), 0.0), kind="stable")
+    room = _Room(scenario, scenario.renderer(rate=16000), CaptureStage(16000, 2, CaptureConfig()), labels, ())
+    with LogWriter(buf) as w:
+        steps = _stream_world(room, w, lambda: pose, world, rate=16000, block=640, duration=0.16)
+    assert steps == 4 and world == [160_000_000]  # the world's clock: the audio rendered so far
+    messages = list(LogReader(io.BytesIO(buf.getvalue())))
+    audio = np.concatenate([m.record.samples for m in messages if m.topic == "/audio"])
+    return audio, [m.topic for m in messages]
+
+
+def test_both_live_worlds_render_the_card_s_faults():
+    """The world loop the ARCOS and the ROS 2 worlds share renders each block at the robot's pose and
+    delivers it as the scenario's sound card would (here: its channels swapped)."""
+    import dataclasses
+
+    from soundservo.sim.scenario import RigSpec, load_scenario
+
+    scenario = load_scenario(ROOT / "data/scenarios/paper-a.toml")
+    pose = scenario.start_pose()
+    plain, topics = _world_audio(scenario, pose)
+    swapped, _ = _world_audio(dataclasses.replace(scenario, rig=RigSpec(swapped=True)), pose)
+    assert plain.shape == (2560, 2) and np.abs(plain).max() > 0
+    np.testing.assert_array_equal(swapped, plain[:, ::-1])
+    assert topics.index("/audio") > 0 and topics[0].startswith("/sim/truth/")  # the truth of a block first
