@@ -2,19 +2,20 @@
 
 Two modes, chosen from the target:
 - a file path: chunked, indexed, zstd-compressed (or not: `compress=False`, for logs of audio, which
-  zstd shrinks by only 8-14 % for about 0.3 ms of CPU per second of 48 kHz stereo, paid again
-  to read it); chunks are closed and the file flushed at least once
-  a second (wall time; a timer thread does it when no message comes), so a crash loses at most about a
-  second. The log is written beside its target (`TARGET.<random>.part`) and renamed onto the target
-  when it is closed, so a target is never half-replaced: a run that ends normally puts its log there;
-  a run cut short after writing messages of its own (a signal, a robot lost, an upstream stage gone,
-  a bad message in mid-run: the partial log is the evidence) puts it there too when no file was
-  there, else beside it as `STEM.interrupted.mcap` (`interrupted_name`), so that a complete log is
-  never replaced by a partial one, `overwrite` or not; a run that fails before (bad input or
-  options, or having only copied its input through) leaves the target (and the folders) as they
-  were. Each file log's ending (`Ending`: where it was kept, whether whole) is kept for the command
-  line to report (`take_endings`). A crash (SIGKILL, power) leaves the `.part` file, readable up to
-  its last whole record;
+  zstd hardly shrinks for CPU paid again at every read: docs/benchmarks.md, "Tuned constants");
+  chunks are closed and the file flushed at least once a second (wall time; a timer thread does it
+  when no message comes), so a crash loses at most about a second. The log is written beside its target
+  (`TARGET.<random>.part`) and renamed onto the target when it is closed, so a target is never
+  half-replaced: a run that ends normally puts its log there; a run cut short after writing messages of
+  its own (a signal, a robot lost, an upstream stage gone, a bad message in mid-run: the partial log is
+  the evidence) puts it there too when no file was there, else beside it as `STEM.interrupted.mcap`
+  (`interrupted_name`), so that a complete log is never replaced by a partial one, `overwrite` or not; a
+  run that fails before (bad input or options, or having only copied its input through) leaves the
+  target (and the folders) as they were. Each file log's ending (`Ending`: where it was kept, whether
+  whole) is kept for the command line to report (`take_endings`). A crash (SIGKILL, power) leaves the
+  `.part` file, readable up to its last whole record. An error of the file (a full disk), in a write or
+  in the timer thread, is raised as `LogError` by the next write or by `close`; the file is written no
+  further and its log is kept as a partial one;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
 The records are written by soundservo's own MCAP writer (`_mcap.py`), which also copies an input's
@@ -30,6 +31,7 @@ import tempfile
 import threading
 import time
 import weakref
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -54,15 +56,15 @@ __all__ = [
     "LogWriter",
     "close_abandoned",
     "interrupted_name",
+    "open_writers",
     "stage_metadata",
     "take_endings",
 ]
 
 METADATA_NAME = "soundservo"
 _FLUSH_PERIOD_S = 1.0
-# zstd's level for chunks: on int16 audio level 1 takes 0.17 s per 10 min of 48 kHz stereo where
-# level 3 (zstd's default, and mcap's Writer's) takes 0.48 s, for 86 % of the raw size instead of
-# 83 %. Every zstd reader decodes either.
+# zstd's level for chunks: level 1 costs far less CPU than level 3 (zstd's default, and mcap's Writer's)
+# for files hardly larger (docs/benchmarks.md, "Tuned constants"). Every zstd reader decodes either.
 ZSTD_LEVEL = 1
 
 
@@ -97,17 +99,24 @@ _ENDINGS_LOCK = threading.Lock()
 _OPEN: weakref.WeakSet[LogWriter] = weakref.WeakSet()  # writers not closed yet
 
 
-def close_abandoned() -> None:
+def open_writers() -> weakref.WeakSet[LogWriter]:
+    """The file writers open now (a copy that does not keep them alive)."""
+    return weakref.WeakSet(_OPEN)
+
+
+def close_abandoned(spare: Collection[LogWriter] = ()) -> None:
     """Close the writers still open after a run ended by an exception (one that came between opening
-    a writer and entering its `with`): by the same rule as `__exit__` after an error."""
+    a writer and entering its `with`): by the same rule as `__exit__` after an error. Those in `spare`
+    (a caller's, open before the run) stay open."""
     for writer in list(_OPEN):
-        writer.close(keep=writer.produced > 0, cut=True)
+        if writer not in spare:
+            writer.close(keep=writer.produced > 0, cut=True)
 
 
-def take_endings() -> list[Ending]:
+def take_endings(*, spare: Collection[LogWriter] = ()) -> list[Ending]:
     """The endings of the file logs closed since the last call, oldest first (and forget them);
-    writers still open are closed first (`close_abandoned`)."""
-    close_abandoned()
+    writers still open, but those in `spare`, are closed first (`close_abandoned`)."""
+    close_abandoned(spare)
     with _ENDINGS_LOCK:
         taken = list(_ENDINGS)
         _ENDINGS.clear()
@@ -154,6 +163,8 @@ class LogWriter:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
+        self._failed: OSError | None = None  # the output's error (disk full), raised by every later write
+        self._told = False  # that error was raised once (close need not raise it again)
         self.count = 0  # messages written
         self.produced = 0  # of which the run's own (not copied from its input)
         self._file: BinaryIO | None = None
@@ -220,7 +231,22 @@ class LogWriter:
         while not self._stop.wait(_FLUSH_PERIOD_S / 2):
             with self._lock:
                 if self._dirty and not self._closed and time.monotonic() - self._last_flush >= _FLUSH_PERIOD_S:
-                    self._flush()
+                    try:
+                        self._flush()
+                    except OSError as err:  # disk full: the main thread raises it at its next write or close
+                        self._failed = err
+                        return
+
+    def _fail(self, err: OSError | None = None) -> None:
+        """Raise the output's error (`err`, or the one the flusher kept) as the log's own error; the
+        output is written no further, and the log is closed as a partial one."""
+        if err is not None:
+            self._failed = err
+        assert self._failed is not None
+        self._told = True
+        raise LogError(f"{self.target or self.name}: cannot write ({self._failed.strerror or self._failed})") from (
+            self._failed
+        )
 
     def _schema_id(self, name: str, data: bytes | None) -> int:
         if name not in self._schemas:
@@ -247,12 +273,18 @@ class LogWriter:
         signals.enter()  # Ctrl-C or SIGTERM: raised after this message, not inside the chunk
         try:
             with self._lock:
+                if self._failed is not None:
+                    self._fail()
                 cid = self._channel_id(msg.topic, ros_type_of(record), schema_data)
                 self._writer.add_message(cid, log_time=msg.log_time, data=payload, publish_time=msg.log_time)
                 self.count += 1
                 self.produced += not copied
                 self._dirty = True
                 self._maybe_flush()
+        except BrokenPipeError:
+            raise
+        except OSError as err:
+            self._fail(err)
         finally:
             signals.leave()
 
@@ -267,6 +299,8 @@ class LogWriter:
         signals.enter()
         try:
             with self._lock:
+                if self._failed is not None:
+                    self._fail()
                 add = self._writer.add_message
                 for msg, payload in payloads:
                     cid = self._channel_id(msg.topic, ros_type_of(msg.record))
@@ -275,6 +309,8 @@ class LogWriter:
                 self.produced += len(payloads)
                 self._dirty = True
                 self._maybe_flush()
+        except OSError as err:  # a file only: a stream wrote them one by one
+            self._fail(err)
         finally:
             signals.leave()
 
@@ -292,6 +328,8 @@ class LogWriter:
         signals.enter()  # Ctrl-C or SIGTERM: raised after the whole chunk, not inside it
         try:
             with self._lock:
+                if self._failed is not None:
+                    self._fail()
                 if not self._same_ids(chunk):
                     return False
                 self._writer.copy_chunk(chunk.body, chunk.index)  # the chunk in progress first
@@ -299,6 +337,8 @@ class LogWriter:
                 self.chunks_copied += 1
                 self._last_flush = time.monotonic()
                 return True
+        except OSError as err:  # a file only
+            self._fail(err)
         finally:
             signals.leave()
 
@@ -321,9 +361,15 @@ class LogWriter:
         signals.enter()
         try:
             with self._lock:
+                if self._failed is not None:
+                    self._fail()
                 self._writer.add_metadata(name, data)
                 self._dirty = True
                 self._maybe_flush(force=self.streaming)
+        except BrokenPipeError:
+            raise
+        except OSError as err:
+            self._fail(err)
         finally:
             signals.leave()
 
@@ -357,18 +403,27 @@ class LogWriter:
         self._stop.set()
         if self._flusher is not None and self._flusher.is_alive():
             self._flusher.join()
+        error = self._failed  # a failed output is written no further: its log ends at its last whole record
         try:
-            self._writer.finish()  # a writer closed in its __init__ (a signal) has its header at least
-            self._out.flush()
+            if error is None:
+                self._writer.finish()  # a writer closed in its __init__ (a signal) has its header at least
+                self._out.flush()
         except BrokenPipeError:
             pass
+        except OSError as err:
+            error = err
         finally:
             if self._file is not None:
-                self._file.close()
-                self._settle(keep, cut)
+                try:
+                    self._file.close()  # after a failure it tries the buffered bytes once more
+                except OSError as err:
+                    error = error or err
+                self._settle(keep, cut or error is not None)
             else:
                 with _ENDINGS_LOCK:
-                    _ENDINGS.append(Ending(Path(self.name), None, not cut, self.count, stream=True))
+                    _ENDINGS.append(Ending(Path(self.name), None, not cut and error is None, self.count, stream=True))
+        if error is not None and not self._told:
+            self._fail(error)
 
     def _settle(self, keep: bool, cut: bool) -> None:
         assert self.partial is not None and self.target is not None
