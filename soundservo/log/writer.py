@@ -14,7 +14,7 @@ Two modes, chosen from the target:
   target (and the folders) as they were. Each file log's ending (`Ending`: where it was kept, whether
   whole) is kept for the command line to report (`take_endings`). A crash (SIGKILL, power) leaves the
   `.part` file, readable up to its last whole record. An error of the file (a full disk), in a write or
-  in the timer thread, is raised as `LogError` by the next write or by `close`; the file is written no
+  in the timer thread, is raised as `LogWriteFailure` (a run-time failure, exit status 1) by the next write or by `close`; the file is written no
   further and its log is kept as a partial one;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
@@ -43,7 +43,7 @@ import soundservo
 from soundservo import signals
 from soundservo.log._mcap import McapWriter
 from soundservo.log.codec import encode, ros_type_of
-from soundservo.log.errors import LogError, LogExistsError
+from soundservo.log.errors import LogError, LogExistsError, LogWriteFailure
 from soundservo.log.records import Message, Record
 from soundservo.log.schemas import schema_text
 
@@ -244,7 +244,7 @@ class LogWriter:
             self._failed = err
         assert self._failed is not None
         self._told = True
-        raise LogError(f"{self.target or self.name}: cannot write ({self._failed.strerror or self._failed})") from (
+        raise LogWriteFailure(f"{self.target or self.name}: cannot write ({self._failed.strerror or self._failed})") from (
             self._failed
         )
 

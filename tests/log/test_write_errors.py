@@ -15,7 +15,7 @@ import threading
 import pytest
 
 import soundservo.log.writer as writer_module
-from soundservo.log.errors import LogError
+from soundservo.log.errors import LogWriteFailure
 from soundservo.log.reader import LogReader
 from soundservo.log.records import CmdVel, Message
 from soundservo.log.writer import LogWriter
@@ -115,9 +115,9 @@ def test_a_full_disk_met_by_the_flusher_is_raised_by_the_next_write(tmp_path, di
     _, _, uncaught = disk
     path = tmp_path / "run.mcap"
     w, _ = _flusher_meets_a_full_disk(path, disk)
-    with pytest.raises(LogError, match=f"^{path}: {FULL}$"):
+    with pytest.raises(LogWriteFailure, match=f"^{path}: {FULL}$"):
         w.write(_cmd(4))
-    with pytest.raises(LogError, match=FULL):  # and by every later one: the file is written no further
+    with pytest.raises(LogWriteFailure, match=FULL):  # and by every later one: the file is written no further
         w.write_metadata({"a": "b"})
     w.close(keep=True, cut=True)  # as __exit__ after the error: it was said once, close does not repeat it
     assert not uncaught  # no traceback from the thread
@@ -130,7 +130,7 @@ def test_a_full_disk_met_by_the_flusher_is_raised_by_close(tmp_path, disk):
     _, _, uncaught = disk
     path = tmp_path / "run.mcap"
     w, _ = _flusher_meets_a_full_disk(path, disk)
-    with pytest.raises(LogError, match=f"^{path}: {FULL}$"):
+    with pytest.raises(LogWriteFailure, match=f"^{path}: {FULL}$"):
         w.__exit__(None, None, None)  # the run ended without writing again
     assert not uncaught
     ending = writer_module.take_endings()[-1]
@@ -141,7 +141,7 @@ def test_a_full_disk_met_by_the_flusher_is_raised_by_close(tmp_path, disk):
 def test_a_full_disk_met_by_a_write_is_the_log_s_error(tmp_path, disk):
     disks, clock, _ = disk
     path = tmp_path / "run.mcap"
-    with pytest.raises(LogError, match=f"^{path}: {FULL}$"), LogWriter(path) as w:
+    with pytest.raises(LogWriteFailure, match=f"^{path}: {FULL}$"), LogWriter(path) as w:
         disks[-1].only = None  # the main thread meets it too
         w.write(_cmd(0))
         disks[-1].full.set()
@@ -164,7 +164,7 @@ def test_a_full_disk_at_the_cli_is_one_error_line_and_the_partial_log(run_cli, p
     monkeypatch.setattr(LogWriter, "_open_partial", full_at_the_first_flush)
     res = run_cli("servo", peaks_log, "--robot", "none", "--desired", "0", "-o", out)
     lines = res.stderr.splitlines()
-    assert res.exit_code == 2, res.stderr
+    assert res.exit_code == 1, res.stderr  # a run-time failure, not bad input
     assert lines[0] == f"Error: {out}: cannot write (No space left on device)", res.stderr
     assert len(lines) == 2 and lines[1].startswith("Info: cut short: partial log ("), res.stderr
     assert not list(tmp_path.glob("*.part"))
