@@ -14,8 +14,8 @@ Two modes, chosen from the target:
   target (and the folders) as they were. Each file log's ending (`Ending`: where it was kept, whether
   whole) is kept for the command line to report (`take_endings`). A crash (SIGKILL, power) leaves the
   `.part` file, readable up to its last whole record. An error of the file (a full disk), in a write or
-  in the timer thread, is raised as `LogWriteFailure` (a run-time failure, exit status 1) by the next write or by `close`; the file is written no
-  further and its log is kept as a partial one;
+  in the timer thread, is raised as `LogWriteFailure` (a run-time failure, exit status 1) by the next
+  write or by `close`; the file is written no further and its log is kept as a partial one;
 - a stream (`-` or a binary file object such as a pipe): unchunked, uncompressed, flushed after every
   message, so the next stage receives message N before message N+1 is written.
 The records are written by soundservo's own MCAP writer (`_mcap.py`), which also copies an input's
@@ -244,9 +244,8 @@ class LogWriter:
             self._failed = err
         assert self._failed is not None
         self._told = True
-        raise LogWriteFailure(f"{self.target or self.name}: cannot write ({self._failed.strerror or self._failed})") from (
-            self._failed
-        )
+        why = self._failed.strerror or self._failed
+        raise LogWriteFailure(f"{self.target or self.name}: cannot write ({why})") from self._failed
 
     def _schema_id(self, name: str, data: bytes | None) -> int:
         if name not in self._schemas:
