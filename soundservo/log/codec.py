@@ -30,7 +30,7 @@ from soundservo.log.records import (
 )
 from soundservo.log.schemas import typestore
 
-__all__ = ["ROS_TYPE", "decode", "decode_generic", "encode", "encode_generic", "ros_type_of"]
+__all__ = ["ROS_TYPE", "decode", "decode_generic", "decode_previous", "encode", "encode_generic", "ros_type_of"]
 
 ROS_TYPE: dict[type, str] = {
     Audio: "foxglove_msgs/msg/RawAudio",
@@ -115,11 +115,21 @@ def _to_peaks(r: TdoaPeaks) -> Any:
         score=np.array(r.score),
         a=r.a,
         energy=r.energy,
+        confidence=r.confidence,
+        presence=r.presence,
     )
 
 
 def _from_peaks(m: Any) -> TdoaPeaks:
-    return TdoaPeaks(stamp=_ns(m.header.stamp), tdoa=m.tdoa, score=m.score, a=m.a, energy=m.energy)
+    return TdoaPeaks(
+        stamp=_ns(m.header.stamp),
+        tdoa=m.tdoa,
+        score=m.score,
+        a=m.a,
+        energy=m.energy,
+        confidence=m.confidence,
+        presence=m.presence,
+    )
 
 
 def _to_distance(r: Distance) -> Any:
@@ -314,6 +324,7 @@ _HEAD = struct.Struct("<iII")  # Header: stamp sec, nanosec, frame_id length (wi
 _D3, _D7 = struct.Struct("<3d"), struct.Struct("<7d")
 _D6 = struct.Struct("<6d")
 _D2 = struct.Struct("<2d")
+_D4 = struct.Struct("<4d")
 _ZERO36_BYTES = bytes(36 * 8)
 _PCM = b"pcm-s16\x00"
 
@@ -405,9 +416,9 @@ def _fast_peaks(b: bytes) -> TdoaPeaks:
     tdoa, o = _f64_seq(b, o)
     score, o = _f64_seq(b, o)
     o = _a8(o)
-    a, energy = _D2.unpack_from(b, o)
-    _done(b, o + 16)
-    return TdoaPeaks(stamp=stamp, tdoa=tdoa, score=score, a=a, energy=energy)
+    a, energy, confidence, presence = _D4.unpack_from(b, o)
+    _done(b, o + 32)
+    return TdoaPeaks(stamp=stamp, tdoa=tdoa, score=score, a=a, energy=energy, confidence=confidence, presence=presence)
 
 
 def _fast_track(b: bytes) -> TdoaTrack:
@@ -534,7 +545,7 @@ def _enc_peaks(r: TdoaPeaks) -> bytes:
         count = _COUNT_PAD.pack(n)
         body = (_TIME.pack(sec, nsec), _MIC, count, r.tdoa.astype("<f8").tobytes(),
                 _COUNT_PAD.pack(r.score.size), r.score.astype("<f8").tobytes())  # fmt: skip
-    return b"".join((_LE, *body, _D2.pack(r.a, r.energy)))
+    return b"".join((_LE, *body, _D4.pack(r.a, r.energy, r.confidence, r.presence)))
 
 
 def _enc_track(r: TdoaTrack) -> bytes:
@@ -625,6 +636,41 @@ def decode(schema_name: str, data: bytes) -> Record:
 
 
 # ---------------------------------------------------------------------------------------------------
+# Earlier layouts, which logs written before a field was added still hold (schemas.PREVIOUS has their
+# definitions; the reader picks the decoder by the schema a channel carries). The fields added since
+# come back as NaN, "not computed".
+
+
+def _peaks_before_confidence(b: bytes) -> TdoaPeaks:
+    """TdoaPeaks as written before `confidence` and `presence` (header, tdoa, score, a, energy)."""
+    try:
+        stamp, _, o = _read_header(b)
+        tdoa, o = _f64_seq(b, o)
+        score, o = _f64_seq(b, o)
+        o = _a8(o)
+        a, energy = _D2.unpack_from(b, o)
+        _done(b, o + 16)
+        return TdoaPeaks(stamp=stamp, tdoa=tdoa, score=score, a=a, energy=energy)
+    except _FAST_ERRORS as err:
+        raise ValueError(f"not a valid TdoaPeaks message of the layout without confidence ({err!r})") from err
+
+
+_PREVIOUS_FROM: dict[str, tuple[Callable[[bytes], Record], ...]] = {
+    ROS_TYPE[TdoaPeaks]: (_peaks_before_confidence,),
+}
+
+
+def decode_previous(schema_name: str, version: int, data: bytes) -> Record:
+    """The record of a CDR message in the earlier layout `version` (an index into
+    schemas.PREVIOUS[schema_name]) of a type.
+
+    Raises:
+        ValueError: the bytes are not a valid message of that layout.
+    """
+    return _PREVIOUS_FROM[schema_name][version](data)
+
+
+# ---------------------------------------------------------------------------------------------------
 # Many messages of one layout at once (what `analyze` reads): the numbers straight into numpy columns.
 
 Field = tuple[str, int, str, int]  # name, offset, dtype, count
@@ -678,7 +724,8 @@ def _layout(schema: str, b: bytes) -> list[Field]:
             raise _Mismatch  # the record refuses it: leave the error to the per-message path
         o = _a8(o)
         fields += [("a", o, "<f8", 1), ("energy", o + 8, "<f8", 1)]
-        o += 16
+        fields += [("confidence", o + 16, "<f8", 1), ("presence", o + 24, "<f8", 1)]
+        o += 32
     _done(b, o)
     return fields
 
@@ -694,7 +741,7 @@ def decode_columns(schema_name: str, datas: list[bytes]) -> dict[str, np.ndarray
     same values: the arrays hold exactly those values. Otherwise None: decode them one by one.
     Fields: 'sec', 'nanosec' (the header stamp), then per type 'linear', 'angular' (Twist), 'pose'
     (x, y, z, qx, qy, qz, qw), 'poses' (7 per pose), 'tdoa', 'measured' (uint8 0/1), 'desired',
-    'error', 'score', 'a', 'energy'.
+    'error', 'score', 'a', 'energy', 'confidence', 'presence'.
     """
     if not datas:
         return None

@@ -7,7 +7,9 @@ on 10 minutes of `/audio`): records are split with `struct` on the bytes as read
 index records are skipped unparsed, and a message of a topic not asked for is counted and skipped
 without copying its data. Schema, Channel, Header and Metadata records are parsed by mcap's classes.
 Only `ros2` logs with `cdr` messages and `ros2msg` schemas are accepted; a known type whose schema
-differs from soundservo's definition is refused rather than decoded wrongly.
+differs from soundservo's definition is refused rather than decoded wrongly, unless it is one of the
+type's earlier definitions (schemas.PREVIOUS: a log written before a field was added), which is read
+with the fields added since as NaN.
 """
 
 from __future__ import annotations
@@ -31,15 +33,16 @@ from mcap.records import Channel, Header, Metadata, Schema
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 
 from soundservo.log._mcap import MAGIC, OP_LEN, ChunkHead
-from soundservo.log.codec import ROS_TYPE, decode
+from soundservo.log.codec import ROS_TYPE, decode, decode_previous
 from soundservo.log.errors import LogError
 from soundservo.log.records import Message
-from soundservo.log.schemas import schema_text
+from soundservo.log.schemas import PREVIOUS, previous_version, schema_text
 
 __all__ = ["ChunkCopy", "LogEntry", "LogReader", "parse_metadata"]
 
 log = logging.getLogger("soundservo")
 _KNOWN = set(ROS_TYPE.values())
+_PREVIOUS = set(PREVIOUS)
 _RECORD_LIMIT = 1 << 28  # 256 MiB: anything larger is garbage, not a record we wrote
 _CUT_ERRORS = (EndOfFile, struct.error, zstandard.ZstdError, McapError, ValueError, UnicodeDecodeError)
 _MSG = struct.Struct("<HIQQ")  # Message: channel id, sequence, log time, publish time; then the data
@@ -131,7 +134,12 @@ class LogEntry:
     def message(self) -> Message:
         if self._message is None:
             try:
-                record = decode(self.schema_name, self.data)
+                old = self.schema_name in _PREVIOUS
+                version = previous_version(self.schema_name, self.schema_data) if old else None
+                if version is None:
+                    record = decode(self.schema_name, self.data)
+                else:
+                    record = decode_previous(self.schema_name, version, self.data)
             except ValueError as err:
                 raise LogError(f"{self.source}: bad message on {self.topic} at {self.log_time} ns: {err}") from err
             self._message = Message(self.topic, self.log_time, record)
@@ -408,7 +416,11 @@ class LogReader:
     def _check_schema(self, schema: Schema) -> None:
         if schema.encoding != SchemaEncoding.ROS2:
             raise LogError(f"{self.name}: schema {schema.name!r} is {schema.encoding!r}, not 'ros2msg'")
-        if schema.name in _KNOWN and _normalise(schema.data) != _normalise(schema_text(schema.name)):
+        if (
+            schema.name in _KNOWN
+            and _normalise(schema.data) != _normalise(schema_text(schema.name))
+            and previous_version(schema.name, schema.data) is None
+        ):
             raise LogError(f"{self.name}: schema {schema.name!r} differs from soundservo's definition")
 
     def close(self) -> None:

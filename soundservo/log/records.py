@@ -8,6 +8,7 @@ that carries a record on a topic.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -82,6 +83,10 @@ class TdoaPeaks:
         score: GCC-PHAT value of each peak (dimensionless), same order.
         a: A = d / c (s), the largest physical |tau|.
         energy: mean square of the window, full scale = 1 (used by the energy gate).
+        confidence: P(the best peak is within one sample of a direct path), 0-1 (stages.confidence);
+            NaN when not computed (a record of a log written before the field).
+        presence: P(a source is heard rather than the room's noise alone), 0-1 (stages.confidence);
+            NaN when not computed.
     """
 
     stamp: int
@@ -89,6 +94,8 @@ class TdoaPeaks:
     score: np.ndarray
     a: float
     energy: float = 0.0
+    confidence: float = math.nan
+    presence: float = math.nan
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tdoa", _f64(self.tdoa))
@@ -97,22 +104,31 @@ class TdoaPeaks:
             raise ValueError("TdoaPeaks.tdoa and .score differ in length")
 
     @classmethod
-    def _checked_by_caller(cls, stamp: int, tdoa: np.ndarray, score: np.ndarray, a: float, energy: float) -> TdoaPeaks:
+    def _checked_by_caller(
+        cls, stamp: int, tdoa: np.ndarray, score: np.ndarray, a: float, energy: float, confidence: float,
+        presence: float,
+    ) -> TdoaPeaks:
         """The record built without __post_init__: for the TDOA stage, which makes one per window
         (11,294 per 10 min: ~1 us each instead of ~2.5). The caller guarantees what __post_init__ would
         make of its arguments: tdoa and score 1-D float64, read-only, of one length."""
         peaks = object.__new__(cls)
-        for name, value in (("stamp", stamp), ("tdoa", tdoa), ("score", score), ("a", a), ("energy", energy)):
+        values = (stamp, tdoa, score, a, energy, confidence, presence)
+        for name, value in zip(_PEAKS_FIELDS, values, strict=True):
             object.__setattr__(peaks, name, value)
         return peaks
 
     def __eq__(self, other: object) -> bool:
+        # NaN (not computed) equals NaN here: a record read back equals the one written
         return (
             isinstance(other, TdoaPeaks)
             and (self.stamp, self.a, self.energy) == (other.stamp, other.a, other.energy)
+            and np.array_equal([self.confidence, self.presence], [other.confidence, other.presence], equal_nan=True)
             and np.array_equal(self.tdoa, other.tdoa)
             and np.array_equal(self.score, other.score)
         )
+
+
+_PEAKS_FIELDS = ("stamp", "tdoa", "score", "a", "energy", "confidence", "presence")
 
 
 @dataclass(frozen=True, slots=True, eq=False)

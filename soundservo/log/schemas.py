@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
 
-__all__ = ["msg_text", "schema_text", "typestore"]
+__all__ = ["PREVIOUS", "msg_text", "previous_version", "schema_text", "typestore"]
 
 _SEPARATOR = "=" * 80
 _BUILTIN = {
@@ -74,6 +74,35 @@ def schema_text(typename: str) -> bytes:
         short = dep.replace("/msg/", "/")
         parts.append(f"{_SEPARATOR}\nMSG: {short}\n{msg_text(dep).rstrip(chr(10))}")
     return ("\n".join(parts) + "\n").encode()
+
+
+# Earlier definitions of our types, oldest first, that logs written before a change hold; the reader
+# reads them (codec.decode_previous) and the fields added since come back as NaN.
+PREVIOUS: dict[str, tuple[str, ...]] = {
+    "soundservo_msgs/msg/TdoaPeaks": (
+        "std_msgs/Header header\nfloat64[] tdoa\nfloat64[] score\nfloat64 a\nfloat64 energy\n",  # before confidence
+    ),
+}
+
+
+def _normalise(schema: bytes) -> tuple[str, ...]:
+    """The definition without comments, blank lines or repeated spaces (what two equal schemas share)."""
+    lines = (ln.split("#", 1)[0].strip() for ln in schema.decode(errors="replace").splitlines())
+    return tuple(" ".join(ln.split()) for ln in lines if ln)
+
+
+@cache
+def previous_version(typename: str, schema: bytes) -> int | None:
+    """Which earlier definition (an index into PREVIOUS[typename]) a schema's text is: None when it is
+    none of them. The dependencies after the main definition must be ours."""
+    main, sep, deps = schema.partition(_SEPARATOR.encode())
+    ours = schema_text(typename).partition(_SEPARATOR.encode())[2]
+    if sep and _normalise(deps) != _normalise(ours):
+        return None
+    for i, text in enumerate(PREVIOUS.get(typename, ())):
+        if _normalise(main) == _normalise(text.encode()):
+            return i
+    return None
 
 
 @cache

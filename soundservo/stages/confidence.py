@@ -1,6 +1,7 @@
-"""Window confidence: the probability that a window's best peak is a direct path.
+"""Window confidence: the probability that a window's best peak is a direct path, and that a source
+is heard at all.
 
-A logistic model of three things the TDOA stage knows about every window, with no look-ahead:
+Two logistic models of the same three things the TDOA stage knows about every window, with no look-ahead:
 
 - the best peak's score s1 (with coherence weighting: the coherence-weighted agreement of the bins'
   phases at its lag, 1 for a pure delay);
@@ -10,11 +11,16 @@ A logistic model of three things the TDOA stage knows about every window, with n
   `GATE_FLOOR_WINDOW` seconds (stages.tdoa), clipped to 0-30 dB): a window of reverberation tail or of noise alone
   is at the floor.
 
-P = 1 / (1 + exp(-(b + w_s s1 + w_m (s1 - s2) + w_e snr / 10))). The weights were fitted by maximum
-likelihood on the tune rooms of bench/bench_perception.py (seeds 0-39, speech and noise bursts, every
-window, silent ones included) with the default front end, by `python -m bench.fit_confidence`, which
-also reports the gate on the report rooms (1000-1099). With other front-end settings (`--preset paper`)
-the scores mean something else: refit before gating on them.
+P = 1 / (1 + exp(-(b + w_s s1 + w_m (s1 - s2) + w_e snr / 10))). The confidence (`window_confidence`,
+CONFIDENCE_WEIGHTS) is P(best peak within one sample of the truth), fitted on every window of the tune
+rooms of bench/bench_perception.py, silent ones included; the tracker gates on it. The presence
+(`window_presence`, PRESENCE_WEIGHTS) is P(a source is heard rather than the room's noise alone), fitted
+on the active windows of the same rooms against noise-only windows (sensor noise, generated rooms with
+only a fan and ventilation, the silent stretches of measured recordings), with equal priors; above
+PRESENCE_THRESHOLD a window holds sound. A steady noise is part of the floor once it has been heard for
+GATE_FLOOR_WINDOW, so it counts as no source. Both are fitted with the default front end by
+`python -m bench.fit_confidence` (docs/benchmarks.md, "The window confidence and the gate"); with other
+front-end settings (`--preset paper`) the scores mean something else: refit before relying on them.
 """
 
 from __future__ import annotations
@@ -23,10 +29,22 @@ from collections import deque
 
 import numpy as np
 
-__all__ = ["CONFIDENCE_WEIGHTS", "NoiseFloor", "confidence_features", "window_confidence"]
+__all__ = [
+    "CONFIDENCE_WEIGHTS",
+    "PRESENCE_THRESHOLD",
+    "PRESENCE_WEIGHTS",
+    "NoiseFloor",
+    "confidence_features",
+    "window_confidence",
+    "window_presence",
+]
 
 # (bias, best score, margin over the second peak, dB over the noise floor / 10): python -m bench.fit_confidence
 CONFIDENCE_WEIGHTS = (-3.849, 5.109, 16.029, 0.583)
+PRESENCE_WEIGHTS = (-3.36, 0.05, 4.9, 5.37)
+# The presence above which a window holds sound: the lowest that keeps 95 % of every kind of the tune
+# noise-only windows below it (python -m bench.fit_confidence).
+PRESENCE_THRESHOLD = 0.5
 SNR_CLIP_DB = 30.0
 
 
@@ -47,11 +65,26 @@ def confidence_features(score: np.ndarray, snr_db: np.ndarray) -> np.ndarray:
 def window_confidence(
     score: np.ndarray, snr_db: np.ndarray, weights: tuple[float, ...] = CONFIDENCE_WEIGHTS
 ) -> np.ndarray:
-    """P(best peak within one sample of a direct path) of each window (W,), in (0, 1); 0 without peaks."""
-    z = confidence_features(score, snr_db) @ np.asarray(weights, dtype=np.float64)
+    """P(best peak within one sample of a direct path) of each window (W,), in (0, 1); 0 without peaks.
+
+    Args:
+        score: (W, p) peak scores, best first, NaN where a window has fewer peaks.
+        snr_db: (W,) window energy over the running noise floor (dB, NoiseFloor.snr_db).
+        weights: the logistic model's (bias, s1, s1 - s2, snr / 10).
+    """
+    f = confidence_features(score, snr_db)
+    b, ws, wm, we = (float(w) for w in weights)
+    # term by term, not a matrix product: each window's value is then the same whatever the batch
+    z = b + ws * f[:, 1] + wm * f[:, 2] + we * f[:, 3]
     p = 0.5 * (1.0 + np.tanh(0.5 * z))  # the logistic function, without overflow for large |z|
     has_peak = np.isfinite(np.asarray(score, dtype=np.float64)[:, :1]).any(axis=1)
     return np.where(has_peak, p, 0.0)
+
+
+def window_presence(score: np.ndarray, snr_db: np.ndarray) -> np.ndarray:
+    """P(a source is heard rather than the room's noise alone) of each window (W,), in (0, 1), equal
+    priors; 0 without peaks. Arguments as `window_confidence`."""
+    return window_confidence(score, snr_db, PRESENCE_WEIGHTS)
 
 
 class NoiseFloor:

@@ -12,7 +12,8 @@ sample clock).
 
 tau = t_right - t_left (s): a source on the left reaches the left microphone first, so tau > 0
 (docs/design.md, "Conventions"). A window whose energy fails the gate yields a TdoaPeaks with empty arrays, so the
-tracker predicts instead of jumping to noise.
+tracker predicts instead of jumping to noise. Every window carries its confidence (P best peak right) and
+presence (P a source is heard), from stages.confidence, 0 for a window without peaks.
 
 Minimal use:
     peaks = tdoa_of_signal(x, 48000, TdoaConfig())       # x: (n, 2) float, full scale 1
@@ -37,7 +38,7 @@ from soundservo.settings import Settings, derived, setting
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
 from soundservo.stages._windows import firwin  # numpy, bit-identical to scipy.signal's (~0.8 s to import)
 from soundservo.stages.capture import MIN_RATE
-from soundservo.stages.confidence import NoiseFloor, window_confidence
+from soundservo.stages.confidence import NoiseFloor, window_confidence, window_presence
 
 __all__ = [
     "AUDIO_TOPIC",
@@ -95,8 +96,8 @@ MIN_SEPARATION = 1 / 16000
 # PHAT guard: cross-spectrum magnitudes below this share of the window's largest are floored there
 # instead of being amplified to unit weight (bins with no signal would otherwise count fully).
 PHAT_EPS = 1e-8
-# The running noise floor of the relative gate and the confidence: the smallest window energy of the
-# last 3 s (a speaker's pauses are shorter, so the floor is the room's).
+# The running noise floor of the relative gate, the confidence and the presence: the smallest window
+# energy of the last 3 s (a speaker's pauses are shorter, so the floor is the room's).
 GATE_FLOOR_WINDOW = 3.0
 
 
@@ -424,17 +425,14 @@ class _EnergyGate:
         self._absolute = -np.inf if cfg.gate_dbfs is None else 10.0 ** (cfg.gate_dbfs / 10.0)
         self._relative = None if cfg.gate_floor_db is None else 10.0 ** (cfg.gate_floor_db / 10.0)
         self._floor = NoiseFloor(round(GATE_FLOOR_WINDOW * plan.rate / plan.hop))
-        # the floor costs a Python loop per window: kept only when a gate or the confidence needs it
-        self._track = self._relative is not None or cfg.gate_confidence is not None
         self.snr_db = np.zeros(0)  # of the last windows passed to `open`: dB over the running floor
 
-    def open(self, energy: np.ndarray, *, track: bool = False) -> np.ndarray:
+    def open(self, energy: np.ndarray) -> np.ndarray:
         passed = energy >= self._absolute
-        if self._track or track:
-            floor = self._floor.floors(energy)
-            if self._relative is not None:
-                passed &= energy >= floor * self._relative
-            self.snr_db = NoiseFloor.snr_db(energy, floor)
+        floor = self._floor.floors(energy)
+        if self._relative is not None:
+            passed &= energy >= floor * self._relative
+        self.snr_db = NoiseFloor.snr_db(energy, floor)
         return passed
 
 
@@ -443,7 +441,7 @@ def window_snr_db(energy: np.ndarray, config: TdoaConfig | None = None) -> np.nd
     as the stage's gates see them (the floor: the smallest energy of the last GATE_FLOOR_WINDOW s)."""
     cfg = config or TdoaConfig()
     gate = _EnergyGate(cfg, cfg.plan())
-    gate.open(np.asarray(energy, dtype=np.float64), track=True)
+    gate.open(np.asarray(energy, dtype=np.float64))
     return gate.snr_db
 
 
@@ -500,10 +498,14 @@ class _WindowStream:
         energy, corr = gcc_windows(seg, plan, first)
         tdoa, score = pick_peaks(corr, plan)
         passed = self._gate.open(energy)
+        confidence = window_confidence(score, self._gate.snr_db)
         if self._gate_score is not None:
             passed &= np.nan_to_num(score[:, 0], nan=-np.inf) >= self._gate_score
         if self._gate_confidence is not None:
-            passed &= window_confidence(score, self._gate.snr_db) >= self._gate_confidence
+            passed &= confidence >= self._gate_confidence
+        # what a window's own peaks say: 0 for a gated window, as the tracker would compute it from them
+        presence = np.where(passed, window_presence(score, self._gate.snr_db), 0.0)
+        confidence = np.where(passed, confidence, 0.0)
         ends = plan.window + plan.hop * (first + np.arange(energy.size, dtype=np.int64))
         stamps = self._stamp0 + (ends * 2_000_000_000 + plan.rate) // (2 * plan.rate)
         # Peaks are best first with NaN padding at the end, so each window keeps a prefix.
@@ -512,10 +514,8 @@ class _WindowStream:
         # its checks: the same record as TdoaPeaks(stamp, tdoa[i, :n], ...) gives (tested).
         tdoa, score = _read_only(tdoa), _read_only(score)
         make = TdoaPeaks._checked_by_caller
-        return [
-            make(stamp, tdoa[i, :n], score[i, :n], plan.a, e)
-            for i, (stamp, n, e) in enumerate(zip(stamps.tolist(), counts, energy.tolist(), strict=True))
-        ]
+        rows = zip(stamps.tolist(), counts, energy.tolist(), confidence.tolist(), presence.tolist(), strict=True)
+        return [make(stamp, tdoa[i, :n], score[i, :n], plan.a, e, p, q) for i, (stamp, n, e, p, q) in enumerate(rows)]
 
 
 def _read_only(x: np.ndarray) -> np.ndarray:

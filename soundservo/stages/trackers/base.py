@@ -140,9 +140,11 @@ class ConfidenceGate:
     """Which sources may take a window's peaks: those whose confidence (stages.confidence: the best
     score, its margin over the second peak's, the energy over the noise floor) reaches `threshold`.
 
-    With one source the confidence is the window's own. With K >= 2 a window's second peak is often the
-    other source, so its margin means nothing: `per_source` weighs each source on the peaks outside the
-    other sources' gates; without it no source is gated.
+    With one source the confidence is the window's own, as the TDOA stage wrote it (TdoaPeaks.confidence);
+    only a record without it (NaN: a log written before the field) has it computed here from the peaks and
+    this gate's own noise floor. With K >= 2 a window's second peak is often the other source, so its margin
+    means nothing: `per_source` weighs each source on the peaks outside the other sources' gates (computed
+    here); without it no source is gated.
     """
 
     def __init__(self, threshold: float, per_source: bool, k: int) -> None:
@@ -155,7 +157,9 @@ class ConfidenceGate:
         if not self.active:
             return np.ones(pred.size, dtype=bool)
         energy = np.array([float(peaks.energy)])
-        snr = NoiseFloor.snr_db(energy, self._floor.floors(energy))
+        snr = NoiseFloor.snr_db(energy, self._floor.floors(energy))  # every window: the floor of a recompute
+        if pred.size == 1 and math.isfinite(peaks.confidence):
+            return np.array([peaks.confidence >= self.threshold])
         tdoa, score = np.asarray(peaks.tdoa, dtype=np.float64), np.asarray(peaks.score, dtype=np.float64)
         out = np.ones(pred.size, dtype=bool)
         for i in range(pred.size):

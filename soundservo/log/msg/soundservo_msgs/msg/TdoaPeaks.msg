@@ -13,3 +13,14 @@ float64 a
 
 # Mean square of the window's samples, full scale = 1 (the energy gate's input).
 float64 energy
+
+# P(the best peak is within one sample of a direct path), in [0, 1]: the tracker's confidence gate reads it
+# (soundservo tdoa's logistic model of the best score, its margin, the energy over the running noise floor;
+# docs/benchmarks.md). 0 for a window without peaks; NaN when not computed (a log written before the field).
+float64 confidence
+
+# P(a source is heard in this window rather than the room's noise alone), in [0, 1], the same three
+# features with weights fitted on source and noise-only windows (equal priors): above 0.5 means sound.
+# A steady noise (a fan, ventilation) heard for longer than the floor's 3 s counts as the room's noise.
+# 0 for a window without peaks; NaN when not computed (a log written before the field).
+float64 presence
