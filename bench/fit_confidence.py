@@ -1,7 +1,7 @@
-"""Fit the window confidence (soundservo/stages/confidence.py) on the tune rooms, report the gate on the
-report rooms.
+"""Fit the window confidence and the presence (soundservo/stages/confidence.py) on the tune rooms,
+report both on the report rooms.
 
-Run:  python -m bench.fit_confidence [--cache DIR]    # prints the weights and Markdown tables
+Run:  python -m bench.fit_confidence [--cache DIR] [--presence-only]   # weights and Markdown tables
 
 The rooms are bench_perception.py's (speech and white noise bursts; their responses cached as it caches
 them): the model is fitted by maximum likelihood on every window of the TUNE rooms (seeds 0-39, silent
@@ -10,45 +10,154 @@ The gate threshold is chosen on the tune speech rooms (the highest precision tha
 of their active windows: 5 points of margin over the 60 % asked of the gate), then both are reported
 on the REPORT rooms (1000-1099), which the fit never saw, by running the stage itself with
 `gate_confidence`.
+
+The presence (P a source is heard) is fitted on the same tune rooms' active windows (label 1) against
+noise-only windows (label 0), the two classes weighted equally:
+- sensor noise alone: independent white noise on the two channels (seeds as the rooms);
+- generated rooms with no source, only the robot's fan and a ventilation noise, with their
+  reverberation and sensor noise (bench/rooms.py `still(seed)` without its speech and bursts; tune
+  seeds 0-19, report 1000-1039): steady noises, which count as no source;
+- measured: the silent stretches before and after the loudspeaker of every Multi_SSL recording in
+  SOUNDSERVO_MULTI_SSL (default /work/shared/data/multi_ssl; 6 pairs each; tune: the first recording of
+  each folder, report: the second), the windows before the first one 3 dB over the recording's quiet
+  level and those 0.3 s after the last one.
+The threshold is the lowest (on a 0.01 grid) that keeps 95 % of every kind of tune noise window below
+it; reported: the share of each kind's windows below it and of the active windows whose best peak is
+right above it, tune and report.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+from pathlib import Path
 
 import numpy as np
+import soundfile as sf
 from scipy.optimize import minimize
 
 from bench import bench_perception as bp
-from bench import cache
+from bench import cache, rooms
 from bench.options import BenchParser
-from soundservo.stages.confidence import CONFIDENCE_WEIGHTS, confidence_features
+from soundservo.stages.confidence import CONFIDENCE_WEIGHTS, PRESENCE_THRESHOLD, PRESENCE_WEIGHTS, confidence_features
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal, window_snr_db
 
 THRESHOLDS = np.round(np.arange(0.30, 0.505, 0.02), 2)
+MULTI_SSL = Path(os.environ.get("SOUNDSERVO_MULTI_SSL", "/work/shared/data/multi_ssl"))
+AMBIENT_SEEDS = {"tune": range(0, 20), "report": range(1000, 1040)}
+PAIRS = [(1, 0), (2, 3), (1, 2), (0, 3), (2, 0), (3, 1)]
+
+
+def signal_features(x: np.ndarray, d: float, cfg: TdoaConfig) -> tuple[list, np.ndarray]:
+    """The ungated peaks of a signal (16 kHz, (n, 2)) and their features (W, 4)."""
+    c = dataclasses.replace(cfg, d=d, gate_dbfs=None)
+    peaks = tdoa_of_signal(x, bp.FS, c)
+    score = np.full((len(peaks), c.peaks), np.nan)
+    for i, p in enumerate(peaks):
+        score[i, : p.score.size] = p.score
+    return peaks, confidence_features(score, window_snr_db(np.array([p.energy for p in peaks]), c))
 
 
 def windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, np.ndarray]:
     """Features (W, 4) and labels (W,) of every window of the cases, ungated."""
-    feats, labels = [], []
+    return source_windows(cases, cfg)[:2]
+
+
+def source_windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Features (W, 4), best peak right (W,) and source active (W,) of every window of the cases."""
+    feats, labels, active = [], [], []
+    window = cfg.plan().window
     for case in cases:
-        c = dataclasses.replace(cfg, d=case["d"], gate_dbfs=None)
-        peaks = tdoa_of_signal(case["x"], bp.FS, c)
-        score = np.full((len(peaks), c.peaks), np.nan)
-        for i, p in enumerate(peaks):
-            score[i, : p.score.size] = p.score
-        feats.append(confidence_features(score, window_snr_db(np.array([p.energy for p in peaks]), c)))
+        peaks, f = signal_features(case["x"], case["d"], cfg)
+        feats.append(f)
         labels.append([bool(p.tdoa.size and abs(p.tdoa[0] - case["tau"]) <= bp.ONE_SAMPLE) for p in peaks])
-    return np.concatenate(feats), np.concatenate(labels).astype(np.float64)
+        ends = np.array([round(p.stamp * bp.FS / 1e9) for p in peaks])
+        cum = np.r_[0.0, np.cumsum(case["direct"])]
+        e = cum[np.minimum(ends, len(cum) - 1)] - cum[np.maximum(ends - window, 0)]
+        active.append(e > 1e-3 * e.max())  # as bench_perception.evaluate: within 30 dB of the loudest
+    return np.concatenate(feats), np.concatenate(labels).astype(np.float64), np.concatenate(active)
 
 
-def fit(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Logistic regression weights by maximum likelihood (a tiny ridge keeps it finite)."""
+def noise_windows(split: str, cfg: TdoaConfig) -> dict[str, np.ndarray]:
+    """Features (W, 4) of the noise-only windows of each kind (see the module docstring)."""
+    white = []
+    for seed in bp.SPLITS[split]:
+        rng = np.random.default_rng([seed, 17])
+        white.append(signal_features(0.01 * rng.standard_normal((int(bp.SECONDS * bp.FS), 2)), bp.D, cfg)[1])
+    ambient = []
+    for seed in AMBIENT_SEEDS[split]:
+        room = dataclasses.replace(rooms.still(seed), speaks=False, bursts_xy=None, bursts_db=None)
+        ambient.append(signal_features(rooms.render(room).astype(np.float64), rooms.D, cfg)[1])
+    return {
+        "sensor noise": np.concatenate(white),
+        "fan and ventilation": np.concatenate(ambient),
+        "Multi_SSL silences": np.concatenate(multi_ssl_silences(split, cfg)),
+    }
+
+
+def multi_ssl_silences(split: str, cfg: TdoaConfig) -> list[np.ndarray]:
+    """Features of the windows before and after the loudspeaker in the Multi_SSL recordings of a split."""
+    out = []
+    for folder in sorted({f.parent for f in MULTI_SSL.glob("*/*/*.wav")}):
+        files = sorted(folder.glob("*.wav"))
+        for path in files[:1] if split == "tune" else files[1:]:
+            x, rate = sf.read(path)
+            assert rate == bp.FS, path
+            for left, right in PAIRS:
+                d = float(np.linalg.norm(bp.MICS[left] - bp.MICS[right]))
+                peaks, f = signal_features(x[:, [left, right]], d, cfg)
+                level = 10 * np.log10(np.array([p.energy for p in peaks]))
+                quiet = np.median(np.r_[level[:5], level[-10:]])
+                loud = np.flatnonzero(level > quiet + 3.0)
+                i = np.arange(len(peaks))
+                out.append(f[(i < loud[0] - 1) | (i > loud[-1] + 6)])
+    return out
+
+
+def fit_presence(active: np.ndarray, noise: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+    """Presence weights (active windows against noise windows, equal class weights) and the threshold:
+    the lowest on a 0.01 grid that keeps 95 % of every kind of noise window below it."""
+    xn = np.concatenate(list(noise.values()))
+    x = np.r_[active, xn]
+    y = np.r_[np.ones(len(active)), np.zeros(len(xn))]
+    w = fit(x, y, np.r_[np.full(len(active), len(xn) / len(active)), np.ones(len(xn))])
+    worst = max(float(np.quantile(_p(f, w), 0.95)) for f in noise.values())
+    return w, float(np.ceil(worst * 100.0) / 100.0)
+
+
+def presence_table(sets: dict, cfg: TdoaConfig, weights: tuple, threshold: float) -> None:
+    """Shares of the noise windows below the threshold and of the active, right windows at or above it."""
+    print(f"\n| split | model, threshold | {' | '.join(KINDS)} | active, best peak right: speech | bursts |")
+    print("|---|---|" + "---:|" * (len(KINDS) + 2))
+    for split in ("tune", "report"):
+        noise = noise_windows(split, cfg)
+        for name, w, t in (("presence", weights, threshold), ("confidence", CONFIDENCE_WEIGHTS, 0.44)):
+            below = [float(np.mean(_p(noise[k], w) < t)) for k in KINDS]
+            above = []
+            for kind in ("speech", "burst"):
+                f, right, active = source_windows(sets[split, kind], cfg)
+                above.append(float(np.mean(_p(f[active & (right > 0)], w) >= t)))
+            cells = " | ".join(f"{v:.3f}" for v in [*below, *above])
+            print(f"| {split} | {name}, {t:g} | {cells} |", flush=True)
+
+
+KINDS = ("sensor noise", "fan and ventilation", "Multi_SSL silences")
+
+
+def _p(features: np.ndarray, weights: tuple | np.ndarray) -> np.ndarray:
+    """The logistic model of features (W, 4) (every window has peaks: ungated)."""
+    z = features @ np.asarray(weights, dtype=np.float64)
+    return 0.5 * (1.0 + np.tanh(0.5 * z))
+
+
+def fit(x: np.ndarray, y: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """Logistic regression weights by maximum likelihood (a tiny ridge keeps it finite); `weight` per sample."""
+    wt = np.ones(len(y)) if weight is None else weight
 
     def nll(w: np.ndarray) -> float:
         z = x @ w
-        return float(np.sum(np.logaddexp(0.0, z) - y * z) + 1e-3 * w @ w)
+        return float(np.sum(wt * (np.logaddexp(0.0, z) - y * z)) + 1e-3 * w @ w)
 
     return minimize(nll, np.zeros(x.shape[1]), method="BFGS").x
 
@@ -61,8 +170,10 @@ def gate(cases: list[dict], cfg: TdoaConfig, threshold: float | None) -> tuple[f
 
 def main() -> None:
     ap = BenchParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presence-only", action="store_true", help="skip the confidence's fit and gate table")
     cache.add_option(ap)
-    cache.use(ap.parse_args().cache)
+    args = ap.parse_args()
+    cache.use(args.cache)
     speech = bp._speech_sources()
     cfg = TdoaConfig()
     sets = {
@@ -70,6 +181,15 @@ def main() -> None:
         for split in ("tune", "report")
         for kind in ("speech", "burst")
     }
+    tune = [source_windows(sets["tune", k], cfg) for k in ("speech", "burst")]
+    active = np.concatenate([f[a] for f, _, a in tune])
+    w, threshold = fit_presence(active, noise_windows("tune", cfg))
+    print(f"presence fitted on {len(active)} active tune windows: weights {tuple(np.round(w, 3).tolist())}, "
+          f"threshold {threshold}")  # fmt: skip
+    print(f"in the code: {PRESENCE_WEIGHTS}, threshold {PRESENCE_THRESHOLD}")
+    presence_table(sets, cfg, PRESENCE_WEIGHTS, PRESENCE_THRESHOLD)
+    if args.presence_only:
+        return
     x, y = map(np.concatenate, zip(*(windows(sets["tune", k], cfg) for k in ("speech", "burst")), strict=True))
     w = fit(x, y)
     print(f"fitted on {len(y)} tune windows: weights (bias, s1, s1 - s2, snr/10) = {tuple(np.round(w, 3).tolist())}")

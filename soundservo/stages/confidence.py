@@ -41,10 +41,10 @@ __all__ = [
 
 # (bias, best score, margin over the second peak, dB over the noise floor / 10): python -m bench.fit_confidence
 CONFIDENCE_WEIGHTS = (-3.849, 5.109, 16.029, 0.583)
-PRESENCE_WEIGHTS = (-3.36, 0.05, 4.9, 5.37)
+PRESENCE_WEIGHTS = (-2.974, -1.583, 6.163, 5.45)
 # The presence above which a window holds sound: the lowest that keeps 95 % of every kind of the tune
 # noise-only windows below it (python -m bench.fit_confidence).
-PRESENCE_THRESHOLD = 0.5
+PRESENCE_THRESHOLD = 0.69
 SNR_CLIP_DB = 30.0
 
 

@@ -36,7 +36,7 @@ def audio(draw: st.DrawFn) -> Audio:
 def peaks(draw: st.DrawFn) -> TdoaPeaks:
     n = draw(st.integers(0, 8))
     vals = st.lists(FLOATS, min_size=n, max_size=n)
-    return TdoaPeaks(draw(STAMPS), draw(vals), draw(vals), draw(FLOATS), draw(FLOATS))
+    return TdoaPeaks(draw(STAMPS), draw(vals), draw(vals), draw(FLOATS), draw(FLOATS), draw(FLOATS), draw(FLOATS))
 
 
 @st.composite
