@@ -20,7 +20,8 @@ float64 energy
 float64 confidence
 
 # P(a source is heard in this window rather than the room's noise alone), in [0, 1], the same three
-# features with weights fitted on source and noise-only windows (equal priors): above 0.5 means sound.
-# A steady noise (a fan, ventilation) heard for longer than the floor's 3 s counts as the room's noise.
+# features with weights fitted on source and noise-only windows (equal priors): at or above 0.69
+# (stages.confidence PRESENCE_THRESHOLD) the window holds sound. A steady noise (a fan, ventilation)
+# heard for longer than the floor's 3 s counts as the room's noise.
 # 0 for a window without peaks; NaN when not computed (a log written before the field).
 float64 presence
