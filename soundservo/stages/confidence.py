@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 __all__ = [
     "CONFIDENCE_WEIGHTS",
@@ -46,6 +47,8 @@ PRESENCE_WEIGHTS = (-2.974, -1.583, 6.163, 5.45)
 # noise-only windows below it (python -m bench.fit_confidence).
 PRESENCE_THRESHOLD = 0.69
 SNR_CLIP_DB = 30.0
+# Up to this many windows at once, the running floor is a loop over them (below, arrays cost more).
+_LOOP_WINDOWS = 8
 
 
 def confidence_features(score: np.ndarray, snr_db: np.ndarray) -> np.ndarray:
@@ -95,13 +98,21 @@ class NoiseFloor:
         self._history: deque[float] = deque(maxlen=max(1, memory))
 
     def floors(self, energy: np.ndarray) -> np.ndarray:
-        """The floor (W,) of each of the next windows' energies (W,), in stream order."""
-        out = np.empty(np.size(energy))
-        # Sequential on purpose: the running floor must be the same window by window and in batch.
-        for i, e in enumerate(np.ravel(energy).tolist()):
-            self._history.append(e)
-            out[i] = min(self._history)
-        return out
+        """The floor (W,) of each of the next windows' energies (W,), in stream order: the same window
+        by window and in batch (a minimum is exact whatever the grouping)."""
+        e = np.ravel(np.asarray(energy, dtype=np.float64))
+        if e.size <= _LOOP_WINDOWS:  # a live stream's window or two: a loop costs less than the arrays
+            out = np.empty(e.size)
+            for i, v in enumerate(e.tolist()):
+                self._history.append(v)
+                out[i] = min(self._history)
+            return out
+        memory = self._history.maxlen or 1
+        past = np.full(memory - 1, np.inf)  # inf where fewer windows came before
+        kept = np.array(self._history)[-(memory - 1) :] if memory > 1 else past
+        past[past.size - kept.size :] = kept
+        self._history.extend(e.tolist())
+        return sliding_window_view(np.concatenate([past, e]), memory).min(axis=1)
 
     @staticmethod
     def snr_db(energy: np.ndarray, floor: np.ndarray) -> np.ndarray:

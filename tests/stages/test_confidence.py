@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from soundservo.errors import BadInput
 from soundservo.stages.base import run_stage
-from soundservo.stages.confidence import CONFIDENCE_WEIGHTS, window_confidence
+from soundservo.stages.confidence import CONFIDENCE_WEIGHTS, NoiseFloor, window_confidence
 from soundservo.stages.tdoa import GATE_FLOOR_WINDOW, TdoaConfig, TdoaStage, tdoa_of_signal, window_snr_db
 from tests.stages.test_tdoa import tdoa_audio_messages, tdoa_delayed_pair
 
@@ -88,3 +88,23 @@ def test_the_gated_stream_equals_the_batch_path_for_any_message_size() -> None:
 def test_gate_confidence_out_of_range_is_refused(value: float) -> None:
     with pytest.raises(BadInput, match="gate_confidence"):
         TdoaConfig(gate_confidence=value)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    energy=st.lists(st.floats(0.0, 1.0), min_size=1, max_size=300),
+    memory=st.integers(1, 60),
+    cuts=st.lists(st.integers(1, 40), min_size=1, max_size=20),
+)
+def test_the_running_floor_is_the_minimum_of_the_last_windows_however_they_come(
+    energy: list[float], memory: int, cuts: list[int]
+) -> None:
+    """NoiseFloor: the smallest of the last `memory` energies, the current one included, the same
+    whether the windows come one by one (a loop) or in batches (arrays), cut anywhere."""
+    truth = [min(energy[max(0, i - memory + 1) : i + 1]) for i in range(len(energy))]
+    floor, got, i, k = NoiseFloor(memory), [], 0, 0
+    while i < len(energy):
+        n = cuts[k % len(cuts)]
+        got.extend(floor.floors(np.array(energy[i : i + n])).tolist())
+        i, k = i + n, k + 1
+    assert got == truth
