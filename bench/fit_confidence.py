@@ -64,9 +64,10 @@ def windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, np.ndarray]
     return source_windows(cases, cfg)[:2]
 
 
-def source_windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Features (W, 4), best peak right (W,) and source active (W,) of every window of the cases."""
-    feats, labels, active = [], [], []
+def source_windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, ...]:
+    """Features (W, 4), best peak right (W,), source active (W,) and index in its case (W,) of every
+    window of the cases."""
+    feats, labels, active, index = [], [], [], []
     window = cfg.plan().window
     for case in cases:
         peaks, f = signal_features(case["x"], case["d"], cfg)
@@ -76,7 +77,9 @@ def source_windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, np.n
         cum = np.r_[0.0, np.cumsum(case["direct"])]
         e = cum[np.minimum(ends, len(cum) - 1)] - cum[np.maximum(ends - window, 0)]
         active.append(e > 1e-3 * e.max())  # as bench_perception.evaluate: within 30 dB of the loudest
-    return np.concatenate(feats), np.concatenate(labels).astype(np.float64), np.concatenate(active)
+        index.append(np.arange(len(peaks)))
+    return (np.concatenate(feats), np.concatenate(labels).astype(np.float64), np.concatenate(active),
+            np.concatenate(index))  # fmt: skip
 
 
 def noise_windows(split: str, cfg: TdoaConfig) -> dict[str, np.ndarray]:
@@ -127,22 +130,28 @@ def fit_presence(active: np.ndarray, noise: dict[str, np.ndarray]) -> tuple[np.n
 
 
 def presence_table(sets: dict, cfg: TdoaConfig, weights: tuple, threshold: float) -> None:
-    """Shares of the noise windows below the threshold and of the active, right windows at or above it."""
-    print(f"\n| split | model, threshold | {' | '.join(KINDS)} | active, best peak right: speech | bursts |")
-    print("|---|---|" + "---:|" * (len(KINDS) + 2))
+    """Shares of the noise windows below the threshold and of the active, right windows at or above it
+    (speech also from the 1st and 2nd second on: a room's talker speaks from its first sample, so
+    before then the running floor is the speech itself)."""
+    heads = "active, best peak right: speech | from 1 s | from 2 s | bursts"
+    print(f"\n| split | model, threshold | {' | '.join(KINDS)} | {heads} |")
+    print("|---|---|" + "---:|" * (len(KINDS) + 4))
     for split in ("tune", "report"):
         noise = noise_windows(split, cfg)
         for name, w, t in (("presence", weights, threshold), ("confidence", CONFIDENCE_WEIGHTS, 0.44)):
             below = [float(np.mean(_p(noise[k], w) < t)) for k in KINDS]
             above = []
             for kind in ("speech", "burst"):
-                f, right, active = source_windows(sets[split, kind], cfg)
-                above.append(float(np.mean(_p(f[active & (right > 0)], w) >= t)))
+                f, right, active, index = source_windows(sets[split, kind], cfg)
+                for first in (0, WINDOWS_1S, 2 * WINDOWS_1S) if kind == "speech" else (0,):
+                    sel = active & (right > 0) & (index >= first)
+                    above.append(float(np.mean(_p(f[sel], w) >= t)))
             cells = " | ".join(f"{v:.3f}" for v in [*below, *above])
             print(f"| {split} | {name}, {t:g} | {cells} |", flush=True)
 
 
 KINDS = ("sensor noise", "fan and ventilation", "Multi_SSL silences")
+WINDOWS_1S = 19  # windows of 53 ms in the first second
 
 
 def _p(features: np.ndarray, weights: tuple | np.ndarray) -> np.ndarray:
@@ -182,7 +191,7 @@ def main() -> None:
         for kind in ("speech", "burst")
     }
     tune = [source_windows(sets["tune", k], cfg) for k in ("speech", "burst")]
-    active = np.concatenate([f[a] for f, _, a in tune])
+    active = np.concatenate([f[a] for f, _, a, _ in tune])
     w, threshold = fit_presence(active, noise_windows("tune", cfg))
     print(f"presence fitted on {len(active)} active tune windows: weights {tuple(np.round(w, 3).tolist())}, "
           f"threshold {threshold}")  # fmt: skip

@@ -13,6 +13,9 @@ Definitions (thresholds are fields of `Thresholds`):
 - Perception (`/tdoa/peaks`, `/track`):
   `windows` is the number of `/tdoa/peaks` records; `peaks_per_window` their mean number of peaks;
   `measured_fraction` the fraction of windows with at least one peak (the rest were gated out);
+  `sound_fraction` the fraction of windows whose presence (TdoaPeaks.presence) is at least
+  stages.confidence's PRESENCE_THRESHOLD, a source heard rather than the room's noise alone (empty for
+  a log written before the field);
   `predicted_fraction` the fraction of (window, source) entries of `/track` whose value is the
   tracker's prediction (measured = False).
 - Accuracy (needs `/sim/truth/tdoa`, the true TDOA of each source in the tracker's label order, which
@@ -80,6 +83,7 @@ from soundservo.log.records import (
 )
 from soundservo.log.writer import METADATA_NAME
 from soundservo.model import DEFAULT_MODEL
+from soundservo.stages.confidence import PRESENCE_THRESHOLD
 
 __all__ = [
     "METRICS",
@@ -123,6 +127,7 @@ METRICS: dict[str, tuple[str, str]] = {
     "windows": ("", "number of /tdoa/peaks windows"),
     "peaks_per_window": ("", "mean number of peaks per window"),
     "measured_fraction": ("", "fraction of windows with at least one peak"),
+    "sound_fraction": ("", "fraction of windows whose presence says a source is heard"),
     "predicted_fraction": ("", "fraction of tracked values that are predictions"),
     "best_peak_median_us": ("us", "median |error| of the best peak"),
     "best_peak_rms_us": ("us", "RMS error of the best peak"),
@@ -188,8 +193,9 @@ class LogData:
     """The numbers of one log, one group of arrays per topic. Times are int64 ns; TDOAs in s.
 
     Attributes:
-        peaks_t, peaks_count, peaks_best: per `/tdoa/peaks` window: stamp, number of peaks, best
-            peak (NaN when there is none). dots_t, dots_tau: every peak of every window, flattened.
+        peaks_t, peaks_count, peaks_best, peaks_presence: per `/tdoa/peaks` window: stamp, number of
+            peaks, best peak (NaN when there is none), presence (NaN in a log written before it).
+            dots_t, dots_tau: every peak of every window, flattened.
         track_t, track_tau, track_measured, track_desired: per `/track` record, (n, k) in label order.
         truth_t, truth_tau: `/sim/truth/tdoa`, (n, k) in label order.
         cmd_t, cmd: `/cmd_vel` log times and (u m/s, omega rad/s).
@@ -209,6 +215,7 @@ class LogData:
     peaks_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     peaks_count: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     peaks_best: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    peaks_presence: np.ndarray = field(default_factory=lambda: np.zeros(0))
     dots_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     dots_tau: np.ndarray = field(default_factory=lambda: np.zeros(0))
     track_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -277,7 +284,7 @@ class _Collector:
     def __init__(self, name: str) -> None:
         self.name = name
         self.lists: dict[str, list[Any]] = {k: [] for k in (
-            "peaks_t", "peaks_count", "peaks_best", "dots_t", "dots_tau", "track_t", "track_tau",
+            "peaks_t", "peaks_count", "peaks_best", "peaks_presence", "dots_t", "dots_tau", "track_t", "track_tau",
             "track_measured", "track_desired", "truth_t", "truth_tau", "cmd_t", "cmd", "odom_t", "odom",
             "robot_t", "robot", "sources_t", "sources",
         )}  # fmt: skip
@@ -294,6 +301,7 @@ class _Collector:
             L["peaks_t"].append(r.stamp)
             L["peaks_count"].append(r.tdoa.size)
             L["peaks_best"].append(r.tdoa[0] if r.tdoa.size else np.nan)
+            L["peaks_presence"].append(r.presence)
             L["dots_t"].extend([r.stamp] * r.tdoa.size)
             L["dots_tau"].extend(r.tdoa.tolist())
         elif msg.topic in (topics.TRACK, topics.TRUTH_TDOA) and isinstance(r, TdoaTrack):
@@ -381,11 +389,12 @@ class _Collector:
             decoded.append((np.asarray(idx), cols))
         width = max(1, *(c["tdoa"].shape[1] for _, c in decoded))  # one NaN column at least
         stamps, counts = np.zeros(n, np.int64), np.zeros(n, np.int64)
-        a, tdoa = np.zeros(n), np.full((n, width), np.nan)
+        a, tdoa, presence = np.zeros(n), np.full((n, width), np.nan), np.zeros(n)
         for idx, c in decoded:
             stamps[idx] = c["sec"][:, 0].astype(np.int64) * 1_000_000_000 + c["nanosec"][:, 0]
             counts[idx] = c["tdoa"].shape[1]
             a[idx] = c["a"][:, 0]
+            presence[idx] = c["presence"][:, 0]
             tdoa[idx, : c["tdoa"].shape[1]] = c["tdoa"]
         positive = np.flatnonzero(a > 0)
         if self.a is None and positive.size:
@@ -394,6 +403,7 @@ class _Collector:
         L["peaks_t"].extend(stamps.tolist())
         L["peaks_count"].extend(counts.tolist())
         L["peaks_best"].extend(np.where(counts > 0, tdoa[:, 0], np.nan).tolist())
+        L["peaks_presence"].extend(presence.tolist())
         L["dots_t"].extend(np.repeat(stamps, counts).tolist())
         L["dots_tau"].extend(tdoa[np.arange(width) < counts[:, None]].tolist())
         return True
@@ -413,7 +423,7 @@ class _Collector:
             start_ns=self.first or 0, end_ns=self.last or 0, truncated=truncated, problem=problem,
             stages=stages,
             peaks_t=_arr(L["peaks_t"], dtype=i64), peaks_count=_arr(L["peaks_count"], dtype=i64),
-            peaks_best=_arr(L["peaks_best"]),
+            peaks_best=_arr(L["peaks_best"]), peaks_presence=_arr(L["peaks_presence"]),
             dots_t=_arr(L["dots_t"], dtype=i64), dots_tau=_arr(L["dots_tau"]),
             track_t=_arr(L["track_t"], dtype=i64), track_tau=_arr(L["track_tau"], k_track),
             track_measured=_arr(L["track_measured"], k_track, bool),
@@ -555,6 +565,12 @@ def _perception(d: LogData, m: MetricResult) -> None:
             measured_fraction=float(np.mean(d.peaks_count > 0)),
         )
     m.missing("no /tdoa/peaks", "windows", "peaks_per_window", "measured_fraction")
+    known = np.isfinite(d.peaks_presence)
+    if known.any():
+        m.set(sound_fraction=float(np.mean(d.peaks_presence[known] >= PRESENCE_THRESHOLD)))
+    elif d.peaks_t.size:
+        m.missing("no presence in /tdoa/peaks (a log written before it)", "sound_fraction")
+    m.missing("no /tdoa/peaks", "sound_fraction")
     valid = np.isfinite(d.track_tau)
     if valid.any():
         m.set(predicted_fraction=float(np.mean(~d.track_measured[valid])))

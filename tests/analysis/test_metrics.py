@@ -54,6 +54,19 @@ def test_perception_counts():
     assert m.values["duration_s"] == 3.0
 
 
+def test_sound_fraction_counts_the_windows_whose_presence_reaches_the_threshold():
+    """sound_fraction: windows whose TdoaPeaks.presence >= PRESENCE_THRESHOLD; empty, with its reason,
+    for a log written before the field (presence NaN)."""
+    from soundservo.stages.confidence import PRESENCE_THRESHOLD as T
+
+    values = [0.0, T - 1e-9, T, 0.99]
+    rec = [TdoaPeaks(i * S, [1e-4], [0.8], A, 1e-3, 0.5, p) for i, p in enumerate(values)]
+    msgs = [Message("/tdoa/peaks", r.stamp, r) for r in rec]
+    assert compute_metrics(load_messages(msgs)).values["sound_fraction"] == 0.5
+    old = compute_metrics(load_messages([peaks(i * S, [1e-4]) for i in range(3)]))  # presence NaN
+    assert old.values.get("sound_fraction") is None and "before" in old.reasons["sound_fraction"]
+
+
 def test_best_peak_errors_against_the_nearest_source():
     src = [-300 * US, 200 * US]
     # best peaks off by 10, -20, 30 and 100 us from the nearest source (the later peaks do not count)
