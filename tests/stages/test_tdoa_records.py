@@ -21,8 +21,10 @@ A = 0.31 / 343
     seed=st.integers(0, 2**32 - 1),
     stamp=st.integers(0, (2**31 - 10) * 10**9),  # ns; a CDR time holds int32 seconds
     energy=st.floats(0, 1),
+    confidence=st.floats(0, 1),
+    presence=st.floats(0, 1),
 )
-def test_the_same_record_as_the_checked_constructor(rows, peaks, seed, stamp, energy):
+def test_the_same_record_as_the_checked_constructor(rows, peaks, seed, stamp, energy, confidence, presence):
     rng = np.random.default_rng(seed)
     tdoa = rng.uniform(-A, A, (rows, peaks))
     score = rng.uniform(0, 1, (rows, peaks))
@@ -32,8 +34,8 @@ def test_the_same_record_as_the_checked_constructor(rows, peaks, seed, stamp, en
         score[i, n:] = np.nan
     ro_t, ro_s = _read_only(tdoa), _read_only(score)
     for i, n in enumerate(counts):
-        fast = TdoaPeaks._checked_by_caller(stamp + i, ro_t[i, :n], ro_s[i, :n], A, energy)
-        slow = TdoaPeaks(stamp + i, tdoa[i, :n], score[i, :n], A, energy)
+        fast = TdoaPeaks._checked_by_caller(stamp + i, ro_t[i, :n], ro_s[i, :n], A, energy, confidence, presence)
+        slow = TdoaPeaks(stamp + i, tdoa[i, :n], score[i, :n], A, energy, confidence, presence)
         assert fast == slow and encode(fast) == encode(slow)
         for name in ("tdoa", "score"):
             a, b = getattr(fast, name), getattr(slow, name)
