@@ -1,7 +1,7 @@
 """Bench: the simulated closed loop over seeds, the paper's settings against the default preset.
 
-For each shipped scenario (paper-a, paper-b, hard-behind) and each variant, the `--seeds` are run
-with `soundservo sim` machinery (one log each, in a temporary folder, two at a time with
+For each shipped scenario (paper-a, paper-b, hard-behind, fast-target; others by name) and each variant,
+the `--seeds` are run with `soundservo sim` machinery (one log each, in a temporary folder, two at a time with
 analysis.batch.map_logs) and measured from the simulator's truth with analysis.metrics:
 
     success: converged (|bearing error| < 5 deg held 1 s) and the final error under 5 deg; for
@@ -9,6 +9,9 @@ analysis.batch.map_logs) and measured from the simulator's truth with analysis.m
     converge: time to converge (s), median over the seeds that converged;
     lag mean / lag p95: bearing error while the source moves, after convergence (deg; the paper
              reports under 10 deg, our goal is under 5), mean over seeds of each run's mean / 95th pct;
+    reach p95: the same 95th percentile counting only the times the source's angular rate seen from
+             the robot is within its max_omega (analysis.metrics' lag_p95_reachable_deg), mean over
+             seeds; reach max: the largest of the runs' values (fast-target's goal is every run under 10);
     tdoa err: final |true TDOA - tau*| (us), median over seeds and sources (paper-b's goal);
     wall/sim: wall time over simulated time of one run (speed; must be <= 1/3).
 
@@ -165,7 +168,8 @@ def measure(job: SimJob) -> dict[str, Any]:
     Path(job.output).unlink()
     return {
         "converge": v["converge_time_s"], "final": v["final_error_deg"], "lag_mean": v["lag_mean_deg"],
-        "lag_p95": lag_p95, "tdoa_err": None if err_us is None else err_us.tolist(),
+        "lag_p95": lag_p95, "reach_p95": v["lag_p95_reachable_deg"],
+        "tdoa_err": None if err_us is None else err_us.tolist(),
         "speed": wall / simulated if simulated > 0 else math.nan,
     }  # fmt: skip
 
@@ -193,6 +197,8 @@ def summarise(rows: list[dict[str, Any]], scenario: str) -> dict[str, float]:
         "converge": _median([r["converge"] for r in rows]),
         "lag_mean": _mean([r["lag_mean"] for r in rows]),
         "lag_p95": _mean([r["lag_p95"] for r in rows]),
+        "reach_p95": _mean([r["reach_p95"] for r in rows]),
+        "reach_max": max((r["reach_p95"] for r in rows if r["reach_p95"] is not None), default=math.nan),
         "tdoa_err": _median([e for r in rows if r["tdoa_err"] for e in r["tdoa_err"]]),
         "speed": _median([r["speed"] for r in rows]),
     }
@@ -204,7 +210,7 @@ def main() -> None:
     ap.add_argument("--variants", default="default,paper")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--duration", type=float, default=None, help="simulated seconds [each scenario's]")
-    ap.add_argument("--scenarios", default="paper-a,paper-b,hard-behind")
+    ap.add_argument("--scenarios", default="paper-a,paper-b,hard-behind,fast-target")
     ap.add_argument("--details", action="store_true", help="also print one row per run")
     args = ap.parse_args()
     names = args.scenarios.split(",")
@@ -230,19 +236,23 @@ def main() -> None:
             print(key, o.value)
     seeds = f"seeds {seeds_text(args.seeds)}"
     print(f"{len(args.seeds)} seeds per scenario and variant ({seeds}), {len(jobs)} runs in {elapsed:.0f} s\n")
-    print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | tdoa err us | wall/sim |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | reach p95 deg | reach max deg "
+          "| tdoa err us | wall/sim |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         s = {p: summarise(results.get((name, p), []), name) for p in variants}
         for p in variants:
             r = s[p]
             print(f"| {name} | {p} | {r['success']:.0%} | {r['converge']:.2f} | {r['lag_mean']:.1f} | "
-                  f"{r['lag_p95']:.1f} | {r['tdoa_err']:.0f} | {r['speed']:.3f} |")  # fmt: skip
+                  f"{r['lag_p95']:.1f} | {r['reach_p95']:.1f} | {r['reach_max']:.1f} | {r['tdoa_err']:.0f} | "
+                  f"{r['speed']:.3f} |")  # fmt: skip
         for base in ("paper", "law-off"):
             if "default" in s and base in s:
                 ratio = {k: s["default"][k] / s[base][k] if s[base][k] else math.nan for k in s[base]}
                 cells = " | ".join(
-                    f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
+                    f"{ratio[k]:.2f}"
+                    for k in ("success", "converge", "lag_mean", "lag_p95", "reach_p95", "reach_max", "tdoa_err",
+                              "speed")
                 )
                 print(f"| {name} | default/{base} | {cells} |")
 

@@ -43,6 +43,13 @@ Definitions (thresholds are fields of `Thresholds`):
   `moving_speed`, or all samples when the source poses are not logged). `lag_max_deg`,
   `lag_mean_deg`, `lag_p95_deg`: largest, mean and 95th-percentile error after convergence while a
   source moves.
+  `lag_mean_reachable_deg`, `lag_p95_reachable_deg`: the same mean and 95th percentile, counting only
+  the samples where every source's angular rate seen from the robot is within the robot's limit
+  (`max_omega` of the run's parameters): the rate (rad/s, truth) of the source's direction from the
+  drive axle in the room frame, the turn rate that keeps facing it, by central differences of the
+  unwrapped angle over the truth samples. A target faster than the robot can turn is not a failure
+  of the law; the error while the robot catches up afterwards does count. `lag_reachable_fraction`:
+  the share of the moving samples after convergence that these two count.
   `final_error_deg`: error at the last sample.
   `success`: 1 when it converged and the final error is under `converge_deg`, else 0 (the success
   of bench/bench_sim.py, whose paper-b also asks every final TDOA within one sample of tau*).
@@ -146,6 +153,9 @@ METRICS: dict[str, tuple[str, str]] = {
     "lag_max_deg": ("deg", "largest bearing error after convergence, a source moving"),
     "lag_mean_deg": ("deg", "mean bearing error after convergence, a source moving"),
     "lag_p95_deg": ("deg", "95th percentile of the bearing error after convergence, a source moving"),
+    "lag_mean_reachable_deg": ("deg", "mean bearing error after convergence, a source moving within max_omega"),
+    "lag_p95_reachable_deg": ("deg", "95th percentile of the same, a source moving within max_omega"),
+    "lag_reachable_fraction": ("", "share of the moving samples after convergence within max_omega"),
     "final_error_deg": ("deg", "bearing error at the end"),
     "effort_u_m": ("m", "integral of |u| over time"),
     "effort_omega_deg": ("deg", "integral of |omega| over time"),
@@ -694,7 +704,41 @@ def _source_moving(d: LogData, t: np.ndarray, th: Thresholds) -> np.ndarray | No
 
 
 _LAG = ("lag_max_deg", "lag_mean_deg", "lag_p95_deg")
-_CONTROL = ["success", "converge_time_s", "steady_error_deg", *_LAG, "final_error_deg"]
+_REACHABLE = ("lag_mean_reachable_deg", "lag_p95_reachable_deg", "lag_reachable_fraction")
+_CONTROL = ["success", "converge_time_s", "steady_error_deg", *_LAG, *_REACHABLE, "final_error_deg"]
+
+
+def angular_rate(d: LogData, t: np.ndarray) -> np.ndarray | None:
+    """Per time t (ns), the largest |rate| (rad/s) over sources of each source's direction seen from the
+    robot's drive axle, in the room frame (truth): the turn rate that keeps facing it. Central
+    differences of the unwrapped angle over the truth samples, interpolated to t. None without the
+    robot's and the sources' truth poses."""
+    if d.robot_t.size < 2 or d.sources_t.size == 0:
+        return None
+    src = _held(d.robot_t, d.sources_t, d.sources)  # (n, k, 2) at the robot's samples
+    ok = np.isfinite(src).all(axis=(1, 2))
+    if np.count_nonzero(ok) < 2:
+        return None
+    ts, src, robot = d.robot_t[ok] / 1e9, src[ok], d.robot[ok]
+    angle = np.unwrap(np.arctan2(src[..., 1] - robot[:, None, 1], src[..., 0] - robot[:, None, 0]), axis=0)
+    rate = np.max(np.abs(np.gradient(angle, ts, axis=0)), axis=1)
+    return np.interp(t / 1e9, ts, rate)
+
+
+def _reachable_lag(d: LogData, m: MetricResult, t: np.ndarray, norm: np.ndarray, sel: np.ndarray) -> None:
+    """The lag cells counting only the samples `sel` at which the sources are within the robot's turn rate."""
+    limit = d.parameter("max_omega")
+    rate = angular_rate(d, t)
+    if rate is None or not isinstance(limit, int | float):
+        why = "no robot and source truth poses" if rate is None else "no max_omega in the run's parameters"
+        m.missing(why, *_REACHABLE)
+        return
+    within = sel & (rate <= float(limit))
+    m.set(lag_reachable_fraction=float(np.count_nonzero(within) / np.count_nonzero(sel)))
+    if within.any():
+        lag = norm[within]
+        m.set(lag_mean_reachable_deg=float(lag.mean()), lag_p95_reachable_deg=float(np.percentile(lag, 95)))
+    m.missing("the sources moved faster than max_omega whenever they moved", *_REACHABLE)
 
 
 def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
@@ -725,12 +769,13 @@ def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
                 m.set(steady_error_deg=float(np.sqrt(np.mean(norm[still] ** 2))))
             m.missing("no still source after convergence", "steady_error_deg")
             if moving is None:
-                m.missing("no /sim/truth/sources (source motion unknown)", *_LAG)
+                m.missing("no /sim/truth/sources (source motion unknown)", *_LAG, *_REACHABLE)
             elif (after & moving).any():
                 lag = norm[after & moving]
                 m.set(lag_max_deg=float(lag.max()), lag_mean_deg=float(lag.mean()),
                       lag_p95_deg=float(np.percentile(lag, 95)))  # fmt: skip
-            m.missing("no source moved after convergence", *_LAG)
+                _reachable_lag(d, m, series.t, norm, after & moving)
+            m.missing("no source moved after convergence", *_LAG, *_REACHABLE)
     _motion(d, m)
 
 

@@ -275,3 +275,41 @@ def test_load_log_reads_a_file_and_its_metadata(tmp_path):
     d = load_log(path)
     assert d.parameters == {"tdoa.pooling": "max"} and not d.truncated
     assert d.peaks_t.size == 5 and d.a == A and d.a_known
+
+
+def _passing_log(speed: float, offset: float, max_omega: float) -> tuple[list[Message], np.ndarray, np.ndarray]:
+    """A source walking past a still robot on the line y = offset at `speed`, the robot's heading lagging
+    the source's direction by a different error at each 50 ms sample (tau* = 0, D_x = 0, so the error is
+    the angle itself). Returns the messages, the samples' times (s) and their errors (deg)."""
+    t = np.arange(0, 81) * 0.05  # s; the source at x = speed (t - 2): abeam at t = 2 s
+    err = 0.5 + 0.1 * np.arange(t.size)  # deg: each sample's own value, so the selection shows
+    msgs = [track(0, [0.0], [True], [0.0]), Message("/cmd_vel", 0, CmdVel(0.0, 0.0))]
+    for ti, e in zip(t, err, strict=True):
+        x = speed * (ti - 2.0)
+        heading = math.atan2(offset, x) - math.radians(e)
+        msgs += _poses(round(ti * S), (0.0, 0.0, heading), [(x, offset)])
+    return msgs, t, err
+
+
+def test_reachable_lag_counts_only_a_source_within_the_turn_rate():
+    speed, offset, max_omega = 1.0, 0.8, 0.785
+    msgs, t, err = _passing_log(speed, offset, max_omega)
+    stages = [{"stage": "sim", "parameters": {"servo": {"d_x": 0.0, "max_omega": max_omega}}}]
+    m = compute_metrics(load_messages(msgs, stages=stages), Thresholds(converge_deg=100.0, hold_s=0.0)).values
+    # exact geometry: a point passing at distance p with speed v turns at v p / (p^2 + s^2) seen from the axle
+    s = speed * (t - 2.0)
+    rate = speed * offset / (offset**2 + s**2)
+    within = rate <= max_omega  # abeam the source turns at 1.25 rad/s: out of reach for |s| < 0.6 m
+    assert 0 < within.sum() < t.size and np.min(np.abs(rate - max_omega)) > 0.01  # no sample on the edge
+    assert m["converge_time_s"] == 0.0
+    assert m["lag_mean_deg"] == pytest.approx(err.mean())
+    assert m["lag_mean_reachable_deg"] == pytest.approx(err[within].mean())
+    assert m["lag_p95_reachable_deg"] == pytest.approx(np.percentile(err[within], 95))
+    assert m["lag_reachable_fraction"] == pytest.approx(within.mean())
+
+
+def test_reachable_lag_needs_the_robots_limit():
+    msgs, _, _ = _passing_log(1.0, 0.8, 0.785)
+    m = compute_metrics(load_messages(msgs), Thresholds(converge_deg=100.0, hold_s=0.0))
+    assert m.values["lag_mean_deg"] is not None and m.values["lag_p95_reachable_deg"] is None
+    assert "max_omega" in m.reasons["lag_p95_reachable_deg"]

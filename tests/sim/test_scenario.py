@@ -74,6 +74,29 @@ def test_hard_scenario_puts_the_source_behind_the_robot() -> None:
     assert abs(beta) > math.radians(90)
 
 
+def test_fast_target_walks_near_the_robots_turn_rate_beside_a_weaker_talker() -> None:
+    s = load_scenario(SCENARIOS / "fast-target.toml")
+    assert len(s.sources) == 1 and s.task.desired_tdoa == (0.0,)  # one target: face it
+    talker = next(n for n in s.noises if n.name == "talker")
+    assert talker.signal.kind == "file" and talker.frame == "room"  # a voice, never a target
+    axle = np.array(s.robot.position)
+    start, end = s.sources[0].motion.start_time, s.sources[0].motion.end_time
+    t = np.arange(start, end, 0.01)
+    pos = s.sources[0].motion.position(t)
+    angle = np.unwrap(np.arctan2(pos[:, 1] - axle[1], pos[:, 0] - axle[0]))
+    rate = np.degrees(np.abs(np.gradient(angle, t)))
+    speed = np.linalg.norm(np.gradient(pos, t, axis=0), axis=1)
+    moving = speed > 0.5
+    assert np.max(speed) < 1.0 + 1e-6 and np.mean(np.abs(speed[moving] - 1.0) < 0.01) > 0.97  # 1 m/s, corners
+    assert 1.05 < np.min(np.linalg.norm(pos - axle, axis=1)) and np.max(np.linalg.norm(pos - axle, axis=1)) < 1.55
+    assert np.median(rate[moving]) == pytest.approx(38.0, abs=3.0)  # about 38 deg/s seen from the robot
+    beyond = np.mean(rate[moving] > math.degrees(s.robot.max_omega))
+    assert 0.0 < beyond < 0.15  # one stretch faster than the robot can turn
+    # the talker is about 3 dB under the target at the microphones (direct sound, from the start)
+    gap = -talker.level_db + 20 * math.log10(math.dist(talker.position, axle) / math.dist(pos[0], axle))
+    assert gap == pytest.approx(3.0, abs=0.5)
+
+
 # ------------------------------------------------------------------------------ motion and start
 
 
