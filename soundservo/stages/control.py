@@ -248,7 +248,7 @@ def target_motion(
     sigma: np.ndarray,
     predicted: np.ndarray,
     *,
-    limit: float,
+    limit: float | np.ndarray,
     sigma_ref: float,
     hold: float,
     error: np.ndarray | None = None,
@@ -278,7 +278,7 @@ def target_motion(
         rate: r_i (s/s), shape (k,).
         sigma: standard deviation of each r_i (s/s); inf = not estimated (weight 0), NaN = unknown.
         predicted: how long each track has been predicted only (s); 0 = measured in this window.
-        limit: bound on |de/dt_hat_i| (s/s).
+        limit: bound on |de/dt_hat_i| (s/s), one for all or one per source.
         sigma_ref: the rate uncertainty at which the fade starts (s/s), > 0.
         hold: the prediction time at which the feedforward is gone (s), > 0.
         error: e = tau - tau* (s), (k,); None = no w_ahead.

@@ -25,7 +25,7 @@ from soundservo.config import config_dict
 from soundservo.errors import BadInput
 from soundservo.log import topics
 from soundservo.log.records import Audio, CmdVel, Distance, Message, Odometry, TdoaInit, TdoaPeaks, TdoaTrack
-from soundservo.model import DEFAULT_MODEL, RobotModel
+from soundservo.model import DEFAULT_MODEL, RobotModel, tdoa_jacobian
 from soundservo.settings import Settings, derived, run_value, setting
 from soundservo.stages.approach import Approach
 from soundservo.stages.control import (
@@ -69,10 +69,9 @@ class GainKind(enum.StrEnum):
 
 
 # The moving-target term's fades (control.target_motion): |de/dt_hat| at most 4e-4 s/s per source (a
-# bearing rate of about 0.45 rad/s in front of the pair, A = 0.9 ms: about the robot's max_omega); faded
-# out from a rate uncertainty of 1.5e-4 s/s (gone at twice it) and over a track's first 0.5 s of prediction.
+# bearing rate of about 0.45 rad/s in front of the pair, A = 0.9 ms; `compensation_reach` ties the bound
+# to max_omega instead); faded out over a track's first 0.5 s of prediction (and `compensation_sigma`).
 COMPENSATION_MAX = 4e-4
-COMPENSATION_SIGMA = 1.5e-4
 COMPENSATION_HOLD = 0.5
 # How long ||e||_inf must stay under stop_error before the run ends (s): a few control periods.
 STOP_HOLD = 1.0
@@ -120,6 +119,16 @@ class ServoConfig(Settings):
         True, paper=False, help="Scale each rate r by r^2 / (r^2 + sigma^2): no jitter from a still source."
     )
     compensation_gain: float = setting(1.0, paper=1.0, ge=0, le=1, help="Share of the rate fed forward.")
+    compensation_reach: float | None = setting(
+        None, paper=None, ge=0, help="Bound the term at this share of the rate a max_omega turn gives (off: 4e-4 s/s)."
+    )
+    compensation_sigma: float | None = setting(
+        1.5e-4,
+        paper=1.5e-4,
+        unit="s/s",
+        gt=0,
+        help="Rate spread where the term starts to fade, gone at twice it (off: never).",
+    )
     compensation_significance: float = setting(
         0.0, paper=0.0, unit="sigma", ge=0, help="No term below |r| = z sigma, whole from 2 z sigma (0 = off)."
     )
@@ -265,7 +274,8 @@ class ServoStage:
             inputs=None if c.inputs == "auto" else Inputs(c.inputs), limits=c.limits,
             integral_gain=c.integral_gain,
         )  # fmt: skip
-        step = task.step(self._robot, integral=self._integral, feedforward=self._feedforward(task.error(), dt))
+        ff = self._feedforward(task.error(), track.tdoa, peaks.a, dt)
+        step = task.step(self._robot, integral=self._integral, feedforward=ff)
         if c.integral_gain > 0:
             self._integral = task.integrate(self._integral, step, dt)
         self.last_error = step.error
@@ -277,14 +287,19 @@ class ServoStage:
             return self.approach.command(step, float(track.tdoa[0]), peaks.a, self._robot, c.limits)
         return CmdVel(*step.command)
 
-    def _feedforward(self, error: np.ndarray, dt: float) -> np.ndarray | None:
+    def _feedforward(self, error: np.ndarray, tau: np.ndarray, a: float, dt: float) -> np.ndarray | None:
         """de/dt_hat (s/s) of the moving-target term, None when off. tau* is constant, so the error's
         own rate is the TDOA's: the tracker's source-rate state, bounded and faded (target_motion)."""
         c = self.config
         if not c.compensation:
             return None
         rate, sigma, windows = self.tracker.source_motion()  # type: ignore[union-attr]
-        return target_motion(rate, sigma, windows * dt, limit=COMPENSATION_MAX, sigma_ref=COMPENSATION_SIGMA,
+        limit: float | np.ndarray = COMPENSATION_MAX
+        if c.compensation_reach is not None:  # the rate a turn at max_omega gives each TDOA, |J_omega| max_omega
+            j_omega = tdoa_jacobian(np.clip(tau, -a, a), a, c.l_hat, c.d_x)[:, 1]
+            limit = c.compensation_reach * c.max_omega * np.abs(j_omega)
+        sigma_ref = math.inf if c.compensation_sigma is None else c.compensation_sigma
+        return target_motion(rate, sigma, windows * dt, limit=limit, sigma_ref=sigma_ref,
                              hold=COMPENSATION_HOLD, error=error,
                              ahead=math.inf if c.compensation_ahead is None else c.compensation_ahead,
                              shrink=c.compensation_shrink, gain=c.compensation_gain,

@@ -343,3 +343,42 @@ def test_two_sources_first_step_turns_in_place_and_gives_the_start_headings_tdoa
     ((when, init),) = inits
     assert when == 180 and init.windows == 180
     assert np.allclose(init.tdoa, truth, atol=0.5 / 16000)
+
+
+class _FastSource:
+    """Around the code under test: a tracker whose source moves faster than any bound, known exactly."""
+
+    def __init__(self, tau: float, rate: float) -> None:
+        self.k, self.desired, self.tau, self.rate = 1, np.array([0.0]), tau, rate
+        self.lost = np.array([False])
+
+    def step(self, peaks, cmd, dt):
+        from soundservo.log.records import TdoaTrack
+
+        return TdoaTrack(peaks.stamp, [self.tau], [True], [0.0])
+
+    def source_motion(self):
+        return np.array([self.rate]), np.array([0.0]), np.array([0])
+
+
+@pytest.mark.parametrize("bearing_deg", [5.0, 40.0, -70.0])
+def test_the_terms_reach_bound_is_the_tdoa_rate_of_a_turn_at_max_omega(bearing_deg):
+    # far away (l = l_hat = 10 m) the exact geometry's dtau/dtheta is the model's J_omega
+    ell, reach, omega_max = 10.0, 0.8, math.radians(45)
+    b = math.radians(bearing_deg)
+    source = (0.1 + ell * math.cos(b), ell * math.sin(b))  # seen from M at (D_x, 0)
+    tau = _exact_tdoa((0.0, 0.0, 0.0), source)
+    h = 1e-6  # rad: turning in place about the axle
+    dtau = (_exact_tdoa((0.0, 0.0, h), source) - _exact_tdoa((0.0, 0.0, -h), source)) / (2 * h)
+    config = ServoConfig(desired=(0.0,), l_hat=ell, compensation_reach=reach, compensation_shrink=False)
+    stage = ServoStage(config, init=TdoaInit(0, [tau], [1.0], [0.0], 40))
+    stage.process(_peaks(WINDOW_NS, [tau]))
+    stage.tracker = _FastSource(tau, rate=np.sign(tau) * 1.0)  # 1 s/s: far beyond any bound
+    stage.process(_peaks(2 * WINDOW_NS, [tau]))
+    assert stage.last_feedforward[0] == pytest.approx(np.sign(tau) * reach * omega_max * abs(dtau), rel=1e-2)
+    # without the reach, the fixed bound of 4e-4 s/s
+    stage = ServoStage(dataclasses.replace(config, compensation_reach=None), init=TdoaInit(0, [tau], [1.0], [0.0], 40))
+    stage.process(_peaks(WINDOW_NS, [tau]))
+    stage.tracker = _FastSource(tau, rate=np.sign(tau) * 1.0)
+    stage.process(_peaks(2 * WINDOW_NS, [tau]))
+    assert stage.last_feedforward[0] == pytest.approx(np.sign(tau) * 4e-4)

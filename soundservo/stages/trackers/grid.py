@@ -42,6 +42,9 @@ class GridConfig(Settings):
     rate_diffusion: float = setting(
         2.2, paper=2.2, unit="samples/s^1.5", ge=0, help="Random walk of the own rate (samples/s^1.5)."
     )
+    rate_jump: float = setting(
+        0.0, paper=0.0, unit="1/s", ge=0, help="Jumps of the own rate to any value per s (a walker starts; 0: none)."
+    )
     sigma: float = setting(0.7, paper=0.7, unit="samples", gt=0, help="Width of one peak's likelihood (samples).")
     contrast: float = setting(
         5.0, paper=5.0, ge=0, help="c in a peak's likelihood 1 + c score^2 exp(-d^2 / 2 sigma^2) (1: maybe clutter)."
@@ -131,6 +134,9 @@ class _Grid:
             bt = _gauss_matrix(self.t.size, sig_t).T
             bv = _gauss_matrix(self.v.size, sig_v)
             bv /= bv.sum(axis=0, keepdims=True)  # columns sum to 1: no rate mass is lost
+            if c.rate_jump > 0:
+                jump = -np.expm1(-c.rate_jump * dt)  # P(at least one jump in dt), a Poisson process
+                bv = (1.0 - jump) * bv + jump / self.v.size  # a jump lands on any rate alike
             self._blur_cache = {dt: (bv, bt)}  # one dt in practice (fixed windows); keep one
         return self._blur_cache[dt]
 

@@ -214,3 +214,42 @@ def test_per_source_gate_with_one_source_is_the_window_gate(seed: int) -> None:
         t = Tracker([0.0], config("default", grid={"gate_confidence": 0.4, "gate_per_source": per_source}))
         tracks.append([(s.tdoa[0], s.measured[0]) for s in (t.step(p, None, DT) for p in peaks)])
     assert tracks[0] == tracks[1]
+
+
+def test_grid_rate_jump_spreads_that_share_of_the_rate_over_every_rate_cell() -> None:
+    """With no random walks, one prediction keeps each rate row's mass but for the jumps of a Poisson
+    process of rate lambda: P(jump in dt) = 1 - exp(-lambda dt), spread alike over the rate cells."""
+    from soundservo.stages.trackers.grid import GridConfig, _Grid
+
+    lam = 2.0
+    c = GridConfig(rate_jump=lam, diffusion=0.0, rate_diffusion=0.0)
+    g = _Grid(0.0, A, c, 1.0 / SAMPLE)
+    g.p = np.zeros_like(g.p)
+    row, col = g.v.size // 2 + 3, g.t.size // 2  # 3 samples/s, tau = 0: every row stays inside [-A, A]
+    g.p[row, col] = 1.0
+    g.predict(np.zeros(g.t.size), DT)
+    jump = 1.0 - np.exp(-lam * DT)
+    expected = np.full(g.v.size, jump / g.v.size)
+    expected[row] += 1.0 - jump
+    np.testing.assert_allclose(g.p.sum(axis=1), expected, rtol=1e-12)
+    # the mass moved by the rate it had over dt (3 samples/s; a jump changes the rate from then on)
+    means = (g.p * g.t[None, :]).sum(axis=1) / g.p.sum(axis=1)
+    np.testing.assert_allclose(means, g.v[row] * DT, atol=1e-12)
+
+
+def test_grid_rate_jump_takes_up_a_source_that_starts_fast_sooner() -> None:
+    """A source still at 0 for 2 s that then moves at 10 samples/s (a walker at 40 deg/s, 1.5 m away), the
+    fan's peak at 0 in every window: with jumps of the rate the track follows it within one sample sooner
+    and more often than with the random walk alone."""
+    n, start = 100, 38
+    k = np.arange(n)
+    truth = (np.maximum(k - start, 0) * DT * 10.0 * SAMPLE)[:, None]
+    truth = np.minimum(truth, 0.9 * A)
+    peaks = stream(truth, spurious=2, echo=None, jitter=0.2, seed=4)
+    share = {}
+    for lam in (0.0, 1.0):
+        cfg = config("default", grid={"max_rate": 16.0, "rate_jump": lam, "gate_confidence": None})
+        ok = within(run(Tracker([0.0], cfg), peaks), truth, 1.0)[start:, 0]
+        share[lam] = float(ok.mean())
+    assert share[1.0] > share[0.0] + 0.15, share  # measured 0.94 against 0.66
+    assert share[1.0] > 0.9, share
