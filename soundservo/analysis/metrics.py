@@ -44,12 +44,13 @@ Definitions (thresholds are fields of `Thresholds`):
   `lag_mean_deg`, `lag_p95_deg`: largest, mean and 95th-percentile error after convergence while a
   source moves.
   `lag_mean_reachable_deg`, `lag_p95_reachable_deg`: the same mean and 95th percentile, counting only
-  the samples where every source's angular rate seen from the robot is within the robot's limit
-  (`max_omega` of the run's parameters): the rate (rad/s, truth) of the source's direction from the
-  drive axle in the room frame, the turn rate that keeps facing it, by central differences of the
-  unwrapped angle over the truth samples. A target faster than the robot can turn is not a failure
-  of the law; the error while the robot catches up afterwards does count. `lag_reachable_fraction`:
-  the share of the moving samples after convergence that these two count.
+  the samples where every source is within the robot's reach: an ideal follower, a heading that
+  turns toward the source's direction from the drive axle (room frame, truth) at most `max_omega`
+  (the run's parameters) per second and knows it exactly, starting on it at the control start, is
+  within `reach_deg` of it. So a source whose angular rate seen from the robot exceeds max_omega is
+  not counted, nor the time any robot at that limit needs to catch up with it afterwards: that lag
+  is not a failure of the law. `lag_reachable_fraction`: the share of the moving samples after
+  convergence that these two count.
   `final_error_deg`: error at the last sample.
   `success`: 1 when it converged and the final error is under `converge_deg`, else 0 (the success
   of bench/bench_sim.py, whose paper-b also asks every final TDOA within one sample of tau*).
@@ -153,9 +154,9 @@ METRICS: dict[str, tuple[str, str]] = {
     "lag_max_deg": ("deg", "largest bearing error after convergence, a source moving"),
     "lag_mean_deg": ("deg", "mean bearing error after convergence, a source moving"),
     "lag_p95_deg": ("deg", "95th percentile of the bearing error after convergence, a source moving"),
-    "lag_mean_reachable_deg": ("deg", "mean bearing error after convergence, a source moving within max_omega"),
-    "lag_p95_reachable_deg": ("deg", "95th percentile of the same, a source moving within max_omega"),
-    "lag_reachable_fraction": ("", "share of the moving samples after convergence within max_omega"),
+    "lag_mean_reachable_deg": ("deg", "mean bearing error after convergence, a moving source within reach"),
+    "lag_p95_reachable_deg": ("deg", "95th percentile of the same, a moving source within a max_omega turn's reach"),
+    "lag_reachable_fraction": ("", "share of the moving samples after convergence within reach"),
     "final_error_deg": ("deg", "bearing error at the end"),
     "effort_u_m": ("m", "integral of |u| over time"),
     "effort_omega_deg": ("deg", "integral of |omega| over time"),
@@ -175,12 +176,14 @@ class Thresholds:
         converge_deg: bearing error below which the task counts as achieved (deg).
         hold_s: how long the error must stay below `converge_deg` (s).
         moving_speed: a source faster than this is moving (m/s).
+        reach_deg: a source is within reach while the ideal follower is within this of it (deg).
     """
 
     outlier_s: float = 1.0 / 16000.0
     converge_deg: float = 5.0
     hold_s: float = 1.0
     moving_speed: float = 0.01
+    reach_deg: float = 1.0
 
 
 def _arr(rows: list[Any], width: int | None = None, dtype: Any = np.float64) -> np.ndarray:
@@ -708,32 +711,37 @@ _REACHABLE = ("lag_mean_reachable_deg", "lag_p95_reachable_deg", "lag_reachable_
 _CONTROL = ["success", "converge_time_s", "steady_error_deg", *_LAG, *_REACHABLE, "final_error_deg"]
 
 
-def angular_rate(d: LogData, t: np.ndarray) -> np.ndarray | None:
-    """Per time t (ns), the largest |rate| (rad/s) over sources of each source's direction seen from the
-    robot's drive axle, in the room frame (truth): the turn rate that keeps facing it. Central
-    differences of the unwrapped angle over the truth samples, interpolated to t. None without the
-    robot's and the sources' truth poses."""
-    if d.robot_t.size < 2 or d.sources_t.size == 0:
+def ideal_lag(d: LogData, t: np.ndarray, max_omega: float) -> np.ndarray | None:
+    """Per time t (ns, ascending), the largest error (deg) over sources of an ideal follower of each: a
+    heading that starts on the source's direction from the drive axle (room frame, truth) at t[0] and
+    then turns toward it by at most max_omega (rad/s) times each step. None without the truth poses."""
+    if d.robot_t.size == 0 or d.sources_t.size == 0 or t.size == 0:
         return None
-    src = _held(d.robot_t, d.sources_t, d.sources)  # (n, k, 2) at the robot's samples
-    ok = np.isfinite(src).all(axis=(1, 2))
-    if np.count_nonzero(ok) < 2:
+    src = _held(t, d.sources_t, d.sources)  # (n, k, 2)
+    robot = _held(t, d.robot_t, d.robot)
+    if not (np.isfinite(src).all() and np.isfinite(robot).all()):
         return None
-    ts, src, robot = d.robot_t[ok] / 1e9, src[ok], d.robot[ok]
-    angle = np.unwrap(np.arctan2(src[..., 1] - robot[:, None, 1], src[..., 0] - robot[:, None, 0]), axis=0)
-    rate = np.max(np.abs(np.gradient(angle, ts, axis=0)), axis=1)
-    return np.interp(t / 1e9, ts, rate)
+    angle = np.arctan2(src[..., 1] - robot[:, None, 1], src[..., 0] - robot[:, None, 0])  # (n, k)
+    step = max_omega * np.diff(t, prepend=t[0]) / 1e9
+    heading, out = angle[0].copy(), np.zeros(t.size)
+    for i in range(t.size):
+        gap = np.remainder(angle[i] - heading + math.pi, 2 * math.pi) - math.pi
+        heading += np.clip(gap, -step[i], step[i])
+        out[i] = float(np.max(np.abs(gap - np.clip(gap, -step[i], step[i]))))
+    return np.degrees(out)
 
 
-def _reachable_lag(d: LogData, m: MetricResult, t: np.ndarray, norm: np.ndarray, sel: np.ndarray) -> None:
-    """The lag cells counting only the samples `sel` at which the sources are within the robot's turn rate."""
+def _reachable_lag(
+    d: LogData, m: MetricResult, t: np.ndarray, norm: np.ndarray, sel: np.ndarray, th: Thresholds
+) -> None:
+    """The lag cells counting only the samples `sel` at which the sources are within the robot's reach."""
     limit = d.parameter("max_omega")
-    rate = angular_rate(d, t)
-    if rate is None or not isinstance(limit, int | float):
-        why = "no robot and source truth poses" if rate is None else "no max_omega in the run's parameters"
+    ideal = ideal_lag(d, t, float(limit)) if isinstance(limit, int | float) else None
+    if ideal is None:
+        why = "no max_omega in the run's parameters" if not isinstance(limit, int | float) else "no truth poses"
         m.missing(why, *_REACHABLE)
         return
-    within = sel & (rate <= float(limit))
+    within = sel & (ideal <= th.reach_deg)
     m.set(lag_reachable_fraction=float(np.count_nonzero(within) / np.count_nonzero(sel)))
     if within.any():
         lag = norm[within]
@@ -774,7 +782,7 @@ def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
                 lag = norm[after & moving]
                 m.set(lag_max_deg=float(lag.max()), lag_mean_deg=float(lag.mean()),
                       lag_p95_deg=float(np.percentile(lag, 95)))  # fmt: skip
-                _reachable_lag(d, m, series.t, norm, after & moving)
+                _reachable_lag(d, m, series.t, norm, after & moving, th)
             m.missing("no source moved after convergence", *_LAG, *_REACHABLE)
     _motion(d, m)
 

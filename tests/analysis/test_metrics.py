@@ -291,6 +291,16 @@ def _passing_log(speed: float, offset: float, max_omega: float) -> tuple[list[Me
     return msgs, t, err
 
 
+def _ideal_within(t: np.ndarray, angle: np.ndarray, max_omega: float, tol_deg: float) -> np.ndarray:
+    """Written out independently: a heading on the unwrapped angle at t[0], then rate-limited toward it."""
+    heading, out = angle[0], []
+    for i in range(t.size):
+        dt = t[i] - t[i - 1] if i else 0.0
+        heading = min(max(angle[i], heading - max_omega * dt), heading + max_omega * dt)
+        out.append(math.degrees(abs(angle[i] - heading)) <= tol_deg)
+    return np.array(out)
+
+
 def test_reachable_lag_counts_only_a_source_within_the_turn_rate():
     speed, offset, max_omega = 1.0, 0.8, 0.785
     msgs, t, err = _passing_log(speed, offset, max_omega)
@@ -299,8 +309,11 @@ def test_reachable_lag_counts_only_a_source_within_the_turn_rate():
     # exact geometry: a point passing at distance p with speed v turns at v p / (p^2 + s^2) seen from the axle
     s = speed * (t - 2.0)
     rate = speed * offset / (offset**2 + s**2)
-    within = rate <= max_omega  # abeam the source turns at 1.25 rad/s: out of reach for |s| < 0.6 m
-    assert 0 < within.sum() < t.size and np.min(np.abs(rate - max_omega)) > 0.01  # no sample on the edge
+    angle = np.arctan2(offset, s)  # 158 deg down to 22 deg, seen from the axle at the origin: no wrap
+    within = _ideal_within(t, angle, max_omega, 1.0)
+    first_out = int(np.argmax(rate > max_omega))  # abeam it turns at 1.25 rad/s: out of reach for |s| < 0.6 m
+    assert within[:first_out].all() and not within[first_out:].all()  # in reach until the rate exceeds the
+    assert 0 < within.sum() < np.count_nonzero(rate <= max_omega)  # limit, then out while the follower catches up
     assert m["converge_time_s"] == 0.0
     assert m["lag_mean_deg"] == pytest.approx(err.mean())
     assert m["lag_mean_reachable_deg"] == pytest.approx(err[within].mean())

@@ -88,7 +88,8 @@ def test_fast_target_walks_near_the_robots_turn_rate_beside_a_weaker_talker() ->
     speed = np.linalg.norm(np.gradient(pos, t, axis=0), axis=1)
     moving = speed > 0.5
     assert np.max(speed) < 1.0 + 1e-6 and np.mean(np.abs(speed[moving] - 1.0) < 0.01) > 0.97  # 1 m/s, corners
-    assert 1.05 < np.min(np.linalg.norm(pos - axle, axis=1)) and np.max(np.linalg.norm(pos - axle, axis=1)) < 1.55
+    ranges = np.linalg.norm(pos - axle, axis=1)
+    assert np.min(ranges) > 1.05 and np.max(ranges) < 1.55
     assert np.median(rate[moving]) == pytest.approx(38.0, abs=3.0)  # about 38 deg/s seen from the robot
     beyond = np.mean(rate[moving] > math.degrees(s.robot.max_omega))
     assert 0.0 < beyond < 0.15  # one stretch faster than the robot can turn
