@@ -28,6 +28,8 @@ Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario
     term-no-ego: the default law with equation 21 driven by the command (the tracker without ego_*);
              ff-paper-gain, floor-only, term+floor, default+i, no-shrink, default+ahead: the parts
              of the law one at a time;
+    fast:    for a target near the robot's turn rate (FAST: the grid's rate jumps, the term bounded by
+             what a max_omega turn gives, no fade on the rate's spread, no shrink, compensation_ahead);
     first-still: the default with the two-source first step still (init_cluster.turn = 0, before its
              turn in place); first-best, first-onset-0.5: earlier first-step rules;
     anything else is read as options on the default, `key=value;table.key=value` (a key without a
@@ -38,8 +40,8 @@ Seeds: `--seeds 1000-1039` (or 1000:1040, as `soundservo sim --seeds`). Settings
 0-39; report on a disjoint set (the README's table: --seeds 1000-1039).
 
 Run: python -m bench.bench_sim [--seeds 1000-1039] [--jobs 2] [--duration S]
-[--scenarios paper-a,paper-b] [--variants default,paper] [--details] (40 seeds x 3 scenarios x 2
-variants: about 15 min on 2 cores).
+[--scenarios paper-a,paper-b] [--variants default,paper] [--details] (40 seeds x 4 scenarios x 2
+variants: about 20 min on 2 free cores).
 """
 
 from __future__ import annotations
@@ -84,6 +86,14 @@ _LAW = {
 # equation 21 driven by the command (the paper's, and the tracker before the moving-target law)
 EGO_OFF = {"ego_latency": 0.0, "ego_accel_u": None, "ego_accel_omega": None}
 
+# a target near the robot's turn rate (fast-target): rate jumps in the grid, the term bounded by what
+# a max_omega turn gives, not faded on the rate's spread nor shrunk, letting go ahead of the source
+FAST = {
+    "track": {"grid": {"max_rate": 16.0, "rate_jump": 1.0}},
+    "servo": {"compensation_reach": 1.0, "compensation_sigma": None, "compensation_shrink": False,
+              "compensation_ahead": 3e-5},
+}  # fmt: skip
+
 # name -> (preset, function of the scenario name giving option tables on top of the scenario)
 VARIANTS: dict[str, tuple[str | None, Any]] = {
     "default": (None, lambda scenario: {}),
@@ -91,6 +101,7 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
     "law-off-no-ego": (None, lambda scenario: {"servo": LAW_OFF, "track": EGO_OFF}),
     "term-no-ego": (None, lambda scenario: {"track": EGO_OFF}),
+    "fast": (None, lambda scenario: FAST),
     # the first step: the paper's selection of the K best-scored clusters, and longer listening
     "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
     "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
