@@ -1,7 +1,7 @@
 """Bench: the simulated closed loop over seeds, the paper's settings against the default preset.
 
-For each shipped scenario (paper-a, paper-b, hard-behind) and each variant, the `--seeds` are run
-with `soundservo sim` machinery (one log each, in a temporary folder, two at a time with
+For each shipped scenario (paper-a, paper-b, hard-behind, fast-target; others by name) and each variant,
+the `--seeds` are run with `soundservo sim` machinery (one log each, in a temporary folder, two at a time with
 analysis.batch.map_logs) and measured from the simulator's truth with analysis.metrics:
 
     success: converged (|bearing error| < 5 deg held 1 s) and the final error under 5 deg; for
@@ -9,6 +9,9 @@ analysis.batch.map_logs) and measured from the simulator's truth with analysis.m
     converge: time to converge (s), median over the seeds that converged;
     lag mean / lag p95: bearing error while the source moves, after convergence (deg; the paper
              reports under 10 deg, our goal is under 5), mean over seeds of each run's mean / 95th pct;
+    reach p95: the same 95th percentile counting only the times the source's angular rate seen from
+             the robot is within its max_omega (analysis.metrics' lag_p95_reachable_deg), mean over
+             seeds; reach max: the largest of the runs' values (fast-target's goal is every run under 10);
     tdoa err: final |true TDOA - tau*| (us), median over seeds and sources (paper-b's goal);
     wall/sim: wall time over simulated time of one run (speed; must be <= 1/3).
 
@@ -25,6 +28,8 @@ Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario
     term-no-ego: the default law with equation 21 driven by the command (the tracker without ego_*);
              ff-paper-gain, floor-only, term+floor, default+i, no-shrink, default+ahead: the parts
              of the law one at a time;
+    fast:    for a target near the robot's turn rate (FAST: the grid's rate jumps, the term bounded by
+             what a max_omega turn gives, no fade on the rate's spread, no shrink, compensation_ahead);
     first-still: the default with the two-source first step still (init_cluster.turn = 0, before its
              turn in place); first-best, first-onset-0.5: earlier first-step rules;
     anything else is read as options on the default, `key=value;table.key=value` (a key without a
@@ -35,8 +40,8 @@ Seeds: `--seeds 1000-1039` (or 1000:1040, as `soundservo sim --seeds`). Settings
 0-39; report on a disjoint set (the README's table: --seeds 1000-1039).
 
 Run: python -m bench.bench_sim [--seeds 1000-1039] [--jobs 2] [--duration S]
-[--scenarios paper-a,paper-b] [--variants default,paper] [--details] (40 seeds x 3 scenarios x 2
-variants: about 15 min on 2 cores).
+[--scenarios paper-a,paper-b] [--variants default,paper] [--details] (40 seeds x 4 scenarios x 2
+variants: about 20 min on 2 free cores).
 """
 
 from __future__ import annotations
@@ -81,6 +86,14 @@ _LAW = {
 # equation 21 driven by the command (the paper's, and the tracker before the moving-target law)
 EGO_OFF = {"ego_latency": 0.0, "ego_accel_u": None, "ego_accel_omega": None}
 
+# a target near the robot's turn rate (fast-target): rate jumps in the grid, the term bounded by what
+# a max_omega turn gives, not faded on the rate's spread nor shrunk, letting go ahead of the source
+FAST = {
+    "track": {"grid": {"max_rate": 16.0, "rate_jump": 1.0}},
+    "servo": {"compensation_reach": 1.0, "compensation_sigma": None, "compensation_shrink": False,
+              "compensation_ahead": 3e-5},
+}  # fmt: skip
+
 # name -> (preset, function of the scenario name giving option tables on top of the scenario)
 VARIANTS: dict[str, tuple[str | None, Any]] = {
     "default": (None, lambda scenario: {}),
@@ -88,6 +101,7 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     **{name: (None, lambda scenario, law=law: {"servo": law}) for name, law in _LAW.items()},
     "law-off-no-ego": (None, lambda scenario: {"servo": LAW_OFF, "track": EGO_OFF}),
     "term-no-ego": (None, lambda scenario: {"track": EGO_OFF}),
+    "fast": (None, lambda scenario: FAST),
     # the first step: the paper's selection of the K best-scored clusters, and longer listening
     "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
     "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),
@@ -165,7 +179,8 @@ def measure(job: SimJob) -> dict[str, Any]:
     Path(job.output).unlink()
     return {
         "converge": v["converge_time_s"], "final": v["final_error_deg"], "lag_mean": v["lag_mean_deg"],
-        "lag_p95": lag_p95, "tdoa_err": None if err_us is None else err_us.tolist(),
+        "lag_p95": lag_p95, "reach_p95": v["lag_p95_reachable_deg"],
+        "tdoa_err": None if err_us is None else err_us.tolist(),
         "speed": wall / simulated if simulated > 0 else math.nan,
     }  # fmt: skip
 
@@ -193,6 +208,8 @@ def summarise(rows: list[dict[str, Any]], scenario: str) -> dict[str, float]:
         "converge": _median([r["converge"] for r in rows]),
         "lag_mean": _mean([r["lag_mean"] for r in rows]),
         "lag_p95": _mean([r["lag_p95"] for r in rows]),
+        "reach_p95": _mean([r["reach_p95"] for r in rows]),
+        "reach_max": max((r["reach_p95"] for r in rows if r["reach_p95"] is not None), default=math.nan),
         "tdoa_err": _median([e for r in rows if r["tdoa_err"] for e in r["tdoa_err"]]),
         "speed": _median([r["speed"] for r in rows]),
     }
@@ -204,7 +221,7 @@ def main() -> None:
     ap.add_argument("--variants", default="default,paper")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--duration", type=float, default=None, help="simulated seconds [each scenario's]")
-    ap.add_argument("--scenarios", default="paper-a,paper-b,hard-behind")
+    ap.add_argument("--scenarios", default="paper-a,paper-b,hard-behind,fast-target")
     ap.add_argument("--details", action="store_true", help="also print one row per run")
     args = ap.parse_args()
     names = args.scenarios.split(",")
@@ -230,19 +247,23 @@ def main() -> None:
             print(key, o.value)
     seeds = f"seeds {seeds_text(args.seeds)}"
     print(f"{len(args.seeds)} seeds per scenario and variant ({seeds}), {len(jobs)} runs in {elapsed:.0f} s\n")
-    print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | tdoa err us | wall/sim |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | reach p95 deg | reach max deg "
+          "| tdoa err us | wall/sim |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         s = {p: summarise(results.get((name, p), []), name) for p in variants}
         for p in variants:
             r = s[p]
             print(f"| {name} | {p} | {r['success']:.0%} | {r['converge']:.2f} | {r['lag_mean']:.1f} | "
-                  f"{r['lag_p95']:.1f} | {r['tdoa_err']:.0f} | {r['speed']:.3f} |")  # fmt: skip
+                  f"{r['lag_p95']:.1f} | {r['reach_p95']:.1f} | {r['reach_max']:.1f} | {r['tdoa_err']:.0f} | "
+                  f"{r['speed']:.3f} |")  # fmt: skip
         for base in ("paper", "law-off"):
             if "default" in s and base in s:
                 ratio = {k: s["default"][k] / s[base][k] if s[base][k] else math.nan for k in s[base]}
                 cells = " | ".join(
-                    f"{ratio[k]:.2f}" for k in ("success", "converge", "lag_mean", "lag_p95", "tdoa_err", "speed")
+                    f"{ratio[k]:.2f}"
+                    for k in ("success", "converge", "lag_mean", "lag_p95", "reach_p95", "reach_max", "tdoa_err",
+                              "speed")
                 )
                 print(f"| {name} | default/{base} | {cells} |")
 
