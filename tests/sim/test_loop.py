@@ -3,6 +3,7 @@ asserted from the simulator's truth, not from the controller's own view."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import pytest
 
 from soundservo.log import topics
 from soundservo.log.reader import LogReader
-from soundservo.sim.loop import SimRun
+from soundservo.sim.loop import SimRun, desired_from_goal_pose, sim_config
 from soundservo.sim.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "data" / "scenarios"
@@ -65,8 +66,6 @@ def test_same_seed_same_log(tmp_path):
     a = list(SimRun(s, duration=1.0).messages())
     b = list(SimRun(s, duration=1.0).messages())
     assert len(a) == len(b) and all(x == y for x, y in zip(a, b, strict=True))
-    import dataclasses
-
     c = list(SimRun(dataclasses.replace(s, seed=7), duration=1.0).messages())
     assert any(x != y for x, y in zip(a, c, strict=False))  # another seed: another start heading, noise
 
@@ -127,10 +126,21 @@ def test_paper_a_keeps_facing_the_walking_source():
     assert np.percentile(lag, 95) < 15.0 and lag.mean() < 6.0, (np.percentile(lag, 95), lag.mean())
 
 
-def test_paper_b_reaches_tau_star_from_a_good_init():
+@pytest.fixture(scope="module")
+def paper_b():
+    """paper-b with its tau* filled in: init-cluster at the goal pose, computed once for this module's two
+    35 s runs (SimRun computes it the same way, with the same config, when the scenario leaves it out)."""
+    s = load_scenario(SCENARIOS / "paper-b.toml")
+    assert s.task.desired_tdoa is None  # taken from the goal pose, as the runs below would take it
+    config = sim_config(s)
+    desired = desired_from_goal_pose(s, config.tdoa, config.init_cluster, 48000)
+    return dataclasses.replace(s, task=dataclasses.replace(s.task, desired_tdoa=desired))
+
+
+def test_paper_b_reaches_tau_star_from_a_good_init(paper_b):
     """paper-b's tracker and control law with the preset: started on the true TDOAs, the robot ends
     with every true TDOA within one sample (62.5 us) of tau*, tau* taken at the goal pose."""
-    s = load_scenario(SCENARIOS / "paper-b.toml")
+    s = paper_b
     start = tuple(np.sort(s.true_tdoa(s.start_pose(), 0.0)))
     run = SimRun(s, duration=35.0, initial_tdoa=start)
     truth = [m.record for m in run.messages() if m.topic == "/sim/truth/tdoa"]
@@ -139,11 +149,11 @@ def test_paper_b_reaches_tau_star_from_a_good_init():
     assert final.desired[0] == pytest.approx(-final.desired[1], abs=30e-6)  # tau1* = -tau2*
 
 
-def test_paper_b_reaches_its_goal_with_its_own_init():
+def test_paper_b_reaches_its_goal_with_its_own_init(paper_b):
     """The whole loop: the init at the start pose takes a reflection cluster for the bursts here
     (seed 1: +454 us where the bursts are at -586 us); the motion-consistency test moves the track
     onto them while the robot approaches, and the true TDOAs end within one sample of tau*."""
-    s = load_scenario(SCENARIOS / "paper-b.toml")
+    s = paper_b
     truth = [m.record for m in SimRun(s, duration=35.0).messages() if m.topic == "/sim/truth/tdoa"]
     assert np.all(np.abs(truth[-1].tdoa - truth[-1].desired) < 62.5e-6), (truth[-1].tdoa - truth[-1].desired) * 1e6
 
