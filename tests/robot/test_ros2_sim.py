@@ -20,15 +20,21 @@ from tests.robot.ros2_peer import HANG, in_netns, netns_env
 
 ROOT = Path(__file__).resolve().parents[2]
 A = 0.31 / 343
+# The test's additions to the README's chain: a short world, and (a loaded machine starts three Pythons
+# and DDS discovery slowly) as long a wait for the first odometry as the world's for its controller.
+TEST_ONLY = (" --duration 6", " --connect-timeout 60")
 CHAIN = ("soundservo sim data/scenarios/paper-a.toml --serve-ros2 --duration 6 -o - | soundservo tdoa - -o - | "
-         "soundservo servo - --robot ros2 --desired 0 -o {out}")  # fmt: skip
+         "soundservo servo - --robot ros2 --desired 0 --connect-timeout 60 -o {out}")  # fmt: skip
 
 
 def test_the_readme_shows_the_chain_this_test_runs() -> None:
     text = (ROOT / "README.md").read_text()
     block = re.search(r"```\n(pip install[^\n]*)\n(soundservo sim [^`]*--serve-ros2[^`]*)```", text)
     assert block, "the README's ROS 2 chain is missing"
-    assert " ".join(block.group(2).split()) == CHAIN.replace(" --duration 6", "").format(out="run.mcap")
+    chain = CHAIN
+    for option in TEST_ONLY:
+        chain = chain.replace(option, "")
+    assert " ".join(block.group(2).split()) == chain.format(out="run.mcap")
 
 
 @in_netns
