@@ -1,17 +1,20 @@
-"""Bench: come to the speaker and stop 1 m in front of it, by ear, on `approach.toml`.
+"""Bench: come to the speaker and stop 1 m in front of it, by ear, on the approach scenarios.
 
 Each seed is one closed-loop run of the simulator (its own random start heading, noise and tail
-draws), 3 m from the speaker; s* and tau* come from a recording simulated at the goal pose. Measured
-from the simulator's truth at the end of the run: the range from the pair's midpoint M to the speaker
-and the bearing of the speaker seen from M.
+draws); s* comes from a recording simulated at the scenario's goal pose. The scenarios (--scenarios,
+names in data/scenarios or paths): approach (the paper-a room, the speaker 3 m away), approach-far
+(9 x 7 m, RT60 1.1 s, 5 dB SNR, 3.5 m away), approach-talker (approach plus a competing talker 6 dB
+weaker and a dishwasher). Measured from the simulator's truth at the end of the run: the range from
+the pair's midpoint M to the speaker and the bearing of the speaker seen from M.
 
-    success: |range - 1 m| <= 0.25 m and |bearing| <= 5 deg at the end (the target: >= 90 %);
+    success: |range - 1 m| <= 0.2 m and |bearing| <= 5 deg at the end (the target: >= 95 % in
+             approach, >= 90 % in the other two); "0.25": the same within 0.25 m;
     range err: |range - goal| at the end (m), median and 90th percentile over the seeds;
     bearing: |bearing| at the end (deg), median and 90th percentile;
-    t reach: first time within 0.25 m and 5 deg (s), median over the seeds that got there.
+    t reach: first time within 0.2 m and 5 deg (s), median over the seeds that got there.
 
-Variants are option layers on top of the scenario (`--set table.key=value`, repeatable: each --variant
-is a name followed by its settings), e.g.
+Variants are option layers on top of the scenario (each --variant is a name followed by its
+`table.key=value` settings), e.g.
 
     python -m bench.bench_approach --seeds 0-7 --variant base --variant s05 distance.smoothing=0.5
 
@@ -39,7 +42,9 @@ from soundservo.sim.loop import SimRun
 from soundservo.sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-GOAL_M, RANGE_TOL, BEARING_TOL = 1.0, 0.25, 5.0
+GOAL_M, RANGE_TOL, BEARING_TOL = 1.0, 0.2, 5.0
+LOOSE_TOL = 0.25  # m: the tolerance the bench counted before (a second column)
+SCENARIOS = ("approach", "approach-far", "approach-talker")
 
 
 def layer(settings: list[str]) -> dict[str, dict[str, Any]]:
@@ -72,12 +77,39 @@ def run_one(args: tuple[str, int, dict[str, dict[str, Any]], float | None]) -> d
     return {
         "seed": seed, "range": ell, "bearing": beta, "reach": reach, "wall": time.perf_counter() - t0,
         "ok": abs(ell - GOAL_M) <= RANGE_TOL and abs(beta) <= BEARING_TOL, "s_star": run.config.distance.desired,
+        "loose": abs(ell - GOAL_M) <= LOOSE_TOL and abs(beta) <= BEARING_TOL,
     }  # fmt: skip
+
+
+def scenario_path(name: str) -> str:
+    """A scenario name (data/scenarios/NAME.toml) or a path, as a path."""
+    path = ROOT / "data/scenarios" / f"{name}.toml"
+    return str(path) if path.is_file() else name
+
+
+def report(name: str, settings: list[str], rows: list[dict[str, Any]], details: bool) -> None:
+    """One table row for a variant's runs (and each run's line with `details`)."""
+    err = np.array([abs(r["range"] - GOAL_M) for r in rows])
+    bear = np.array([abs(r["bearing"]) for r in rows])
+    reach = [r["reach"] for r in rows if r["reach"] is not None]
+    ok, loose = sum(r["ok"] for r in rows), sum(r["loose"] for r in rows)
+    print(
+        f"{name:12} {ok:>3}/{len(rows):<4} {loose:>3}/{len(rows):<4} "
+        f"{np.median(err):8.2f} / {np.percentile(err, 90):5.2f}     "
+        f"{np.median(bear):8.1f} / {np.percentile(bear, 90):5.1f}     "
+        f"{np.median(reach) if reach else math.nan:6.1f}   {' '.join(settings)}"
+    )
+    if details:
+        for r in rows:
+            print(f"    seed {r['seed']:5d}: range {r['range']:.2f} m, bearing {r['bearing']:+6.1f} deg, "
+                  f"reach {r['reach']}, s* {r['s_star']:.2f} dB, wall {r['wall']:.0f} s")  # fmt: skip
+    sys.stdout.flush()
 
 
 def main() -> None:
     ap = BenchParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default=str(ROOT / "data/scenarios/approach.toml"))
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), metavar="NAME",
+                    help=f"scenario names in data/scenarios or paths [{' '.join(SCENARIOS)}]")  # fmt: skip
     add_seeds(ap, "0-7", "tuning 0-19, report 1000-1039")
     ap.add_argument("--duration", type=float, default=None, help="s (default: the scenario's)")
     ap.add_argument("--jobs", type=int, default=1)
@@ -86,27 +118,17 @@ def main() -> None:
     args = ap.parse_args()
     variants = args.variant or [["default"]]
     seeds: list[int] = args.seeds
-    print(f"scenario {Path(args.scenario).name}, seeds {seeds_text(seeds)}, goal {GOAL_M} m")
-    print(f"{'variant':12} {'success':>8} {'range err med/p90 (m)':>22} {'bearing med/p90 (deg)':>22} {'t reach':>8}")
-    for name, *settings in variants:
-        tables = layer(settings)
-        jobs = [(args.scenario, seed, tables, args.duration) for seed in seeds]
-        with ProcessPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(run_one, jobs))
-        err = np.array([abs(r["range"] - GOAL_M) for r in rows])
-        bear = np.array([abs(r["bearing"]) for r in rows])
-        reach = [r["reach"] for r in rows if r["reach"] is not None]
-        ok = sum(r["ok"] for r in rows)
-        print(
-            f"{name:12} {ok:>3}/{len(rows):<4} {np.median(err):10.2f} / {np.percentile(err, 90):5.2f}     "
-            f"{np.median(bear):10.1f} / {np.percentile(bear, 90):5.1f}     "
-            f"{np.median(reach) if reach else math.nan:6.1f}   {' '.join(settings)}"
-        )
-        if args.details:
-            for r in rows:
-                print(f"    seed {r['seed']:5d}: range {r['range']:.2f} m, bearing {r['bearing']:+6.1f} deg, "
-                      f"reach {r['reach']}, s* {r['s_star']:.2f} dB, wall {r['wall']:.0f} s")  # fmt: skip
-        sys.stdout.flush()
+    for scenario in args.scenarios:
+        path = scenario_path(scenario)
+        if not Path(path).is_file():
+            ap.error(f"no scenario {scenario!r} (a name in data/scenarios or a path)")
+        print(f"scenario {Path(path).name}, seeds {seeds_text(seeds)}, goal {GOAL_M} m")
+        print(f"{'variant':12} {'success':>8} {'0.25 m':>8} {'range err med/p90 (m)':>20} "
+              f"{'bearing med/p90 (deg)':>22} {'t reach':>8}")  # fmt: skip
+        for name, *settings in variants:
+            jobs = [(path, seed, layer(settings), args.duration) for seed in seeds]
+            with ProcessPoolExecutor(args.jobs) as pool:
+                report(name, settings, list(pool.map(run_one, jobs)), args.details)
 
 
 if __name__ == "__main__":
