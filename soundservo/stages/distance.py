@@ -80,6 +80,16 @@ class DistanceConfig(Settings):
     gate: float = setting(
         5e-5, paper=5e-5, unit="s", gt=0, help="Approach only while |tau - tau*| is below this (face first)."
     )
+    probe: bool = setting(
+        True, paper=False, help="Before driving, a small turn checks that the tracked TDOA moves as a source in front."
+    )
+    hold: float = setting(
+        3.0, paper=0.0, unit="s", ge=0,
+        help="At the goal: stop, average the feature this long, step to correct (0 = off).",
+    )
+    tolerance: float = setting(
+        0.3, paper=0.3, unit="dB", gt=0, help="Held: a mean |s - s*| within this stays; beyond it, a step corrects it."
+    )
 
     def validate(self) -> None:
         if len(self.band) != 2 or not self.band[0] < self.band[1]:

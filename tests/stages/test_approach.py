@@ -13,8 +13,15 @@ from hypothesis import strategies as st
 from soundservo.log.records import CmdVel, Distance, Message, TdoaInit, TdoaPeaks
 from soundservo.log.topics import DISTANCE, PEAKS
 from soundservo.model import RobotModel
-from soundservo.sim.geometry import bearing, exact_tdoa, mic_midpoint
-from soundservo.stages.approach import Approach, distance_interaction, distance_jacobian
+from soundservo.sim.geometry import bearing, exact_tdoa, mic_midpoint, robot_to_room
+from soundservo.stages.approach import (
+    PROBE_TURN,
+    Approach,
+    Phase,
+    distance_interaction,
+    distance_jacobian,
+    probe_verdict,
+)
 from soundservo.stages.distance import DistanceConfig
 from soundservo.stages.servo import ServoConfig, ServoStage
 
@@ -60,9 +67,13 @@ def test_interaction_matrix_signs_and_turn_invariance():
 
 
 def _loop(start: tuple[float, float, float], source: np.ndarray, goal: float, seconds: float = 40.0,
-          cfg: DistanceConfig | None = None, offset_db: float = 3.0) -> tuple[np.ndarray, ServoStage]:  # fmt: skip
+          cfg: DistanceConfig | None = None, offset_db: float = 3.0, lag: float = 0.0,
+          moving_db: float = 0.0) -> tuple[np.ndarray, ServoStage]:  # fmt: skip
     """The servo stage on exact geometry: one peak at the exact TDOA and the ideal feature per 53 ms window;
-    the robot integrates the command exactly (unicycle arcs). Returns the final pose and the stage."""
+    the robot integrates the command exactly (unicycle arcs). Returns the final pose and the stage.
+
+    `lag` (s): the feature passes a first-order low-pass of that time constant (the spectra's average);
+    `moving_db`: it reads that much lower while the robot drives (|u| > 0), as a moving pair hears it."""
     dt = 850 / 16000
     pose = np.array(start, dtype=np.float64)
     s_star = -20 * math.log10(goal) + offset_db  # an unknown offset s_0: the goal recording carries it
@@ -71,9 +82,13 @@ def _loop(start: tuple[float, float, float], source: np.ndarray, goal: float, se
     init = TdoaInit(0, np.array([tau0]), np.ones(1), np.zeros(1), 0)
     servo = ServoStage(ServoConfig(desired=(0.0,), inputs="omega"), init=init, distance=cfg)
     cmd = CmdVel(0.0, 0.0)
+    heard = feature(pose, source) + offset_db
+    keep = math.exp(-dt / lag) if lag > 0 else 0.0
     for k in range(1, round(seconds / dt)):
         t = round(k * dt * 1e9)
-        servo.process(Message(DISTANCE, t, Distance(t, feature(pose, source) + offset_db, 0.0, 0.0, 0.0)))
+        now = feature(pose, source) + offset_db - (moving_db if cmd.u != 0 else 0.0)
+        heard = keep * heard + (1 - keep) * now
+        servo.process(Message(DISTANCE, t, Distance(t, heard, 0.0, 0.0, 0.0)))
         tau = float(exact_tdoa(pose, source, D_X, D, C))
         for m in servo.process(Message(PEAKS, t, TdoaPeaks(t, [tau], [1.0], A))):
             if isinstance(m.record, CmdVel):
@@ -91,24 +106,91 @@ def _loop(start: tuple[float, float, float], source: np.ndarray, goal: float, se
     return pose, servo
 
 
-@pytest.mark.parametrize("heading_deg", [90.0, -30.0, 160.0, -120.0])
+# the range (m) that a feature error of `tolerance` dB is at 1 m, for the ideal feature: 20 / ln 10 dB per m
+_TOLERANCE_M = DistanceConfig().tolerance / (20 / math.log(10))
+
+
+@pytest.mark.parametrize("heading_deg", [-30.0, 160.0])  # and -90 (behind) below
 def test_closed_loop_on_exact_geometry_reaches_the_goal_distance_facing_the_speaker(heading_deg):
     source = np.array([3.0, 4.2])
     pose, servo = _loop((3.0, 1.2, math.radians(heading_deg)), source, goal=1.0, seconds=30.0)
     ell = float(np.linalg.norm(source - mic_midpoint(pose, D_X)))
-    assert ell == pytest.approx(1.0, abs=0.02)
+    assert abs(ell - 1.0) <= _TOLERANCE_M + 0.005  # held where the feature came within the tolerance
     assert abs(math.degrees(float(bearing(pose, source, D_X)))) < 1.0
-    assert servo.approach is not None and servo.approach.active
+    assert servo.approach is not None and servo.approach.active and servo.approach.phase is Phase.HOLD
+    assert servo.approach.verdicts == [1]  # one probe, which heard the speaker in front
+
+
+def test_moving_law_alone_converges_on_the_ideal_feature():
+    """hold = 0, probe off: the stacked law of the module doc, continuously."""
+    source = np.array([3.0, 4.2])
+    cfg = DistanceConfig(servo=True, desired=3.0, hold=0.0, probe=False)
+    pose, servo = _loop((3.0, 1.2, math.radians(60.0)), source, goal=1.0, seconds=25.0, cfg=cfg)
+    assert float(np.linalg.norm(source - mic_midpoint(pose, D_X))) == pytest.approx(1.0, abs=0.02)
+    assert servo.approach is not None and servo.approach.phase is Phase.DRIVE
 
 
 def test_closed_loop_backs_off_when_too_close():
     source = np.array([3.0, 4.2])
     pose, _ = _loop((3.0, 3.7, math.radians(80)), source, goal=1.5, seconds=20.0)
-    assert float(np.linalg.norm(source - mic_midpoint(pose, D_X))) == pytest.approx(1.5, abs=0.03)
+    assert float(np.linalg.norm(source - mic_midpoint(pose, D_X))) == pytest.approx(1.5, abs=1.5 * _TOLERANCE_M + 0.01)
+
+
+def test_hold_corrects_a_feature_that_lags_and_reads_low_while_moving():
+    """A 1 s lag and 1.5 dB low while driving: the moving law alone overshoots toward the speaker; the
+    hold measures the still feature and steps back to within the tolerance."""
+    source = np.array([3.0, 4.2])
+    start = (3.0, 1.2, math.radians(90.0))
+
+    def final_range(**cfg: float) -> float:
+        config = DistanceConfig(servo=True, desired=3.0, **cfg)
+        pose, _ = _loop(start, source, goal=1.0, seconds=30.0, cfg=config, lag=1.0, moving_db=1.5)
+        return float(np.linalg.norm(source - mic_midpoint(pose, D_X)))
+
+    moving = final_range(hold=0.0)
+    held = final_range()
+    assert moving < 1.0 - 0.1  # too close: the robot drove on a feature that read it farther than it was
+    assert abs(held - 1.0) <= _TOLERANCE_M + 0.01, held
+
+
+def _tau_change(pose: np.ndarray, source: np.ndarray) -> float:
+    """The exact TDOA (s) after the robot turns left in place by PROBE_TURN, minus before."""
+    turned = pose + np.array([0.0, 0.0, PROBE_TURN])
+    return float(exact_tdoa(turned, source, D_X, D, C) - exact_tdoa(pose, source, D_X, D, C))
+
+
+@settings(max_examples=60, deadline=None)
+@given(ell=st.floats(0.5, 5.0), beta=st.floats(-0.1, 0.1), th=st.floats(-math.pi, math.pi))  # beta: rad
+def test_probe_tells_front_behind_and_a_sound_on_the_robot(ell, beta, th):
+    """The verdict against the exact near-field geometry: the speaker near straight ahead, near straight
+    behind, and a fan carried by the robot (its TDOA turns with it)."""
+    pose = np.array([1.0, -2.0, th])
+    m = mic_midpoint(pose, D_X)
+    ahead = m + ell * np.array([math.cos(th + beta), math.sin(th + beta)])
+    behind = m + ell * np.array([math.cos(th + math.pi + beta), math.sin(th + math.pi + beta)])
+    assert probe_verdict(_tau_change(pose, ahead), A) == 1
+    assert probe_verdict(_tau_change(pose, behind), A) == -1
+    fan = robot_to_room(pose, np.array([-0.1, 0.0]))
+    turned = pose + np.array([0.0, 0.0, PROBE_TURN])
+    fan_change = float(exact_tdoa(turned, robot_to_room(turned, [-0.1, 0.0]), D_X, D, C)
+                       - exact_tdoa(pose, fan, D_X, D, C))  # fmt: skip
+    assert probe_verdict(fan_change, A) == 0
+
+
+def test_speaker_straight_behind_is_found_by_the_probe():
+    """tau = 0 from the start with the speaker behind: without the probe the robot drives away."""
+    source = np.array([3.0, 4.2])
+    start = (3.0, 1.2, math.radians(-90.0))  # the speaker exactly behind
+    pose, servo = _loop(start, source, goal=1.0, seconds=35.0)
+    assert float(np.linalg.norm(source - mic_midpoint(pose, D_X))) == pytest.approx(1.0, abs=_TOLERANCE_M + 0.005)
+    assert servo.approach is not None and servo.approach.verdicts == [-1, 1]
+    cfg = DistanceConfig(servo=True, desired=3.0, probe=False)
+    pose, _ = _loop(start, source, goal=1.0, seconds=10.0, cfg=cfg)
+    assert float(np.linalg.norm(source - mic_midpoint(pose, D_X))) > 4.0
 
 
 def test_robot_only_turns_until_it_faces_the_speaker():
-    law = Approach(DistanceConfig(servo=True, desired=0.0, gate=5e-5))
+    law = Approach(DistanceConfig(servo=True, desired=0.0, gate=5e-5, probe=False))
     law.observe(Distance(0, -10.0, 0, 0, 0))
     robot = RobotModel()
     from soundservo.stages.control import PaperGain, Task
