@@ -20,6 +20,11 @@ from soundservo.stages.distance import DistanceConfig, distance_of_signal
 __all__ = ["desired_distance", "goal_distance_feature", "still_recording"]
 
 _BLOCK = 2560  # samples rendered per call (one default TDOA window at 48 kHz)
+# s of the goal recording: the feature depends on what the voice says (its spectrum), and the run
+# hears any part of the looped signal, so s* averages over a whole loop of the shipped speech (13.9 s)
+# after the settle; a 4 s recording (2.5 s averaged) put s* 0.1-0.3 dB below the loop's mean.
+GOAL_SECONDS = 16.0
+GOAL_SETTLE = 1.5  # s dropped at the start, when the recursive averages still remember silence
 
 
 def still_recording(
@@ -46,7 +51,7 @@ def still_recording(
 
 def goal_distance_feature(
     scenario: Scenario, pose: tuple[float, float, float], config: DistanceConfig, *, rate: int = 48000,
-    seconds: float = 4.0, settle: float = 1.5,
+    seconds: float = GOAL_SECONDS, settle: float = GOAL_SETTLE,
 ) -> float:  # fmt: skip
     """s*: the distance feature (dB) measured on a recording at the goal `pose`, as tau* in paper-b.
 

@@ -14,6 +14,7 @@ from soundservo.errors import BadInput
 from soundservo.log.records import Distance
 from soundservo.pipeline import resolve_config
 from soundservo.sim.approach import desired_distance, still_recording
+from soundservo.sim.geometry import bearing, mic_midpoint
 from soundservo.sim.loop import SimRun, sim_config
 from soundservo.sim.scenario import load_scenario
 from soundservo.stages.distance import DistanceConfig, distance_of_signal
@@ -86,4 +87,35 @@ def test_run_logs_the_feature_and_takes_s_star_from_the_goal(approach):
     assert run.parameters()["distance"]["servo"] is True
     got = [m for m in run.messages() if isinstance(m.record, Distance)]
     assert len(got) >= 35 and all(m.topic == "/distance" for m in got)
+    assert run.servo.approach is not None and run.servo.approach.latest is not None
+
+
+@pytest.mark.parametrize("name", ["approach", "approach-far", "approach-talker"])
+def test_goal_pose_is_one_metre_in_front_of_the_speaker(name):
+    """goal_pose as approach.toml measures it: M 1 m from the speaker on the line from the start, facing it."""
+    s = load_scenario(SCENARIOS / f"{name}.toml")
+    goal = np.array(s.task.goal_pose)
+    np.testing.assert_allclose(goal, _facing(s, 1.0), atol=2e-3)
+    speaker = s.source_positions(0.0)[0]
+    assert math.dist(mic_midpoint(goal, s.robot.d_x), speaker) == pytest.approx(1.0, abs=2e-3)
+    assert abs(math.degrees(float(bearing(goal, speaker, s.robot.d_x)))) < 0.1
+    assert s.task.desired_tdoa == (0.0,) and sim_config(s).distance.servo is True
+
+
+def test_edge_rooms_are_what_their_headers_say():
+    far = load_scenario(SCENARIOS / "approach-far.toml")
+    assert (far.room.rt60, far.room.snr_db) == (1.1, 5.0)
+    assert 3.0 <= math.dist(far.robot.position, far.source_positions(0.0)[0]) <= 4.0
+    talker = load_scenario(SCENARIOS / "approach-talker.toml")
+    voice = [n for n in talker.noises if n.signal.path is not None and n.signal.path.suffix == ".wav"]
+    assert len(voice) == 1 and voice[0].level_db == -6.0 and len(talker.sources) == 1
+
+
+@pytest.mark.parametrize("name", ["approach-far", "approach-talker"])
+def test_edge_rooms_run(name):
+    """A short run of each (s* given, not measured, to keep it short): the feature flows, the robot turns."""
+    s = dataclasses.replace(load_scenario(SCENARIOS / f"{name}.toml"), seed=5)
+    run = SimRun(s, duration=1.5, layers=(("test", {"distance": {"desired": -3.0}}),))
+    got = [m.record.value for m in run.messages() if isinstance(m.record, Distance)]
+    assert len(got) >= 25 and np.isfinite(got).all()
     assert run.servo.approach is not None and run.servo.approach.latest is not None
