@@ -87,8 +87,8 @@ def scenario_path(name: str) -> str:
     return str(path) if path.is_file() else name
 
 
-def report(name: str, settings: list[str], rows: list[dict[str, Any]], details: bool) -> None:
-    """One table row for a variant's runs (and each run's line with `details`)."""
+def report(name: str, settings: list[str], rows: list[dict[str, Any]]) -> None:
+    """One table row for a variant's runs."""
     err = np.array([abs(r["range"] - GOAL_M) for r in rows])
     bear = np.array([abs(r["bearing"]) for r in rows])
     reach = [r["reach"] for r in rows if r["reach"] is not None]
@@ -99,11 +99,13 @@ def report(name: str, settings: list[str], rows: list[dict[str, Any]], details: 
         f"{np.median(bear):8.1f} / {np.percentile(bear, 90):5.1f}     "
         f"{np.median(reach) if reach else math.nan:6.1f}   {' '.join(settings)}"
     )
-    if details:
-        for r in rows:
-            print(f"    seed {r['seed']:5d}: range {r['range']:.2f} m, bearing {r['bearing']:+6.1f} deg, "
-                  f"reach {r['reach']}, s* {r['s_star']:.2f} dB, wall {r['wall']:.0f} s")  # fmt: skip
     sys.stdout.flush()
+
+
+def detail(r: dict[str, Any]) -> None:
+    """One run's line (printed as the run ends, with --details)."""
+    print(f"    seed {r['seed']:5d}: range {r['range']:.2f} m, bearing {r['bearing']:+6.1f} deg, "
+          f"reach {r['reach']}, s* {r['s_star']:.2f} dB, wall {r['wall']:.0f} s", flush=True)  # fmt: skip
 
 
 def main() -> None:
@@ -127,8 +129,13 @@ def main() -> None:
               f"{'bearing med/p90 (deg)':>22} {'t reach':>8}")  # fmt: skip
         for name, *settings in variants:
             jobs = [(path, seed, layer(settings), args.duration) for seed in seeds]
+            rows = []
             with ProcessPoolExecutor(args.jobs) as pool:
-                report(name, settings, list(pool.map(run_one, jobs)), args.details)
+                for row in pool.map(run_one, jobs):
+                    rows.append(row)
+                    if args.details:
+                        detail(row)
+            report(name, settings, rows)
 
 
 if __name__ == "__main__":

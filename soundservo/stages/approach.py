@@ -28,8 +28,8 @@ with the robot (its own fan) stays at tau = 0 whatever the robot does. So before
 faced for FACE_HOLD, the robot turns left by PROBE_TURN and stops: a source in front moves right, tau
 falls by about A sin(PROBE_TURN) (equation 21 with u = 0: dtau/dt = -nu (1 + D_x nu / (A l)) omega); a
 source behind moves the other way (its Jacobian has the opposite sign of nu), and the TDOA law, now off
-its unstable rear equilibrium, turns the robot round; a TDOA that does not move is no source in the
-room, and the robot turns half round (open loop) to hear the speaker elsewhere. Driving starts once a
+its unstable rear equilibrium, turns the robot round; a TDOA that does not move, twice in a row, is no
+source in the room, and the robot turns half round (open loop) to hear the speaker elsewhere. Driving starts once a
 probe saw a source in front (or after PROBE_TRIES probes, so that a run does not stand still forever).
 
 Arriving (`hold` > 0): the feature lags the range (its spectra average over `smoothing`) and reads low
@@ -37,8 +37,8 @@ while the robot moves, and one window of it is noisy, so the moving law alone st
 When the driving robot's feature comes within the tolerance of s* (or passes it) it stops (u = 0; the
 TDOA law keeps turning), forgets the motion for `smoothing`, and averages e_s over `hold`: a mean
 within the tolerance stays (the mean keeps averaging); beyond it the robot steps straight by the range
-the model gives for it, -mean / (20 kappa / (ln 10 l_hat)) m, at STEP_SPEED, and holds again; a step
-longer than STEP_MAX hands back to the moving law.
+the feature's measured fall gives for it, -mean / (20 STEP_SLOPE / (ln 10 l_hat)) m, at STEP_SPEED,
+and holds again; a step longer than STEP_MAX hands back to the moving law.
 """
 
 from __future__ import annotations
@@ -63,8 +63,12 @@ PROBE_TURN = math.radians(15.0)  # rad: the probe's turn, tau moves by A sin 15 
 PROBE_RATE = math.radians(30.0)  # rad/s while probing: a third of the Pioneer's limit, little overshoot
 PROBE_SETTLE = 0.6  # s still after the probe's turn (latency, acceleration, the tracker's lag)
 PROBE_SHARE = 0.4  # of the expected |delta tau|: the robot turns less than commanded (acceleration)
-PROBE_TRIES = 3  # probes before driving anyway
+PROBE_TRIES = 4  # probes before driving anyway
 STEP_SPEED = 0.1  # m/s of a correcting step
+# kappa of a correcting step's range: the DRR from the coherence falls about 2.8 dB per doubling near
+# 1 m (docs/benchmarks.md, "Distance"), kappa = 0.46, the ideal feature 6 dB (kappa = 1). Between the
+# two, a step corrects 0.66 of the error of the one and 1.43 of the other's: both converge.
+STEP_SLOPE = 0.7
 STEP_MAX = 0.5  # m: a longer correction goes back to the moving law
 
 
@@ -231,8 +235,9 @@ class Approach:
             return CmdVel(0.0, 0.0)
         after = float(np.mean(self._taus[-3:]))
         verdict = probe_verdict(after - self._taus[0], a)
+        again = verdict == 0 and self.verdicts[-1:] == [0]  # twice no source: turn round, once: probe again
         self.verdicts.append(verdict)
-        self._enter(Phase.TURN if verdict == 0 else Phase.FACE)
+        self._enter(Phase.TURN if again else Phase.FACE)
         return CmdVel(0.0, 0.0)
 
     def _hold(self, e_s: float, robot: RobotModel, turn_only: CmdVel) -> CmdVel:
@@ -246,7 +251,7 @@ class Approach:
         mean = self._sum / self._n
         if abs(mean) <= c.tolerance:
             return turn_only
-        forward = -mean / (c.slope * _DB / robot.l_hat)  # m: the model's range change for -mean dB
+        forward = -mean / (STEP_SLOPE * _DB / robot.l_hat)  # m: the range change that gives -mean dB
         if abs(forward) > STEP_MAX:
             self._enter(Phase.DRIVE)
             return turn_only
