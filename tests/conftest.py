@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from hypothesis import settings
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -25,6 +26,11 @@ from soundservo.log.records import (
 )
 from soundservo.log.schemas import schema_text
 from soundservo.log.writer import LogWriter
+
+# Hypothesis' per-example deadline (200 ms) is a clock: on a loaded CI machine it fails tests whose
+# code is right. The examples still run; only their timing is not judged (speed is bench/'s business).
+settings.register_profile("soundservo", deadline=None)
+settings.load_profile("soundservo")
 
 PAIR_A = 0.31 / 343  # s, the paper's pair
 
