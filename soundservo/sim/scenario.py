@@ -8,7 +8,8 @@ Layout of a scenario file (every key is listed in `data/scenarios/paper-a.toml`,
     [robot]   position (m), heading_deg (number or "random"), d_x, d, mic_height (m), max_u (m/s),
               max_omega_deg (deg/s), accel_u (m/s^2), accel_omega_deg (deg/s^2), latency (s)
     [[source]]  name, signal (a path relative to the file, or "bursts", "white", "fan", "ventilation"),
-                level_db, height (m), position (m), start_time (s: still until then)
+                level_db, height (m), position (m), start_time (s: still until then),
+                spurts ([on s, off s]: heard for on, then silent for off, repeated from t = 0)
       [[source.waypoint]]  position (m), speed (m/s, to reach it), pause (s, still there after)
     [[noise]]   name, kind ("fan", "ventilation", "white", "bursts") or signal (a path), level_db,
                 position (m), height (m), frame ("room" or "robot": a robot-frame noise moves with it)
@@ -44,7 +45,7 @@ from soundservo.errors import BadInput
 from soundservo.model import DEFAULT_MODEL
 from soundservo.sim.acoustics import Emitter, Renderer, RenderOptions, RoomModel
 from soundservo.sim.geometry import exact_tdoa
-from soundservo.sim.signals import NOISE_KINDS, LoopedSignal, file_signal
+from soundservo.sim.signals import NOISE_KINDS, LoopedSignal, file_signal, gated
 
 __all__ = [
     "Motion",
@@ -123,13 +124,20 @@ class SignalSpec:
 
 @dataclass(frozen=True)
 class SourceSpec:
-    """A target source: its signal, emitted level (dB), height (m) and motion in the room."""
+    """A target source: its signal, emitted level (dB), height (m) and motion in the room; `spurts`
+    (on s, off s): heard for on, then silent for off, repeated from t = 0 (None: always heard)."""
 
     name: str
     signal: SignalSpec
     level_db: float
     height: float
     motion: Motion
+    spurts: tuple[float, float] | None = None
+
+    def make(self, rate: int, seed: int) -> LoopedSignal:
+        """The signal it emits at `rate` (Hz), silent between spurts."""
+        signal = self.signal.make(rate, seed)
+        return signal if self.spurts is None else gated(signal, *self.spurts)
 
 
 @dataclass(frozen=True)
@@ -258,7 +266,7 @@ class Scenario:
     def renderer(self, *, rate: int = 48000, options: RenderOptions | None = None) -> Renderer:
         """A `Renderer` for this scenario; signals are drawn from the scenario seed."""
         sources = [
-            Emitter(s.signal.make(rate, _seed(self.seed, i)), s.level_db, s.height, None, False, True)
+            Emitter(s.make(rate, _seed(self.seed, i)), s.level_db, s.height, None, False, True)
             for i, s in enumerate(self.sources)
         ]
         noises = [
@@ -423,7 +431,11 @@ def _motion(t: _Table, room: RoomModel) -> Motion:
 def _source(t: _Table, i: int, room: RoomModel) -> SourceSpec:
     name = t.string("name", f"source{i}")
     sig = _signal(t, "signal", t.string("signal"))
-    spec = SourceSpec(name, sig, t.number("level_db", 0.0), _height(t, "height", 1.2, room), _motion(t, room))
+    spurts = t.vector("spurts", 2, None) if "spurts" in t.data else None
+    if spurts is not None and (spurts[0] <= 0 or spurts[1] < 0):
+        raise t.fail("spurts", f"must be [on > 0, off >= 0] s, got {list(spurts)}")
+    level, height = t.number("level_db", 0.0), _height(t, "height", 1.2, room)
+    spec = SourceSpec(name, sig, level, height, _motion(t, room), spurts)  # type: ignore[arg-type]
     t.done()
     return spec
 

@@ -1,4 +1,5 @@
-"""Source signals for the simulator: looped files, the paper's noise bursts, fan and ventilation noise.
+"""Source signals for the simulator: looped files, the paper's noise bursts, fan and ventilation noise,
+and a talker who pauses (a signal heard in spurts).
 
 Every signal is a `LoopedSignal`: one period of samples at the capture rate, read at any integer sample
 index (negative ones too, so that a room can be in steady state at t = 0). Every period is normalised to
@@ -21,9 +22,11 @@ from soundservo.errors import BadInput
 
 __all__ = [
     "NOISE_KINDS",
+    "GatedSignal",
     "LoopedSignal",
     "fan_noise",
     "file_signal",
+    "gated",
     "noise_bursts",
     "ventilation_noise",
     "white_noise",
@@ -57,6 +60,43 @@ class LoopedSignal:
     def samples(self, start: int, n: int) -> np.ndarray:
         """Samples start .. start + n - 1 (any integers), shape (n,)."""
         return np.take(self.period, np.arange(start, start + n), mode="wrap")
+
+
+_GATE_RAMP_S = 0.01  # s: a spurt fades in and out over this, so that a cut mid-word makes no click
+
+
+@dataclass(frozen=True, eq=False)
+class GatedSignal(LoopedSignal):
+    """A looped signal heard in spurts: `on` samples of it, then `off` samples of silence, repeated
+    from sample 0 (and before it). The signal runs on under the silence, as a talker's words would.
+
+    Each spurt fades in and out over `ramp` samples (raised cosine, inside the spurt). Its power while
+    heard is the looped signal's (unit), so a source's level is its level while it speaks.
+    """
+
+    on: int = 1
+    off: int = 0
+    ramp: int = 0
+
+    def samples(self, start: int, n: int) -> np.ndarray:
+        return super().samples(start, n) * spurt_gate(np.arange(start, start + n), self.on, self.off, self.ramp)
+
+
+def spurt_gate(i: np.ndarray, on: int, off: int, ramp: int) -> np.ndarray:
+    """The gain (0-1) at sample indices `i` of spurts of `on` samples every `on + off`, each faded in
+    and out over `ramp` samples (raised cosine)."""
+    phase = np.mod(i, on + off)
+    edge = np.minimum(phase, on - 1 - phase).astype(np.float64)  # samples to the nearer end of the spurt
+    r = max(1, min(ramp, on // 2))
+    g = 0.5 - 0.5 * np.cos(np.pi * np.clip((edge + 0.5) / r, 0.0, 1.0))
+    return np.where(phase < on, g, 0.0)
+
+
+def gated(signal: LoopedSignal, on_s: float, off_s: float) -> GatedSignal:
+    """`signal` heard for `on_s` s, then silent for `off_s` s, repeated from t = 0."""
+    on, off = max(1, round(on_s * signal.rate)), round(off_s * signal.rate)
+    ramp = round(_GATE_RAMP_S * signal.rate)
+    return GatedSignal(signal.period, signal.rate, f"{signal.name} (spurts)", on, off, ramp)
 
 
 def _unit_power(x: np.ndarray) -> np.ndarray:

@@ -156,6 +156,9 @@ _DELETE = object()
         ("source.0.position", [9.0, 1.0], r"\[source 1\] position: .*outside the room"),
         ("source.0.height", 4.0, r"\[source 1\] height: must be inside the room's height"),
         ("source.0.waypoint.1.speed", 0, r"\[source 1.waypoint 2\] speed: must be > 0"),
+        ("source.0.spurts", [4.0], r"\[source 1\] spurts: must be 2 numbers"),
+        ("source.0.spurts", [0.0, 3.0], r"\[source 1\] spurts: must be \[on > 0, off >= 0\] s"),
+        ("source.0.spurts", [4.0, -1.0], r"\[source 1\] spurts: must be \[on > 0, off >= 0\] s"),
         ("noise.0.kind", "jet", r"\[noise 1\] kind: must be 'bursts' or 'fan'"),
         ("noise.0.frame", "world", r"\[noise 1\] frame: must be 'room' or 'robot'"),
         ("task.desired_tdoa_us", [0.0, 1.0], r"\[task\] desired_tdoa_us: must be 1 numbers"),
@@ -242,3 +245,51 @@ def test_goal_pose_may_come_with_stated_tdoas() -> None:
     s = load_scenario(SCENARIOS / "approach.toml")
     assert s.task.desired_tdoa == (0.0,)
     assert s.task.goal_pose == pytest.approx((3.499, 3.269, math.radians(35.0)))
+
+
+# ------------------------------------------------------------------------------ the edge rooms
+
+
+def test_the_pausing_talker_is_silent_between_spurts_at_the_microphones() -> None:
+    """pauses.toml: 4 s heard, 3 s silent. Rendered (sources only, no noises, no sensor noise), the
+    microphones' level 1 s into a pause is the reverberation's tail, far under the level while heard."""
+    s = load_scenario(SCENARIOS / "pauses.toml")
+    assert s.sources[0].spurts == (4.0, 3.0)
+    quiet = replace(s, noises=(), room=replace(s.room, snr_db=200.0))
+    r, pose, rate = quiet.renderer(rate=16000, options=RenderOptions(tail_length=1.0)), s.start_pose(), 16000
+    y = r.render(0, 7 * rate, pose, s.source_positions(0.0))
+    heard, silent = np.mean(y[rate : 3 * rate] ** 2), np.mean(y[5 * rate : 7 * rate] ** 2)
+    assert 10 * np.log10(heard / silent) > 30.0  # RT60 0.58 s: 60 dB per 0.58 s, 1 s after the stop
+
+
+def test_the_competing_talker_is_a_noise_not_a_source_of_the_task() -> None:
+    """competing-talker.toml: one target (K = 1, one tau*); the other voice is a speech file in [[noise]]."""
+    s = load_scenario(SCENARIOS / "competing-talker.toml")
+    assert len(s.sources) == 1 and s.task.desired_tdoa == (0.0,)
+    other = next(n for n in s.noises if n.name == "other-talker")
+    assert other.signal.path is not None and other.signal.path.suffix == ".wav"
+    assert other.level_db == s.sources[0].level_db - 6.0
+
+
+EDGE = ("far-reverberant", "far-walking", "competing-talker", "pauses")
+
+
+@pytest.mark.parametrize("name", EDGE)
+def test_each_edge_room_runs_its_closed_loop(name: str) -> None:
+    """A second of each runs: every window gives its peaks and its truth."""
+    from soundservo.log.topics import PEAKS, TRUTH_TDOA
+    from soundservo.sim.loop import SimRun
+
+    topics = [m.topic for m in SimRun(load_scenario(SCENARIOS / f"{name}.toml"), duration=1.0).messages()]
+    assert topics.count(PEAKS) == topics.count(TRUTH_TDOA) >= 18
+
+
+def test_far_reverberant_is_the_edge_room() -> None:
+    """far-reverberant.toml: RT60 1.5 s, 0 dB SNR, 9 x 7 m, the talker 3.8-4.0 m away walking at 0.3 m/s."""
+    s = load_scenario(SCENARIOS / "far-reverberant.toml")
+    assert (s.room.rt60, s.room.snr_db, s.room.size[:2]) == (1.5, 0.0, (9.0, 7.0))
+    m = s.sources[0].motion
+    t = np.linspace(0.0, m.end_time, 2001)
+    ranges = np.hypot(*(m.position(t) - np.asarray(s.robot.position)).T)
+    assert ranges.min() > 3.79 and ranges.max() < 4.03
+    assert {w.speed for w in m.waypoints} == {0.3} and s.robot.heading is None
