@@ -27,7 +27,8 @@ CACHING = {  # the benches that keep rendered audio or responses, each with --ca
     "fit_confidence",
 }  # fmt: skip
 SEEDED = {
-    "bench_approach", "bench_calibrate", "bench_distance", "bench_first_step", "bench_sim", "bench_track", "bench_turn",
+    "bench_approach", "bench_calibrate", "bench_distance", "bench_edge", "bench_first_step", "bench_sim", "bench_track",
+    "bench_turn",
 }  # fmt: skip
 
 
