@@ -18,7 +18,11 @@ first step (the talker heard, the robot free to move):
              odometry and the track could give), the talker's motion left in;
     pooled M, plain: summed unshifted (what a longer context does);
     tracked: the servo's track within one sample of the truth;
-    init ok: the first step's TDOA within 2 samples of the truth at its end (share of runs);
+    still pooled: the correlations of the first step's windows (robot and talker still) summed: is the
+             best lag outside the tau = 0 zone within 2 samples of the truth? (share of runs);
+    init ok: the first step's TDOA within 2 samples of the truth at its end (share of runs); with
+             other first steps (`--first-steps`, [init_cluster] options, `tdoa.KEY=V` for the peaks it
+             is given) on the same run's first seconds (the robot is still until the first step ends);
     best / among with other front ends (`--front-ends`): the same run's audio through the TDOA stage
              with other [tdoa] settings (open loop: the robot moved as the default made it).
 
@@ -42,12 +46,14 @@ import numpy as np
 from bench.bench_sim import SCENARIOS, _parsed, _variant
 from bench.options import BenchParser, add_seeds, seeds_text
 from soundservo.analysis.batch import map_logs
-from soundservo.log.records import Audio, TdoaInit, TdoaPeaks, TdoaTrack
+from soundservo.log.records import Audio, Message, TdoaInit, TdoaPeaks, TdoaTrack
 from soundservo.log.topics import AUDIO, INIT, PEAKS, TRACK, TRUTH_ROBOT, TRUTH_TDOA
 from soundservo.pipeline import resolve_config
 from soundservo.sim.loop import SimRun
 from soundservo.sim.scenario import load_scenario
 from soundservo.stages._gcc import gcc_windows, pick_peaks
+from soundservo.stages.init_cluster import InitClusterStage
+from soundservo.stages.init_cluster.constants import ZERO_WIDTH
 from soundservo.stages.tdoa import StreamingResampler, TdoaConfig, tdoa_of_signal
 
 ONE_SAMPLE = 1.0 / 16000  # s
@@ -60,6 +66,7 @@ class Job:
     variant: str
     pool: tuple[int, ...]
     front_ends: tuple[str, ...] = ()
+    first_steps: tuple[str, ...] = ()
 
 
 @dataclass
@@ -75,6 +82,7 @@ class _Run:
     track: np.ndarray  # (W,) the track's TDOA (s), NaN before the first step is done
     config: Any
     init_error: float  # |first step's TDOA - truth| (s) when it was found
+    init_truth: float  # the truth (s) when it was found
 
 
 def _run(job: Job) -> tuple[_Run, Any]:
@@ -83,7 +91,7 @@ def _run(job: Job) -> tuple[_Run, Any]:
     layers = ((f"variant {job.variant}", options(job.scenario)),)
     sim = SimRun(scenario, layers=layers, preset=preset)
     audio, peaks, truth, poses, times, track = [], [], [], [], [], []
-    tau, pose, t, tracked, init_error = math.nan, (math.nan,) * 3, math.nan, math.nan, math.nan
+    tau, pose, t, tracked, init_error, init_truth = math.nan, (math.nan,) * 3, math.nan, math.nan, math.nan, math.nan
     for m in sim.messages():
         r = m.record
         if m.topic == AUDIO and isinstance(r, Audio):
@@ -94,7 +102,7 @@ def _run(job: Job) -> tuple[_Run, Any]:
         elif m.topic == TRUTH_ROBOT:
             pose = (r.x, r.y, r.theta)  # type: ignore[union-attr]
         elif m.topic == INIT and isinstance(r, TdoaInit) and r.tdoa.size:
-            init_error = abs(float(r.tdoa[0]) - tau)
+            init_error, init_truth = abs(float(r.tdoa[0]) - tau), tau
         elif m.topic == TRACK and isinstance(r, TdoaTrack):
             tracked = float(r.tdoa[0])
             track[-1] = tracked  # the track of the window just logged
@@ -105,7 +113,7 @@ def _run(job: Job) -> tuple[_Run, Any]:
             times.append(t)
             track.append(math.nan)
     run = _Run(np.concatenate(audio), rate, peaks, np.asarray(truth), np.asarray(poses), np.asarray(times),
-               np.asarray(track), sim.config, init_error)  # fmt: skip
+               np.asarray(track), sim.config, init_error, init_truth)  # fmt: skip
     return run, scenario
 
 
@@ -151,6 +159,39 @@ def _front_end(text: str) -> TdoaConfig:
     return resolve_config((f"front end {text}", {"tdoa": table})).tdoa
 
 
+def _still_pooled(corr: np.ndarray, lags: np.ndarray, run: _Run) -> float:
+    """1.0 when the summed correlation of the windows before the first track peaks, outside the tau = 0
+    zone, within 2 samples of the truth then; else 0.0."""
+    first = int(np.argmax(np.isfinite(run.track)))
+    total = corr[:first].sum(axis=0)
+    total[np.abs(lags) <= ZERO_WIDTH / 16000] = -np.inf
+    return float(abs(lags[int(np.argmax(total))] - run.init_truth) <= 2 * ONE_SAMPLE)
+
+
+def _first_step(run: _Run, text: str) -> float:
+    """|TDOA - truth| (s) of the first step with `text`'s options, on the run's audio and peaks
+    (recomputed when `tdoa.KEY=V` options are given), fed as the stage reads a log."""
+    tables: dict[str, dict[str, Any]] = {"init_cluster": {}, "tdoa": {}}
+    for part in filter(None, text.split(";")):
+        key, value = part.split("=", 1)
+        table, _, name = key.rpartition(".")
+        tables[table or "init_cluster"][name] = _parsed(value)
+    cfg = resolve_config((f"first step {text}", tables))
+    peaks = run.peaks if not tables["tdoa"] else tdoa_of_signal(run.audio / 32768.0, run.rate, cfg.tdoa)
+    stage = InitClusterStage(cfg.init_cluster)
+    frame = run.audio.shape[0] // max(1, len(run.peaks))  # the audio of one window (its blocks)
+    out: list[Message] = []
+    for i, p in enumerate(peaks):
+        block = run.audio[i * frame : (i + 1) * frame]
+        if AUDIO in stage.topics:
+            out += stage.process(Message(AUDIO, p.stamp, Audio(p.stamp, run.rate, block)))
+        out += stage.process(Message(PEAKS, p.stamp, p))
+        if out:
+            break
+    init = next((m.record for m in out if isinstance(m.record, TdoaInit)), None)
+    return abs(float(init.tdoa[0]) - run.init_truth) if init is not None and init.tdoa.size else math.inf
+
+
 def _hits(peaks: list[TdoaPeaks], truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per window: the best peak within one sample of the truth; the truth within one sample of a peak."""
     pairs = list(zip(peaks, truth, strict=False))
@@ -187,11 +228,14 @@ def measure(job: Job) -> dict[str, Any]:
         "margin": float(np.median((r_true - r_else)[sel])),
         "tracked": float(np.mean(np.abs(run.track - truth)[sel] <= ONE_SAMPLE)),
         "init ok": float(run.init_error <= 2 * ONE_SAMPLE),
+        "still pooled": _still_pooled(corr, lags, run),
     }  # fmt: skip
     for m in job.pool:
         out[f"exact{m}"] = _pooled_hits(corr, lags, truth, exact, sel, m)
         out[f"odom{m}"] = _pooled_hits(corr, lags, truth, odometry, sel, m) if m > 1 else out[f"exact{m}"]
         out[f"plain{m}"] = _pooled_hits(corr, lags, truth, lambda w, k: 0.0, sel, m) if m > 1 else out[f"exact{m}"]
+    for text in job.first_steps:
+        out[f"fs {text}"] = float(_first_step(run, text) <= 2 * ONE_SAMPLE)
     for text in job.front_ends:
         peaks = tdoa_of_signal(run.audio / 32768.0, run.rate, _front_end(text))[: len(run.peaks)]
         b, a = _hits(peaks, truth[: len(peaks)])
@@ -207,16 +251,18 @@ def main() -> None:
     ap.add_argument("--pool", default="1,5,10,20", help="windows pooled by the oracle, comma-separated")
     ap.add_argument("--variant", default="default", help="options on the default, as bench_sim's variants")
     ap.add_argument("--front-ends", default="", help="[tdoa] options, ';' within one, ',' between them")
+    ap.add_argument("--first-steps", default="", help="[init_cluster] options (tdoa.KEY=V: its peaks), as --front-ends")
     args = ap.parse_args()
     pool = tuple(int(v) for v in args.pool.split(","))
     names = args.scenarios.split(",")
     front_ends = ("", *filter(None, args.front_ends.split(",")))  # "": the default, as a check
-    jobs = [Job(n, s, args.variant, pool, front_ends) for n in names for s in args.seeds]
+    first_steps = ("", *filter(None, args.first_steps.split(",")))
+    jobs = [Job(n, s, args.variant, pool, front_ends, first_steps) for n in names for s in args.seeds]
     t0 = time.monotonic()
     outcomes = map_logs(measure, jobs, jobs=args.jobs, label="bench_edge")
     print(f"{len(args.seeds)} seeds per scenario (seeds {seeds_text(args.seeds)}), variant {args.variant}, "
           f"{len(jobs)} runs in {time.monotonic() - t0:.0f} s\n")  # fmt: skip
-    cols = ["best", "among", "visible", "margin", "tracked", "init ok"]
+    cols = ["best", "among", "visible", "margin", "tracked", "init ok", "still pooled"]
     pooled = [f"{k}{m}" for m in pool if m > 1 for k in ("exact", "odom", "plain")]
     print("| scenario | windows | " + " | ".join(cols + pooled) + " |")
     print("|---|" + "---:|" * (1 + len(cols) + len(pooled)))
@@ -239,6 +285,11 @@ def main() -> None:
         for text in front_ends:
             b, a = (np.mean([r[f"fe {text}"][i] for r in rows]) for i in (0, 1))
             print(f"| {name} | {text or 'default (recomputed)'} | {b:.3f} | {a:.3f} |")
+    print("\n| scenario | first step ([init_cluster] on the default) | within 2 samples |\n|---|---|---:|")
+    for name in names:
+        rows = [o.value for job, o in zip(jobs, outcomes, strict=True) if job.scenario == name and o.ok]
+        for text in first_steps:
+            print(f"| {name} | {text or 'default (recomputed)'} | {np.mean([r[f'fs {text}'] for r in rows]):.3f} |")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Simulation scenarios: a TOML file read into frozen, validated dataclasses.
 
-Layout of a scenario file (every key is listed in `data/scenarios/paper-a.toml`, with comments):
+Layout of a scenario file (every key is listed in `data/scenarios/paper-a.toml`, with comments; a
+source that pauses, `spurts`, in `pauses.toml`):
 
     seed = 1                      # one seed for every random draw (heading, signals, noise, tail)
     description = "..."
