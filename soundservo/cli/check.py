@@ -35,7 +35,7 @@ _TICK = 0.05  # s between two commands when no sound card paces the check
     type=SECONDS,
     default=4.0,
     show_default=True,
-    help="Seconds to clap or speak on the robot's left side.",
+    help="Seconds to clap on the robot's left side.",
 )
 @click.option(
     "--countdown",
@@ -55,7 +55,7 @@ def command(input: str | None, device: str | None, robot_spec: str | None, move:
     The sound card (LOG, '-' for a stream, or --device): it opens at 48 kHz with the two channels of
     [capture] channels; per channel its level, clipping, DC offset and background noise floor; a dead
     channel or two identical ones; the pair's coherence on the background. Then the channel order:
-    when told, clap or speak on the robot's LEFT side (a source on the left gives tau > 0). The robot
+    when told, clap a few times on the robot's LEFT side (a source on the left gives tau > 0). The robot
     (--robot): it connects, its identity, battery and motors; with --move, after a countdown, a 20 deg
     turn left and a 10 cm move forward at low speed, compared with its odometry, and the stop. Exit
     status 1 when a line fails.

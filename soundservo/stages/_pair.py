@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.fft import irfft, rfft
 
-__all__ = ["AGREE", "PairTdoa", "agreement", "frames_of", "pair_correlation", "pair_tdoa", "refine_peak"]
+__all__ = ["AGREE", "PairTdoa", "agreement", "densest", "frames_of", "pair_correlation", "pair_tdoa", "refine_peak"]
 
 FRAME = 1024  # samples (21 ms at 48 kHz): short enough for a clap, long enough for the band's low end
 BAND = (200.0, 20000.0)  # Hz: below, room modes and fans; the coherence weighting drops empty bins
@@ -97,3 +97,14 @@ def agreement(taus: np.ndarray) -> tuple[float, float]:
         return 0.0, 0.0
     med = float(np.median(t))
     return med, float(np.mean(np.abs(t - med) <= AGREE))
+
+
+def densest(taus: np.ndarray) -> tuple[float, float]:
+    """(median tau s of the largest group of `taus` within AGREE of one of them, that group's share):
+    as `agreement`, but a few reflections' TDOAs do not pull the centre off the source's."""
+    t = np.asarray(taus, dtype=np.float64)
+    if t.size == 0:
+        return 0.0, 0.0
+    near = np.abs(t[:, None] - t[None, :]) <= AGREE
+    best = near[int(np.argmax(near.sum(axis=1)))]
+    return float(np.median(t[best])), float(np.mean(best))

@@ -1,7 +1,7 @@
 """The rig's pre-flight check: the sound card, the channel order and the robot's response (docs/design.md, "The rig").
 
 `CheckStage` listens to `/audio` on a timeline of its own clock (the audio's): `quiet` s of background
-(noise floor, DC, the pair's coherence), then `prompt` s during which the user claps or speaks on the
+(noise floor, DC, the pair's coherence), then `prompt` s during which the user claps (or speaks) on the
 robot's LEFT side (tau = t_right - t_left > 0 expected), then, when asked, a countdown and a small turn
 and move of the robot, whose odometry it compares with what it commanded. `verdicts()` gives one line
 per finding: ok, warning or fail, with the fix in words. Pure: the caller prints the prompts
@@ -20,13 +20,15 @@ from scipy.signal import coherence
 from soundservo.errors import BadInput
 from soundservo.log.records import Audio, CmdVel, Message, Odometry
 from soundservo.log.topics import AUDIO, CMD_VEL, ODOM, TF
-from soundservo.stages._pair import agreement, frames_of, pair_tdoa
+from soundservo.stages._pair import densest, frames_of, pair_tdoa
 
-__all__ = ["CheckPlan", "CheckStage", "Verdict", "robot_verdicts", "sound_verdicts"]
+__all__ = ["CheckPlan", "CheckStage", "Verdict", "onsets", "robot_verdicts", "sound_verdicts"]
 
 _NS = 1_000_000_000
 FULL_SCALE = 32768.0
 CLIP_FAIL = 1e-3  # share of samples at full scale above which a channel clips (a warning below, if any)
+CLIP_EVENTS = 3  # ... or this many frames clipped (a flat top: 2 samples in a row at full scale): every clap
+# or word clips, however short (one knock on the robot clips once)
 DEAD_DBFS = -80.0  # a channel quieter than this over the whole check carries nothing (1 LSB RMS: -90)
 DEAD_GAP_DB = 30.0  # ... or this far below the other channel
 DC_WARN = 0.01  # |mean| as a share of full scale
@@ -38,6 +40,12 @@ COHERENCE_WARN = 0.1
 AGREE_MIN = 0.3  # share of the prompt's loud windows that must agree on one TDOA: a sound both ears heard
 SIDE_MIN = 0.2  # |tau| / A below which the prompt's sound came from ahead or behind, not the side
 MAX_SPACING = 1.0  # m: lags searched for the prompt's TDOA
+ONSET_FRAME = 0.005  # s: the frames in which a clap's or a word's start is looked for
+ONSET_JUMP_DB = 12.0  # dB above the background before it: an onset (a clap rises 20-40 dB within a frame)
+ONSET_BACKGROUND = 0.15  # s of frames before an onset whose median is its background
+ONSET_GAP = 0.15  # s: one onset per clap (its echoes and flutter are not new onsets)
+ONSET_WINDOW = 0.0107  # s of audio per onset's TDOA: the direct sound and the floor's, little of the room
+ONSETS_MIN = 3  # onsets needed before they are believed over the loud windows
 _FRAME = 0.02  # s: frames of the level statistics
 
 Status = Literal["ok", "warning", "fail"]
@@ -100,13 +108,29 @@ def _frame_dbfs(x: np.ndarray, n: int) -> np.ndarray:
     return 20 * np.log10(np.maximum(np.sqrt(np.mean(f**2, axis=1)), 1e-12))
 
 
+def _clipping(x: np.ndarray, rate: int) -> tuple[float, bool]:
+    """(share of the int16 samples `x` at full scale, whether the channel clips: that share above
+    CLIP_FAIL, or CLIP_EVENTS frames with a flat top, two samples in a row at full scale)."""
+    full = (x >= 32767) | (x <= -32768)
+    if not full.size:
+        return 0.0, False
+    flat = np.zeros(len(full), dtype=bool)
+    flat[1:] = full[1:] & full[:-1]
+    n = max(1, round(_FRAME * rate))
+    k = len(flat) // n
+    events = int(np.count_nonzero(flat[: k * n].reshape(k, n).any(axis=1))) if k else int(flat.any())
+    share = float(np.mean(full))
+    return share, share > CLIP_FAIL or events >= CLIP_EVENTS
+
+
 def _channel_verdicts(k: int, name: str, quiet: np.ndarray, prompt: np.ndarray, rate: int,
-                      other_dbfs: float) -> list[Verdict]:  # fmt: skip
+                      other_dbfs: float, other_clips: bool) -> list[Verdict]:  # fmt: skip
     both = np.concatenate([quiet, prompt])
     x = both / FULL_SCALE
     level = _dbfs(x)
     out = []
-    if level < DEAD_DBFS or level < other_dbfs - DEAD_GAP_DB:
+    # far below the other channel is dead, unless the other's gain is far too high (it clips)
+    if level < DEAD_DBFS or (level < other_dbfs - DEAD_GAP_DB and not other_clips):
         out.append(Verdict(f"{name}: signal", "fail", f"{level:.0f} dBFS",
                            f"channel {k} carries (almost) nothing: the microphone is unplugged, unpowered "
                            "(plug-in or phantom power) or muted in the mixer"))  # fmt: skip
@@ -116,8 +140,8 @@ def _channel_verdicts(k: int, name: str, quiet: np.ndarray, prompt: np.ndarray, 
         fix = "raise the input gain (alsamixer, pavucontrol) until speech peaks near -12 dBFS" if status != "ok" else ""
         peak = 20 * math.log10(max(float(np.max(np.abs(x))), 1e-12)) if x.size else -240.0
         out.append(Verdict(f"{name}: level", status, f"{p:.0f} dBFS RMS during the prompt, peak {peak:.0f} dBFS", fix))
-    clipped = float(np.mean((both >= 32767) | (both <= -32768))) if both.size else 0.0
-    if clipped > CLIP_FAIL:
+    clipped, clips = _clipping(both, rate)
+    if clips:
         out.append(Verdict(f"{name}: clipping", "fail", f"{clipped:.1%} of samples at full scale",
                            "lower the input gain (or move the microphone away from the loudspeaker)"))  # fmt: skip
     else:
@@ -161,8 +185,9 @@ def sound_verdicts(quiet: np.ndarray, prompt: np.ndarray, rate: int, *, a: float
         )
     ]
     levels = [_dbfs(np.concatenate([quiet[:, k], prompt[:, k]]) / FULL_SCALE) for k in (0, 1)]
+    clips = [_clipping(np.concatenate([quiet[:, k], prompt[:, k]]), rate)[1] for k in (0, 1)]
     for k, name in ((0, "left (0)"), (1, "right (1)")):
-        out += _channel_verdicts(k, name, quiet[:, k], prompt[:, k], rate, levels[1 - k])
+        out += _channel_verdicts(k, name, quiet[:, k], prompt[:, k], rate, levels[1 - k], clips[1 - k])
     both = np.concatenate([quiet, prompt]).astype(np.float64)
     corr = float(np.corrcoef(both[:, 0], both[:, 1])[0, 1]) if both.std(axis=0).min() > 0 else 0.0
     same = corr > IDENTICAL
@@ -187,15 +212,61 @@ def _coherence_verdict(quiet: np.ndarray, rate: int) -> Verdict:
                    if low else "")  # fmt: skip
 
 
-def _order_verdict(prompt: np.ndarray, rate: int, *, a: float, c: float) -> Verdict:
-    n = round(0.085 * rate)  # windows of 85 ms; the loudest ones are the clap or the voice, not the pauses
+def onsets(x: np.ndarray, rate: int) -> np.ndarray:
+    """Sample indices where a clap or a word starts in `x` (n, 2): an ONSET_FRAME whose energy (both
+    channels) stands ONSET_JUMP_DB above the median of the ONSET_BACKGROUND s before it, at most one per
+    ONSET_GAP s."""
+    from scipy.ndimage import median_filter
+
+    n = max(1, round(ONSET_FRAME * rate))
+    k = len(x) // n
+    if k < 3:
+        return np.zeros(0, dtype=np.int64)
+    e = np.sum(x[: k * n].astype(np.float64).reshape(k, n, -1) ** 2, axis=(1, 2))
+    m = 2 * round(ONSET_BACKGROUND / ONSET_FRAME / 2) + 1  # odd: the median filter ends at the frame
+    background = median_filter(e, size=m, origin=m // 2, mode="nearest")  # frames i - m + 1 .. i
+    before = np.concatenate([[np.inf], background[:-1]])  # the background up to the previous frame
+    jumps = np.flatnonzero(e > before * 10 ** (ONSET_JUMP_DB / 10))
+    out: list[int] = []
+    for i in jumps:
+        if i >= m and (not out or (i * n - out[-1]) >= ONSET_GAP * rate):
+            out.append(int(i) * n)
+    return np.array(out, dtype=np.int64)
+
+
+def _onset_taus(prompt: np.ndarray, rate: int, max_tau: float) -> np.ndarray:
+    """The TDOA of each onset's first ONSET_WINDOW s (from half an ONSET_FRAME before it): the direct
+    sound, before the room's reflections pile up."""
+    n, pre = round(ONSET_WINDOW * rate), round(0.5 * ONSET_FRAME * rate)
+    out = []
+    for i in onsets(prompt, rate):
+        w = prompt[max(0, i - pre) : max(0, i - pre) + n] / FULL_SCALE
+        if len(w) == n:
+            out.append(pair_tdoa(frames_of(w, n), rate, max_tau).tau)
+    return np.array(out)
+
+
+def _window_taus(prompt: np.ndarray, rate: int, max_tau: float) -> np.ndarray:
+    """The TDOA of each loud 85 ms window (the louder half: the voice or a loudspeaker, not the pauses)."""
+    n = round(0.085 * rate)
     windows = [prompt[i : i + n] / FULL_SCALE for i in range(0, len(prompt) - n + 1, n)]
     if windows:
         energy = np.array([np.mean(w.astype(np.float64) ** 2) for w in windows])
         windows = [w for w, e in zip(windows, energy, strict=True) if e >= np.percentile(energy, 50)]
-    taus = np.array([pair_tdoa(frames_of(w), rate, MAX_SPACING / c).tau for w in windows])
-    tau, agree = agreement(taus)
-    value = f"tau = {tau * 1e6:+.0f} us ({agree:.0%} of the loud windows agree)"
+    return np.array([pair_tdoa(frames_of(w), rate, max_tau).tau for w in windows])
+
+
+def _order_verdict(prompt: np.ndarray, rate: int, *, a: float, c: float) -> Verdict:
+    # claps (and a word's start) are judged by their onsets, a steady sound by its loud windows; the one
+    # that agrees more is the sound both ears heard
+    by_onset = _onset_taus(prompt, rate, MAX_SPACING / c)
+    tau, agree = densest(_window_taus(prompt, rate, MAX_SPACING / c))
+    what = "loud windows"
+    if len(by_onset) >= ONSETS_MIN:
+        tau_o, agree_o = densest(by_onset)
+        if agree_o > agree:
+            tau, agree, what = tau_o, agree_o, f"{len(by_onset)} onsets"
+    value = f"tau = {tau * 1e6:+.0f} us ({agree:.0%} of the {what} agree)"
     if agree < AGREE_MIN:
         return Verdict(
             "channels: order",
@@ -332,7 +403,7 @@ class CheckStage:
         if self._rate:
             self._say("quiet", f"listening to the background for {p.quiet:g} s: keep quiet")
             if t >= p.quiet:
-                self._say("prompt", f"NOW: clap or speak on the robot's LEFT side, about 1 m away ({p.prompt:g} s)")
+                self._say("prompt", f"NOW: clap a few times on the robot's LEFT side, about 1 m away ({p.prompt:g} s)")
             if t >= p.quiet + p.prompt:
                 self._say("heard", "thank you")
         motions = p.motions()

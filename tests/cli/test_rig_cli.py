@@ -134,7 +134,7 @@ def test_check_of_a_sound_card_through_pulseaudio(pulse, tmp_path):  # noqa: F81
                              timeout=HANG)  # fmt: skip
     assert res.returncode == 0, res.stdout + res.stderr
     assert "the left microphone is channel 0" in res.stdout and "+250 us" in res.stdout
-    assert "NOW: clap or speak on the robot's LEFT side" in res.stderr
+    assert "NOW: clap a few times on the robot's LEFT side" in res.stderr
 
 
 def test_check_with_no_such_device_is_bad_input(pulse, tmp_path):  # noqa: F811
