@@ -27,7 +27,8 @@ CACHING = {  # the benches that keep rendered audio or responses, each with --ca
     "fit_confidence",
 }  # fmt: skip
 SEEDED = {
-    "bench_approach", "bench_calibrate", "bench_distance", "bench_first_step", "bench_sim", "bench_track", "bench_turn",
+    "bench_approach", "bench_calibrate", "bench_check", "bench_distance", "bench_first_step", "bench_sim",
+    "bench_track", "bench_turn",
 }  # fmt: skip
 
 
@@ -165,3 +166,11 @@ def test_a_digest_changes_with_each_part_and_each_files_content(tmp_path):
     g.write_text("x = 2\n")
     others.add(cache.digest({"rt60": 0.5}, [1, 2], np.arange(3), files=[g]))
     assert len(others) == 5 and base not in others
+
+
+def test_bench_check_scores_one_seed_right_on_every_rig():
+    """One seed through the bench's own path (render, the four rigs, the check): a real run, small."""
+    from bench.bench_check import RIGS, _one
+
+    out = _one(0)
+    assert all(out[rig]["right"] for rig in RIGS), {rig: out[rig]["failed"] for rig in RIGS}
