@@ -128,7 +128,7 @@ def _score(stage: CalibrateStage, run: dict) -> dict:
     err = fit.d / run["d"] - 1
     right = abs(err) <= 0.01 and fit.swapped == run["swapped"]
     return {"verdict": "right" if right else "wrong", "refused": None, "d_err": err, "d_x": fit.d_x,
-            "order": fit.swapped == run["swapped"]}  # fmt: skip
+            "d_x_sigma": fit.d_x_sigma, "order": fit.swapped == run["swapped"], "residual": fit.residual}  # fmt: skip
 
 
 def _one(args: tuple[int, float, float, str]) -> dict:
@@ -163,6 +163,7 @@ def main() -> None:
         help="the loudspeaker's signal: always noise, always speech, or speech in 2 of 3 runs (mixed)",
     )
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--verbose", action="store_true", help="print every run's D_x, not only the misses")
     args = ap.parse_args()
     seeds = args.seeds
     cases = [(s, d, rt, args.signal) for d in args.d for rt in args.rt60 for s in seeds]
@@ -179,8 +180,15 @@ def main() -> None:
         print(f"all, {label}: {n['right']}/{len(results)} right ({n['right'] / len(results):.1%}), "
               f"{n['refused']} refused, {n['wrong']} wrong")  # fmt: skip
     for o in results:
+        near, r = o["near"], o["run"]
+        if near.get("d_x") is not None and (args.verbose or abs(near["d_x"] - r["d_x"]) > 0.02):
+            print(f"D_x seed {r['seed']} d {r['d']} rt60 {r['rt60']}: {near['d_x']:.3f} +- {near['d_x_sigma']:.3f} m "
+                  f"for {r['d_x']:.3f} (d error {near['d_err']:+.2%}, "
+                  f"residual {near['residual'] * 1e6:.1f} us)")  # fmt: skip
+        if near.get("refused") is None and near.get("d_x") is None and args.verbose:
+            print(f"D_x seed {r['seed']} d {r['d']} rt60 {r['rt60']}: not claimed (residual "
+                  f"{near['residual'] * 1e6:.1f} us)")  # fmt: skip
         if o["far"]["refused"] is not None:
-            r = o["run"]
             print(f"refused seed {r['seed']} d {r['d']} rt60 {r['rt60']}: {o['far']['refused']}")
 
 

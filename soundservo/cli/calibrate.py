@@ -206,7 +206,7 @@ def rig_toml(fit: Any, config: Any, *, source_distance: float | None, source_hei
 def _why_no_d_x(fit: Any) -> str:
     if not fit.exact:
         return "give --source-distance"
-    return "the turn did not pin it down"
+    return fit.d_x_why or "the turn did not pin it down"
 
 
 def _write_atomic(path: str, text: str) -> None:

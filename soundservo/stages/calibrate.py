@@ -32,7 +32,7 @@ import numpy as np
 from soundservo.errors import RunFailure
 from soundservo.log.records import Audio, CmdVel, Message, Odometry, TdoaPeaks
 from soundservo.log.topics import AUDIO, CMD_VEL, ODOM, PEAKS, TF
-from soundservo.stages._pair import UPSAMPLE, agreement, frames_of, pair_correlation, refine_peak
+from soundservo.stages._pair import BAND, UPSAMPLE, agreement, frames_of, pair_correlation, refine_peak
 
 __all__ = [
     "CalibrateStage",
@@ -52,13 +52,20 @@ STILL_Z_MIN = 5.0  # or: the still windows' mean GCC peaks this many robust sigm
 INLIERS_MIN = 0.6  # share of the heard windows the model must explain
 RESIDUAL_MAX = 20e-6  # s: RMS residual of the explained windows (about one sample at 48 kHz)
 D_SIGMA_MAX = 0.004  # relative standard error of d above which the fit is refused
-D_X_SIGMA_MAX = 0.01  # m: standard error of D_x above which D_x is not claimed
+D_X_SIGMA_MAX = 0.01  # m: standard error of D_x above which D_x is not claimed (the residuals' correlation
+# along the turn counted: a reflection's bias is smooth, not independent from window to window)
+D_X_RESIDUAL_MAX = 10e-6  # s: RMS residual above which D_x is not claimed: a misfit of half a sample bends the curve
+# as much as the near field's term does (d is still right: it rests on the whole curve, D_x on its bend)
+D_X_RANGE = (-0.5, 0.5)  # m: where the pair's midpoint can be on a robot (ahead of the axle > 0); outside, not claimed
+HALVES_MAX = 0.02  # relative difference of d fitted on each half of the turn above which the fit is refused: a
+# reflection that captured the curve over part of the turn bends it there
 NOMINAL_DISTANCE = 1.5  # m: the source's distance assumed when not given (the pair's own near field, (d/2l)^2,
 # then biases d by < 0.3 % for l in 1-3 m at d = 0.4 m, against about 1 % for the far-field sinusoid)
 TURN_MIN = math.radians(180)  # rad: a shorter turn cannot tell A from beta0
 HARMONIC2_MIN = math.radians(270)  # rad: the second harmonic is fitted only over this much turn
-WIDTH_MAX = 15e-6  # s: the direct peak's median width above which the source's band is too narrow (speech) to
-# keep the floor's reflection (same bearing, a TDOA cos(elevation) smaller) from pulling d low
+WIDTH_RATIO = 1.094  # the direct peak's median width, over a flat band's (`flat_band_width`), above which the
+# source's band is too narrow (speech) to keep the floor's reflection (same bearing, a TDOA cos(elevation)
+# smaller) from pulling d low: white noise's peaks are 1.0 of it, speech's 1.1-2 (15 us at 48 kHz)
 _OUTLIER_K = 3.0  # residuals beyond this many robust standard deviations are reflections
 _OUTLIER_FLOOR = 5e-6  # s: never call a residual below this an outlier (a quarter sample)
 
@@ -99,6 +106,8 @@ class TurnFit:
         offset: constant inter-channel delay tau_0 (s). residual: RMS residual of the inliers (s).
         windows: windows fitted; inliers: those the model explains. turn: the range turned (rad).
         exact: the exact geometry was fitted (the source's distance was given).
+        d_x_why: why D_x was not estimated ("" when it was, or when the distance was not given).
+        halves: d (m) fitted on the first and on the second half of the turn, D_x held.
     """
 
     d: float
@@ -115,6 +124,8 @@ class TurnFit:
     inliers: int
     turn: float
     exact: bool
+    d_x_why: str = ""
+    halves: tuple[float, float] | None = None
 
 
 def _design(theta: np.ndarray, harmonics: int) -> np.ndarray:
@@ -164,8 +175,8 @@ def _harmonic_fit(theta: np.ndarray, tau: np.ndarray, harmonics: int) -> tuple[d
 def _exact_fit(
     theta: np.ndarray, tau: np.ndarray, start: dict[str, float], *, distance: float, dz: float, c: float,
     d_x: float, with_d_x: bool,
-) -> tuple[np.ndarray, np.ndarray, float]:  # fmt: skip
-    """The exact geometry fitted to the inliers: params (d, beta0, tau_0[, D_x]), their sigmas, rms."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The exact geometry fitted to the inliers: params (d, beta0, tau_0[, D_x]), their sigmas, residuals (s)."""
     from scipy.optimize import least_squares
 
     def model(p: np.ndarray) -> np.ndarray:
@@ -176,7 +187,38 @@ def _exact_fit(
     sol = least_squares(lambda p: model(p) - tau, p0, x_scale=[0.01, 0.01, 1e-6, 0.01][: len(p0)])
     res = sol.fun
     cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(res @ res) / max(1, len(res) - len(p0))
-    return sol.x, np.sqrt(np.maximum(np.diag(cov), 0.0)), float(np.sqrt(np.mean(res**2)))
+    return sol.x, np.sqrt(np.maximum(np.diag(cov), 0.0)), np.asarray(res)
+
+
+def correlation_factor(res: np.ndarray) -> float:
+    """sqrt((1 + rho) / (1 - rho)), rho the lag-1 autocorrelation of the residuals in turn order (>= 0,
+    at most 0.95): how much a least-squares sigma that assumes independent residuals is too small (AR(1))."""
+    r = np.asarray(res, dtype=np.float64) - float(np.mean(res)) if len(res) > 2 else np.zeros(0)
+    den = float(r @ r)
+    rho = min(0.95, max(0.0, float(r[1:] @ r[:-1]) / den)) if den > 0 else 0.0
+    return math.sqrt((1 + rho) / (1 - rho))
+
+
+def _d_x_claim(value: float, sigma: float, rms: float) -> str:
+    """Why D_x = `value` +- `sigma` (m), from a fit of RMS residual `rms` (s), is not claimed, "" when it is."""
+    if rms > D_X_RESIDUAL_MAX:
+        return f"the turn's TDOAs miss the model by {rms * 1e6:.0f} us RMS, too much to read the near field's bend"
+    if sigma > D_X_SIGMA_MAX:
+        return f"its fit is too uncertain: +- {sigma * 100:.1f} cm"
+    if not D_X_RANGE[0] <= value <= D_X_RANGE[1]:
+        return f"its fit, {value:.2f} m, is off the robot"
+    return ""
+
+
+def _halves(theta: np.ndarray, tau: np.ndarray, start: dict[str, float], *, distance: float, dz: float, c: float,
+            d_x: float) -> tuple[float, float]:  # fmt: skip
+    """d (m) fitted on each half of the turn's range, D_x held at `d_x`."""
+    mid = 0.5 * (float(theta.min()) + float(theta.max()))
+    out = []
+    for part in (theta < mid, theta >= mid):
+        p, _, _ = _exact_fit(theta[part], tau[part], start, distance=distance, dz=dz, c=c, d_x=d_x, with_d_x=False)
+        out.append(float(p[0]))
+    return out[0], out[1]
 
 
 _GRID_A = 8  # coarse grid step of A, in correlation lags (1 / UPSAMPLE sample each)
@@ -213,6 +255,33 @@ def _pick(corr: np.ndarray, centre: np.ndarray, half: int) -> np.ndarray:
     return out
 
 
+_HARMONIC2_SHARE = 0.3  # the second harmonic searched up to this share of A: D_x / 2 l up to 0.3
+
+
+def _curve_sum(corr: np.ndarray, lags: np.ndarray) -> float:
+    """Sum over the rows of `corr` at `lags` (from each row's middle, rounded)."""
+    reach = corr.shape[1] // 2
+    idx = np.clip(np.rint(lags).astype(np.int64) + reach, 0, 2 * reach)
+    return float(corr[np.arange(len(corr)), idx].sum())
+
+
+def _with_harmonic2(theta: np.ndarray, corr: np.ndarray, a: float, beta: float) -> np.ndarray:
+    """The curve a sin(beta - theta) + b sin 2(beta - theta) (lags) whose b collects the most of `corr`,
+    then a and beta re-searched with that b: the near field's second harmonic (D_x / 2 l of A, same
+    beta0) bends the curve by more than the first grid's tolerance when D_x is large and the source near."""
+    def curve(a_: float, beta_: float, b_: float) -> np.ndarray:
+        return a_ * np.sin(beta_ - theta) + b_ * np.sin(2 * (beta_ - theta))
+
+    b = 0.0
+    for _ in range(3):  # coordinate ascent: b, then a and beta near the first grid's (b moves them)
+        b_values = np.arange(-_HARMONIC2_SHARE * a, _HARMONIC2_SHARE * a + 1, 2.0)
+        b = float(b_values[int(np.argmax([_curve_sum(corr, curve(a, beta, v)) for v in b_values]))])
+        grid = [(a + da, beta + db) for da in np.arange(-6 * _GRID_A, 6 * _GRID_A + 1, 2.0)
+                for db in np.linspace(-2.5 * _GRID_BETA, 2.5 * _GRID_BETA, 21)]  # fmt: skip
+        a, beta = grid[int(np.argmax([_curve_sum(corr, curve(a_, beta_, b)) for a_, beta_ in grid]))]
+    return curve(a, beta, b)
+
+
 def follow_curve(theta: np.ndarray, corr: np.ndarray, lag_step: float) -> np.ndarray:
     """The TDOA (s) of each window on the one curve tau = A sin(beta0 - theta) (+ harmonics) that
     collects the most correlation over all windows, NaN where a window has no peak near it.
@@ -237,6 +306,8 @@ def follow_curve(theta: np.ndarray, corr: np.ndarray, lag_step: float) -> np.nda
     s = _surface(theta, corr, fine_a, fine_b)
     ib, ia = np.unravel_index(int(np.argmax(s)), s.shape)
     centre = fine_a[ia] * np.sin(fine_b[ib] - theta)
+    if np.ptp(theta) >= HARMONIC2_MIN:
+        centre = _with_harmonic2(theta, corr, fine_a[ia], fine_b[ib])
     corr = corr_in
     picks = _pick(corr, centre, int(_PICK_WIDE * UPSAMPLE))
     ok = np.isfinite(picks)
@@ -255,11 +326,29 @@ def _peak_z(row: np.ndarray) -> float:
     return (float(row.max()) - med) / mad if mad > 0 else 0.0
 
 
+_CURVATURE_SPAN = 0.76  # of a flat band's peak width: the finite difference's step for the peak's curvature
+
+
+def flat_band_width(rate: int) -> float:
+    """The correlation peak's width (s), 1 / (2 pi f_rms), of a source flat over the pair's band
+    (`_pair.BAND`, up to the Nyquist frequency of `rate` Hz): 13.8 us at 44.1 or 48 kHz, 34 us at 16 kHz."""
+    lo, hi = BAND[0], min(BAND[1], 0.5 * rate)
+    f_rms = math.sqrt((hi**3 - lo**3) / (3.0 * (hi - lo)))
+    return 1.0 / (2 * math.pi * f_rms)
+
+
+def width_max(rate: int) -> float:
+    """The widest direct peak (s) a calibration at `rate` Hz accepts (WIDTH_RATIO of a flat band's)."""
+    return WIDTH_RATIO * flat_band_width(rate)
+
+
 def peak_width(corr: np.ndarray, tau: np.ndarray, lag_step: float) -> float:
     """Median width (s) of the windows' peaks at `tau` (s; NaN: none): sqrt(-g / g'') of each
-    correlation row g, g'' over +-half a sample; 1 / (2 pi B) for a band of RMS width B. NaN when no peak."""
+    correlation row g, g'' over +-_CURVATURE_SPAN of a flat band's width (half a sample at 48 kHz: the
+    same share of the peak at any rate); 1 / (2 pi B) for a band of RMS width B. NaN when no peak."""
     reach = corr.shape[1] // 2
-    h = UPSAMPLE // 2
+    rate = round(1.0 / (lag_step * UPSAMPLE))
+    h = max(1, round(_CURVATURE_SPAN * flat_band_width(rate) / lag_step))
     widths = []
     for row, t in zip(corr, tau, strict=True):
         if not np.isfinite(t):
@@ -322,11 +411,17 @@ def fit_turn(
     exact = distance is not None
     start = {**lin, "beta0": beta0, "offset": offset}
     with_d_x = harmonics == 2
-    p, s, rms = _exact_fit(theta[keep], sign * tau[keep], start, distance=distance or NOMINAL_DISTANCE, dz=dz, c=c,
-                           d_x=d_x, with_d_x=with_d_x)  # fmt: skip
+    geometry = {"distance": distance or NOMINAL_DISTANCE, "dz": dz, "c": c}
+    p, s, res = _exact_fit(theta[keep], sign * tau[keep], start, **geometry, d_x=d_x, with_d_x=with_d_x)
+    rms = float(np.sqrt(np.mean(res**2)))
     d, d_sigma, beta0, offset = float(p[0]), float(s[0]), _wrap(float(p[1])), float(p[2])
-    if with_d_x and exact and s[3] <= D_X_SIGMA_MAX:
-        d_x_fit, d_x_sigma = float(p[3]), float(s[3])
+    why = ""
+    if with_d_x and exact:
+        why = _d_x_claim(float(p[3]), float(s[3]) * correlation_factor(res), rms)
+        if not why:
+            d_x_fit, d_x_sigma = float(p[3]), float(s[3]) * correlation_factor(res)
+    if exact and not with_d_x:
+        why = f"the turn was less than {math.degrees(HARMONIC2_MIN):.0f} deg"
     if with_d_x and not exact:
         near = float(p[3]) / NOMINAL_DISTANCE  # only D_x / l is known without the distance
     a = d / c
@@ -335,8 +430,15 @@ def fit_turn(
             f"the fit is too uncertain (d = {d * 100:.1f} +- {d_sigma * 100:.2f} cm); "
             "turn slower, through 360 deg, with the source louder and nearer (1-2 m)"
         )
+    fitted = {"a": a, "beta0": beta0, "offset": offset}
+    halves = _halves(theta[keep], sign * tau[keep], fitted, **geometry, d_x=float(p[3]) if with_d_x else d_x)
+    if abs(halves[0] - halves[1]) > HALVES_MAX * d:
+        raise CalibrationRefused(
+            f"the two halves of the turn disagree on d ({halves[0] * 100:.1f} and {halves[1] * 100:.1f} cm): a "
+            "reflection took over part of the turn; move the source away from walls, nearer the robot (1-2 m)"
+        )
     return TurnFit(d, d_sigma, a, swapped, beta0, d_x_fit, d_x_sigma, near, offset, rms, heard, inliers, turn,
-                   exact)  # fmt: skip
+                   exact, why, halves)  # fmt: skip
 
 
 def _refuse_poor(inliers: int, windows: int, rms: float) -> None:
@@ -536,10 +638,11 @@ class CalibrateStage:
     def fit(self) -> TurnFit:
         """Fit the turn (see `fit_turn`); CalibrationRefused when the data do not support it."""
         theta, tau = self.samples()
-        if self.width > WIDTH_MAX:
+        widest = width_max(self._rate) if self._rate else math.inf
+        if self.width > widest:
             raise CalibrationRefused(
                 f"the source's sound is too narrow-band (its peaks are {self.width * 1e6:.0f} us wide, more than "
-                f"{WIDTH_MAX * 1e6:.0f}): the floor's reflection would bias d; play white noise instead of speech"
+                f"{widest * 1e6:.0f}): the floor's reflection would bias d; play white noise instead of speech"
             )
         return fit_turn(theta, tau, c=self.c, d_x=self.d_x, distance=self.distance, dz=self.dz,
                         stated_bearing=self.stated_bearing)  # fmt: skip

@@ -179,14 +179,107 @@ def _two_path_rows(theta, d, lowpass_hz, seed=0):
 def test_a_floor_reflection_gives_the_right_d_with_noise_and_a_refusal_with_a_narrow_band():
     """The trap: a reflection at the same bearing and a smaller TDOA. Broadband, the direct peak stands
     apart (d right); band-limited like speech the two merge, and the width test refuses."""
-    from soundservo.stages.calibrate import WIDTH_MAX, peak_width
+    from soundservo.stages.calibrate import peak_width, width_max
 
     theta = np.linspace(0, 2 * np.pi, 120)
     lag_step = 1.0 / (RATE * 8)
     wide = _two_path_rows(theta, 0.15, 20000.0)
     tau = follow_curve(theta, wide, lag_step)
-    assert peak_width(wide, tau, lag_step) < WIDTH_MAX
+    assert peak_width(wide, tau, lag_step) < width_max(RATE)
     fit = fit_turn(theta, tau, c=C, d_x=0.0, distance=1e3)
     assert fit.d == pytest.approx(0.15, rel=0.01)
     narrow = _two_path_rows(theta, 0.15, 4000.0)
-    assert peak_width(narrow, follow_curve(theta, narrow, lag_step), lag_step) > WIDTH_MAX
+    assert peak_width(narrow, follow_curve(theta, narrow, lag_step), lag_step) > width_max(RATE)
+
+
+def _band_rows(theta, d, lowpass_hz, rate, seed=0):
+    """Each window's GCC at `rate` Hz of noise low-passed at `lowpass_hz`, from bearing 0.4 rad."""
+    rng = np.random.default_rng(seed)
+    n = round(0.085 * rate) + 512
+    f = np.fft.rfftfreq(n, 1.0 / rate)
+    rows = []
+    for th in theta:
+        spec = np.fft.rfft(rng.standard_normal(n)) * (f <= lowpass_hz)
+        x = np.stack([_shifted(spec, f, 0.0, n), _shifted(spec, f, d / C * math.sin(0.4 - th), n)], axis=1)
+        rows.append(pair_correlation(frames_of(x[256:-256]), rate, 1.0 / C))
+    return np.array(rows)
+
+
+@pytest.mark.parametrize(("rate", "lowpass"), [(16000, 4000.0), (44100, 8000.0), (48000, 8000.0)])
+def test_the_width_test_scales_with_the_rate_noise_passes_and_a_narrow_band_does_not(rate, lowpass):
+    from soundservo.stages._pair import UPSAMPLE
+    from soundservo.stages.calibrate import flat_band_width, peak_width, width_max
+
+    theta = np.linspace(0, 2 * np.pi, 60)
+    step = 1.0 / (rate * UPSAMPLE)
+    white = _band_rows(theta, 0.2, rate, rate)
+    narrow = _band_rows(theta, 0.2, lowpass, rate)
+    measured = peak_width(white, follow_curve(theta, white, step), step)
+    assert measured == pytest.approx(flat_band_width(rate), rel=0.06) and measured < width_max(rate)
+    assert peak_width(narrow, follow_curve(theta, narrow, step), step) > width_max(rate)
+
+
+def test_flat_band_width_is_the_rms_frequencys():
+    from soundservo.stages.calibrate import flat_band_width
+
+    f = np.linspace(200.0, 8000.0, 200001)  # the band at 16 kHz: 200 Hz to Nyquist
+    assert flat_band_width(16000) == pytest.approx(1 / (2 * np.pi * np.sqrt(np.mean(f**2))), rel=1e-4)
+    assert flat_band_width(44100) == flat_band_width(48000)  # the band tops at 20 kHz
+
+
+def test_the_correlation_factor_of_ar1_residuals():
+    from soundservo.stages.calibrate import correlation_factor
+
+    rng = np.random.default_rng(2)
+    e = rng.standard_normal(20000)
+    x = np.zeros_like(e)
+    for k in range(1, len(e)):
+        x[k] = 0.8 * x[k - 1] + e[k]
+    assert correlation_factor(x) == pytest.approx(3.0, rel=0.05)  # sqrt(1.8 / 0.2)
+    assert correlation_factor(e) == pytest.approx(1.0, abs=0.02)
+
+
+def test_d_x_off_the_robot_is_not_claimed_and_says_why():
+    theta, tau = _turn(d=0.3, d_x=0.6, dist=3.0, outliers=0.0)  # a midpoint 0.6 m ahead of the axle
+    fit = fit_turn(theta, tau, c=C, d_x=0.1, distance=3.0)
+    assert fit.d_x is None and "off the robot" in fit.d_x_why
+
+
+def test_d_x_under_a_smooth_bias_is_not_claimed():
+    """A bias that varies slowly along the turn (a reflection's) looks like the near field: the residuals'
+    correlation widens D_x's sigma past the claim."""
+    theta, tau = _turn(d=0.25, d_x=0.1, beta0=0.3, noise=2e-6, outliers=0.0)
+    t = theta - 1.0
+    biased = tau + 3e-5 * np.sin(2 * (0.3 - t)) * np.sin(t / 2) ** 2
+    fit = fit_turn(theta, biased, c=C, d_x=0.1, distance=1.5)
+    assert fit.d_x is None and "uncertain" in fit.d_x_why
+    assert fit_turn(theta, tau, c=C, d_x=0.1, distance=1.5).d_x == pytest.approx(0.1, abs=0.005)
+
+
+def test_a_turn_whose_halves_disagree_is_refused():
+    theta, tau = _turn(d=0.25, outliers=0.0)
+    second = theta - 1.0 >= np.pi
+    tau[second] *= 1.06  # a reflection's curve over half the turn
+    with pytest.raises(CalibrationRefused, match="halves"):
+        fit_turn(theta, tau, c=C, d_x=0.1)
+
+
+def test_follow_curve_keeps_to_a_strongly_bent_curve():
+    """A wide pair far ahead of the axle and a near source (d 0.4 m, D_x 0.2 m, 1.2 m: the second harmonic
+    8 % of A): the first-harmonic grid alone missed the curve by more than its tolerance over half the turn
+    and picked a side peak there, d 8 % high."""
+    rng = np.random.default_rng(5)
+    theta = np.linspace(0, 2 * np.pi, 240)
+    lag_step = 1.0 / (RATE * 8)
+    reach = int(np.ceil(1.0 / C / lag_step))
+    lags = np.arange(-reach, reach + 1)
+    truth = exact_tau(theta, d=0.4, beta0=0.78, d_x=0.2, distance=1.22, dz=0.0, c=C)
+    corr = rng.normal(0, 0.03, (240, lags.size))
+    for k, t in enumerate(truth):
+        corr[k] += 0.45 * np.exp(-0.5 * ((lags - t / lag_step) / 5) ** 2)
+        corr[k] += 0.15 * np.exp(-0.5 * ((lags - 1.08 * t / lag_step) / 5) ** 2)  # a weaker curve, a bit wider
+    picks = follow_curve(theta, corr, lag_step)
+    ok = np.isfinite(picks)
+    assert ok.mean() > 0.9 and np.median(np.abs(picks[ok] - truth[ok])) < 2e-6
+    fit = fit_turn(theta, picks, c=C, d_x=0.1, distance=1.22)
+    assert fit.d == pytest.approx(0.4, rel=0.01)
