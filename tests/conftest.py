@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -26,6 +28,12 @@ from soundservo.log.records import (
 )
 from soundservo.log.schemas import schema_text
 from soundservo.log.writer import LogWriter
+
+# Under nohup the runner ignores SIGHUP, and the commands the tests start would inherit that (soundservo
+# honours an ignored SIGHUP, as nohup asks). A handler that does nothing keeps the runner as safe from a
+# hangup, yet exec resets a handled signal to its default: the commands hear SIGHUP as a terminal's hangup.
+if signal.getsignal(signal.SIGHUP) is signal.SIG_IGN:
+    signal.signal(signal.SIGHUP, lambda signum, frame: None)
 
 # Hypothesis' per-example deadline (200 ms) is a clock: on a loaded CI machine it fails tests whose
 # code is right. The examples still run; only their timing is not judged (speed is bench/'s business).
