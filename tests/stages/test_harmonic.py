@@ -226,3 +226,40 @@ def test_a_wider_pair_hears_a_voice_beyond_a_millisecond() -> None:
     narrow.push(x)
     with pytest.raises(BadInput, match=r"^the peaks' A = 1457.7 us is beyond the A = 903.8 us \(d / c of \[model\]\)"):
         narrow.anchor(wide)
+
+
+@settings(max_examples=25, deadline=None)
+@given(d=st.floats(0.05, 1.0), frames=st.integers(1, 3), seed=st.integers(0, 2**32 - 1))
+def test_the_steering_is_the_whole_matrix_product_to_the_bit(d: float, frames: int, seed: int) -> None:
+    """Brute force, on random cross-spectra: each frame's curve is Re(x @ steer.T), the one plain
+    product, bit for bit (one frame, the live path's case, is taken in blocks of lags), and it is the sum
+    over the bins written out (an independent computation, to rounding)."""
+    ev = HarmonicEvidence(RATE, d / 343.0)
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((frames, ev._steer.shape[1])) + 1j * rng.standard_normal((frames, ev._steer.shape[1]))
+    x[:, rng.random(x.shape[1]) < 0.7] = 0  # mostly zeros, as a frame's harmonic bins are
+    assert ev._steered(x).tobytes() == np.real(x @ ev._steer.T).tobytes()
+    for i in range(frames):
+        one = x[i : i + 1]
+        assert ev._steered(one).tobytes() == np.real(one @ ev._steer.T).tobytes()
+        written_out = (one * ev._steer).sum(axis=1).real  # numpy's own sum over the bins, no BLAS
+        np.testing.assert_allclose(ev._steered(one)[0], written_out, rtol=0, atol=1e-9 * np.abs(one).sum())
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), cuts=st.lists(st.integers(1, 6), min_size=1, max_size=4))
+def test_the_analysis_is_the_former_one_to_the_bit(seed: int, cuts: list[int]) -> None:
+    """Random two-channel spectra in batches of 1-6 frames (one at a time is the live path): every
+    statistic is bit-identical to the former, plain implementation (bench/bench_harmonic.Baseline)."""
+    from bench.bench_harmonic import Baseline, identical
+
+    rng = np.random.default_rng(seed)
+    bins = constants.VOICE_FRAME // 2 + 1
+    spec = (rng.standard_normal((sum(cuts), bins, 2)) + 1j * rng.standard_normal((sum(cuts), bins, 2))) * (
+        10.0 ** rng.uniform(-3, 3, (sum(cuts), 1, 1))
+    )
+    fast, plain = HarmonicEvidence(RATE, A), Baseline(RATE, A)
+    for a, b in zip(np.r_[0, np.cumsum(cuts)[:-1]], np.cumsum(cuts), strict=True):
+        fast._analyse(spec[a:b])
+        plain._analyse(spec[a:b])
+    assert identical(fast, plain)

@@ -92,9 +92,25 @@ def _harmonic_table(n_bins: int) -> tuple[np.ndarray, np.ndarray]:
 def _moving_average(p: np.ndarray, width: int) -> np.ndarray:
     """Moving average along the last axis over `width` bins (odd), edges extended (numpy only)."""
     half = width // 2
-    padded = np.pad(p, [(0, 0)] * (p.ndim - 1) + [(half + 1, half)], mode="edge")
+    # the edges repeated by hand: np.pad's mode="edge" gives the same array at several times the cost
+    head, tail = np.repeat(p[..., :1], half + 1, axis=-1), np.repeat(p[..., -1:], half, axis=-1)
+    padded = np.concatenate([head, p, tail], axis=-1)
     c = np.cumsum(padded, axis=-1)
     return (c[..., width:] - c[..., :-width]) / width
+
+
+# Complex entries of one steering product block: OpenBLAS runs a matrix-vector product (zgemv) on its
+# thread pool from m n >= 1024 x GEMM_MULTITHREAD_THRESHOLD (4 by default) entries, and waking the pool
+# costs milliseconds on a loaded machine against the block's microseconds; under it, the calling thread.
+_STEER_BLOCK = 4096
+
+
+def _blocks(steer: np.ndarray) -> list[np.ndarray]:
+    """`steer` (lags, bins) cut into blocks of whole lags, each under _STEER_BLOCK entries and of at least
+    two lags (one lag would be a dot product, not the matrix-vector product's kernel)."""
+    lags, bins = steer.shape
+    rows = max(2, (_STEER_BLOCK - 1) // bins)  # lags per block at most
+    return np.array_split(steer, max(1, min(lags // 2, -(-lags // rows))))
 
 
 class HarmonicEvidence:
@@ -109,8 +125,11 @@ class HarmonicEvidence:
         self.a = a  # s, the A the lag grid was built for
         self.lags = lag_grid(a)  # s
         self._steer = np.exp(2j * np.pi * freq[None, :] * self.lags[:, None])  # (lags, bins)
+        self._steer_blocks = _blocks(self._steer)
         self._table, self._valid = _harmonic_table(freq.size)
-        self._usable = freq[self._table] >= F_MIN  # harmonic entries used for the TDOA
+        self._harmonics = self._valid.sum(axis=-1)  # per f0: how many harmonics are <= F_MAX
+        use = self._valid & (freq[self._table] >= F_MIN)  # per f0: the harmonic entries used for the TDOA
+        self._use, self._use_bins = use, np.where(use, self._table, 0)  # (bin 0 never used)
         self._recent = np.zeros((0, freq.size))  # power of the last VOICE_ONSET frames
         self._h: list[np.ndarray] = []  # per batch of frames: harmonicity (F,), best f0 (F,)
         self._f0: list[np.ndarray] = []
@@ -147,32 +166,40 @@ class HarmonicEvidence:
         power = np.abs(left) ** 2 + np.abs(right) ** 2
         logp = np.log(power + 1e-20)
         white = logp - _moving_average(logp, SMOOTH)
-        hs = (white[:, self._table] * self._valid).sum(axis=-1) / self._valid.sum(axis=-1)  # (F, f0s)
+        hs = (white[:, self._table] * self._valid).sum(axis=-1) / self._harmonics  # (F, f0s)
         best = np.argmax(hs, axis=1)
         onset = self._onset(power)
         cross = right * np.conj(left)
         phat = cross / np.maximum(np.abs(cross), 1e-20)
         mask = np.zeros(power.shape)
-        rows = np.arange(power.shape[0])[:, None]
-        use = self._valid[best] & self._usable[best]
-        mask[rows, np.where(use, self._table[best], 0)] = use  # the frame's harmonic bins (bin 0 never used)
+        mask[np.arange(power.shape[0])[:, None], self._use_bins[best]] = self._use[best]  # the harmonic bins
         weighted = phat * onset
         self._h.append(hs.max(axis=1))
         self._f0.append(F0[best])
-        self._harmonic.append(np.real((weighted * mask) @ self._steer.T))
+        self._harmonic.append(self._steered(weighted * mask))
         self._harmonic_w.append((onset * mask).sum(axis=1))
-        self._all += np.real(weighted.sum(axis=0) @ self._steer.T)
+        self._all += self._steered(weighted.sum(axis=0)[None, :])[0]
         self._all_w += float(onset.sum())
+
+    def _steered(self, x: np.ndarray) -> np.ndarray:
+        """Re(x @ steer.T) (F, lags) of cross-spectra x (F, bins): each lag's sum over the bins.
+
+        One frame (the live path's case) goes block by block through matrix-vector products on this
+        thread; each lag's value is the same as the whole product's (the same kernel, lag by lag:
+        tests/stages/test_harmonic.py checks it). Several frames take the one matrix product."""
+        if x.shape[0] != 1:
+            return np.real(x @ self._steer.T)
+        return np.real(np.concatenate([block @ x[0] for block in self._steer_blocks]))[None, :]
 
     def _onset(self, power: np.ndarray) -> np.ndarray:
         """Share of each bin's power that is new over the VOICE_ONSET frames before it (F, bins), in [0, 1]."""
         history = np.concatenate([self._recent, power])
-        t = np.arange(self._recent.shape[0], history.shape[0])
-        total, count = np.zeros(power.shape), np.zeros(t.size)
+        start, n = self._recent.shape[0], power.shape[0]
+        total, count = np.zeros(power.shape), np.zeros(n)
         for j in range(1, VOICE_ONSET + 1):  # the frames before, summed one by one (exact, whatever the range)
-            ok = t - j >= 0
-            total[ok] += history[t[ok] - j]
-            count += ok
+            first = min(max(j - start, 0), n)  # the first frame that has a frame j before it
+            total[first:] += history[start + first - j : start + n - j]
+            count[first:] += 1.0
         before = total / np.maximum(count, 1)[:, None]
         self._recent = history[-VOICE_ONSET:]
         return np.clip(1.0 - before / np.maximum(power, 1e-30), 0.0, 1.0)
