@@ -23,12 +23,12 @@ TREE = Path(__file__).resolve().parents[2]
 BENCH = TREE / "bench"
 SCRIPTS = sorted(p.stem for p in BENCH.glob("*.py") if 'if __name__ == "__main__":' in p.read_text())
 CACHING = {  # the benches that keep rendered audio or responses, each with --cache
-    "bench_commands", "bench_distance", "bench_first_step", "bench_perception", "bench_track", "bench_turn",
-    "fit_confidence",
+    "bench_commands", "bench_distance", "bench_first_step", "bench_harmonic", "bench_perception", "bench_track",
+    "bench_turn", "fit_confidence",
 }  # fmt: skip
 SEEDED = {
     "bench_approach", "bench_calibrate", "bench_check", "bench_distance", "bench_edge", "bench_first_step",
-    "bench_sim", "bench_track", "bench_turn",
+    "bench_harmonic", "bench_sim", "bench_track", "bench_turn",
 }  # fmt: skip
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
-from scipy.signal import fftconvolve, resample
+from scipy.signal import correlate, fftconvolve, resample
 
 from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal
 
@@ -100,14 +100,16 @@ def _brir(name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _ir_tdoa(ir: np.ndarray) -> float:
-    """t_right - t_left (s) of one response pair by brute-force cross-correlation at 32x the rate.
+    """t_right - t_left (s) of one response pair by cross-correlation over every lag at 32x the rate.
 
-    Channel 1 is the side of positive azimuth (data/brir/README.md), so it is the left microphone.
+    Channel 1 is the side of positive azimuth (data/brir/README.md), so it is the left microphone. The
+    correlation goes by FFT: np.correlate's direct sum gives the same lag for all 37 anechoic pairs at
+    about 250x the cost.
     """
     up, rate = 32, 16000
     left = resample(np.r_[ir[1], np.zeros(256)], (ir.shape[1] + 256) * up)
     right = resample(np.r_[ir[0], np.zeros(256)], (ir.shape[1] + 256) * up)
-    lag = np.argmax(np.correlate(right, left, "full")) - (len(left) - 1)
+    lag = np.argmax(correlate(right, left, "full", method="fft")) - (len(left) - 1)
     return lag / (up * rate)
 
 
