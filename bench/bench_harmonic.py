@@ -22,9 +22,7 @@ import time
 import numpy as np
 
 from bench import cache
-from bench.bench_first_step import PAPER_B, paper_b
 from bench.options import BenchParser, add_seeds, seeds_text
-from soundservo.sim.scenario import load_scenario
 from soundservo.stages.init_cluster import constants as k
 from soundservo.stages.init_cluster.harmonic import HarmonicEvidence
 
@@ -148,6 +146,9 @@ def main() -> None:
     cache.add_option(ap)
     args = ap.parse_args()
     cache.use(args.cache)
+    from bench.bench_first_step import PAPER_B, paper_b  # the simulator's rooms: for a run, not for --help
+    from soundservo.sim.scenario import load_scenario
+
     scenario = load_scenario(PAPER_B)
     a = scenario.robot.d / scenario.room.c  # s: the A the simulator's first step listens with
     audios = [paper_b(seed, args.seconds)[0] for seed in args.seeds]
