@@ -11,8 +11,9 @@ of their active windows: 5 points of margin over the 60 % asked of the gate), th
 on the REPORT rooms (1000-1099), which the fit never saw, by running the stage itself with
 `gate_confidence`.
 
-The presence (P a source is heard) is fitted on the same tune rooms' active windows (label 1) against
-noise-only windows (label 0), the two classes weighted equally:
+The presence (P a source is heard; features: dB over the floor and the spectro-temporal modulation) is
+fitted on the same tune rooms' active windows (label 1) against noise-only windows (label 0), the two
+classes weighted equally:
 - sensor noise alone: independent white noise on the two channels (seeds as the rooms);
 - generated rooms with no source, only the robot's fan and a ventilation noise, with their
   reverberation and sensor noise (bench/rooms.py `still(seed)` without its speech and bursts; tune
@@ -40,8 +41,14 @@ from scipy.optimize import minimize
 from bench import bench_perception as bp
 from bench import cache, rooms
 from bench.options import BenchParser
-from soundservo.stages.confidence import CONFIDENCE_WEIGHTS, PRESENCE_THRESHOLD, PRESENCE_WEIGHTS, confidence_features
-from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal, window_snr_db
+from soundservo.stages.confidence import (
+    CONFIDENCE_WEIGHTS,
+    PRESENCE_THRESHOLD,
+    PRESENCE_WEIGHTS,
+    confidence_features,
+    presence_features,
+)
+from soundservo.stages.tdoa import TdoaConfig, tdoa_of_signal, window_modulation_db, window_snr_db
 
 THRESHOLDS = np.round(np.arange(0.30, 0.505, 0.02), 2)
 MULTI_SSL = Path(os.environ.get("SOUNDSERVO_MULTI_SSL", "/work/shared/data/multi_ssl"))
@@ -49,28 +56,32 @@ AMBIENT_SEEDS = {"tune": range(0, 20), "report": range(1000, 1040)}
 PAIRS = [(1, 0), (2, 3), (1, 2), (0, 3), (2, 0), (3, 1)]
 
 
-def signal_features(x: np.ndarray, d: float, cfg: TdoaConfig) -> tuple[list, np.ndarray]:
-    """The ungated peaks of a signal (16 kHz, (n, 2)) and their features (W, 4)."""
+def signal_features(x: np.ndarray, d: float, cfg: TdoaConfig, presence: bool = False) -> tuple[list, np.ndarray]:
+    """The ungated peaks of a signal (16 kHz, (n, 2)) and their features: the confidence's (W, 4) or,
+    with `presence`, the presence's (W, 3)."""
     c = dataclasses.replace(cfg, d=d, gate_dbfs=None)
     peaks = tdoa_of_signal(x, bp.FS, c)
+    snr = window_snr_db(np.array([p.energy for p in peaks]), c)
+    if presence:
+        return peaks, presence_features(snr, window_modulation_db(x, c)[: len(peaks)])
     score = np.full((len(peaks), c.peaks), np.nan)
     for i, p in enumerate(peaks):
         score[i, : p.score.size] = p.score
-    return peaks, confidence_features(score, window_snr_db(np.array([p.energy for p in peaks]), c))
+    return peaks, confidence_features(score, snr)
 
 
-def windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, np.ndarray]:
+def windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, np.ndarray]:  # the confidence's
     """Features (W, 4) and labels (W,) of every window of the cases, ungated."""
     return source_windows(cases, cfg)[:2]
 
 
-def source_windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, ...]:
-    """Features (W, 4), best peak right (W,), source active (W,) and index in its case (W,) of every
-    window of the cases."""
+def source_windows(cases: list[dict], cfg: TdoaConfig, presence: bool = False) -> tuple[np.ndarray, ...]:
+    """Features (the confidence's or the presence's), best peak right (W,), source active (W,) and index
+    in its case (W,) of every window of the cases."""
     feats, labels, active, index = [], [], [], []
     window = cfg.plan().window
     for case in cases:
-        peaks, f = signal_features(case["x"], case["d"], cfg)
+        peaks, f = signal_features(case["x"], case["d"], cfg, presence)
         feats.append(f)
         labels.append([bool(p.tdoa.size and abs(p.tdoa[0] - case["tau"]) <= bp.ONE_SAMPLE) for p in peaks])
         ends = np.array([round(p.stamp * bp.FS / 1e9) for p in peaks])
@@ -82,24 +93,26 @@ def source_windows(cases: list[dict], cfg: TdoaConfig) -> tuple[np.ndarray, ...]
             np.concatenate(index))  # fmt: skip
 
 
-def noise_windows(split: str, cfg: TdoaConfig) -> dict[str, np.ndarray]:
-    """Features (W, 4) of the noise-only windows of each kind (see the module docstring)."""
+def noise_windows(split: str, cfg: TdoaConfig, presence: bool = True) -> dict[str, np.ndarray]:
+    """Features (the presence's or the confidence's) of the noise-only windows of each kind (see the
+    module docstring)."""
     white = []
     for seed in bp.SPLITS[split]:
         rng = np.random.default_rng([seed, 17])
-        white.append(signal_features(0.01 * rng.standard_normal((int(bp.SECONDS * bp.FS), 2)), bp.D, cfg)[1])
+        x = 0.01 * rng.standard_normal((int(bp.SECONDS * bp.FS), 2))
+        white.append(signal_features(x, bp.D, cfg, presence)[1])
     ambient = []
     for seed in AMBIENT_SEEDS[split]:
         room = dataclasses.replace(rooms.still(seed), speaks=False, bursts_xy=None, bursts_db=None)
-        ambient.append(signal_features(rooms.render(room).astype(np.float64), rooms.D, cfg)[1])
+        ambient.append(signal_features(rooms.render(room).astype(np.float64), rooms.D, cfg, presence)[1])
     return {
         "sensor noise": np.concatenate(white),
         "fan and ventilation": np.concatenate(ambient),
-        "Multi_SSL silences": np.concatenate(multi_ssl_silences(split, cfg)),
+        "Multi_SSL silences": np.concatenate(multi_ssl_silences(split, cfg, presence)),
     }
 
 
-def multi_ssl_silences(split: str, cfg: TdoaConfig) -> list[np.ndarray]:
+def multi_ssl_silences(split: str, cfg: TdoaConfig, presence: bool = True) -> list[np.ndarray]:
     """Features of the windows before and after the loudspeaker in the Multi_SSL recordings of a split."""
     out = []
     for folder in sorted({f.parent for f in MULTI_SSL.glob("*/*/*.wav")}):
@@ -109,7 +122,7 @@ def multi_ssl_silences(split: str, cfg: TdoaConfig) -> list[np.ndarray]:
             assert rate == bp.FS, path
             for left, right in PAIRS:
                 d = float(np.linalg.norm(bp.MICS[left] - bp.MICS[right]))
-                peaks, f = signal_features(x[:, [left, right]], d, cfg)
+                peaks, f = signal_features(x[:, [left, right]], d, cfg, presence)
                 level = 10 * np.log10(np.array([p.energy for p in peaks]))
                 quiet = np.median(np.r_[level[:5], level[-10:]])
                 loud = np.flatnonzero(level > quiet + 3.0)
@@ -132,17 +145,18 @@ def fit_presence(active: np.ndarray, noise: dict[str, np.ndarray]) -> tuple[np.n
 def presence_table(sets: dict, cfg: TdoaConfig, weights: tuple, threshold: float) -> None:
     """Shares of the noise windows below the threshold and of the active, right windows at or above it
     (speech also from the 1st and 2nd second on: a room's talker speaks from its first sample, so
-    before then the running floor is the speech itself)."""
+    before then the running floor is the speech itself; the modulation needs no floor)."""
     heads = "active, best peak right: speech | from 1 s | from 2 s | bursts"
     print(f"\n| split | model, threshold | {' | '.join(KINDS)} | {heads} |")
     print("|---|---|" + "---:|" * (len(KINDS) + 4))
     for split in ("tune", "report"):
-        noise = noise_windows(split, cfg)
         for name, w, t in (("presence", weights, threshold), ("confidence", CONFIDENCE_WEIGHTS, 0.44)):
+            presence = name == "presence"  # the two models read different features
+            noise = noise_windows(split, cfg, presence)
             below = [float(np.mean(_p(noise[k], w) < t)) for k in KINDS]
             above = []
             for kind in ("speech", "burst"):
-                f, right, active, index = source_windows(sets[split, kind], cfg)
+                f, right, active, index = source_windows(sets[split, kind], cfg, presence)
                 for first in (0, WINDOWS_1S, 2 * WINDOWS_1S) if kind == "speech" else (0,):
                     sel = active & (right > 0) & (index >= first)
                     above.append(float(np.mean(_p(f[sel], w) >= t)))
@@ -155,7 +169,7 @@ WINDOWS_1S = 19  # windows of 53 ms in the first second
 
 
 def _p(features: np.ndarray, weights: tuple | np.ndarray) -> np.ndarray:
-    """The logistic model of features (W, 4) (every window has peaks: ungated)."""
+    """The logistic model of features (W, k) (every window has peaks: ungated)."""
     z = features @ np.asarray(weights, dtype=np.float64)
     return 0.5 * (1.0 + np.tanh(0.5 * z))
 
@@ -190,7 +204,7 @@ def main() -> None:
         for split in ("tune", "report")
         for kind in ("speech", "burst")
     }
-    tune = [source_windows(sets["tune", k], cfg) for k in ("speech", "burst")]
+    tune = [source_windows(sets["tune", k], cfg, presence=True) for k in ("speech", "burst")]
     active = np.concatenate([f[a] for f, _, a, _ in tune])
     w, threshold = fit_presence(active, noise_windows("tune", cfg))
     print(f"presence fitted on {len(active)} active tune windows: weights {tuple(np.round(w, 3).tolist())}, "

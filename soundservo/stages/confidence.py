@@ -1,7 +1,8 @@
 """Window confidence: the probability that a window's best peak is a direct path, and that a source
 is heard at all.
 
-Two logistic models of the same three things the TDOA stage knows about every window, with no look-ahead:
+Two logistic models of what the TDOA stage knows about every window, with no look-ahead. The
+confidence reads three things:
 
 - the best peak's score s1 (with coherence weighting: the coherence-weighted agreement of the bins'
   phases at its lag, 1 for a pure delay);
@@ -13,12 +14,18 @@ Two logistic models of the same three things the TDOA stage knows about every wi
 
 P = 1 / (1 + exp(-(b + w_s s1 + w_m (s1 - s2) + w_e snr / 10))). The confidence (`window_confidence`,
 CONFIDENCE_WEIGHTS) is P(best peak within one sample of the truth), fitted on every window of the tune
-rooms of bench/bench_perception.py, silent ones included; the tracker gates on it. The presence
-(`window_presence`, PRESENCE_WEIGHTS) is P(a source is heard rather than the room's noise alone), fitted
-on the active windows of the same rooms against noise-only windows (sensor noise, generated rooms with
-only a fan and ventilation, the silent stretches of measured recordings), with equal priors; above
-PRESENCE_THRESHOLD a window holds sound. A steady noise is part of the floor once it has been heard for
-GATE_FLOOR_WINDOW, so it counts as no source. Both are fitted with the default front end by
+rooms of bench/bench_perception.py, silent ones included; the tracker gates on it.
+
+The presence (`window_presence`, PRESENCE_WEIGHTS) is P(a source is heard rather than the room's noise
+alone): P = 1 / (1 + exp(-(b + w_e snr / 10 + w_u u))), with the same dB over the floor and the window's
+spectro-temporal modulation u (dB, `Modulation`): how far each 1 kHz band's level moves across the
+21 ms frames of the last MODULATION_MEMORY s. A steady noise (sensor noise, a fan, ventilation) moves
+each band only by its estimate's own fluctuation, speech and bursts by several dB; u needs no floor, so
+it holds from the stream's first window, where the running floor is whatever is heard then (a talker
+who speaks from the first sample is at first his own floor). Fitted on the active windows of the same
+rooms against noise-only windows (sensor noise, generated rooms with only a fan and ventilation, the
+silent stretches of measured recordings), with equal priors; above PRESENCE_THRESHOLD a window holds
+sound. A steady noise counts as no source. Both are fitted with the default front end by
 `python -m bench.fit_confidence` (docs/benchmarks.md, "The window confidence and the gate"); with other
 front-end settings (`--preset paper`) the scores mean something else: refit before relying on them.
 """
@@ -30,23 +37,39 @@ from collections import deque
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from soundservo.stages import _fft
+
 __all__ = [
     "CONFIDENCE_WEIGHTS",
+    "MODULATION_MEMORY",
     "PRESENCE_THRESHOLD",
     "PRESENCE_WEIGHTS",
+    "Modulation",
     "NoiseFloor",
     "confidence_features",
+    "presence_features",
     "window_confidence",
     "window_presence",
 ]
 
 # (bias, best score, margin over the second peak, dB over the noise floor / 10): python -m bench.fit_confidence
 CONFIDENCE_WEIGHTS = (-3.849, 5.109, 16.029, 0.583)
-PRESENCE_WEIGHTS = (-2.974, -1.583, 6.163, 5.45)
+# (bias, dB over the noise floor / 10, modulation in dB): python -m bench.fit_confidence
+PRESENCE_WEIGHTS = (-16.444, 3.459, 13.656)
 # The presence above which a window holds sound: the lowest that keeps 95 % of every kind of the tune
 # noise-only windows below it (python -m bench.fit_confidence).
-PRESENCE_THRESHOLD = 0.69
+PRESENCE_THRESHOLD = 0.35
 SNR_CLIP_DB = 30.0
+# The modulation's frames: 21 ms (340 samples at 16 kHz, the front end's analysis frames), half
+# overlapping, Hann-tapered, inside each window; their power summed over bands of 1 kHz (a band's level
+# over about 40 spectral values fluctuates by under 1 dB in steady noise).
+MODULATION_FRAME = 340 / 16000
+MODULATION_BAND_HZ = 1000.0
+# The modulation spans the last 0.25 s: a syllable or two, shorter than a talker's word gaps (0.3-0.5 s),
+# so it falls soon after the sound stops.
+MODULATION_MEMORY = 0.25
+# Band powers below this (full scale 1, summed over a frame) count as this: digital silence stays finite.
+_POWER_FLOOR = 1e-20
 # Up to this many windows at once, the running floor is a loop over them (below, arrays cost more).
 _LOOP_WINDOWS = 8
 
@@ -84,10 +107,106 @@ def window_confidence(
     return np.where(has_peak, p, 0.0)
 
 
-def window_presence(score: np.ndarray, snr_db: np.ndarray) -> np.ndarray:
+def presence_features(snr_db: np.ndarray, modulation_db: np.ndarray) -> np.ndarray:
+    """Features (W, 3) of windows: 1, clip(snr_db, 0, 30) / 10, modulation_db (NaN as 0).
+
+    Args:
+        snr_db: (W,) window energy over the running noise floor (dB, NoiseFloor.snr_db).
+        modulation_db: (W,) the windows' spectro-temporal modulation (dB, Modulation.of_windows).
+    """
+    snr = np.clip(np.nan_to_num(np.asarray(snr_db, dtype=np.float64), nan=0.0), 0.0, SNR_CLIP_DB) / 10.0
+    u = np.nan_to_num(np.asarray(modulation_db, dtype=np.float64), nan=0.0)
+    return np.column_stack([np.ones(snr.shape[0]), snr, u])
+
+
+def window_presence(
+    score: np.ndarray, snr_db: np.ndarray, modulation_db: np.ndarray, weights: tuple[float, ...] = PRESENCE_WEIGHTS
+) -> np.ndarray:
     """P(a source is heard rather than the room's noise alone) of each window (W,), in (0, 1), equal
-    priors; 0 without peaks. Arguments as `window_confidence`."""
-    return window_confidence(score, snr_db, PRESENCE_WEIGHTS)
+    priors; 0 without peaks.
+
+    Args:
+        score: (W, p) peak scores, best first, NaN where a window has fewer peaks (only whether a
+            window has a peak counts).
+        snr_db: (W,) window energy over the running noise floor (dB, NoiseFloor.snr_db).
+        modulation_db: (W,) the windows' spectro-temporal modulation (dB, Modulation.of_windows).
+        weights: the logistic model's (bias, snr / 10, modulation).
+    """
+    f = presence_features(snr_db, modulation_db)
+    b, we, wu = (float(w) for w in weights)
+    z = b + we * f[:, 1] + wu * f[:, 2]  # term by term: the same value whatever the batch
+    p = 0.5 * (1.0 + np.tanh(0.5 * z))
+    has_peak = np.isfinite(np.asarray(score, dtype=np.float64)[:, :1]).any(axis=1)
+    return np.where(has_peak, p, 0.0)
+
+
+class Modulation:
+    """The spectro-temporal modulation of a stream of windows (dB): the median over 1 kHz bands of the
+    standard deviation of the band's level (dB) across the frames of the last `memory` windows.
+
+    Each window's frames (MODULATION_FRAME, half overlapping, Hann) lie inside the window; a window
+    early in the stream uses the windows so far. Steady noise keeps u near the fluctuation of a band's
+    estimate (about 0.9 dB); speech and bursts, whose bands rise and fall from syllable to syllable,
+    several dB. Sequential sums in a fixed order: one window at a time gives the bits of a batch.
+
+    Args:
+        rate: sample rate (Hz).
+        window: samples per window.
+        memory: windows spanned, the current one included (>= 1).
+    """
+
+    def __init__(self, rate: int, window: int, memory: int) -> None:
+        self.frame = max(1, min(round(MODULATION_FRAME * rate), window))
+        self.step = max(1, self.frame // 2)
+        self.frames = (window - self.frame) // self.step + 1
+        self.nfft = 1 << max(0, (self.frame - 1).bit_length())
+        self.width = max(1, round(MODULATION_BAND_HZ * self.nfft / rate))
+        self.bands = max(1, (self.nfft // 2 + 1) // self.width)
+        n = np.arange(self.frame)
+        self._taper = 0.5 - 0.5 * np.cos(2.0 * np.pi * n / self.frame)  # periodic Hann
+        self.memory = max(1, memory)
+        self._past = np.zeros((self.memory - 1, self.frames, self.bands))  # the latest windows' levels
+        self._seen = 0  # windows so far
+
+    def levels(self, own: np.ndarray) -> np.ndarray:
+        """Band levels (W, frames, bands) in dB of the frames of each window's samples own (W, 2, window)."""
+        frames = sliding_window_view(np.asarray(own, dtype=np.float64), self.frame, axis=-1)
+        frames = frames[..., :: self.step, :][..., : self.frames, :]  # (W, 2, frames, frame)
+        padded = np.zeros((*frames.shape[:-1], self.nfft))
+        np.multiply(frames, self._taper, out=padded[..., : self.frame])
+        spec = _fft.rfft(padded)
+        power = spec.real**2 + spec.imag**2
+        power = power[:, 0] + power[:, 1]  # (W, frames, bins)
+        band = np.ascontiguousarray(power[..., : self.bands * self.width])
+        band = band.reshape(*band.shape[:-1], self.bands, self.width).sum(axis=-1)
+        return 10.0 * np.log10(np.maximum(band, _POWER_FLOOR))
+
+    def of_windows(self, own: np.ndarray) -> np.ndarray:
+        """The modulation (W,) in dB of the next windows, own (W, 2, window) their samples, in stream order."""
+        level = self.levels(own)
+        count = level.shape[0]
+        if count == 0:
+            return np.zeros(0)
+        m = self.memory
+        # every window's span: the m - 1 windows before it and itself, oldest first (zeros before the stream)
+        history = np.concatenate([self._past, level])
+        age = self._seen + np.arange(count)  # index of each window in the stream
+        valid = (np.arange(m)[None, :] >= (m - 1) - age[:, None]).astype(np.float64)  # (W, m)
+        n = valid.sum(axis=1)[:, None] * self.frames
+        total = np.zeros((count, self.bands))
+        for k in range(m):  # a fixed order of the terms: the same sum whatever the batch
+            part = history[k : k + count]
+            for j in range(self.frames):
+                total += part[:, j] * valid[:, k : k + 1]
+        mean = total / n
+        square = np.zeros((count, self.bands))
+        for k in range(m):
+            part = history[k : k + count]
+            for j in range(self.frames):
+                square += (part[:, j] - mean) ** 2 * valid[:, k : k + 1]
+        self._past = history[history.shape[0] - (m - 1) :] if m > 1 else self._past
+        self._seen += count
+        return np.median(np.sqrt(square / n), axis=1)
 
 
 class NoiseFloor:

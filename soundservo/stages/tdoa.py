@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from soundservo.config import config_dict
 from soundservo.errors import BadInput
@@ -38,7 +39,7 @@ from soundservo.settings import Settings, derived, setting
 from soundservo.stages._gcc import GccPlan, check_finite, count_windows, gcc_windows, pick_peaks
 from soundservo.stages._windows import firwin  # numpy, bit-identical to scipy.signal's (~0.8 s to import)
 from soundservo.stages.capture import MIN_RATE
-from soundservo.stages.confidence import NoiseFloor, window_confidence, window_presence
+from soundservo.stages.confidence import MODULATION_MEMORY, Modulation, NoiseFloor, window_confidence, window_presence
 
 __all__ = [
     "AUDIO_TOPIC",
@@ -52,6 +53,7 @@ __all__ = [
     "Weighting",
     "check_capture_rate",
     "tdoa_of_signal",
+    "window_modulation_db",
     "window_snr_db",
 ]
 
@@ -445,6 +447,25 @@ def window_snr_db(energy: np.ndarray, config: TdoaConfig | None = None) -> np.nd
     return gate.snr_db
 
 
+def _modulation(plan: GccPlan) -> Modulation:
+    """The presence's modulation over the windows of MODULATION_MEMORY s (at least one)."""
+    return Modulation(plan.rate, plan.window, max(1, round(MODULATION_MEMORY * plan.rate / plan.hop)))
+
+
+def _own_samples(seg: np.ndarray, plan: GccPlan, count: int) -> np.ndarray:
+    """Each window's own samples (count, 2, window) of a segment that starts plan.lead samples before the first."""
+    return sliding_window_view(seg[plan.lead :], plan.window, axis=0)[:: plan.hop][:count]
+
+
+def window_modulation_db(x: np.ndarray, config: TdoaConfig | None = None) -> np.ndarray:
+    """The spectro-temporal modulation (dB, stages.confidence.Modulation) of every whole window of a
+    two-channel signal x (n, 2) at the processing rate, as the stage's presence sees it."""
+    plan = (config or TdoaConfig()).plan()
+    x = np.asarray(x, dtype=np.float64)
+    count = count_windows(x.shape[0] + plan.lead, plan)
+    return _modulation(plan).of_windows(_own_samples(np.r_[np.zeros((plan.lead, 2)), x], plan, count))
+
+
 def check_capture_rate(rate: int, processing_rate: int) -> None:
     """The audio's rate must reach the processing rate: upsampling adds no detail, and a TDOA is
     only as fine as the samples it came from (at 8 kHz one sample is 125 us, 14 % of A = d / c)."""
@@ -465,6 +486,7 @@ class _WindowStream:
         check_capture_rate(rate_in, cfg.rate)
         self.resampler = StreamingResampler(rate_in, cfg.rate)
         self._gate = _EnergyGate(cfg, self.plan)
+        self._modulation = _modulation(self.plan)
         self._gate_score = cfg.gate_score
         self._gate_confidence = cfg.gate_confidence
         self._stamp0 = stamp
@@ -504,7 +526,8 @@ class _WindowStream:
         if self._gate_confidence is not None:
             passed &= confidence >= self._gate_confidence
         # what a window's own peaks say: 0 for a gated window, as the tracker would compute it from them
-        presence = np.where(passed, window_presence(score, self._gate.snr_db), 0.0)
+        modulation = self._modulation.of_windows(_own_samples(seg, plan, energy.size))
+        presence = np.where(passed, window_presence(score, self._gate.snr_db, modulation), 0.0)
         confidence = np.where(passed, confidence, 0.0)
         ends = plan.window + plan.hop * (first + np.arange(energy.size, dtype=np.int64))
         stamps = self._stamp0 + (ends * 2_000_000_000 + plan.rate) // (2 * plan.rate)
