@@ -163,22 +163,25 @@ class Modulation:
         self.width = max(1, round(MODULATION_BAND_HZ * self.nfft / rate))
         self.bands = max(1, (self.nfft // 2 + 1) // self.width)
         n = np.arange(self.frame)
-        self._taper = 0.5 - 0.5 * np.cos(2.0 * np.pi * n / self.frame)  # periodic Hann
+        self._taper = (0.5 - 0.5 * np.cos(2.0 * np.pi * n / self.frame)).astype(np.float32)  # periodic Hann
         self.memory = max(1, memory)
-        self._past = np.zeros((self.memory - 1, self.frames, self.bands))  # the latest windows' levels
+        self._past = np.zeros((self.memory - 1, 2, self.bands))  # the latest windows' sums (of_windows)
         self._seen = 0  # windows so far
 
     def levels(self, own: np.ndarray) -> np.ndarray:
-        """Band levels (W, frames, bands) in dB of the frames of each window's samples own (W, 2, window)."""
-        frames = sliding_window_view(np.asarray(own, dtype=np.float64), self.frame, axis=-1)
+        """Band levels (W, frames, bands) in dB of the frames of each window's samples own (W, 2, window).
+
+        Single precision up to the band sums (a level to 0.001 dB is far finer than the fluctuation it
+        measures): half the transforms' time."""
+        frames = sliding_window_view(np.asarray(own), self.frame, axis=-1)
         frames = frames[..., :: self.step, :][..., : self.frames, :]  # (W, 2, frames, frame)
-        padded = np.zeros((*frames.shape[:-1], self.nfft))
-        np.multiply(frames, self._taper, out=padded[..., : self.frame])
-        spec = _fft.rfft(padded)
-        power = spec.real**2 + spec.imag**2
-        power = power[:, 0] + power[:, 1]  # (W, frames, bins)
-        band = np.ascontiguousarray(power[..., : self.bands * self.width])
-        band = band.reshape(*band.shape[:-1], self.bands, self.width).sum(axis=-1)
+        padded = np.zeros((*frames.shape[:-1], self.nfft), dtype=np.float32)
+        np.multiply(frames, self._taper, out=padded[..., : self.frame], casting="same_kind")
+        spec = _fft.rfft(padded)[..., : self.bands * self.width]
+        power = spec.real**2
+        power += spec.imag**2
+        power = power[:, 0] + power[:, 1]  # (W, frames, bands * width), contiguous
+        band = power.reshape(*power.shape[:-1], self.bands, self.width).sum(axis=-1).astype(np.float64)
         return 10.0 * np.log10(np.maximum(band, _POWER_FLOOR))
 
     def of_windows(self, own: np.ndarray) -> np.ndarray:
@@ -187,26 +190,22 @@ class Modulation:
         count = level.shape[0]
         if count == 0:
             return np.zeros(0)
+        # each window's sums over its frames of the levels and their squares, frame by frame in order
+        sums = np.zeros((count, 2, self.bands))
+        for j in range(self.frames):
+            sums[:, 0] += level[:, j]
+            sums[:, 1] += level[:, j] ** 2
         m = self.memory
-        # every window's span: the m - 1 windows before it and itself, oldest first (zeros before the stream)
-        history = np.concatenate([self._past, level])
-        age = self._seen + np.arange(count)  # index of each window in the stream
-        valid = (np.arange(m)[None, :] >= (m - 1) - age[:, None]).astype(np.float64)  # (W, m)
-        n = valid.sum(axis=1)[:, None] * self.frames
-        total = np.zeros((count, self.bands))
-        for k in range(m):  # a fixed order of the terms: the same sum whatever the batch
-            part = history[k : k + count]
-            for j in range(self.frames):
-                total += part[:, j] * valid[:, k : k + 1]
-        mean = total / n
-        square = np.zeros((count, self.bands))
-        for k in range(m):
-            part = history[k : k + count]
-            for j in range(self.frames):
-                square += (part[:, j] - mean) ** 2 * valid[:, k : k + 1]
-        self._past = history[history.shape[0] - (m - 1) :] if m > 1 else self._past
+        history = np.concatenate([self._past, sums])  # the m - 1 windows before (zeros before the stream)
+        span = np.zeros((count, 2, self.bands))
+        for k in range(m):  # a window's span, oldest first: the same order whatever the batch
+            span += history[k : k + count]
+        n = (np.minimum(self._seen + np.arange(count), m - 1) + 1.0) * self.frames  # frames in each span
+        mean = span[:, 0] / n[:, None]
+        variance = np.maximum(span[:, 1] / n[:, None] - mean**2, 0.0)  # dB levels: no cancellation to fear
+        self._past = history[count:]
         self._seen += count
-        return np.median(np.sqrt(square / n), axis=1)
+        return np.median(np.sqrt(variance), axis=1)
 
 
 class NoiseFloor:

@@ -125,8 +125,8 @@ def test_the_modulation_is_the_same_in_any_batch_and_at_any_gain(
         parts.append(streamed.of_windows(own[k : k + n]))
         k += n
     np.testing.assert_array_equal(np.concatenate(parts), whole)
-    np.testing.assert_allclose(whole, _modulation_by_hand(x, window, memory), rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(Modulation(16000, window, memory).of_windows(own * gain), whole, rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(whole, _modulation_by_hand(x, window, memory), atol=1e-5)  # dB: single precision
+    np.testing.assert_allclose(Modulation(16000, window, memory).of_windows(own * gain), whole, atol=1e-5)
 
 
 def test_a_gated_window_has_zero_confidence_and_presence() -> None:
