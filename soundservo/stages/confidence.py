@@ -186,10 +186,10 @@ class Modulation:
 
     def of_windows(self, own: np.ndarray) -> np.ndarray:
         """The modulation (W,) in dB of the next windows, own (W, 2, window) their samples, in stream order."""
-        level = self.levels(own)
-        count = level.shape[0]
+        count = len(own)
         if count == 0:
             return np.zeros(0)
+        level = self.levels(own)
         # each window's sums over its frames of the levels and their squares, frame by frame in order
         sums = np.zeros((count, 2, self.bands))
         for j in range(self.frames):

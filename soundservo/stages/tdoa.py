@@ -463,6 +463,8 @@ def window_modulation_db(x: np.ndarray, config: TdoaConfig | None = None) -> np.
     plan = (config or TdoaConfig()).plan()
     x = np.asarray(x, dtype=np.float64)
     count = count_windows(x.shape[0] + plan.lead, plan)
+    if count == 0:
+        return np.zeros(0)
     return _modulation(plan).of_windows(_own_samples(np.r_[np.zeros((plan.lead, 2)), x], plan, count))
 
 
