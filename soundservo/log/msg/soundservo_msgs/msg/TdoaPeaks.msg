@@ -19,9 +19,10 @@ float64 energy
 # docs/benchmarks.md). 0 for a window without peaks; NaN when not computed (a log written before the field).
 float64 confidence
 
-# P(a source is heard in this window rather than the room's noise alone), in [0, 1], the same three
-# features with weights fitted on source and noise-only windows (equal priors): at or above 0.69
-# (stages.confidence PRESENCE_THRESHOLD) the window holds sound. A steady noise (a fan, ventilation)
-# heard for longer than the floor's 3 s counts as the room's noise.
+# P(a source is heard in this window rather than the room's noise alone), in [0, 1]: a logistic model of
+# the energy over the running noise floor and the window's spectro-temporal modulation (a steady noise
+# barely moves a band's level across 21 ms frames, a voice or a burst does, from its first window), fitted
+# on source and noise-only windows (equal priors): at or above 0.35 (stages.confidence PRESENCE_THRESHOLD)
+# the window holds sound. A steady noise (a fan, ventilation) counts as the room's noise.
 # 0 for a window without peaks; NaN when not computed (a log written before the field).
 float64 presence
