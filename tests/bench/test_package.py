@@ -3,6 +3,7 @@ and the seed syntax of `soundservo sim --seeds`."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -58,16 +59,41 @@ def test_bench_texts_name_what_they_measure_not_issues_or_temp_folders():
     assert hits == []
 
 
+# One process runs every bench as `python -m bench.NAME --help` would (runpy with run_name "__main__"
+# and the module's spec, so `prog` and the guard are those of -m), each with its own stdout and stderr:
+# the imports, not the help, are what costs, and a process per bench paid them 25 times.
+_HELP_ALL = """
+import contextlib, io, json, runpy, sys
+out = {}
+for name in sys.argv[1:]:
+    stdout, stderr, code = io.StringIO(), io.StringIO(), 0
+    sys.argv = [name, "--help"]
+    sys.modules.pop(f"bench.{name}", None)  # imported by an earlier bench: run afresh, as -m would
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            runpy.run_module(f"bench.{name}", run_name="__main__", alter_sys=True)
+        except SystemExit as stop:
+            code = stop.code or 0
+    out[name] = [code, stdout.getvalue(), stderr.getvalue()]
+print(json.dumps(out))
+"""
+
+
 def test_every_bench_answers_help_quickly_without_doing_anything(tmp_path):
     assert {"bench_first_step", "bench_track", "bench_turn", "bench_sim", "fit_confidence"} <= set(SCRIPTS)
     assert "rooms" not in SCRIPTS and "cache" not in SCRIPTS
-    results = _each({m: ["--help"] for m in SCRIPTS}, tmp_path)
-    failed = {m: r.stderr[-500:] for m, r in results.items() if r.returncode != 0 or r.stderr}
+    env = {**os.environ, cache.ENV: str(tmp_path / "cache"), "HOME": str(tmp_path)}
+    run = subprocess.run([sys.executable, "-c", _HELP_ALL, *SCRIPTS], cwd=TREE, env=env, capture_output=True,
+                         text=True, timeout=600)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    results = json.loads(run.stdout)
+    assert set(results) == set(SCRIPTS)
+    failed = {m: err[-500:] for m, (code, _, err) in results.items() if code != 0 or err}
     assert failed == {}
-    for m, r in results.items():
-        assert r.stdout.startswith(f"usage: python -m bench.{m} "), m
-    assert {m for m, r in results.items() if "--cache DIR" in r.stdout} == CACHING
-    assert {m for m, r in results.items() if "--seeds A-B" in r.stdout} == SEEDED
+    for m, (_, out, _) in results.items():
+        assert out.startswith(f"usage: python -m bench.{m} "), m
+    assert {m for m, (_, out, _) in results.items() if "--cache DIR" in out} == CACHING
+    assert {m for m, (_, out, _) in results.items() if "--seeds A-B" in out} == SEEDED
     assert not (tmp_path / "cache").exists() and not (tmp_path / ".cache").exists()  # nothing made for --help
 
 
