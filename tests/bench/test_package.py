@@ -8,7 +8,6 @@ import os
 import re
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -37,13 +36,6 @@ def _run(module: str, *args: str, home: Path) -> subprocess.CompletedProcess[str
     env = {**os.environ, cache.ENV: str(home / "cache"), "HOME": str(home)}
     command = [sys.executable, "-m", f"bench.{module}", *args]
     return subprocess.run(command, cwd=TREE, env=env, capture_output=True, text=True, timeout=120)
-
-
-def _each(args: dict[str, list[str]], home: Path) -> dict[str, subprocess.CompletedProcess[str]]:
-    """Run each module with its args, two at a time (the imports are what takes the time)."""
-    with ThreadPoolExecutor(2) as pool:
-        done = {m: pool.submit(_run, m, *a, home=home) for m, a in args.items()}
-    return {m: f.result() for m, f in done.items()}
 
 
 def test_no_bench_file_edits_the_import_path():
