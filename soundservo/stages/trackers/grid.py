@@ -10,6 +10,7 @@ import numpy as np
 
 from soundservo.log.records import CmdVel, TdoaPeaks, TdoaTrack
 from soundservo.settings import Settings, setting
+from soundservo.stages.confidence import PRESENCE_THRESHOLD
 from soundservo.stages.trackers.base import MAX_LOST, ZERO_WIDTH, ConfidenceGate, Init, TrackerBase, ego_rate
 
 if TYPE_CHECKING:
@@ -79,12 +80,12 @@ class GridConfig(Settings):
         help="A lost source counts as lost until measured in this many windows again (0: the first one).",
     )
     gate_presence: float | None = setting(
-        None,
+        PRESENCE_THRESHOLD,
         paper=None,
         unit="probability",
         ge=0,
         lt=1,
-        help="Windows whose presence (no source heard, stages.confidence) is below this are predicted over.",
+        help="Windows whose presence (P a source is heard, stages.confidence) is below this are predicted over.",
     )
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from soundservo.log.records import TdoaPeaks
+from soundservo.stages.confidence import PRESENCE_THRESHOLD
 from soundservo.stages.trackers.grid import GridConfig, _Grid
 from tests.stages.trackers.streams import DT, HOP_NS, SAMPLE, A, Tracker, config
 
@@ -28,8 +29,9 @@ def test_presence_gate_predicts_over_the_windows_where_no_one_is_heard(presence:
     """A fan's peak 5 samples off in windows whose presence is below the gate: the track is exactly the
     prediction over empty windows (not measured); at or above the gate, and in a record without the
     field (NaN), the same peaks pull the track."""
-    gated, plain = Tracker([0.0], _grid_config(gate_presence=0.69)), Tracker([0.0], _grid_config())
-    empty = Tracker([0.0], _grid_config(gate_presence=0.69))
+    gated, plain = Tracker([0.0], _grid_config()), Tracker([0.0], _grid_config(gate_presence=None))
+    empty = Tracker([0.0], _grid_config())
+    assert gated.config.grid.gate_presence == PRESENCE_THRESHOLD  # the default: the TDOA stage's own threshold
     for i in range(10):
         g = gated.step(_window(i, [5.0], [0.9], presence), None, DT)
         e = empty.step(_window(i, [], []), None, DT)
