@@ -11,7 +11,7 @@ import numpy as np
 from soundservo.log.records import CmdVel, TdoaPeaks, TdoaTrack
 from soundservo.settings import Settings, setting
 from soundservo.stages.confidence import PRESENCE_THRESHOLD
-from soundservo.stages.trackers.base import MAX_LOST, ZERO_WIDTH, ConfidenceGate, Init, TrackerBase, ego_rate
+from soundservo.stages.trackers.base import ZERO_WIDTH, ConfidenceGate, Init, TrackerBase, ego_rate
 
 if TYPE_CHECKING:
     from soundservo.stages.track import TrackerConfig
@@ -47,13 +47,6 @@ class GridConfig(Settings):
     rate_jump: float = setting(
         0.0, paper=0.0, unit="1/s", ge=0, help="Jumps of the own rate to any value per s (a walker starts; 0: none)."
     )
-    relocate: float = setting(
-        0.0,
-        paper=0.0,
-        unit="1/s",
-        ge=0,
-        help="Rate of the source turning up anywhere in [-A, A] (the track was on an echo; 0: never).",
-    )
     sigma: float = setting(0.7, paper=0.7, unit="samples", gt=0, help="Width of one peak's likelihood (samples).")
     contrast: float = setting(
         5.0, paper=5.0, ge=0, help="c in a peak's likelihood 1 + c score^2 exp(-d^2 / 2 sigma^2) (1: maybe clutter)."
@@ -71,13 +64,6 @@ class GridConfig(Settings):
     )
     gate_per_source: bool = setting(
         False, paper=False, help="With K >= 2, gate each source on the peaks outside the others' gates."
-    )
-    confirm: int = setting(
-        0,
-        paper=0,
-        unit="windows",
-        ge=0,
-        help="A lost source counts as lost until measured in this many windows again (0: the first one).",
     )
     gate_presence: float | None = setting(
         PRESENCE_THRESHOLD,
@@ -144,9 +130,6 @@ class _Grid:
         p = blur_v @ p @ blur_t
         total = p.sum()
         self.p = p / total if total > 0 else np.full_like(p, 1.0 / p.size)
-        if self.c.relocate > 0:  # a Poisson process: the share that moved anywhere, each rate row kept
-            moved = -np.expm1(-self.c.relocate * dt)
-            self.p = (1.0 - moved) * self.p + moved * self.p.sum(axis=1, keepdims=True) / self.t.size
 
     def _blurs(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The random walks over dt as matrices (rate rows: v x v; TDOA: t x t), cached per dt.
@@ -214,17 +197,10 @@ class GridTracker(TrackerBase):
         super().__init__(init, config, desired=desired, a=a)
         self.grid: GridConfig = config.grid
         self._grids: list[_Grid] | None = None
-        self._unconfirmed = np.zeros(self.k, dtype=int)  # measured windows still due since re-acquired
         g = self.grid
         self._confidence = None
         if g.gate_confidence is not None:
             self._confidence = ConfidenceGate(g.gate_confidence, g.gate_per_source, self.k)
-
-    @property
-    def lost(self) -> np.ndarray:
-        """Per source: predicted for more than MAX_LOST windows, or re-acquired since and not yet
-        measured in `confirm` windows (one window of evidence after a long gap may be an echo's)."""
-        return (self.lost_windows > MAX_LOST) | (self._unconfirmed > 0)
 
     def rate_sigma(self) -> np.ndarray:
         """The posterior's spread of each own rate (inf before the first window)."""
@@ -232,8 +208,15 @@ class GridTracker(TrackerBase):
             return np.full(self.k, np.inf)
         return np.array([g.rate_std() for g in self._grids])
 
+    def _heard(self, peaks: TdoaPeaks) -> bool:
+        """Whether a source is heard in the window: its presence reaches gate_presence (off, or a record
+        without the field, NaN: yes). Between words and in a talker's pauses the confidence gate still
+        passes many windows, on the fan's or the ventilation's steady peaks."""
+        g = self.grid
+        return g.gate_presence is None or not math.isfinite(peaks.presence) or peaks.presence >= g.gate_presence
+
     def update(self, peaks: TdoaPeaks, cmd: CmdVel | None, dt: float, a: float) -> TdoaTrack:
-        c, g0 = self.config, self.grid
+        c = self.config
         if self._grids is None:
             self._grids = [_Grid(float(t), a, self.grid, c.rate) for t in self.tau]
         for g in self._grids:
@@ -245,8 +228,8 @@ class GridTracker(TrackerBase):
         confident = np.ones(self.k, dtype=bool)
         if self._confidence is not None:
             confident = self._confidence.confident(peaks, pred, gate)  # an unreliable source: predict only
-        if g0.gate_presence is not None and math.isfinite(peaks.presence) and peaks.presence < g0.gate_presence:
-            confident = np.zeros(self.k, dtype=bool)  # no one heard: the peaks are the room's noise, not a source
+        if not self._heard(peaks):  # the peaks are the room's noise (a fan, a vent, the tail), not a source
+            confident = np.zeros(self.k, dtype=bool)
         measured = np.zeros(self.k, dtype=bool)
         for i, g in enumerate(self._grids):
             others = np.delete(pred, i)
@@ -259,9 +242,5 @@ class GridTracker(TrackerBase):
         if np.any(order != np.arange(self.k)):  # the label order is kept: the posteriors move as a whole
             self.tau, self.rate = self.tau[order], self.rate[order]
             self._grids = [self._grids[j] for j in order]
-        if self.grid.confirm > 0:
-            found = measured & (self.lost_windows > MAX_LOST)
-            left = np.where(measured, self._unconfirmed - 1, self._unconfirmed)
-            self._unconfirmed = np.where(found, self.grid.confirm - 1, np.maximum(left, 0))
         self.lost_windows = np.where(measured, 0, self.lost_windows + 1)
         return self._track(peaks, measured)
