@@ -10,7 +10,6 @@ import numpy as np
 
 from soundservo.log.records import CmdVel, TdoaPeaks, TdoaTrack
 from soundservo.settings import Settings, setting
-from soundservo.stages.confidence import PRESENCE_THRESHOLD
 from soundservo.stages.trackers.base import ZERO_WIDTH, ConfidenceGate, Init, TrackerBase, ego_rate
 
 if TYPE_CHECKING:
@@ -66,7 +65,7 @@ class GridConfig(Settings):
         False, paper=False, help="With K >= 2, gate each source on the peaks outside the others' gates."
     )
     gate_presence: float | None = setting(
-        PRESENCE_THRESHOLD,
+        None,
         paper=None,
         unit="probability",
         ge=0,

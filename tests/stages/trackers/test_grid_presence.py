@@ -28,9 +28,9 @@ def test_presence_gate_predicts_over_the_windows_where_no_one_is_heard(presence:
     """A fan's peak 5 samples off in windows whose presence is below the gate: the track is exactly the
     prediction over empty windows (not measured); at or above the gate, and in a record without the
     field (NaN), the same peaks pull the track."""
-    gated, plain = Tracker([0.0], _grid_config()), Tracker([0.0], _grid_config(gate_presence=None))
-    empty = Tracker([0.0], _grid_config())
-    assert gated.config.grid.gate_presence == PRESENCE_THRESHOLD  # the default: the TDOA stage's own threshold
+    on = _grid_config(gate_presence=PRESENCE_THRESHOLD)  # the TDOA stage's own threshold
+    gated, plain, empty = Tracker([0.0], on), Tracker([0.0], _grid_config()), Tracker([0.0], on)
+    assert plain.config.grid.gate_presence is None  # off by default
     for i in range(10):
         g = gated.step(_window(i, [5.0], [0.9], presence), None, DT)
         e = empty.step(_window(i, [], []), None, DT)
