@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -62,6 +63,14 @@ class GridConfig(Settings):
     )
     gate_per_source: bool = setting(
         False, paper=False, help="With K >= 2, gate each source on the peaks outside the others' gates."
+    )
+    gate_presence: float | None = setting(
+        None,
+        paper=None,
+        unit="probability",
+        ge=0,
+        lt=1,
+        help="Windows whose presence (P a source is heard, stages.confidence) is below this are predicted over.",
     )
 
 
@@ -198,6 +207,13 @@ class GridTracker(TrackerBase):
             return np.full(self.k, np.inf)
         return np.array([g.rate_std() for g in self._grids])
 
+    def _heard(self, peaks: TdoaPeaks) -> bool:
+        """Whether a source is heard in the window: its presence reaches gate_presence (off, or a record
+        without the field, NaN: yes). Between words and in a talker's pauses the confidence gate still
+        passes many windows, on the fan's or the ventilation's steady peaks."""
+        g = self.grid
+        return g.gate_presence is None or not math.isfinite(peaks.presence) or peaks.presence >= g.gate_presence
+
     def update(self, peaks: TdoaPeaks, cmd: CmdVel | None, dt: float, a: float) -> TdoaTrack:
         c = self.config
         if self._grids is None:
@@ -211,6 +227,8 @@ class GridTracker(TrackerBase):
         confident = np.ones(self.k, dtype=bool)
         if self._confidence is not None:
             confident = self._confidence.confident(peaks, pred, gate)  # an unreliable source: predict only
+        if not self._heard(peaks):  # the peaks are the room's noise (a fan, a vent, the tail), not a source
+            confident = np.zeros(self.k, dtype=bool)
         measured = np.zeros(self.k, dtype=bool)
         for i, g in enumerate(self._grids):
             others = np.delete(pred, i)
