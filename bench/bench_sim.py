@@ -11,7 +11,12 @@ analysis.batch.map_logs) and measured from the simulator's truth with analysis.m
              reports under 10 deg, our goal is under 5), mean over seeds of each run's mean / 95th pct;
     reach p95: the same 95th percentile counting only the times the source's angular rate seen from
              the robot is within its max_omega (analysis.metrics' lag_p95_reachable_deg), mean over
-             seeds; reach max: the largest of the runs' values (fast-target's goal is every run under 10);
+             seeds; reach max: the largest of the runs' values;
+    follow p95: the same counting only the times an ideal follower within the robot's turn rate,
+             angular acceleration and latency is on the source (analysis.metrics'
+             lag_p95_followable_deg: neither a stretch faster than max_omega, nor a stop, start or
+             reversal no such robot follows, counts), mean over seeds; follow max: the largest of the
+             runs' values; follow < 10: the share of runs under 10 deg (fast-target's goal);
     tdoa err: final |true TDOA - tau*| (us), median over seeds and sources (paper-b's goal);
     wall/sim: wall time over simulated time of one run (speed; must be <= 1/3).
 
@@ -64,6 +69,7 @@ from soundservo.sim.scenario import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "data" / "scenarios"
 ONE_SAMPLE_US = 1e6 / 16000
+FOLLOW_GOAL_DEG = 10.0  # fast-target's goal: each run's follow p95 under this
 
 
 def _pioneer_limits(scenario: str) -> dict[str, dict[str, float]]:
@@ -179,7 +185,7 @@ def measure(job: SimJob) -> dict[str, Any]:
     Path(job.output).unlink()
     return {
         "converge": v["converge_time_s"], "final": v["final_error_deg"], "lag_mean": v["lag_mean_deg"],
-        "lag_p95": lag_p95, "reach_p95": v["lag_p95_reachable_deg"],
+        "lag_p95": lag_p95, "reach_p95": v["lag_p95_reachable_deg"], "follow_p95": v["lag_p95_followable_deg"],
         "tdoa_err": None if err_us is None else err_us.tolist(),
         "speed": wall / simulated if simulated > 0 else math.nan,
     }  # fmt: skip
@@ -210,6 +216,10 @@ def summarise(rows: list[dict[str, Any]], scenario: str) -> dict[str, float]:
         "lag_p95": _mean([r["lag_p95"] for r in rows]),
         "reach_p95": _mean([r["reach_p95"] for r in rows]),
         "reach_max": max((r["reach_p95"] for r in rows if r["reach_p95"] is not None), default=math.nan),
+        "follow_p95": _mean([r.get("follow_p95") for r in rows]),
+        "follow_max": max((r["follow_p95"] for r in rows if r.get("follow_p95") is not None), default=math.nan),
+        "follow_ok": float(np.mean([(r.get("follow_p95") or math.inf) < FOLLOW_GOAL_DEG for r in rows])) if rows
+        else math.nan,
         "tdoa_err": _median([e for r in rows if r["tdoa_err"] for e in r["tdoa_err"]]),
         "speed": _median([r["speed"] for r in rows]),
     }
@@ -248,22 +258,23 @@ def main() -> None:
     seeds = f"seeds {seeds_text(args.seeds)}"
     print(f"{len(args.seeds)} seeds per scenario and variant ({seeds}), {len(jobs)} runs in {elapsed:.0f} s\n")
     print("| scenario | variant | success | converge s | lag mean deg | lag p95 deg | reach p95 deg | reach max deg "
-          "| tdoa err us | wall/sim |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| follow p95 deg | follow max deg | follow < 10 | tdoa err us | wall/sim |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         s = {p: summarise(results.get((name, p), []), name) for p in variants}
         for p in variants:
             r = s[p]
             print(f"| {name} | {p} | {r['success']:.0%} | {r['converge']:.2f} | {r['lag_mean']:.1f} | "
-                  f"{r['lag_p95']:.1f} | {r['reach_p95']:.1f} | {r['reach_max']:.1f} | {r['tdoa_err']:.0f} | "
+                  f"{r['lag_p95']:.1f} | {r['reach_p95']:.1f} | {r['reach_max']:.1f} | {r['follow_p95']:.1f} | "
+                  f"{r['follow_max']:.1f} | {r['follow_ok']:.0%} | {r['tdoa_err']:.0f} | "
                   f"{r['speed']:.3f} |")  # fmt: skip
         for base in ("paper", "law-off"):
             if "default" in s and base in s:
                 ratio = {k: s["default"][k] / s[base][k] if s[base][k] else math.nan for k in s[base]}
                 cells = " | ".join(
                     f"{ratio[k]:.2f}"
-                    for k in ("success", "converge", "lag_mean", "lag_p95", "reach_p95", "reach_max", "tdoa_err",
-                              "speed")
+                    for k in ("success", "converge", "lag_mean", "lag_p95", "reach_p95", "reach_max", "follow_p95",
+                              "follow_max", "follow_ok", "tdoa_err", "speed")
                 )
                 print(f"| {name} | default/{base} | {cells} |")
 

@@ -54,6 +54,13 @@ Definitions (thresholds are fields of `Thresholds`):
   not counted, nor the time any robot at that limit needs to catch up with it afterwards: that lag
   is not a failure of the law. `lag_reachable_fraction`: the share of the moving samples after
   convergence that these two count.
+  `lag_mean_followable_deg`, `lag_p95_followable_deg`, `lag_followable_fraction`: the same with the
+  robot's acceleration and latency too (analysis.follower): the ideal follower also turns with
+  |d omega/dt| <= accel_omega, knows the source's bearing and bearing rate at each instant but not
+  their future, acts on what it knew `latency` s earlier, and closes the gap time-optimally. So a stop,
+  a start or a reversal, which no robot with those limits follows within `reach_deg`, is not counted
+  either. The limits are the simulator's robot (`robot.accel_omega`, `robot.latency`), else the
+  tracker's model of it (`ego_accel_omega`, `ego_latency`); no acceleration limit known: empty.
   `final_error_deg`: error at the last sample.
   `success`: 1 when it converged and the final error is under `converge_deg`, else 0 (the success
   of bench/bench_sim.py, whose paper-b also asks every final TDOA within one sample of tau*).
@@ -76,6 +83,7 @@ from typing import Any
 
 import numpy as np
 
+from soundservo.analysis.follower import follower_gap
 from soundservo.log import topics
 from soundservo.log.codec import ROS_TYPE, decode_columns, yaw_of
 from soundservo.log.errors import LogError
@@ -162,6 +170,11 @@ METRICS: dict[str, tuple[str, str]] = {
     "lag_mean_reachable_deg": ("deg", "mean bearing error after convergence, a moving source within reach"),
     "lag_p95_reachable_deg": ("deg", "95th percentile of the same, a moving source within a max_omega turn's reach"),
     "lag_reachable_fraction": ("", "share of the moving samples after convergence within reach"),
+    "lag_mean_followable_deg": ("deg", "mean bearing error after convergence, a moving source followable"),
+    "lag_p95_followable_deg": (
+        "deg", "95th percentile of the same, an ideal follower within the turn rate, acceleration and latency on it"
+    ),
+    "lag_followable_fraction": ("", "share of the moving samples after convergence an ideal follower is on"),
     "final_error_deg": ("deg", "bearing error at the end"),
     "effort_u_m": ("m", "integral of |u| over time"),
     "effort_omega_deg": ("deg", "integral of |omega| over time"),
@@ -181,7 +194,7 @@ class Thresholds:
         converge_deg: bearing error below which the task counts as achieved (deg).
         hold_s: how long the error must stay below `converge_deg` (s).
         moving_speed: a source faster than this is moving (m/s).
-        reach_deg: a source is within reach while the ideal follower is within this of it (deg).
+        reach_deg: a source is within reach (or followable) while the ideal follower is within this of it (deg).
     """
 
     outlier_s: float = 1.0 / 16000.0
@@ -724,20 +737,17 @@ def _source_moving(d: LogData, t: np.ndarray, th: Thresholds) -> np.ndarray | No
 
 _LAG = ("lag_max_deg", "lag_mean_deg", "lag_p95_deg")
 _REACHABLE = ("lag_mean_reachable_deg", "lag_p95_reachable_deg", "lag_reachable_fraction")
-_CONTROL = ["success", "converge_time_s", "steady_error_deg", *_LAG, *_REACHABLE, "final_error_deg"]
+_FOLLOWABLE = ("lag_mean_followable_deg", "lag_p95_followable_deg", "lag_followable_fraction")
+_CONTROL = ["success", "converge_time_s", "steady_error_deg", *_LAG, *_REACHABLE, *_FOLLOWABLE, "final_error_deg"]
 
 
 def ideal_lag(d: LogData, t: np.ndarray, max_omega: float) -> np.ndarray | None:
     """Per time t (ns, ascending), the largest error (deg) over sources of an ideal follower of each: a
     heading that starts on the source's direction from the drive axle (room frame, truth) at t[0] and
     then turns toward it by at most max_omega (rad/s) times each step. None without the truth poses."""
-    if d.robot_t.size == 0 or d.sources_t.size == 0 or t.size == 0:
+    angle = _source_angles(d, t)  # (n, k)
+    if angle is None:
         return None
-    src = _held(t, d.sources_t, d.sources)  # (n, k, 2)
-    robot = _held(t, d.robot_t, d.robot)
-    if not (np.isfinite(src).all() and np.isfinite(robot).all()):
-        return None
-    angle = np.arctan2(src[..., 1] - robot[:, None, 1], src[..., 0] - robot[:, None, 0])  # (n, k)
     step = max_omega * np.diff(t, prepend=t[0]) / 1e9
     heading, out = angle[0].copy(), np.zeros(t.size)
     for i in range(t.size):
@@ -747,22 +757,64 @@ def ideal_lag(d: LogData, t: np.ndarray, max_omega: float) -> np.ndarray | None:
     return np.degrees(out)
 
 
+def followable_lag(d: LogData, t: np.ndarray, max_omega: float, accel: float, latency: float) -> np.ndarray | None:
+    """Per time t (ns, ascending), the largest error (deg) over sources of an ideal follower of each
+    within the turn rate max_omega (rad/s), the acceleration accel (rad/s^2) and the latency (s):
+    analysis.follower on the source's direction from the drive axle (room frame, truth), starting on
+    it at t[0]. None without the truth poses."""
+    angle = _source_angles(d, t)
+    if angle is None:
+        return None
+    seconds = (t - t[0]) / 1e9
+    gaps = [follower_gap(seconds, np.unwrap(a), max_omega, accel, latency) for a in angle.T]
+    return np.degrees(np.max(gaps, axis=0))
+
+
+def _source_angles(d: LogData, t: np.ndarray) -> np.ndarray | None:
+    """(n, k) direction (rad, room frame) of each source from the drive axle at t; None without truth."""
+    if d.robot_t.size == 0 or d.sources_t.size == 0 or t.size == 0:
+        return None
+    src = _held(t, d.sources_t, d.sources)
+    robot = _held(t, d.robot_t, d.robot)
+    if not (np.isfinite(src).all() and np.isfinite(robot).all()):
+        return None
+    return np.arctan2(src[..., 1] - robot[:, None, 1], src[..., 0] - robot[:, None, 0])
+
+
+def _lag_within(m: MetricResult, names: tuple[str, str, str], ideal: np.ndarray, norm: np.ndarray,
+                sel: np.ndarray, th: Thresholds, why: str) -> None:  # fmt: skip
+    """The (mean, p95, fraction) cells `names` of the samples `sel` at which `ideal` is within reach_deg."""
+    within = sel & (ideal <= th.reach_deg)
+    m.set(**{names[2]: float(np.count_nonzero(within) / np.count_nonzero(sel))})
+    if within.any():
+        lag = norm[within]
+        m.set(**{names[0]: float(lag.mean()), names[1]: float(np.percentile(lag, 95))})
+    m.missing(why, *names)
+
+
 def _reachable_lag(
     d: LogData, m: MetricResult, t: np.ndarray, norm: np.ndarray, sel: np.ndarray, th: Thresholds
 ) -> None:
-    """The lag cells counting only the samples `sel` at which the sources are within the robot's reach."""
+    """The lag cells counting only the samples `sel` at which the sources are within the robot's reach
+    (its turn rate alone, then with its acceleration and latency too)."""
     limit = d.parameter("max_omega")
-    ideal = ideal_lag(d, t, float(limit)) if isinstance(limit, int | float) else None
-    if ideal is None:
-        why = "no max_omega in the run's parameters" if not isinstance(limit, int | float) else "no truth poses"
-        m.missing(why, *_REACHABLE)
+    if not isinstance(limit, int | float):
+        m.missing("no max_omega in the run's parameters", *_REACHABLE, *_FOLLOWABLE)
         return
-    within = sel & (ideal <= th.reach_deg)
-    m.set(lag_reachable_fraction=float(np.count_nonzero(within) / np.count_nonzero(sel)))
-    if within.any():
-        lag = norm[within]
-        m.set(lag_mean_reachable_deg=float(lag.mean()), lag_p95_reachable_deg=float(np.percentile(lag, 95)))
-    m.missing("the sources moved faster than max_omega whenever they moved", *_REACHABLE)
+    ideal = ideal_lag(d, t, float(limit))
+    if ideal is None:
+        m.missing("no truth poses", *_REACHABLE, *_FOLLOWABLE)
+        return
+    _lag_within(m, _REACHABLE, ideal, norm, sel, th, "the sources moved faster than max_omega whenever they moved")
+    accel = d.parameter("robot.accel_omega", "ego_accel_omega")
+    if not isinstance(accel, int | float) or accel <= 0:
+        m.missing("no angular acceleration limit in the run's parameters", *_FOLLOWABLE)
+        return
+    latency = d.parameter("robot.latency", "ego_latency", default=0.0)
+    latency = float(latency) if isinstance(latency, int | float) else 0.0
+    followable = followable_lag(d, t, float(limit), float(accel), latency)
+    why = "no follower within the robot's turn limits was on a moving source"
+    _lag_within(m, _FOLLOWABLE, followable, norm, sel, th, why)  # type: ignore[arg-type]
 
 
 def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
@@ -793,13 +845,13 @@ def _control(d: LogData, m: MetricResult, th: Thresholds) -> None:
                 m.set(steady_error_deg=float(np.sqrt(np.mean(norm[still] ** 2))))
             m.missing("no still source after convergence", "steady_error_deg")
             if moving is None:
-                m.missing("no /sim/truth/sources (source motion unknown)", *_LAG, *_REACHABLE)
+                m.missing("no /sim/truth/sources (source motion unknown)", *_LAG, *_REACHABLE, *_FOLLOWABLE)
             elif (after & moving).any():
                 lag = norm[after & moving]
                 m.set(lag_max_deg=float(lag.max()), lag_mean_deg=float(lag.mean()),
                       lag_p95_deg=float(np.percentile(lag, 95)))  # fmt: skip
                 _reachable_lag(d, m, series.t, norm, after & moving, th)
-            m.missing("no source moved after convergence", *_LAG, *_REACHABLE)
+            m.missing("no source moved after convergence", *_LAG, *_REACHABLE, *_FOLLOWABLE)
     _motion(d, m)
 
 

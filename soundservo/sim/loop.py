@@ -174,6 +174,8 @@ class SimRun:
             "scenario": str(s.path), "seed": s.seed, "duration": self.seconds, "rate": self.rate,
             "desired": list(self.desired),
             "goal_pose": None if s.task.goal_pose is None else list(s.task.goal_pose),
+            # the robot's own limits beside the law's (servo.max_omega): analysis's followable lag reads them
+            "robot": {"accel_u": s.robot.accel_u, "accel_omega": s.robot.accel_omega, "latency": s.robot.latency},
             **self.config.parameters("tdoa", "distance"),  # type: ignore[union-attr]
             **self.servo.parameters(),
         }  # fmt: skip

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from soundservo.analysis.follower import follower_gap
 from soundservo.analysis.metrics import (
     METRICS,
     Thresholds,
@@ -332,6 +333,30 @@ def test_reachable_lag_counts_only_a_source_within_the_turn_rate():
     assert m["lag_mean_reachable_deg"] == pytest.approx(err[within].mean())
     assert m["lag_p95_reachable_deg"] == pytest.approx(np.percentile(err[within], 95))
     assert m["lag_reachable_fraction"] == pytest.approx(within.mean())
+
+
+def test_followable_lag_counts_only_what_a_robot_with_that_acceleration_follows():
+    speed, offset, max_omega, accel = 1.0, 0.8, 0.785, 0.5  # rad/s^2: the passing source turns at up to 1 rad/s^2
+    msgs, t, err = _passing_log(speed, offset, max_omega)
+    robot = {"accel_omega": accel, "latency": 0.05}
+    stages = [{"stage": "sim", "parameters": {"servo": {"d_x": 0.0, "max_omega": max_omega}, "robot": robot}}]
+    m = compute_metrics(load_messages(msgs, stages=stages), Thresholds(converge_deg=100.0, hold_s=0.0)).values
+    angle = np.arctan2(offset, speed * (t - 2.0))
+    within = np.degrees(follower_gap(t, angle, max_omega, accel, 0.05)) <= 1.0
+    reachable = _ideal_within(t, angle, max_omega, 1.0)
+    assert not within[reachable].all() and not (within & ~reachable).any()  # a subset: the acceleration too
+    assert m["lag_mean_followable_deg"] == pytest.approx(err[within].mean())
+    assert m["lag_p95_followable_deg"] == pytest.approx(np.percentile(err[within], 95))
+    assert m["lag_followable_fraction"] == pytest.approx(within.mean())
+    assert m["lag_followable_fraction"] < m["lag_reachable_fraction"]
+
+
+def test_followable_lag_needs_an_acceleration_limit():
+    msgs, _, _ = _passing_log(1.0, 0.8, 0.785)
+    stages = [{"stage": "sim", "parameters": {"servo": {"d_x": 0.0, "max_omega": 0.785}}}]
+    m = compute_metrics(load_messages(msgs, stages=stages), Thresholds(converge_deg=100.0, hold_s=0.0))
+    assert m.values["lag_p95_reachable_deg"] is not None and m.values["lag_p95_followable_deg"] is None
+    assert "acceleration" in m.reasons["lag_p95_followable_deg"]
 
 
 def test_reachable_lag_needs_the_robots_limit():
