@@ -85,7 +85,7 @@ _GRID = {f"grid_{k}": ("track.grid", k) for k in ("step", "rate_step", "diffusio
 RETIRED: dict[str, float] = {
     "tdoa.min_separation": 1 / 16000, "tdoa.phat_eps": 1e-8, "tdoa.gate_floor_window": 3.0,
     "servo.integral_limit": 1e-3, "servo.axis_margin": 0.05, "servo.stop_hold": 1.0,
-    "servo.compensation_max": 4e-4, "servo.compensation_hold": 0.5,
+    "servo.compensation_max": 4e-4,
     "distance.deadband": 0.0,
     "init_cluster.rank_weight": 0.5, "init_cluster.zero_width": 0.25, "init_cluster.min_voicing": 0.4,
     "track.max_lost": 10, "track.widen_after": 3, "track.widen_rate": 2.0, "track.zero_width": 0.25,

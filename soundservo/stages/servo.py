@@ -70,9 +70,9 @@ class GainKind(enum.StrEnum):
 
 # The moving-target term's fades (control.target_motion): |de/dt_hat| at most 4e-4 s/s per source (a
 # bearing rate of about 0.45 rad/s in front of the pair, A = 0.9 ms; `compensation_reach` ties the bound
-# to max_omega instead); faded out over a track's first 0.5 s of prediction (and `compensation_sigma`).
+# to max_omega instead); faded out over a track's first `compensation_hold` s of prediction (and
+# `compensation_sigma`).
 COMPENSATION_MAX = 4e-4
-COMPENSATION_HOLD = 0.5
 # How long ||e||_inf must stay under stop_error before the run ends (s): a few control periods.
 STOP_HOLD = 1.0
 
@@ -128,6 +128,9 @@ class ServoConfig(Settings):
         unit="s/s",
         gt=0,
         help="Rate spread where the term starts to fade, gone at twice it (off: never).",
+    )
+    compensation_hold: float = setting(
+        0.5, paper=0.5, unit="s", gt=0, help="Prediction time over which the term fades out (a silence of the source)."
     )
     compensation_significance: float = setting(
         0.0, paper=0.0, unit="sigma", ge=0, help="No term below |r| = z sigma, whole from 2 z sigma (0 = off)."
@@ -300,7 +303,7 @@ class ServoStage:
             limit = c.compensation_reach * c.max_omega * np.abs(j_omega)
         sigma_ref = math.inf if c.compensation_sigma is None else c.compensation_sigma
         return target_motion(rate, sigma, windows * dt, limit=limit, sigma_ref=sigma_ref,
-                             hold=COMPENSATION_HOLD, error=error,
+                             hold=c.compensation_hold, error=error,
                              ahead=math.inf if c.compensation_ahead is None else c.compensation_ahead,
                              shrink=c.compensation_shrink, gain=c.compensation_gain,
                              significance=c.compensation_significance)  # fmt: skip

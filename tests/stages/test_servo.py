@@ -382,3 +382,18 @@ def test_the_terms_reach_bound_is_the_tdoa_rate_of_a_turn_at_max_omega(bearing_d
     stage.tracker = _FastSource(tau, rate=np.sign(tau) * 1.0)
     stage.process(_peaks(2 * WINDOW_NS, [tau]))
     assert stage.last_feedforward[0] == pytest.approx(np.sign(tau) * 4e-4)
+
+
+def test_the_term_fades_over_compensation_hold():
+    # the same silence, the fade stretched to 1.5 s: w_pred = 1 - predicted / hold, then nothing (the
+    # grid tracker: it keeps its rate through a silence, where the Kalman filter forgets it once lost)
+    t, _, _, ff = _follow(_circling(0.3), 4.0, silent=[(2.0, 3.9)], hold_when_lost=False, compensation_hold=1.5,
+                          tracker=TrackerConfig())  # fmt: skip
+    value = {round(ti - 2.0, 2): f[0] for f, ti in zip(ff, t, strict=True) if f is not None}
+    heard = np.mean([v for p, v in value.items() if -0.3 <= p < 0.0])
+    assert heard > 0
+    for p, v in value.items():
+        if 0.1 <= p < 1.1:  # predicted for p s, less one window (the first silent window is predicted once)
+            assert v == pytest.approx(heard * (1.0 - (p - 0.053) / 1.5), rel=0.3)
+        if 1.6 <= p < 1.85:  # predicted for 1.5 s or more, and still silent
+            assert v == 0.0
