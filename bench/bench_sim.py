@@ -35,6 +35,8 @@ Variants (`VARIANTS`: a preset by name, and option layers on top of the scenario
              of the law one at a time;
     fast:    for a target near the robot's turn rate (FAST: the grid's rate jumps, the term bounded by
              what a max_omega turn gives, no fade on the rate's spread, no shrink, compensation_ahead);
+    fast-follow: FAST and the term kept through the target's silences (hold_when_lost off, the term
+             faded over 1.5 s of prediction, compensation_hold);
     first-still: the default with the two-source first step still (init_cluster.turn = 0, before its
              turn in place); first-best, first-onset-0.5: earlier first-step rules;
     anything else is read as options on the default, `key=value;table.key=value` (a key without a
@@ -99,6 +101,9 @@ FAST = {
     "servo": {"compensation_reach": 1.0, "compensation_sigma": None, "compensation_shrink": False,
               "compensation_ahead": 3e-5},
 }  # fmt: skip
+# FAST, and the term kept through a silence of the source: the law acting on the predicted track
+# while it is lost, the term faded over 1.5 s of prediction instead of 0.5 s
+FAST_FOLLOW = {"track": FAST["track"], "servo": {**FAST["servo"], "hold_when_lost": False, "compensation_hold": 1.5}}
 
 # name -> (preset, function of the scenario name giving option tables on top of the scenario)
 VARIANTS: dict[str, tuple[str | None, Any]] = {
@@ -108,6 +113,7 @@ VARIANTS: dict[str, tuple[str | None, Any]] = {
     "law-off-no-ego": (None, lambda scenario: {"servo": LAW_OFF, "track": EGO_OFF}),
     "term-no-ego": (None, lambda scenario: {"track": EGO_OFF}),
     "fast": (None, lambda scenario: FAST),
+    "fast-follow": (None, lambda scenario: FAST_FOLLOW),
     # the first step: the paper's selection of the K best-scored clusters, and longer listening
     "first-best": (None, lambda scenario: {"init_cluster": {"selection": "best"}}),
     "first-n40": (None, lambda scenario: {"init_cluster": {"multi_windows": 40}}),

@@ -53,6 +53,8 @@ TRACKERS: dict[str, tuple[str, dict]] = {  # rows: a preset and a [track] table 
     "grid": ("paper", {"filter": "grid"}),
     "grid robust": ("paper", {"filter": "grid", **ROBUST}),
     "default": ("default", {}),
+    # the grid's own-rate range and rate jumps for a target near the robot's turn rate (bench_sim's FAST)
+    "default max_rate 16 jumps": ("default", {"grid": {"max_rate": 16.0, "rate_jump": 1.0}}),
 }
 
 
