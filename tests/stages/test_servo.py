@@ -16,6 +16,7 @@ from soundservo.robot.base import Limits
 from soundservo.robot.unicycle import Accel, Unicycle
 from soundservo.stages.servo import ServoConfig, ServoStage
 from soundservo.stages.track import TrackerConfig
+from soundservo.stages.trackers.grid import GridConfig
 
 PAPER_TRACKER = preset_config(TrackerConfig, "paper")
 
@@ -247,7 +248,7 @@ def test_a_source_that_passes_behind_is_caught_and_followed():
 def test_the_term_is_faded_out_on_a_track_only_predicted():
     circling = _circling(0.3)
     # hold_when_lost off: the law keeps acting on the predicted track, so only the fade protects it
-    t, err, _, ff = _follow(circling, 16.0, silent=[(8.0, 10.0)], hold_when_lost=False)
+    t, err, _, ff = _follow(circling, 16.0, silent=[(8.0, 10.0)], hold_when_lost=False, compensation_hold=0.5)
     quiet = [f[0] for f, ti in zip(ff, t, strict=True) if 8.0 + 0.5 <= ti < 10.0 and f is not None]
     moving = [f[0] for f, ti in zip(ff, t, strict=True) if 6.0 <= ti < 8.0]
     assert min(moving) > 0  # acting while measured ...
@@ -386,9 +387,11 @@ def test_the_terms_reach_bound_is_the_tdoa_rate_of_a_turn_at_max_omega(bearing_d
 
 def test_the_term_fades_over_compensation_hold():
     # the same silence, the fade stretched to 1.5 s: w_pred = 1 - predicted / hold, then nothing (the
-    # grid tracker: it keeps its rate through a silence, where the Kalman filter forgets it once lost)
+    # grid tracker without rate jumps: it keeps its rate through a silence, where the Kalman filter
+    # forgets it once lost and the jumps spread it)
+    grid = TrackerConfig(grid=GridConfig(rate_jump=0.0))
     t, _, _, ff = _follow(_circling(0.3), 4.0, silent=[(2.0, 3.9)], hold_when_lost=False, compensation_hold=1.5,
-                          tracker=TrackerConfig())  # fmt: skip
+                          tracker=grid)  # fmt: skip
     value = {round(ti - 2.0, 2): f[0] for f, ti in zip(ff, t, strict=True) if f is not None}
     heard = np.mean([v for p, v in value.items() if -0.3 <= p < 0.0])
     assert heard > 0
