@@ -4,10 +4,11 @@ The lag metrics that excuse a target the robot cannot follow (analysis.metrics, 
 compare the run with this follower, a heading h turning at rate w with |w| <= max_omega and
 |dw/dt| <= accel, that knows the source's bearing and bearing rate at each instant (the samples
 read as linear between them) but not their future: it assumes the source keeps its present rate
-and closes the gap time-optimally, on the braking curve of the relative motion, w = rate + sign(e) sqrt(2 accel |e|) (e = bearing - h),
-clipped to the rate limit and reached at most at `accel`. With a latency L it acts at each instant on
-what it knew L earlier, extrapolated with that rate (the best a robot whose commands take effect L
-later can do). docs/benchmarks.md, "A fast target beside a talker", says how the metric uses it.
+and closes the gap time-optimally, on the braking curve of the relative motion,
+w = rate + sign(e) sqrt(2 accel |e|) (e = bearing - h), clipped to the rate limit and reached at
+most at `accel`. With a latency L it acts at each instant on what it knew L earlier, extrapolated
+with that rate (the best a robot whose commands take effect L later can do). docs/benchmarks.md,
+"A fast target beside a talker", says how the metric uses it.
 """
 
 from __future__ import annotations
