@@ -414,7 +414,7 @@ def _correlation(weighted: np.ndarray, plan: GccPlan, coherence: np.ndarray | No
     return np.concatenate([r[:, n - k :], r[:, : k + 1]], axis=1) * norm
 
 
-def gcc_windows(x: np.ndarray, plan: GccPlan, first: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def gcc_windows(x: np.ndarray, plan: GccPlan, first: int = 0, own_frames: int = 0) -> tuple[np.ndarray, ...]:
     """Energy and GCC-PHAT correlation of every whole window of x.
 
     Args:
@@ -428,6 +428,9 @@ def gcc_windows(x: np.ndarray, plan: GccPlan, first: int = 0) -> tuple[np.ndarra
     Returns:
         energy: (W,) mean square over both channels of each window (full scale 1, lead excluded).
         corr: (W, 2 max_lag + 1) normalised correlation on the lag grid, lag -max_lag first.
+        power (only when own_frames > 0): (W, own_frames, nfft // 2 + 1) float32, |X_L|^2 + |X_R|^2 of
+            each window's latest own_frames frames, oldest first (the presence's modulation reads them:
+            computed once here, not transformed again).
     """
     count = count_windows(x.shape[0], plan)
     if count == 0:
@@ -440,15 +443,29 @@ def gcc_windows(x: np.ndarray, plan: GccPlan, first: int = 0) -> tuple[np.ndarra
     energy = (sq[0] + sq[1]) / (2 * plan.window)
     spec, frame_rows = _frame_spectra(x, first, count, plan)
     pooled = frame_rows[:, -plan.pool_frames :]
-    if plan.weighting != "phat":
-        stats = _frame_stats(spec)
+    stats = None if plan.weighting == "phat" else _frame_stats(spec)
+    if stats is None:
+        phi = _pooled(spec, frame_rows, pooled, plan, None)
+        corr = _correlation(_phat(phi, plan), plan)
+    else:
         sums = _window_sums(stats, frame_rows[:, plan.onset_frames :], plan)  # (W, 4, B) over the context
         own_sum = plan.pooling == "sum" and plan.pool_frames == plan.frames and not plan.onset_frames
         phi = None if own_sum else _pooled(spec, frame_rows, pooled, plan, stats)
         weighted, coherence = _coherent_weighting(sums, plan, phi)
-        return energy, _correlation(weighted, plan, coherence)
-    phi = _pooled(spec, frame_rows, pooled, plan, None)
-    return energy, _correlation(_phat(phi, plan), plan)
+        corr = _correlation(weighted, plan, coherence)
+    if own_frames <= 0:
+        return energy, corr
+    return energy, corr, _own_power(spec, stats, frame_rows[:, -own_frames:])
+
+
+def _own_power(spec: np.ndarray, stats: np.ndarray | None, rows: np.ndarray) -> np.ndarray:
+    """|X_L|^2 + |X_R|^2 (W, F, B) of the frames at rows (W, F), from the statistics when computed."""
+    if stats is None:
+        lr, li = spec.real, spec.imag
+        power = np.multiply(lr, lr)
+        power += np.multiply(li, li)  # the same products as _frame_stats': the same bits
+        return power[0][rows] + power[1][rows]
+    return stats[rows, 2] + stats[rows, 3]
 
 
 def _pooled(

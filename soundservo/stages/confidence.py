@@ -38,6 +38,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from soundservo.stages import _fft
+from soundservo.stages._windows import get_window
 
 __all__ = [
     "CONFIDENCE_WEIGHTS",
@@ -162,8 +163,7 @@ class Modulation:
         self.nfft = 1 << max(0, (self.frame - 1).bit_length())
         self.width = max(1, round(MODULATION_BAND_HZ * self.nfft / rate))
         self.bands = max(1, (self.nfft // 2 + 1) // self.width)
-        n = np.arange(self.frame)
-        self._taper = (0.5 - 0.5 * np.cos(2.0 * np.pi * n / self.frame)).astype(np.float32)  # periodic Hann
+        self.taper = get_window("hann", self.frame)  # periodic Hann: the front end's, to the bit
         self.memory = max(1, memory)
         self._past = np.zeros((self.memory - 1, 2, self.bands))  # the latest windows' sums (of_windows)
         self._seen = 0  # windows so far
@@ -176,20 +176,29 @@ class Modulation:
         frames = sliding_window_view(np.asarray(own), self.frame, axis=-1)
         frames = frames[..., :: self.step, :][..., : self.frames, :]  # (W, 2, frames, frame)
         padded = np.zeros((*frames.shape[:-1], self.nfft), dtype=np.float32)
-        np.multiply(frames, self._taper, out=padded[..., : self.frame], casting="same_kind")
-        spec = _fft.rfft(padded)[..., : self.bands * self.width]
-        power = spec.real**2
-        power += spec.imag**2
-        power = power[:, 0] + power[:, 1]  # (W, frames, bands * width), contiguous
+        np.multiply(frames, self.taper, out=padded[..., : self.frame], casting="same_kind")
+        spec = _fft.rfft(padded)
+        lr, li = spec.real, spec.imag
+        power = np.multiply(lr, lr)
+        power += np.multiply(li, li)
+        return self.band_levels(power[:, 0] + power[:, 1])
+
+    def band_levels(self, power: np.ndarray) -> np.ndarray:
+        """Band levels (W, frames, bands) in dB from the frames' power |X_L|^2 + |X_R|^2 (W, frames,
+        nfft // 2 + 1) in single precision: the TDOA stage passes its own frames' when they are these."""
+        power = np.ascontiguousarray(power[..., : self.bands * self.width])
         band = power.reshape(*power.shape[:-1], self.bands, self.width).sum(axis=-1).astype(np.float64)
         return 10.0 * np.log10(np.maximum(band, _POWER_FLOOR))
 
     def of_windows(self, own: np.ndarray) -> np.ndarray:
         """The modulation (W,) in dB of the next windows, own (W, 2, window) their samples, in stream order."""
-        count = len(own)
+        return self.of_levels(self.levels(own) if len(own) else np.zeros((0, self.frames, self.bands)))
+
+    def of_levels(self, level: np.ndarray) -> np.ndarray:
+        """The modulation (W,) in dB of the next windows from their band levels (W, frames, bands)."""
+        count = len(level)
         if count == 0:
             return np.zeros(0)
-        level = self.levels(own)
         # each window's sums over its frames of the levels and their squares, frame by frame in order
         sums = np.zeros((count, 2, self.bands))
         for j in range(self.frames):

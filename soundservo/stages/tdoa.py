@@ -452,6 +452,16 @@ def _modulation(plan: GccPlan) -> Modulation:
     return Modulation(plan.rate, plan.window, max(1, round(MODULATION_MEMORY * plan.rate / plan.hop)))
 
 
+def _shares_frames(plan: GccPlan, modulation: Modulation) -> int:
+    """How many of the front end's latest frames of a window are the modulation's frames (its count),
+    or 0 when they are not (another frame, step, transform size or taper, or frames out of phase with
+    the windows): then the modulation transforms the window's samples itself."""
+    same = (plan.frame, plan.step, plan.nfft) == (modulation.frame, modulation.step, modulation.nfft)
+    aligned = (plan.window - plan.frame) % plan.step == 0 and plan.hop % plan.step == 0
+    ok = same and aligned and plan.span >= modulation.frames and plan.taper is not None
+    return modulation.frames if ok and np.array_equal(plan.taper, modulation.taper) else 0
+
+
 def _own_samples(seg: np.ndarray, plan: GccPlan, count: int) -> np.ndarray:
     """Each window's own samples (count, 2, window) of a segment that starts plan.lead samples before the first."""
     return sliding_window_view(seg[plan.lead :], plan.window, axis=0)[:: plan.hop][:count]
@@ -489,6 +499,7 @@ class _WindowStream:
         self.resampler = StreamingResampler(rate_in, cfg.rate)
         self._gate = _EnergyGate(cfg, self.plan)
         self._modulation = _modulation(self.plan)
+        self._own_frames = _shares_frames(self.plan, self._modulation)
         self._gate_score = cfg.gate_score
         self._gate_confidence = cfg.gate_confidence
         self._stamp0 = stamp
@@ -519,7 +530,7 @@ class _WindowStream:
 
     def _peaks(self, seg: np.ndarray, first: int) -> list[TdoaPeaks]:
         plan = self.plan
-        energy, corr = gcc_windows(seg, plan, first)
+        energy, corr, *power = gcc_windows(seg, plan, first, self._own_frames)
         tdoa, score = pick_peaks(corr, plan)
         passed = self._gate.open(energy)
         confidence = window_confidence(score, self._gate.snr_db)
@@ -528,7 +539,10 @@ class _WindowStream:
         if self._gate_confidence is not None:
             passed &= confidence >= self._gate_confidence
         # what a window's own peaks say: 0 for a gated window, as the tracker would compute it from them
-        modulation = self._modulation.of_windows(_own_samples(seg, plan, energy.size))
+        if power:  # the front end's own frames, already transformed
+            modulation = self._modulation.of_levels(self._modulation.band_levels(power[0]))
+        else:
+            modulation = self._modulation.of_windows(_own_samples(seg, plan, energy.size))
         presence = np.where(passed, window_presence(score, self._gate.snr_db, modulation), 0.0)
         confidence = np.where(passed, confidence, 0.0)
         ends = plan.window + plan.hop * (first + np.arange(energy.size, dtype=np.int64))

@@ -153,3 +153,21 @@ def test_the_trackers_gate_reads_the_records_confidence() -> None:
 
     assert measured(clear, math.nan) and not measured(clear, 0.0)
     assert not measured(ambiguous, math.nan) and measured(ambiguous, 1.0)
+
+
+def test_the_stage_reads_the_front_ends_frames_when_they_are_the_modulations(talker, monkeypatch) -> None:
+    """The default front end's last 4 frames of a window are the modulation's frames (same length, step,
+    transform and taper): the stage takes their power from it instead of transforming again, and the
+    presence is the same to the bit as the modulation's own transform of the samples gives. The paper's
+    rectangular frames are not the modulation's: then it transforms the samples itself."""
+    from soundservo.stages import tdoa
+
+    x, rate = talker
+    plan = TdoaConfig().plan()
+    assert tdoa._shares_frames(plan, tdoa._modulation(plan)) == 4
+    paper = dataclasses.replace(TdoaConfig(), taper="rect").plan()
+    assert tdoa._shares_frames(paper, tdoa._modulation(paper)) == 0
+    shared = [p.presence for p in tdoa_of_signal(x, rate)]
+    monkeypatch.setattr(tdoa, "_shares_frames", lambda plan, modulation: 0)
+    assert [p.presence for p in tdoa_of_signal(x, rate)] == shared
+    assert len(shared) >= 30 and any(p >= PRESENCE_THRESHOLD for p in shared)
