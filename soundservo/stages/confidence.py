@@ -75,6 +75,17 @@ _POWER_FLOOR = 1e-20
 _LOOP_WINDOWS = 8
 
 
+def _zero_nan(x: np.ndarray) -> np.ndarray:
+    """x with NaN as 0 (np.nan_to_num(x, nan=0.0) for finite or NaN values, at a fraction of its cost
+    per call: the features are computed for every chunk of a stream)."""
+    return np.where(np.isnan(x), 0.0, x)
+
+
+def _clipped_snr(snr_db: np.ndarray) -> np.ndarray:
+    """clip(snr_db, 0, SNR_CLIP_DB) / 10 with NaN as 0 (an infinity clips to its end)."""
+    return np.clip(_zero_nan(np.asarray(snr_db, dtype=np.float64)), 0.0, SNR_CLIP_DB) / 10.0
+
+
 def confidence_features(score: np.ndarray, snr_db: np.ndarray) -> np.ndarray:
     """Features (W, 4) of windows: 1, s1, s1 - s2, clip(snr_db, 0, 30) / 10.
 
@@ -82,10 +93,10 @@ def confidence_features(score: np.ndarray, snr_db: np.ndarray) -> np.ndarray:
         score: (W, p) peak scores, best first, NaN where a window has fewer peaks.
         snr_db: (W,) window energy over the running noise floor (dB).
     """
-    s = np.nan_to_num(np.asarray(score, dtype=np.float64), nan=0.0)
+    s = _zero_nan(np.asarray(score, dtype=np.float64))
     s1 = s[:, 0] if s.shape[1] else np.zeros(s.shape[0])
     s2 = s[:, 1] if s.shape[1] > 1 else np.zeros(s.shape[0])
-    snr = np.clip(np.nan_to_num(np.asarray(snr_db, dtype=np.float64), nan=0.0), 0.0, SNR_CLIP_DB) / 10.0
+    snr = _clipped_snr(snr_db)
     return np.column_stack([np.ones(s.shape[0]), s1, s1 - s2, snr])
 
 
@@ -115,8 +126,8 @@ def presence_features(snr_db: np.ndarray, modulation_db: np.ndarray) -> np.ndarr
         snr_db: (W,) window energy over the running noise floor (dB, NoiseFloor.snr_db).
         modulation_db: (W,) the windows' spectro-temporal modulation (dB, Modulation.of_windows).
     """
-    snr = np.clip(np.nan_to_num(np.asarray(snr_db, dtype=np.float64), nan=0.0), 0.0, SNR_CLIP_DB) / 10.0
-    u = np.nan_to_num(np.asarray(modulation_db, dtype=np.float64), nan=0.0)
+    snr = _clipped_snr(snr_db)
+    u = _zero_nan(np.asarray(modulation_db, dtype=np.float64))
     return np.column_stack([np.ones(snr.shape[0]), snr, u])
 
 
@@ -199,11 +210,9 @@ class Modulation:
         count = len(level)
         if count == 0:
             return np.zeros(0)
-        # each window's sums over its frames of the levels and their squares, frame by frame in order
-        sums = np.zeros((count, 2, self.bands))
-        for j in range(self.frames):
-            sums[:, 0] += level[:, j]
-            sums[:, 1] += level[:, j] ** 2
+        # each window's sums over its frames of the levels and their squares: a reduction over an outer
+        # axis adds the frames one after the other, in order, whatever the batch
+        sums = np.stack([level.sum(axis=1), np.square(level).sum(axis=1)], axis=1)
         m = self.memory
         history = np.concatenate([self._past, sums])  # the m - 1 windows before (zeros before the stream)
         span = np.zeros((count, 2, self.bands))
@@ -214,7 +223,17 @@ class Modulation:
         variance = np.maximum(span[:, 1] / n[:, None] - mean**2, 0.0)  # dB levels: no cancellation to fear
         self._past = history[count:]
         self._seen += count
-        return np.median(np.sqrt(variance), axis=1)
+        return _row_median(np.sqrt(variance))
+
+
+def _row_median(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=1) of a (W, n) array, n >= 1, without NaN: the middle of each sorted row, or
+    the mean of the two middle values (their sum halved, as np.median computes it)."""
+    n = x.shape[1]
+    s = np.sort(x, axis=1)
+    if n % 2:
+        return s[:, n // 2].copy()
+    return (s[:, n // 2 - 1] + s[:, n // 2]) / 2.0
 
 
 class NoiseFloor:
